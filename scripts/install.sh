@@ -1,0 +1,11 @@
+#!/usr/bin/env bash
+# Installs everything hltst-twin needs on a fresh machine, from this repository's own files.
+# - Debian's libtbb12 for ecospy (the independent FMI master used by the tests), when apt-get is usable;
+# - the package itself with its test extra (pyproject.toml pins the FMI, MCAP and Rerun versions).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = "0" ] && ! ldconfig -p 2>/dev/null | grep -q libtbb.so.12; then
+  apt-get update -qq >/dev/null 2>&1 || true
+  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libtbb12 >/dev/null 2>&1 || echo "install.sh: could not install libtbb12 (ecospy tests will fail)" >&2
+fi
+python3 -m pip install -q --disable-pip-version-check -e ".[test]"

@@ -1,0 +1,173 @@
+"""The `twin` command. Exit codes: 0 success, 2 bad input, 1 failure."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+EXIT_OK, EXIT_FAIL, EXIT_BAD_INPUT = 0, 1, 2
+
+
+class BadInput(Exception):
+    """A user error: printed without a traceback, exit code 2."""
+
+
+def _print_json(obj) -> None:
+    print(json.dumps(obj, indent=2, default=_json_default))
+
+
+def _json_default(o):
+    import numpy as np
+
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def cmd_analyze(args) -> int:
+    from .runner.analyze import AnalysisSettings, run_analysis
+
+    try:
+        settings = AnalysisSettings(stroke_step_mm=args.stroke_step, bound_percent=args.bound,
+                                    mc_tables=args.mc_tables, seed=args.seed)
+    except ValueError as exc:
+        raise BadInput(str(exc)) from None
+    out = Path(args.out)
+    result = run_analysis(settings, out)
+    if args.json:
+        _print_json(result)
+    else:
+        for name in ("pitch", "roll"):
+            r = result[name]
+            lf = r["linear_fit"]
+            print(f"{name}: theta_m = {r['theta_m_over_pi']:.5f} pi rad; linear model x[deg] = "
+                  f"{lf['slope_deg_per_mm']:.5f} s {lf['intercept_deg']:+.4f} (R^2 {lf['r2']:.7f}); inverse s = "
+                  f"{lf['inverse_slope_mm_per_deg']:.4f} x[deg] + {lf['inverse_intercept_mm']:.4f}")
+            ie, ce = r["independent_error"], r["coupling_error"]
+            print(f"  independent error E: extreme {ie['extreme_percent']:.3f} %, extreme deviation "
+                  f"{ie['extreme_deviation_percent']:.3f} %; coupling error: extreme {ce['extreme_percent']:.3f} %, "
+                  f"deviation {ce['extreme_deviation_percent']:.3f} % over Δr in {ce['delta_r_range_mm']} mm")
+            print("  volatility: " + "; ".join(f"δ={v['delta_mm']:+.2f}: μ {v['mu_percent']:+.4f} % σ "
+                                               f"{v['sigma_percent']:.4f}" for v in r["volatility"]))
+            print(f"  tolerance for |E| <= {r['bound_percent']} %: ±{r['tolerance_mm']:.4f} mm")
+        for c in result["monte_carlo"]["classes"]:
+            print(f"Monte Carlo ±{c['tolerance_mm']} mm: yield {c['yield'] * 100:.1f} % of {c['n_tables']} tables "
+                  f"within {c['spec_deg']} deg; worst roll p95 {c['max_abs_roll_error_deg']['p95']:.4f} deg")
+        print(f"wrote {out}/analysis.json and heat maps")
+    return EXIT_OK
+
+
+def cmd_identify(args) -> int:
+    from .runner.identification import human_text, run_identify
+
+    data = _load_identification(Path(args.data))
+    try:
+        result = run_identify(data, args.L4, args.L5, args.extended, Path(args.out) if args.out else None)
+    except ValueError as exc:
+        raise BadInput(f"{args.data}: {exc}") from None
+    if args.json:
+        _print_json(result)
+    else:
+        print(human_text(result))
+        if args.out:
+            print(f"wrote {args.out}/identification.json, compensated_model.txt and residual plots")
+    return EXIT_OK
+
+
+def _load_identification(path: Path):
+    from .runner.data import DataError, load_identification_csv
+
+    if not path.exists():
+        raise BadInput(f"{path}: no such file")
+    if path.suffix == ".mcap":
+        from .runner.logdata import identification_from_mcap
+
+        try:
+            return identification_from_mcap(path)
+        except ValueError as exc:
+            raise BadInput(str(exc)) from None
+    try:
+        return load_identification_csv(path)
+    except DataError as exc:
+        raise BadInput(str(exc)) from None
+    except ValueError as exc:
+        raise BadInput(f"{path}: {exc}") from None
+
+
+def cmd_design(args) -> int:
+    from .core.design import uniform_design
+    from .core.geometry import ANGLE_LIMIT_RAD
+    import numpy as np
+
+    try:
+        d = uniform_design(args.runs, args.factors)
+    except ValueError as exc:
+        raise BadInput(str(exc)) from None
+    lim = float(np.degrees(ANGLE_LIMIT_RAD))
+    points = d.scaled(-lim, lim)
+    if args.json:
+        _print_json({"runs": d.runs, "factors": d.factors, "generator": list(d.generator),
+                     "levels": d.levels.tolist(), "points": points.tolist(), "cd2": d.cd2})
+        return EXIT_OK
+    print(f"U_{d.runs}({d.runs}^{d.factors}) good lattice points, generator {d.generator}, CD2 = {d.cd2:.6f}")
+    head = "run | " + " ".join(f"u{j + 1:<3}" for j in range(d.factors)) + " | targets over ±5 deg"
+    print(head)
+    for i in range(d.runs):
+        print(f"{i + 1:3d} | " + " ".join(f"{u:<4d}" for u in d.levels[i]) + " | " +
+              " ".join(f"{p:+7.3f}" for p in points[i]))
+    return EXIT_OK
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .core.geometry import PITCH, ROLL
+
+    p = argparse.ArgumentParser(prog="twin", description="hltst-twin: digital twin of a heavy-load swing table")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    a = sub.add_parser("analyze", help="numerical analysis: heat maps, volatility, tolerance, Monte Carlo")
+    a.add_argument("--out", default="logs/analysis", help="output folder (default logs/analysis)")
+    a.add_argument("--json", action="store_true", help="print one JSON object")
+    a.add_argument("--stroke-step", type=float, default=1.0, help="stroke grid step [mm] (default 1)")
+    a.add_argument("--bound", type=float, default=0.26, help="|E| bound for the tolerance design [%%]")
+    a.add_argument("--mc-tables", type=int, default=2000, help="Monte Carlo tables per tolerance class")
+    a.add_argument("--seed", type=int, default=0)
+    a.set_defaults(func=cmd_analyze)
+
+    i = sub.add_parser("identify", help="fit Δr4, Δr5 from identification data (CSV or a run's MCAP log)")
+    i.add_argument("data")
+    i.add_argument("--json", action="store_true")
+    i.add_argument("--extended", action="store_true", help="also fit the zero-offset model and compare by AIC")
+    i.add_argument("--out", default=None, help="write identification.json, the model and residual plots here")
+    i.add_argument("--L4", type=float, default=PITCH.L_mm, help="pitch groove spacing [mm]")
+    i.add_argument("--L5", type=float, default=ROLL.L_mm, help="roll groove spacing [mm]")
+    i.set_defaults(func=cmd_identify)
+
+    d = sub.add_parser("design", help="uniform design U_N(N^K) by good lattice points")
+    d.add_argument("--runs", type=int, default=13)
+    d.add_argument("--factors", type=int, default=2)
+    d.add_argument("--json", action="store_true")
+    d.set_defaults(func=cmd_design)
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # argparse exits 2 on bad usage
+        return int(exc.code or 0)
+    try:
+        return args.func(args)
+    except BadInput as exc:
+        print(f"twin: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("twin: interrupted", file=sys.stderr)
+        return EXIT_FAIL
+
+
+if __name__ == "__main__":
+    sys.exit(main())

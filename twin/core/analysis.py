@@ -1,0 +1,152 @@
+"""Numerical analysis of SPEC §4: heat maps, volatility, tolerance design, Monte Carlo yield.
+
+Pure numpy over whole grids (no Python loops over grid points).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import brentq
+
+from .errors import coupling_error_percent, independent_error_percent
+from .geometry import ANGLE_LIMIT_RAD, PITCH, ROLL, LayerGeometry, PlantParams
+from .kinematics import forward_rad, inverse_mm
+from .plant import solve_pose_rad
+
+
+def stroke_grid_mm(geom: LayerGeometry, step_mm: float = 1.0, exclude_s_m: bool = True) -> np.ndarray:
+    """Strokes s_m + k·step inside [s_min, s_max]; s_m itself dropped when ``exclude_s_m`` (M9 is singular there)."""
+    if not step_mm > 0:
+        raise ValueError(f"stroke step must be > 0 mm, got {step_mm}")
+    k_lo = int(np.ceil((geom.s_min_mm - geom.s_m_mm) / step_mm - 1e-9))
+    k_hi = int(np.floor((geom.s_max_mm - geom.s_m_mm) / step_mm + 1e-9))
+    k = np.arange(k_lo, k_hi + 1)
+    if exclude_s_m:
+        k = k[k != 0]
+    return geom.s_m_mm + k * step_mm
+
+
+@dataclass(frozen=True)
+class HeatMap:
+    """values[i, j] at (param[i], stroke[j]); ``param`` is δ or Δr [mm]; values in percent."""
+
+    stroke_mm: np.ndarray
+    param_mm: np.ndarray
+    values_percent: np.ndarray
+
+    @property
+    def extreme_percent(self) -> float:
+        """Largest |value|."""
+        return float(np.max(np.abs(self.values_percent)))
+
+    @property
+    def extreme_deviation_percent(self) -> float:
+        """max − min (the paper's "extreme deviation", i.e. the range)."""
+        return float(np.max(self.values_percent) - np.min(self.values_percent))
+
+
+def independent_heat_map(geom: LayerGeometry, stroke_mm: np.ndarray, delta_mm: np.ndarray) -> HeatMap:
+    """E(δ, s) of M9 on the grid δ × s (paper Fig. 8)."""
+    s = np.asarray(stroke_mm, dtype=float)
+    d = np.asarray(delta_mm, dtype=float)
+    return HeatMap(s, d, independent_error_percent(s[None, :], d[:, None], geom))
+
+
+def coupling_heat_map(geom: LayerGeometry, stroke_mm: np.ndarray, delta_r_mm: np.ndarray, L_mm: float) -> HeatMap:
+    """ε(Δr, s) of M6 on the grid Δr × s, x the nominal angle at each stroke (paper Fig. 9)."""
+    s = np.asarray(stroke_mm, dtype=float)
+    dr = np.asarray(delta_r_mm, dtype=float)
+    x = np.asarray(forward_rad(s, geom))
+    return HeatMap(s, dr, coupling_error_percent(x[None, :], dr[:, None], L_mm))
+
+
+def volatility(geom: LayerGeometry, stroke_mm: np.ndarray, deltas_mm) -> list[dict]:
+    """Mean μE and population standard deviation σE of E over the strokes, per δ (paper Table 2, Eq. 23)."""
+    hm = independent_heat_map(geom, stroke_mm, np.asarray(deltas_mm, dtype=float))
+    mu = hm.values_percent.mean(axis=1)
+    sigma = hm.values_percent.std(axis=1, ddof=0)
+    return [{"delta_mm": float(d), "mu_percent": float(m), "sigma_percent": float(s)}
+            for d, m, s in zip(hm.param_mm, mu, sigma)]
+
+
+def tolerance_mm(geom: LayerGeometry, stroke_mm: np.ndarray, bound_percent: float, delta_max_mm: float = 0.5) -> float:
+    """Largest |δ| such that max over the strokes of |E(δ)| ≤ bound for both signs of δ [mm].
+
+    Solved with brentq on max|E(δ)| − bound, which grows monotonically with |δ| (E is odd in δ to first
+    order). Returns ``delta_max_mm`` when the bound holds over the whole search range.
+    """
+    if not bound_percent > 0:
+        raise ValueError(f"error bound must be > 0 %, got {bound_percent}")
+    s = np.asarray(stroke_mm, dtype=float)
+
+    def excess(delta: float) -> float:
+        return float(np.max(np.abs(independent_error_percent(s, delta, geom)))) - bound_percent
+
+    limits = []
+    for sign in (1.0, -1.0):
+        if excess(sign * delta_max_mm) <= 0:
+            limits.append(delta_max_mm)
+        else:
+            limits.append(brentq(lambda t: excess(sign * t), 0.0, delta_max_mm, xtol=1e-12))
+    return float(min(limits))
+
+
+def target_grid_rad(levels: int = 11, limit_rad: float = ANGLE_LIMIT_RAD) -> tuple[np.ndarray, np.ndarray]:
+    """A levels × levels grid of (pitch, roll) targets over ±limit, flattened [rad]."""
+    a = np.linspace(-limit_rad, limit_rad, levels)
+    p, r = np.meshgrid(a, a, indexing="ij")
+    return p.ravel(), r.ravel()
+
+
+@dataclass(frozen=True)
+class MonteCarloClass:
+    """Result for one tolerance class: per-table worst pose errors [deg] and the yield."""
+
+    tolerance_mm: float
+    max_abs_pitch_error_deg: np.ndarray
+    max_abs_roll_error_deg: np.ndarray
+    spec_deg: float
+
+    @property
+    def yield_fraction(self) -> float:
+        ok = (self.max_abs_pitch_error_deg <= self.spec_deg) & (self.max_abs_roll_error_deg <= self.spec_deg)
+        return float(np.mean(ok))
+
+    def summary(self) -> dict:
+        def stats(v):
+            return {"mean": float(np.mean(v)), "p50": float(np.percentile(v, 50)),
+                    "p95": float(np.percentile(v, 95)), "max": float(np.max(v))}
+        return {"tolerance_mm": self.tolerance_mm, "n_tables": int(self.max_abs_pitch_error_deg.size),
+                "spec_deg": self.spec_deg, "yield": self.yield_fraction,
+                "max_abs_pitch_error_deg": stats(self.max_abs_pitch_error_deg),
+                "max_abs_roll_error_deg": stats(self.max_abs_roll_error_deg)}
+
+
+def monte_carlo_tolerance(tolerances_mm, n_tables: int = 2000, spec_deg: float = 0.02, seed: int = 0,
+                          target_levels: int = 11, pitch: LayerGeometry = PITCH, roll: LayerGeometry = ROLL,
+                          base: PlantParams | None = None) -> list[MonteCarloClass]:
+    """Monte Carlo tolerance analysis (SPEC §4, beyond the paper).
+
+    For each tolerance class t, draw n_tables tables with δ41, δ42, δ51, δ52 ~ U(−t, t) independently,
+    command the nominal inverse kinematics (M3) for a target grid over ±5°, solve the plant pose with
+    coupling (SPEC §6, no load) and record each table's worst |pose − target| per axis. The yield is the
+    fraction of tables whose worst error on both axes is within ``spec_deg``.
+    """
+    base = base or PlantParams()
+    rng = np.random.default_rng(seed)
+    tp, tr = target_grid_rad(target_levels)
+    s4 = inverse_mm(tp, pitch)
+    s5 = inverse_mm(tr, roll)
+    out = []
+    for tol in np.asarray(tolerances_mm, dtype=float):
+        d = rng.uniform(-tol, tol, size=(4, n_tables, 1))
+        p, r = solve_pose_rad(s4[None, :], s5[None, :], 0.5 * (d[0] + d[1]), 0.5 * (d[2] + d[3]),
+                              d[1] - d[0], d[3] - d[2], base.L4_mm, base.L5_mm, pitch, roll)
+        out.append(MonteCarloClass(float(tol), np.degrees(np.max(np.abs(p - tp), axis=1)),
+                                   np.degrees(np.max(np.abs(r - tr), axis=1)), spec_deg))
+    return out
+
+
+__all__ = ["stroke_grid_mm", "HeatMap", "independent_heat_map", "coupling_heat_map", "volatility",
+           "tolerance_mm", "target_grid_rad", "MonteCarloClass", "monte_carlo_tolerance"]

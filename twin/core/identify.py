@@ -1,0 +1,187 @@
+"""Identification of the side differences β = (Δr4, Δr5) (SPEC §5, paper Eq. 24–28).
+
+Model: the compensated inverse kinematics M7 as f(x4, y5; β) evaluated at the *measured* angles; the
+residual is measured stroke − model stroke [mm] of the layer that was moved. Both layers' rows are fitted
+jointly with Levenberg–Marquardt (``scipy.optimize.least_squares(method="lm")``) from β0 = 0.
+
+The extended model adds zero offsets: a stroke-sensor offset per layer (o_s4, o_s5, mm, added to the model
+stroke). An inclinometer offset per axis is equivalent to a stroke offset to first order (the stroke is
+almost linear in the angle, 4.87 mm/deg), so fitting both is singular; the fit reports the stroke form and
+the equivalent inclinometer offset o_s / (ds/dx).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import stats
+from scipy.optimize import least_squares
+
+from .geometry import PITCH, ROLL, LayerGeometry
+from .kinematics import compensated_inverse_mm, linear_fit
+
+LAYER_CODES = ("pitch", "roll")
+
+
+@dataclass(frozen=True)
+class IdentificationData:
+    """One row per settled pose. ``layer`` holds "pitch" or "roll": the layer that was moved."""
+
+    layer: np.ndarray
+    target_pitch_rad: np.ndarray
+    target_roll_rad: np.ndarray
+    actual_pitch_rad: np.ndarray
+    actual_roll_rad: np.ndarray
+    stroke_mm: np.ndarray
+
+    def __post_init__(self) -> None:
+        n = len(self.layer)
+        for name in ("target_pitch_rad", "target_roll_rad", "actual_pitch_rad", "actual_roll_rad", "stroke_mm"):
+            a = np.asarray(getattr(self, name), dtype=float)
+            if a.shape != (n,):
+                raise ValueError(f"{name} has shape {a.shape}, expected ({n},)")
+            if not np.all(np.isfinite(a)):
+                raise ValueError(f"{name} row {int(np.flatnonzero(~np.isfinite(a))[0]) + 1} is not finite")
+            object.__setattr__(self, name, a)
+        layer = np.asarray(self.layer, dtype=str)
+        bad = ~np.isin(layer, LAYER_CODES)
+        if np.any(bad):
+            raise ValueError(f"layer row {int(np.flatnonzero(bad)[0]) + 1} is {layer[bad][0]!r}, expected pitch or roll")
+        object.__setattr__(self, "layer", layer)
+
+    @property
+    def n_rows(self) -> int:
+        return len(self.layer)
+
+    @property
+    def is_pitch(self) -> np.ndarray:
+        return self.layer == "pitch"
+
+
+@dataclass
+class FitResult:
+    """Everything the report needs about one fit; units mm (strokes, Δr) and mm² (SSE)."""
+
+    model: str
+    names: list
+    beta: np.ndarray
+    residual_mm: np.ndarray
+    jacobian: np.ndarray          # J_ij = ∂f(x_i, β)/∂β_j at β̂ (of the model, not of the residual)
+    sse_mm2: dict
+    r2: dict
+    n_rows: int
+    layer: np.ndarray
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def n_params(self) -> int:
+        return len(self.beta)
+
+    @property
+    def jtj(self) -> np.ndarray:
+        return self.jacobian.T @ self.jacobian
+
+    @property
+    def condition_number(self) -> float:
+        return float(np.linalg.cond(self.jtj))
+
+    @property
+    def sensitivity(self) -> np.ndarray:
+        """S = (JᵀJ)⁻¹ Jᵀ: Δβ ≈ S Δy (paper Eq. 27)."""
+        return np.linalg.solve(self.jtj, self.jacobian.T)
+
+    @property
+    def sigma2_mm2(self) -> float:
+        """σ̂² = SSE / (n − p)."""
+        return float(np.sum(self.residual_mm**2) / (self.n_rows - self.n_params))
+
+    @property
+    def covariance(self) -> np.ndarray:
+        return self.sigma2_mm2 * np.linalg.inv(self.jtj)
+
+    @property
+    def std_err(self) -> np.ndarray:
+        return np.sqrt(np.diag(self.covariance))
+
+    def ci95(self) -> np.ndarray:
+        t = stats.t.ppf(0.975, self.n_rows - self.n_params)
+        return np.column_stack([self.beta - t * self.std_err, self.beta + t * self.std_err])
+
+    @property
+    def aic(self) -> float:
+        """AIC for Gaussian residuals: n ln(SSE/n) + 2p."""
+        sse = float(np.sum(self.residual_mm**2))
+        return float(self.n_rows * np.log(max(sse, 1e-300) / self.n_rows) + 2 * self.n_params)
+
+
+def _model_mm(beta, data: IdentificationData, L4_mm, L5_mm, extended: bool, pitch, roll) -> np.ndarray:
+    s4, s5 = compensated_inverse_mm(data.actual_pitch_rad, data.actual_roll_rad, beta[0], beta[1],
+                                    L4_mm, L5_mm, pitch, roll, check=False)
+    if extended:
+        s4 = s4 + beta[2]
+        s5 = s5 + beta[3]
+    return np.where(data.is_pitch, s4, s5)
+
+
+def _r2_per_layer(data: IdentificationData, resid: np.ndarray) -> tuple[dict, dict]:
+    sse, r2 = {}, {}
+    for name in LAYER_CODES:
+        sel = data.layer == name
+        if not np.any(sel):
+            continue
+        y = data.stroke_mm[sel]
+        sse[name] = float(np.sum(resid[sel] ** 2))
+        sst = float(np.sum((y - y.mean()) ** 2))
+        r2[name] = 1.0 - sse[name] / sst if sst > 0 else float("nan")
+    return sse, r2
+
+
+def fit(data: IdentificationData, L4_mm: float = PITCH.L_mm, L5_mm: float = ROLL.L_mm,
+        extended: bool = False, pitch: LayerGeometry = PITCH, roll: LayerGeometry = ROLL) -> FitResult:
+    """Fit β = (Δr4, Δr5) (and, ``extended``, stroke offsets o_s4, o_s5) by Levenberg–Marquardt.
+
+    Raises ValueError when there are fewer rows than parameters or the fit does not converge.
+    """
+    names = ["delta_r4_mm", "delta_r5_mm"] + (["offset_stroke4_mm", "offset_stroke5_mm"] if extended else [])
+    p = len(names)
+    if data.n_rows <= p:
+        raise ValueError(f"{data.n_rows} rows cannot identify {p} parameters (need more than {p})")
+    if extended and not (np.any(data.is_pitch) and np.any(~data.is_pitch)):
+        raise ValueError("the extended model needs rows of both layers")
+
+    def resid(beta):
+        return data.stroke_mm - _model_mm(beta, data, L4_mm, L5_mm, extended, pitch, roll)
+
+    sol = least_squares(resid, np.zeros(p), method="lm", x_scale=1.0)
+    if not sol.success:
+        raise ValueError(f"Levenberg-Marquardt did not converge: {sol.message}")
+    residual = resid(sol.x)
+    sse, r2 = _r2_per_layer(data, residual)
+    result = FitResult("extended" if extended else "plain", names, sol.x, residual, -sol.jac, sse, r2,
+                       data.n_rows, data.layer.copy())
+    if extended:
+        # equivalent inclinometer offsets: o_angle = −o_s / (ds/dx) with ds/dx of the M8 line [mm/deg]
+        result.extra["equivalent_incl_offset_deg"] = {
+            "pitch": float(-sol.x[2] * linear_fit(pitch).slope_deg_per_mm),
+            "roll": float(-sol.x[3] * linear_fit(roll).slope_deg_per_mm),
+        }
+    if np.linalg.matrix_rank(result.jtj) < p:
+        raise ValueError("the data do not determine the parameters (JᵀJ is singular)")
+    return result
+
+
+def compensated_model_text(beta, L4_mm: float, L5_mm: float, pitch: LayerGeometry = PITCH,
+                           roll: LayerGeometry = ROLL) -> list[str]:
+    """The compensated inverse kinematics written out with numbers (like the paper's Eq. 29/30)."""
+    from .kinematics import theta_m_rad
+
+    lines = []
+    for g, dr, other_dr, other_L, x, y in ((pitch, beta[0], beta[1], L5_mm, "x4", "y5"),
+                                           (roll, beta[1], beta[0], L4_mm, "y5", "x4")):
+        a = g.m_mm**2 + g.r_mm**2 + g.r_mm * dr
+        b = (2 * g.r_mm + dr) * g.m_mm
+        k = other_dr / other_L
+        sub = "4" if g is pitch else "5"
+        lines.append(f"s{sub} = sqrt({a:.1f} - {b:.1f}*cos({x} - arctan({k:+.6f}*cos({y})) + "
+                     f"{theta_m_rad(g) / np.pi:.4f}*pi))")
+    return lines

@@ -1,0 +1,165 @@
+"""Kinematics of one circular-groove pulley layer: SPEC §3 models M1–M5, M7, M8.
+
+Pure numpy; every function takes scalars or arrays (broadcast together) and returns floats or arrays.
+Lengths in mm, angles in rad (names ending in ``_deg`` are degrees). A value outside the mechanism
+raises ``ValueError`` naming the value and the limit; no function returns a silent NaN.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .geometry import PITCH, ROLL, STROKE_LIMIT_TOL_MM, LayerGeometry
+
+
+def _first_bad(values: np.ndarray, bad: np.ndarray) -> float:
+    return float(np.broadcast_to(values, bad.shape)[bad].flat[0])
+
+
+def _checked_arccos(arg: np.ndarray, what: str, values: np.ndarray, unit: str) -> np.ndarray:
+    """arccos that refuses arguments outside [-1, 1] (a triangle that cannot close)."""
+    bad = ~(np.abs(arg) <= 1.0)  # also catches NaN
+    if np.any(bad):
+        value = _first_bad(values, bad)
+        raise ValueError(
+            f"{what} {value!r} {unit} is outside the mechanism: arccos argument "
+            f"{_first_bad(arg, bad)!r} leaves [-1, 1]"
+        )
+    return np.arccos(arg)
+
+
+def _finite(x, name: str) -> np.ndarray:
+    a = np.asarray(x, dtype=float)
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} must be finite, got {_first_bad(a, ~np.isfinite(a))!r}")
+    return a
+
+
+def theta_m_rad(geom: LayerGeometry) -> float:
+    """Start angle θ_m = arccos((r² + m² − s_m²) / (2 r m))  (M1) [rad]."""
+    arg = (geom.r_mm**2 + geom.m_mm**2 - geom.s_m_mm**2) / (2.0 * geom.r_mm * geom.m_mm)
+    return float(_checked_arccos(np.asarray(arg), f"{geom.name} s_m_mm", np.asarray(geom.s_m_mm), "mm"))
+
+
+def forward_rad(stroke_mm, geom: LayerGeometry, delta_mm=0.0):
+    """Layer angle from the cylinder length (M2; with a contour error δ, M4) [rad].
+
+    x(s) = arccos((r'² + m² − s²) / (2 r' m)) − θ_m with r' = r + δ and θ_m of the nominal geometry.
+    Raises ValueError when the arccos argument leaves [-1, 1].
+    """
+    s = _finite(stroke_mm, f"{geom.name} stroke_mm")
+    r = geom.r_mm + _finite(delta_mm, f"{geom.name} delta_mm")
+    m = geom.m_mm
+    arg = (r * r + m * m - s * s) / (2.0 * r * m)
+    x = _checked_arccos(arg, f"{geom.name} stroke", s, "mm") - theta_m_rad(geom)
+    return x if x.ndim else float(x)
+
+
+def check_stroke_range(stroke_mm, geom: LayerGeometry, what: str = "stroke") -> None:
+    """Raise ValueError if a stroke lies outside [s_min, s_max] (± STROKE_LIMIT_TOL_MM)."""
+    s = np.asarray(stroke_mm, dtype=float)
+    lo, hi = geom.s_min_mm - STROKE_LIMIT_TOL_MM, geom.s_max_mm + STROKE_LIMIT_TOL_MM
+    bad = ~((s >= lo) & (s <= hi))
+    if np.any(bad):
+        value = _first_bad(s, bad)
+        raise ValueError(
+            f"{geom.name} {what} {value:.4f} mm is beyond the stroke limits "
+            f"[{geom.s_min_mm}, {geom.s_max_mm}] mm"
+        )
+
+
+def inverse_mm(angle_rad, geom: LayerGeometry, delta_r_mm=0.0, check: bool = True):
+    """Cylinder length for a layer angle (M3; with a side difference Δr, M5) [mm].
+
+    s(x) = sqrt(m² + r² + r·Δr − (2r + Δr)·m·cos(x + θ_m)); Δr = 0 gives the nominal M3.
+    With ``check`` the result must lie within the stroke limits, else ValueError names the angle.
+    """
+    x = _finite(angle_rad, f"{geom.name} angle_rad")
+    dr = _finite(delta_r_mm, f"{geom.name} delta_r_mm")
+    r, m = geom.r_mm, geom.m_mm
+    s2 = m * m + r * r + r * dr - (2.0 * r + dr) * m * np.cos(x + theta_m_rad(geom))
+    s = np.sqrt(np.maximum(s2, 0.0))
+    if check:
+        try:
+            check_stroke_range(s, geom, "stroke")
+        except ValueError as exc:
+            bad = ~((s >= geom.s_min_mm - STROKE_LIMIT_TOL_MM) & (s <= geom.s_max_mm + STROKE_LIMIT_TOL_MM))
+            angle = _first_bad(x, bad)
+            raise ValueError(f"{geom.name} angle {angle:.6f} rad ({np.degrees(angle):.4f} deg): {exc}") from None
+    return s if s.ndim else float(s)
+
+
+def coupling_rad(delta_r_mm, angle_rad, L_mm):
+    """Coupling angle a layer's side difference induces about the other axis (M6) [rad].
+
+    e = arctan(Δr · cos(x) / L), x the layer's own angle, L its groove spacing.
+    """
+    out = np.arctan(np.asarray(delta_r_mm, dtype=float) * np.cos(angle_rad) / L_mm)
+    return out if out.ndim else float(out)
+
+
+def compensated_inverse_mm(pitch_rad, roll_rad, delta_r4_mm, delta_r5_mm, L4_mm=PITCH.L_mm,
+                           L5_mm=ROLL.L_mm, pitch: LayerGeometry = PITCH, roll: LayerGeometry = ROLL,
+                           check: bool = True):
+    """Compensated inverse kinematics of both layers (M7, paper Eq. 12/13 with its typos fixed) [mm].
+
+    s4 = M5_4(x4 − arctan(Δr5·cos(y5)/L5); Δr4),  s5 = M5_5(y5 − arctan(Δr4·cos(x4)/L4); Δr5).
+    Returns (s4, s5). With Δr4 = Δr5 = 0 this is the nominal M3 of both layers.
+    """
+    x4 = np.asarray(pitch_rad, dtype=float)
+    y5 = np.asarray(roll_rad, dtype=float)
+    s4 = inverse_mm(x4 - coupling_rad(delta_r5_mm, y5, L5_mm), pitch, delta_r4_mm, check=check)
+    s5 = inverse_mm(y5 - coupling_rad(delta_r4_mm, x4, L4_mm), roll, delta_r5_mm, check=check)
+    return s4, s5
+
+
+@dataclass(frozen=True)
+class LinearFit:
+    """Least-squares line x[deg] = slope·s + intercept over [s_min, s_max] (M8) and its inverse."""
+
+    slope_deg_per_mm: float
+    intercept_deg: float
+    r2: float
+    max_abs_residual_deg: float
+    n_points: int
+
+    @property
+    def inverse_slope_mm_per_deg(self) -> float:
+        return 1.0 / self.slope_deg_per_mm
+
+    @property
+    def inverse_intercept_mm(self) -> float:
+        return -self.intercept_deg / self.slope_deg_per_mm
+
+    def as_dict(self) -> dict:
+        return {
+            "slope_deg_per_mm": self.slope_deg_per_mm,
+            "intercept_deg": self.intercept_deg,
+            "inverse_slope_mm_per_deg": self.inverse_slope_mm_per_deg,
+            "inverse_intercept_mm": self.inverse_intercept_mm,
+            "r2": self.r2,
+            "max_abs_residual_deg": self.max_abs_residual_deg,
+            "n_points": self.n_points,
+        }
+
+
+def linear_fit(geom: LayerGeometry, n_points: int = 1001) -> LinearFit:
+    """Fit the line of M8 to the exact forward kinematics on ``n_points`` uniform strokes in [s_min, s_max]."""
+    if n_points < 2:
+        raise ValueError(f"n_points must be >= 2, got {n_points}")
+    s = np.linspace(geom.s_min_mm, geom.s_max_mm, n_points)
+    x_deg = np.degrees(forward_rad(s, geom))
+    slope, intercept = np.polyfit(s, x_deg, 1)
+    resid = x_deg - (slope * s + intercept)
+    r2 = 1.0 - np.sum(resid**2) / np.sum((x_deg - x_deg.mean()) ** 2)
+    return LinearFit(float(slope), float(intercept), float(r2), float(np.max(np.abs(resid))), n_points)
+
+
+def linear_inverse_mm(angle_rad, fit: LinearFit, geom: LayerGeometry, check: bool = True):
+    """Uncompensated baseline controller (M8 inverse): s = x[deg]/slope − intercept/slope [mm]."""
+    x = _finite(angle_rad, f"{geom.name} angle_rad")
+    s = np.degrees(x) * fit.inverse_slope_mm_per_deg + fit.inverse_intercept_mm
+    if check:
+        check_stroke_range(s, geom, "linear-model stroke")
+    return s if s.ndim else float(s)

@@ -1,0 +1,94 @@
+"""The twin's truth (SPEC §6): table pose from the four cylinder lengths, payload loads, sensors.
+
+Pure numpy. Used by the SwingTable FMU slave and by the Monte Carlo tolerance analysis.
+
+Model (all documented in the README, section "Plant"):
+
+- Each layer's angle is M2 of the mean of its two cylinder lengths with the effective radius
+  r + (δ1 + δ2)/2 − d, plus the coupling of the other layer:
+  pitch = M2_4(s̄4) + arctan(Δr5·cos(roll)/L5), roll = M2_5(s̄5) + arctan(Δr4·cos(pitch)/L4),
+  Δr = δ2 − δ1 per layer; solved together by fixed-point iteration (contraction ~ Δr/L ≈ 1e-3).
+- d is the radial deflection of a pulley support under the payload: both layers carry the whole
+  payload M, split evenly over 2 sides × ``pulleys_per_side`` pulleys, d = M g / (2 n k_c).
+  The stroke sensor cannot see d.
+- Cylinder load: each cylinder carries half of its layer's gravity torque M·g·l·sin(angle) over its
+  moment arm about O, r·m·sin(angle + θ_m)/s. The table hangs from its groove centre like a pendulum, so
+  the torque restores it to 0: positive force = pushing the rod in (opposing extension).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .geometry import G_M_PER_S2, PITCH, ROLL, LayerGeometry, PlantParams
+from .kinematics import coupling_rad, forward_rad, theta_m_rad
+
+_MAX_ITER = 50
+_TOL_RAD = 1e-15
+
+
+def contact_deflection_mm(payload_kg, params: PlantParams):
+    """Radial deflection d of one pulley support under the payload: d = M g / (2 n k_c) [mm]."""
+    force_N = np.asarray(payload_kg, dtype=float) * G_M_PER_S2 / (2.0 * params.pulleys_per_side)
+    out = force_N / params.contact_stiffness_N_per_mm
+    return out if out.ndim else float(out)
+
+
+def solve_pose_rad(s4_mm, s5_mm, radius_offset4_mm, radius_offset5_mm, delta_r4_mm, delta_r5_mm,
+                   L4_mm: float, L5_mm: float, pitch: LayerGeometry = PITCH, roll: LayerGeometry = ROLL):
+    """Fixed point of the coupled pose equations, elementwise over broadcast arrays [rad].
+
+    pitch = M2_4(s4; r4 + offset4) + arctan(Δr5·cos(roll)/L5)
+    roll  = M2_5(s5; r5 + offset5) + arctan(Δr4·cos(pitch)/L4)
+    ``s4_mm``/``s5_mm`` are the mean lengths of each layer's two cylinders.
+    """
+    x4 = np.asarray(forward_rad(s4_mm, pitch, radius_offset4_mm))
+    y5 = np.asarray(forward_rad(s5_mm, roll, radius_offset5_mm))
+    p, r = x4, y5
+    for _ in range(_MAX_ITER):
+        p_new = x4 + coupling_rad(delta_r5_mm, r, L5_mm)
+        r_new = y5 + coupling_rad(delta_r4_mm, p_new, L4_mm)
+        done = np.max(np.abs(p_new - p)) <= _TOL_RAD and np.max(np.abs(r_new - r)) <= _TOL_RAD
+        p, r = np.asarray(p_new), np.asarray(r_new)
+        if done:
+            break
+    if p.ndim == 0:
+        return float(p), float(r)
+    return p, r
+
+
+def pose_rad(len_pitch_side1_mm, len_pitch_side2_mm, len_roll_side1_mm, len_roll_side2_mm,
+             params: PlantParams, payload_kg=0.0, pitch: LayerGeometry = PITCH, roll: LayerGeometry = ROLL):
+    """True (pitch, roll) [rad] of the table from the four actual cylinder lengths [mm] (SPEC §6)."""
+    d = contact_deflection_mm(payload_kg, params)
+    s4 = 0.5 * (np.asarray(len_pitch_side1_mm, float) + np.asarray(len_pitch_side2_mm, float))
+    s5 = 0.5 * (np.asarray(len_roll_side1_mm, float) + np.asarray(len_roll_side2_mm, float))
+    off4 = 0.5 * (params.delta_pitch_side1_mm + params.delta_pitch_side2_mm) - d
+    off5 = 0.5 * (params.delta_roll_side1_mm + params.delta_roll_side2_mm) - d
+    return solve_pose_rad(s4, s5, off4, off5, params.delta_r4_mm, params.delta_r5_mm,
+                          params.L4_mm, params.L5_mm, pitch, roll)
+
+
+def cylinder_force_N(angle_rad, length_mm, payload_kg, geom: LayerGeometry):
+    """Load on one cylinder of a layer: ½ · M g l sin(x) / (r m sin(x + θ_m) / s) [N].
+
+    Positive pushes the rod in. ``length_mm`` is the cylinder's hinge-to-hinge length s.
+    """
+    x = np.asarray(angle_rad, dtype=float)
+    arm_mm = geom.r_mm * geom.m_mm * np.sin(x + theta_m_rad(geom)) / np.asarray(length_mm, dtype=float)
+    out = 0.5 * np.asarray(payload_kg, float) * G_M_PER_S2 * geom.l_mm * np.sin(x) / arm_mm
+    return out if out.ndim else float(out)
+
+
+def quantise(value, quantum):
+    """Round to the sensor quantum (quantum 0 = no quantisation)."""
+    if quantum <= 0:
+        return value
+    out = np.round(np.asarray(value, dtype=float) / quantum) * quantum
+    return out if out.ndim else float(out)
+
+
+def inclinometer_rad(true_rad, bias_deg, noise_deg, quantum_deg):
+    """Inclinometer reading: true angle + bias + noise sample, quantised to ``quantum_deg`` [rad]."""
+    reading_deg = np.degrees(np.asarray(true_rad, dtype=float)) + bias_deg + np.asarray(noise_deg, float)
+    out = np.radians(quantise(reading_deg, quantum_deg))
+    return out if np.ndim(out) else float(out)

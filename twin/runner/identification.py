@@ -1,0 +1,88 @@
+"""`twin identify`: fit Δr4, Δr5 from identification rows and report the statistics of SPEC §5."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..core.identify import FitResult, IdentificationData, compensated_model_text, fit
+from .figures import residual_png
+
+
+def fit_summary(res: FitResult) -> dict:
+    ci = res.ci95()
+    out = {
+        "model": res.model,
+        "parameters": res.names,
+        "beta": res.beta.tolist(),
+        "delta_r4_mm": float(res.beta[0]),
+        "delta_r5_mm": float(res.beta[1]),
+        "std_err_mm": res.std_err.tolist(),
+        "ci95_mm": ci.tolist(),
+        "sse_mm2": res.sse_mm2,
+        "r2": res.r2,
+        "jacobian_shape": list(res.jacobian.shape),
+        "jtj": res.jtj.tolist(),
+        "sensitivity_shape": list(res.sensitivity.shape),
+        "condition_number": res.condition_number,
+        "sigma_mm": float(np.sqrt(res.sigma2_mm2)),
+        "aic": res.aic,
+        "n_rows": res.n_rows,
+    }
+    out.update(res.extra)
+    return out
+
+
+def run_identify(data: IdentificationData, L4_mm: float, L5_mm: float, extended: bool,
+                 out_dir: Path | None = None) -> dict:
+    """Fit the plain model (and the extended one when asked); write JSON, model text and residual plots."""
+    plain = fit(data, L4_mm, L5_mm, extended=False)
+    result = fit_summary(plain)
+    result["compensated_model"] = compensated_model_text(plain.beta, L4_mm, L5_mm)
+    result["L_mm"] = {"L4": L4_mm, "L5": L5_mm}
+    fits = [plain]
+    if extended:
+        ext = fit(data, L4_mm, L5_mm, extended=True)
+        fits.append(ext)
+        result["extended"] = fit_summary(ext)
+        d_aic = ext.aic - plain.aic
+        result["comparison"] = {
+            "aic_plain": plain.aic, "aic_extended": ext.aic, "delta_aic": d_aic,
+            "preferred": "extended" if d_aic < -2 else "plain",
+            "note": ("ΔAIC = AIC_extended − AIC_plain; below −2 the data support the zero offsets. "
+                     "A large condition number means Δr and the offsets trade off against each other."),
+        }
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        for f in fits:
+            residual_png(out_dir / f"residuals_{f.model}.png", f.layer, None, f.residual_mm,
+                         f"identification residuals ({f.model} model)")
+        (out_dir / "identification.json").write_text(json.dumps(result, indent=2))
+        (out_dir / "compensated_model.txt").write_text("\n".join(result["compensated_model"]) + "\n")
+    return result
+
+
+def human_text(result: dict) -> str:
+    lines = [
+        f"rows: {result['n_rows']}",
+        f"delta_r4 = {result['delta_r4_mm']:+.5f} mm  (se {result['std_err_mm'][0]:.5f}, 95% CI "
+        f"[{result['ci95_mm'][0][0]:+.5f}, {result['ci95_mm'][0][1]:+.5f}])",
+        f"delta_r5 = {result['delta_r5_mm']:+.5f} mm  (se {result['std_err_mm'][1]:.5f}, 95% CI "
+        f"[{result['ci95_mm'][1][0]:+.5f}, {result['ci95_mm'][1][1]:+.5f}])",
+        "SSE [mm^2]: " + ", ".join(f"{k} {v:.5f}" for k, v in result["sse_mm2"].items()),
+        "R^2: " + ", ".join(f"{k} {v:.7f}" for k, v in result["r2"].items()),
+        "J^T J = " + str(np.round(np.array(result["jtj"]), 4).tolist()),
+        f"condition number of J^T J: {result['condition_number']:.4g}",
+        "compensated model (mm, rad):",
+        *("  " + s for s in result["compensated_model"]),
+    ]
+    if "extended" in result:
+        e, c = result["extended"], result["comparison"]
+        lines += [
+            "extended model (stroke offsets): " + ", ".join(
+                f"{n} = {b:+.5f} (se {s:.5f})" for n, b, s in zip(e["parameters"], e["beta"], e["std_err_mm"])),
+            f"  condition number {e['condition_number']:.4g}; AIC plain {c['aic_plain']:.2f}, "
+            f"extended {c['aic_extended']:.2f}: the data support the {c['preferred']} model",
+        ]
+    return "\n".join(lines)
