@@ -121,6 +121,18 @@ def cmd_design(args) -> int:
     return EXIT_OK
 
 
+def cmd_fmu_build(args) -> int:
+    from .fmu.build import build_all
+
+    paths = build_all(Path(args.out))
+    if args.json:
+        _print_json({k: str(v) for k, v in paths.items()})
+    else:
+        for name, path in paths.items():
+            print(f"{name}: {path}")
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .core.geometry import PITCH, ROLL
 
@@ -150,6 +162,13 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--factors", type=int, default=2)
     d.add_argument("--json", action="store_true")
     d.set_defaults(func=cmd_design)
+
+    f = sub.add_parser("fmu", help="FMU tools")
+    fsub = f.add_subparsers(dest="fmu_command", required=True)
+    fb = fsub.add_parser("build", help="build SwingTable.fmu, Compensator.fmu, HydraulicCylinder.fmu and HLTST.ssp")
+    fb.add_argument("--out", default="build/fmu", help="output folder (default build/fmu)")
+    fb.add_argument("--json", action="store_true")
+    fb.set_defaults(func=cmd_fmu_build)
     return p
 
 

@@ -70,7 +70,7 @@ class PlantParams:
     delta_*_mm: radial contour error of side 1/2 of a layer's groove; L4_mm/L5_mm: groove spacing used by
     the coupling; contact_stiffness_N_per_mm: radial stiffness k_c of one pulley support;
     pulleys_per_side: how many pulleys share one side's load; incl_*: inclinometer bias, white-noise
-    standard deviation and quantum [deg]; stroke_quantum_mm: displacement-sensor resolution; seed: noise seed.
+    standard deviation and quantum [deg]; seed: noise seed. (The displacement sensor is part of the cylinder.)
     """
 
     delta_pitch_side1_mm: float = 0.0
@@ -89,7 +89,6 @@ class PlantParams:
     incl_bias_roll_deg: float = 0.0
     incl_noise_deg: float = 0.005
     incl_quantum_deg: float = 0.001
-    stroke_quantum_mm: float = 0.01
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -99,7 +98,7 @@ class PlantParams:
         for key in ("L4_mm", "L5_mm", "contact_stiffness_N_per_mm", "pulleys_per_side"):
             if getattr(self, key) <= 0:
                 raise ValueError(f"plant.{key} must be positive, got {getattr(self, key)!r}")
-        for key in ("incl_noise_deg", "incl_quantum_deg", "stroke_quantum_mm"):
+        for key in ("incl_noise_deg", "incl_quantum_deg"):
             if getattr(self, key) < 0:
                 raise ValueError(f"plant.{key} must be >= 0, got {getattr(self, key)!r}")
 

@@ -1,0 +1,81 @@
+"""HydraulicCylinder.fmu: one valve-controlled differential cylinder with its P position loop (SPEC §7);
+a thin adapter over ``hltst_core.hydraulics``. Four instances drive the table."""
+from dataclasses import fields
+
+from hltst_core import hydraulics as hy
+from hltst_fmu_base import INPUT, LOCAL, OUTPUT, PARAM, HltstSlave, check_finite
+from pythonfmu.default_experiment import DefaultExperiment
+
+_DOC = {
+    "length_min_mm": ("mm", "hinge-to-hinge length at the retracted end stop"),
+    "length_max_mm": ("mm", "hinge-to-hinge length at the extended end stop"),
+    "length_start_mm": ("mm", "initial length"),
+    "bore_mm": ("mm", "piston diameter"),
+    "rod_mm": ("mm", "rod diameter"),
+    "supply_pressure_Pa": ("Pa", "supply pressure p_s"),
+    "tank_pressure_Pa": ("Pa", "tank (return) pressure p_t"),
+    "valve_rated_flow_L_min": ("L/min", "servo valve rated flow per land at valve_rated_dp_Pa"),
+    "valve_rated_dp_Pa": ("Pa", "pressure drop per land at rated flow"),
+    "spool_time_constant_s": ("s", "first-order spool time constant"),
+    "bulk_modulus_Pa": ("Pa", "effective bulk modulus of the oil (hoses included)"),
+    "dead_volume_L": ("L", "dead volume per chamber (hoses included)"),
+    "moving_mass_kg": ("kg", "moving mass: rod, pulley carriage and a share of the table's inertia"),
+    "viscous_friction_N_s_per_m": ("N.s/m", "viscous friction coefficient"),
+    "coulomb_friction_N": ("N", "Coulomb friction force"),
+    "coulomb_velocity_mm_s": ("mm/s", "velocity of the tanh regularisation of Coulomb friction"),
+    "error_saturation_mm": ("mm", "position error at which the P controller saturates the valve"),
+    "leakage_m3_per_s_Pa": ("m3/(s.Pa)", "internal leakage coefficient across the piston"),
+    "sensor_quantum_mm": ("mm", "displacement sensor resolution"),
+    "max_substep_s": ("s", "largest internal integration sub-step"),
+}
+assert set(_DOC) == {f.name for f in fields(hy.CylinderParams)}
+
+
+class HydraulicCylinder(HltstSlave):
+    description = "Valve-controlled differential hydraulic cylinder with a proportional position loop"
+    default_experiment = DefaultExperiment(start_time=0.0, stop_time=1.0, step_size=0.001)
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        defaults = hy.CylinderParams()
+        for name, (unit, doc) in _DOC.items():
+            self.add(name, getattr(defaults, name), PARAM, unit, doc)
+        self.add("length_cmd_mm", defaults.length_start_mm, INPUT, "mm", "length command of the position loop")
+        self.add("load_N", 0.0, INPUT, "N", "external load on the rod (positive pushes the rod in)")
+        self.add("length_mm", defaults.length_start_mm, OUTPUT, "mm", "actual hinge-to-hinge length")
+        self.add("extension_measured_mm", 0.0, OUTPUT, "mm", "displacement sensor reading (extension)")
+        self.add("velocity_mm_s", 0.0, OUTPUT, "mm/s", "rod velocity")
+        self.add("p_a_Pa", 0.0, OUTPUT, "Pa", "cap-side chamber pressure")
+        self.add("p_b_Pa", 0.0, OUTPUT, "Pa", "rod-side chamber pressure")
+        self.add("force_N", 0.0, OUTPUT, "N", "hydraulic force p_a A_a − p_b A_b")
+        self.add("spool_position", 0.0, LOCAL, "1", "normalised spool position (−1..1)")
+        self.add("position_error_mm", 0.0, LOCAL, "mm", "length command − measured length")
+        self._state = None
+
+    def setup(self):
+        self._params = hy.CylinderParams(**{name: float(getattr(self, name)) for name in _DOC})
+        check_finite(load_N=self.load_N, length_cmd_mm=self.length_cmd_mm)
+        self._state = hy.initial_state(self._params, self.load_N)
+        self._publish()
+
+    def step(self, t, dt):
+        self._state = hy.advance(self._params, self._state, self.length_cmd_mm, self.load_N, dt)
+        self._publish()
+
+    def _publish(self):
+        p, s = self._params, self._state
+        self.length_mm = hy.length_mm(p, s)
+        self.extension_measured_mm = hy.measured_extension_mm(p, s)
+        self.velocity_mm_s = s.v_m_s * 1e3
+        self.p_a_Pa = s.p_a_Pa
+        self.p_b_Pa = s.p_b_Pa
+        self.force_N = hy.hydraulic_force_N(p, s)
+        self.spool_position = s.spool
+        self.position_error_mm = self.length_cmd_mm - (p.length_min_mm + self.extension_measured_mm)
+
+    def hidden_state(self):
+        return {"cyl": list(self._state.as_tuple()) if self._state is not None else None}
+
+    def restore_hidden(self, state):
+        if state.get("cyl") is not None:
+            self._state = hy.CylinderState(*state["cyl"])

@@ -1,0 +1,93 @@
+"""SwingTable.fmu: the twin's plant (SPEC §6) as an FMI 2.0 co-simulation slave; a thin adapter over
+``hltst_core.plant``. Inputs: the four actual cylinder lengths and the payload; outputs: true and measured
+pose, the four cylinder loads."""
+import numpy as np
+
+from hltst_core import plant
+from hltst_core.geometry import PlantParams
+from hltst_fmu_base import INPUT, LOCAL, OUTPUT, PARAM, HltstSlave, add_geometry, check_finite, geometry_from
+from pythonfmu.default_experiment import DefaultExperiment
+
+_PLANT_DOC = {
+    "delta_pitch_side1_mm": "contour error δ41 of the pitch groove, side 1",
+    "delta_pitch_side2_mm": "contour error δ42 of the pitch groove, side 2",
+    "delta_roll_side1_mm": "contour error δ51 of the roll groove, side 1",
+    "delta_roll_side2_mm": "contour error δ52 of the roll groove, side 2",
+    "L4_mm": "groove spacing of the pitch layer (coupling into roll)",
+    "L5_mm": "groove spacing of the roll layer (coupling into pitch)",
+    "contact_stiffness_N_per_mm": "radial stiffness k_c of one pulley support",
+    "incl_bias_pitch_deg": "inclinometer bias, pitch axis",
+    "incl_bias_roll_deg": "inclinometer bias, roll axis",
+    "incl_noise_deg": "inclinometer white-noise standard deviation",
+    "incl_quantum_deg": "inclinometer resolution",
+}
+_UNITS = {"mm": "mm", "N_per_mm": "N/mm", "deg": "deg"}
+
+
+class SwingTable(HltstSlave):
+    description = "HLTST pitch/roll cradle plant: pose from cylinder lengths with contour errors, coupling, load"
+    default_experiment = DefaultExperiment(start_time=0.0, stop_time=1.0, step_size=0.001)
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        add_geometry(self)
+        defaults = PlantParams()
+        for name, doc in _PLANT_DOC.items():
+            unit = next(u for suffix, u in _UNITS.items() if name.endswith(suffix))
+            self.add(name, getattr(defaults, name), PARAM, unit, doc)
+        self.add("pulleys_per_side", defaults.pulleys_per_side, PARAM, None, "pulleys sharing one side's load",
+                 integer=True)
+        self.add("seed", defaults.seed, PARAM, None, "seed of the inclinometer noise", integer=True)
+        for layer, s_m in (("pitch", 180.0), ("roll", 155.0)):
+            for side in (1, 2):
+                self.add(f"len_{layer}_side{side}_mm", s_m, INPUT, "mm",
+                         f"actual hinge-to-hinge length of the {layer} cylinder on side {side}")
+        self.add("payload_kg", 0.0, INPUT, "kg", "payload mass at the table centre")
+        self.add("pitch_rad", 0.0, OUTPUT, "rad", "true pitch angle of the table")
+        self.add("roll_rad", 0.0, OUTPUT, "rad", "true roll angle of the table")
+        self.add("pitch_measured_rad", 0.0, OUTPUT, "rad", "pitch reading of the inclinometer")
+        self.add("roll_measured_rad", 0.0, OUTPUT, "rad", "roll reading of the inclinometer")
+        for layer in ("pitch", "roll"):
+            for side in (1, 2):
+                self.add(f"force_{layer}_side{side}_N", 0.0, OUTPUT, "N",
+                         f"load on the {layer} cylinder of side {side} (positive pushes the rod in)")
+        self.add("contact_deflection_mm", 0.0, LOCAL, "mm", "radial deflection of one pulley support")
+        self._rng = None
+
+    def setup(self):
+        self._geom = geometry_from(self)
+        kw = {name: float(getattr(self, name)) for name in _PLANT_DOC}
+        self._params = PlantParams(pulleys_per_side=int(self.pulleys_per_side), seed=int(self.seed), **kw)
+        self._rng = np.random.default_rng(int(self.seed))
+        self._update()
+
+    def step(self, t, dt):
+        self._update()
+
+    def _update(self):
+        lens = (self.len_pitch_side1_mm, self.len_pitch_side2_mm, self.len_roll_side1_mm, self.len_roll_side2_mm)
+        check_finite(len_pitch_side1_mm=lens[0], len_pitch_side2_mm=lens[1], len_roll_side1_mm=lens[2],
+                     len_roll_side2_mm=lens[3], payload_kg=self.payload_kg)
+        if self.payload_kg < 0:
+            raise ValueError(f"input payload_kg must be >= 0, got {self.payload_kg!r}")
+        p = self._params
+        pitch_g, roll_g = self._geom
+        pitch, roll = plant.pose_rad(*lens, p, self.payload_kg, pitch_g, roll_g)
+        noise = self._rng.normal(0.0, 1.0, 2) * p.incl_noise_deg
+        self.pitch_rad, self.roll_rad = pitch, roll
+        self.pitch_measured_rad = plant.inclinometer_rad(pitch, p.incl_bias_pitch_deg, noise[0], p.incl_quantum_deg)
+        self.roll_measured_rad = plant.inclinometer_rad(roll, p.incl_bias_roll_deg, noise[1], p.incl_quantum_deg)
+        self.force_pitch_side1_N = plant.cylinder_force_N(pitch, lens[0], self.payload_kg, pitch_g)
+        self.force_pitch_side2_N = plant.cylinder_force_N(pitch, lens[1], self.payload_kg, pitch_g)
+        self.force_roll_side1_N = plant.cylinder_force_N(roll, lens[2], self.payload_kg, roll_g)
+        self.force_roll_side2_N = plant.cylinder_force_N(roll, lens[3], self.payload_kg, roll_g)
+        self.contact_deflection_mm = plant.contact_deflection_mm(self.payload_kg, p)
+
+    def hidden_state(self):
+        return {"rng": self._rng.bit_generator.state if self._rng is not None else None}
+
+    def restore_hidden(self, state):
+        if state.get("rng") is not None:
+            if self._rng is None:
+                self._rng = np.random.default_rng(0)
+            self._rng.bit_generator.state = state["rng"]

@@ -1,0 +1,208 @@
+"""A valve-controlled differential cylinder with its position loop (SPEC §7), and its integrator.
+
+State (SI units inside, mm at the interface): piston extension x [m] from the retracted end stop, velocity
+v [m/s], chamber pressures p_a (cap side) and p_b (rod side) [Pa], spool position xv (−1..1, normalised).
+
+Equations (one sub-step h of the semi-implicit Euler scheme below):
+  u      = clip(e / e_sat, −1, 1),  e = length command − measured length   (P controller on the sensor)
+  xv'    = (u − xv) / τ_spool                                               (first-order spool, exact update)
+  Q_a    = K·xv·√Δp_a,  Q_b = −K·xv·√Δp_b                                   (orifice flow per land,
+           K = Q_n/√Δp_n; Δp across the open land: P→A, B→T for xv > 0; A→T, P→B for xv < 0)
+  p_a'   = β/V_a·(Q_a − A_a v − Q_leak),  p_b' = β/V_b·(Q_b + A_b v + Q_leak),
+           V_a = V_0 + A_a x,  V_b = V_0 + A_b (stroke − x),  Q_leak = C_leak (p_a − p_b)
+  m v'   = p_a A_a − p_b A_b − F_load − c v − F_c tanh(v / v_s)
+  end stops: x clamped to [0, stroke]; the velocity into a stop is set to zero (inelastic stop).
+The signed square root is regularised below 0.05 MPa (laminar region) so that the pressure equations stay
+smooth at zero pressure drop. Pressures are kept within [0, 1.5 p_s].
+
+Pressure dynamics are the stiff part (hydraulic natural frequency ~70 Hz, pressure-flow poles much faster),
+so the communication step is split into sub-steps of at most ``max_substep_s``.
+The integrator is scalar Python (``math``) on purpose: one cylinder is a handful of scalars, where numpy's
+per-call overhead would dominate.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+_P_LAMINAR_PA = 5.0e4
+
+
+@dataclass(frozen=True)
+class CylinderParams:
+    """Parameters of one cylinder and its loop. Defaults: a realistic class for a 2.5 t cradle (not from the paper)."""
+
+    length_min_mm: float = 155.1            # hinge-to-hinge length at the retracted end stop
+    length_max_mm: float = 204.8            # at the extended end stop
+    length_start_mm: float = 180.0          # initial length
+    bore_mm: float = 63.0
+    rod_mm: float = 36.0
+    supply_pressure_Pa: float = 16.0e6
+    tank_pressure_Pa: float = 0.3e6
+    valve_rated_flow_L_min: float = 20.0    # per land, at valve_rated_dp_Pa
+    valve_rated_dp_Pa: float = 3.5e6
+    spool_time_constant_s: float = 0.005
+    bulk_modulus_Pa: float = 1.0e9
+    dead_volume_L: float = 0.2              # per chamber, hoses included
+    moving_mass_kg: float = 300.0
+    viscous_friction_N_s_per_m: float = 5000.0
+    coulomb_friction_N: float = 300.0
+    coulomb_velocity_mm_s: float = 1.0      # tanh regularisation of the Coulomb friction
+    error_saturation_mm: float = 2.0        # P controller saturates the valve at this position error
+    leakage_m3_per_s_Pa: float = 0.0        # internal leakage across the piston (0 = none)
+    sensor_quantum_mm: float = 0.01
+    max_substep_s: float = 2.5e-4           # 4 sub-steps per 1 ms step (explicit limit ~5e-4 s)
+
+    def __post_init__(self) -> None:
+        for key, value in asdict(self).items():
+            if not math.isfinite(value):
+                raise ValueError(f"{key} must be finite, got {value!r}")
+        positive = ("bore_mm", "rod_mm", "supply_pressure_Pa", "valve_rated_flow_L_min", "valve_rated_dp_Pa",
+                    "spool_time_constant_s", "bulk_modulus_Pa", "dead_volume_L", "moving_mass_kg",
+                    "coulomb_velocity_mm_s", "error_saturation_mm", "max_substep_s", "length_min_mm")
+        for key in positive:
+            if getattr(self, key) <= 0:
+                raise ValueError(f"{key} must be > 0, got {getattr(self, key)!r}")
+        for key in ("viscous_friction_N_s_per_m", "coulomb_friction_N", "leakage_m3_per_s_Pa",
+                    "sensor_quantum_mm", "tank_pressure_Pa"):
+            if getattr(self, key) < 0:
+                raise ValueError(f"{key} must be >= 0, got {getattr(self, key)!r}")
+        if not self.length_min_mm < self.length_max_mm:
+            raise ValueError(f"length_min_mm ({self.length_min_mm}) must be < length_max_mm ({self.length_max_mm})")
+        if not self.length_min_mm <= self.length_start_mm <= self.length_max_mm:
+            raise ValueError(f"length_start_mm {self.length_start_mm} is outside "
+                             f"[{self.length_min_mm}, {self.length_max_mm}]")
+        if not self.rod_mm < self.bore_mm:
+            raise ValueError(f"rod_mm ({self.rod_mm}) must be < bore_mm ({self.bore_mm})")
+        if not self.tank_pressure_Pa < self.supply_pressure_Pa:
+            raise ValueError("tank_pressure_Pa must be < supply_pressure_Pa")
+
+    @property
+    def area_a_m2(self) -> float:
+        return math.pi / 4.0 * (self.bore_mm * 1e-3) ** 2
+
+    @property
+    def area_b_m2(self) -> float:
+        return math.pi / 4.0 * ((self.bore_mm * 1e-3) ** 2 - (self.rod_mm * 1e-3) ** 2)
+
+    @property
+    def stroke_m(self) -> float:
+        return (self.length_max_mm - self.length_min_mm) * 1e-3
+
+
+@dataclass
+class CylinderState:
+    """Dynamic state of one cylinder (SI units)."""
+
+    x_m: float
+    v_m_s: float
+    p_a_Pa: float
+    p_b_Pa: float
+    spool: float
+
+    def as_tuple(self) -> tuple:
+        return (self.x_m, self.v_m_s, self.p_a_Pa, self.p_b_Pa, self.spool)
+
+
+def initial_state(p: CylinderParams, load_N: float = 0.0) -> CylinderState:
+    """At rest at ``length_start_mm`` with chamber pressures that hold ``load_N`` (spool closed).
+
+    The pressures are chosen symmetric about the mid pressure so that the valve starts balanced:
+    p_a A_a − p_b A_b = load.
+    """
+    x = (p.length_start_mm - p.length_min_mm) * 1e-3
+    pm = 0.5 * (p.supply_pressure_Pa + p.tank_pressure_Pa)
+    a, b = p.area_a_m2, p.area_b_m2
+    d = (load_N - (a - b) * pm) / (a + b)
+    pa = min(max(pm + d, 0.0), p.supply_pressure_Pa)
+    pb = min(max(pm - d, 0.0), p.supply_pressure_Pa)
+    return CylinderState(x, 0.0, pa, pb, 0.0)
+
+
+def _sqrt_dp(dp: float) -> float:
+    """sign(dp)·sqrt(|dp|), linear below _P_LAMINAR_PA (continuous at the joint)."""
+    if dp >= _P_LAMINAR_PA:
+        return math.sqrt(dp)
+    if dp <= -_P_LAMINAR_PA:
+        return -math.sqrt(-dp)
+    return dp / math.sqrt(_P_LAMINAR_PA)
+
+
+def hydraulic_force_N(p: CylinderParams, s: CylinderState) -> float:
+    return s.p_a_Pa * p.area_a_m2 - s.p_b_Pa * p.area_b_m2
+
+
+def length_mm(p: CylinderParams, s: CylinderState) -> float:
+    """Hinge-to-hinge length [mm]."""
+    return p.length_min_mm + s.x_m * 1e3
+
+
+def measured_extension_mm(p: CylinderParams, s: CylinderState, offset_mm: float = 0.0) -> float:
+    """Displacement sensor: extension from the retracted stop, quantised to ``sensor_quantum_mm`` [mm]."""
+    e = s.x_m * 1e3 + offset_mm
+    q = p.sensor_quantum_mm
+    return round(e / q) * q if q > 0 else e
+
+
+def advance(p: CylinderParams, s: CylinderState, length_cmd_mm: float, load_N: float, dt_s: float,
+            supply_scale: float = 1.0, sensor_offset_mm: float = 0.0) -> CylinderState:
+    """Integrate the cylinder and its loop over ``dt_s`` with constant command and load; returns the new state.
+
+    ``supply_scale`` scales the supply pressure (1 = nominal; a fault can drop it) and ``sensor_offset_mm`` is
+    added to the displacement reading the controller sees (sensor drift).
+    """
+    if not (math.isfinite(length_cmd_mm) and math.isfinite(load_N) and math.isfinite(dt_s)):
+        raise ValueError(f"non-finite input: length_cmd_mm={length_cmd_mm!r}, load_N={load_N!r}, dt={dt_s!r}")
+    if dt_s <= 0:
+        return s
+    n = max(1, math.ceil(dt_s / p.max_substep_s - 1e-9))
+    h = dt_s / n
+    a, b = p.area_a_m2, p.area_b_m2
+    ps = p.supply_pressure_Pa * supply_scale
+    pt = p.tank_pressure_Pa
+    k_valve = p.valve_rated_flow_L_min / 60000.0 / math.sqrt(p.valve_rated_dp_Pa)
+    beta = p.bulk_modulus_Pa
+    v0 = p.dead_volume_L * 1e-3
+    stroke = p.stroke_m
+    m = p.moving_mass_kg
+    c = p.viscous_friction_N_s_per_m
+    fc = p.coulomb_friction_N
+    vs = p.coulomb_velocity_mm_s * 1e-3
+    leak = p.leakage_m3_per_s_Pa
+    spool_decay = math.exp(-h / p.spool_time_constant_s)
+    p_max = 1.5 * p.supply_pressure_Pa
+    q = p.sensor_quantum_mm
+    lmin = p.length_min_mm
+    inv_esat = 1.0 / p.error_saturation_mm
+    x, v, pa, pb, xv = s.x_m, s.v_m_s, s.p_a_Pa, s.p_b_Pa, s.spool
+    for _ in range(n):
+        ext = x * 1e3 + sensor_offset_mm
+        meas = round(ext / q) * q if q > 0 else ext
+        u = (length_cmd_mm - (lmin + meas)) * inv_esat
+        u = 1.0 if u > 1.0 else (-1.0 if u < -1.0 else u)
+        xv = u + (xv - u) * spool_decay
+        if xv >= 0.0:
+            qa = k_valve * xv * _sqrt_dp(ps - pa)
+            qb = -k_valve * xv * _sqrt_dp(pb - pt)
+        else:
+            qa = k_valve * xv * _sqrt_dp(pa - pt)
+            qb = -k_valve * xv * _sqrt_dp(ps - pb)
+        ql = leak * (pa - pb)
+        va = v0 + a * x
+        vb = v0 + b * (stroke - x)
+        pa += h * beta / va * (qa - a * v - ql)
+        pb += h * beta / vb * (qb + b * v + ql)
+        pa = 0.0 if pa < 0.0 else (p_max if pa > p_max else pa)
+        pb = 0.0 if pb < 0.0 else (p_max if pb > p_max else pb)
+        force = pa * a - pb * b - load_N - c * v - fc * math.tanh(v / vs)
+        v += h * force / m
+        x += h * v
+        if x <= 0.0:
+            x = 0.0
+            if v < 0.0:
+                v = 0.0
+        elif x >= stroke:
+            x = stroke
+            if v > 0.0:
+                v = 0.0
+    return CylinderState(x, v, pa, pb, xv)

@@ -1,0 +1,362 @@
+"""A fixed-step FMI 2.0 co-simulation master on fmpy's low-level ``FMU2Slave``.
+
+Knows FMI, not the table. Per communication step and instance, in the Gauss–Seidel order given:
+one ``fmi2SetReal`` of the instance's Real inputs (from the latest outputs of the instances they are connected
+to, or from values set with ``set_input``), one ``fmi2DoStep``, one ``fmi2GetReal`` of every Real variable
+that is not a parameter (inputs, outputs, locals), straight into a preallocated numpy array. All value-reference
+and value buffers are allocated once; the raw FMI functions of each shared library are called through ctypes.
+
+Observers get ``on_start(master)``, ``on_step(master)`` after every step and ``on_end(master, status)``;
+``master.values`` holds every recorded variable (see ``master.layout``).
+"""
+from __future__ import annotations
+
+import ctypes
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from fmpy import extract, read_model_description
+from fmpy.fmi2 import FMU2Slave, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE, fmi2CallbackAllocateMemoryTYPE, \
+    fmi2CallbackFreeMemoryTYPE
+from fmpy.fmi2 import calloc as _calloc, free as _free
+
+from .ssp import SystemDescription
+
+FMI_STATUS = {0: "fmi2OK", 1: "fmi2Warning", 2: "fmi2Discard", 3: "fmi2Error", 4: "fmi2Fatal", 5: "fmi2Pending"}
+_c_double_p = ctypes.POINTER(ctypes.c_double)
+_c_uint_p = ctypes.POINTER(ctypes.c_uint)
+
+
+class FMIError(RuntimeError):
+    """An FMU call failed; carries the instance, the FMI function, the status and the simulation time."""
+
+    def __init__(self, instance: str, function: str, status: int, time_s: float, messages: list[str]):
+        self.instance, self.function, self.status, self.time_s = instance, function, status, time_s
+        self.messages = messages
+        last = f": {messages[-1]}" if messages else ""
+        super().__init__(f"{instance}: {function} returned {FMI_STATUS.get(status, status)} at t={time_s:.6f} s{last}")
+
+
+@dataclass
+class LogMessage:
+    instance: str
+    status: int
+    category: str
+    message: str
+    time_s: float
+
+
+@dataclass
+class Instance:
+    """One FMU instance and its preallocated buffers."""
+
+    name: str
+    slave: FMU2Slave
+    model_description: object
+    vr: dict                      # variable name -> value reference
+    types: dict                   # variable name -> "Real" | "Integer" | "Boolean" | "String"
+    causality: dict               # variable name -> causality
+    units: dict
+    recorded: list                # names of the recorded Real variables, in buffer order
+    offset: int = 0               # position of this instance's slice in master.values
+    in_names: list = field(default_factory=list)
+    in_vrs: object = None
+    in_buf: object = None
+    in_src: object = None         # indices into master._sources for each input
+    rec_vrs: object = None
+    rec_ptr: object = None
+
+
+def _fmi_fn(dll, name, argtypes):
+    f = getattr(dll, name)
+    f.argtypes = argtypes
+    f.restype = ctypes.c_int
+    return f
+
+
+class Master:
+    """Fixed-step co-simulation of an SSP system through fmpy."""
+
+    def __init__(self, system: SystemDescription, step_s: float | None = None, order: list[str] | None = None,
+                 parameters: dict | None = None, logging_on: bool = False, start_time_s: float = 0.0):
+        self.system = system
+        self.step_s = float(step_s or system.step_size_s or 1e-3)
+        if not self.step_s > 0:
+            raise ValueError(f"communication step must be > 0 s, got {self.step_s}")
+        self.order = list(order or system.components)
+        unknown = set(self.order) - set(system.components)
+        if unknown:
+            raise ValueError(f"order names unknown instances: {sorted(unknown)}")
+        self.parameters = {name: dict(c.parameters) for name, c in system.components.items()}
+        for inst, params in (parameters or {}).items():
+            if inst not in self.parameters:
+                raise ValueError(f"parameters given for unknown instance {inst!r}")
+            self.parameters[inst].update(params)
+        self.logging_on = logging_on
+        self.messages: list[LogMessage] = []
+        self.observers: list = []
+        self.time_s = float(start_time_s)
+        self.step_index = 0
+        self.instances: dict[str, Instance] = {}
+        self._tmpdirs: list[str] = []
+        self._callbacks = None
+        self._terminated = False
+        self._load()
+
+    # -- setup ----------------------------------------------------------------------------------------
+    def _make_callbacks(self):
+        def logger(env, instance_name, status, category, message):
+            self.messages.append(LogMessage((instance_name or b"").decode(errors="replace"), int(status),
+                                            (category or b"").decode(errors="replace"),
+                                            (message or b"").decode(errors="replace"), self.time_s))
+
+        cb = fmi2CallbackFunctions()
+        cb.logger = fmi2CallbackLoggerTYPE(logger)
+        cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(_calloc)
+        cb.freeMemory = fmi2CallbackFreeMemoryTYPE(_free)
+        return cb
+
+    def _load(self) -> None:
+        self._callbacks = self._make_callbacks()
+        extracted: dict[Path, tuple] = {}
+        for name in self.order:
+            comp = self.system.components[name]
+            if comp.fmu_path not in extracted:
+                md = read_model_description(str(comp.fmu_path))
+                d = tempfile.mkdtemp(prefix=f"twin-{md.modelName}-")
+                self._tmpdirs.append(d)
+                extract(str(comp.fmu_path), d)
+                extracted[comp.fmu_path] = (md, d)
+            md, d = extracted[comp.fmu_path]
+            slave = FMU2Slave(guid=md.guid, unzipDirectory=d, modelIdentifier=md.coSimulation.modelIdentifier,
+                              instanceName=name)
+            vr = {v.name: v.valueReference for v in md.modelVariables}
+            types = {v.name: v.type for v in md.modelVariables}
+            causality = {v.name: v.causality for v in md.modelVariables}
+            units = {v.name: (v.unit or (v.declaredType.unit if v.declaredType else None)) for v in md.modelVariables}
+            recorded = [v.name for v in md.modelVariables
+                        if v.type == "Real" and v.causality in ("input", "output", "local")]
+            self.instances[name] = Instance(name, slave, md, vr, types, causality, units, recorded)
+        # layout of the recorded values, then the external inputs
+        offset = 0
+        self.layout: dict[str, tuple[int, list[str]]] = {}
+        for name in self.order:
+            inst = self.instances[name]
+            inst.offset = offset
+            self.layout[name] = (offset, inst.recorded)
+            offset += len(inst.recorded)
+        self.n_recorded = offset
+        connected = {}
+        for c in self.system.connections:
+            src = self.instances[c.start_element]
+            if c.start_connector not in src.recorded:
+                raise ValueError(f"connection source {c.start_element}.{c.start_connector} is not a Real output")
+            dst = self.instances[c.end_element]
+            if dst.causality.get(c.end_connector) != "input":
+                raise ValueError(f"connection target {c.end_element}.{c.end_connector} is not an input")
+            connected[(c.end_element, c.end_connector)] = src.offset + src.recorded.index(c.start_connector)
+        ext_index = {}
+        for name in self.order:
+            inst = self.instances[name]
+            inst.in_names = [n for n in inst.recorded if inst.causality[n] == "input"]
+            src_idx = []
+            for n in inst.in_names:
+                if (name, n) in connected:
+                    src_idx.append(connected[(name, n)])
+                else:
+                    ext_index[(name, n)] = self.n_recorded + len(ext_index)
+                    src_idx.append(ext_index[(name, n)])
+            inst.in_src = np.array(src_idx, dtype=np.intp)
+        self.external = ext_index                                  # (instance, input) -> index in _sources
+        self._sources = np.zeros(self.n_recorded + len(ext_index))  # recorded values followed by external inputs
+        self.values = self._sources[: self.n_recorded]              # a view: what observers read
+        base = self._sources.ctypes.data
+        for inst in self.instances.values():
+            n_in = len(inst.in_names)
+            inst.in_vrs = (ctypes.c_uint * n_in)(*[inst.vr[n] for n in inst.in_names])
+            inst.in_buf = np.zeros(n_in)
+            inst.rec_vrs = (ctypes.c_uint * len(inst.recorded))(*[inst.vr[n] for n in inst.recorded])
+            inst.rec_ptr = ctypes.cast(base + 8 * inst.offset, _c_double_p)
+            dll = inst.slave.dll
+            inst._set = _fmi_fn(dll, "fmi2SetReal", [ctypes.c_void_p, _c_uint_p, ctypes.c_size_t, _c_double_p])
+            inst._get = _fmi_fn(dll, "fmi2GetReal", [ctypes.c_void_p, _c_uint_p, ctypes.c_size_t, _c_double_p])
+            inst._do = _fmi_fn(dll, "fmi2DoStep", [ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_int])
+            inst._in_ptr = inst.in_buf.ctypes.data_as(_c_double_p)
+
+    def _check(self, inst: Instance, function: str, status: int) -> None:
+        if status > 1:
+            msgs = [m.message for m in self.messages if m.instance == inst.name]
+            raise FMIError(inst.name, function, status, self.time_s, msgs)
+
+    def _call(self, inst: Instance, function: str, fn, *args):
+        try:
+            fn(*args)
+        except Exception as exc:  # fmpy raises FMICallException on a bad status
+            msgs = [m.message for m in self.messages if m.instance == inst.name]
+            status = getattr(exc, "status", 3)
+            raise FMIError(inst.name, function, status, self.time_s, msgs or [str(exc)]) from None
+
+    def initialize(self) -> None:
+        """Instantiate every FMU, apply parameters and start values, and initialise."""
+        for name in self.order:
+            inst = self.instances[name]
+            self._call(inst, "fmi2Instantiate", inst.slave.instantiate, False, self._callbacks, self.logging_on)
+            self._call(inst, "fmi2SetupExperiment", inst.slave.setupExperiment, None, self.time_s)
+            self._call(inst, "fmi2EnterInitializationMode", inst.slave.enterInitializationMode)
+            for pname, value in self.parameters[name].items():
+                if pname not in inst.vr:
+                    raise ValueError(f"{name}: no variable {pname!r} in {inst.model_description.modelName}")
+                self._set_any(inst, pname, value)
+        # external inputs start from the values bound as parameters/start values
+        for (name, var), idx in self.external.items():
+            inst = self.instances[name]
+            self._sources[idx] = inst.slave.getReal([inst.vr[var]])[0]
+        for name in self.order:
+            inst = self.instances[name]
+            self._exchange_inputs(inst)
+            self._call(inst, "fmi2ExitInitializationMode", inst.slave.exitInitializationMode)
+            self._check(inst, "fmi2GetReal", inst._get(inst.slave.component, inst.rec_vrs, len(inst.recorded),
+                                                       inst.rec_ptr))
+        for obs in self.observers:
+            obs.on_start(self)
+
+    def _set_any(self, inst: Instance, name: str, value) -> None:
+        t = inst.types[name]
+        vr = [inst.vr[name]]
+        if t == "Real":
+            self._call(inst, "fmi2SetReal", inst.slave.setReal, vr, [float(value)])
+        elif t == "Integer":
+            self._call(inst, "fmi2SetInteger", inst.slave.setInteger, vr, [int(value)])
+        elif t == "Boolean":
+            self._call(inst, "fmi2SetBoolean", inst.slave.setBoolean, vr, [bool(value)])
+        else:
+            self._call(inst, "fmi2SetString", inst.slave.setString, vr, [str(value)])
+
+    def _exchange_inputs(self, inst: Instance) -> None:
+        n = len(inst.in_names)
+        if n:
+            np.take(self._sources, inst.in_src, out=inst.in_buf)
+            self._check(inst, "fmi2SetReal", inst._set(inst.slave.component, inst.in_vrs, n, inst._in_ptr))
+
+    # -- running --------------------------------------------------------------------------------------
+    def set_input(self, instance: str, variable: str, value: float) -> None:
+        """Set an unconnected Real input; it is passed to the FMU at the next step."""
+        try:
+            self._sources[self.external[(instance, variable)]] = value
+        except KeyError:
+            raise KeyError(f"{instance}.{variable} is not an unconnected Real input") from None
+
+    def index(self, instance: str, variable: str) -> int:
+        """Position of a recorded variable in ``values``."""
+        inst = self.instances[instance]
+        return inst.offset + inst.recorded.index(variable)
+
+    def get(self, instance: str, variable: str) -> float:
+        return float(self.values[self.index(instance, variable)])
+
+    def step(self) -> None:
+        """One communication step, Gauss–Seidel over ``order``."""
+        t, h = self.time_s, self.step_s
+        for name in self.order:
+            inst = self.instances[name]
+            comp = inst.slave.component
+            n = len(inst.in_names)
+            if n:
+                np.take(self._sources, inst.in_src, out=inst.in_buf)
+                status = inst._set(comp, inst.in_vrs, n, inst._in_ptr)
+                if status > 1:
+                    self._check(inst, "fmi2SetReal", status)
+            status = inst._do(comp, t, h, 1)
+            if status > 1:
+                self._check(inst, "fmi2DoStep", status)
+            status = inst._get(comp, inst.rec_vrs, len(inst.recorded), inst.rec_ptr)
+            if status > 1:
+                self._check(inst, "fmi2GetReal", status)
+        self.step_index += 1
+        self.time_s = self.step_index * h
+        for obs in self.observers:
+            obs.on_step(self)
+
+    def run(self, n_steps: int) -> None:
+        for _ in range(n_steps):
+            self.step()
+
+    # -- rollback -------------------------------------------------------------------------------------
+    def save_state(self) -> dict:
+        """Snapshot every instance's FMU state and the master's own state."""
+        states = {}
+        for name, inst in self.instances.items():
+            try:
+                states[name] = inst.slave.getFMUstate()
+            except Exception as exc:
+                raise FMIError(name, "fmi2GetFMUstate", getattr(exc, "status", 3), self.time_s, [str(exc)]) from None
+        return {"fmu": states, "time": self.time_s, "step": self.step_index, "sources": self._sources.copy()}
+
+    def restore_state(self, snapshot: dict) -> None:
+        """Roll every instance and the master back to ``snapshot``."""
+        for name, st in snapshot["fmu"].items():
+            inst = self.instances[name]
+            self._call(inst, "fmi2SetFMUstate", inst.slave.setFMUstate, st)
+        self.time_s, self.step_index = snapshot["time"], snapshot["step"]
+        self._sources[:] = snapshot["sources"]
+
+    def free_state(self, snapshot: dict) -> None:
+        for name, st in snapshot["fmu"].items():
+            try:
+                self.instances[name].slave.freeFMUstate(st)
+            except Exception:
+                pass
+
+    # -- shutdown -------------------------------------------------------------------------------------
+    def terminate(self, status: str = "ok") -> None:
+        """Terminate and free every instance (also after an error); notify observers once."""
+        if self._terminated:
+            return
+        self._terminated = True
+        for obs in self.observers:
+            try:
+                obs.on_end(self, status)
+            except Exception:
+                pass
+        for inst in self.instances.values():
+            if inst.slave.component is None:
+                continue
+            try:
+                inst.slave.terminate()
+            except Exception:
+                pass
+            try:
+                inst.slave.freeInstance()
+            except Exception:
+                pass
+        for d in self._tmpdirs:
+            shutil.rmtree(d, ignore_errors=True)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        self.terminate("error" if exc_type else "ok")
+
+
+class SettleDetector:
+    """True once every watched signal has stayed within ±threshold for ``dwell_steps`` consecutive steps."""
+
+    def __init__(self, indices, threshold: float, dwell_steps: int):
+        self.indices = np.asarray(indices, dtype=np.intp)
+        self.threshold = float(threshold)
+        self.dwell_steps = int(dwell_steps)
+        self.count = 0
+
+    def reset(self) -> None:
+        self.count = 0
+
+    def update(self, values: np.ndarray) -> bool:
+        if np.max(np.abs(values[self.indices])) < self.threshold:
+            self.count += 1
+        else:
+            self.count = 0
+        return self.count >= self.dwell_steps
