@@ -21,3 +21,35 @@ def run_twin(*args, check_code=None, cwd=None):
 @pytest.fixture
 def paper_csv():
     return DATA / "identification_experiments.csv"
+
+
+@pytest.fixture(scope="session")
+def fmus(tmp_path_factory):
+    """The real FMUs and HLTST.ssp, built once per test session."""
+    from twin.fmu.build import build_all
+
+    return build_all(tmp_path_factory.mktemp("fmu"))
+
+
+def load_slave(fmu_path, name, logging_on=True):
+    """Instantiate one FMU with fmpy's FMU2Slave; returns (slave, vr, messages)."""
+    from fmpy import extract, read_model_description
+    from fmpy.fmi2 import FMU2Slave, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE, \
+        fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE, calloc, free
+
+    md = read_model_description(str(fmu_path))
+    d = extract(str(fmu_path))
+    messages = []
+
+    def logger(env, inst, status, cat, msg):
+        messages.append((int(status), msg.decode()))
+
+    cb = fmi2CallbackFunctions()
+    cb.logger = fmi2CallbackLoggerTYPE(logger)
+    cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+    cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+    s = FMU2Slave(guid=md.guid, unzipDirectory=d, modelIdentifier=md.coSimulation.modelIdentifier, instanceName=name)
+    s.instantiate(callbacks=cb, loggingOn=logging_on)
+    s._keep_cb = cb
+    vr = {v.name: v.valueReference for v in md.modelVariables}
+    return s, vr, messages

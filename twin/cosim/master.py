@@ -81,7 +81,7 @@ class Master:
     """Fixed-step co-simulation of an SSP system through fmpy."""
 
     def __init__(self, system: SystemDescription, step_s: float | None = None, order: list[str] | None = None,
-                 parameters: dict | None = None, logging_on: bool = False, start_time_s: float = 0.0):
+                 parameters: dict | None = None, logging_on: bool = True, start_time_s: float = 0.0):
         self.system = system
         self.step_s = float(step_s or system.step_size_s or 1e-3)
         if not self.step_s > 0:

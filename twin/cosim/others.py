@@ -1,0 +1,53 @@
+"""Running an SSP in the independent FMI masters libcosimpy (OSP libcosim) and ecospy (Ecos).
+
+Used by the cross-check test and the benchmarks. Both apply the SSP's first parameter set; unconnected inputs
+are set before the run (libcosim: initial values; Ecos: after init, before the first step). Knows FMI only.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+
+def run_libcosim(ssp: Path, inputs: dict, stop_s: float, step_s: float, read: list[tuple[str, str]]) -> dict:
+    """Simulate ``ssp`` to ``stop_s`` in libcosim; returns {"values": {(inst, var): value}, "wall_s", "steps"}."""
+    from libcosimpy.CosimExecution import CosimExecution
+    from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
+    from libcosimpy.CosimObserver import CosimObserver
+
+    log_output_level(CosimLogLevel.ERROR)
+    step_ns = int(round(step_s * 1e9))
+    ex = CosimExecution.from_ssp_file(str(ssp), step_size=step_ns)
+    index = {s.name.decode(): s.index for s in ex.slave_infos()}
+    refs = {name: {v.name.decode(): v.reference for v in ex.slave_variables(i)} for name, i in index.items()}
+    for (inst, var), value in inputs.items():
+        ex.real_initial_value(index[inst], refs[inst][var], float(value))
+    obs = CosimObserver.create_last_value()
+    ex.add_observer(obs)
+    n = int(round(stop_s / step_s))
+    t0 = time.perf_counter()
+    ex.simulate_until(n * step_ns)
+    wall = time.perf_counter() - t0
+    values = {}
+    for inst, var in read:
+        values[(inst, var)] = obs.last_real_values(index[inst], [refs[inst][var]])[0]
+    return {"values": values, "wall_s": wall, "steps": n}
+
+
+def run_ecos(ssp: Path, inputs: dict, stop_s: float, step_s: float, read: list[tuple[str, str]]) -> dict:
+    """Simulate ``ssp`` to ``stop_s`` in Ecos; same return value as ``run_libcosim``."""
+    from ecospy.EcosSimulation import EcosSimulation
+
+    sim = EcosSimulation(step_size=step_s, ssp_path=str(ssp))
+    try:
+        sim.init(parameter_set="default")
+        for (inst, var), value in inputs.items():
+            sim.set_real(f"{inst}::{var}", float(value))
+        n = int(round(stop_s / step_s))
+        t0 = time.perf_counter()
+        sim.step(n)
+        wall = time.perf_counter() - t0
+        values = {(inst, var): sim.get_real(f"{inst}::{var}") for inst, var in read}
+    finally:
+        sim.terminate()
+    return {"values": values, "wall_s": wall, "steps": n}
