@@ -4,7 +4,7 @@ Integer parameter ``mode``: 0 linear baseline (M8), 1 nominal inverse kinematics
 3 extended (M7 plus the identified stroke zero offsets). Both cylinders of a layer get the same command.
 A command beyond the stroke limits is clamped to them and reported once per target as an FMI warning.
 """
-from hltst_core.geometry import PITCH, ROLL, STROKE_LIMIT_TOL_MM
+from hltst_core.geometry import PITCH, ROLL, END_STOP_MARGIN_MM
 from hltst_core.kinematics import compensated_inverse_mm, coupling_rad, inverse_mm, linear_fit, linear_inverse_mm
 from hltst_fmu_base import INPUT, OUTPUT, PARAM, HltstSlave, add_geometry, check_finite, geometry_from
 from pythonfmu.default_experiment import DefaultExperiment
@@ -77,7 +77,7 @@ class Compensator(HltstSlave):
             self.predicted_coupling_pitch_rad = self.predicted_coupling_roll_rad = 0.0
 
     def _clamp(self, s, geom, x4, y5):
-        lo, hi = geom.s_min_mm - STROKE_LIMIT_TOL_MM, geom.s_max_mm + STROKE_LIMIT_TOL_MM
+        lo, hi = geom.s_min_mm - END_STOP_MARGIN_MM, geom.s_max_mm + END_STOP_MARGIN_MM
         if lo <= s <= hi:
             return s
         if self._last_clamped != (x4, y5):

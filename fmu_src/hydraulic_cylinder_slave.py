@@ -24,6 +24,7 @@ _DOC = {
     "coulomb_friction_N": ("N", "Coulomb friction force"),
     "coulomb_velocity_mm_s": ("mm/s", "velocity of the tanh regularisation of Coulomb friction"),
     "error_saturation_mm": ("mm", "position error at which the P controller saturates the valve"),
+    "deadband_mm": ("mm", "in-position window: no valve command while |position error| < deadband"),
     "leakage_m3_per_s_Pa": ("m3/(s.Pa)", "internal leakage coefficient across the piston"),
     "sensor_quantum_mm": ("mm", "displacement sensor resolution"),
     "max_substep_s": ("s", "largest internal integration sub-step"),

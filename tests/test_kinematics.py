@@ -85,7 +85,7 @@ def test_linear_fit_is_computed_and_close_to_paper():
 def test_out_of_mechanism_raises_with_value():
     with pytest.raises(ValueError, match=r"700.*arccos"):
         k.forward_rad(700.0, PITCH)
-    with pytest.raises(ValueError, match="beyond the stroke limits"):
+    with pytest.raises(ValueError, match="beyond the stroke range"):
         k.inverse_mm(np.radians(8.0), PITCH)
     with pytest.raises(ValueError, match="finite"):
         k.forward_rad(np.nan, PITCH)

@@ -133,6 +133,56 @@ def cmd_fmu_build(args) -> int:
     return EXIT_OK
 
 
+DEFAULT_CAMPAIGN = Path(__file__).resolve().parents[1] / "scenarios" / "campaign.toml"
+
+
+def _load_scenario(path, overrides):
+    from .runner.campaign import preflight
+    from .runner.scenario import ScenarioError, load_scenario
+
+    try:
+        scenario = load_scenario(path, overrides)
+        preflight(scenario)
+    except ScenarioError as exc:
+        raise BadInput(str(exc)) from None
+    except ValueError as exc:
+        raise BadInput(f"{path}: {exc}") from None
+    return scenario
+
+
+def _execute(args, scenario) -> int:
+    from .runner.run import execute, headline
+
+    result = execute(scenario, Path(args.out), progress=not args.json and sys.stderr.isatty() or args.progress,
+                     observers_factory=_observers_factory(args))
+    if args.json:
+        _print_json({"run_id": result.run_id, "run_dir": str(result.run_dir), "status": result.status,
+                     "error": result.error, "files": result.files, **result.summary})
+    else:
+        for line in headline(result.summary):
+            print(line)
+        print(f"{result.status}: {result.run_dir}")
+        if result.error:
+            print(f"twin: {result.error}", file=sys.stderr)
+    return EXIT_OK if result.status == "ok" else EXIT_FAIL
+
+
+def _observers_factory(args):
+    return None
+
+
+def cmd_run(args) -> int:
+    return _execute(args, _load_scenario(Path(args.scenario), args.set))
+
+
+def cmd_campaign(args) -> int:
+    scenario = _load_scenario(Path(args.scenario) if args.scenario else DEFAULT_CAMPAIGN, args.set)
+    if scenario.kind != "campaign":
+        raise BadInput(f"{args.scenario}: kind is {scenario.kind!r}; twin campaign runs kind 'campaign' "
+                       f"(use twin run for the others)")
+    return _execute(args, scenario)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .core.geometry import PITCH, ROLL
 
@@ -162,6 +212,20 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--factors", type=int, default=2)
     d.add_argument("--json", action="store_true")
     d.set_defaults(func=cmd_design)
+
+    for name, helptext in (("run", "run one scenario file"),
+                           ("campaign", "identification -> fit -> validation at no load and rated load -> report")):
+        r = sub.add_parser(name, help=helptext)
+        if name == "run":
+            r.add_argument("scenario", help="scenario TOML file (see scenarios/)")
+        else:
+            r.add_argument("scenario", nargs="?", default=None, help="campaign TOML (default scenarios/campaign.toml)")
+        r.add_argument("--out", default="logs", help="output root; the run goes to OUT/<run-id>/ (default logs)")
+        r.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                       help="override a scenario value (validated like the file); repeatable")
+        r.add_argument("--json", action="store_true", help="print one JSON object with the results")
+        r.add_argument("--progress", action="store_true", help="show the progress bar even when not on a terminal")
+        r.set_defaults(func=cmd_run if name == "run" else cmd_campaign)
 
     f = sub.add_parser("fmu", help="FMU tools")
     fsub = f.add_subparsers(dest="fmu_command", required=True)

@@ -12,10 +12,11 @@ import numpy as np
 #: Working range of both table angles: +-5 deg (the paper's +-0.0278*pi rad).
 ANGLE_LIMIT_RAD = float(np.deg2rad(5.0))
 
-#: Table 1 prints the stroke limits to 0.1 mm, so a computed stroke within half of that printed
-#: resolution outside [s_min, s_max] is still taken as inside the range (e.g. the nominal inverse
-#: kinematics of the roll layer at -5 deg gives 130.776 mm against a printed 130.8 mm).
-STROKE_LIMIT_TOL_MM = 0.05
+#: Table 1's s_min/s_max bound the working range (±5°); the cylinders' end stops sit this far beyond them,
+#: and a command is executable (not refused) as long as it stays between the end stops. The margin covers
+#: the 0.1 mm print resolution of Table 1 (the nominal roll inverse at −5° is 130.776 mm against 130.8 mm)
+#: and the linear baseline model's residual (up to 0.017°, i.e. ~0.1 mm, at the range ends).
+END_STOP_MARGIN_MM = 0.5
 
 #: Standard gravity [m/s^2].
 G_M_PER_S2 = 9.80665
@@ -122,6 +123,6 @@ def plant_param_names() -> list[str]:
 
 
 __all__ = [
-    "ANGLE_LIMIT_RAD", "STROKE_LIMIT_TOL_MM", "G_M_PER_S2", "LayerGeometry", "PITCH", "ROLL", "LAYERS",
+    "ANGLE_LIMIT_RAD", "END_STOP_MARGIN_MM", "G_M_PER_S2", "LayerGeometry", "PITCH", "ROLL", "LAYERS",
     "RATED_LOAD_KG", "PlantParams", "plant_param_names",
 ]

@@ -4,7 +4,9 @@ State (SI units inside, mm at the interface): piston extension x [m] from the re
 v [m/s], chamber pressures p_a (cap side) and p_b (rod side) [Pa], spool position xv (−1..1, normalised).
 
 Equations (one sub-step h of the semi-implicit Euler scheme below):
-  u      = clip(e / e_sat, −1, 1),  e = length command − measured length   (P controller on the sensor)
+  u      = clip(e / e_sat, −1, 1),  e = length command − measured length   (P controller on the sensor;
+           u = 0 while |e| < deadband: the in-position window that stops the limit cycle a zero-lap valve and a
+           quantised sensor would otherwise keep up, ~0.1 mm/s creep, forever)
   xv'    = (u − xv) / τ_spool                                               (first-order spool, exact update)
   Q_a    = K·xv·√Δp_a,  Q_b = −K·xv·√Δp_b                                   (orifice flow per land,
            K = Q_n/√Δp_n; Δp across the open land: P→A, B→T for xv > 0; A→T, P→B for xv < 0)
@@ -32,8 +34,8 @@ _P_LAMINAR_PA = 5.0e4
 class CylinderParams:
     """Parameters of one cylinder and its loop. Defaults: a realistic class for a 2.5 t cradle (not from the paper)."""
 
-    length_min_mm: float = 155.1            # hinge-to-hinge length at the retracted end stop
-    length_max_mm: float = 204.8            # at the extended end stop
+    length_min_mm: float = 155.1            # hinge-to-hinge length at the retracted end stop (pitch layer:
+    length_max_mm: float = 204.8            # Table 1 limits ± END_STOP_MARGIN_MM); at the extended end stop
     length_start_mm: float = 180.0          # initial length
     bore_mm: float = 63.0
     rod_mm: float = 36.0
@@ -49,6 +51,7 @@ class CylinderParams:
     coulomb_friction_N: float = 300.0
     coulomb_velocity_mm_s: float = 1.0      # tanh regularisation of the Coulomb friction
     error_saturation_mm: float = 2.0        # P controller saturates the valve at this position error
+    deadband_mm: float = 0.01               # in-position window of the controller (one sensor quantum)
     leakage_m3_per_s_Pa: float = 0.0        # internal leakage across the piston (0 = none)
     sensor_quantum_mm: float = 0.01
     max_substep_s: float = 2.5e-4           # 4 sub-steps per 1 ms step (explicit limit ~5e-4 s)
@@ -63,7 +66,7 @@ class CylinderParams:
         for key in positive:
             if getattr(self, key) <= 0:
                 raise ValueError(f"{key} must be > 0, got {getattr(self, key)!r}")
-        for key in ("viscous_friction_N_s_per_m", "coulomb_friction_N", "leakage_m3_per_s_Pa",
+        for key in ("viscous_friction_N_s_per_m", "coulomb_friction_N", "leakage_m3_per_s_Pa", "deadband_mm",
                     "sensor_quantum_mm", "tank_pressure_Pa"):
             if getattr(self, key) < 0:
                 raise ValueError(f"{key} must be >= 0, got {getattr(self, key)!r}")
@@ -174,12 +177,17 @@ def advance(p: CylinderParams, s: CylinderState, length_cmd_mm: float, load_N: f
     q = p.sensor_quantum_mm
     lmin = p.length_min_mm
     inv_esat = 1.0 / p.error_saturation_mm
+    deadband = p.deadband_mm
     x, v, pa, pb, xv = s.x_m, s.v_m_s, s.p_a_Pa, s.p_b_Pa, s.spool
     for _ in range(n):
         ext = x * 1e3 + sensor_offset_mm
         meas = round(ext / q) * q if q > 0 else ext
-        u = (length_cmd_mm - (lmin + meas)) * inv_esat
-        u = 1.0 if u > 1.0 else (-1.0 if u < -1.0 else u)
+        e = length_cmd_mm - (lmin + meas)
+        if -deadband < e < deadband:
+            u = 0.0
+        else:
+            u = e * inv_esat
+            u = 1.0 if u > 1.0 else (-1.0 if u < -1.0 else u)
         xv = u + (xv - u) * spool_decay
         if xv >= 0.0:
             qa = k_valve * xv * _sqrt_dp(ps - pa)

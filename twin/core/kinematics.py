@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import PITCH, ROLL, STROKE_LIMIT_TOL_MM, LayerGeometry
+from .geometry import PITCH, ROLL, END_STOP_MARGIN_MM, LayerGeometry
 
 
 def _first_bad(values: np.ndarray, bad: np.ndarray) -> float:
@@ -57,15 +57,15 @@ def forward_rad(stroke_mm, geom: LayerGeometry, delta_mm=0.0):
 
 
 def check_stroke_range(stroke_mm, geom: LayerGeometry, what: str = "stroke") -> None:
-    """Raise ValueError if a stroke lies outside [s_min, s_max] (± STROKE_LIMIT_TOL_MM)."""
+    """Raise ValueError if a stroke lies beyond the cylinders' end stops, [s_min, s_max] ± END_STOP_MARGIN_MM."""
     s = np.asarray(stroke_mm, dtype=float)
-    lo, hi = geom.s_min_mm - STROKE_LIMIT_TOL_MM, geom.s_max_mm + STROKE_LIMIT_TOL_MM
+    lo, hi = geom.s_min_mm - END_STOP_MARGIN_MM, geom.s_max_mm + END_STOP_MARGIN_MM
     bad = ~((s >= lo) & (s <= hi))
     if np.any(bad):
         value = _first_bad(s, bad)
         raise ValueError(
-            f"{geom.name} {what} {value:.4f} mm is beyond the stroke limits "
-            f"[{geom.s_min_mm}, {geom.s_max_mm}] mm"
+            f"{geom.name} {what} {value:.4f} mm is beyond the stroke range: end stops at "
+            f"[{lo:.1f}, {hi:.1f}] mm (Table 1 limits {geom.s_min_mm}/{geom.s_max_mm} mm ± {END_STOP_MARGIN_MM} mm)"
         )
 
 
@@ -84,7 +84,7 @@ def inverse_mm(angle_rad, geom: LayerGeometry, delta_r_mm=0.0, check: bool = Tru
         try:
             check_stroke_range(s, geom, "stroke")
         except ValueError as exc:
-            bad = ~((s >= geom.s_min_mm - STROKE_LIMIT_TOL_MM) & (s <= geom.s_max_mm + STROKE_LIMIT_TOL_MM))
+            bad = ~((s >= geom.s_min_mm - END_STOP_MARGIN_MM) & (s <= geom.s_max_mm + END_STOP_MARGIN_MM))
             angle = _first_bad(x, bad)
             raise ValueError(f"{geom.name} angle {angle:.6f} rad ({np.degrees(angle):.4f} deg): {exc}") from None
     return s if s.ndim else float(s)

@@ -99,6 +99,7 @@ class Master:
         self.messages: list[LogMessage] = []
         self.observers: list = []
         self.time_s = float(start_time_s)
+        self.time_offset_s = 0.0      # added to the time observers log (several sessions on one time line)
         self.step_index = 0
         self.instances: dict[str, Instance] = {}
         self._tmpdirs: list[str] = []
@@ -279,6 +280,13 @@ class Master:
         self.time_s = self.step_index * h
         for obs in self.observers:
             obs.on_step(self)
+
+    def emit(self, level: str, message: str) -> None:
+        """Pass a run event (move start, settled, fault, mode change …) to the observers that take events."""
+        for obs in self.observers:
+            on_event = getattr(obs, "on_event", None)
+            if on_event is not None:
+                on_event(self, level, message)
 
     def run(self, n_steps: int) -> None:
         for _ in range(n_steps):

@@ -10,7 +10,7 @@ import zipfile
 from pathlib import Path
 from xml.etree.ElementTree import Element, SubElement, indent, tostring
 
-from ..core.geometry import LAYERS, PITCH, ROLL, PlantParams
+from ..core.geometry import END_STOP_MARGIN_MM, LAYERS, PITCH, ROLL, PlantParams
 from .build import FMUS
 from .reproducible import ZIP_DATE
 
@@ -21,8 +21,6 @@ NS = {
     "xmlns:osp": "http://opensimulationplatform.com/SSP/OSPAnnotations",
 }
 
-#: Margin of the cylinders' end stops beyond the Table 1 stroke limits [mm].
-END_STOP_MARGIN_MM = 0.5
 
 CYLINDERS = {  # instance -> (layer, side)
     "cyl_pitch_1": ("pitch", 1),

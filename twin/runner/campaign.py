@@ -1,0 +1,278 @@
+"""Experiments on the twin and their metrics: identification, uniform-design validation, trajectory, campaign.
+
+All experiments run on ``TwinSession`` (our master on HLTST.ssp). Sessions of one run share one time line
+(each starts where the previous ended) so that one log holds the whole run.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from ..core.design import uniform_design
+from ..core.geometry import ANGLE_LIMIT_RAD
+from ..core.identify import IdentificationData, fit
+from .scenario import Scenario
+from .twin_system import Controller, SettledPose, TwinSession
+
+#: Percent errors are undefined for |target| below this [deg] (SPEC §8).
+PERCENT_MIN_TARGET_DEG = 0.5
+
+
+def identification_targets_deg(layers, step_deg: float, max_deg: float) -> list[tuple[str, float, float]]:
+    """Paper Tables 3/4 protocol per layer: 0 → +step … +max → 0 → −step … −max → 0 (other axis at 0)."""
+    n = int(math.floor(max_deg / step_deg + 1e-9))
+    up = [k * step_deg for k in range(0, n + 1)]
+    seq = up + up[-2::-1] + [-a for a in up[1:]] + [-a for a in up[-2::-1]]
+    out = []
+    for layer in layers:
+        for a in seq:
+            out.append((layer, a, 0.0) if layer == "pitch" else (layer, 0.0, a))
+    return out
+
+
+def design_targets_deg(runs: int) -> tuple[np.ndarray, object]:
+    """Targets (pitch, roll) [deg] of the uniform design U_runs(runs²) over ±5°."""
+    d = uniform_design(runs, 2)
+    lim = math.degrees(ANGLE_LIMIT_RAD)
+    return d.scaled(-lim, lim), d
+
+
+@dataclass
+class RunContext:
+    """What a run needs besides the scenario: the SSP, observers, a progress callback."""
+
+    ssp: object
+    observers: list = field(default_factory=list)
+    progress: object = None          # callable(n=1) or None
+    time_s: float = 0.0              # end of the last session on the run's time line
+
+    def session(self, scenario: Scenario, controller: Controller, payload_kg: float) -> TwinSession:
+        s = TwinSession(self.ssp, scenario.plant_params(), controller, payload_kg, scenario.run, self.observers,
+                        time_offset_s=self.time_s)
+        s.master.emit("info", f"mode change: session with controller {controller.mode} "
+                              f"(Δr4 {controller.delta_r4_mm:+.5f} mm, Δr5 {controller.delta_r5_mm:+.5f} mm), "
+                              f"payload {payload_kg:g} kg")
+        return s
+
+    def close(self, session: TwinSession, status: str = "ok") -> None:
+        self.time_s += session.master.time_s
+        session.close(status)
+
+    def tick(self) -> None:
+        if self.progress is not None:
+            self.progress(1)
+
+
+def _closing(ctx: RunContext, session: TwinSession, fn):
+    try:
+        out = fn()
+    except BaseException:
+        ctx.close(session, "error")
+        raise
+    ctx.close(session, "ok")
+    return out
+
+
+def run_identification(scenario: Scenario, ctx: RunContext, controller: Controller | None = None,
+                       payload_kg: float | None = None) -> tuple[IdentificationData, list[SettledPose]]:
+    """The identification experiment: one settled pose per protocol step; rows in the CSV format of SPEC §5."""
+    exp = scenario.experiment
+    targets = identification_targets_deg(exp["layers"], exp["step_deg"], exp["max_deg"])
+    controller = controller or Controller("linear")
+    controller.check_targets([(math.radians(p), math.radians(r)) for _, p, r in targets])
+    payload = scenario.load["payload_kg"] if payload_kg is None else payload_kg
+    session = ctx.session(scenario, controller, payload)
+
+    def go():
+        poses = []
+        for _, p, r in targets:
+            poses.append(session.move(math.radians(p), math.radians(r)))
+            ctx.tick()
+        return poses
+
+    poses = _closing(ctx, session, go)
+    layer = np.array([t[0] for t in targets])
+    data = IdentificationData(
+        layer, np.array([p.target_pitch_rad for p in poses]), np.array([p.target_roll_rad for p in poses]),
+        np.array([p.pitch_measured_rad for p in poses]), np.array([p.roll_measured_rad for p in poses]),
+        np.array([p.stroke_pitch_mm if lay == "pitch" else p.stroke_roll_mm for lay, p in zip(layer, poses)]))
+    return data, poses
+
+
+def run_uniform(scenario: Scenario, ctx: RunContext, controllers: dict[str, Controller], payloads_kg,
+                runs: int) -> tuple[list[dict], object]:
+    """Uniform-design validation: each target from U_runs(runs²), back to 0 between moves, per payload and
+    controller. Returns one row per move and the design."""
+    points_deg, design = design_targets_deg(runs)
+    targets_rad = np.radians(points_deg)
+    for c in controllers.values():
+        c.check_targets(targets_rad)
+    rows = []
+    for payload in payloads_kg:
+        for name, controller in controllers.items():
+            session = ctx.session(scenario, controller, payload)
+
+            def go():
+                out = []
+                for i, (p, r) in enumerate(targets_rad, start=1):
+                    pose = session.move(float(p), float(r))
+                    out.append({"payload_kg": float(payload), "controller": name, "run": i, **asdict(pose)})
+                    session.move(0.0, 0.0)
+                    ctx.tick()
+                return out
+
+            rows += _closing(ctx, session, go)
+    return rows, design
+
+
+def run_trajectory(scenario: Scenario, ctx: RunContext) -> list[dict]:
+    """A time table of targets: at each time the target jumps to the next point; the run ends after the last
+    point has been held for ``hold_s`` (or settled)."""
+    c = scenario.controller
+    controller = Controller(c["mode"], c["delta_r4_mm"], c["delta_r5_mm"], c["offset_stroke4_mm"],
+                            c["offset_stroke5_mm"])
+    points = scenario.experiment["points"]
+    controller.check_targets([(math.radians(p), math.radians(r)) for _, p, r in points])
+    session = ctx.session(scenario, controller, scenario.load["payload_kg"])
+    m = session.master
+
+    def go():
+        out = []
+        for i, (t, p, r) in enumerate(points):
+            while m.time_s < t - 1e-12:
+                m.step()
+            m.set_input("compensator", "target_pitch_rad", math.radians(p))
+            m.set_input("compensator", "target_roll_rad", math.radians(r))
+            m.emit("info", f"move start: target pitch {p:+.4f} deg, roll {r:+.4f} deg")
+            end = points[i + 1][0] if i + 1 < len(points) else t + max(scenario.run["hold_s"], 0.5)
+            while m.time_s < end - 1e-12:
+                m.step()
+            out.append({"time_s": m.time_s, "target_pitch_deg": p, "target_roll_deg": r,
+                        "pitch_deg": math.degrees(m.get("table", "pitch_rad")),
+                        "roll_deg": math.degrees(m.get("table", "roll_rad")),
+                        "pitch_measured_deg": math.degrees(m.get("table", "pitch_measured_rad")),
+                        "roll_measured_deg": math.degrees(m.get("table", "roll_measured_rad"))})
+            ctx.tick()
+        return out
+
+    return _closing(ctx, session, go)
+
+
+# -- metrics ------------------------------------------------------------------------------------------------
+def axis_metrics(target_rad, actual_rad) -> dict:
+    """Errors of one axis: percent statistics over |target| ≥ 0.5°, absolute ones over all points."""
+    t = np.asarray(target_rad, dtype=float)
+    a = np.asarray(actual_rad, dtype=float)
+    err = a - t
+    use = np.abs(np.degrees(t)) >= PERCENT_MIN_TARGET_DEG
+    pct = err[use] / t[use] * 100.0
+    out = {
+        "n_points": int(t.size),
+        "n_percent_points": int(use.sum()),
+        "mean_error_percent": float(np.mean(pct)) if pct.size else None,
+        "mean_abs_error_percent": float(np.mean(np.abs(pct))) if pct.size else None,
+        "max_abs_error_percent": float(np.max(np.abs(pct))) if pct.size else None,
+        "max_error_percent_signed": float(pct[np.argmax(np.abs(pct))]) if pct.size else None,
+        "rmse_rad": float(np.sqrt(np.mean(err**2))),
+        "mean_abs_error_rad": float(np.mean(np.abs(err))),
+        "max_abs_error_rad": float(np.max(np.abs(err))),
+    }
+    return out
+
+
+def validation_metrics(rows: list[dict], use: str = "measured") -> list[dict]:
+    """One entry per (payload, controller, axis); ``use`` = "measured" (inclinometer) or "true" (plant truth)."""
+    out = []
+    keys = sorted({(r["payload_kg"], r["controller"]) for r in rows}, key=lambda k: (k[0], k[1]))
+    order = {c: i for i, c in enumerate(dict.fromkeys(r["controller"] for r in rows))}
+    keys.sort(key=lambda k: (k[0], order[k[1]]))
+    for payload, controller in keys:
+        sel = [r for r in rows if r["payload_kg"] == payload and r["controller"] == controller]
+        for axis in ("pitch", "roll"):
+            col = f"{axis}_measured_rad" if use == "measured" else f"{axis}_rad"
+            m = axis_metrics([r[f"target_{axis}_rad"] for r in sel], [r[col] for r in sel])
+            out.append({"payload_kg": payload, "controller": controller, "axis": axis, **m})
+    return out
+
+
+def reductions(metrics: list[dict], baseline: str = "linear") -> list[dict]:
+    """Reduction of mean absolute error and RMSE of every controller against the baseline, per payload/axis."""
+    out = []
+    base = {(m["payload_kg"], m["axis"]): m for m in metrics if m["controller"] == baseline}
+    for m in metrics:
+        if m["controller"] == baseline or (m["payload_kg"], m["axis"]) not in base:
+            continue
+        b = base[(m["payload_kg"], m["axis"])]
+
+        def red(key):
+            if b[key] in (None, 0) or m[key] is None:
+                return None
+            return float((1.0 - m[key] / b[key]) * 100.0)
+
+        out.append({"payload_kg": m["payload_kg"], "axis": m["axis"], "controller": m["controller"],
+                    "baseline": baseline,
+                    "mean_abs_error_reduction_percent": red("mean_abs_error_percent"),
+                    "mean_abs_error_rad_reduction_percent": red("mean_abs_error_rad"),
+                    "rmse_reduction_percent": red("rmse_rad")})
+    return out
+
+
+def controller_from_fit(name: str, plain, extended=None) -> Controller:
+    if name == "linear":
+        return Controller("linear")
+    if name == "nominal":
+        return Controller("nominal")
+    if name == "compensated":
+        return Controller("compensated", float(plain.beta[0]), float(plain.beta[1]))
+    if name == "extended":
+        e = extended
+        return Controller("extended", float(e.beta[0]), float(e.beta[1]), float(e.beta[2]), float(e.beta[3]))
+    raise ValueError(f"unknown controller {name!r}")
+
+
+def run_campaign(scenario: Scenario, ctx: RunContext) -> dict:
+    """Identification on the twin → LM fit → uniform-design validation at every payload and controller."""
+    exp = scenario.experiment
+    data, id_poses = run_identification(scenario, ctx, Controller("linear"), payload_kg=0.0)
+    plain = fit(data, scenario.plant["L4_mm"], scenario.plant["L5_mm"])
+    extended = None
+    if "extended" in exp["controllers"]:
+        extended = fit(data, scenario.plant["L4_mm"], scenario.plant["L5_mm"], extended=True)
+    controllers = {name: controller_from_fit(name, plain, extended) for name in exp["controllers"]}
+    rows, design = run_uniform(scenario, ctx, controllers, exp["payloads_kg"], exp["runs"])
+    return {"identification_data": data, "identification_poses": id_poses, "fit": plain, "fit_extended": extended,
+            "controllers": controllers, "rows": rows, "design": design}
+
+
+def progress_total(scenario: Scenario) -> int:
+    """How many progress ticks a scenario makes (moves or points)."""
+    e = scenario.experiment
+    n_id = len(identification_targets_deg(e.get("layers", ["pitch"]), e.get("step_deg", 1.0), e.get("max_deg", 5.0))) \
+        if scenario.kind in ("identification", "campaign") else 0
+    n_val = e.get("runs", 0) * len(e.get("payloads_kg", [])) * len(e.get("controllers", [])) \
+        if scenario.kind in ("uniform_design", "campaign") else 0
+    n_traj = len(e.get("points", [])) if scenario.kind == "trajectory" else 0
+    return n_id + n_val + n_traj
+
+
+def preflight(scenario: Scenario) -> None:
+    """Check every target of a scenario against ±5° and the stroke limits of each controller known before the
+    run (ValueError). Compensated controllers of a campaign are checked after identification, before validation."""
+    kind, e, c = scenario.kind, scenario.experiment, scenario.controller
+    given = Controller(c["mode"], c["delta_r4_mm"], c["delta_r5_mm"], c["offset_stroke4_mm"], c["offset_stroke5_mm"])
+    if kind in ("identification", "campaign"):
+        t = [(math.radians(p), math.radians(r)) for _, p, r in
+             identification_targets_deg(e["layers"], e["step_deg"], e["max_deg"])]
+        (given if kind == "identification" else Controller("linear")).check_targets(t)
+    if kind in ("uniform_design", "campaign"):
+        pts = np.radians(design_targets_deg(e["runs"])[0])
+        for name in e["controllers"]:
+            if kind == "uniform_design":
+                Controller(name, c["delta_r4_mm"], c["delta_r5_mm"], c["offset_stroke4_mm"],
+                           c["offset_stroke5_mm"]).check_targets(pts)
+            elif name in ("linear", "nominal"):
+                Controller(name).check_targets(pts)
+    if kind == "trajectory":
+        given.check_targets([(math.radians(p), math.radians(r)) for _, p, r in e["points"]])

@@ -1,0 +1,160 @@
+"""Running a scenario end to end: run folder, FMUs, sessions, results, report, log.
+
+A run folder is ``OUT/<run-id>`` with run id ``<name>-<10 hex of the scenario's hash>``, so the same
+scenario and seed get the same id (and, with the log, the same bytes). An existing folder is never
+overwritten: the run takes the next free ``-rN`` suffix.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ..core.geometry import PlantParams
+from ..core.identify import fit
+from ..cosim.master import FMIError
+from .campaign import (RunContext, progress_total, run_campaign, run_identification, run_trajectory, run_uniform,
+                       validation_metrics, reductions)
+from .data import write_identification_csv
+from .report import campaign_report, design_table, write_rows_csv
+from .scenario import Scenario
+from .twin_system import Controller, ensure_fmus
+
+
+@dataclass
+class RunResult:
+    run_id: str
+    run_dir: Path
+    status: str                  # "ok", "interrupted", "failed"
+    summary: dict = field(default_factory=dict)
+    error: str | None = None
+    files: list = field(default_factory=list)
+
+
+def run_id_for(scenario: Scenario) -> str:
+    blob = json.dumps(scenario.as_dict(), sort_keys=True, default=str).encode()
+    return f"{scenario.name}-{hashlib.sha256(blob).hexdigest()[:10]}"
+
+
+def new_run_dir(out_root: Path, run_id: str) -> tuple[str, Path]:
+    """Create a fresh run folder under ``out_root`` (never reusing an existing one)."""
+    out_root = Path(out_root)
+    out_root.mkdir(parents=True, exist_ok=True)
+    rid, k = run_id, 1
+    while True:
+        d = out_root / rid
+        try:
+            d.mkdir()
+            return rid, d
+        except FileExistsError:
+            k += 1
+            rid = f"{run_id}-r{k}"
+
+
+def _truth(plant: PlantParams) -> dict:
+    return {"delta_r4_mm": plant.delta_r4_mm, "delta_r5_mm": plant.delta_r5_mm,
+            "delta_pitch_side1_mm": plant.delta_pitch_side1_mm, "delta_pitch_side2_mm": plant.delta_pitch_side2_mm,
+            "delta_roll_side1_mm": plant.delta_roll_side1_mm, "delta_roll_side2_mm": plant.delta_roll_side2_mm}
+
+
+def execute(scenario: Scenario, out_root: Path, progress: bool = True, build_dir: Path | None = None,
+            observers_factory=None, analysis: bool = True) -> RunResult:
+    """Run ``scenario``; results go to a new run folder. Interrupts (Ctrl-C) keep what was recorded so far.
+
+    ``observers_factory(run_id, run_dir, paths, scenario)`` returns the observers to attach (e.g. the MCAP logger).
+    """
+    paths = ensure_fmus(build_dir) if build_dir else ensure_fmus()
+    run_id, run_dir = new_run_dir(out_root, run_id_for(scenario))
+    (run_dir / "scenario.json").write_text(json.dumps(scenario.as_dict(), indent=2))
+    observers = observers_factory(run_id, run_dir, paths, scenario) if observers_factory else []
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=progress_total(scenario), desc=f"{scenario.kind} {run_id}", unit="move", leave=False)
+    ctx = RunContext(paths["HLTST"], observers, bar.update if bar else None)
+    result = RunResult(run_id, run_dir, "ok")
+    try:
+        result.summary = _dispatch(scenario, ctx, run_dir, analysis)
+    except KeyboardInterrupt:
+        result.status, result.error = "interrupted", "interrupted by the user (Ctrl-C); results so far are kept"
+    except FMIError as exc:
+        result.status, result.error = "failed", str(exc)
+    finally:
+        if bar is not None:
+            bar.close()
+        for obs in observers:
+            close = getattr(obs, "close", None)
+            if close is not None:
+                close(result.status)
+    status = {"run_id": run_id, "status": result.status, "error": result.error, "sim_time_s": ctx.time_s}
+    (run_dir / "status.json").write_text(json.dumps(status, indent=2))
+    result.files = sorted(p.name for p in run_dir.iterdir())
+    return result
+
+
+def _dispatch(scenario: Scenario, ctx: RunContext, run_dir: Path, analysis: bool) -> dict:
+    kind = scenario.kind
+    plant = scenario.plant_params()
+    c = scenario.controller
+    if kind == "identification":
+        ctrl = Controller(c["mode"], c["delta_r4_mm"], c["delta_r5_mm"], c["offset_stroke4_mm"], c["offset_stroke5_mm"])
+        data, _ = run_identification(scenario, ctx, ctrl)
+        write_identification_csv(run_dir / "identification.csv", data)
+        res = fit(data, plant.L4_mm, plant.L5_mm)
+        from .identification import fit_summary
+
+        summary = {"kind": kind, "identified": fit_summary(res), "truth": _truth(plant)}
+        (run_dir / "report.json").write_text(json.dumps(summary, indent=2))
+        return summary
+    if kind == "uniform_design":
+        controllers = {name: Controller(name, c["delta_r4_mm"], c["delta_r5_mm"], c["offset_stroke4_mm"],
+                                        c["offset_stroke5_mm"]) for name in scenario.experiment["controllers"]}
+        rows, design = run_uniform(scenario, ctx, controllers, scenario.experiment["payloads_kg"],
+                                   scenario.experiment["runs"])
+        write_rows_csv(run_dir / "validation.csv", rows)
+        metrics = validation_metrics(rows)
+        summary = {"kind": kind, "validation": metrics, "reductions": reductions(metrics),
+                   "design": design_table(design), "scenario": scenario.as_dict()}
+        (run_dir / "report.json").write_text(json.dumps(summary, indent=2))
+        return summary
+    if kind == "trajectory":
+        rows = run_trajectory(scenario, ctx)
+        write_rows_csv(run_dir / "trajectory.csv", rows)
+        summary = {"kind": kind, "points": rows}
+        (run_dir / "report.json").write_text(json.dumps(summary, indent=2))
+        return summary
+    # campaign
+    result = run_campaign(scenario, ctx)
+    write_identification_csv(run_dir / "identification.csv", result["identification_data"])
+    an = None
+    if analysis:
+        from .analyze import AnalysisSettings, run_analysis
+
+        an = run_analysis(AnalysisSettings(mc_tables=500, seed=scenario.run["seed"]), run_dir / "analysis")
+    report = campaign_report(run_dir, scenario, result, _truth(plant), an)
+    return {"kind": kind, **{k: report[k] for k in ("identified", "truth", "truth_within_ci95", "validation",
+                                                    "reductions")}}
+
+
+def headline(summary: dict) -> list[str]:
+    """A few human lines about a finished run."""
+    lines = []
+    if "identified" in summary:
+        i, t = summary["identified"], summary["truth"]
+        lines.append(f"identified Δr4 = {i['delta_r4_mm']:+.5f} ± {i['std_err_mm'][0]:.5f} mm (truth "
+                     f"{t['delta_r4_mm']:+.5f}), Δr5 = {i['delta_r5_mm']:+.5f} ± {i['std_err_mm'][1]:.5f} mm "
+                     f"(truth {t['delta_r5_mm']:+.5f})")
+    def fmt(v, spec):
+        return "—" if v is None else format(v, spec)
+
+    for m in summary.get("validation", []):
+        lines.append(f"{m['payload_kg']:6g} kg {m['controller']:<12s} {m['axis']:<5s} mean |err| "
+                     f"{fmt(m['mean_abs_error_percent'], '.3f')} %  max |err| "
+                     f"{fmt(m['max_abs_error_percent'], '.3f')} %  RMSE {math.degrees(m['rmse_rad']):.5f} deg")
+    for r in summary.get("reductions", []):
+        lines.append(f"{r['payload_kg']:6g} kg {r['controller']:<12s} {r['axis']:<5s} reduction of mean |err|: "
+                     f"{fmt(r['mean_abs_error_reduction_percent'], '.2f')} %")
+    return lines

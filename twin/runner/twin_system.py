@@ -1,0 +1,189 @@
+"""The HLTST system on our master: FMUs built on demand, "first attitude, then position" moves, settled reads.
+
+A session is one co-simulation of HLTST.ssp with one controller mode and its parameters (FMU parameters are
+fixed after initialisation, so a new mode is a new session). ``move`` sends a target pose to the compensator,
+steps until every cylinder is slower than the settle velocity for the dwell time, and reads the pose:
+measured angles averaged over the last ``read_window_s`` of the dwell, measured strokes (length at the
+retracted stop + displacement-sensor reading, mean of the layer's two cylinders).
+"""
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..core.geometry import ANGLE_LIMIT_RAD, LAYERS, PlantParams
+from ..core.kinematics import check_stroke_range, compensated_inverse_mm, inverse_mm, linear_fit, linear_inverse_mm
+from ..cosim.master import Master, SettleDetector
+from ..cosim.ssp import read_ssp
+from ..fmu.build import CORE, CORE_MODULES, FMU_SRC, ROOT, build_all
+from ..fmu.ssp import CYLINDERS
+from .scenario import CONTROLLERS
+
+ORDER = ["compensator", *CYLINDERS, "table"]
+DEFAULT_BUILD_DIR = ROOT / "build" / "fmu"
+
+
+def _source_hash() -> str:
+    h = hashlib.sha256()
+    for f in sorted(FMU_SRC.glob("*.py")) + [CORE / m for m in CORE_MODULES] + \
+            sorted((ROOT / "twin" / "fmu").glob("*.py")):
+        h.update(f.name.encode() + f.read_bytes())
+    return h.hexdigest()
+
+
+def ensure_fmus(build_dir: Path = DEFAULT_BUILD_DIR) -> dict[str, Path]:
+    """Build the FMUs and HLTST.ssp unless ``build_dir`` already holds a build of the current sources."""
+    build_dir = Path(build_dir)
+    stamp = build_dir / ".source-hash"
+    want = _source_hash()
+    names = ("SwingTable", "Compensator", "HydraulicCylinder", "HLTST")
+    paths = {n: build_dir / (f"{n}.ssp" if n == "HLTST" else f"{n}.fmu") for n in names}
+    if stamp.exists() and stamp.read_text() == want and all(p.exists() for p in paths.values()):
+        return paths
+    paths = build_all(build_dir)
+    stamp.write_text(want)
+    return paths
+
+
+@dataclass
+class Controller:
+    """A controller mode with its identified parameters."""
+
+    mode: str = "linear"
+    delta_r4_mm: float = 0.0
+    delta_r5_mm: float = 0.0
+    offset_stroke4_mm: float = 0.0
+    offset_stroke5_mm: float = 0.0
+
+    def commands_mm(self, pitch_rad, roll_rad) -> tuple:
+        """Core model of the Compensator FMU's command for a target (to check targets before running)."""
+        p, r = LAYERS["pitch"], LAYERS["roll"]
+        if self.mode == "linear":
+            return (linear_inverse_mm(pitch_rad, linear_fit(p), p, check=False),
+                    linear_inverse_mm(roll_rad, linear_fit(r), r, check=False))
+        if self.mode == "nominal":
+            return inverse_mm(pitch_rad, p, check=False), inverse_mm(roll_rad, r, check=False)
+        s4, s5 = compensated_inverse_mm(pitch_rad, roll_rad, self.delta_r4_mm, self.delta_r5_mm, check=False)
+        if self.mode == "extended":
+            s4, s5 = s4 + self.offset_stroke4_mm, s5 + self.offset_stroke5_mm
+        return s4, s5
+
+    def check_targets(self, targets_rad) -> None:
+        """Refuse (ValueError) any target beyond ±5° or whose command leaves the stroke range."""
+        t = np.asarray(targets_rad, dtype=float).reshape(-1, 2)
+        bad = np.abs(t) > ANGLE_LIMIT_RAD + 1e-12
+        if np.any(bad):
+            i = int(np.flatnonzero(bad.any(axis=1))[0])
+            raise ValueError(f"target {np.degrees(t[i]).round(4).tolist()} deg is beyond ±5 deg")
+        s4, s5 = self.commands_mm(t[:, 0], t[:, 1])
+        for s, layer in ((s4, "pitch"), (s5, "roll")):
+            try:
+                check_stroke_range(s, LAYERS[layer], f"{self.mode} command")
+            except ValueError as exc:
+                g = LAYERS[layer]
+                s_arr = np.asarray(s, dtype=float)
+                i = int(np.argmax(np.maximum(g.s_min_mm - s_arr, s_arr - g.s_max_mm)))
+                raise ValueError(f"target {np.degrees(t[i]).round(4).tolist()} deg: {exc}") from None
+
+    def fmu_parameters(self) -> dict:
+        d = asdict(self)
+        d["mode"] = CONTROLLERS[self.mode]
+        return d
+
+
+@dataclass
+class SettledPose:
+    """One settled move. Angles in rad, strokes in mm, times in s (session time)."""
+
+    target_pitch_rad: float
+    target_roll_rad: float
+    pitch_rad: float
+    roll_rad: float
+    pitch_measured_rad: float
+    roll_measured_rad: float
+    stroke_pitch_mm: float
+    stroke_roll_mm: float
+    t_start_s: float
+    t_settled_s: float
+    settled: bool
+
+
+class TwinSession:
+    """One co-simulation of the HLTST system with one controller."""
+
+    def __init__(self, ssp: Path, plant: PlantParams, controller: Controller, payload_kg: float, run: dict,
+                 observers=(), time_offset_s: float = 0.0):
+        params = {
+            "table": {k: v for k, v in asdict(plant).items()},
+            "compensator": controller.fmu_parameters(),
+        }
+        self.master = Master(read_ssp(ssp), step_s=run["step_s"], order=ORDER, parameters=params,
+                             start_time_s=0.0)
+        self.master.time_offset_s = time_offset_s
+        self.master.observers = list(observers)
+        self.run = run
+        self.controller = controller
+        m = self.master
+        m.initialize()
+        m.set_input("table", "payload_kg", float(payload_kg))
+        self.payload_kg = float(payload_kg)
+        self._vel = [m.index(c, "velocity_mm_s") for c in CYLINDERS]
+        self._meas = (m.index("table", "pitch_measured_rad"), m.index("table", "roll_measured_rad"))
+        self._true = (m.index("table", "pitch_rad"), m.index("table", "roll_rad"))
+        self._ext = {c: m.index(c, "extension_measured_mm") for c in CYLINDERS}
+        self._lmin = {c: float(m.parameters[c]["length_min_mm"]) for c in CYLINDERS}
+        self.dwell_steps = max(1, int(round(run["settle_dwell_s"] / m.step_s)))
+        self.window_steps = max(1, min(self.dwell_steps, int(round(run["read_window_s"] / m.step_s))))
+        self.max_steps = int(round(run["max_move_s"] / m.step_s))
+        self._detector = SettleDetector(self._vel, run["settle_velocity_mm_s"], self.dwell_steps)
+        self._buf = np.zeros((self.max_steps + 1, 2))
+
+    def set_payload(self, payload_kg: float) -> None:
+        self.master.set_input("table", "payload_kg", float(payload_kg))
+        self.payload_kg = float(payload_kg)
+
+    def measured_strokes_mm(self) -> tuple[float, float]:
+        v = self.master.values
+        s = {c: self._lmin[c] + v[self._ext[c]] for c in CYLINDERS}
+        return 0.5 * (s["cyl_pitch_1"] + s["cyl_pitch_2"]), 0.5 * (s["cyl_roll_1"] + s["cyl_roll_2"])
+
+    def move(self, pitch_rad: float, roll_rad: float) -> SettledPose:
+        """Command a target pose and step until settled (or ``max_move_s``)."""
+        m = self.master
+        m.set_input("compensator", "target_pitch_rad", pitch_rad)
+        m.set_input("compensator", "target_roll_rad", roll_rad)
+        m.emit("info", f"move start: target pitch {math.degrees(pitch_rad):+.4f} deg, "
+                       f"roll {math.degrees(roll_rad):+.4f} deg")
+        t0 = m.time_s
+        self._detector.reset()
+        settled = False
+        values = m.values
+        i0, i1 = self._meas
+        for k in range(self.max_steps):
+            m.step()
+            self._buf[k, 0] = values[i0]
+            self._buf[k, 1] = values[i1]
+            if self._detector.update(values):
+                settled = True
+                break
+        n = k + 1
+        avg = self._buf[max(0, n - self.window_steps):n].mean(axis=0)
+        s4, s5 = self.measured_strokes_mm()
+        pose = SettledPose(pitch_rad, roll_rad, float(values[self._true[0]]), float(values[self._true[1]]),
+                           float(avg[0]), float(avg[1]), s4, s5, t0, m.time_s, settled)
+        if settled:
+            m.emit("info", f"settled after {m.time_s - t0:.3f} s: pitch {math.degrees(pose.pitch_measured_rad):+.4f} "
+                           f"deg, roll {math.degrees(pose.roll_measured_rad):+.4f} deg (measured)")
+        else:
+            m.emit("warning", f"not settled within {self.run['max_move_s']} s")
+        return pose
+
+    def hold(self, seconds: float) -> None:
+        self.master.run(int(round(seconds / self.master.step_s)))
+
+    def close(self, status: str = "ok") -> None:
+        self.master.terminate(status)
