@@ -58,7 +58,7 @@ def test_extended_model_with_offsets_recovers_offsets():
     data = synthetic(-0.25, -0.65, 0.002, 3)
     shifted = IdentificationData(data.layer, data.target_pitch_rad, data.target_roll_rad, data.actual_pitch_rad,
                                  data.actual_roll_rad, data.stroke_mm + np.where(data.is_pitch, 0.3, -0.2))
-    ext = fit(shifted, extended=True)
+    ext = fit(shifted, model="extended")
     assert ext.beta.size == 4
     assert abs(ext.beta[2] - 0.3) < 4 * ext.std_err[2] + 1e-3
 

@@ -8,6 +8,12 @@ The extended model adds zero offsets: a stroke-sensor offset per layer (o_s4, o_
 stroke). An inclinometer offset per axis is equivalent to a stroke offset to first order (the stroke is
 almost linear in the angle, 4.87 mm/deg), so fitting both is singular; the fit reports the stroke form and
 the equivalent inclinometer offset o_s / (ds/dx).
+
+The mean-radius model frees each layer's mean contour error δ̄ = (δ1 + δ2)/2: M5/M7 write the effective radius
+as r + Δr/2, which is exact only when side 1 is the datum (δ1 = 0). With δ1 ≠ 0 the plain model is
+misspecified and its Δr are biased (by ~0.01 mm for δ1 = 0.1 mm, many standard errors). The mean-radius
+model, s = sqrt(m² + r'² − 2 r' m cos(x − coupling + θ_m)) with r' = r + δ̄ (the exact inverse of M4), gives
+unbiased Δr for any δ1, δ2; δ̄ is identified from how the radius sensitivity ∂s/∂r varies along the stroke.
 """
 from __future__ import annotations
 
@@ -18,7 +24,7 @@ from scipy import stats
 from scipy.optimize import least_squares
 
 from .geometry import PITCH, ROLL, LayerGeometry
-from .kinematics import compensated_inverse_mm, linear_fit
+from .kinematics import compensated_inverse_mm, coupling_rad, inverse_with_radius_mm, linear_fit
 
 LAYER_CODES = ("pitch", "roll")
 
@@ -114,12 +120,23 @@ class FitResult:
         return float(self.n_rows * np.log(max(sse, 1e-300) / self.n_rows) + 2 * self.n_params)
 
 
-def _model_mm(beta, data: IdentificationData, L4_mm, L5_mm, extended: bool, pitch, roll) -> np.ndarray:
-    s4, s5 = compensated_inverse_mm(data.actual_pitch_rad, data.actual_roll_rad, beta[0], beta[1],
-                                    L4_mm, L5_mm, pitch, roll, check=False)
-    if extended:
-        s4 = s4 + beta[2]
-        s5 = s5 + beta[3]
+MODELS = {
+    "plain": ["delta_r4_mm", "delta_r5_mm"],
+    "extended": ["delta_r4_mm", "delta_r5_mm", "offset_stroke4_mm", "offset_stroke5_mm"],
+    "radius": ["delta_r4_mm", "delta_r5_mm", "mean_delta4_mm", "mean_delta5_mm"],
+}
+
+
+def _model_mm(beta, data: IdentificationData, L4_mm, L5_mm, model: str, pitch, roll) -> np.ndarray:
+    x4, y5 = data.actual_pitch_rad, data.actual_roll_rad
+    if model == "radius":
+        s4 = inverse_with_radius_mm(x4 - coupling_rad(beta[1], y5, L5_mm), pitch, beta[2], check=False)
+        s5 = inverse_with_radius_mm(y5 - coupling_rad(beta[0], x4, L4_mm), roll, beta[3], check=False)
+    else:
+        s4, s5 = compensated_inverse_mm(x4, y5, beta[0], beta[1], L4_mm, L5_mm, pitch, roll, check=False)
+        if model == "extended":
+            s4 = s4 + beta[2]
+            s5 = s5 + beta[3]
     return np.where(data.is_pitch, s4, s5)
 
 
@@ -137,29 +154,31 @@ def _r2_per_layer(data: IdentificationData, resid: np.ndarray) -> tuple[dict, di
 
 
 def fit(data: IdentificationData, L4_mm: float = PITCH.L_mm, L5_mm: float = ROLL.L_mm,
-        extended: bool = False, pitch: LayerGeometry = PITCH, roll: LayerGeometry = ROLL) -> FitResult:
-    """Fit β = (Δr4, Δr5) (and, ``extended``, stroke offsets o_s4, o_s5) by Levenberg–Marquardt.
+        model: str = "plain", pitch: LayerGeometry = PITCH, roll: LayerGeometry = ROLL) -> FitResult:
+    """Fit β by Levenberg–Marquardt: ``model`` "plain" β = (Δr4, Δr5) (M7, the paper's); "extended" adds stroke
+    offsets o_s4, o_s5; "radius" adds the mean contour errors δ̄4, δ̄5 (see the module docstring).
 
     Raises ValueError when there are fewer rows than parameters or the fit does not converge.
     """
-    names = ["delta_r4_mm", "delta_r5_mm"] + (["offset_stroke4_mm", "offset_stroke5_mm"] if extended else [])
+    if model not in MODELS:
+        raise ValueError(f"unknown model {model!r}; one of {', '.join(MODELS)}")
+    names = list(MODELS[model])
     p = len(names)
     if data.n_rows <= p:
         raise ValueError(f"{data.n_rows} rows cannot identify {p} parameters (need more than {p})")
-    if extended and not (np.any(data.is_pitch) and np.any(~data.is_pitch)):
-        raise ValueError("the extended model needs rows of both layers")
+    if model != "plain" and not (np.any(data.is_pitch) and np.any(~data.is_pitch)):
+        raise ValueError(f"the {model} model needs rows of both layers")
 
     def resid(beta):
-        return data.stroke_mm - _model_mm(beta, data, L4_mm, L5_mm, extended, pitch, roll)
+        return data.stroke_mm - _model_mm(beta, data, L4_mm, L5_mm, model, pitch, roll)
 
     sol = least_squares(resid, np.zeros(p), method="lm", x_scale=1.0)
     if not sol.success:
         raise ValueError(f"Levenberg-Marquardt did not converge: {sol.message}")
     residual = resid(sol.x)
     sse, r2 = _r2_per_layer(data, residual)
-    result = FitResult("extended" if extended else "plain", names, sol.x, residual, -sol.jac, sse, r2,
-                       data.n_rows, data.layer.copy())
-    if extended:
+    result = FitResult(model, names, sol.x, residual, -sol.jac, sse, r2, data.n_rows, data.layer.copy())
+    if model == "extended":
         # equivalent inclinometer offsets: o_angle = −o_s / (ds/dx) with ds/dx of the M8 line [mm/deg]
         result.extra["equivalent_incl_offset_deg"] = {
             "pitch": float(-sol.x[2] * linear_fit(pitch).slope_deg_per_mm),

@@ -90,6 +90,20 @@ def inverse_mm(angle_rad, geom: LayerGeometry, delta_r_mm=0.0, check: bool = Tru
     return s if s.ndim else float(s)
 
 
+def inverse_with_radius_mm(angle_rad, geom: LayerGeometry, delta_mm=0.0, check: bool = True):
+    """Exact inverse of M4: s(x) = sqrt(m² + r'² − 2 r' m cos(x + θ_m)), r' = r + δ, nominal θ_m [mm].
+
+    M5 is this with δ = Δr/2 and the Δr²/4 term dropped.
+    """
+    x = _finite(angle_rad, f"{geom.name} angle_rad")
+    r = geom.r_mm + _finite(delta_mm, f"{geom.name} delta_mm")
+    m = geom.m_mm
+    s = np.sqrt(np.maximum(m * m + r * r - 2.0 * r * m * np.cos(x + theta_m_rad(geom)), 0.0))
+    if check:
+        check_stroke_range(s, geom, "stroke")
+    return s if s.ndim else float(s)
+
+
 def coupling_rad(delta_r_mm, angle_rad, L_mm):
     """Coupling angle a layer's side difference induces about the other axis (M6) [rad].
 

@@ -14,7 +14,7 @@ from ..core.design import uniform_design
 from ..core.geometry import ANGLE_LIMIT_RAD
 from ..core.identify import IdentificationData, fit
 from .scenario import Scenario
-from .twin_system import Controller, SettledPose, TwinSession
+from .twin_system import Controller, SettledPose, StopFlag, TwinSession
 
 #: Percent errors are undefined for |target| below this [deg] (SPEC §8).
 PERCENT_MIN_TARGET_DEG = 0.5
@@ -47,10 +47,12 @@ class RunContext:
     observers: list = field(default_factory=list)
     progress: object = None          # callable(n=1) or None
     time_s: float = 0.0              # end of the last session on the run's time line
+    stop: StopFlag = field(default_factory=StopFlag)
 
     def session(self, scenario: Scenario, controller: Controller, payload_kg: float) -> TwinSession:
+        self.stop.check()
         s = TwinSession(self.ssp, scenario.plant_params(), controller, payload_kg, scenario.run, self.observers,
-                        time_offset_s=self.time_s)
+                        time_offset_s=self.time_s, stop=self.stop)
         s.master.emit("info", f"mode change: session with controller {controller.mode} "
                               f"(Δr4 {controller.delta_r4_mm:+.5f} mm, Δr5 {controller.delta_r5_mm:+.5f} mm), "
                               f"payload {payload_kg:g} kg")
@@ -142,12 +144,14 @@ def run_trajectory(scenario: Scenario, ctx: RunContext) -> list[dict]:
         out = []
         for i, (t, p, r) in enumerate(points):
             while m.time_s < t - 1e-12:
+                ctx.stop.check()
                 m.step()
             m.set_input("compensator", "target_pitch_rad", math.radians(p))
             m.set_input("compensator", "target_roll_rad", math.radians(r))
             m.emit("info", f"move start: target pitch {p:+.4f} deg, roll {r:+.4f} deg")
             end = points[i + 1][0] if i + 1 < len(points) else t + max(scenario.run["hold_s"], 0.5)
             while m.time_s < end - 1e-12:
+                ctx.stop.check()
                 m.step()
             out.append({"time_s": m.time_s, "target_pitch_deg": p, "target_roll_deg": r,
                         "pitch_deg": math.degrees(m.get("table", "pitch_rad")),
@@ -233,16 +237,22 @@ def controller_from_fit(name: str, plain, extended=None) -> Controller:
 
 
 def run_campaign(scenario: Scenario, ctx: RunContext) -> dict:
-    """Identification on the twin → LM fit → uniform-design validation at every payload and controller."""
+    """Identification on the twin → LM fit → uniform-design validation at every payload and controller.
+
+    The Δr used by the compensated controller come from the mean-radius model (unbiased for any plant truth;
+    ``twin.core.identify``); the paper's plain M7 fit is reported next to it.
+    """
     exp = scenario.experiment
     data, id_poses = run_identification(scenario, ctx, Controller("linear"), payload_kg=0.0)
-    plain = fit(data, scenario.plant["L4_mm"], scenario.plant["L5_mm"])
+    paper = fit(data, scenario.plant["L4_mm"], scenario.plant["L5_mm"], model="plain")
+    plain = fit(data, scenario.plant["L4_mm"], scenario.plant["L5_mm"], model="radius")
     extended = None
     if "extended" in exp["controllers"]:
-        extended = fit(data, scenario.plant["L4_mm"], scenario.plant["L5_mm"], extended=True)
+        extended = fit(data, scenario.plant["L4_mm"], scenario.plant["L5_mm"], model="extended")
     controllers = {name: controller_from_fit(name, plain, extended) for name in exp["controllers"]}
     rows, design = run_uniform(scenario, ctx, controllers, exp["payloads_kg"], exp["runs"])
-    return {"identification_data": data, "identification_poses": id_poses, "fit": plain, "fit_extended": extended,
+    return {"identification_data": data, "identification_poses": id_poses, "fit": plain, "fit_paper": paper,
+            "fit_extended": extended,
             "controllers": controllers, "rows": rows, "design": design}
 
 

@@ -35,15 +35,15 @@ def fit_summary(res: FitResult) -> dict:
 
 
 def run_identify(data: IdentificationData, L4_mm: float, L5_mm: float, extended: bool,
-                 out_dir: Path | None = None) -> dict:
-    """Fit the plain model (and the extended one when asked); write JSON, model text and residual plots."""
-    plain = fit(data, L4_mm, L5_mm, extended=False)
+                 out_dir: Path | None = None, mean_radius: bool = False) -> dict:
+    """Fit the plain model (and the extended / mean-radius ones when asked); write JSON, model text, plots."""
+    plain = fit(data, L4_mm, L5_mm, model="plain")
     result = fit_summary(plain)
     result["compensated_model"] = compensated_model_text(plain.beta, L4_mm, L5_mm)
     result["L_mm"] = {"L4": L4_mm, "L5": L5_mm}
     fits = [plain]
     if extended:
-        ext = fit(data, L4_mm, L5_mm, extended=True)
+        ext = fit(data, L4_mm, L5_mm, model="extended")
         fits.append(ext)
         result["extended"] = fit_summary(ext)
         d_aic = ext.aic - plain.aic
@@ -53,6 +53,11 @@ def run_identify(data: IdentificationData, L4_mm: float, L5_mm: float, extended:
             "note": ("ΔAIC = AIC_extended − AIC_plain; below −2 the data support the zero offsets. "
                      "A large condition number means Δr and the offsets trade off against each other."),
         }
+    if mean_radius:
+        rad = fit(data, L4_mm, L5_mm, model="radius")
+        fits.append(rad)
+        result["mean_radius"] = fit_summary(rad)
+        result["mean_radius"]["aic_vs_plain"] = rad.aic - plain.aic
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
         for f in fits:
@@ -77,6 +82,11 @@ def human_text(result: dict) -> str:
         "compensated model (mm, rad):",
         *("  " + s for s in result["compensated_model"]),
     ]
+    if "mean_radius" in result:
+        e = result["mean_radius"]
+        lines.append("mean-radius model: " + ", ".join(
+            f"{n} = {b:+.5f} (se {s:.5f})" for n, b, s in zip(e["parameters"], e["beta"], e["std_err_mm"]))
+            + f"; ΔAIC vs plain {e['aic_vs_plain']:+.2f}")
     if "extended" in result:
         e, c = result["extended"], result["comparison"]
         lines += [

@@ -90,6 +90,10 @@ def campaign_report(out: Path, scenario, result: dict, truth: dict, analysis: di
                                f"|angle| ≥ {PERCENT_MIN_TARGET_DEG}°; smaller targets count in RMSE and absolute "
                                f"errors only"),
     }
+    paper = result.get("fit_paper")
+    if paper is not None:
+        report["identified_paper_model"] = {**fit_summary(paper), "truth_within_ci95": [
+            bool(lo <= t <= hi) for (lo, hi), t in zip(paper.ci95(), (truth["delta_r4_mm"], truth["delta_r5_mm"]))]}
     if result.get("fit_extended") is not None:
         report["identified_extended"] = fit_summary(result["fit_extended"])
     if analysis is not None:
@@ -119,6 +123,8 @@ def campaign_markdown(r: dict) -> str:
     ident, truth = r["identified"], r["truth"]
     lines = [f"# Campaign report: {r['scenario']['name']}", "",
              "## Identification (on the twin, no load, linear baseline controller)", "",
+             "Model: M7 with the layers' mean contour errors δ̄ free (unbiased for any δ1, δ2; the paper's M7 "
+             "fixes δ̄ = Δr/2, i.e. δ1 = 0). The paper's plain fit is in report.json, `identified_paper_model`.", "",
              "| parameter | identified [mm] | std. error [mm] | 95 % CI [mm] | plant truth [mm] | truth in CI |",
              "|---|---|---|---|---|---|"]
     for i, name in enumerate(("Δr4", "Δr5")):
@@ -128,6 +134,14 @@ def campaign_markdown(r: dict) -> str:
                      f"{ident['std_err_mm'][i]:.5f} | [{lo:+.5f}, {hi:+.5f}] | {t:+.5f} | "
                      f"{'yes' if r['truth_within_ci95'][i] else 'NO'} |")
     f = ident["fit"]
+    if len(f["beta"]) > 2:
+        lines += ["", "Mean contour errors: " + ", ".join(
+            f"{n} = {b:+.4f} ± {e:.4f} mm" for n, b, e in zip(f["parameters"][2:], f["beta"][2:], f["std_err_mm"][2:]))]
+    pm = r.get("identified_paper_model")
+    if pm:
+        lines += ["", f"Paper's model (δ̄ = Δr/2): Δr4 = {pm['delta_r4_mm']:+.5f} ± {pm['std_err_mm'][0]:.5f}, "
+                      f"Δr5 = {pm['delta_r5_mm']:+.5f} ± {pm['std_err_mm'][1]:.5f} mm; truth in its CI: "
+                      f"{pm['truth_within_ci95']}"]
     lines += ["", f"SSE [mm²]: pitch {f['sse_mm2'].get('pitch', float('nan')):.6f}, roll "
                   f"{f['sse_mm2'].get('roll', float('nan')):.6f}; R²: "
                   + ", ".join(f"{k} {v:.7f}" for k, v in f["r2"].items())

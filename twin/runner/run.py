@@ -9,6 +9,8 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import signal
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -76,6 +78,12 @@ def execute(scenario: Scenario, out_root: Path, progress: bool = True, build_dir
         bar = tqdm(total=progress_total(scenario), desc=f"{scenario.kind} {run_id}", unit="move", leave=False)
     ctx = RunContext(paths["HLTST"], observers, bar.update if bar else None)
     result = RunResult(run_id, run_dir, "ok")
+
+    def on_sigint(signum, frame):
+        ctx.stop.requested = True
+
+    previous = signal.signal(signal.SIGINT, on_sigint) if threading.current_thread() is threading.main_thread() \
+        else None
     try:
         result.summary = _dispatch(scenario, ctx, run_dir, analysis)
     except KeyboardInterrupt:
@@ -83,6 +91,8 @@ def execute(scenario: Scenario, out_root: Path, progress: bool = True, build_dir
     except FMIError as exc:
         result.status, result.error = "failed", str(exc)
     finally:
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
         if bar is not None:
             bar.close()
         for obs in observers:
@@ -103,10 +113,12 @@ def _dispatch(scenario: Scenario, ctx: RunContext, run_dir: Path, analysis: bool
         ctrl = Controller(c["mode"], c["delta_r4_mm"], c["delta_r5_mm"], c["offset_stroke4_mm"], c["offset_stroke5_mm"])
         data, _ = run_identification(scenario, ctx, ctrl)
         write_identification_csv(run_dir / "identification.csv", data)
-        res = fit(data, plant.L4_mm, plant.L5_mm)
         from .identification import fit_summary
 
-        summary = {"kind": kind, "identified": fit_summary(res), "truth": _truth(plant)}
+        res = fit(data, plant.L4_mm, plant.L5_mm, model="radius")
+        paper = fit(data, plant.L4_mm, plant.L5_mm, model="plain")
+        summary = {"kind": kind, "identified": fit_summary(res), "identified_paper_model": fit_summary(paper),
+                   "truth": _truth(plant)}
         (run_dir / "report.json").write_text(json.dumps(summary, indent=2))
         return summary
     if kind == "uniform_design":

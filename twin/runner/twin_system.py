@@ -112,11 +112,23 @@ class SettledPose:
     settled: bool
 
 
+class StopFlag:
+    """Set from a signal handler; sessions check it between steps, so Ctrl-C never lands inside an FMU call."""
+
+    def __init__(self):
+        self.requested = False
+
+    def check(self) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+
+
 class TwinSession:
     """One co-simulation of the HLTST system with one controller."""
 
     def __init__(self, ssp: Path, plant: PlantParams, controller: Controller, payload_kg: float, run: dict,
-                 observers=(), time_offset_s: float = 0.0):
+                 observers=(), time_offset_s: float = 0.0, stop: StopFlag | None = None):
+        self.stop = stop or StopFlag()
         params = {
             "table": {k: v for k, v in asdict(plant).items()},
             "compensator": controller.fmu_parameters(),
@@ -163,7 +175,10 @@ class TwinSession:
         settled = False
         values = m.values
         i0, i1 = self._meas
+        stop = self.stop
         for k in range(self.max_steps):
+            if stop.requested:
+                raise KeyboardInterrupt
             m.step()
             self._buf[k, 0] = values[i0]
             self._buf[k, 1] = values[i1]
@@ -183,7 +198,9 @@ class TwinSession:
         return pose
 
     def hold(self, seconds: float) -> None:
-        self.master.run(int(round(seconds / self.master.step_s)))
+        for _ in range(int(round(seconds / self.master.step_s))):
+            self.stop.check()
+            self.master.step()
 
     def close(self, status: str = "ok") -> None:
         self.master.terminate(status)
