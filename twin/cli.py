@@ -155,7 +155,7 @@ def _execute(args, scenario) -> int:
     from .runner.run import execute, headline
 
     result = execute(scenario, Path(args.out), progress=not args.json and sys.stderr.isatty() or args.progress,
-                     observers_factory=_observers_factory(args))
+                     log=not args.no_log)
     if args.json:
         _print_json({"run_id": result.run_id, "run_dir": str(result.run_dir), "status": result.status,
                      "error": result.error, "files": result.files, **result.summary})
@@ -168,10 +168,6 @@ def _execute(args, scenario) -> int:
     return EXIT_OK if result.status == "ok" else EXIT_FAIL
 
 
-def _observers_factory(args):
-    return None
-
-
 def cmd_run(args) -> int:
     return _execute(args, _load_scenario(Path(args.scenario), args.set))
 
@@ -182,6 +178,50 @@ def cmd_campaign(args) -> int:
         raise BadInput(f"{args.scenario}: kind is {scenario.kind!r}; twin campaign runs kind 'campaign' "
                        f"(use twin run for the others)")
     return _execute(args, scenario)
+
+
+def cmd_verify(args) -> int:
+    from .log.verify import recover, verify
+
+    path = Path(args.log)
+    if not path.is_file():
+        raise BadInput(f"{path}: no such file")
+    checks = verify(path)
+    ok = all(c.ok for c in checks)
+    out = {"log": str(path), "ok": ok, "checks": [c.__dict__ for c in checks]}
+    if args.recover:
+        target = Path(args.recover)
+        if target.resolve() == path.resolve():
+            raise BadInput("--recover must name a new file, not the log itself")
+        out["recovered"] = recover(path, target)
+    if args.json:
+        _print_json(out)
+    else:
+        for c in checks:
+            print(f"{'PASS' if c.ok else 'FAIL'} {c.name:<12s} {c.detail}")
+        if args.recover:
+            r = out["recovered"]
+            print(f"recovered {r['messages']} messages from {r['chunks']} chunks into {r['out']}")
+        print(f"verdict: {'OK' if ok else 'FAILED'} ({path})")
+    return EXIT_OK if ok else EXIT_FAIL
+
+
+def cmd_replay(args) -> int:
+    from .runner.replay_scene import replay
+    from .log.verify import scan
+
+    path = Path(args.log)
+    if not path.is_file():
+        raise BadInput(f"{path}: no such file")
+    s = scan(path)
+    if s.error:
+        raise BadInput(f"{path}: the log is damaged ({s.error}); run twin verify --recover first")
+    result = replay(path, Path(args.save) if args.save else None)
+    if args.json:
+        _print_json(result)
+    else:
+        print(f"wrote {result['rrd']}" + (" and opened the viewer" if result["viewer"] else ""))
+    return EXIT_OK
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -228,7 +268,20 @@ def build_parser() -> argparse.ArgumentParser:
                        help="override a scenario value (validated like the file); repeatable")
         r.add_argument("--json", action="store_true", help="print one JSON object with the results")
         r.add_argument("--progress", action="store_true", help="show the progress bar even when not on a terminal")
+        r.add_argument("--no-log", action="store_true", help="do not write the MCAP log (for quick experiments)")
         r.set_defaults(func=cmd_run if name == "run" else cmd_campaign)
+
+    v = sub.add_parser("verify", help="audit an MCAP log: CRCs, summary, counts, sequence, hashes, manifest")
+    v.add_argument("log")
+    v.add_argument("--recover", metavar="OUT.mcap", help="write every readable message into a new file")
+    v.add_argument("--json", action="store_true")
+    v.set_defaults(func=cmd_verify)
+
+    rp = sub.add_parser("replay", help="MCAP log -> Rerun recording (viewer when a display exists)")
+    rp.add_argument("log")
+    rp.add_argument("--save", metavar="OUT.rrd", help="write the recording here instead of opening the viewer")
+    rp.add_argument("--json", action="store_true")
+    rp.set_defaults(func=cmd_replay)
 
     f = sub.add_parser("fmu", help="FMU tools")
     fsub = f.add_subparsers(dest="fmu_command", required=True)

@@ -6,7 +6,9 @@ project is not installed. The host must provide a Python interpreter with numpy 
 """
 from __future__ import annotations
 
+import os
 import shutil
+import subprocess
 import sys
 import tempfile
 from dataclasses import dataclass
@@ -56,14 +58,24 @@ def _forget_build_modules(specs) -> None:
 def build_fmus(out_dir: Path) -> dict[str, Path]:
     """Build SwingTable.fmu, Compensator.fmu and HydraulicCylinder.fmu into ``out_dir``; returns name → path.
 
-    Source files are copied with their modification times, so the repacked archives are byte-identical for
-    identical sources.
+    The build runs in a fresh Python process: pythonfmu's builder imports the slaves, and a process that has
+    already run FMUs has the FMUs' own copy of pythonfmu (without binaries) and their slave modules imported.
+    The repacked archives are byte-identical for identical sources.
     """
+    out_dir = Path(out_dir).resolve()
+    code = "import sys; from twin.fmu.build import _build_here; _build_here(sys.argv[1])"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.run([sys.executable, "-c", code, str(out_dir)], capture_output=True, text=True, env=env)
+    if proc.returncode != 0:
+        raise RuntimeError(f"building the FMUs failed:\n{proc.stderr[-4000:]}")
+    return {spec.model: out_dir / f"{spec.model}.fmu" for spec in FMUS}
+
+
+def _build_here(out_dir) -> None:
     from pythonfmu.builder import FmuBuilder
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    result = {}
     with tempfile.TemporaryDirectory(prefix="hltst_fmu_") as tmpd:
         tmp = Path(tmpd)
         core = _stage_core(tmp)
@@ -76,11 +88,9 @@ def build_fmus(out_dir: Path) -> dict[str, Path]:
                                             project_files=[FMU_SRC / "hltst_fmu_base.py", core],
                                             canGetAndSetFMUstate=True, canSerializeFMUstate=True)
                 repack_fmu(Path(path))
-                result[spec.model] = Path(path)
         finally:
             sys.path[:] = old_path
             _forget_build_modules(FMUS)
-    return result
 
 
 def build_all(out_dir: Path) -> dict[str, Path]:

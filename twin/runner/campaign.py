@@ -89,7 +89,8 @@ def run_identification(scenario: Scenario, ctx: RunContext, controller: Controll
 
     def go():
         poses = []
-        for _, p, r in targets:
+        for layer, p, r in targets:
+            session.master.emit("info", f"identification row: layer {layer}")
             poses.append(session.move(math.radians(p), math.radians(r)))
             ctx.tick()
         return poses

@@ -62,15 +62,17 @@ def _truth(plant: PlantParams) -> dict:
 
 
 def execute(scenario: Scenario, out_root: Path, progress: bool = True, build_dir: Path | None = None,
-            observers_factory=None, analysis: bool = True) -> RunResult:
-    """Run ``scenario``; results go to a new run folder. Interrupts (Ctrl-C) keep what was recorded so far.
-
-    ``observers_factory(run_id, run_dir, paths, scenario)`` returns the observers to attach (e.g. the MCAP logger).
-    """
+            log: bool = True, analysis: bool = True, extra_observers=()) -> RunResult:
+    """Run ``scenario``; results and the MCAP log (``<run-id>.mcap`` + manifest) go to a new run folder.
+    Interrupts (Ctrl-C) stop between steps and keep what was recorded so far."""
     paths = ensure_fmus(build_dir) if build_dir else ensure_fmus()
     run_id, run_dir = new_run_dir(out_root, run_id_for(scenario))
     (run_dir / "scenario.json").write_text(json.dumps(scenario.as_dict(), indent=2))
-    observers = observers_factory(run_id, run_dir, paths, scenario) if observers_factory else []
+    observers = list(extra_observers)
+    if log:
+        from .logsetup import make_logger
+
+        observers.insert(0, make_logger(run_id, run_dir, paths, scenario))
     bar = None
     if progress:
         from tqdm import tqdm

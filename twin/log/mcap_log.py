@@ -1,0 +1,256 @@
+"""The MCAP logger: an observer of the co-simulation master that records every signal of every step.
+
+Layout of a log (SPEC §9):
+- metadata ``run``, ``parameters``, ``artifacts`` (name → SHA-256) and attachments (FMUs, SSP, scenario,
+  .proto files), all before the first message; metadata ``run_end`` (status, steps) when the log is closed;
+- ``/fmu/<instance>``: one protobuf message per instance and step with every Real input, output and local;
+- ``/params``: the parameters of every instance at the start of each session;
+- ``/tf``: ``foxglove.FrameTransform`` messages from the transform callbacks the caller supplies;
+- ``/events``: ``foxglove.Log`` run events.
+Time base: log_time = publish_time = simulation time in ns; sequence = step (over the whole run). No wall
+clock inside the file: the same run gives the same bytes. zstd chunks of ~1 MiB, chunk and message indexes,
+summary, chunk and data CRCs. The file is written unbuffered, so a killed process leaves every finished chunk
+on disk. The logger knows MCAP and the master's observer interface, nothing of the table.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from google.protobuf import descriptor_pb2
+from mcap.writer import CompressionType, IndexType, Writer
+
+from .proto import RecordEncoder, file_descriptor, file_descriptor_set, message_class, proto_text
+
+CHUNK_SIZE = 1024 * 1024
+LEVELS = {"debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
+
+
+@dataclass
+class TransformSpec:
+    """A /tf transform computed from the master's values: fn(values) -> ((x, y, z) [m], (qx, qy, qz, qw))."""
+
+    parent: str
+    child: str
+    fn: Callable
+
+
+def sha256_bytes(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _params_descriptor() -> descriptor_pb2.FileDescriptorProto:
+    F = descriptor_pb2.FieldDescriptorProto
+    fd = descriptor_pb2.FileDescriptorProto(name="hltst/Parameters.proto", package="hltst", syntax="proto3")
+    m = fd.message_type.add(name="Parameters")
+    m.field.add(name="instance", number=1, type=F.TYPE_STRING, label=F.LABEL_OPTIONAL)
+    m.field.add(name="names", number=2, type=F.TYPE_STRING, label=F.LABEL_REPEATED)
+    m.field.add(name="values", number=3, type=F.TYPE_DOUBLE, label=F.LABEL_REPEATED)
+    return fd
+
+
+PARAMS_PROTO = """syntax = "proto3";
+
+package hltst;
+
+// Parameters of one FMU instance (names[i] = values[i]; Integers as doubles).
+message Parameters {
+  string instance = 1;
+  repeated string names = 2;
+  repeated double values = 3;
+}
+"""
+
+
+class McapLogger:
+    """Observer that writes one MCAP file for a whole run (one or more master sessions on one time line)."""
+
+    def __init__(self, path: Path, run_meta: dict, parameters: dict, artifacts: dict[str, tuple[bytes, str]],
+                 transforms: list[TransformSpec] = (), descriptions: dict | None = None):
+        """``artifacts``: name → (bytes, media type), attached and hashed; ``run_meta``/``parameters``: str→str
+        metadata; ``descriptions``: model → {variable: description} for the .proto comments."""
+        from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+        from foxglove_schemas_protobuf.Log_pb2 import Log
+        from mcap_protobuf.schema import build_file_descriptor_set
+
+        self.path = Path(path)
+        self._fh = _Unbuffered(open(self.path, "wb", buffering=0))
+        self.writer = Writer(self._fh, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD,
+                             index_types=IndexType.ALL, use_chunking=True, use_statistics=True,
+                             use_summary_offsets=True, enable_crcs=True, enable_data_crcs=True)
+        self.writer.start(profile="", library="hltst-twin")
+        self.run_meta = {k: str(v) for k, v in run_meta.items()}
+        self.parameters = {k: str(v) for k, v in parameters.items()}
+        self.artifacts = dict(artifacts)
+        self.transforms = list(transforms)
+        self.descriptions = descriptions or {}
+        self._FrameTransform, self._Log = FrameTransform, Log
+        self._fds = build_file_descriptor_set
+        self._params_cls = message_class(_params_descriptor(), "Parameters")
+        self._started = False
+        self._closed = False
+        self.step_count = 0          # steps written over the whole run
+        self._step_base = 0          # steps of the sessions before the current one
+        self._channels = {}
+        self._encoders = {}
+        self.message_count = 0
+
+    # -- observer interface -------------------------------------------------------------------------
+    def on_start(self, master) -> None:
+        """A session starts. The first one writes the header records and its initial state as step 0; a later
+        one continues the sequence (its initial state is the previous session's last written step)."""
+        first = not self._started
+        if first:
+            self._write_header_records(master)
+            self._started = True
+        t_ns = self._t_ns(master)
+        for name in master.order:
+            names, values = [], []
+            for pname, v in sorted(master.parameters[name].items()):
+                if isinstance(v, (int, float)) and not isinstance(v, bool):
+                    names.append(pname)
+                    values.append(float(v))
+            msg = self._params_cls(instance=name, names=names, values=values)
+            self._add(self._params_ch, t_ns, msg.SerializeToString(), max(self.step_count - 1, 0))
+        if first:
+            self._write_step(master, t_ns, 0)
+            self.step_count = 1
+        self._step_base = self.step_count - 1 - master.step_index
+
+    def on_step(self, master) -> None:
+        seq = self._step_base + master.step_index
+        self._write_step(master, self._t_ns(master), seq)
+        self.step_count = seq + 1
+
+    def on_event(self, master, level: str, message: str, source: str = "master") -> None:
+        if not self._started:
+            return
+        t_ns = self._t_ns(master)
+        log = self._Log(level=LEVELS.get(level, 2), message=message, name=source)
+        log.timestamp.FromNanoseconds(t_ns)
+        self._add(self._events_ch, t_ns, log.SerializeToString(), self.step_count)
+
+    def on_end(self, master, status: str) -> None:
+        self.on_event(master, "info" if status == "ok" else "error", f"session end: {status}")
+
+    # -- writing --------------------------------------------------------------------------------------
+    def _t_ns(self, master) -> int:
+        return int(round((master.time_offset_s + master.time_s) * 1e9))
+
+    def _add(self, channel: int, t_ns: int, data: bytes, seq: int) -> None:
+        self.writer.add_message(channel, log_time=t_ns, data=data, publish_time=t_ns, sequence=seq)
+        self.message_count += 1
+
+    def _write_step(self, master, t_ns: int, seq: int) -> None:
+        values = master.values
+        add = self.writer.add_message
+        for name, (offset, names) in master.layout.items():
+            data = self._encoders[name].encode(values[offset:offset + len(names)])
+            add(self._channels[name], log_time=t_ns, data=data, publish_time=t_ns, sequence=seq)
+        tf = self._tf_msg
+        for spec, ch in zip(self.transforms, self._tf_channels):
+            (x, y, z), (qx, qy, qz, qw) = spec.fn(values, master)
+            tf.parent_frame_id, tf.child_frame_id = spec.parent, spec.child
+            tf.timestamp.FromNanoseconds(t_ns)
+            tf.translation.x, tf.translation.y, tf.translation.z = x, y, z
+            tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = qx, qy, qz, qw
+            add(ch, log_time=t_ns, data=tf.SerializeToString(), publish_time=t_ns, sequence=seq)
+        self.message_count += len(master.layout) + len(self.transforms)
+
+    def _write_header_records(self, master) -> None:
+        w = self.writer
+        protos = {"hltst/Parameters.proto": PARAMS_PROTO.encode()}
+        schema_of_model = {}
+        for name in master.order:
+            inst = master.instances[name]
+            model = inst.model_description.modelName
+            fields = master.layout[name][1]
+            if model not in schema_of_model:
+                fd = file_descriptor(model, fields)
+                schema_of_model[model] = w.register_schema(f"hltst.fmu.{model}", "protobuf", file_descriptor_set(fd))
+                comments = {v.name: f"[{inst.units.get(v.name) or '-'}] {v.causality}: {v.description or ''}"
+                            for v in inst.model_description.modelVariables}
+                protos[f"hltst/fmu/{model}.proto"] = proto_text(model, fields, comments=comments).encode()
+            self._channels[name] = w.register_channel(f"/fmu/{name}", "protobuf", schema_of_model[model],
+                                                      {"instance": name, "model": model})
+            self._encoders[name] = RecordEncoder(len(fields))
+        params_schema = w.register_schema("hltst.Parameters", "protobuf", file_descriptor_set(_params_descriptor()))
+        self._params_ch = w.register_channel("/params", "protobuf", params_schema)
+        tf_schema = w.register_schema("foxglove.FrameTransform", "protobuf",
+                                      self._fds(self._FrameTransform).SerializeToString())
+        self._tf_msg = self._FrameTransform()
+        self._tf_channels = [w.register_channel("/tf", "protobuf", tf_schema, {"parent": s.parent, "child": s.child})
+                             for s in self.transforms]
+        log_schema = w.register_schema("foxglove.Log", "protobuf", self._fds(self._Log).SerializeToString())
+        self._events_ch = w.register_channel("/events", "protobuf", log_schema)
+        for pname, data in protos.items():
+            self.artifacts[f"proto/{pname}"] = (data, "text/x-protobuf")
+        hashes = {name: sha256_bytes(data) for name, (data, _) in sorted(self.artifacts.items())}
+        self.artifact_hashes = hashes
+        w.add_metadata("run", {**self.run_meta, "step_size_s": repr(master.step_s)})
+        w.add_metadata("parameters", self.parameters)
+        w.add_metadata("artifacts", hashes)
+        for name, (data, media) in sorted(self.artifacts.items()):
+            w.add_attachment(create_time=0, log_time=0, name=name, media_type=media, data=data)
+
+    def close(self, status: str = "ok") -> None:
+        """Finish the file (summary, indexes) and write ``<stem>.manifest.json`` next to it."""
+        if self._closed:
+            return
+        self._closed = True
+        if self._started:
+            self.writer.add_metadata("run_end", {"status": status, "steps": str(self.step_count),
+                                                 "messages": str(self.message_count)})
+        self.writer.finish()
+        self._fh.close()
+        manifest = {
+            "log": self.path.name,
+            "sha256": sha256_file(self.path),
+            "bytes": self.path.stat().st_size,
+            "artifacts": getattr(self, "artifact_hashes", {}),
+            "status": status,
+            "steps": self.step_count,
+            "written_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        }
+        manifest_path(self.path).write_text(json.dumps(manifest, indent=2))
+
+
+class _Unbuffered:
+    """Hands every write straight to the OS (mcap would wrap a raw file in a BufferedWriter it never flushes
+    before ``finish``), so a killed process leaves every finished chunk on disk."""
+
+    def __init__(self, raw):
+        self._raw = raw
+
+    def write(self, data) -> int:
+        view = memoryview(data)
+        while view:
+            n = self._raw.write(view)
+            view = view[n:]
+        return len(data)
+
+    def tell(self) -> int:
+        return self._raw.tell()
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        self._raw.close()
+
+
+def manifest_path(log_path: Path) -> Path:
+    log_path = Path(log_path)
+    return log_path.with_name(log_path.stem + ".manifest.json")

@@ -1,0 +1,104 @@
+"""Protobuf message types generated from FMU variable lists, their .proto text, and a fast encoder.
+
+Every recorded FMU variable is a Real, so each instance's message is a proto3 message of ``double`` fields
+numbered 1..n in the order given. Such a message's wire format is fixed: per field a varint key
+((number << 3) | 1) followed by 8 little-endian bytes. ``RecordEncoder`` keeps that byte layout in a buffer
+and writes the values in with two strided numpy views, which is ~20× faster than filling a generated message
+object field by field; the bytes are exactly what protobuf would write with every field present (tests decode
+them with the protobuf library). Knows nothing of the table.
+"""
+from __future__ import annotations
+
+import re
+
+import numpy as np
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+PACKAGE = "hltst.fmu"
+_IDENT = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+
+
+def _check_names(message: str, fields: list[str]) -> None:
+    if not _IDENT.match(message):
+        raise ValueError(f"{message!r} is not a valid protobuf message name")
+    for f in fields:
+        if not _IDENT.match(f):
+            raise ValueError(f"{f!r} is not a valid protobuf field name")
+    if len(set(fields)) != len(fields):
+        raise ValueError(f"{message}: duplicate field names")
+
+
+def file_descriptor(message: str, fields: list[str], package: str = PACKAGE) -> descriptor_pb2.FileDescriptorProto:
+    """A proto3 file with one message of double fields (numbered 1..n)."""
+    _check_names(message, fields)
+    fd = descriptor_pb2.FileDescriptorProto(name=f"{package.replace('.', '/')}/{message}.proto", package=package,
+                                            syntax="proto3")
+    msg = fd.message_type.add(name=message)
+    for i, name in enumerate(fields, start=1):
+        msg.field.add(name=name, number=i, type=descriptor_pb2.FieldDescriptorProto.TYPE_DOUBLE,
+                      label=descriptor_pb2.FieldDescriptorProto.LABEL_OPTIONAL)
+    return fd
+
+
+def file_descriptor_set(fd: descriptor_pb2.FileDescriptorProto) -> bytes:
+    """The self-describing schema of an MCAP protobuf channel."""
+    return descriptor_pb2.FileDescriptorSet(file=[fd]).SerializeToString()
+
+
+def proto_text(message: str, fields: list[str], package: str = PACKAGE, comments: dict | None = None) -> str:
+    """The .proto source of ``file_descriptor`` (attached to logs for humans and other tools)."""
+    _check_names(message, fields)
+    lines = ['syntax = "proto3";', "", f"package {package};", "", f"message {message} {{"]
+    for i, name in enumerate(fields, start=1):
+        note = f"  // {comments[name]}" if comments and comments.get(name) else ""
+        lines.append(f"  double {name} = {i};{note}")
+    lines.append("}")
+    return "\n".join(lines) + "\n"
+
+
+def message_class(fd: descriptor_pb2.FileDescriptorProto, message: str):
+    """A protobuf message class for decoding (own pool, so names never clash with other pools)."""
+    pool = descriptor_pool.DescriptorPool()
+    pool.Add(fd)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(f"{fd.package}.{message}"))
+
+
+def _key_bytes(number: int) -> bytes:
+    key = (number << 3) | 1
+    out = bytearray()
+    while True:
+        b = key & 0x7F
+        key >>= 7
+        if key:
+            out.append(b | 0x80)
+        else:
+            out.append(b)
+            return bytes(out)
+
+
+class RecordEncoder:
+    """Encodes n doubles as the protobuf message of ``file_descriptor`` (fields 1..n all present)."""
+
+    def __init__(self, n_fields: int):
+        if not 1 <= n_fields <= 2047:
+            raise ValueError("RecordEncoder handles 1..2047 fields")
+        self.n = n_fields
+        n1 = min(n_fields, 15)
+        n2 = n_fields - n1
+        self._buf = bytearray(9 * n1 + 10 * n2)
+        a = np.frombuffer(self._buf, dtype=np.dtype([("k", "u1"), ("v", "<f8")]), count=n1)
+        a["k"] = [_key_bytes(i)[0] for i in range(1, n1 + 1)]
+        self._va = a["v"]
+        self._vb = None
+        if n2:
+            b = np.frombuffer(self._buf, dtype=np.dtype([("k", "u1", 2), ("v", "<f8")]), count=n2, offset=9 * n1)
+            b["k"] = [list(_key_bytes(i)) for i in range(16, n_fields + 1)]
+            self._vb = b["v"]
+        self._n1 = n1
+
+    def encode(self, values) -> bytes:
+        """Protobuf bytes of the message with field i+1 = values[i]."""
+        self._va[:] = values[: self._n1]
+        if self._vb is not None:
+            self._vb[:] = values[self._n1:]
+        return bytes(self._buf)

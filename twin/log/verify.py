@@ -1,0 +1,252 @@
+"""Audit of an MCAP log: integrity (CRCs), completeness (counts, sequences), provenance (hashes).
+
+Checks, each reported as one line:
+1. ``records``: every record reads; every chunk CRC and the data-section CRC match (a flipped byte or a
+   truncation is reported with the byte offset of the record where reading stopped);
+2. ``summary``: the summary section with its statistics and chunk index is present;
+3. ``counts``: every /fmu/* and /tf channel has one message per step (steps from ``run_end``, else from the
+   largest sequence);
+4. ``sequence``: no gap and no repeat in the sequence numbers of those channels;
+5. ``attachments``: every attachment's SHA-256 equals its entry in the ``artifacts`` metadata, and every
+   artifact is attached;
+6. ``manifest``: the SHA-256 of the file equals ``<stem>.manifest.json`` (the external hash catches
+   tampering that rewrites CRCs).
+``recover`` copies every message, schema, channel, attachment and metadata record that can still be read into
+a new, well-formed MCAP file. Knows MCAP only.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from mcap.exceptions import McapError
+from mcap.records import Attachment, Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader, breakup_chunk
+
+from .mcap_log import manifest_path, sha256_file
+
+PER_STEP_PREFIXES = ("/fmu/", "/tf")
+
+
+@dataclass
+class Check:
+    name: str
+    ok: bool
+    detail: str
+
+
+@dataclass
+class Scan:
+    """What a sequential read of the file found."""
+
+    schemas: dict = field(default_factory=dict)
+    channels: dict = field(default_factory=dict)
+    messages: dict = field(default_factory=dict)      # channel id -> list of sequences
+    attachments: list = field(default_factory=list)
+    metadata: dict = field(default_factory=dict)
+    footer: Footer | None = None
+    data_end: DataEnd | None = None
+    error: str | None = None
+    error_offset: int | None = None
+    chunks_ok: int = 0
+    bytes_total: int = 0
+
+
+class _CountingFile:
+    """A file wrapper that knows its read position (for naming the region of a failure)."""
+
+    def __init__(self, fh):
+        self._fh = fh
+
+    def read(self, n=-1):
+        return self._fh.read(n)
+
+    def tell(self):
+        return self._fh.tell()
+
+    def readable(self):
+        return True
+
+
+def scan(path: Path, validate: bool = True, keep_messages: bool = False, on_message=None) -> Scan:
+    """Read every record in order; stop at the first unreadable one and say where."""
+    path = Path(path)
+    out = Scan(bytes_total=path.stat().st_size)
+    with open(path, "rb") as fh:
+        cf = _CountingFile(fh)
+        reader = StreamReader(cf, emit_chunks=True, validate_crcs=validate)
+        offset = 0
+        try:
+            for record in reader.records:
+                if isinstance(record, Chunk):
+                    try:
+                        inner = breakup_chunk(record, validate_crc=validate)
+                    except Exception as exc:
+                        raise _At(offset, f"chunk starting at byte {offset} "
+                                          f"(messages {record.message_start_time}–{record.message_end_time} ns): "
+                                          f"{type(exc).__name__}: {exc}") from None
+                    out.chunks_ok += 1
+                    for r in inner:
+                        _take(out, r, on_message)
+                else:
+                    _take(out, record, on_message)
+                offset = cf.tell()
+        except _At as exc:
+            out.error, out.error_offset = str(exc), exc.offset
+        except (McapError, ValueError, EOFError, OSError, zlib.error, KeyError, IndexError) as exc:
+            out.error = f"at byte {offset}: {type(exc).__name__}: {exc}"
+            out.error_offset = offset
+        except Exception as exc:  # zstd errors and similar: still a damaged file, never a crash
+            out.error = f"at byte {offset}: {type(exc).__name__}: {exc}"
+            out.error_offset = offset
+    return out
+
+
+class _At(Exception):
+    def __init__(self, offset, message):
+        super().__init__(message)
+        self.offset = offset
+
+
+def _take(out: Scan, r, on_message) -> None:
+    if isinstance(r, Schema):
+        out.schemas[r.id] = r
+    elif isinstance(r, Channel):
+        out.channels[r.id] = r
+    elif isinstance(r, Message):
+        out.messages.setdefault(r.channel_id, []).append(r.sequence)
+        if on_message is not None:
+            on_message(r)
+    elif isinstance(r, Attachment):
+        out.attachments.append(r)
+    elif isinstance(r, Metadata):
+        out.metadata[r.name] = dict(r.metadata)
+    elif isinstance(r, DataEnd):
+        out.data_end = r
+    elif isinstance(r, Footer):
+        out.footer = r
+
+
+def verify(path: Path) -> list[Check]:
+    path = Path(path)
+    checks: list[Check] = []
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(8)
+    except OSError as exc:
+        return [Check("records", False, f"cannot read {path}: {exc}")]
+    if head != b"\x89MCAP0\r\n":
+        return [Check("records", False, f"{path} is not an MCAP file (bad magic)")]
+    s = scan(path)
+    if s.error:
+        truncated = s.error_offset is not None and s.error_offset >= s.bytes_total - 1 or "EndOfFile" in s.error \
+            or "end of" in s.error.lower()
+        kind = "truncated" if truncated else "damaged"
+        checks.append(Check("records", False, f"{kind}: {s.error}; {s.chunks_ok} chunks read before it "
+                                              f"(twin verify --recover writes them out)"))
+    else:
+        checks.append(Check("records", True, f"{s.chunks_ok} chunks, chunk and data-section CRCs match"))
+    if s.footer is not None and s.footer.summary_start:
+        crc_ok, crc_text = _summary_crc(path, s.footer)
+        checks.append(Check("summary", crc_ok, f"summary at byte {s.footer.summary_start}, {crc_text}"))
+    else:
+        checks.append(Check("summary", False, "no summary section (file not finished)"))
+    end = s.metadata.get("run_end")
+    per_step = {cid: ch for cid, ch in s.channels.items() if ch.topic.startswith(PER_STEP_PREFIXES)}
+    if end is not None:
+        steps = int(end.get("steps", "-1"))
+        source = "run_end"
+    else:
+        steps = max((max(v) + 1 for cid, v in s.messages.items() if cid in per_step and v), default=0)
+        source = "largest sequence (no run_end record)"
+    bad = [f"{ch.topic}[{cid}] {len(s.messages.get(cid, []))}" for cid, ch in per_step.items()
+           if len(s.messages.get(cid, [])) != steps]
+    checks.append(Check("counts", not bad and bool(per_step),
+                        f"{len(per_step)} per-step channels, {steps} steps ({source})" +
+                        (f"; wrong counts: {', '.join(bad)}" if bad else "")))
+    gaps = []
+    for cid, ch in per_step.items():
+        seqs = s.messages.get(cid, [])
+        if seqs != list(range(len(seqs))):
+            ss = sorted(seqs)
+            missing = next((i for i, q in enumerate(ss) if q != i), len(ss))
+            gaps.append(f"{ch.topic}[{cid}] first gap at sequence {missing}")
+    checks.append(Check("sequence", not gaps, "no gaps" if not gaps else "; ".join(gaps)))
+    artifacts = s.metadata.get("artifacts")
+    if artifacts is None:
+        checks.append(Check("attachments", False, "no artifacts metadata record"))
+    else:
+        problems = []
+        attached = set()
+        for a in s.attachments:
+            attached.add(a.name)
+            digest = hashlib.sha256(a.data).hexdigest()
+            if artifacts.get(a.name) != digest:
+                problems.append(f"{a.name}: SHA-256 {digest[:12]}… does not match artifacts "
+                                f"({str(artifacts.get(a.name))[:12]}…)")
+        for name in artifacts:
+            if name not in attached:
+                problems.append(f"{name}: listed in artifacts but not attached")
+        checks.append(Check("attachments", not problems,
+                            f"{len(s.attachments)} attachments match their SHA-256" if not problems
+                            else "; ".join(problems)))
+    mpath = manifest_path(path)
+    if not mpath.exists():
+        checks.append(Check("manifest", False, f"no manifest {mpath.name} next to the log"))
+    else:
+        try:
+            manifest = json.loads(mpath.read_text())
+            want = manifest["sha256"]
+        except (ValueError, KeyError, TypeError) as exc:
+            checks.append(Check("manifest", False, f"{mpath.name} is not a valid manifest: {exc}"))
+        else:
+            got = sha256_file(path)
+            checks.append(Check("manifest", got == want, "file SHA-256 matches the manifest" if got == want
+                                else f"file SHA-256 {got[:16]}… differs from the manifest's {want[:16]}…"))
+    return checks
+
+
+def _summary_crc(path: Path, footer: Footer) -> tuple[bool, str]:
+    """CRC-32 of the summary section through the footer's summary_offset_start field (MCAP spec)."""
+    if footer.summary_crc == 0:
+        return True, "summary CRC not recorded"
+    size = path.stat().st_size
+    end = size - 8 - 4  # magic, then the crc field itself
+    with open(path, "rb") as fh:
+        fh.seek(footer.summary_start)
+        data = fh.read(end - footer.summary_start)
+    got = zlib.crc32(data)
+    if got != footer.summary_crc:
+        return False, f"summary CRC mismatch (stored {footer.summary_crc:#010x}, computed {got:#010x})"
+    return True, "summary CRC matches"
+
+
+def recover(path: Path, out_path: Path) -> dict:
+    """Write every readable message (with its schema and channel), attachment and metadata record to a new file."""
+    from mcap.writer import CompressionType, IndexType, Writer
+
+    from .mcap_log import _Unbuffered
+
+    msgs: list[Message] = []
+    s = scan(path, validate=True, on_message=msgs.append)
+    out_path = Path(out_path)
+    with open(out_path, "wb", buffering=0) as raw:
+        w = Writer(_Unbuffered(raw), compression=CompressionType.ZSTD, index_types=IndexType.ALL,
+                   enable_crcs=True, enable_data_crcs=True)
+        w.start(library="hltst-twin recover")
+        schema_ids = {sid: w.register_schema(sc.name, sc.encoding, sc.data) for sid, sc in s.schemas.items()}
+        chan_ids = {cid: w.register_channel(ch.topic, ch.message_encoding, schema_ids.get(ch.schema_id, 0),
+                                            dict(ch.metadata)) for cid, ch in s.channels.items()}
+        for name, meta in s.metadata.items():
+            w.add_metadata(name, meta)
+        w.add_metadata("recovered", {"source": Path(path).name, "error": s.error or "", "messages": str(len(msgs))})
+        for a in s.attachments:
+            w.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
+        for m in msgs:
+            if m.channel_id in chan_ids:
+                w.add_message(chan_ids[m.channel_id], m.log_time, m.data, m.publish_time, m.sequence)
+        w.finish()
+    return {"messages": len(msgs), "chunks": s.chunks_ok, "error": s.error, "out": str(out_path)}

@@ -1,0 +1,63 @@
+"""Identification rows straight from a run's MCAP log (``twin identify LOG.mcap``).
+
+Each identification move is announced by an "identification row: layer …" event and ends with a "settled"
+event; the row is read back the way the runner measured it: measured angles averaged over the read window
+before the settle, targets from the compensator, measured strokes (retracted length + sensor reading, mean of
+the layer's two cylinders).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..core.identify import IdentificationData
+from ..log.replay import read_log
+from ..log.verify import scan
+from .data import DataError
+from .twin_system import CYLINDERS
+
+ROW_EVENT = "identification row: layer "
+
+
+def identification_from_mcap(path: Path) -> IdentificationData:
+    path = Path(path)
+    s = scan(path)
+    if s.error:
+        raise DataError(f"{path}: the log is damaged ({s.error}); run twin verify --recover first")
+    try:
+        log = read_log(path)
+    except Exception as exc:
+        raise DataError(f"{path}: cannot decode the log: {type(exc).__name__}: {exc}") from None
+    table, comp = log.fmu("table"), log.fmu("compensator")
+    events = log.topic("/events")
+    params = log.topic("/params")
+    if table is None or comp is None or not events or not params:
+        raise DataError(f"{path}: not a hltst-twin log (needs /fmu/table, /fmu/compensator, /events, /params)")
+    window_s = float(log.metadata.get("parameters", {}).get("run.read_window_s", "0.1"))
+    lmin = {}
+    for m in params[0].messages:
+        if m.instance in CYLINDERS:
+            lmin[m.instance] = dict(zip(m.names, m.values))["length_min_mm"]
+    t = table.times_s
+    dt = float(t[1] - t[0]) if len(t) > 1 else 1e-3
+    n_win = max(1, int(round(window_s / dt)))
+    cyl = {c: log.fmu(c).columns["extension_measured_mm"] for c in CYLINDERS}
+    rows, layers, pending = [], [], None
+    for te, msg in zip(events[0].times_s, events[0].messages):
+        if msg.message.startswith(ROW_EVENT):
+            pending = msg.message[len(ROW_EVENT):].strip()
+        elif msg.message.startswith("settled") and pending:
+            k = min(int(np.searchsorted(t, te - 1e-12)), len(t) - 1)
+            sl = slice(max(0, k - n_win + 1), k + 1)
+            s4 = np.mean([lmin[c] + cyl[c][k] for c in ("cyl_pitch_1", "cyl_pitch_2")])
+            s5 = np.mean([lmin[c] + cyl[c][k] for c in ("cyl_roll_1", "cyl_roll_2")])
+            rows.append([comp.columns["target_pitch_rad"][k], comp.columns["target_roll_rad"][k],
+                         table.columns["pitch_measured_rad"][sl].mean(), table.columns["roll_measured_rad"][sl].mean(),
+                         s4 if pending == "pitch" else s5])
+            layers.append(pending)
+            pending = None
+    if len(rows) < 3:
+        raise DataError(f"{path}: only {len(rows)} identification rows in the log")
+    a = np.array(rows)
+    return IdentificationData(np.array(layers), a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4])

@@ -1,0 +1,75 @@
+"""Setting up the MCAP log of a run: metadata, artifacts and the table's /tf transform."""
+from __future__ import annotations
+
+import math
+import platform
+import subprocess
+from importlib import metadata
+from pathlib import Path
+
+from ..fmu.build import ROOT
+from ..log.mcap_log import McapLogger, TransformSpec
+
+PACKAGES = ("hltst-twin", "numpy", "scipy", "fmpy", "pythonfmu", "mcap", "mcap-protobuf-support", "protobuf",
+            "foxglove-schemas-protobuf", "rerun-sdk")
+
+
+def git_commit() -> str:
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, timeout=10)
+        if head.returncode != 0:
+            return "unknown"
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+        return head.stdout.strip() + ("+dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def package_versions() -> dict:
+    out = {}
+    for p in PACKAGES:
+        try:
+            out[p] = metadata.version(p)
+        except metadata.PackageNotFoundError:
+            out[p] = "not installed"
+    return out
+
+
+def table_quaternion(pitch_rad: float, roll_rad: float) -> tuple:
+    """Rotation of the table: pitch about the world y axis, then roll about the pitched x axis (x, y, z, w)."""
+    cy, sy = math.cos(pitch_rad / 2), math.sin(pitch_rad / 2)
+    cx, sx = math.cos(roll_rad / 2), math.sin(roll_rad / 2)
+    return (cy * sx, sy * cx, -sy * sx, cy * cx)
+
+
+def flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(flatten(v, key + "."))
+        else:
+            out[key] = repr(v) if isinstance(v, float) else str(v)
+    return out
+
+
+def make_logger(run_id: str, run_dir: Path, paths: dict, scenario) -> McapLogger:
+    artifacts = {f"{name}{'.ssp' if name == 'HLTST' else '.fmu'}": (Path(p).read_bytes(),
+                                                                     "application/zip")
+                 for name, p in paths.items()}
+    artifacts["scenario.toml"] = ((scenario.text or "").encode(), "application/toml")
+    meta = {"run_id": run_id, "scenario": scenario.name, "kind": scenario.kind, "git_commit": git_commit(),
+            "seed": scenario.run["seed"], "python": platform.python_version(),
+            **{f"version.{k}": v for k, v in package_versions().items()}}
+
+    cache = {}
+
+    def table_tf(values, master):
+        idx = cache.get(id(master))
+        if idx is None:
+            idx = cache[id(master)] = (master.index("table", "pitch_rad"), master.index("table", "roll_rad"))
+        return (0.0, 0.0, 0.0), table_quaternion(values[idx[0]], values[idx[1]])
+
+    return McapLogger(Path(run_dir) / f"{run_id}.mcap", meta, flatten(scenario.as_dict()), artifacts,
+                      [TransformSpec("world", "table", table_tf)])
