@@ -71,6 +71,31 @@ class HltstSlave(Fmi2Slave):
         """Inverse of ``hidden_state``."""
 
     # -- FMI ------------------------------------------------------------------------------------------
+    def _real_names(self):
+        names = getattr(self, "_real_by_vr", None)
+        if names is None:
+            names = self._real_by_vr = {vr: v.name for vr, v in self.vars.items() if isinstance(v, Real)}
+        return names
+
+    def get_real(self, vrs):
+        """Faster than pythonfmu's (no per-variable lambdas): every Real is a plain float attribute."""
+        names = self._real_names()
+        d = self.__dict__
+        try:
+            return [d[names[vr]] for vr in vrs]
+        except KeyError:
+            return super().get_real(vrs)  # raises pythonfmu's TypeError for a non-Real reference
+
+    def set_real(self, vrs, values):
+        names = self._real_names()
+        d = self.__dict__
+        for vr, value in zip(vrs, values):
+            name = names.get(vr)
+            if name is None:
+                super().set_real([vr], [value])
+            else:
+                d[name] = value
+
     def guarded(self, what, fn, *args):
         try:
             fn(*args)

@@ -72,8 +72,9 @@ class SwingTable(HltstSlave):
             raise ValueError(f"input payload_kg must be >= 0, got {self.payload_kg!r}")
         p = self._params
         pitch_g, roll_g = self._geom
-        pitch, roll = plant.pose_rad(*lens, p, self.payload_kg, pitch_g, roll_g)
-        noise = self._rng.normal(0.0, 1.0, 2) * p.incl_noise_deg
+        pitch, roll = plant.pose_rad(*lens, p, float(self.payload_kg), pitch_g, roll_g)
+        n0, n1 = self._rng.standard_normal(2).tolist()
+        noise = (n0 * p.incl_noise_deg, n1 * p.incl_noise_deg)
         self.pitch_rad, self.roll_rad = pitch, roll
         self.pitch_measured_rad = plant.inclinometer_rad(pitch, p.incl_bias_pitch_deg, noise[0], p.incl_quantum_deg)
         self.roll_measured_rad = plant.inclinometer_rad(roll, p.incl_bias_roll_deg, noise[1], p.incl_quantum_deg)

@@ -3,7 +3,7 @@
 State (SI units inside, mm at the interface): piston extension x [m] from the retracted end stop, velocity
 v [m/s], chamber pressures p_a (cap side) and p_b (rod side) [Pa], spool position xv (−1..1, normalised).
 
-Equations (one sub-step h of the semi-implicit Euler scheme below):
+Equations (one sub-step h of the linearly implicit Euler scheme below):
   u      = clip(e / e_sat, −1, 1),  e = length command − measured length   (P controller on the sensor;
            u = 0 while |e| < deadband: the in-position window that stops the limit cycle a zero-lap valve and a
            quantised sensor would otherwise keep up, ~0.1 mm/s creep, forever)
@@ -17,13 +17,17 @@ Equations (one sub-step h of the semi-implicit Euler scheme below):
 The signed square root is regularised below 0.05 MPa (laminar region) so that the pressure equations stay
 smooth at zero pressure drop. Pressures are kept within [0, 1.5 p_s].
 
-Pressure dynamics are the stiff part (hydraulic natural frequency ~70 Hz, pressure-flow poles much faster),
-so the communication step is split into sub-steps of at most ``max_substep_s``.
+Pressure dynamics are the stiff part (hydraulic natural frequency ~70 Hz, the pressure–flow pole ~3000 1/s):
+each chamber's pressure is updated linearly implicitly in its own pressure (p += h k (Q − A v)/(1 − h k ∂Q/∂p)),
+the velocity semi-implicitly with the friction linearised (its slope F_c/v_s is stiff too), then the position
+with the new velocity (symplectic). That is stable at one sub-step per 1 ms step (h·ω_h ≈ 0.4); the default
+``max_substep_s`` still splits a 1 ms step in two for accuracy (README "Cylinder").
 The integrator is scalar Python (``math``) on purpose: one cylinder is a handful of scalars, where numpy's
 per-call overhead would dominate.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import asdict, dataclass
 
@@ -54,7 +58,7 @@ class CylinderParams:
     deadband_mm: float = 0.01               # in-position window of the controller (one sensor quantum)
     leakage_m3_per_s_Pa: float = 0.0        # internal leakage across the piston (0 = none)
     sensor_quantum_mm: float = 0.01
-    max_substep_s: float = 2.5e-4           # 4 sub-steps per 1 ms step (explicit limit ~5e-4 s)
+    max_substep_s: float = 5.0e-4           # 2 sub-steps per 1 ms step (stable up to ~2e-3 s)
 
     def __post_init__(self) -> None:
         for key, value in asdict(self).items():
@@ -131,6 +135,15 @@ def _sqrt_dp(dp: float) -> float:
     return dp / math.sqrt(_P_LAMINAR_PA)
 
 
+def _dsqrt_dp(dp: float) -> float:
+    """d/d(dp) of ``_sqrt_dp`` (≥ 0)."""
+    if dp >= _P_LAMINAR_PA:
+        return 0.5 / math.sqrt(dp)
+    if dp <= -_P_LAMINAR_PA:
+        return 0.5 / math.sqrt(-dp)
+    return 1.0 / math.sqrt(_P_LAMINAR_PA)
+
+
 def hydraulic_force_N(p: CylinderParams, s: CylinderState) -> float:
     return s.p_a_Pa * p.area_a_m2 - s.p_b_Pa * p.area_b_m2
 
@@ -147,6 +160,19 @@ def measured_extension_mm(p: CylinderParams, s: CylinderState, offset_mm: float 
     return round(e / q) * q if q > 0 else e
 
 
+@functools.lru_cache(maxsize=256)
+def _constants(p: CylinderParams, dt_s: float) -> tuple:
+    """Everything ``advance`` derives from the parameters and the step, computed once per (params, step)."""
+    n = max(1, math.ceil(dt_s / p.max_substep_s - 1e-9))
+    h = dt_s / n
+    return (n, h, p.area_a_m2, p.area_b_m2, p.tank_pressure_Pa,
+            p.valve_rated_flow_L_min / 60000.0 / math.sqrt(p.valve_rated_dp_Pa), p.bulk_modulus_Pa,
+            p.dead_volume_L * 1e-3, p.stroke_m, p.moving_mass_kg, p.viscous_friction_N_s_per_m,
+            p.coulomb_friction_N, p.coulomb_velocity_mm_s * 1e-3, p.leakage_m3_per_s_Pa,
+            math.exp(-h / p.spool_time_constant_s), 1.5 * p.supply_pressure_Pa, p.sensor_quantum_mm,
+            p.length_min_mm, 1.0 / p.error_saturation_mm, p.deadband_mm)
+
+
 def advance(p: CylinderParams, s: CylinderState, length_cmd_mm: float, load_N: float, dt_s: float,
             supply_scale: float = 1.0, sensor_offset_mm: float = 0.0) -> CylinderState:
     """Integrate the cylinder and its loop over ``dt_s`` with constant command and load; returns the new state.
@@ -158,26 +184,9 @@ def advance(p: CylinderParams, s: CylinderState, length_cmd_mm: float, load_N: f
         raise ValueError(f"non-finite input: length_cmd_mm={length_cmd_mm!r}, load_N={load_N!r}, dt={dt_s!r}")
     if dt_s <= 0:
         return s
-    n = max(1, math.ceil(dt_s / p.max_substep_s - 1e-9))
-    h = dt_s / n
-    a, b = p.area_a_m2, p.area_b_m2
+    n, h, a, b, pt, k_valve, beta, v0, stroke, m, c, fc, vs, leak, spool_decay, p_max, q, lmin, inv_esat, deadband = \
+        _constants(p, dt_s)
     ps = p.supply_pressure_Pa * supply_scale
-    pt = p.tank_pressure_Pa
-    k_valve = p.valve_rated_flow_L_min / 60000.0 / math.sqrt(p.valve_rated_dp_Pa)
-    beta = p.bulk_modulus_Pa
-    v0 = p.dead_volume_L * 1e-3
-    stroke = p.stroke_m
-    m = p.moving_mass_kg
-    c = p.viscous_friction_N_s_per_m
-    fc = p.coulomb_friction_N
-    vs = p.coulomb_velocity_mm_s * 1e-3
-    leak = p.leakage_m3_per_s_Pa
-    spool_decay = math.exp(-h / p.spool_time_constant_s)
-    p_max = 1.5 * p.supply_pressure_Pa
-    q = p.sensor_quantum_mm
-    lmin = p.length_min_mm
-    inv_esat = 1.0 / p.error_saturation_mm
-    deadband = p.deadband_mm
     x, v, pa, pb, xv = s.x_m, s.v_m_s, s.p_a_Pa, s.p_b_Pa, s.spool
     for _ in range(n):
         ext = x * 1e3 + sensor_offset_mm
@@ -190,20 +199,30 @@ def advance(p: CylinderParams, s: CylinderState, length_cmd_mm: float, load_N: f
             u = 1.0 if u > 1.0 else (-1.0 if u < -1.0 else u)
         xv = u + (xv - u) * spool_decay
         if xv >= 0.0:
-            qa = k_valve * xv * _sqrt_dp(ps - pa)
-            qb = -k_valve * xv * _sqrt_dp(pb - pt)
+            da, db = ps - pa, pb - pt
+            qa = k_valve * xv * _sqrt_dp(da)
+            qb = -k_valve * xv * _sqrt_dp(db)
+            dqa = -k_valve * xv * _dsqrt_dp(da)
+            dqb = -k_valve * xv * _dsqrt_dp(db)
         else:
-            qa = k_valve * xv * _sqrt_dp(pa - pt)
-            qb = -k_valve * xv * _sqrt_dp(ps - pb)
+            da, db = pa - pt, ps - pb
+            qa = k_valve * xv * _sqrt_dp(da)
+            qb = -k_valve * xv * _sqrt_dp(db)
+            dqa = k_valve * xv * _dsqrt_dp(da)
+            dqb = k_valve * xv * _dsqrt_dp(db)
         ql = leak * (pa - pb)
-        va = v0 + a * x
-        vb = v0 + b * (stroke - x)
-        pa += h * beta / va * (qa - a * v - ql)
-        pb += h * beta / vb * (qb + b * v + ql)
+        ka = beta / (v0 + a * x)
+        kb = beta / (v0 + b * (stroke - x))
+        # linearly implicit in each chamber's own pressure (the stiff pressure–flow pole)
+        pa += h * ka * (qa - a * v - ql) / (1.0 - h * ka * (dqa - leak))
+        pb += h * kb * (qb + b * v + ql) / (1.0 - h * kb * (dqb - leak))
         pa = 0.0 if pa < 0.0 else (p_max if pa > p_max else pa)
         pb = 0.0 if pb < 0.0 else (p_max if pb > p_max else pb)
-        force = pa * a - pb * b - load_N - c * v - fc * math.tanh(v / vs)
-        v += h * force / m
+        # semi-implicit velocity: friction linearised about the old velocity
+        th = math.tanh(v / vs)
+        dfric = c + fc * (1.0 - th * th) / vs
+        force = pa * a - pb * b - load_N - c * v - fc * th
+        v += h * force / (m + h * dfric)
         x += h * v
         if x <= 0.0:
             x = 0.0

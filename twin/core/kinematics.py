@@ -3,9 +3,14 @@
 Pure numpy; every function takes scalars or arrays (broadcast together) and returns floats or arrays.
 Lengths in mm, angles in rad (names ending in ``_deg`` are degrees). A value outside the mechanism
 raises ``ValueError`` naming the value and the limit; no function returns a silent NaN.
+
+When every argument is a Python float, the same expressions are evaluated with ``math`` instead of numpy
+(``_xp``): one FMU step calls these on scalars, where numpy's per-call overhead is ~50× the arithmetic.
 """
 from __future__ import annotations
 
+import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,6 +34,24 @@ def _checked_arccos(arg: np.ndarray, what: str, values: np.ndarray, unit: str) -
     return np.arccos(arg)
 
 
+class _ScalarMath:
+    """The numpy names used here, for Python floats."""
+
+    arccos = staticmethod(math.acos)
+    cos = staticmethod(math.cos)
+    sqrt = staticmethod(math.sqrt)
+    arctan = staticmethod(math.atan)
+    maximum = staticmethod(max)
+
+
+def _xp(*values):
+    """``_ScalarMath`` when all values are Python numbers, else numpy."""
+    for v in values:
+        if type(v) is not float and type(v) is not int:
+            return np
+    return _ScalarMath
+
+
 def _finite(x, name: str) -> np.ndarray:
     a = np.asarray(x, dtype=float)
     if not np.all(np.isfinite(a)):
@@ -36,6 +59,7 @@ def _finite(x, name: str) -> np.ndarray:
     return a
 
 
+@functools.lru_cache(maxsize=64)
 def theta_m_rad(geom: LayerGeometry) -> float:
     """Start angle θ_m = arccos((r² + m² − s_m²) / (2 r m))  (M1) [rad]."""
     arg = (geom.r_mm**2 + geom.m_mm**2 - geom.s_m_mm**2) / (2.0 * geom.r_mm * geom.m_mm)
@@ -48,18 +72,29 @@ def forward_rad(stroke_mm, geom: LayerGeometry, delta_mm=0.0):
     x(s) = arccos((r'² + m² − s²) / (2 r' m)) − θ_m with r' = r + δ and θ_m of the nominal geometry.
     Raises ValueError when the arccos argument leaves [-1, 1].
     """
-    s = _finite(stroke_mm, f"{geom.name} stroke_mm")
-    r = geom.r_mm + _finite(delta_mm, f"{geom.name} delta_mm")
+    if _xp(stroke_mm, delta_mm) is _ScalarMath:
+        if not (math.isfinite(stroke_mm) and math.isfinite(delta_mm)):
+            _finite(stroke_mm, f"{geom.name} stroke_mm"), _finite(delta_mm, f"{geom.name} delta_mm")
+        s, r = stroke_mm, geom.r_mm + delta_mm
+    else:
+        s = _finite(stroke_mm, f"{geom.name} stroke_mm")
+        r = geom.r_mm + _finite(delta_mm, f"{geom.name} delta_mm")
     m = geom.m_mm
     arg = (r * r + m * m - s * s) / (2.0 * r * m)
+    if type(arg) is float:
+        if not -1.0 <= arg <= 1.0:
+            _checked_arccos(np.asarray(arg), f"{geom.name} stroke", np.asarray(s), "mm")
+        return math.acos(arg) - theta_m_rad(geom)
     x = _checked_arccos(arg, f"{geom.name} stroke", s, "mm") - theta_m_rad(geom)
     return x if x.ndim else float(x)
 
 
 def check_stroke_range(stroke_mm, geom: LayerGeometry, what: str = "stroke") -> None:
     """Raise ValueError if a stroke lies beyond the cylinders' end stops, [s_min, s_max] ± END_STOP_MARGIN_MM."""
-    s = np.asarray(stroke_mm, dtype=float)
     lo, hi = geom.s_min_mm - END_STOP_MARGIN_MM, geom.s_max_mm + END_STOP_MARGIN_MM
+    if type(stroke_mm) is float and lo <= stroke_mm <= hi:
+        return
+    s = np.asarray(stroke_mm, dtype=float)
     bad = ~((s >= lo) & (s <= hi))
     if np.any(bad):
         value = _first_bad(s, bad)
@@ -75,11 +110,19 @@ def inverse_mm(angle_rad, geom: LayerGeometry, delta_r_mm=0.0, check: bool = Tru
     s(x) = sqrt(m² + r² + r·Δr − (2r + Δr)·m·cos(x + θ_m)); Δr = 0 gives the nominal M3.
     With ``check`` the result must lie within the stroke limits, else ValueError names the angle.
     """
-    x = _finite(angle_rad, f"{geom.name} angle_rad")
-    dr = _finite(delta_r_mm, f"{geom.name} delta_r_mm")
+    xp = _xp(angle_rad, delta_r_mm)
+    if xp is np or not (math.isfinite(angle_rad) and math.isfinite(delta_r_mm)):
+        x = _finite(angle_rad, f"{geom.name} angle_rad")
+        dr = _finite(delta_r_mm, f"{geom.name} delta_r_mm")
+    else:
+        x, dr = angle_rad, delta_r_mm
     r, m = geom.r_mm, geom.m_mm
-    s2 = m * m + r * r + r * dr - (2.0 * r + dr) * m * np.cos(x + theta_m_rad(geom))
-    s = np.sqrt(np.maximum(s2, 0.0))
+    s2 = m * m + r * r + r * dr - (2.0 * r + dr) * m * xp.cos(x + theta_m_rad(geom))
+    s = xp.sqrt(xp.maximum(s2, 0.0))
+    if xp is _ScalarMath:
+        if check:
+            _check_angle_stroke(s, x, geom)
+        return s
     if check:
         try:
             check_stroke_range(s, geom, "stroke")
@@ -88,6 +131,13 @@ def inverse_mm(angle_rad, geom: LayerGeometry, delta_r_mm=0.0, check: bool = Tru
             angle = _first_bad(x, bad)
             raise ValueError(f"{geom.name} angle {angle:.6f} rad ({np.degrees(angle):.4f} deg): {exc}") from None
     return s if s.ndim else float(s)
+
+
+def _check_angle_stroke(s, x, geom: LayerGeometry) -> None:
+    try:
+        check_stroke_range(s, geom, "stroke")
+    except ValueError as exc:
+        raise ValueError(f"{geom.name} angle {x:.6f} rad ({math.degrees(x):.4f} deg): {exc}") from None
 
 
 def inverse_with_radius_mm(angle_rad, geom: LayerGeometry, delta_mm=0.0, check: bool = True):
@@ -109,6 +159,8 @@ def coupling_rad(delta_r_mm, angle_rad, L_mm):
 
     e = arctan(Δr · cos(x) / L), x the layer's own angle, L its groove spacing.
     """
+    if _xp(delta_r_mm, angle_rad) is _ScalarMath:
+        return math.atan(delta_r_mm * math.cos(angle_rad) / L_mm)
     out = np.arctan(np.asarray(delta_r_mm, dtype=float) * np.cos(angle_rad) / L_mm)
     return out if out.ndim else float(out)
 
@@ -121,8 +173,11 @@ def compensated_inverse_mm(pitch_rad, roll_rad, delta_r4_mm, delta_r5_mm, L4_mm=
     s4 = M5_4(x4 − arctan(Δr5·cos(y5)/L5); Δr4),  s5 = M5_5(y5 − arctan(Δr4·cos(x4)/L4); Δr5).
     Returns (s4, s5). With Δr4 = Δr5 = 0 this is the nominal M3 of both layers.
     """
-    x4 = np.asarray(pitch_rad, dtype=float)
-    y5 = np.asarray(roll_rad, dtype=float)
+    if _xp(pitch_rad, roll_rad, delta_r4_mm, delta_r5_mm) is _ScalarMath:
+        x4, y5 = pitch_rad, roll_rad
+    else:
+        x4 = np.asarray(pitch_rad, dtype=float)
+        y5 = np.asarray(roll_rad, dtype=float)
     s4 = inverse_mm(x4 - coupling_rad(delta_r5_mm, y5, L5_mm), pitch, delta_r4_mm, check=check)
     s5 = inverse_mm(y5 - coupling_rad(delta_r4_mm, x4, L4_mm), roll, delta_r5_mm, check=check)
     return s4, s5
@@ -172,6 +227,11 @@ def linear_fit(geom: LayerGeometry, n_points: int = 1001) -> LinearFit:
 
 def linear_inverse_mm(angle_rad, fit: LinearFit, geom: LayerGeometry, check: bool = True):
     """Uncompensated baseline controller (M8 inverse): s = x[deg]/slope − intercept/slope [mm]."""
+    if type(angle_rad) is float and math.isfinite(angle_rad):
+        s = math.degrees(angle_rad) * fit.inverse_slope_mm_per_deg + fit.inverse_intercept_mm
+        if check:
+            check_stroke_range(s, geom, "linear-model stroke")
+        return s
     x = _finite(angle_rad, f"{geom.name} angle_rad")
     s = np.degrees(x) * fit.inverse_slope_mm_per_deg + fit.inverse_intercept_mm
     if check:

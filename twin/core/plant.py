@@ -17,6 +17,8 @@ Model (all documented in the README, section "Plant"):
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .geometry import G_M_PER_S2, PITCH, ROLL, LayerGeometry, PlantParams
@@ -28,6 +30,8 @@ _TOL_RAD = 1e-15
 
 def contact_deflection_mm(payload_kg, params: PlantParams):
     """Radial deflection d of one pulley support under the payload: d = M g / (2 n k_c) [mm]."""
+    if type(payload_kg) is float or type(payload_kg) is int:
+        return payload_kg * G_M_PER_S2 / (2.0 * params.pulleys_per_side) / params.contact_stiffness_N_per_mm
     force_N = np.asarray(payload_kg, dtype=float) * G_M_PER_S2 / (2.0 * params.pulleys_per_side)
     out = force_N / params.contact_stiffness_N_per_mm
     return out if out.ndim else float(out)
@@ -41,8 +45,19 @@ def solve_pose_rad(s4_mm, s5_mm, radius_offset4_mm, radius_offset5_mm, delta_r4_
     roll  = M2_5(s5; r5 + offset5) + arctan(Δr4·cos(pitch)/L4)
     ``s4_mm``/``s5_mm`` are the mean lengths of each layer's two cylinders.
     """
-    x4 = np.asarray(forward_rad(s4_mm, pitch, radius_offset4_mm))
-    y5 = np.asarray(forward_rad(s5_mm, roll, radius_offset5_mm))
+    x4 = forward_rad(s4_mm, pitch, radius_offset4_mm)
+    y5 = forward_rad(s5_mm, roll, radius_offset5_mm)
+    if type(x4) is float and type(y5) is float and type(delta_r4_mm) is float and type(delta_r5_mm) is float:
+        p, r = x4, y5
+        for _ in range(_MAX_ITER):
+            p_new = x4 + coupling_rad(delta_r5_mm, r, L5_mm)
+            r_new = y5 + coupling_rad(delta_r4_mm, p_new, L4_mm)
+            done = abs(p_new - p) <= _TOL_RAD and abs(r_new - r) <= _TOL_RAD
+            p, r = p_new, r_new
+            if done:
+                break
+        return p, r
+    x4, y5 = np.asarray(x4), np.asarray(y5)
     p, r = x4, y5
     for _ in range(_MAX_ITER):
         p_new = x4 + coupling_rad(delta_r5_mm, r, L5_mm)
@@ -60,8 +75,12 @@ def pose_rad(len_pitch_side1_mm, len_pitch_side2_mm, len_roll_side1_mm, len_roll
              params: PlantParams, payload_kg=0.0, pitch: LayerGeometry = PITCH, roll: LayerGeometry = ROLL):
     """True (pitch, roll) [rad] of the table from the four actual cylinder lengths [mm] (SPEC §6)."""
     d = contact_deflection_mm(payload_kg, params)
-    s4 = 0.5 * (np.asarray(len_pitch_side1_mm, float) + np.asarray(len_pitch_side2_mm, float))
-    s5 = 0.5 * (np.asarray(len_roll_side1_mm, float) + np.asarray(len_roll_side2_mm, float))
+    if all(type(v) is float for v in (len_pitch_side1_mm, len_pitch_side2_mm, len_roll_side1_mm, len_roll_side2_mm)):
+        s4 = 0.5 * (len_pitch_side1_mm + len_pitch_side2_mm)
+        s5 = 0.5 * (len_roll_side1_mm + len_roll_side2_mm)
+    else:
+        s4 = 0.5 * (np.asarray(len_pitch_side1_mm, float) + np.asarray(len_pitch_side2_mm, float))
+        s5 = 0.5 * (np.asarray(len_roll_side1_mm, float) + np.asarray(len_roll_side2_mm, float))
     off4 = 0.5 * (params.delta_pitch_side1_mm + params.delta_pitch_side2_mm) - d
     off5 = 0.5 * (params.delta_roll_side1_mm + params.delta_roll_side2_mm) - d
     return solve_pose_rad(s4, s5, off4, off5, params.delta_r4_mm, params.delta_r5_mm,
@@ -73,6 +92,9 @@ def cylinder_force_N(angle_rad, length_mm, payload_kg, geom: LayerGeometry):
 
     Positive pushes the rod in. ``length_mm`` is the cylinder's hinge-to-hinge length s.
     """
+    if type(angle_rad) is float and type(length_mm) is float and type(payload_kg) is float:
+        arm = geom.r_mm * geom.m_mm * math.sin(angle_rad + theta_m_rad(geom)) / length_mm
+        return 0.5 * payload_kg * G_M_PER_S2 * geom.l_mm * math.sin(angle_rad) / arm
     x = np.asarray(angle_rad, dtype=float)
     arm_mm = geom.r_mm * geom.m_mm * np.sin(x + theta_m_rad(geom)) / np.asarray(length_mm, dtype=float)
     out = 0.5 * np.asarray(payload_kg, float) * G_M_PER_S2 * geom.l_mm * np.sin(x) / arm_mm
@@ -83,12 +105,16 @@ def quantise(value, quantum):
     """Round to the sensor quantum (quantum 0 = no quantisation)."""
     if quantum <= 0:
         return value
+    if type(value) is float:
+        return round(value / quantum) * quantum
     out = np.round(np.asarray(value, dtype=float) / quantum) * quantum
     return out if out.ndim else float(out)
 
 
 def inclinometer_rad(true_rad, bias_deg, noise_deg, quantum_deg):
     """Inclinometer reading: true angle + bias + noise sample, quantised to ``quantum_deg`` [rad]."""
+    if type(true_rad) is float and type(noise_deg) is float:
+        return math.radians(quantise(math.degrees(true_rad) + bias_deg + noise_deg, quantum_deg))
     reading_deg = np.degrees(np.asarray(true_rad, dtype=float)) + bias_deg + np.asarray(noise_deg, float)
     out = np.radians(quantise(reading_deg, quantum_deg))
     return out if np.ndim(out) else float(out)

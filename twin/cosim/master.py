@@ -12,6 +12,7 @@ Observers get ``on_start(master)``, ``on_step(master)`` after every step and ``o
 from __future__ import annotations
 
 import ctypes
+import operator
 import shutil
 import tempfile
 from dataclasses import dataclass, field
@@ -174,18 +175,24 @@ class Master:
         self.external = ext_index                                  # (instance, input) -> index in _sources
         self._sources = np.zeros(self.n_recorded + len(ext_index))  # recorded values followed by external inputs
         self.values = self._sources[: self.n_recorded]              # a view: what observers read
+        self._sources_mv = memoryview(self._sources)
         base = self._sources.ctypes.data
         for inst in self.instances.values():
             n_in = len(inst.in_names)
             inst.in_vrs = (ctypes.c_uint * n_in)(*[inst.vr[n] for n in inst.in_names])
-            inst.in_buf = np.zeros(n_in)
+            inst.in_buf = (ctypes.c_double * n_in)()
+            src = inst.in_src.tolist()
+            inst.in_gather = (operator.itemgetter(*src) if n_in > 1 else
+                              (lambda seq, i=src[0] if src else 0: (seq[i],)))
             inst.rec_vrs = (ctypes.c_uint * len(inst.recorded))(*[inst.vr[n] for n in inst.recorded])
             inst.rec_ptr = ctypes.cast(base + 8 * inst.offset, _c_double_p)
             dll = inst.slave.dll
             inst._set = _fmi_fn(dll, "fmi2SetReal", [ctypes.c_void_p, _c_uint_p, ctypes.c_size_t, _c_double_p])
             inst._get = _fmi_fn(dll, "fmi2GetReal", [ctypes.c_void_p, _c_uint_p, ctypes.c_size_t, _c_double_p])
             inst._do = _fmi_fn(dll, "fmi2DoStep", [ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_int])
-            inst._in_ptr = inst.in_buf.ctypes.data_as(_c_double_p)
+            inst._in_ptr = ctypes.cast(inst.in_buf, _c_double_p)
+            inst.n_in, inst.n_rec = n_in, len(inst.recorded)
+        self._ordered = [self.instances[n] for n in self.order]
 
     def _check(self, inst: Instance, function: str, status: int) -> None:
         if status > 1:
@@ -239,7 +246,7 @@ class Master:
     def _exchange_inputs(self, inst: Instance) -> None:
         n = len(inst.in_names)
         if n:
-            np.take(self._sources, inst.in_src, out=inst.in_buf)
+            inst.in_buf[:] = inst.in_gather(self._sources_mv)
             self._check(inst, "fmi2SetReal", inst._set(inst.slave.component, inst.in_vrs, n, inst._in_ptr))
 
     # -- running --------------------------------------------------------------------------------------
@@ -261,19 +268,19 @@ class Master:
     def step(self) -> None:
         """One communication step, Gauss–Seidel over ``order``."""
         t, h = self.time_s, self.step_s
-        for name in self.order:
-            inst = self.instances[name]
+        mv = self._sources_mv
+        for inst in self._ordered:
             comp = inst.slave.component
-            n = len(inst.in_names)
+            n = inst.n_in
             if n:
-                np.take(self._sources, inst.in_src, out=inst.in_buf)
+                inst.in_buf[:] = inst.in_gather(mv)
                 status = inst._set(comp, inst.in_vrs, n, inst._in_ptr)
                 if status > 1:
                     self._check(inst, "fmi2SetReal", status)
             status = inst._do(comp, t, h, 1)
             if status > 1:
                 self._check(inst, "fmi2DoStep", status)
-            status = inst._get(comp, inst.rec_vrs, len(inst.recorded), inst.rec_ptr)
+            status = inst._get(comp, inst.rec_vrs, inst.n_rec, inst.rec_ptr)
             if status > 1:
                 self._check(inst, "fmi2GetReal", status)
         self.step_index += 1
