@@ -224,6 +224,21 @@ def cmd_replay(args) -> int:
     return EXIT_OK
 
 
+def cmd_bench(args) -> int:
+    root = Path(__file__).resolve().parents[1]
+    if not (root / "bench" / "benchmarks.py").exists():
+        raise BadInput(f"no bench/ folder next to the package ({root}); run from a source checkout")
+    sys.path.insert(0, str(root))
+    from bench.benchmarks import run_all, table
+
+    results = run_all(quick=args.quick)
+    if args.json:
+        _print_json(results)
+    else:
+        print(table(results))
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .core.geometry import PITCH, ROLL
 
@@ -282,6 +297,11 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--save", metavar="OUT.rrd", help="write the recording here instead of opening the viewer")
     rp.add_argument("--json", action="store_true")
     rp.set_defaults(func=cmd_replay)
+
+    b = sub.add_parser("bench", help="side-by-side benchmarks (SPEC §11); prints ratios measured in this run")
+    b.add_argument("--quick", action="store_true", help="smaller sizes (about a minute)")
+    b.add_argument("--json", action="store_true")
+    b.set_defaults(func=cmd_bench)
 
     f = sub.add_parser("fmu", help="FMU tools")
     fsub = f.add_subparsers(dest="fmu_command", required=True)

@@ -22,9 +22,10 @@ from pathlib import Path
 from typing import Callable
 
 from google.protobuf import descriptor_pb2
-from mcap.writer import CompressionType, IndexType, Writer
+from mcap.writer import CompressionType, IndexType
 
-from .proto import RecordEncoder, file_descriptor, file_descriptor_set, message_class, proto_text
+from .fastwriter import FastWriter
+from .proto import FrameTransformEncoder, StepEncoder, file_descriptor, file_descriptor_set, message_class, proto_text
 
 CHUNK_SIZE = 1024 * 1024
 LEVELS = {"debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
@@ -87,7 +88,7 @@ class McapLogger:
 
         self.path = Path(path)
         self._fh = _Unbuffered(open(self.path, "wb", buffering=0))
-        self.writer = Writer(self._fh, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD,
+        self.writer = FastWriter(self._fh, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD,
                              index_types=IndexType.ALL, use_chunking=True, use_statistics=True,
                              use_summary_offsets=True, enable_crcs=True, enable_data_crcs=True)
         self.writer.start(profile="", library="hltst-twin")
@@ -104,7 +105,6 @@ class McapLogger:
         self.step_count = 0          # steps written over the whole run
         self._step_base = 0          # steps of the sessions before the current one
         self._channels = {}
-        self._encoders = {}
         self.message_count = 0
 
     # -- observer interface -------------------------------------------------------------------------
@@ -155,19 +155,12 @@ class McapLogger:
 
     def _write_step(self, master, t_ns: int, seq: int) -> None:
         values = master.values
-        add = self.writer.add_message
-        for name, (offset, names) in master.layout.items():
-            data = self._encoders[name].encode(values[offset:offset + len(names)])
-            add(self._channels[name], log_time=t_ns, data=data, publish_time=t_ns, sequence=seq)
-        tf = self._tf_msg
-        for spec, ch in zip(self.transforms, self._tf_channels):
-            (x, y, z), (qx, qy, qz, qw) = spec.fn(values, master)
-            tf.parent_frame_id, tf.child_frame_id = spec.parent, spec.child
-            tf.timestamp.FromNanoseconds(t_ns)
-            tf.translation.x, tf.translation.y, tf.translation.z = x, y, z
-            tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = qx, qy, qz, qw
-            add(ch, log_time=t_ns, data=tf.SerializeToString(), publish_time=t_ns, sequence=seq)
-        self.message_count += len(master.layout) + len(self.transforms)
+        datas = self._step_encoder.encode(values)
+        for spec, enc in zip(self.transforms, self._tf_encoders):
+            translation, rotation = spec.fn(values, master)
+            datas.append(enc.encode(t_ns, translation, rotation))
+        self.writer.add_step(self._step_channels, t_ns, datas, seq)
+        self.message_count += len(datas)
 
     def _write_header_records(self, master) -> None:
         w = self.writer
@@ -185,14 +178,18 @@ class McapLogger:
                 protos[f"hltst/fmu/{model}.proto"] = proto_text(model, fields, comments=comments).encode()
             self._channels[name] = w.register_channel(f"/fmu/{name}", "protobuf", schema_of_model[model],
                                                       {"instance": name, "model": model})
-            self._encoders[name] = RecordEncoder(len(fields))
         params_schema = w.register_schema("hltst.Parameters", "protobuf", file_descriptor_set(_params_descriptor()))
         self._params_ch = w.register_channel("/params", "protobuf", params_schema)
         tf_schema = w.register_schema("foxglove.FrameTransform", "protobuf",
                                       self._fds(self._FrameTransform).SerializeToString())
-        self._tf_msg = self._FrameTransform()
+        self._tf_encoders = [FrameTransformEncoder(s.parent, s.child) for s in self.transforms]
         self._tf_channels = [w.register_channel("/tf", "protobuf", tf_schema, {"parent": s.parent, "child": s.child})
                              for s in self.transforms]
+        # master.values holds the instances' recorded variables back to back in layout order
+        layout = list(master.layout.items())
+        assert all(off == sum(len(n) for _, (_, n) in layout[:i]) for i, (_, (off, _)) in enumerate(layout))
+        self._step_encoder = StepEncoder([len(names) for _, (_, names) in layout])
+        self._step_channels = [self._channels[name] for name, _ in layout] + self._tf_channels
         log_schema = w.register_schema("foxglove.Log", "protobuf", self._fds(self._Log).SerializeToString())
         self._events_ch = w.register_channel("/events", "protobuf", log_schema)
         for pname, data in protos.items():

@@ -102,3 +102,70 @@ class RecordEncoder:
         if self._vb is not None:
             self._vb[:] = values[self._n1:]
         return bytes(self._buf)
+
+
+def _varint(value: int) -> bytes:
+    out = bytearray()
+    value &= (1 << 64) - 1
+    while True:
+        b = value & 0x7F
+        value >>= 7
+        if value:
+            out.append(b | 0x80)
+        else:
+            out.append(b)
+            return bytes(out)
+
+
+_VEC3 = __import__("struct").Struct("<BdBdBd")
+_QUAT = __import__("struct").Struct("<BdBdBdBd")
+
+
+class FrameTransformEncoder:
+    """``foxglove.FrameTransform`` bytes for fixed frame ids, written directly (the generated class costs
+    ~8 µs per message to fill and serialise; this ~1 µs). Same field numbers as foxglove's schema:
+    timestamp 1 {seconds 1, nanos 2}, parent_frame_id 2, child_frame_id 3, translation 4 {x 1, y 2, z 3},
+    rotation 5 {x 1, y 2, z 3, w 4}."""
+
+    def __init__(self, parent: str, child: str):
+        p, c = parent.encode(), child.encode()
+        self._frames = b"\x12" + _varint(len(p)) + p + b"\x1a" + _varint(len(c)) + c
+
+    def encode(self, t_ns: int, translation, rotation) -> bytes:
+        sec, nanos = divmod(int(t_ns), 1_000_000_000)
+        ts = (b"\x08" + _varint(sec) if sec else b"") + (b"\x10" + _varint(nanos) if nanos else b"")
+        return b"".join((b"\x0a", _varint(len(ts)), ts, self._frames,
+                         b"\x22\x1b", _VEC3.pack(0x09, translation[0], 0x11, translation[1], 0x19, translation[2]),
+                         b"\x2a\x24", _QUAT.pack(0x09, rotation[0], 0x11, rotation[1], 0x19, rotation[2],
+                                                 0x21, rotation[3])))
+
+
+class StepEncoder:
+    """Encodes consecutive groups of doubles (one message per group, fields 1..n_i) in one numpy assignment,
+    when every group has at most 15 fields (one-byte keys); else group by group with ``RecordEncoder``."""
+
+    def __init__(self, group_sizes: list[int]):
+        self.sizes = list(group_sizes)
+        self._single = all(1 <= n <= 15 for n in self.sizes)
+        if not self._single:
+            self._encoders = [RecordEncoder(n) for n in self.sizes]
+            return
+        total = sum(self.sizes)
+        self._buf = bytearray(9 * total)
+        rec = np.frombuffer(self._buf, dtype=np.dtype([("k", "u1"), ("v", "<f8")]), count=total)
+        rec["k"] = [_key_bytes(i)[0] for n in self.sizes for i in range(1, n + 1)]
+        self._v = rec["v"]
+        bounds = np.cumsum([0] + self.sizes) * 9
+        self._slices = [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
+
+    def encode(self, values) -> list[bytes]:
+        """One protobuf message per group; ``values`` holds all groups' values back to back."""
+        if not self._single:
+            out, o = [], 0
+            for enc, n in zip(self._encoders, self.sizes):
+                out.append(enc.encode(values[o:o + n]))
+                o += n
+            return out
+        self._v[:] = values
+        blob = bytes(self._buf)
+        return [blob[a:b] for a, b in self._slices]

@@ -1,0 +1,1 @@
+"""Benchmarks of hltst-twin: side-by-side ratios measured in one run (``twin bench``)."""

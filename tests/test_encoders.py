@@ -1,0 +1,77 @@
+"""The fast paths of the logger produce what the libraries would: same MCAP bytes, decodable protobuf."""
+import io
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+from mcap.writer import CompressionType, Writer
+
+from twin.log.fastwriter import FastWriter
+from twin.log.proto import (FrameTransformEncoder, RecordEncoder, StepEncoder, file_descriptor, message_class)
+
+
+def _write(cls, batched=False):
+    b = io.BytesIO()
+    w = cls(b, compression=CompressionType.ZSTD, chunk_size=4096, enable_crcs=True, enable_data_crcs=True)
+    w.start()
+    sid = w.register_schema("x", "protobuf", b"")
+    chans = [w.register_channel(f"/c{i}", "protobuf", sid) for i in range(3)]
+    rng = np.random.default_rng(0)
+    for step in range(500):
+        datas = [rng.bytes(int(rng.integers(0, 300))) for _ in chans]
+        if batched:
+            w.add_step(chans, step * 1000, datas, step)
+        else:
+            for c, d in zip(chans, datas):
+                w.add_message(c, step * 1000, d, step * 1000, step)
+    w.finish()
+    return b.getvalue()
+
+
+def _messages(data):
+    from mcap.reader import make_reader
+
+    r = make_reader(io.BytesIO(data), validate_crcs=True)
+    return [(c.topic, m.log_time, m.sequence, m.data) for _, c, m in r.iter_messages(log_time_order=False)]
+
+
+def test_fast_writer_bytes_identical_to_mcap():
+    ref = _write(Writer)
+    assert _write(FastWriter) == ref
+    # a step batch closes chunks only between steps; the messages and their order are the same
+    batched = _write(FastWriter, batched=True)
+    assert _messages(batched) == _messages(ref)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.floats(allow_nan=False, allow_infinity=False), min_size=1, max_size=40))
+def test_record_encoder_decodes_with_protobuf(values):
+    names = [f"f{i}" for i in range(len(values))]
+    cls = message_class(file_descriptor("M", names), "M")
+    msg = cls.FromString(RecordEncoder(len(values)).encode(np.array(values)))
+    assert [getattr(msg, n) for n in names] == values
+
+
+def test_step_encoder_groups():
+    sizes = [3, 14, 1]
+    vals = np.arange(18, dtype=float) * 0.5 - 2
+    out = StepEncoder(sizes).encode(vals)
+    o = 0
+    for size, data in zip(sizes, out):
+        names = [f"v{i}" for i in range(size)]
+        msg = message_class(file_descriptor("G", names), "G").FromString(data)
+        assert [getattr(msg, n) for n in names] == vals[o:o + size].tolist()
+        o += size
+    big = StepEncoder([20]).encode(np.arange(20.0))[0]  # two-byte keys: the per-group path
+    assert big == RecordEncoder(20).encode(np.arange(20.0))
+
+
+@pytest.mark.parametrize("t_ns", [0, 1, 999_999_999, 1_000_000_000, 12_345_678_901])
+def test_frame_transform_encoder_matches_foxglove(t_ns):
+    from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+
+    data = FrameTransformEncoder("world", "table").encode(t_ns, (0.1, -0.2, 0.0), (0.01, 0.02, -0.0003, 0.9997))
+    m = FrameTransform.FromString(data)
+    assert m.timestamp.ToNanoseconds() == t_ns and m.parent_frame_id == "world" and m.child_frame_id == "table"
+    assert (m.translation.x, m.translation.y, m.translation.z) == (0.1, -0.2, 0.0)
+    assert (m.rotation.x, m.rotation.y, m.rotation.z, m.rotation.w) == (0.01, 0.02, -0.0003, 0.9997)
