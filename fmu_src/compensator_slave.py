@@ -1,16 +1,25 @@
 """Compensator.fmu: the error models as a controller (SPEC §7); a thin adapter over ``hltst_core.kinematics``.
 
 Integer parameter ``mode``: 0 linear baseline (M8), 1 nominal inverse kinematics (M3), 2 compensated (M7),
-3 extended (M7 plus the identified stroke zero offsets). Both cylinders of a layer get the same command.
+3 extended (M7 plus the identified stroke zero offsets), 4 load_aware (beyond the paper): M7's coupling with the
+loaded effective radius r + δ̄ − c·M̂, where M̂ is the payload estimated from the four cylinders' chamber pressures
+(least squares over the gravity loads, updated only while every cylinder is at rest and the table is tilted by at
+least ``estimate_min_angle_deg``; first-order filter) and c the identified support compliance.
+Both cylinders of a layer get the same command.
 A command beyond the stroke limits is clamped to them and reported once per target as an FMI warning.
 """
 from hltst_core.geometry import PITCH, ROLL, END_STOP_MARGIN_MM
-from hltst_core.kinematics import compensated_inverse_mm, coupling_rad, inverse_mm, linear_fit, linear_inverse_mm
+import math
+
+from hltst_core.kinematics import (compensated_inverse_mm, coupling_rad, inverse_mm, linear_fit, linear_inverse_mm,
+                                   load_aware_inverse_mm)
+from hltst_core.plant import payload_from_forces_kg
 from hltst_fmu_base import INPUT, OUTPUT, PARAM, HltstSlave, add_geometry, check_finite, geometry_from
 from pythonfmu.default_experiment import DefaultExperiment
 from pythonfmu.enums import Fmi2Status
 
-MODES = {0: "linear", 1: "nominal", 2: "compensated", 3: "extended"}
+MODES = {0: "linear", 1: "nominal", 2: "compensated", 3: "extended", 4: "load_aware"}
+CYLINDERS = (("pitch", 1), ("pitch", 2), ("roll", 1), ("roll", 2))
 
 
 class Compensator(HltstSlave):
@@ -26,8 +35,16 @@ class Compensator(HltstSlave):
         self.add("delta_r5_mm", 0.0, PARAM, "mm", "identified side difference Δr5 = δ52 − δ51")
         self.add("offset_stroke4_mm", 0.0, PARAM, "mm", "identified stroke zero offset, pitch (mode 3)")
         self.add("offset_stroke5_mm", 0.0, PARAM, "mm", "identified stroke zero offset, roll (mode 3)")
-        self.add("mode", 2, PARAM, None, "0 linear baseline (M8), 1 nominal (M3), 2 compensated (M7), 3 extended",
-                 integer=True)
+        self.add("mean_delta4_mm", 0.0, PARAM, "mm", "identified mean contour error of the pitch layer (mode 4)")
+        self.add("mean_delta5_mm", 0.0, PARAM, "mm", "identified mean contour error of the roll layer (mode 4)")
+        self.add("compliance_mm_per_kg", 0.0, PARAM, "mm/kg", "identified support deflection per kg payload (mode 4)")
+        self.add("bore_mm", 63.0, PARAM, "mm", "cylinder bore, for the force from the chamber pressures (mode 4)")
+        self.add("rod_mm", 36.0, PARAM, "mm", "cylinder rod diameter (mode 4)")
+        self.add("payload_prior_kg", 0.0, PARAM, "kg", "payload estimate before the first observation (mode 4)")
+        self.add("estimate_time_constant_s", 0.2, PARAM, "s", "time constant of the payload estimate's filter")
+        self.add("estimate_min_angle_deg", 0.5, PARAM, "deg", "tilt below which the payload is not observable")
+        self.add("mode", 2, PARAM, None,
+                 "0 linear baseline (M8), 1 nominal (M3), 2 compensated (M7), 3 extended, 4 load_aware", integer=True)
         self.add("target_pitch_rad", 0.0, INPUT, "rad", "target pitch angle")
         self.add("target_roll_rad", 0.0, INPUT, "rad", "target roll angle")
         for layer in ("pitch", "roll"):
@@ -38,6 +55,13 @@ class Compensator(HltstSlave):
                  "coupling the model predicts into pitch, arctan(Δr5·cos(roll)/L5)")
         self.add("predicted_coupling_roll_rad", 0.0, OUTPUT, "rad",
                  "coupling the model predicts into roll, arctan(Δr4·cos(pitch)/L4)")
+        for layer, side in CYLINDERS:
+            for ch in ("a", "b"):
+                self.add(f"p_{ch}_{layer}_side{side}_Pa", 0.0, INPUT, "Pa",
+                         f"chamber {ch.upper()} pressure of the {layer} cylinder on side {side} (mode 4)")
+            self.add(f"velocity_{layer}_side{side}_mm_s", 0.0, INPUT, "mm/s",
+                     f"rod velocity of the {layer} cylinder on side {side} (mode 4: estimate only at rest)")
+        self.add("payload_estimate_kg", 0.0, OUTPUT, "kg", "payload estimated from the chamber pressures (mode 4)")
         self._last_clamped = None
 
     def setup(self):
@@ -45,10 +69,33 @@ class Compensator(HltstSlave):
             raise ValueError(f"parameter mode must be one of {sorted(MODES)}, got {self.mode!r}")
         self._geom = geometry_from(self)
         self._fits = tuple(linear_fit(g) for g in self._geom)
+        self._area_a = math.pi / 4.0 * (self.bore_mm * 1e-3) ** 2
+        self._area_b = math.pi / 4.0 * ((self.bore_mm * 1e-3) ** 2 - (self.rod_mm * 1e-3) ** 2)
+        self.payload_estimate_kg = float(self.payload_prior_kg)
         self._update()
 
     def step(self, t, dt):
+        if int(self.mode) == 4:
+            self._estimate_payload(dt)
         self._update()
+
+    def _estimate_payload(self, dt):
+        """Update M̂ from the chamber pressures while every cylinder rests and the table is tilted."""
+        if any(abs(getattr(self, f"velocity_{l}_side{s}_mm_s")) > 0.05 for l, s in CYLINDERS):
+            return
+        x4, y5 = self.target_pitch_rad, self.target_roll_rad
+        if max(abs(x4), abs(y5)) < math.radians(self.estimate_min_angle_deg):
+            return
+        forces, angles, lengths, geoms = [], [], [], []
+        for layer, side in CYLINDERS:
+            forces.append(getattr(self, f"p_a_{layer}_side{side}_Pa") * self._area_a
+                          - getattr(self, f"p_b_{layer}_side{side}_Pa") * self._area_b)
+            angles.append(x4 if layer == "pitch" else y5)
+            lengths.append(getattr(self, f"cmd_{layer}_side{side}_mm"))
+            geoms.append(self._geom[0] if layer == "pitch" else self._geom[1])
+        m_raw, _ = payload_from_forces_kg(forces, angles, lengths, geoms)
+        alpha = 1.0 - math.exp(-dt / self.estimate_time_constant_s)
+        self.payload_estimate_kg += (max(m_raw, 0.0) - self.payload_estimate_kg) * alpha
 
     def _update(self):
         x4, y5 = self.target_pitch_rad, self.target_roll_rad
@@ -61,6 +108,11 @@ class Compensator(HltstSlave):
         elif mode == 1:
             s4 = inverse_mm(x4, pitch_g, check=False)
             s5 = inverse_mm(y5, roll_g, check=False)
+        elif mode == 4:
+            d = self.compliance_mm_per_kg * self.payload_estimate_kg
+            s4, s5 = load_aware_inverse_mm(x4, y5, self.delta_r4_mm, self.delta_r5_mm, self.mean_delta4_mm,
+                                           self.mean_delta5_mm, d, self.L4_mm, self.L5_mm, pitch_g, roll_g,
+                                           check=False)
         else:
             s4, s5 = compensated_inverse_mm(x4, y5, self.delta_r4_mm, self.delta_r5_mm, self.L4_mm, self.L5_mm,
                                             pitch_g, roll_g, check=False)

@@ -66,7 +66,7 @@ def cmd_identify(args) -> int:
     data = _load_identification(Path(args.data))
     try:
         result = run_identify(data, args.L4, args.L5, args.extended, Path(args.out) if args.out else None,
-                              mean_radius=args.mean_radius)
+                              mean_radius=args.mean_radius, load=args.load)
     except ValueError as exc:
         raise BadInput(f"{args.data}: {exc}") from None
     if args.json:
@@ -260,6 +260,8 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--extended", action="store_true", help="also fit the zero-offset model and compare by AIC")
     i.add_argument("--mean-radius", action="store_true",
                    help="also fit the mean contour error of each layer (M7 assumes δ1 = 0)")
+    i.add_argument("--load", action="store_true",
+                   help="also fit the support compliance (needs a payload_kg column with two or more payloads)")
     i.add_argument("--out", default=None, help="write identification.json, the model and residual plots here")
     i.add_argument("--L4", type=float, default=PITCH.L_mm, help="pitch groove spacing [mm]")
     i.add_argument("--L5", type=float, default=ROLL.L_mm, help="roll groove spacing [mm]")

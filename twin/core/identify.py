@@ -9,6 +9,9 @@ stroke). An inclinometer offset per axis is equivalent to a stroke offset to fir
 almost linear in the angle, 4.87 mm/deg), so fitting both is singular; the fit reports the stroke form and
 the equivalent inclinometer offset o_s / (ds/dx).
 
+The load model adds the support compliance c [mm/kg] (rows need a payload): r' = r + δ̄ − c·M, from
+identification runs at two payloads (SPEC §6: the deflection the stroke sensor cannot see).
+
 The mean-radius model frees each layer's mean contour error δ̄ = (δ1 + δ2)/2: M5/M7 write the effective radius
 as r + Δr/2, which is exact only when side 1 is the datum (δ1 = 0). With δ1 ≠ 0 the plain model is
 misspecified and its Δr are biased (by ~0.01 mm for δ1 = 0.1 mm, many standard errors). The mean-radius
@@ -39,10 +42,14 @@ class IdentificationData:
     actual_pitch_rad: np.ndarray
     actual_roll_rad: np.ndarray
     stroke_mm: np.ndarray
+    payload_kg: np.ndarray | None = None   # optional; zeros when absent
 
     def __post_init__(self) -> None:
         n = len(self.layer)
-        for name in ("target_pitch_rad", "target_roll_rad", "actual_pitch_rad", "actual_roll_rad", "stroke_mm"):
+        if self.payload_kg is None:
+            object.__setattr__(self, "payload_kg", np.zeros(n))
+        for name in ("target_pitch_rad", "target_roll_rad", "actual_pitch_rad", "actual_roll_rad", "stroke_mm",
+                     "payload_kg"):
             a = np.asarray(getattr(self, name), dtype=float)
             if a.shape != (n,):
                 raise ValueError(f"{name} has shape {a.shape}, expected ({n},)")
@@ -124,14 +131,16 @@ MODELS = {
     "plain": ["delta_r4_mm", "delta_r5_mm"],
     "extended": ["delta_r4_mm", "delta_r5_mm", "offset_stroke4_mm", "offset_stroke5_mm"],
     "radius": ["delta_r4_mm", "delta_r5_mm", "mean_delta4_mm", "mean_delta5_mm"],
+    "load": ["delta_r4_mm", "delta_r5_mm", "mean_delta4_mm", "mean_delta5_mm", "compliance_mm_per_kg"],
 }
 
 
 def _model_mm(beta, data: IdentificationData, L4_mm, L5_mm, model: str, pitch, roll) -> np.ndarray:
     x4, y5 = data.actual_pitch_rad, data.actual_roll_rad
-    if model == "radius":
-        s4 = inverse_with_radius_mm(x4 - coupling_rad(beta[1], y5, L5_mm), pitch, beta[2], check=False)
-        s5 = inverse_with_radius_mm(y5 - coupling_rad(beta[0], x4, L4_mm), roll, beta[3], check=False)
+    if model in ("radius", "load"):
+        d = beta[4] * data.payload_kg if model == "load" else 0.0
+        s4 = inverse_with_radius_mm(x4 - coupling_rad(beta[1], y5, L5_mm), pitch, beta[2] - d, check=False)
+        s5 = inverse_with_radius_mm(y5 - coupling_rad(beta[0], x4, L4_mm), roll, beta[3] - d, check=False)
     else:
         s4, s5 = compensated_inverse_mm(x4, y5, beta[0], beta[1], L4_mm, L5_mm, pitch, roll, check=False)
         if model == "extended":
@@ -168,11 +177,16 @@ def fit(data: IdentificationData, L4_mm: float = PITCH.L_mm, L5_mm: float = ROLL
         raise ValueError(f"{data.n_rows} rows cannot identify {p} parameters (need more than {p})")
     if model != "plain" and not (np.any(data.is_pitch) and np.any(~data.is_pitch)):
         raise ValueError(f"the {model} model needs rows of both layers")
+    if model == "load" and np.ptp(data.payload_kg) <= 0:
+        raise ValueError("the load model needs rows at two or more payloads (column payload_kg)")
 
     def resid(beta):
         return data.stroke_mm - _model_mm(beta, data, L4_mm, L5_mm, model, pitch, roll)
 
-    sol = least_squares(resid, np.zeros(p), method="lm", x_scale=1.0)
+    x_scale = np.ones(p)
+    if model == "load":
+        x_scale[4] = 1e-4  # mm/kg: the compliance is ~1e-4, the other parameters ~1e-1
+    sol = least_squares(resid, np.zeros(p), method="lm", x_scale=x_scale)
     if not sol.success:
         raise ValueError(f"Levenberg-Marquardt did not converge: {sol.message}")
     residual = resid(sol.x)

@@ -145,6 +145,12 @@ def inverse_with_radius_mm(angle_rad, geom: LayerGeometry, delta_mm=0.0, check: 
 
     M5 is this with δ = Δr/2 and the Δr²/4 term dropped.
     """
+    if _xp(angle_rad, delta_mm) is _ScalarMath and math.isfinite(angle_rad) and math.isfinite(delta_mm):
+        r, m = geom.r_mm + delta_mm, geom.m_mm
+        s = math.sqrt(max(m * m + r * r - 2.0 * r * m * math.cos(angle_rad + theta_m_rad(geom)), 0.0))
+        if check:
+            _check_angle_stroke(s, angle_rad, geom)
+        return s
     x = _finite(angle_rad, f"{geom.name} angle_rad")
     r = geom.r_mm + _finite(delta_mm, f"{geom.name} delta_mm")
     m = geom.m_mm
@@ -180,6 +186,22 @@ def compensated_inverse_mm(pitch_rad, roll_rad, delta_r4_mm, delta_r5_mm, L4_mm=
         y5 = np.asarray(roll_rad, dtype=float)
     s4 = inverse_mm(x4 - coupling_rad(delta_r5_mm, y5, L5_mm), pitch, delta_r4_mm, check=check)
     s5 = inverse_mm(y5 - coupling_rad(delta_r4_mm, x4, L4_mm), roll, delta_r5_mm, check=check)
+    return s4, s5
+
+
+def load_aware_inverse_mm(pitch_rad, roll_rad, delta_r4_mm, delta_r5_mm, mean_delta4_mm, mean_delta5_mm,
+                          deflection_mm, L4_mm=PITCH.L_mm, L5_mm=ROLL.L_mm, pitch: LayerGeometry = PITCH,
+                          roll: LayerGeometry = ROLL, check: bool = True):
+    """Load-aware compensated inverse kinematics (beyond the paper) [mm].
+
+    M7's coupling terms with the exact M4 inverse at the loaded effective radius r + δ̄ − d:
+    s4 = M4⁻¹_4(x4 − arctan(Δr5·cos(y5)/L5); δ̄4 − d),  s5 = M4⁻¹_5(y5 − arctan(Δr4·cos(x4)/L4); δ̄5 − d),
+    δ̄ the layer's mean contour error, d the pulley-support deflection under the payload.
+    """
+    s4 = inverse_with_radius_mm(pitch_rad - coupling_rad(delta_r5_mm, roll_rad, L5_mm), pitch,
+                                mean_delta4_mm - deflection_mm, check=check)
+    s5 = inverse_with_radius_mm(roll_rad - coupling_rad(delta_r4_mm, pitch_rad, L4_mm), roll,
+                                mean_delta5_mm - deflection_mm, check=check)
     return s4, s5
 
 

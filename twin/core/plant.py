@@ -118,3 +118,17 @@ def inclinometer_rad(true_rad, bias_deg, noise_deg, quantum_deg):
     reading_deg = np.degrees(np.asarray(true_rad, dtype=float)) + bias_deg + np.asarray(noise_deg, float)
     out = np.radians(quantise(reading_deg, quantum_deg))
     return out if np.ndim(out) else float(out)
+
+
+def payload_from_forces_kg(forces_N, angles_rad, lengths_mm, geoms) -> tuple[float, float]:
+    """Least-squares payload from cylinder loads: F_i = M · c_i with c_i = cylinder_force_N(angle_i, s_i, 1 kg).
+
+    Returns (M̂ [kg], Σ c_i² [N²/kg²]); the second tells how observable M is (0 when the table is level: the
+    cylinders carry no gravity torque there).
+    """
+    num = den = 0.0
+    for f, x, s, g in zip(forces_N, angles_rad, lengths_mm, geoms):
+        c = cylinder_force_N(float(x), float(s), 1.0, g)
+        num += c * float(f)
+        den += c * c
+    return (num / den if den > 0 else 0.0), den

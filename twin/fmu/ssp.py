@@ -37,6 +37,9 @@ def connections() -> list[tuple[str, str, str, str]]:
         out.append(("compensator", f"cmd_{layer}_side{side}_mm", inst, "length_cmd_mm"))
         out.append((inst, "length_mm", "table", f"len_{layer}_side{side}_mm"))
         out.append(("table", f"force_{layer}_side{side}_N", inst, "load_N"))
+        for ch in ("a", "b"):
+            out.append((inst, f"p_{ch}_Pa", "compensator", f"p_{ch}_{layer}_side{side}_Pa"))
+        out.append((inst, "velocity_mm_s", "compensator", f"velocity_{layer}_side{side}_mm_s"))
     return out
 
 

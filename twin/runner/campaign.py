@@ -100,7 +100,8 @@ def run_identification(scenario: Scenario, ctx: RunContext, controller: Controll
     data = IdentificationData(
         layer, np.array([p.target_pitch_rad for p in poses]), np.array([p.target_roll_rad for p in poses]),
         np.array([p.pitch_measured_rad for p in poses]), np.array([p.roll_measured_rad for p in poses]),
-        np.array([p.stroke_pitch_mm if lay == "pitch" else p.stroke_roll_mm for lay, p in zip(layer, poses)]))
+        np.array([p.stroke_pitch_mm if lay == "pitch" else p.stroke_roll_mm for lay, p in zip(layer, poses)]),
+        np.full(len(poses), float(payload)))
     return data, poses
 
 
@@ -133,9 +134,7 @@ def run_uniform(scenario: Scenario, ctx: RunContext, controllers: dict[str, Cont
 def run_trajectory(scenario: Scenario, ctx: RunContext) -> list[dict]:
     """A time table of targets: at each time the target jumps to the next point; the run ends after the last
     point has been held for ``hold_s`` (or settled)."""
-    c = scenario.controller
-    controller = Controller(c["mode"], c["delta_r4_mm"], c["delta_r5_mm"], c["offset_stroke4_mm"],
-                            c["offset_stroke5_mm"])
+    controller = Controller.from_section(scenario.controller["mode"], scenario.controller)
     points = scenario.experiment["points"]
     controller.check_targets([(math.radians(p), math.radians(r)) for _, p, r in points])
     session = ctx.session(scenario, controller, scenario.load["payload_kg"])
@@ -224,7 +223,11 @@ def reductions(metrics: list[dict], baseline: str = "linear") -> list[dict]:
     return out
 
 
-def controller_from_fit(name: str, plain, extended=None) -> Controller:
+def controller_from_fit(name: str, plain, extended=None, load=None) -> Controller:
+    if name == "load_aware":
+        b = load.beta
+        return Controller("load_aware", float(b[0]), float(b[1]), mean_delta4_mm=float(b[2]),
+                          mean_delta5_mm=float(b[3]), compliance_mm_per_kg=float(b[4]))
     if name == "linear":
         return Controller("linear")
     if name == "nominal":
@@ -250,11 +253,25 @@ def run_campaign(scenario: Scenario, ctx: RunContext) -> dict:
     extended = None
     if "extended" in exp["controllers"]:
         extended = fit(data, scenario.plant["L4_mm"], scenario.plant["L5_mm"], model="extended")
-    controllers = {name: controller_from_fit(name, plain, extended) for name in exp["controllers"]}
+    load_fit, data_loaded = None, None
+    if "load_aware" in exp["controllers"]:
+        rated = max(exp["payloads_kg"])
+        if rated <= 0:
+            raise ValueError("the load_aware controller needs a payload > 0 in experiment.payloads_kg")
+        data_loaded, _ = run_identification(scenario, ctx, Controller("linear"), payload_kg=rated)
+        both = _concat(data, data_loaded)
+        load_fit = fit(both, scenario.plant["L4_mm"], scenario.plant["L5_mm"], model="load")
+    controllers = {name: controller_from_fit(name, plain, extended, load_fit) for name in exp["controllers"]}
     rows, design = run_uniform(scenario, ctx, controllers, exp["payloads_kg"], exp["runs"])
     return {"identification_data": data, "identification_poses": id_poses, "fit": plain, "fit_paper": paper,
-            "fit_extended": extended,
+            "fit_extended": extended, "fit_load": load_fit, "identification_data_loaded": data_loaded,
             "controllers": controllers, "rows": rows, "design": design}
+
+
+def _concat(a: IdentificationData, b: IdentificationData) -> IdentificationData:
+    return IdentificationData(*(np.concatenate([getattr(a, k), getattr(b, k)]) for k in
+                                ("layer", "target_pitch_rad", "target_roll_rad", "actual_pitch_rad",
+                                 "actual_roll_rad", "stroke_mm", "payload_kg")))
 
 
 def progress_total(scenario: Scenario) -> int:
@@ -262,6 +279,8 @@ def progress_total(scenario: Scenario) -> int:
     e = scenario.experiment
     n_id = len(identification_targets_deg(e.get("layers", ["pitch"]), e.get("step_deg", 1.0), e.get("max_deg", 5.0))) \
         if scenario.kind in ("identification", "campaign") else 0
+    if scenario.kind == "campaign" and "load_aware" in e.get("controllers", []):
+        n_id *= 2
     n_val = e.get("runs", 0) * len(e.get("payloads_kg", [])) * len(e.get("controllers", [])) \
         if scenario.kind in ("uniform_design", "campaign") else 0
     n_traj = len(e.get("points", [])) if scenario.kind == "trajectory" else 0
@@ -272,7 +291,7 @@ def preflight(scenario: Scenario) -> None:
     """Check every target of a scenario against ±5° and the stroke limits of each controller known before the
     run (ValueError). Compensated controllers of a campaign are checked after identification, before validation."""
     kind, e, c = scenario.kind, scenario.experiment, scenario.controller
-    given = Controller(c["mode"], c["delta_r4_mm"], c["delta_r5_mm"], c["offset_stroke4_mm"], c["offset_stroke5_mm"])
+    given = Controller.from_section(c["mode"], c)
     if kind in ("identification", "campaign"):
         t = [(math.radians(p), math.radians(r)) for _, p, r in
              identification_targets_deg(e["layers"], e["step_deg"], e["max_deg"])]
@@ -281,8 +300,7 @@ def preflight(scenario: Scenario) -> None:
         pts = np.radians(design_targets_deg(e["runs"])[0])
         for name in e["controllers"]:
             if kind == "uniform_design":
-                Controller(name, c["delta_r4_mm"], c["delta_r5_mm"], c["offset_stroke4_mm"],
-                           c["offset_stroke5_mm"]).check_targets(pts)
+                Controller.from_section(name, c).check_targets(pts)
             elif name in ("linear", "nominal"):
                 Controller(name).check_targets(pts)
     if kind == "trajectory":

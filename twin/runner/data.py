@@ -1,4 +1,5 @@
-"""Reading identification data (the CSV format of ``shared/data/identification_experiments.csv``).
+"""Reading identification data (the CSV format of ``shared/data/identification_experiments.csv``, with an
+optional ``payload_kg`` column).
 
 Every problem is reported as ``DataError`` naming the file, the row (1-based, header = row 1) and the
 column, so the CLI can exit 2 with a message a user can act on.
@@ -39,7 +40,10 @@ def load_identification_csv(path) -> IdentificationData:
     if missing:
         raise DataError(f"{path}: row 1: missing column(s) {', '.join(missing)}")
     idx = {c: header.index(c) for c in COLUMNS}
-    values = {c: [] for c in COLUMNS}
+    has_payload = "payload_kg" in header
+    if has_payload:
+        idx["payload_kg"] = header.index("payload_kg")
+    values = {c: [] for c in COLUMNS + ("payload_kg",)}
     for rowno, row in enumerate(reader, start=2):
         if not row or all(not c.strip() for c in row):
             continue
@@ -50,7 +54,7 @@ def load_identification_csv(path) -> IdentificationData:
             raise DataError(f"{path}: row {rowno}, column layer: unknown layer {layer!r} (expected pitch or roll)")
         values["layer"].append(layer)
         values["step"].append(row[idx["step"]].strip())
-        for c in FLOAT_COLUMNS:
+        for c in FLOAT_COLUMNS + (("payload_kg",) if has_payload else ()):
             cell = row[idx[c]].strip()
             try:
                 v = float(cell)
@@ -58,19 +62,22 @@ def load_identification_csv(path) -> IdentificationData:
                 raise DataError(f"{path}: row {rowno}, column {c}: {cell!r} is not a number") from None
             if not math.isfinite(v):
                 raise DataError(f"{path}: row {rowno}, column {c}: {cell!r} is not a finite number")
+            if c == "payload_kg" and v < 0:
+                raise DataError(f"{path}: row {rowno}, column payload_kg: {cell!r} is negative")
             values[c].append(v)
     if not values["layer"]:
         raise DataError(f"{path}: no data rows")
-    return IdentificationData(np.array(values["layer"]), *(np.array(values[c]) for c in FLOAT_COLUMNS))
+    return IdentificationData(np.array(values["layer"]), *(np.array(values[c]) for c in FLOAT_COLUMNS),
+                              payload_kg=np.array(values["payload_kg"]) if has_payload else None)
 
 
 def write_identification_csv(path, data: IdentificationData) -> None:
     """Write rows in the same format (used by the twin's identification runs)."""
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(COLUMNS)
+        w.writerow(COLUMNS + ("payload_kg",))
         step = {name: 0 for name in LAYER_CODES}
         for i in range(data.n_rows):
             step[data.layer[i]] += 1
             w.writerow([data.layer[i], step[data.layer[i]]] +
-                       [f"{getattr(data, c)[i]:.9f}" for c in FLOAT_COLUMNS])
+                       [f"{getattr(data, c)[i]:.9f}" for c in FLOAT_COLUMNS] + [f"{data.payload_kg[i]:g}"])

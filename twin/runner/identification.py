@@ -35,7 +35,7 @@ def fit_summary(res: FitResult) -> dict:
 
 
 def run_identify(data: IdentificationData, L4_mm: float, L5_mm: float, extended: bool,
-                 out_dir: Path | None = None, mean_radius: bool = False) -> dict:
+                 out_dir: Path | None = None, mean_radius: bool = False, load: bool = False) -> dict:
     """Fit the plain model (and the extended / mean-radius ones when asked); write JSON, model text, plots."""
     plain = fit(data, L4_mm, L5_mm, model="plain")
     result = fit_summary(plain)
@@ -58,6 +58,10 @@ def run_identify(data: IdentificationData, L4_mm: float, L5_mm: float, extended:
         fits.append(rad)
         result["mean_radius"] = fit_summary(rad)
         result["mean_radius"]["aic_vs_plain"] = rad.aic - plain.aic
+    if load:
+        lf = fit(data, L4_mm, L5_mm, model="load")
+        fits.append(lf)
+        result["load"] = fit_summary(lf)
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
         for f in fits:
@@ -87,6 +91,10 @@ def human_text(result: dict) -> str:
         lines.append("mean-radius model: " + ", ".join(
             f"{n} = {b:+.5f} (se {s:.5f})" for n, b, s in zip(e["parameters"], e["beta"], e["std_err_mm"]))
             + f"; ΔAIC vs plain {e['aic_vs_plain']:+.2f}")
+    if "load" in result:
+        e = result["load"]
+        lines.append("load model: " + ", ".join(
+            f"{n} = {b:+.6g} (se {s:.2g})" for n, b, s in zip(e["parameters"], e["beta"], e["std_err_mm"])))
     if "extended" in result:
         e, c = result["extended"], result["comparison"]
         lines += [

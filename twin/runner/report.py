@@ -94,6 +94,10 @@ def campaign_report(out: Path, scenario, result: dict, truth: dict, analysis: di
     if paper is not None:
         report["identified_paper_model"] = {**fit_summary(paper), "truth_within_ci95": [
             bool(lo <= t <= hi) for (lo, hi), t in zip(paper.ci95(), (truth["delta_r4_mm"], truth["delta_r5_mm"]))]}
+    if result.get("fit_load") is not None:
+        lf = result["fit_load"]
+        report["identified_load_model"] = fit_summary(lf)
+    report["load_sensitivity"] = load_sensitivity(metrics)
     if result.get("fit_extended") is not None:
         report["identified_extended"] = fit_summary(result["fit_extended"])
     if analysis is not None:
@@ -109,6 +113,22 @@ def campaign_report(out: Path, scenario, result: dict, truth: dict, analysis: di
     (out / "report.json").write_text(json.dumps(report, indent=2, default=_json_default))
     (out / "report.md").write_text(campaign_markdown(report))
     return report
+
+
+def load_sensitivity(metrics: list[dict]) -> list[dict]:
+    """Per controller and axis: mean absolute error [%] at the largest payload ÷ at no load."""
+    out = []
+    payloads = sorted({m["payload_kg"] for m in metrics})
+    if len(payloads) < 2 or payloads[0] != 0:
+        return out
+    for c in dict.fromkeys(m["controller"] for m in metrics):
+        for axis in ("pitch", "roll"):
+            lo = next(m for m in metrics if m["controller"] == c and m["axis"] == axis and m["payload_kg"] == 0)
+            hi = next(m for m in metrics if m["controller"] == c and m["axis"] == axis and m["payload_kg"] == payloads[-1])
+            if lo["mean_abs_error_percent"] and hi["mean_abs_error_percent"] is not None:
+                out.append({"controller": c, "axis": axis, "payload_kg": payloads[-1],
+                            "rated_over_no_load_mean_abs_error": hi["mean_abs_error_percent"] / lo["mean_abs_error_percent"]})
+    return out
 
 
 def _json_default(o):
@@ -154,6 +174,14 @@ def campaign_markdown(r: dict) -> str:
         lines.append(f"| {m['payload_kg']:g} | {m['controller']} | {m['axis']} | {_fmt(m['mean_error_percent'])} | "
                      f"{_fmt(m['mean_abs_error_percent'])} | {_fmt(m['max_abs_error_percent'])} | "
                      f"{math.degrees(m['rmse_rad']):.5f} |")
+    if r.get("load_sensitivity"):
+        lines += ["", "## Rated load ÷ no load (mean absolute error)", "", "| controller | axis | ratio |", "|---|---|---|"]
+        for d in r["load_sensitivity"]:
+            lines.append(f"| {d['controller']} | {d['axis']} | {d['rated_over_no_load_mean_abs_error']:.2f} |")
+    if r.get("identified_load_model"):
+        lm = r["identified_load_model"]
+        lines += ["", "Load model (identification at no load and rated load): " + ", ".join(
+            f"{n} = {b:+.6g} ± {e:.2g}" for n, b, e in zip(lm["parameters"], lm["beta"], lm["std_err_mm"]))]
     lines += ["", "## Reductions against the linear baseline", "",
               "| payload [kg] | controller | axis | mean abs error reduction [%] | RMSE reduction [%] |",
               "|---|---|---|---|---|"]

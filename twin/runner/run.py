@@ -112,7 +112,7 @@ def _dispatch(scenario: Scenario, ctx: RunContext, run_dir: Path, analysis: bool
     plant = scenario.plant_params()
     c = scenario.controller
     if kind == "identification":
-        ctrl = Controller(c["mode"], c["delta_r4_mm"], c["delta_r5_mm"], c["offset_stroke4_mm"], c["offset_stroke5_mm"])
+        ctrl = Controller.from_section(c["mode"], c)
         data, _ = run_identification(scenario, ctx, ctrl)
         write_identification_csv(run_dir / "identification.csv", data)
         from .identification import fit_summary
@@ -124,8 +124,7 @@ def _dispatch(scenario: Scenario, ctx: RunContext, run_dir: Path, analysis: bool
         (run_dir / "report.json").write_text(json.dumps(summary, indent=2))
         return summary
     if kind == "uniform_design":
-        controllers = {name: Controller(name, c["delta_r4_mm"], c["delta_r5_mm"], c["offset_stroke4_mm"],
-                                        c["offset_stroke5_mm"]) for name in scenario.experiment["controllers"]}
+        controllers = {name: Controller.from_section(name, c) for name in scenario.experiment["controllers"]}
         rows, design = run_uniform(scenario, ctx, controllers, scenario.experiment["payloads_kg"],
                                    scenario.experiment["runs"])
         write_rows_csv(run_dir / "validation.csv", rows)
@@ -143,6 +142,8 @@ def _dispatch(scenario: Scenario, ctx: RunContext, run_dir: Path, analysis: bool
     # campaign
     result = run_campaign(scenario, ctx)
     write_identification_csv(run_dir / "identification.csv", result["identification_data"])
+    if result.get("identification_data_loaded") is not None:
+        write_identification_csv(run_dir / "identification_rated_load.csv", result["identification_data_loaded"])
     an = None
     if analysis:
         from .analyze import AnalysisSettings, run_analysis

@@ -16,7 +16,7 @@ from pathlib import Path
 from ..core.geometry import ANGLE_LIMIT_RAD, PlantParams
 
 KINDS = ("identification", "uniform_design", "trajectory", "campaign")
-CONTROLLERS = {"linear": 0, "nominal": 1, "compensated": 2, "extended": 3}
+CONTROLLERS = {"linear": 0, "nominal": 1, "compensated": 2, "extended": 3, "load_aware": 4}
 ANGLE_LIMIT_DEG = math.degrees(ANGLE_LIMIT_RAD)
 
 
@@ -122,6 +122,9 @@ SCHEMA = {
         "delta_r5_mm": Field(NUM, 0.0),
         "offset_stroke4_mm": Field(NUM, 0.0),
         "offset_stroke5_mm": Field(NUM, 0.0),
+        "mean_delta4_mm": Field(NUM, 0.0),
+        "mean_delta5_mm": Field(NUM, 0.0),
+        "compliance_mm_per_kg": Field(NUM, 0.0, _non_negative),
     },
     "load": {"payload_kg": Field(NUM, 0.0, _non_negative)},
     "experiment": {

@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from ..core.geometry import ANGLE_LIMIT_RAD, LAYERS, PlantParams
-from ..core.kinematics import check_stroke_range, compensated_inverse_mm, inverse_mm, linear_fit, linear_inverse_mm
+from ..core.kinematics import (check_stroke_range, compensated_inverse_mm, inverse_mm, linear_fit, linear_inverse_mm,
+                               load_aware_inverse_mm)
 from ..cosim.master import Master, SettleDetector
 from ..cosim.ssp import read_ssp
 from ..fmu.build import CORE, CORE_MODULES, FMU_SRC, ROOT, build_all
@@ -58,10 +59,21 @@ class Controller:
     delta_r5_mm: float = 0.0
     offset_stroke4_mm: float = 0.0
     offset_stroke5_mm: float = 0.0
+    mean_delta4_mm: float = 0.0
+    mean_delta5_mm: float = 0.0
+    compliance_mm_per_kg: float = 0.0
 
-    def commands_mm(self, pitch_rad, roll_rad) -> tuple:
+    @classmethod
+    def from_section(cls, mode: str, section: dict) -> "Controller":
+        """From a scenario's [controller] section (its mode replaced by ``mode``)."""
+        return cls(mode, **{k: float(v) for k, v in section.items() if k != "mode"})
+
+    def commands_mm(self, pitch_rad, roll_rad, payload_kg: float = 0.0) -> tuple:
         """Core model of the Compensator FMU's command for a target (to check targets before running)."""
         p, r = LAYERS["pitch"], LAYERS["roll"]
+        if self.mode == "load_aware":
+            return load_aware_inverse_mm(pitch_rad, roll_rad, self.delta_r4_mm, self.delta_r5_mm, self.mean_delta4_mm,
+                                         self.mean_delta5_mm, self.compliance_mm_per_kg * payload_kg, check=False)
         if self.mode == "linear":
             return (linear_inverse_mm(pitch_rad, linear_fit(p), p, check=False),
                     linear_inverse_mm(roll_rad, linear_fit(r), r, check=False))
@@ -79,7 +91,11 @@ class Controller:
         if np.any(bad):
             i = int(np.flatnonzero(bad.any(axis=1))[0])
             raise ValueError(f"target {np.degrees(t[i]).round(4).tolist()} deg is beyond ±5 deg")
-        s4, s5 = self.commands_mm(t[:, 0], t[:, 1])
+        payloads = (0.0, 2500.0) if self.mode == "load_aware" else (0.0,)
+        for payload in payloads:
+            self._check_commands(t, *self.commands_mm(t[:, 0], t[:, 1], payload))
+
+    def _check_commands(self, t, s4, s5) -> None:
         for s, layer in ((s4, "pitch"), (s5, "roll")):
             try:
                 check_stroke_range(s, LAYERS[layer], f"{self.mode} command")
