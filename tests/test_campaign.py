@@ -27,14 +27,14 @@ def test_campaign_report_contract(campaign):
     assert set(report["truth"]) >= {"delta_r4_mm", "delta_r5_mm"}
     v = report["validation"]
     assert {(m["payload_kg"], m["controller"], m["axis"]) for m in v} == {
-        (p, c, a) for p in (0.0, 2500.0) for c in ("linear", "compensated") for a in ("pitch", "roll")}
+        (p, c, a) for p in (0.0, 2500.0) for c in ("linear", "compensated", "load_aware") for a in ("pitch", "roll")}
     for m in v:
         assert {"mean_error_percent", "mean_abs_error_percent", "max_abs_error_percent", "rmse_rad"} <= set(m)
     for r in report["reductions"]:
         assert {"payload_kg", "axis", "mean_abs_error_reduction_percent", "rmse_reduction_percent"} <= set(r)
     assert report["design"]["runs"] == 5 and len(report["design"]["points_deg"]) == 5
     assert report["scenario"]["experiment"]["runs"] == 5
-    for f in ("report.md", "identification.csv", "validation.csv", "identification_residuals.png", "design.png",
+    for f in ("report.md", "identification.csv", "identification_rated_load.csv", "validation.csv", "identification_residuals.png", "design.png",
               "errors_pitch_2500kg.png", "analysis/heatmap_independent_pitch.png"):
         assert (run_dir / f).exists(), f
 

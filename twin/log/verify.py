@@ -29,6 +29,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from .mcap_log import manifest_path, sha256_file
 
 PER_STEP_PREFIXES = ("/fmu/", "/tf")
+MAGIC = b"\x89MCAP0\r\n"
 
 
 @dataclass
@@ -138,13 +139,14 @@ def verify(path: Path) -> list[Check]:
             head = fh.read(8)
     except OSError as exc:
         return [Check("records", False, f"cannot read {path}: {exc}")]
-    if head != b"\x89MCAP0\r\n":
+    if head != MAGIC:
         return [Check("records", False, f"{path} is not an MCAP file (bad magic)")]
     s = scan(path)
+    with open(path, "rb") as fh:
+        fh.seek(max(0, s.bytes_total - 8))
+        ends_with_magic = fh.read(8) == MAGIC
     if s.error:
-        truncated = s.error_offset is not None and s.error_offset >= s.bytes_total - 1 or "EndOfFile" in s.error \
-            or "end of" in s.error.lower()
-        kind = "truncated" if truncated else "damaged"
+        kind = "damaged" if ends_with_magic else "truncated (the file does not end with the MCAP magic)"
         checks.append(Check("records", False, f"{kind}: {s.error}; {s.chunks_ok} chunks read before it "
                                               f"(twin verify --recover writes them out)"))
     else:
