@@ -62,6 +62,7 @@ class Compensator(HltstSlave):
             self.add(f"velocity_{layer}_side{side}_mm_s", 0.0, INPUT, "mm/s",
                      f"rod velocity of the {layer} cylinder on side {side} (mode 4: estimate only at rest)")
         self.add("payload_estimate_kg", 0.0, OUTPUT, "kg", "payload estimated from the chamber pressures (mode 4)")
+        self.add_fault_port()
         self._last_clamped = None
 
     def setup(self):

@@ -109,11 +109,24 @@ class HltstSlave(Fmi2Slave):
         if not self.guarded("initialisation", self.setup):
             raise RuntimeError(self._failed)
 
+    def add_fault_port(self):
+        """The fault-injection input every slave has: > 0.5 makes the next doStep fail (fmi2Discard + message)."""
+        self.add("fault_fail", 0.0, INPUT, "1", "fault injection: > 0.5 makes doStep fail (tests a host's error path)")
+
+    def _fail_if_asked(self):
+        if getattr(self, "fault_fail", 0.0) > 0.5:
+            raise RuntimeError("injected fault (input fault_fail)")
+
     def do_step(self, current_time, step_size):
         if self._failed is not None:
             self.log(f"{self.instance_name}: doStep after an error: {self._failed}", Fmi2Status.error)
             return False
-        return self.guarded(f"doStep at t={current_time:.6f} s", self.step, current_time, step_size)
+        ok = self.guarded(f"doStep at t={current_time:.6f} s", self._step_checked, current_time, step_size)
+        return ok
+
+    def _step_checked(self, t, dt):
+        self._fail_if_asked()
+        self.step(t, dt)
 
     def _get_fmu_state(self):
         state = super()._get_fmu_state()

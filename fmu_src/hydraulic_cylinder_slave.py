@@ -51,6 +51,12 @@ class HydraulicCylinder(HltstSlave):
         self.add("force_N", 0.0, OUTPUT, "N", "hydraulic force p_a A_a − p_b A_b")
         self.add("spool_position", 0.0, LOCAL, "1", "normalised spool position (−1..1)")
         self.add("position_error_mm", 0.0, LOCAL, "mm", "length command − measured length")
+        self.add("fault_supply_scale", 1.0, INPUT, "1", "fault injection: fraction of the supply pressure available")
+        self.add("fault_leakage_m3_per_s_Pa", 0.0, INPUT, "m3/(s.Pa)", "fault injection: extra internal leakage")
+        self.add("fault_sensor_drift_mm_s", 0.0, INPUT, "mm/s", "fault injection: displacement-sensor drift rate")
+        self.add("fault_cmd_offset_mm", 0.0, INPUT, "mm", "fault injection: offset added to the length command")
+        self.add("sensor_offset_mm", 0.0, LOCAL, "mm", "accumulated displacement-sensor drift")
+        self.add_fault_port()
         self._state = None
 
     def setup(self):
@@ -60,19 +66,34 @@ class HydraulicCylinder(HltstSlave):
         self._publish()
 
     def step(self, t, dt):
-        self._state = hy.advance(self._params, self._state, self.length_cmd_mm, self.load_N, dt)
+        p = self._params
+        if self.fault_leakage_m3_per_s_Pa != 0.0:
+            p = self._leaky(self.fault_leakage_m3_per_s_Pa)
+        self.sensor_offset_mm += self.fault_sensor_drift_mm_s * dt
+        self._state = hy.advance(p, self._state, self.length_cmd_mm + self.fault_cmd_offset_mm, self.load_N, dt,
+                                 supply_scale=self.fault_supply_scale, sensor_offset_mm=self.sensor_offset_mm)
         self._publish()
+
+    def _leaky(self, extra):
+        cached = getattr(self, "_leaky_params", None)
+        if cached is None or cached[0] != extra:
+            from dataclasses import replace
+
+            cached = self._leaky_params = (extra, replace(self._params,
+                                                          leakage_m3_per_s_Pa=self._params.leakage_m3_per_s_Pa + extra))
+        return cached[1]
 
     def _publish(self):
         p, s = self._params, self._state
         self.length_mm = hy.length_mm(p, s)
-        self.extension_measured_mm = hy.measured_extension_mm(p, s)
+        self.extension_measured_mm = hy.measured_extension_mm(p, s, self.sensor_offset_mm)
         self.velocity_mm_s = s.v_m_s * 1e3
         self.p_a_Pa = s.p_a_Pa
         self.p_b_Pa = s.p_b_Pa
         self.force_N = hy.hydraulic_force_N(p, s)
         self.spool_position = s.spool
-        self.position_error_mm = self.length_cmd_mm - (p.length_min_mm + self.extension_measured_mm)
+        self.position_error_mm = self.length_cmd_mm + self.fault_cmd_offset_mm - (p.length_min_mm +
+                                                                                 self.extension_measured_mm)
 
     def hidden_state(self):
         return {"cyl": list(self._state.as_tuple()) if self._state is not None else None}

@@ -52,6 +52,9 @@ class SwingTable(HltstSlave):
                 self.add(f"force_{layer}_side{side}_N", 0.0, OUTPUT, "N",
                          f"load on the {layer} cylinder of side {side} (positive pushes the rod in)")
         self.add("contact_deflection_mm", 0.0, LOCAL, "mm", "radial deflection of one pulley support")
+        self.add("fault_incl_mode", 0.0, INPUT, "1",
+                 "fault injection: inclinometer 0 healthy, 1 stuck (readings freeze), 2 dropped out (readings NaN)")
+        self.add_fault_port()
         self._rng = None
 
     def setup(self):
@@ -76,8 +79,13 @@ class SwingTable(HltstSlave):
         n0, n1 = self._rng.standard_normal(2).tolist()
         noise = (n0 * p.incl_noise_deg, n1 * p.incl_noise_deg)
         self.pitch_rad, self.roll_rad = pitch, roll
-        self.pitch_measured_rad = plant.inclinometer_rad(pitch, p.incl_bias_pitch_deg, noise[0], p.incl_quantum_deg)
-        self.roll_measured_rad = plant.inclinometer_rad(roll, p.incl_bias_roll_deg, noise[1], p.incl_quantum_deg)
+        mode = self.fault_incl_mode
+        if mode < 0.5:
+            self.pitch_measured_rad = plant.inclinometer_rad(pitch, p.incl_bias_pitch_deg, noise[0], p.incl_quantum_deg)
+            self.roll_measured_rad = plant.inclinometer_rad(roll, p.incl_bias_roll_deg, noise[1], p.incl_quantum_deg)
+        elif mode > 1.5:
+            self.pitch_measured_rad = self.roll_measured_rad = float("nan")
+        # stuck (1): the readings keep their last values
         self.force_pitch_side1_N = plant.cylinder_force_N(pitch, lens[0], self.payload_kg, pitch_g)
         self.force_pitch_side2_N = plant.cylinder_force_N(pitch, lens[1], self.payload_kg, pitch_g)
         self.force_roll_side1_N = plant.cylinder_force_N(roll, lens[2], self.payload_kg, roll_g)

@@ -13,6 +13,7 @@ import numpy as np
 from ..core.design import uniform_design
 from ..core.geometry import ANGLE_LIMIT_RAD
 from ..core.identify import IdentificationData, fit
+from ..cosim.master import FMI_STATUS, FMIError
 from .scenario import Scenario
 from .twin_system import Controller, SettledPose, StopFlag, TwinSession
 
@@ -48,11 +49,12 @@ class RunContext:
     progress: object = None          # callable(n=1) or None
     time_s: float = 0.0              # end of the last session on the run's time line
     stop: StopFlag = field(default_factory=StopFlag)
+    faults: list = field(default_factory=list)     # pending faults of the run, sorted by time
 
     def session(self, scenario: Scenario, controller: Controller, payload_kg: float) -> TwinSession:
         self.stop.check()
         s = TwinSession(self.ssp, scenario.plant_params(), controller, payload_kg, scenario.run, self.observers,
-                        time_offset_s=self.time_s, stop=self.stop)
+                        time_offset_s=self.time_s, stop=self.stop, faults=self.faults)
         s.master.emit("info", f"mode change: session with controller {controller.mode} "
                               f"(Δr4 {controller.delta_r4_mm:+.5f} mm, Δr5 {controller.delta_r5_mm:+.5f} mm), "
                               f"payload {payload_kg:g} kg")
@@ -70,6 +72,11 @@ class RunContext:
 def _closing(ctx: RunContext, session: TwinSession, fn):
     try:
         out = fn()
+    except FMIError as exc:
+        session.master.emit("error", f"fault: FMU error: {exc} (instance {exc.instance}, t={exc.time_s:.6f} s, "
+                                     f"{FMI_STATUS.get(exc.status, exc.status)}); terminating all instances")
+        ctx.close(session, "error")
+        raise
     except BaseException:
         ctx.close(session, "error")
         raise
@@ -145,14 +152,15 @@ def run_trajectory(scenario: Scenario, ctx: RunContext) -> list[dict]:
         for i, (t, p, r) in enumerate(points):
             while m.time_s < t - 1e-12:
                 ctx.stop.check()
-                m.step()
+                session.step_with_faults()
             m.set_input("compensator", "target_pitch_rad", math.radians(p))
             m.set_input("compensator", "target_roll_rad", math.radians(r))
             m.emit("info", f"move start: target pitch {p:+.4f} deg, roll {r:+.4f} deg")
             end = points[i + 1][0] if i + 1 < len(points) else t + max(scenario.run["hold_s"], 0.5)
             while m.time_s < end - 1e-12:
                 ctx.stop.check()
-                m.step()
+                session.step_with_faults()
+                session.check_pairs()
             out.append({"time_s": m.time_s, "target_pitch_deg": p, "target_roll_deg": r,
                         "pitch_deg": math.degrees(m.get("table", "pitch_rad")),
                         "roll_deg": math.degrees(m.get("table", "roll_rad")),

@@ -20,6 +20,7 @@ from ..cosim.master import FMIError
 from .campaign import (RunContext, progress_total, run_campaign, run_identification, run_trajectory, run_uniform,
                        validation_metrics, reductions)
 from .data import write_identification_csv
+from .faults import Fault, FaultDetected
 from .report import campaign_report, design_table, write_rows_csv
 from .scenario import Scenario
 from .twin_system import Controller, ensure_fmus
@@ -78,7 +79,8 @@ def execute(scenario: Scenario, out_root: Path, progress: bool = True, build_dir
         from tqdm import tqdm
 
         bar = tqdm(total=progress_total(scenario), desc=f"{scenario.kind} {run_id}", unit="move", leave=False)
-    ctx = RunContext(paths["HLTST"], observers, bar.update if bar else None)
+    ctx = RunContext(paths["HLTST"], observers, bar.update if bar else None,
+                     faults=sorted((Fault(**f) for f in scenario.faults), key=lambda f: f.time_s))
     result = RunResult(run_id, run_dir, "ok")
 
     def on_sigint(signum, frame):
@@ -90,6 +92,8 @@ def execute(scenario: Scenario, out_root: Path, progress: bool = True, build_dir
         result.summary = _dispatch(scenario, ctx, run_dir, analysis)
     except KeyboardInterrupt:
         result.status, result.error = "interrupted", "interrupted by the user (Ctrl-C); results so far are kept"
+    except FaultDetected as exc:
+        result.status, result.error = "fault", str(exc)
     except FMIError as exc:
         result.status, result.error = "failed", str(exc)
     finally:

@@ -101,8 +101,9 @@ _PLANT = {name: Field((int,) if isinstance(getattr(_plant_defaults, name), int) 
 
 SCHEMA = {
     "": {
-        "name": Field((str,), None, lambda v: None if re.fullmatch(r"[A-Za-z0-9_.-]{1,64}", v) else
-                      "must be 1-64 characters of letters, digits, '_', '-', '.'", "scenario name (run ids start with it)"),
+        "name": Field((str,), None, lambda v: None if re.fullmatch(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}", v) else
+                      "must be 1-64 characters of letters, digits, '_', '-', '.', not starting with '.' or '-'",
+                      "scenario name (run ids start with it)"),
         "kind": Field((str,), None, lambda v: None if v in KINDS else f"unknown kind {v!r}; one of {', '.join(KINDS)}"),
         "description": Field((str,), ""),
     },
@@ -114,6 +115,7 @@ SCHEMA = {
         "settle_dwell_s": Field(NUM, 0.2, _positive, "... for this long = settled"),
         "read_window_s": Field(NUM, 0.1, _positive, "measured angles are averaged over the last part of the dwell"),
         "hold_s": Field(NUM, 0.0, _non_negative, "extra time at the end of a trajectory"),
+        "pair_divergence_mm": Field(NUM, 1.0, _positive, "a layer whose two cylinders differ more is stopped"),
     },
     "plant": _PLANT,
     "controller": {
@@ -138,6 +140,13 @@ SCHEMA = {
     },
 }
 
+FAULT_FIELDS = {
+    "time_s": Field(NUM, None, _non_negative, "run time at which the fault starts"),
+    "instance": Field((str,), None, None, "FMU instance"),
+    "kind": Field((str,), None, None, "fault kind (twin.runner.faults.KINDS)"),
+    "value": Field(NUM, None, None, "magnitude, kind-specific (optional)"),
+}
+
 #: Which experiment keys each kind uses (others are an error: they would be silently ignored).
 EXPERIMENT_KEYS = {
     "identification": {"layers", "step_deg", "max_deg"},
@@ -159,6 +168,7 @@ class Scenario:
     controller: dict
     load: dict
     experiment: dict
+    faults: list = field(default_factory=list)
     source: str = "<defaults>"
     text: str = ""
     overrides: list = field(default_factory=list)
@@ -167,9 +177,12 @@ class Scenario:
         return PlantParams(**self.plant)
 
     def as_dict(self) -> dict:
-        return {"name": self.name, "kind": self.kind, "description": self.description,
-                "run": self.run, "plant": self.plant, "controller": self.controller, "load": self.load,
-                "experiment": self.experiment, "overrides": self.overrides}
+        d = {"name": self.name, "kind": self.kind, "description": self.description,
+             "run": self.run, "plant": self.plant, "controller": self.controller, "load": self.load,
+             "experiment": self.experiment, "overrides": self.overrides}
+        if self.faults:
+            d["faults"] = self.faults
+        return d
 
 
 def _line_of(text: str, section: str, key: str | None) -> int | None:
@@ -228,6 +241,9 @@ def parse_scenario(text: str, source: str = "<string>", overrides: list[str] | N
         raise ScenarioError(source, "", int(m.group(1)) if m else None, f"not valid TOML: {exc}") from None
     except (UnicodeDecodeError, ValueError) as exc:
         raise ScenarioError(source, "", None, f"not valid TOML: {exc}") from None
+    faults = data.pop("faults", [])
+    if not isinstance(faults, list) or not all(isinstance(f, dict) for f in faults):
+        raise ScenarioError(source, "faults", _fault_line(text, 0, None), "must be [[faults]] tables")
     for key, value in data.items():
         if isinstance(value, dict):
             if key not in SCHEMA or key == "":
@@ -276,6 +292,32 @@ def parse_scenario(text: str, source: str = "<string>", overrides: list[str] | N
                 continue
             if key not in out[section]:
                 out[section][key] = copy.deepcopy(spec.default)
+    checked_faults = []
+    for k, entry in enumerate(faults):
+        item = {}
+        for key, value in entry.items():
+            if key not in FAULT_FIELDS:
+                raise ScenarioError(source, f"faults[{k}].{key}", _fault_line(text, k, key),
+                                    f"unknown key; known: {', '.join(FAULT_FIELDS)}")
+            item[key] = _check_value(source, text, "faults", key, value, FAULT_FIELDS[key],
+                                     line=_fault_line(text, k, key))
+        for key in ("time_s", "instance", "kind"):
+            if key not in item:
+                raise ScenarioError(source, f"faults[{k}].{key}", _fault_line(text, k, None), "missing value (required)")
+        from .faults import check_fault
+
+        if (msg := check_fault(item)):
+            raise ScenarioError(source, f"faults[{k}].kind", _fault_line(text, k, "kind"), msg)
+        checked_faults.append(item)
+    e = out["experiment"]
+    if "step_deg" in e and "max_deg" in e and e["max_deg"] / e["step_deg"] > 100:
+        raise ScenarioError(source, "experiment.step_deg", _line_of(text, "experiment", "step_deg"),
+                            f"{e['step_deg']} deg gives more than 100 steps up to {e['max_deg']} deg")
+    if len(e.get("points", [])) > 10000:
+        raise ScenarioError(source, "experiment.points", _line_of(text, "experiment", "points"),
+                            "at most 10000 points")
+    if len(checked_faults) > 100:
+        raise ScenarioError(source, "faults", _fault_line(text, 100, None), "at most 100 faults")
     if kind == "trajectory" and (msg := _points(out["experiment"]["points"])):
         raise ScenarioError(source, "experiment.points", _line_of(text, "experiment", "points"), msg)
     try:
@@ -283,7 +325,31 @@ def parse_scenario(text: str, source: str = "<string>", overrides: list[str] | N
     except ValueError as exc:
         raise ScenarioError(source, "plant", _line_of(text, "plant", None), str(exc)) from None
     return Scenario(out[""]["name"], kind, out[""].get("description", ""), out["run"], out["plant"],
-                    out["controller"], out["load"], out["experiment"], source, text, applied)
+                    out["controller"], out["load"], out["experiment"], checked_faults, source, text, applied)
+
+
+def _fault_line(text: str, index: int, key: str | None) -> int | None:
+    """Line of ``key`` in the index-th [[faults]] table (or of its header)."""
+    lines = text.splitlines()
+    seen = -1
+    in_it = False
+    header = None
+    for i, raw in enumerate(lines, start=1):
+        s = raw.strip()
+        if s.startswith("[[") and s.rstrip("]").strip("[ ").strip() == "faults":
+            seen += 1
+            in_it = seen == index
+            if in_it:
+                header = i
+                if key is None:
+                    return i
+            continue
+        if s.startswith("["):
+            in_it = False
+            continue
+        if in_it and key is not None and re.match(rf'^["\']?{re.escape(key)}["\']?\s*=', s):
+            return i
+    return header
 
 
 def _parse_override(item: str):

@@ -22,6 +22,7 @@ from ..cosim.master import Master, SettleDetector
 from ..cosim.ssp import read_ssp
 from ..fmu.build import CORE, CORE_MODULES, FMU_SRC, ROOT, build_all
 from ..fmu.ssp import CYLINDERS
+from .faults import FaultDetected
 from .scenario import CONTROLLERS
 
 ORDER = ["compensator", *CYLINDERS, "table"]
@@ -143,8 +144,9 @@ class TwinSession:
     """One co-simulation of the HLTST system with one controller."""
 
     def __init__(self, ssp: Path, plant: PlantParams, controller: Controller, payload_kg: float, run: dict,
-                 observers=(), time_offset_s: float = 0.0, stop: StopFlag | None = None):
+                 observers=(), time_offset_s: float = 0.0, stop: StopFlag | None = None, faults: list | None = None):
         self.stop = stop or StopFlag()
+        self.faults = faults if faults is not None else []   # pending Fault objects, sorted by time (shared)
         params = {
             "table": {k: v for k, v in asdict(plant).items()},
             "compensator": controller.fmu_parameters(),
@@ -169,6 +171,9 @@ class TwinSession:
         self.max_steps = int(round(run["max_move_s"] / m.step_s))
         self._detector = SettleDetector(self._vel, run["settle_velocity_mm_s"], self.dwell_steps)
         self._buf = np.zeros((self.max_steps + 1, 2))
+        self._len = [m.index(c, "length_mm") for c in CYLINDERS]
+        self.divergence_mm = float(run.get("pair_divergence_mm", 1.0))
+        self._last_settled = None
 
     def set_payload(self, payload_kg: float) -> None:
         self.master.set_input("table", "payload_kg", float(payload_kg))
@@ -192,12 +197,16 @@ class TwinSession:
         values = m.values
         i0, i1 = self._meas
         stop = self.stop
+        l1, l2, l3, l4 = self._len
+        limit = self.divergence_mm
         for k in range(self.max_steps):
             if stop.requested:
                 raise KeyboardInterrupt
-            m.step()
+            self.step_with_faults()
             self._buf[k, 0] = values[i0]
             self._buf[k, 1] = values[i1]
+            if abs(values[l1] - values[l2]) > limit or abs(values[l3] - values[l4]) > limit:
+                self._pair_fault()
             if self._detector.update(values):
                 settled = True
                 break
@@ -206,6 +215,7 @@ class TwinSession:
         s4, s5 = self.measured_strokes_mm()
         pose = SettledPose(pitch_rad, roll_rad, float(values[self._true[0]]), float(values[self._true[1]]),
                            float(avg[0]), float(avg[1]), s4, s5, t0, m.time_s, settled)
+        self._check_inclinometer(pose)
         if settled:
             m.emit("info", f"settled after {m.time_s - t0:.3f} s: pitch {math.degrees(pose.pitch_measured_rad):+.4f} "
                            f"deg, roll {math.degrees(pose.roll_measured_rad):+.4f} deg (measured)")
@@ -213,10 +223,63 @@ class TwinSession:
             m.emit("warning", f"not settled within {self.run['max_move_s']} s")
         return pose
 
+    def step_with_faults(self) -> None:
+        """One master step, first injecting every fault whose time has come."""
+        m = self.master
+        faults = self.faults
+        while faults and m.time_offset_s + m.time_s >= faults[0].time_s - 1e-12:
+            f = faults.pop(0)
+            m.set_input(f.instance, f.port, f.port_value)
+            m.emit("warning", f"fault injected: {f.describe()} at t={m.time_offset_s + m.time_s:.3f} s")
+        m.step()
+
+    def check_pairs(self) -> None:
+        """React (``_pair_fault``) when a layer's two cylinders differ by more than the limit."""
+        v = self.master.values
+        l1, l2, l3, l4 = self._len
+        if abs(v[l1] - v[l2]) > self.divergence_mm or abs(v[l3] - v[l4]) > self.divergence_mm:
+            self._pair_fault()
+
+    def _pair_fault(self) -> None:
+        """A layer's cylinders diverge: stop the move, hold the measured pose for 0.5 s, end the run."""
+        m = self.master
+        v = m.values
+        d4 = v[self._len[0]] - v[self._len[1]]
+        d5 = v[self._len[2]] - v[self._len[3]]
+        layer, d = ("pitch", d4) if abs(d4) > self.divergence_mm else ("roll", d5)
+        msg = (f"fault: the {layer} cylinders diverge by {d:+.3f} mm (limit {self.divergence_mm} mm) at "
+               f"t={m.time_offset_s + m.time_s:.3f} s; move stopped, holding position")
+        m.emit("error", msg)
+        for axis, idx in (("pitch", self._meas[0]), ("roll", self._meas[1])):
+            value = v[idx]
+            if np.isfinite(value):
+                m.set_input("compensator", f"target_{axis}_rad", float(value))
+        for _ in range(int(round(0.5 / m.step_s))):
+            self.step_with_faults()
+        raise FaultDetected(msg)
+
+    def _check_inclinometer(self, pose: "SettledPose") -> None:
+        m = self.master
+        if not (np.isfinite(pose.pitch_measured_rad) and np.isfinite(pose.roll_measured_rad)):
+            msg = f"fault: inclinometer reading lost (NaN) at t={m.time_offset_s + m.time_s:.3f} s; move stopped"
+            m.emit("error", msg)
+            raise FaultDetected(msg)
+        last = self._last_settled
+        if last is not None:
+            moved = max(abs(pose.stroke_pitch_mm - last.stroke_pitch_mm), abs(pose.stroke_roll_mm - last.stroke_roll_mm))
+            still = max(abs(pose.pitch_measured_rad - last.pitch_measured_rad),
+                        abs(pose.roll_measured_rad - last.roll_measured_rad))
+            if moved > 1.0 and still < 1e-9:
+                msg = (f"fault: inclinometer stuck (strokes moved {moved:.2f} mm, readings unchanged) at "
+                       f"t={m.time_offset_s + m.time_s:.3f} s")
+                m.emit("error", msg)
+                raise FaultDetected(msg)
+        self._last_settled = pose
+
     def hold(self, seconds: float) -> None:
         for _ in range(int(round(seconds / self.master.step_s))):
             self.stop.check()
-            self.master.step()
+            self.step_with_faults()
 
     def close(self, status: str = "ok") -> None:
         self.master.terminate(status)
