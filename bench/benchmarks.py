@@ -3,7 +3,7 @@ run on this machine (ours vs. a baseline), never a number compared with a consta
 
 Keys (ratios are ours ÷ theirs unless named otherwise): realtime_factor, master_overhead_ratio,
 vs_libcosim_ratio, vs_ecos_ratio, analysis_speedup, heatmap_points_per_s, logging_overhead_ratio,
-mcap_messages_per_s, mcap_writer_messages_per_s, campaign_s.
+mcap_messages_per_s, mcap_writer_messages_per_s, campaign_s, sweep_speedup_2_workers.
 """
 from __future__ import annotations
 
@@ -186,6 +186,25 @@ def bench_campaign(quick: bool) -> dict:
     return {"campaign_s": wall, "campaign_reduced": quick}
 
 
+def bench_sweep(tasks: int) -> dict:
+    """Dask sweep wall time with 1 and with 2 local worker processes, same tasks (speed-up = t1 / t2)."""
+    from twin.runner.sweep import Sweep, run_sweep
+
+    base = ROOT / "scenarios" / "campaign.toml"
+    sweep = Sweep("bench", base, tasks, 0, 1.0, "uniform", (2500.0, 2500.0), [("pm0.03", 0.03)],
+                  ['experiment.runs=3', 'experiment.step_deg=5.0', 'experiment.controllers=["linear", "compensated"]'],
+                  "bench")
+    walls = {}
+    for n in (1, 2):
+        with tempfile.TemporaryDirectory() as d:
+            t0 = time.perf_counter()
+            res = run_sweep(sweep, Path(d), workers=n, progress=False)
+            walls[n] = time.perf_counter() - t0
+            assert res["completed"] == tasks, res["failures"]
+    return {"sweep_speedup_2_workers": walls[1] / walls[2], "sweep_s_1_worker": walls[1],
+            "sweep_s_2_workers": walls[2], "sweep_tasks": tasks}
+
+
 def machine() -> dict:
     import os
 
@@ -202,6 +221,7 @@ def run_all(quick: bool = False) -> dict:
     out.update(bench_vs_others(1.0 if quick else 3.0))
     out.update(bench_analysis(300 if quick else 1000))
     out.update(bench_campaign(quick))
+    out.update(bench_sweep(2 if quick else 6))
     return out
 
 
@@ -216,6 +236,7 @@ TARGETS = [  # key, target text, check
     ("mcap_messages_per_s", "≥ 250 000", lambda v: v >= 250_000),
     ("mcap_writer_messages_per_s", "≥ 250 000", lambda v: v >= 250_000),
     ("campaign_s", "< 300 s", lambda v: v < 300),
+    ("sweep_speedup_2_workers", "near-linear (→ 2)", lambda v: v >= 1.6),
 ]
 
 

@@ -224,6 +224,41 @@ def cmd_replay(args) -> int:
     return EXIT_OK
 
 
+DEFAULT_SWEEP = Path(__file__).resolve().parents[1] / "scenarios" / "sweep_tolerance.toml"
+
+
+def cmd_sweep(args) -> int:
+    from .runner.scenario import ScenarioError
+    from .runner.sweep import load_sweep, run_sweep
+
+    if args.workers is not None and args.scheduler:
+        raise BadInput("give --workers or --scheduler, not both")
+    if args.samples is not None and args.samples < 1:
+        raise BadInput("--samples must be >= 1")
+    if args.workers is not None and args.workers < 1:
+        raise BadInput("--workers must be >= 1")
+    try:
+        sweep = load_sweep(Path(args.sweep) if args.sweep else DEFAULT_SWEEP, args.samples)
+    except ScenarioError as exc:
+        raise BadInput(str(exc)) from None
+    summary = run_sweep(sweep, Path(args.out), args.workers, args.scheduler,
+                        progress=not args.json and sys.stderr.isatty())
+    if args.json:
+        _print_json(summary)
+    else:
+        print(f"{summary['completed']} of {summary['tasks']} tables done ({summary['failed']} failed, "
+              f"{summary['skipped_existing']} from an earlier run) on {summary['scheduler']}")
+        for c in summary["classes"]:
+            for ctrl, cd in c["controllers"].items():
+                print(f"±{c['tolerance_mm']:g} mm {ctrl:<12s} yield within {summary['spec_percent']:g} %: "
+                      f"no load {cd['no_load']['yield'] * 100:5.1f} %, rated {cd['rated']['yield'] * 100:5.1f} %; "
+                      f"max |err| p95 {cd['rated']['max_abs_error_percent']['p95']:.3f} % at rated load")
+        for w in summary["worst_cases"][:3]:
+            print(f"worst: {w['max_abs_error_percent']:.3f} % ({w['class']}, run {w['run_id']})")
+        print(f"results: {summary['out']}/sweep.json")
+    return EXIT_OK if summary["failed"] == 0 else EXIT_FAIL
+
+
 def cmd_bench(args) -> int:
     root = Path(__file__).resolve().parents[1]
     if not (root / "bench" / "benchmarks.py").exists():
@@ -299,6 +334,15 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--save", metavar="OUT.rrd", help="write the recording here instead of opening the viewer")
     rp.add_argument("--json", action="store_true")
     rp.set_defaults(func=cmd_replay)
+
+    sw = sub.add_parser("sweep", help="many manufactured tables, one campaign each, on Dask distributed")
+    sw.add_argument("sweep", nargs="?", default=None, help="sweep TOML (default scenarios/sweep_tolerance.toml)")
+    sw.add_argument("--samples", type=int, default=None, help="tables per tolerance class")
+    sw.add_argument("--workers", type=int, default=None, help="local worker processes (default: one per core)")
+    sw.add_argument("--scheduler", default=None, help="address of an existing Dask scheduler (tcp://host:8786)")
+    sw.add_argument("--out", default="logs", help="output root (default logs)")
+    sw.add_argument("--json", action="store_true")
+    sw.set_defaults(func=cmd_sweep)
 
     b = sub.add_parser("bench", help="side-by-side benchmarks (SPEC §11); prints ratios measured in this run")
     b.add_argument("--quick", action="store_true", help="smaller sizes (about a minute)")

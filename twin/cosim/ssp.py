@@ -7,6 +7,8 @@ Knows nothing of the table.
 from __future__ import annotations
 
 import hashlib
+import os
+import shutil
 import tempfile
 import zipfile
 from dataclasses import dataclass, field
@@ -108,12 +110,20 @@ def read_ssp(path: Path, extract_dir: Path | None = None) -> SystemDescription:
     extract_dir = Path(extract_dir)
     ssd = extract_dir / "SystemStructure.ssd"
     if not ssd.exists():
+        # extract next to the target and rename: processes that open the same package at once never see
+        # a half-written folder
+        extract_dir.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=extract_dir.name + ".part-", dir=extract_dir.parent))
         with zipfile.ZipFile(path) as z:
             for name in z.namelist():
-                target = (extract_dir / name).resolve()
-                if not str(target).startswith(str(extract_dir.resolve())):
+                target = (tmp / name).resolve()
+                if not str(target).startswith(str(tmp.resolve())):
                     raise SspError(f"{path}: entry {name!r} points outside the package")
-            z.extractall(extract_dir)
+            z.extractall(tmp)
+        try:
+            os.rename(tmp, extract_dir)
+        except OSError:  # another process was first
+            shutil.rmtree(tmp, ignore_errors=True)
     if not ssd.exists():
         raise SspError(f"{path}: no SystemStructure.ssd in the package")
     desc = read_ssd(ssd, extract_dir)

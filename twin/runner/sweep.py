@@ -1,0 +1,274 @@
+"""Sweeps on Dask distributed: many manufactured tables, one full campaign each.
+
+A sweep file (TOML) names a base campaign scenario, tolerance classes and how to draw each table:
+
+```toml
+name = "sweep_tolerance"
+base = "campaign.toml"          # relative to the sweep file
+samples = 8                     # tables per class (--samples overrides)
+seed = 0
+spec_percent = 1.0              # a table is within spec when its max |error| ≤ this on both axes
+[draw]
+distribution = "uniform"        # δ ~ U(−t, t); "normal": δ ~ N(0, (t/3)²)
+payload_kg = [2500.0, 2500.0]   # rated payload drawn uniformly from this range
+[[classes]]
+name = "pm0.03"
+tolerance_mm = 0.03
+[set]                           # --set overrides applied to every task's campaign
+"experiment.runs" = 5
+```
+
+Every task draws δ41, δ42, δ51, δ52, a payload and a seed (plant and run), runs the campaign (identify →
+compensate → validate; its own FMU instances in its worker process, its own run folder with MCAP log and
+report) and returns its metrics. A task that fails (e.g. a drawn table for which a target is unreachable) is
+recorded with its error; the others go on. Results are kept per task (``tasks/<task-id>.json``), so running
+the same sweep again skips the tasks already done.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .scenario import NUM, Field, ScenarioError, _check_value, _line_of, _non_negative, _positive
+
+SWEEP_SCHEMA = {
+    "": {"name": Field((str,), None), "base": Field((str,), "campaign.toml"), "samples": Field((int,), 8, _positive),
+         "seed": Field((int,), 0), "spec_percent": Field(NUM, 1.0, _positive), "description": Field((str,), "")},
+    "draw": {"distribution": Field((str,), "uniform", lambda v: None if v in ("uniform", "normal") else
+                                   "must be 'uniform' or 'normal'"),
+             "payload_kg": Field((list,), [2500.0, 2500.0], lambda v: None if len(v) == 2 and all(
+                 isinstance(x, (int, float)) and not isinstance(x, bool) and x >= 0 for x in v) and v[0] <= v[1]
+                 else "must be [min, max] with 0 <= min <= max")},
+}
+CLASS_FIELDS = {"name": Field((str,), None), "tolerance_mm": Field(NUM, None, _non_negative)}
+
+
+@dataclass
+class Sweep:
+    name: str
+    base: Path
+    samples: int
+    seed: int
+    spec_percent: float
+    distribution: str
+    payload_range_kg: tuple
+    classes: list          # [(name, tolerance_mm)]
+    overrides: list        # ["section.key=value", ...]
+    source: str
+
+
+def load_sweep(path, samples: int | None = None) -> Sweep:
+    import tomllib
+
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+        data = tomllib.loads(text)
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError(str(path), "", None, f"cannot read: {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(str(path), "", None, f"not valid TOML: {exc}") from None
+    src = str(path)
+    out = {"": {}, "draw": {}}
+    for key, value in data.items():
+        if key in ("classes", "set"):
+            continue
+        if isinstance(value, dict):
+            if key != "draw":
+                raise ScenarioError(src, key, _line_of(text, key, None), "unknown section; known: draw, classes, set")
+            for k, v in value.items():
+                if k not in SWEEP_SCHEMA["draw"]:
+                    raise ScenarioError(src, f"draw.{k}", _line_of(text, "draw", k), "unknown key")
+                out["draw"][k] = _check_value(src, text, "draw", k, v, SWEEP_SCHEMA["draw"][k])
+        elif key not in SWEEP_SCHEMA[""]:
+            raise ScenarioError(src, key, _line_of(text, "", key), f"unknown key; known: {', '.join(SWEEP_SCHEMA[''])}")
+        else:
+            out[""][key] = _check_value(src, text, "", key, value, SWEEP_SCHEMA[""][key])
+    if "name" not in out[""]:
+        raise ScenarioError(src, "name", None, "missing value (required)")
+    for section, fields_ in SWEEP_SCHEMA.items():
+        for k, f in fields_.items():
+            out[section].setdefault(k, f.default)
+    classes = []
+    for i, c in enumerate(data.get("classes", [])):
+        if not isinstance(c, dict) or set(c) != set(CLASS_FIELDS):
+            raise ScenarioError(src, f"classes[{i}]", None, "needs exactly name and tolerance_mm")
+        for k, f in CLASS_FIELDS.items():
+            _check_value(src, text, "classes", k, c[k], f, line=0)
+        classes.append((c["name"], float(c["tolerance_mm"])))
+    if not classes:
+        raise ScenarioError(src, "classes", None, "needs at least one [[classes]] entry")
+    sets = data.get("set", {})
+    if not isinstance(sets, dict):
+        raise ScenarioError(src, "set", None, "must be a table of \"section.key\" = value")
+    overrides = [f"{k}={json.dumps(v)}" for k, v in sets.items()]
+    base = (path.parent / out[""]["base"]).resolve()
+    from .scenario import load_scenario
+
+    base_scenario = load_scenario(base, overrides)  # checked now, before anything runs
+    if base_scenario.kind != "campaign":
+        raise ScenarioError(src, "base", _line_of(text, "", "base"), f"{base} is not a campaign scenario")
+    d = out["draw"]
+    return Sweep(out[""]["name"], base, int(samples or out[""]["samples"]), out[""]["seed"], out[""]["spec_percent"],
+                 d["distribution"], tuple(float(x) for x in d["payload_kg"]), classes, overrides, src)
+
+
+def make_tasks(sweep: Sweep) -> list[dict]:
+    """Deterministic task list: every draw depends on (seed, class, sample) only."""
+    tasks = []
+    for ci, (cname, tol) in enumerate(sweep.classes):
+        for k in range(sweep.samples):
+            rng = np.random.default_rng([sweep.seed, ci, k])
+            if sweep.distribution == "uniform":
+                deltas = rng.uniform(-tol, tol, 4)
+            else:
+                deltas = rng.normal(0.0, tol / 3.0, 4)
+            lo, hi = sweep.payload_range_kg
+            payload = float(rng.uniform(lo, hi)) if hi > lo else lo
+            seed = int(rng.integers(0, 2**31 - 1))
+            blob = json.dumps([sweep.name, cname, tol, k, deltas.tolist(), payload, seed, sweep.overrides]).encode()
+            tasks.append({"task_id": f"{cname}-{k:04d}-{hashlib.sha256(blob).hexdigest()[:8]}", "class": cname,
+                          "tolerance_mm": tol, "sample": k, "deltas_mm": [float(x) for x in deltas],
+                          "payload_kg": payload, "seed": seed, "base": str(sweep.base),
+                          "overrides": list(sweep.overrides)})
+    return tasks
+
+
+def run_task(task: dict, out_root: str) -> dict:
+    """One table: a full campaign in this (worker) process. Never raises: errors are part of the result."""
+    from .campaign import preflight
+    from .run import execute
+    from .scenario import load_scenario
+
+    d = task["deltas_mm"]
+    sets = list(task["overrides"]) + [
+        f"plant.delta_pitch_side1_mm={d[0]!r}", f"plant.delta_pitch_side2_mm={d[1]!r}",
+        f"plant.delta_roll_side1_mm={d[2]!r}", f"plant.delta_roll_side2_mm={d[3]!r}",
+        f"plant.seed={task['seed']}", f"run.seed={task['seed']}",
+        f"experiment.payloads_kg=[0.0, {task['payload_kg']!r}]"]
+    out = {"task": task}
+    try:
+        scenario = load_scenario(task["base"], sets)
+        preflight(scenario)
+        res = execute(scenario, Path(out_root) / "runs", progress=False, analysis=False)
+        out.update(run_id=res.run_id, run_dir=str(res.run_dir), status=res.status, error=res.error,
+                   summary=res.summary)
+    except Exception as exc:  # recorded, the sweep goes on
+        out.update(status="failed", error=f"{type(exc).__name__}: {exc}", trace=traceback.format_exc(limit=3))
+    path = Path(out_root) / "tasks" / f"{task['task_id']}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".part")
+    tmp.write_text(json.dumps(out, default=str))
+    tmp.replace(path)
+    return out
+
+
+def _stats(v) -> dict:
+    v = np.asarray(v, dtype=float)
+    return {"n": int(v.size), "mean": float(v.mean()), "p50": float(np.percentile(v, 50)),
+            "p95": float(np.percentile(v, 95)), "max": float(v.max())}
+
+
+def aggregate(results: list[dict], spec_percent: float) -> dict:
+    ok = [r for r in results if r.get("status") == "ok"]
+    classes = list(dict.fromkeys(r["task"]["class"] for r in results))
+    per_class = []
+    worst = []
+    for cname in classes:
+        rs = [r for r in ok if r["task"]["class"] == cname]
+        entry = {"class": cname, "tolerance_mm": next(r["task"]["tolerance_mm"] for r in results
+                                                      if r["task"]["class"] == cname),
+                 "tables": sum(1 for r in results if r["task"]["class"] == cname), "completed": len(rs),
+                 "controllers": {}}
+        if rs:
+            ctrls = list(dict.fromkeys(m["controller"] for m in rs[0]["summary"]["validation"]))
+            for c in ctrls:
+                cd = {}
+                for load in ("no_load", "rated"):
+                    maxes, maes = [], []
+                    for r in rs:
+                        ms = [m for m in r["summary"]["validation"] if m["controller"] == c and
+                              ((m["payload_kg"] == 0) == (load == "no_load"))]
+                        maxes.append(max(m["max_abs_error_percent"] for m in ms))
+                        maes.append(max(m["mean_abs_error_percent"] for m in ms))
+                    within = [x <= spec_percent for x in maxes]
+                    cd[load] = {"max_abs_error_percent": _stats(maxes), "mean_abs_error_percent": _stats(maes),
+                                "yield": float(np.mean(within))}
+                entry["controllers"][c] = cd
+            comp = "compensated" if "compensated" in ctrls else ctrls[-1]
+            for r in rs:
+                m = max(x["max_abs_error_percent"] for x in r["summary"]["validation"] if x["controller"] == comp)
+                worst.append((m, r["run_id"], cname, r["task"]["task_id"]))
+        per_class.append(entry)
+    worst.sort(reverse=True)
+    return {"spec_percent": spec_percent, "classes": per_class,
+            "worst_cases": [{"max_abs_error_percent": w[0], "run_id": w[1], "class": w[2], "task_id": w[3]}
+                            for w in worst[:5]],
+            "failures": [{"task_id": r["task"]["task_id"], "error": r.get("error")} for r in results
+                         if r.get("status") != "ok"]}
+
+
+def run_sweep(sweep: Sweep, out: Path, workers: int | None = None, scheduler: str | None = None,
+              progress: bool = True) -> dict:
+    """Run every task not done yet on Dask (a LocalCluster of ``workers`` processes, or ``scheduler``)."""
+    from dask.distributed import Client, LocalCluster, as_completed
+
+    from .twin_system import ensure_fmus
+
+    ensure_fmus()  # build once, here, before workers start using the build
+    sweep_dir = Path(out) / sweep.name
+    (sweep_dir / "tasks").mkdir(parents=True, exist_ok=True)
+    tasks = make_tasks(sweep)
+    done, todo = [], []
+    for t in tasks:
+        p = sweep_dir / "tasks" / f"{t['task_id']}.json"
+        if p.exists():
+            done.append(json.loads(p.read_text()))
+        else:
+            todo.append(t)
+    cluster = None
+    if scheduler:
+        client = Client(scheduler)
+        address = scheduler
+    else:
+        import os
+
+        n = workers or os.cpu_count() or 1
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None)
+        client = Client(cluster)
+        address = "dask-local"
+    results = list(done)
+    try:
+        futures = client.map(run_task, todo, out_root=str(sweep_dir), pure=False) if todo else []
+        bar = None
+        if progress and futures:
+            from tqdm import tqdm
+
+            bar = tqdm(total=len(futures), desc=f"sweep {sweep.name}", unit="table", leave=False)
+        for fut in as_completed(futures):
+            try:
+                results.append(fut.result())
+            except Exception as exc:  # a worker died: record it
+                results.append({"task": {"class": "?", "task_id": fut.key, "tolerance_mm": math.nan},
+                                "status": "failed", "error": f"{type(exc).__name__}: {exc}"})
+            if bar:
+                bar.update(1)
+        if bar:
+            bar.close()
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+    order = {t["task_id"]: i for i, t in enumerate(tasks)}
+    results.sort(key=lambda r: order.get(r["task"]["task_id"], len(order)))
+    summary = {"sweep": sweep.name, "tasks": len(tasks), "completed": sum(r.get("status") == "ok" for r in results),
+               "failed": sum(r.get("status") != "ok" for r in results), "skipped_existing": len(done),
+               "scheduler": address, "out": str(sweep_dir), **aggregate(results, sweep.spec_percent)}
+    (sweep_dir / "sweep.json").write_text(json.dumps(summary, indent=2, default=str))
+    return summary
