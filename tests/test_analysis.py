@@ -50,7 +50,9 @@ def test_heat_map_shapes_and_extremes():
     assert hm.values_percent.shape == (11, s.size)
     # symmetric range: extreme deviation is about twice the extreme
     assert hm.extreme_deviation_percent == pytest.approx(2 * hm.extreme_percent, rel=0.05)
-    # loop reference for one cell
+    # the in-place grid equals the checked broadcast computation and a loop reference for one cell
+    np.testing.assert_allclose(hm.values_percent, independent_error_percent(s[None, :], d[:, None], PITCH),
+                               rtol=1e-9, atol=1e-12)
     j = 3
     assert hm.values_percent[2, j] == pytest.approx(independent_error_percent(s[j], d[2], PITCH))
 

@@ -11,7 +11,7 @@ from scipy.optimize import brentq
 
 from .errors import coupling_error_percent, independent_error_percent
 from .geometry import ANGLE_LIMIT_RAD, PITCH, ROLL, LayerGeometry, PlantParams
-from .kinematics import forward_rad, inverse_mm
+from .kinematics import forward_rad, inverse_mm, theta_m_rad
 from .plant import solve_pose_rad
 
 
@@ -47,10 +47,30 @@ class HeatMap:
 
 
 def independent_heat_map(geom: LayerGeometry, stroke_mm: np.ndarray, delta_mm: np.ndarray) -> HeatMap:
-    """E(δ, s) of M9 on the grid δ × s (paper Fig. 8)."""
+    """E(δ, s) of M9 on the grid δ × s (paper Fig. 8), in place on one array.
+
+    The arccos argument of M4 separates: (r'² + m² − s²)/(2 r' m) = a(δ) − s²·b(δ) with a = (r'² + m²)/(2 r' m),
+    b = 1/(2 r' m), so the grid costs one multiply-add, one arccos and two scalings per point
+    (``independent_error_percent`` on the broadcast grid gives the same numbers; a test checks).
+    """
     s = np.asarray(stroke_mm, dtype=float)
     d = np.asarray(delta_mm, dtype=float)
-    return HeatMap(s, d, independent_error_percent(s[None, :], d[:, None], geom))
+    x = np.asarray(forward_rad(s, geom))                   # nominal angles; validates the strokes
+    if np.any(np.abs(x) < 1e-6):
+        independent_error_percent(s, 0.0, geom)           # raises the singular-point error
+    if not np.all(np.isfinite(d)):
+        raise ValueError(f"{geom.name} delta_mm must be finite")
+    r = geom.r_mm + d[:, None]
+    m = geom.m_mm
+    grid = np.multiply(-1.0 / (2.0 * r * m), (s * s)[None, :])
+    grid += (r * r + m * m) / (2.0 * r * m)
+    lo, hi = float(grid.min()), float(grid.max())
+    if lo < -1.0 or hi > 1.0:  # some (δ, s) is outside the mechanism: let the checked path name it
+        independent_error_percent(s[None, :], d[:, None], geom)
+    np.arccos(grid, out=grid)
+    grid -= (theta_m_rad(geom) + x)[None, :]
+    grid *= (100.0 / x)[None, :]
+    return HeatMap(s, d, grid)
 
 
 def coupling_heat_map(geom: LayerGeometry, stroke_mm: np.ndarray, delta_r_mm: np.ndarray, L_mm: float) -> HeatMap:
