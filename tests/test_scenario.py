@@ -22,6 +22,8 @@ controllers = ["linear"]
 
 def test_shipped_scenarios_are_valid():
     for f in sorted((ROOT / "scenarios").glob("*.toml")):
+        if f.name.startswith("sweep_"):  # sweep files have their own schema (tests/test_sweep.py)
+            continue
         s = load_scenario(f)
         assert s.name and s.kind
 

@@ -6,7 +6,8 @@ writes seven messages per 1 ms step. ``FastWriter.add_message`` appends the same
 through the writer's own (name-mangled) state. Everything else (chunks, compression, CRCs, indexes, summary)
 is mcap's code. The bytes are identical to the original's (a test writes the same messages both ways), and
 ``pyproject.toml`` pins mcap to the version this was checked against. ``add_step`` adds one step's messages
-(one per channel) in one call; it checks the chunk size once per step, so chunks end between steps.
+(one per channel, publish time = log time) in one call; it checks the chunk size once per step, so chunks end
+between steps.
 """
 from __future__ import annotations
 
@@ -19,26 +20,24 @@ from mcap.writer import Writer
 _MESSAGE_HEADER = struct.Struct("<BQHIQQ")
 
 
+def _widen(holder, first: bool, t: int) -> None:
+    """Extend ``holder``'s message_start_time/message_end_time to include t (mcap's bookkeeping)."""
+    if first or t < holder.message_start_time:
+        holder.message_start_time = t
+    if t > holder.message_end_time:
+        holder.message_end_time = t
+
+
 class FastWriter(Writer):
     def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0):
-        st = self._Writer__statistics
-        if st.message_count == 0:
-            st.message_start_time = log_time
-        elif log_time < st.message_start_time:
-            st.message_start_time = log_time
-        if log_time > st.message_end_time:
-            st.message_end_time = log_time
-        st.channel_message_counts[channel_id] += 1
-        st.message_count += 1
         cb = self._Writer__chunk_builder
         if cb is None:  # unchunked files: the original path
             return super().add_message(channel_id, log_time, data, publish_time, sequence)
-        if cb.num_messages == 0:
-            cb.message_start_time = log_time
-        elif log_time < cb.message_start_time:
-            cb.message_start_time = log_time
-        if log_time > cb.message_end_time:
-            cb.message_end_time = log_time
+        st = self._Writer__statistics
+        _widen(st, st.message_count == 0, log_time)
+        _widen(cb, cb.num_messages == 0, log_time)
+        st.channel_message_counts[channel_id] += 1
+        st.message_count += 1
         index = cb.message_indices.get(channel_id)
         if not index:
             index = cb.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
@@ -55,20 +54,10 @@ class FastWriter(Writer):
         cb = self._Writer__chunk_builder
         if cb is None:
             for ch, data in zip(channels, datas):
-                super().add_message(ch, log_time, data, log_time, sequence)
+                Writer.add_message(self, ch, log_time, data, log_time, sequence)
             return
-        if st.message_count == 0:
-            st.message_start_time = log_time
-        elif log_time < st.message_start_time:
-            st.message_start_time = log_time
-        if log_time > st.message_end_time:
-            st.message_end_time = log_time
-        if cb.num_messages == 0:
-            cb.message_start_time = log_time
-        elif log_time < cb.message_start_time:
-            cb.message_start_time = log_time
-        if log_time > cb.message_end_time:
-            cb.message_end_time = log_time
+        _widen(st, st.message_count == 0, log_time)
+        _widen(cb, cb.num_messages == 0, log_time)
         counts = st.channel_message_counts
         indices = cb.message_indices
         buf = cb.record_writer._buffer

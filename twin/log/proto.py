@@ -10,6 +10,7 @@ them with the protobuf library). Knows nothing of the table.
 from __future__ import annotations
 
 import re
+import struct
 
 import numpy as np
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
@@ -63,17 +64,23 @@ def message_class(fd: descriptor_pb2.FileDescriptorProto, message: str):
     return message_factory.GetMessageClass(pool.FindMessageTypeByName(f"{fd.package}.{message}"))
 
 
-def _key_bytes(number: int) -> bytes:
-    key = (number << 3) | 1
+def _varint(value: int) -> bytes:
+    """Protobuf base-128 varint (negative values as their 64-bit two's complement)."""
     out = bytearray()
+    value &= (1 << 64) - 1
     while True:
-        b = key & 0x7F
-        key >>= 7
-        if key:
+        b = value & 0x7F
+        value >>= 7
+        if value:
             out.append(b | 0x80)
         else:
             out.append(b)
             return bytes(out)
+
+
+def _key_bytes(number: int) -> bytes:
+    """Key of a 64-bit (wire type 1) field."""
+    return _varint((number << 3) | 1)
 
 
 class RecordEncoder:
@@ -104,21 +111,8 @@ class RecordEncoder:
         return bytes(self._buf)
 
 
-def _varint(value: int) -> bytes:
-    out = bytearray()
-    value &= (1 << 64) - 1
-    while True:
-        b = value & 0x7F
-        value >>= 7
-        if value:
-            out.append(b | 0x80)
-        else:
-            out.append(b)
-            return bytes(out)
-
-
-_VEC3 = __import__("struct").Struct("<BdBdBd")
-_QUAT = __import__("struct").Struct("<BdBdBdBd")
+_VEC3 = struct.Struct("<BdBdBd")
+_QUAT = struct.Struct("<BdBdBdBd")
 
 
 class FrameTransformEncoder:
