@@ -3,7 +3,6 @@ import json
 import numpy as np
 import pytest
 
-from twin.core.geometry import PITCH, ROLL
 from twin.core.identify import IdentificationData, fit
 from twin.core.kinematics import compensated_inverse_mm
 from twin.runner.data import load_identification_csv

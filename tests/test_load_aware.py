@@ -7,7 +7,7 @@ import pytest
 
 from twin.core.geometry import PITCH, ROLL, PlantParams
 from twin.core.identify import IdentificationData, fit
-from twin.core.kinematics import compensated_inverse_mm, load_aware_inverse_mm
+from twin.core.kinematics import load_aware_inverse_mm
 from twin.core.plant import cylinder_force_N, payload_from_forces_kg
 
 from conftest import load_slave, run_twin

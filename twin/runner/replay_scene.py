@@ -49,7 +49,7 @@ def scene(rec, log) -> None:
 
     table = log.fmu("table")
     comp = log.fmu("compensator")
-    l4, l5 = LAYERS["pitch"].l_mm / 1e3, LAYERS["roll"].l_mm / 1e3
+    l4 = LAYERS["pitch"].l_mm / 1e3
     rec.log("/world/pitch_layer/box", rr.Boxes3D(centers=[[0, 0, -l4 + 0.03]], half_sizes=[[0.25, 0.22, 0.02]],
                                                   colors=[[90, 140, 200]], labels=["pitch layer"]), static=True)
     rec.log("/world/table/box", rr.Boxes3D(centers=[[0, 0, -l4 + 0.08]], half_sizes=[[0.24, 0.24, 0.02]],
