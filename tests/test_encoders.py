@@ -75,3 +75,18 @@ def test_frame_transform_encoder_matches_foxglove(t_ns):
     assert m.timestamp.ToNanoseconds() == t_ns and m.parent_frame_id == "world" and m.child_frame_id == "table"
     assert (m.translation.x, m.translation.y, m.translation.z) == (0.1, -0.2, 0.0)
     assert (m.rotation.x, m.rotation.y, m.rotation.z, m.rotation.w) == (0.01, 0.02, -0.0003, 0.9997)
+
+
+def test_fast_reader_yields_what_mcap_reads(tmp_path):
+    from mcap.reader import make_reader
+
+    from twin.log.fastreader import iter_chunk_messages, readable
+
+    p = tmp_path / "x.mcap"
+    p.write_bytes(_write(FastWriter, batched=True))
+    with open(p, "rb") as fh:
+        ref = [(c.id, m.log_time, m.data) for _, c, m in make_reader(fh).iter_messages(log_time_order=False)]
+    assert list(iter_chunk_messages(p)) == ref
+    assert readable(p) is None
+    p.write_bytes(p.read_bytes()[:-100])
+    assert readable(p) is not None

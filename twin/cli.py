@@ -207,15 +207,15 @@ def cmd_verify(args) -> int:
 
 
 def cmd_replay(args) -> int:
+    from .log.fastreader import readable
     from .runner.replay_scene import replay
-    from .log.verify import scan
 
     path = Path(args.log)
     if not path.is_file():
         raise BadInput(f"{path}: no such file")
-    s = scan(path)
-    if s.error:
-        raise BadInput(f"{path}: the log is damaged ({s.error}); run twin verify --recover first")
+    problem = readable(path)
+    if problem:
+        raise BadInput(f"{path}: cannot read the log ({problem}); twin verify says why, --recover repairs it")
     result = replay(path, Path(args.save) if args.save else None)
     if args.json:
         _print_json(result)

@@ -16,6 +16,8 @@ import numpy as np
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
+from .fastreader import iter_chunk_messages
+
 LOG_LEVELS = {0: "TRACE", 1: "DEBUG", 2: "INFO", 3: "WARN", 4: "ERROR", 5: "CRITICAL"}
 
 
@@ -46,24 +48,64 @@ class LogData:
 
 
 def read_log(path: Path) -> LogData:
-    """Decode every message of a log (it must be readable: run ``twin verify --recover`` on a damaged one)."""
+    """Decode every message of a log (it must be readable: run ``twin verify --recover`` on a damaged one).
+
+    /fmu/* channels whose messages are all doubles with one-byte keys and every field present (what our logger
+    writes) are decoded in one numpy pass; anything else goes through the protobuf classes built from the
+    file's own schemas."""
     channels: dict[int, ChannelData] = {}
+    raw: dict[int, list] = {}
+    schemas = {}
+    factory = DecoderFactory()
     with open(path, "rb") as fh:
-        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        reader = make_reader(fh)
         metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
-        for schema, channel, message, decoded in reader.iter_decoded_messages(log_time_order=False):
-            ch = channels.get(channel.id)
-            if ch is None:
-                ch = channels[channel.id] = ChannelData(channel.topic, schema.name if schema else "")
-            ch.times_ns.append(message.log_time)
-            ch.messages.append(decoded)
-    for ch in channels.values():
-        if ch.topic.startswith("/fmu/") and ch.messages:
-            names = [f.name for f in ch.messages[0].DESCRIPTOR.fields]
-            ch.columns = {n: np.fromiter((getattr(m, n) for m in ch.messages), dtype=float, count=len(ch.messages))
-                          for n in names}
-            ch.messages = []
+        summary = reader.get_summary()
+        fast = iter_chunk_messages(path, summary)
+        if fast is not None:
+            for cid, channel in summary.channels.items():
+                channels[cid] = ChannelData(channel.topic, summary.schemas[channel.schema_id].name
+                                            if channel.schema_id in summary.schemas else "")
+                raw[cid] = []
+                schemas[cid] = summary.schemas.get(channel.schema_id)
+            for cid, log_time, data in fast:
+                channels[cid].times_ns.append(log_time)
+                raw[cid].append(data)
+        else:
+            for schema, channel, message in reader.iter_messages(log_time_order=False):
+                ch = channels.get(channel.id)
+                if ch is None:
+                    ch = channels[channel.id] = ChannelData(channel.topic, schema.name if schema else "")
+                    raw[channel.id] = []
+                    schemas[channel.id] = schema
+                ch.times_ns.append(message.log_time)
+                raw[channel.id].append(message.data)
+    for cid, ch in channels.items():
+        schema = schemas[cid]
+        decoder = factory.decoder_for("protobuf", schema) if schema is not None else None
+        if decoder is None:
+            continue
+        if ch.topic.startswith("/fmu/") and raw[cid]:
+            names = [f.name for f in decoder(raw[cid][0]).DESCRIPTOR.fields]
+            cols = _fast_doubles(raw[cid], len(names))
+            if cols is None:
+                msgs = [decoder(d) for d in raw[cid]]
+                cols = np.array([[getattr(m, n) for n in names] for m in msgs], dtype=float).reshape(len(msgs), -1)
+            ch.columns = {n: np.ascontiguousarray(cols[:, j]) for j, n in enumerate(names)}
+        else:
+            ch.messages = [decoder(d) for d in raw[cid]]
     return LogData(channels, metadata)
+
+
+def _fast_doubles(datas: list, n_fields: int):
+    """All messages as an (m, n) array when each is exactly fields 1..n (≤ 15) as doubles in order, else None."""
+    if not 1 <= n_fields <= 15 or any(len(d) != 9 * n_fields for d in datas):
+        return None
+    rec = np.frombuffer(b"".join(datas), dtype=np.dtype([("k", "u1"), ("v", "<f8")])).reshape(len(datas), n_fields)
+    keys = np.array([(i << 3) | 1 for i in range(1, n_fields + 1)], dtype=np.uint8)
+    if not np.array_equal(rec["k"], np.broadcast_to(keys, rec["k"].shape)):
+        return None
+    return rec["v"].astype(float)
 
 
 def write_recording(log: LogData, out_rrd: Path, entity_root: dict, application_id: str = "hltst-twin",

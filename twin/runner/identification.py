@@ -36,7 +36,19 @@ def fit_summary(res: FitResult) -> dict:
 
 def run_identify(data: IdentificationData, L4_mm: float, L5_mm: float, extended: bool,
                  out_dir: Path | None = None, mean_radius: bool = False, load: bool = False) -> dict:
-    """Fit the plain model (and the extended / mean-radius ones when asked); write JSON, model text, plots."""
+    """Fit the plain model (and the extended / mean-radius / load ones when asked); write JSON, model text, plots.
+
+    Rows at several payloads fit one model only with ``load``; otherwise the rows at the smallest payload are
+    used (the others would bias a model without compliance), and the result says so.
+    """
+    all_data = data
+    note = None
+    if np.ptp(data.payload_kg) > 0 and not load:
+        keep = data.payload_kg == data.payload_kg.min()
+        note = (f"rows at {len(np.unique(data.payload_kg))} payloads: the fits use the {int(keep.sum())} rows at "
+                f"{data.payload_kg.min():g} kg (use --load to fit all with the support compliance)")
+        data = IdentificationData(*(getattr(data, k)[keep] for k in ("layer", "target_pitch_rad", "target_roll_rad",
+                                    "actual_pitch_rad", "actual_roll_rad", "stroke_mm", "payload_kg")))
     plain = fit(data, L4_mm, L5_mm, model="plain")
     result = fit_summary(plain)
     result["compensated_model"] = compensated_model_text(plain.beta, L4_mm, L5_mm)
@@ -58,8 +70,10 @@ def run_identify(data: IdentificationData, L4_mm: float, L5_mm: float, extended:
         fits.append(rad)
         result["mean_radius"] = fit_summary(rad)
         result["mean_radius"]["aic_vs_plain"] = rad.aic - plain.aic
+    if note:
+        result["note"] = note
     if load:
-        lf = fit(data, L4_mm, L5_mm, model="load")
+        lf = fit(all_data, L4_mm, L5_mm, model="load")
         fits.append(lf)
         result["load"] = fit_summary(lf)
     if out_dir is not None:
@@ -73,7 +87,7 @@ def run_identify(data: IdentificationData, L4_mm: float, L5_mm: float, extended:
 
 
 def human_text(result: dict) -> str:
-    lines = [
+    lines = ([result["note"]] if result.get("note") else []) + [
         f"rows: {result['n_rows']}",
         f"delta_r4 = {result['delta_r4_mm']:+.5f} mm  (se {result['std_err_mm'][0]:.5f}, 95% CI "
         f"[{result['ci95_mm'][0][0]:+.5f}, {result['ci95_mm'][0][1]:+.5f}])",

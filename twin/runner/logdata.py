@@ -13,7 +13,7 @@ import numpy as np
 
 from ..core.identify import IdentificationData
 from ..log.replay import read_log
-from ..log.verify import scan
+from ..log.fastreader import readable
 from .data import DataError
 from .twin_system import CYLINDERS
 
@@ -22,9 +22,9 @@ ROW_EVENT = "identification row: layer "
 
 def identification_from_mcap(path: Path) -> IdentificationData:
     path = Path(path)
-    s = scan(path)
-    if s.error:
-        raise DataError(f"{path}: the log is damaged ({s.error}); run twin verify --recover first")
+    problem = readable(path)
+    if problem:
+        raise DataError(f"{path}: cannot read the log ({problem}); twin verify says why, --recover repairs it")
     try:
         log = read_log(path)
     except Exception as exc:
@@ -54,10 +54,10 @@ def identification_from_mcap(path: Path) -> IdentificationData:
             s5 = np.mean([lmin[c] + cyl[c][k] for c in ("cyl_roll_1", "cyl_roll_2")])
             rows.append([comp.columns["target_pitch_rad"][k], comp.columns["target_roll_rad"][k],
                          table.columns["pitch_measured_rad"][sl].mean(), table.columns["roll_measured_rad"][sl].mean(),
-                         s4 if pending == "pitch" else s5])
+                         s4 if pending == "pitch" else s5, table.columns["payload_kg"][k]])
             layers.append(pending)
             pending = None
     if len(rows) < 3:
         raise DataError(f"{path}: only {len(rows)} identification rows in the log")
     a = np.array(rows)
-    return IdentificationData(np.array(layers), a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4])
+    return IdentificationData(np.array(layers), a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4], a[:, 5])
