@@ -60,13 +60,13 @@ def test_fault_entry_validation(tmp_path):
 
 def test_sigkill_leaves_a_recoverable_log(tmp_path):
     out = tmp_path / "out"
-    proc = subprocess.Popen([sys.executable, "-m", "twin.cli", "run", str(ROOT / "scenarios" / "trajectory_demo.toml"),
-                             "--out", str(out)], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen([sys.executable, "-m", "twin.cli", "campaign", "--out", str(out)], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     log = None
     while time.time() < deadline:
         logs = list(out.glob("*/*.mcap"))
-        if logs and logs[0].stat().st_size > 2_600_000:  # attachments (~1.2 MB) and at least one chunk
+        if logs and logs[0].stat().st_size > 3_000_000:  # attachments (~1.2 MB) and several chunks (of ~25 MB)
             log = logs[0]
             break
         time.sleep(0.05)
