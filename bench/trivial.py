@@ -8,7 +8,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from twin.fmu.build import FMU_SRC, ROOT, _stage_core
+from twin.fmu.build import FMUS, ROOT, stage_fmu_sources
 from twin.fmu.reproducible import repack_fmu
 from twin.fmu.ssp import write_ssp
 
@@ -23,15 +23,14 @@ def _build_here(out_dir: str) -> None:
     out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmpd:
         tmp = Path(tmpd)
-        core = _stage_core(tmp)
-        sys.path[:0] = [str(tmp), str(FMU_SRC)]
-        for model, module in VARIANTS.items():
-            src = tmp / f"trivial_{module}.py"
+        for spec in FMUS:
+            model, module = spec.model, VARIANTS[spec.model]
+            script, project = stage_fmu_sources(tmp, spec)
+            src = script.parent / f"trivial_{module}.py"
             src.write_text(f"from {module} import {model}\n\n\nclass Trivial{model}({model}):\n"
                            f"    def step(self, t, dt):\n        pass\n")
-            sys.path.insert(0, str(tmp))
-            path = FmuBuilder.build_FMU(src, dest=out / f"{model}.fmu",
-                                        project_files=[FMU_SRC / "hltst_fmu_base.py", FMU_SRC / f"{module}.py", core])
+            sys.path.insert(0, str(script.parent))
+            path = FmuBuilder.build_FMU(src, dest=out / f"{model}.fmu", project_files=[script, *project])
             repack_fmu(Path(path))
 
 

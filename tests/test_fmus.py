@@ -41,7 +41,8 @@ def test_fmu_validates_with_units_descriptions_experiment(fmus, name):
     with zipfile.ZipFile(fmus[name]) as z:
         names = z.namelist()
     # carries the numpy-only model core, not scipy-dependent modules
-    assert "resources/hltst_core/plant.py" in names and "resources/hltst_core/identify.py" not in names
+    core = f"resources/hltst_core_{name.lower()}"
+    assert f"{core}/plant.py" in names and f"{core}/identify.py" not in names
 
 
 def test_slave_module_names_unique(fmus):
@@ -50,6 +51,17 @@ def test_slave_module_names_unique(fmus):
         with zipfile.ZipFile(fmus[name]) as z:
             mods.append(z.read("resources/slavemodule.txt").decode().strip())
     assert len(set(mods)) == 3
+
+
+def test_fmus_load_one_after_another_in_one_process(fmus, tmp_path):
+    """fmpy's simulate_fmu extracts, runs and deletes each FMU; the next one must still import its own modules."""
+    from fmpy import simulate_fmu
+
+    for name in ("SwingTable", "Compensator", "HydraulicCylinder", "SwingTable"):
+        res = simulate_fmu(str(fmus[name]), stop_time=0.05, output_interval=0.01)
+        assert len(res) >= 5
+    res = simulate_fmu(str(fmus["HydraulicCylinder"]), stop_time=0.3, start_values={"length_cmd_mm": 185.0})
+    assert res["length_mm"][-1] == pytest.approx(185.0, abs=0.02)
 
 
 def test_builds_are_reproducible(fmus, tmp_path):

@@ -1,8 +1,9 @@
 """Building the FMUs with pythonfmu and the HLTST system package (SSP).
 
-Each FMU carries, in its resources, its slave module (unique name per FMU), the shared adapter
-``hltst_fmu_base`` and a numpy-only copy of the model core as the package ``hltst_core``, so it runs where this
-project is not installed. The host must provide a Python interpreter with numpy (SPEC §12).
+Each FMU carries, in its resources, its slave module, the adapter ``hltst_fmu_base_<model>`` and a numpy-only
+copy of the model core as the package ``hltst_core_<model>`` (module names unique per FMU: see
+``stage_fmu_sources``), so it runs where this project is not installed. The host must provide a Python
+interpreter with numpy (SPEC §12).
 """
 from __future__ import annotations
 
@@ -36,22 +37,41 @@ FMUS = (
     FmuSpec("HydraulicCylinder", "hydraulic_cylinder_slave.py"),
 )
 
-_BUILD_MODULES = ("hltst_core", "hltst_fmu_base", "pythonfmu_slave")
+_BUILD_MODULES = ("hltst_core", "hltst_fmu_base")
 
 
-def _stage_core(tmp: Path) -> Path:
-    pkg = tmp / "hltst_core"
+def _rename(text: str, suffix: str) -> str:
+    return text.replace("hltst_core", f"hltst_core_{suffix}").replace("hltst_fmu_base", f"hltst_fmu_base_{suffix}")
+
+
+def stage_fmu_sources(tmp: Path, spec: FmuSpec) -> tuple[Path, list[Path]]:
+    """Copy one FMU's Python sources into ``tmp/<model>/`` with module names unique to that FMU.
+
+    All pythonfmu FMUs of a host share one interpreter; if two FMUs shared a helper module name, the first FMU's
+    copy would serve the second, and a host that unloads the first FMU (deleting its folder, as fmpy's
+    ``simulate_fmu`` does) would break the second's imports. So each FMU carries ``hltst_fmu_base_<model>`` and
+    ``hltst_core_<model>``. Returns (staged slave script, project files).
+    """
+    suffix = spec.model.lower()
+    d = tmp / spec.model
+    d.mkdir()
+    script = d / spec.script
+    script.write_text(_rename((FMU_SRC / spec.script).read_text(), suffix))
+    base = d / f"hltst_fmu_base_{suffix}.py"
+    base.write_text(_rename((FMU_SRC / "hltst_fmu_base.py").read_text(), suffix))
+    pkg = d / f"hltst_core_{suffix}"
     pkg.mkdir()
     for name in CORE_MODULES:
         shutil.copy2(CORE / name, pkg / name)
-    return pkg
+    return script, [base, pkg]
 
 
 def _forget_build_modules(specs) -> None:
     """The builder imports the slaves into this process; drop them so a later FMU load imports its own."""
-    names = {Path(s.script).stem for s in specs} | set(_BUILD_MODULES)
+    names = {Path(s.script).stem for s in specs}
     for mod in list(sys.modules):
-        if mod.split(".")[0] in names:
+        top = mod.split(".")[0]
+        if top in names or top.startswith(_BUILD_MODULES):
             del sys.modules[mod]
 
 
@@ -78,14 +98,12 @@ def _build_here(out_dir) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="hltst_fmu_") as tmpd:
         tmp = Path(tmpd)
-        core = _stage_core(tmp)
         old_path = list(sys.path)
-        sys.path.insert(0, str(tmp))
-        sys.path.insert(0, str(FMU_SRC))
         try:
             for spec in FMUS:
-                path = FmuBuilder.build_FMU(FMU_SRC / spec.script, dest=out_dir / f"{spec.model}.fmu",
-                                            project_files=[FMU_SRC / "hltst_fmu_base.py", core],
+                script, project = stage_fmu_sources(tmp, spec)
+                sys.path.insert(0, str(script.parent))
+                path = FmuBuilder.build_FMU(script, dest=out_dir / f"{spec.model}.fmu", project_files=project,
                                             canGetAndSetFMUstate=True, canSerializeFMUstate=True)
                 repack_fmu(Path(path))
         finally:
