@@ -92,3 +92,15 @@ def test_ctrl_c_stops_cleanly_and_keeps_results(tmp_path):
     status = json.loads((run_dir / "status.json").read_text())
     assert status["status"] == "interrupted" and status["sim_time_s"] > 0
     assert "interrupted" in err
+
+
+def test_unreachable_compensated_target_is_refused_after_identification(tmp_path):
+    proc = run_twin("campaign", "--out", tmp_path, "--json", *REDUCED, "--set", "plant.delta_pitch_side2_mm=-3.0",
+                    "--set", 'experiment.controllers=["linear", "compensated"]')
+    assert proc.returncode == 1
+    res = json.loads(proc.stdout)
+    assert res["status"] == "failed" and "beyond the stroke range" in res["error"] and "compensated" in res["error"]
+    from twin.log.verify import verify
+
+    log = tmp_path / res["run_id"] / f"{res['run_id']}.mcap"
+    assert all(c.ok for c in verify(log))

@@ -94,6 +94,8 @@ def execute(scenario: Scenario, out_root: Path, progress: bool = True, build_dir
         result.status, result.error = "interrupted", "interrupted by the user (Ctrl-C); results so far are kept"
     except FaultDetected as exc:
         result.status, result.error = "fault", str(exc)
+    except ValueError as exc:  # a check that could only run mid-run, e.g. identified Δr make a target unreachable
+        result.status, result.error = "failed", f"refused: {exc}"
     except FMIError as exc:
         result.status, result.error = "failed", str(exc)
     finally:
