@@ -5,7 +5,7 @@ The numbers come from SPEC §2 (paper Table 1) and SPEC §6 (plant defaults).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -112,9 +112,6 @@ class PlantParams:
     def delta_r5_mm(self) -> float:
         """Side difference of the roll layer, Δr5 = δ52 − δ51 [mm]."""
         return self.delta_roll_side2_mm - self.delta_roll_side1_mm
-
-    def with_(self, **changes) -> "PlantParams":
-        return replace(self, **changes)
 
 
 def plant_param_names() -> list[str]:

@@ -22,8 +22,7 @@ import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mcap.exceptions import McapError
-from mcap.records import Attachment, Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema
+from mcap.records import Attachment, Channel, Chunk, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 
 from .mcap_log import manifest_path, sha256_file
@@ -49,9 +48,7 @@ class Scan:
     attachments: list = field(default_factory=list)
     metadata: dict = field(default_factory=dict)
     footer: Footer | None = None
-    data_end: DataEnd | None = None
     error: str | None = None
-    error_offset: int | None = None
     chunks_ok: int = 0
     bytes_total: int = 0
 
@@ -72,7 +69,7 @@ class _CountingFile:
         return True
 
 
-def scan(path: Path, validate: bool = True, keep_messages: bool = False, on_message=None) -> Scan:
+def scan(path: Path, validate: bool = True, on_message=None) -> Scan:
     """Read every record in order; stop at the first unreadable one and say where."""
     path = Path(path)
     out = Scan(bytes_total=path.stat().st_size)
@@ -86,7 +83,7 @@ def scan(path: Path, validate: bool = True, keep_messages: bool = False, on_mess
                     try:
                         inner = breakup_chunk(record, validate_crc=validate)
                     except Exception as exc:
-                        raise _At(offset, f"chunk starting at byte {offset} "
+                        raise _At(f"chunk starting at byte {offset} "
                                           f"(messages {record.message_start_time}–{record.message_end_time} ns): "
                                           f"{type(exc).__name__}: {exc}") from None
                     out.chunks_ok += 1
@@ -96,20 +93,14 @@ def scan(path: Path, validate: bool = True, keep_messages: bool = False, on_mess
                     _take(out, record, on_message)
                 offset = cf.tell()
         except _At as exc:
-            out.error, out.error_offset = str(exc), exc.offset
-        except (McapError, ValueError, EOFError, OSError, zlib.error, KeyError, IndexError) as exc:
+            out.error = str(exc)
+        except Exception as exc:  # CRC, zstd, struct, EOF errors: a damaged or truncated file, never a crash
             out.error = f"at byte {offset}: {type(exc).__name__}: {exc}"
-            out.error_offset = offset
-        except Exception as exc:  # zstd errors and similar: still a damaged file, never a crash
-            out.error = f"at byte {offset}: {type(exc).__name__}: {exc}"
-            out.error_offset = offset
     return out
 
 
 class _At(Exception):
-    def __init__(self, offset, message):
-        super().__init__(message)
-        self.offset = offset
+    """A chunk failed to read; the message names its byte offset."""
 
 
 def _take(out: Scan, r, on_message) -> None:
@@ -125,8 +116,6 @@ def _take(out: Scan, r, on_message) -> None:
         out.attachments.append(r)
     elif isinstance(r, Metadata):
         out.metadata[r.name] = dict(r.metadata)
-    elif isinstance(r, DataEnd):
-        out.data_end = r
     elif isinstance(r, Footer):
         out.footer = r
 

@@ -175,10 +175,6 @@ class TwinSession:
         self.divergence_mm = float(run.get("pair_divergence_mm", 1.0))
         self._last_settled = None
 
-    def set_payload(self, payload_kg: float) -> None:
-        self.master.set_input("table", "payload_kg", float(payload_kg))
-        self.payload_kg = float(payload_kg)
-
     def measured_strokes_mm(self) -> tuple[float, float]:
         v = self.master.values
         s = {c: self._lmin[c] + v[self._ext[c]] for c in CYLINDERS}
@@ -275,11 +271,6 @@ class TwinSession:
                 m.emit("error", msg)
                 raise FaultDetected(msg)
         self._last_settled = pose
-
-    def hold(self, seconds: float) -> None:
-        for _ in range(int(round(seconds / self.master.step_s))):
-            self.stop.check()
-            self.step_with_faults()
 
     def close(self, status: str = "ok") -> None:
         self.master.terminate(status)
