@@ -104,3 +104,14 @@ def test_unreachable_compensated_target_is_refused_after_identification(tmp_path
 
     log = tmp_path / res["run_id"] / f"{res['run_id']}.mcap"
     assert all(c.ok for c in verify(log))
+
+
+def test_campaign_log_is_complete_over_all_sessions(campaign):
+    from twin.log.verify import verify
+
+    res, out = campaign
+    log = out / res["run_id"] / f"{res['run_id']}.mcap"
+    checks = verify(log)
+    assert all(c.ok for c in checks), checks
+    counts = next(c for c in checks if c.name == "counts")
+    assert "7 per-step channels" in counts.detail
