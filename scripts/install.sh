@@ -9,3 +9,5 @@ if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = "0" ] && ! ldconfig -p 2
   DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libtbb12 >/dev/null 2>&1 || echo "install.sh: could not install libtbb12 (ecospy tests will fail)" >&2
 fi
 python3 -m pip install -q --disable-pip-version-check -e ".[test]"
+# pyenv puts console scripts behind shims; make sure `twin` has one
+if command -v pyenv >/dev/null 2>&1; then pyenv rehash >/dev/null 2>&1 || true; fi
