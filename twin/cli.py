@@ -372,6 +372,11 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("twin: interrupted", file=sys.stderr)
         return EXIT_FAIL
+    except BrokenPipeError:  # `twin … | head`: the reader left, nothing went wrong here
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_OK
 
 
 if __name__ == "__main__":
