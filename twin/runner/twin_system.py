@@ -149,7 +149,8 @@ class TwinSession:
         self.faults = faults if faults is not None else []   # pending Fault objects, sorted by time (shared)
         params = {
             "table": {k: v for k, v in asdict(plant).items()},
-            "compensator": controller.fmu_parameters(),
+            # the groove spacings are design dimensions: the controller uses the ones the table is built with
+            "compensator": {**controller.fmu_parameters(), "L4_mm": plant.L4_mm, "L5_mm": plant.L5_mm},
         }
         self.master = Master(read_ssp(ssp), step_s=run["step_s"], order=ORDER, parameters=params,
                              start_time_s=0.0)
