@@ -47,28 +47,24 @@ def solve_pose_rad(s4_mm, s5_mm, radius_offset4_mm, radius_offset5_mm, delta_r4_
     """
     x4 = forward_rad(s4_mm, pitch, radius_offset4_mm)
     y5 = forward_rad(s5_mm, roll, radius_offset5_mm)
-    if type(x4) is float and type(y5) is float and type(delta_r4_mm) is float and type(delta_r5_mm) is float:
-        p, r = x4, y5
-        for _ in range(_MAX_ITER):
-            p_new = x4 + coupling_rad(delta_r5_mm, r, L5_mm)
-            r_new = y5 + coupling_rad(delta_r4_mm, p_new, L4_mm)
-            done = abs(p_new - p) <= _TOL_RAD and abs(r_new - r) <= _TOL_RAD
-            p, r = p_new, r_new
-            if done:
-                break
-        return p, r
-    x4, y5 = np.asarray(x4), np.asarray(y5)
     p, r = x4, y5
     for _ in range(_MAX_ITER):
         p_new = x4 + coupling_rad(delta_r5_mm, r, L5_mm)
         r_new = y5 + coupling_rad(delta_r4_mm, p_new, L4_mm)
-        done = np.max(np.abs(p_new - p)) <= _TOL_RAD and np.max(np.abs(r_new - r)) <= _TOL_RAD
-        p, r = np.asarray(p_new), np.asarray(r_new)
+        done = _largest_change(p_new, p) <= _TOL_RAD and _largest_change(r_new, r) <= _TOL_RAD
+        p, r = p_new, r_new
         if done:
             break
-    if p.ndim == 0:
+    if np.ndim(p) == 0 and np.ndim(r) == 0:
         return float(p), float(r)
-    return p, r
+    return np.asarray(p), np.asarray(r)
+
+
+def _largest_change(new, old) -> float:
+    """max |new − old| (plain ``abs`` for Python floats: one FMU step solves scalars)."""
+    if type(new) is float and type(old) is float:
+        return abs(new - old)
+    return float(np.max(np.abs(np.asarray(new) - old)))
 
 
 def pose_rad(len_pitch_side1_mm, len_pitch_side2_mm, len_roll_side1_mm, len_roll_side2_mm,
