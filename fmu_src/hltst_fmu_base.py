@@ -173,12 +173,6 @@ class HltstSlave(Fmi2Slave):
         return root
 
 
-def check_positive(**values):
-    for k, v in values.items():
-        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-            raise ValueError(f"parameter {k} must be a positive finite number, got {v!r}")
-
-
 def check_finite(**values):
     for k, v in values.items():
         if not math.isfinite(v):
