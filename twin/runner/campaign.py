@@ -90,7 +90,7 @@ def run_identification(scenario: Scenario, ctx: RunContext, controller: Controll
     exp = scenario.experiment
     targets = identification_targets_deg(exp["layers"], exp["step_deg"], exp["max_deg"])
     controller = controller or Controller("linear")
-    controller.check_targets([(math.radians(p), math.radians(r)) for _, p, r in targets])
+    controller.check_targets([(math.radians(p), math.radians(r)) for _, p, r in targets], scenario.plant_params())
     payload = scenario.load["payload_kg"] if payload_kg is None else payload_kg
     session = ctx.session(scenario, controller, payload)
 
@@ -119,7 +119,7 @@ def run_uniform(scenario: Scenario, ctx: RunContext, controllers: dict[str, Cont
     points_deg, design = design_targets_deg(runs)
     targets_rad = np.radians(points_deg)
     for c in controllers.values():
-        c.check_targets(targets_rad)
+        c.check_targets(targets_rad, scenario.plant_params())
     rows = []
     for payload in payloads_kg:
         for name, controller in controllers.items():
@@ -143,7 +143,7 @@ def run_trajectory(scenario: Scenario, ctx: RunContext) -> list[dict]:
     point has been held for ``hold_s`` (or settled)."""
     controller = Controller.from_section(scenario.controller["mode"], scenario.controller)
     points = scenario.experiment["points"]
-    controller.check_targets([(math.radians(p), math.radians(r)) for _, p, r in points])
+    controller.check_targets([(math.radians(p), math.radians(r)) for _, p, r in points], scenario.plant_params())
     session = ctx.session(scenario, controller, scenario.load["payload_kg"])
     m = session.master
 
@@ -300,16 +300,17 @@ def preflight(scenario: Scenario) -> None:
     run (ValueError). Compensated controllers of a campaign are checked after identification, before validation."""
     kind, e, c = scenario.kind, scenario.experiment, scenario.controller
     given = Controller.from_section(c["mode"], c)
+    plant = scenario.plant_params()
     if kind in ("identification", "campaign"):
         t = [(math.radians(p), math.radians(r)) for _, p, r in
              identification_targets_deg(e["layers"], e["step_deg"], e["max_deg"])]
-        (given if kind == "identification" else Controller("linear")).check_targets(t)
+        (given if kind == "identification" else Controller("linear")).check_targets(t, plant)
     if kind in ("uniform_design", "campaign"):
         pts = np.radians(design_targets_deg(e["runs"])[0])
         for name in e["controllers"]:
             if kind == "uniform_design":
-                Controller.from_section(name, c).check_targets(pts)
+                Controller.from_section(name, c).check_targets(pts, plant)
             elif name in ("linear", "nominal"):
-                Controller(name).check_targets(pts)
+                Controller(name).check_targets(pts, plant)
     if kind == "trajectory":
-        given.check_targets([(math.radians(p), math.radians(r)) for _, p, r in e["points"]])
+        given.check_targets([(math.radians(p), math.radians(r)) for _, p, r in e["points"]], plant)

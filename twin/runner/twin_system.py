@@ -69,24 +69,27 @@ class Controller:
         """From a scenario's [controller] section (its mode replaced by ``mode``)."""
         return cls(mode, **{k: float(v) for k, v in section.items() if k != "mode"})
 
-    def commands_mm(self, pitch_rad, roll_rad, payload_kg: float = 0.0) -> tuple:
-        """Core model of the Compensator FMU's command for a target (to check targets before running)."""
+    def commands_mm(self, pitch_rad, roll_rad, plant: PlantParams, payload_kg: float = 0.0) -> tuple:
+        """Core model of the Compensator FMU's command for a target on the table ``plant`` (whose groove
+        spacings the controller uses), to check targets before running."""
         p, r = LAYERS["pitch"], LAYERS["roll"]
+        L4, L5 = plant.L4_mm, plant.L5_mm
         if self.mode == "load_aware":
             return load_aware_inverse_mm(pitch_rad, roll_rad, self.delta_r4_mm, self.delta_r5_mm, self.mean_delta4_mm,
-                                         self.mean_delta5_mm, self.compliance_mm_per_kg * payload_kg, check=False)
+                                         self.mean_delta5_mm, self.compliance_mm_per_kg * payload_kg, L4, L5,
+                                         check=False)
         if self.mode == "linear":
             return (linear_inverse_mm(pitch_rad, linear_fit(p), p, check=False),
                     linear_inverse_mm(roll_rad, linear_fit(r), r, check=False))
         if self.mode == "nominal":
             return inverse_mm(pitch_rad, p, check=False), inverse_mm(roll_rad, r, check=False)
-        s4, s5 = compensated_inverse_mm(pitch_rad, roll_rad, self.delta_r4_mm, self.delta_r5_mm, check=False)
+        s4, s5 = compensated_inverse_mm(pitch_rad, roll_rad, self.delta_r4_mm, self.delta_r5_mm, L4, L5, check=False)
         if self.mode == "extended":
             s4, s5 = s4 + self.offset_stroke4_mm, s5 + self.offset_stroke5_mm
         return s4, s5
 
-    def check_targets(self, targets_rad) -> None:
-        """Refuse (ValueError) any target beyond ±5° or whose command leaves the stroke range."""
+    def check_targets(self, targets_rad, plant: PlantParams) -> None:
+        """Refuse (ValueError) any target beyond ±5° or whose command on ``plant`` leaves the stroke range."""
         t = np.asarray(targets_rad, dtype=float).reshape(-1, 2)
         bad = np.abs(t) > ANGLE_LIMIT_RAD + 1e-12
         if np.any(bad):
@@ -94,7 +97,7 @@ class Controller:
             raise ValueError(f"target {np.degrees(t[i]).round(4).tolist()} deg is beyond ±5 deg")
         payloads = (0.0, 2500.0) if self.mode == "load_aware" else (0.0,)
         for payload in payloads:
-            self._check_commands(t, *self.commands_mm(t[:, 0], t[:, 1], payload))
+            self._check_commands(t, *self.commands_mm(t[:, 0], t[:, 1], plant, payload))
 
     def _check_commands(self, t, s4, s5) -> None:
         for s, layer in ((s4, "pitch"), (s5, "roll")):
@@ -106,9 +109,12 @@ class Controller:
                 i = int(np.argmax(np.maximum(g.s_min_mm - s_arr, s_arr - g.s_max_mm)))
                 raise ValueError(f"target {np.degrees(t[i]).round(4).tolist()} deg: {exc}") from None
 
-    def fmu_parameters(self) -> dict:
+    def fmu_parameters(self, plant: PlantParams) -> dict:
+        """Compensator FMU parameters for driving ``plant``: the groove spacings are design dimensions, so the
+        controller uses the ones the table is built with."""
         d = asdict(self)
         d["mode"] = CONTROLLERS[self.mode]
+        d["L4_mm"], d["L5_mm"] = plant.L4_mm, plant.L5_mm
         return d
 
 
@@ -149,8 +155,7 @@ class TwinSession:
         self.faults = faults if faults is not None else []   # pending Fault objects, sorted by time (shared)
         params = {
             "table": {k: v for k, v in asdict(plant).items()},
-            # the groove spacings are design dimensions: the controller uses the ones the table is built with
-            "compensator": {**controller.fmu_parameters(), "L4_mm": plant.L4_mm, "L5_mm": plant.L5_mm},
+            "compensator": controller.fmu_parameters(plant),
         }
         self.master = Master(read_ssp(ssp), step_s=run["step_s"], order=ORDER, parameters=params,
                              start_time_s=0.0)
@@ -194,16 +199,13 @@ class TwinSession:
         values = m.values
         i0, i1 = self._meas
         stop = self.stop
-        l1, l2, l3, l4 = self._len
-        limit = self.divergence_mm
         for k in range(self.max_steps):
             if stop.requested:
                 raise KeyboardInterrupt
             self.step_with_faults()
             self._buf[k, 0] = values[i0]
             self._buf[k, 1] = values[i1]
-            if abs(values[l1] - values[l2]) > limit or abs(values[l3] - values[l4]) > limit:
-                self._pair_fault()
+            self.check_pairs()
             if self._detector.update(values):
                 settled = True
                 break
