@@ -122,10 +122,29 @@ def cmd_design(args) -> int:
     return EXIT_OK
 
 
+def _write_error(exc: OSError, target) -> str:
+    """A one-line message for an OSError while writing (full disk, read-only folder, no permission)."""
+    import errno
+
+    where = exc.filename or target
+    if exc.errno == errno.ENOSPC:
+        return f"no space left on device while writing {where}"
+    if exc.errno == errno.EROFS:
+        return f"cannot write {where}: read-only file system"
+    return f"cannot write {where}: {exc.strerror or exc}"
+
+
 def cmd_fmu_build(args) -> int:
     from .fmu.build import build_all
 
-    paths = build_all(Path(args.out))
+    notes: list[str] = []
+    try:
+        paths = build_all(Path(args.out), notes)
+    except OSError as exc:
+        print(f"twin: error: {_write_error(exc, args.out)}", file=sys.stderr)
+        return EXIT_FAIL
+    for note in notes:
+        print(f"twin: {note}", file=sys.stderr)
     if args.json:
         _print_json({k: str(v) for k, v in paths.items()})
     else:

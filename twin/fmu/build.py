@@ -2,11 +2,18 @@
 
 Each FMU carries, in its resources, its slave module, the adapter ``hltst_fmu_base_<model>`` and a numpy-only
 copy of the model core as the package ``hltst_core_<model>`` (module names unique per FMU: see
-``stage_fmu_sources``), so it runs where this project is not installed. The host must provide a Python
-interpreter with numpy (SPEC §12).
+``stage_fmu_sources``), so it runs where this project is not installed. Its linux64 binary is our native loader
+(``native.py``), which starts a Python runtime with numpy in any FMI host.
+
+Builds are atomic and serialised: everything is built into a temporary folder beside the target and renamed
+into place, under an exclusive lock (``flock`` on ``<out>/.build.lock``), so concurrent builds into one folder
+neither fail nor leave a half-written FMU.
 """
 from __future__ import annotations
 
+import contextlib
+import fcntl
+import json
 import os
 import shutil
 import subprocess
@@ -15,6 +22,7 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
+from .native import WIN64_NOTE, compile_loader, install_loader
 from .reproducible import repack_fmu
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -75,27 +83,61 @@ def _forget_build_modules(specs) -> None:
             del sys.modules[mod]
 
 
-def build_fmus(out_dir: Path) -> dict[str, Path]:
+LOCK_NAME = ".build.lock"
+_OSERROR = "HLTST_BUILD_OSERROR "
+
+
+@contextlib.contextmanager
+def build_lock(out_dir: Path):
+    """Hold the exclusive build lock of ``out_dir`` (created if needed); blocks while another build holds it."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fd = os.open(out_dir / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
+
+
+def build_fmus(out_dir: Path, notes: list[str] | None = None) -> dict[str, Path]:
     """Build SwingTable.fmu, Compensator.fmu and HydraulicCylinder.fmu into ``out_dir``; returns name → path.
 
     The build runs in a fresh Python process: pythonfmu's builder imports the slaves, and a process that has
     already run FMUs has the FMUs' own copy of pythonfmu (without binaries) and their slave modules imported.
-    The repacked archives are byte-identical for identical sources.
+    The repacked archives are byte-identical for identical sources. Not atomic by itself: see ``build_all``.
+    An OSError of the build (full disk, read-only folder) is raised as such.
     """
     out_dir = Path(out_dir).resolve()
     code = "import sys; from twin.fmu.build import _build_here; _build_here(sys.argv[1])"
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
     proc = subprocess.run([sys.executable, "-c", code, str(out_dir)], capture_output=True, text=True, env=env)
+    lines = proc.stdout.splitlines()
+    for line in lines:
+        if line.startswith(_OSERROR):
+            err, strerror, filename = json.loads(line[len(_OSERROR):])
+            raise OSError(err, strerror, filename)
     if proc.returncode != 0:
         raise RuntimeError(f"building the FMUs failed:\n{proc.stderr[-4000:]}")
+    if notes is not None:
+        notes.extend(line[6:] for line in lines if line.startswith("NOTE: "))
     return {spec.model: out_dir / f"{spec.model}.fmu" for spec in FMUS}
 
 
 def _build_here(out_dir) -> None:
+    try:
+        for note in _build_fmus_here(Path(out_dir)):
+            print("NOTE: " + note)
+    except OSError as exc:
+        print(_OSERROR + json.dumps([exc.errno, exc.strerror, None if exc.filename is None else str(exc.filename)]))
+        sys.exit(3)
+
+
+def _build_fmus_here(out_dir: Path) -> list[str]:
     from pythonfmu.builder import FmuBuilder
 
-    out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    loader, note = compile_loader()
     with tempfile.TemporaryDirectory(prefix="hltst_fmu_") as tmpd:
         tmp = Path(tmpd)
         old_path = list(sys.path)
@@ -105,16 +147,35 @@ def _build_here(out_dir) -> None:
                 sys.path.insert(0, str(script.parent))
                 path = FmuBuilder.build_FMU(script, dest=out_dir / f"{spec.model}.fmu", project_files=project,
                                             canGetAndSetFMUstate=True, canSerializeFMUstate=True)
-                repack_fmu(Path(path))
+                repack_fmu(Path(path), None if loader is None else
+                           (lambda entries, model=spec.model: install_loader(entries, model, loader)))
         finally:
             sys.path[:] = old_path
             _forget_build_modules(FMUS)
+    return [note, WIN64_NOTE]
 
 
-def build_all(out_dir: Path) -> dict[str, Path]:
-    """Build the three FMUs and ``HLTST.ssp`` (with the default parameter bindings) into ``out_dir``."""
+def build_into(out_dir: Path, notes: list[str] | None = None) -> dict[str, Path]:
+    """Build the three FMUs and ``HLTST.ssp`` in a temporary folder inside ``out_dir`` and rename each into
+    place. The caller holds ``build_lock(out_dir)``. On any error nothing in ``out_dir`` has changed."""
     from .ssp import write_ssp
 
-    paths = build_fmus(out_dir)
-    paths["HLTST"] = write_ssp(Path(out_dir) / "HLTST.ssp", paths)
-    return paths
+    out_dir = Path(out_dir).resolve()
+    tmp = Path(tempfile.mkdtemp(prefix=".build-", dir=out_dir))
+    try:
+        paths = build_fmus(tmp, notes)
+        paths["HLTST"] = write_ssp(tmp / "HLTST.ssp", paths)
+        final = {}
+        for name, path in paths.items():
+            os.replace(path, out_dir / path.name)
+            final[name] = out_dir / path.name
+        return final
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def build_all(out_dir: Path, notes: list[str] | None = None) -> dict[str, Path]:
+    """Build the three FMUs and ``HLTST.ssp`` (with the default parameter bindings) into ``out_dir``, atomically
+    and under the folder's build lock; ``notes`` (if given) receives what the build says about its binaries."""
+    with build_lock(out_dir):
+        return build_into(out_dir, notes)

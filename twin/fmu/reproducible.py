@@ -19,11 +19,16 @@ _GUID_RE = re.compile(rb'guid="[^"]*"')
 _DATE_RE = re.compile(rb'generationDateAndTime="[^"]*"')
 
 
-def repack_fmu(path: Path) -> str:
-    """Rewrite the FMU at ``path`` reproducibly; returns its new GUID."""
+def repack_fmu(path: Path, transform=None) -> str:
+    """Rewrite the FMU at ``path`` reproducibly; returns its new GUID.
+
+    ``transform(entries)``, if given, may change the archive's files (name → bytes) in place first.
+    """
     path = Path(path)
     with zipfile.ZipFile(path) as z:
         entries = {i.filename: z.read(i) for i in z.infolist() if not i.is_dir()}
+    if transform is not None:
+        transform(entries)
     md = entries["modelDescription.xml"]
     md = _DATE_RE.sub(f'generationDateAndTime="{GENERATION_DATE}"'.encode(), md)
     h = hashlib.sha256()

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -20,7 +21,8 @@ from ..core.kinematics import (check_stroke_range, compensated_inverse_mm, inver
                                load_aware_inverse_mm)
 from ..cosim.master import Master, SettleDetector
 from ..cosim.ssp import read_ssp
-from ..fmu.build import CORE, CORE_MODULES, FMU_SRC, ROOT, build_all
+from ..fmu.build import CORE, CORE_MODULES, FMU_SRC, ROOT, build_into, build_lock
+from ..fmu.native import NATIVE_SOURCES
 from ..fmu.ssp import CYLINDERS
 from .faults import FaultDetected
 from .scenario import CONTROLLERS
@@ -32,22 +34,29 @@ DEFAULT_BUILD_DIR = ROOT / "build" / "fmu"
 def _source_hash() -> str:
     h = hashlib.sha256()
     for f in sorted(FMU_SRC.glob("*.py")) + [CORE / m for m in CORE_MODULES] + \
-            sorted((ROOT / "twin" / "fmu").glob("*.py")):
+            sorted((ROOT / "twin" / "fmu").glob("*.py")) + list(NATIVE_SOURCES):
         h.update(f.name.encode() + f.read_bytes())
     return h.hexdigest()
 
 
 def ensure_fmus(build_dir: Path = DEFAULT_BUILD_DIR) -> dict[str, Path]:
-    """Build the FMUs and HLTST.ssp unless ``build_dir`` already holds a build of the current sources."""
+    """Build the FMUs and HLTST.ssp unless ``build_dir`` already holds a build of the current sources.
+
+    Under the folder's build lock: of two processes starting on a fresh checkout, one builds (atomically) and
+    the other waits, then finds the stamp of the same sources and reuses that build.
+    """
     build_dir = Path(build_dir)
     stamp = build_dir / ".source-hash"
     want = _source_hash()
     names = ("SwingTable", "Compensator", "HydraulicCylinder", "HLTST")
     paths = {n: build_dir / (f"{n}.ssp" if n == "HLTST" else f"{n}.fmu") for n in names}
-    if stamp.exists() and stamp.read_text() == want and all(p.exists() for p in paths.values()):
-        return paths
-    paths = build_all(build_dir)
-    stamp.write_text(want)
+    with build_lock(build_dir):
+        if stamp.exists() and stamp.read_text() == want and all(p.exists() for p in paths.values()):
+            return paths
+        paths = build_into(build_dir)
+        tmp = stamp.with_name(stamp.name + ".tmp")
+        tmp.write_text(want)
+        os.replace(tmp, stamp)
     return paths
 
 
