@@ -100,6 +100,17 @@ def build_lock(out_dir: Path):
         os.close(fd)  # releases the lock
 
 
+@contextlib.contextmanager
+def _naming(path: Path):
+    """An OSError without a file name (zipfile's writes) gets ``path``, the file being written."""
+    try:
+        yield
+    except OSError as exc:
+        if exc.filename is None:
+            exc.filename = str(path)
+        raise
+
+
 def build_fmus(out_dir: Path, notes: list[str] | None = None) -> dict[str, Path]:
     """Build SwingTable.fmu, Compensator.fmu and HydraulicCylinder.fmu into ``out_dir``; returns name → path.
 
@@ -145,10 +156,12 @@ def _build_fmus_here(out_dir: Path) -> list[str]:
             for spec in FMUS:
                 script, project = stage_fmu_sources(tmp, spec)
                 sys.path.insert(0, str(script.parent))
-                path = FmuBuilder.build_FMU(script, dest=out_dir / f"{spec.model}.fmu", project_files=project,
-                                            canGetAndSetFMUstate=True, canSerializeFMUstate=True)
-                repack_fmu(Path(path), None if loader is None else
-                           (lambda entries, model=spec.model: install_loader(entries, model, loader)))
+                target = out_dir / f"{spec.model}.fmu"
+                with _naming(target):
+                    path = FmuBuilder.build_FMU(script, dest=target, project_files=project,
+                                                canGetAndSetFMUstate=True, canSerializeFMUstate=True)
+                    repack_fmu(Path(path), None if loader is None else
+                               (lambda entries, model=spec.model: install_loader(entries, model, loader)))
         finally:
             sys.path[:] = old_path
             _forget_build_modules(FMUS)
@@ -164,12 +177,17 @@ def build_into(out_dir: Path, notes: list[str] | None = None) -> dict[str, Path]
     tmp = Path(tempfile.mkdtemp(prefix=".build-", dir=out_dir))
     try:
         paths = build_fmus(tmp, notes)
-        paths["HLTST"] = write_ssp(tmp / "HLTST.ssp", paths)
+        with _naming(tmp / "HLTST.ssp"):
+            paths["HLTST"] = write_ssp(tmp / "HLTST.ssp", paths)
         final = {}
         for name, path in paths.items():
             os.replace(path, out_dir / path.name)
             final[name] = out_dir / path.name
         return final
+    except OSError as exc:  # name the file the user asked for, not its temporary twin
+        if exc.filename is not None and str(exc.filename).startswith(str(tmp) + os.sep):
+            exc.filename = str(out_dir / Path(exc.filename).relative_to(tmp))
+        raise
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
