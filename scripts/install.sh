@@ -1,12 +1,19 @@
 #!/usr/bin/env bash
 # Installs everything hltst-twin needs on a fresh machine, from this repository's own files.
 # - Debian's libtbb12 for ecospy (the independent FMI master used by the tests), when apt-get is usable;
+# - gcc when there is no C compiler (for the FMUs' native loader), likewise;
 # - the package itself with its test extra (pyproject.toml pins the FMI, MCAP and Rerun versions).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = "0" ] && ! ldconfig -p 2>/dev/null | grep -q libtbb.so.12; then
   apt-get update -qq >/dev/null 2>&1 || true
   DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libtbb12 >/dev/null 2>&1 || echo "install.sh: could not install libtbb12 (ecospy tests will fail)" >&2
+fi
+# a C compiler for the FMUs' native loader (twin/fmu/native/fmu_loader.c); without one, twin fmu build keeps
+# pythonfmu's binary, which runs only inside a Python host
+if ! command -v cc >/dev/null 2>&1 && command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = "0" ]; then
+  apt-get update -qq >/dev/null 2>&1 || true
+  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq gcc libc6-dev >/dev/null 2>&1 || echo "install.sh: could not install gcc (the FMUs will run only inside Python hosts)" >&2
 fi
 python3 -m pip install -q --disable-pip-version-check -e ".[test]"
 # pyenv puts console scripts behind shims; make sure `twin` has one

@@ -283,3 +283,25 @@ def test_lookup_order_recorded_python_then_path_and_numpy_checked(host, unzipped
     plan = plan + [*init_lines("i"), "step i", f"out i {vrs(md)['length_mm']}", "run 20 0.001", "free i"]
     proc = run_host(host, plan, tmp_path, env={"PATH": f"{bindir}:/usr/bin:/bin", "HLTST_FMU_PYTHON": sys.executable})
     same_as_fmpy(proc, plan)
+
+
+def test_a_virtual_environment_is_started_as_itself(host, unzipped, tmp_path):
+    """HLTST_FMU_PYTHON = a venv's python: the interpreter started inside the host reads that venv's site-packages
+    (a .pth file there records the process id and sys.prefix of every interpreter that reads it)."""
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", "--system-site-packages", str(venv)], check=True)
+    (site,) = (venv / "lib").glob("python3*/site-packages")
+    mark = tmp_path / "mark.txt"
+    (site / "hltst_mark.pth").write_text(
+        f"import os, sys; open({str(mark)!r}, 'a').write('%d %s\\n' % (os.getpid(), sys.prefix))\n")
+    d, md = unzipped["HydraulicCylinder"]
+    plan = [f"load f {d} HydraulicCylinder", f"inst i f {md.guid}", *init_lines("i"), "step i",
+            f"out i {vrs(md)['length_mm']}", "run 20 0.001", "free i"]
+    path = tmp_path / "plan.txt"
+    path.write_text("\n".join(plan) + "\n")
+    proc = subprocess.Popen([str(host), str(path)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**EMPTY_ENV, "HLTST_FMU_PYTHON": str(venv / "bin" / "python")})
+    out, err = proc.communicate(timeout=120)
+    same_as_fmpy(subprocess.CompletedProcess(proc.args, proc.returncode, out, err), plan)
+    seen = dict(line.split(" ", 1) for line in mark.read_text().splitlines())
+    assert seen.get(str(proc.pid)) == str(venv), (proc.pid, seen)  # the host process itself, prefix = the venv
