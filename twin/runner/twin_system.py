@@ -50,8 +50,14 @@ def ensure_fmus(build_dir: Path = DEFAULT_BUILD_DIR) -> dict[str, Path]:
     want = _source_hash()
     names = ("SwingTable", "Compensator", "HydraulicCylinder", "HLTST")
     paths = {n: build_dir / (f"{n}.ssp" if n == "HLTST" else f"{n}.fmu") for n in names}
+
+    def current() -> bool:  # the stamp is written last, after every file is in place
+        return stamp.exists() and stamp.read_text() == want and all(p.exists() for p in paths.values())
+
+    if current():  # no lock needed (and none taken: a read-only checkout with a build works)
+        return paths
     with build_lock(build_dir):
-        if stamp.exists() and stamp.read_text() == want and all(p.exists() for p in paths.values()):
+        if current():  # another process built the same sources while this one waited
             return paths
         paths = build_into(build_dir)
         tmp = stamp.with_name(stamp.name + ".tmp")
