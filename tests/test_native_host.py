@@ -15,6 +15,7 @@ from twin.cosim.ssp import read_ssp
 
 ROOT = Path(__file__).resolve().parents[1]
 HOST_SRC = ROOT / "tests" / "native_host" / "fmi2_host.c"
+PARALLEL_SRC = ROOT / "tests" / "native_host" / "parallel_host.c"
 FMI2_HEADERS = ROOT / "twin" / "fmu" / "native" / "fmi2"
 EMPTY_ENV = {"PATH": "/usr/bin:/bin"}
 ORDER = ["compensator", "cyl_pitch_1", "cyl_pitch_2", "cyl_roll_1", "cyl_roll_2", "table"]
@@ -305,3 +306,16 @@ def test_a_virtual_environment_is_started_as_itself(host, unzipped, tmp_path):
     same_as_fmpy(subprocess.CompletedProcess(proc.args, proc.returncode, out, err), plan)
     seen = dict(line.split(" ", 1) for line in mark.read_text().splitlines())
     assert seen.get(str(proc.pid)) == str(venv), (proc.pid, seen)  # the host process itself, prefix = the venv
+
+
+def test_several_fmus_instantiated_at_once_from_threads(unzipped, tmp_path):
+    """Three FMUs (three copies of the loader) instantiated at the same moment from three threads: Python is
+    started once, every instance runs 1000 steps, the host exits with status 0 (repeated)."""
+    exe = tmp_path / "parallel_host"
+    subprocess.run(["cc", "-O1", "-Wall", "-I", str(FMI2_HEADERS), "-o", str(exe), str(PARALLEL_SRC), "-ldl",
+                    "-lpthread"], check=True, capture_output=True, text=True)
+    args = [str(x) for name in MODELS for x in (unzipped[name][0], name, unzipped[name][1].guid)]
+    for _ in range(3):
+        proc = subprocess.run([str(exe), *args], capture_output=True, text=True, env=EMPTY_ENV, timeout=300)
+        assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+        assert sorted(proc.stdout.split("\n")[:-1]) == sorted(f"{name} ok" for name in MODELS)

@@ -39,6 +39,7 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/file.h>
 #include <sys/stat.h>
 #include <sys/wait.h>
 #include <time.h>
@@ -307,6 +308,10 @@ static int probe_python(const char *python, Probe *p, char *why, size_t wcap) {
 
 /* ---- starting the interpreter ------------------------------------------------------------------------------- */
 
+/* Returns 0 when the interpreter runs; -1 when its libpython could not be loaded (another candidate may be tried);
+ * -2 when the libpython is loaded (its symbols are global now) but the interpreter did not start: then no other
+ * candidate's libpython may be loaded beside it. */
+
 #define PYSYM(handle, name) ((__typeof__(&name))dlsym(handle, #name))
 
 static int start_python(const char *python, const Probe *p, char *why, size_t wcap) {
@@ -324,7 +329,7 @@ static int start_python(const char *python, const Probe *p, char *why, size_t wc
     __typeof__(&PyEval_SaveThread) save_thread = PYSYM(lib, PyEval_SaveThread);
     if (!is_init || !init_config || !set_string || !initialize || !clear || !failed || !save_thread) {
         snprintf(why, wcap, "%s lacks the Python initialisation API", p->libpython);
-        return -1;
+        return -2;
     }
     if (is_init()) return 0;
     PyConfig config;
@@ -338,7 +343,7 @@ static int start_python(const char *python, const Probe *p, char *why, size_t wc
     if (failed(st)) {
         snprintf(why, wcap, "starting the interpreter failed: %s%s%s", st.func ? st.func : "",
                  st.func ? ": " : "", st.err_msg ? st.err_msg : "unknown error");
-        return -1;
+        return -2;
     }
     save_thread(); /* release the GIL: pythonfmu takes it with PyGILState_Ensure on every call */
     return 0;
@@ -412,7 +417,7 @@ static int ensure_ready(char *msg, size_t cap) {
         }
         int ok = -1;
         Probe probe;
-        for (int i = 0; i < n && ok != 0; i++) {
+        for (int i = 0; i < n && ok != 0 && ok != -2; i++) {
             ok = probe_python(cand[i], &probe, why, sizeof why);
             if (ok == 0) ok = start_python(cand[i], &probe, why, sizeof why);
             if (ok != 0) appendf(tried, sizeof tried, "%s%s %s: %s", tried[0] ? "; " : "", label[i], cand[i], why);
@@ -447,7 +452,15 @@ EXPORT fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, 
     char msg[MSG_MAX];
     msg[0] = '\0';
     pthread_mutex_lock(&g_lock);
+    /* Several FMUs (several copies of this loader, each with its own statics) may start Python at once from
+     * different threads: serialise that with flock on the host executable, which every copy opens alike
+     * (a lock per open file, released when closed or when the process ends; read access is enough). */
+    int exe = g_pythonfmu ? -1 : open("/proc/self/exe", O_RDONLY | O_CLOEXEC);
+    if (exe >= 0)
+        while (flock(exe, LOCK_EX) != 0 && errno == EINTR) {
+        }
     int rc = ensure_ready(msg, sizeof msg);
+    if (exe >= 0) close(exe);
     fmi2InstantiateTYPE *inst = g_fwd.Instantiate;
     pthread_mutex_unlock(&g_lock);
     if (rc != 0) {
