@@ -41,6 +41,8 @@ def unzipped(fmus, tmp_path_factory):
     for name in MODELS:
         d = base / name
         extract(str(fmus[name]), str(d))
+        if not (d / "binaries" / "linux64" / f"{name}.pythonfmu.so").exists():
+            pytest.skip("the FMUs were built without the native loader (no Python headers at build time)")
         out[name] = (d, read_model_description(str(fmus[name])))
     return out
 

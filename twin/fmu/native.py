@@ -41,7 +41,8 @@ def compile_loader() -> tuple[bytes | None, str]:
     """
     cc = compiler()
     if cc is None:
-        return None, "linux64: no C compiler (cc) found: pythonfmu's binary kept; it runs only inside a Python host"
+        return None, (f"linux64: no C compiler ({os.environ.get('CC') or 'cc'}) found: pythonfmu's binary kept; it "
+                      "runs only inside a Python host")
     include = sysconfig.get_paths()["include"]
     if not (Path(include) / "Python.h").exists():
         return None, (f"linux64: no Python.h in {include} (install the Python development headers): pythonfmu's "
