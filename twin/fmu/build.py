@@ -170,7 +170,8 @@ def _build_fmus_here(out_dir: Path) -> list[str]:
 
 def build_into(out_dir: Path, notes: list[str] | None = None) -> dict[str, Path]:
     """Build the three FMUs and ``HLTST.ssp`` in a temporary folder inside ``out_dir`` and rename each into
-    place. The caller holds ``build_lock(out_dir)``. On any error nothing in ``out_dir`` has changed."""
+    place (same folder: each rename is atomic). The caller holds ``build_lock(out_dir)``. An error before the
+    renames (a full disk, a failed build) leaves ``out_dir`` unchanged; the temporary folder is always removed."""
     from .ssp import write_ssp
 
     out_dir = Path(out_dir).resolve()
