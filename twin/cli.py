@@ -274,6 +274,191 @@ def cmd_bench(args) -> int:
     return EXIT_OK
 
 
+# -- issue 16: the twin beside a real table (twin commands, twin validate, twin shadow) -------------------------
+def _table_model(args):
+    from .runner.identified import IdentifiedError, TableModel
+
+    if args.identified and (args.delta_r4 is not None or args.delta_r5 is not None):
+        raise BadInput("give --identified or --delta-r4/--delta-r5, not both")
+    if args.identified:
+        try:
+            return TableModel.from_identification(Path(args.identified))
+        except IdentifiedError as exc:
+            raise BadInput(str(exc)) from None
+    import math
+
+    values = {}
+    for key in ("delta_r4", "delta_r5"):
+        v = getattr(args, key)
+        if v is not None and not (math.isfinite(v) and abs(v) <= 5.0):
+            raise BadInput(f"--{key.replace('_', '-')}: {v!r} must be a finite side difference within ±5 mm")
+        values[f"{key}_mm"] = float(v or 0.0)
+    return TableModel(**values)
+
+
+def cmd_commands(args) -> int:
+    import math
+
+    import numpy as np
+
+    from .runner.commands import COLUMNS, command_rows, csv_cells, load_targets_csv
+    from .runner.data import DataError
+
+    given = [args.targets is not None, args.design is not None, args.pitch is not None or args.roll is not None]
+    if sum(given) != 1:
+        raise BadInput("give exactly one of --targets FILE, --design N, or --pitch DEG --roll DEG")
+    if args.csv and args.json:
+        raise BadInput("give --csv OUT or --json, not both")
+    if not (math.isfinite(args.payload) and 0.0 <= args.payload <= 1e5):
+        raise BadInput(f"--payload: {args.payload!r} must be a finite mass in [0, 100000] kg")
+    model = _table_model(args)
+    if args.targets is not None:
+        try:
+            targets = load_targets_csv(Path(args.targets))
+        except DataError as exc:
+            raise BadInput(str(exc)) from None
+    elif args.design is not None:
+        from .runner.campaign import design_targets_deg
+
+        try:
+            targets = design_targets_deg(args.design)[0]
+        except ValueError as exc:
+            raise BadInput(f"--design: {exc}") from None
+    else:
+        if args.pitch is None or args.roll is None:
+            raise BadInput("--pitch and --roll go together")
+        if not (math.isfinite(args.pitch) and math.isfinite(args.roll)):
+            raise BadInput("--pitch/--roll must be finite numbers")
+        targets = np.array([[args.pitch, args.roll]])
+    rows = command_rows(targets, model, args.mode, args.payload)
+    refused = sum(r["status"] != "ok" for r in rows)
+    if args.json:
+        _print_json({"mode": args.mode, "payload_kg": args.payload, "model": model.as_dict(), "targets": rows,
+                     "refused": refused})
+    elif args.csv:
+        from .runner.outfiles import atomic_write_csv
+
+        atomic_write_csv(Path(args.csv), list(COLUMNS), [csv_cells(r) for r in rows])
+        print(f"wrote {len(rows)} targets ({refused} refused) to {args.csv}")
+    else:
+        print(",".join(COLUMNS))
+        for r in rows:
+            print(",".join(str(c) for c in csv_cells(r)))
+    for r in rows:
+        if r["status"] != "ok":
+            print(f"twin: target {r['target']} ({r['target_pitch_deg']:+g}, {r['target_roll_deg']:+g}) deg refused: "
+                  f"{r['reason']}", file=sys.stderr)
+    return EXIT_OK
+
+
+def cmd_validate(args) -> int:
+    from .runner.data import DataError
+    from .runner.validate import human_text, load_measured_csv, run_validate
+
+    if args.bootstrap < 0 or args.bootstrap > 200000:
+        raise BadInput(f"--bootstrap: {args.bootstrap} must be in [0, 200000]")
+    try:
+        rows = load_measured_csv(Path(args.measured))
+    except DataError as exc:
+        raise BadInput(str(exc)) from None
+    result = run_validate(rows, args.baseline, args.bootstrap, args.seed, Path(args.out) if args.out else None)
+    if args.json:
+        _print_json(result)
+    else:
+        print("\n".join(human_text(result)))
+        if args.out:
+            print(f"wrote {args.out}/validation.json and {len(result['figures'])} figures")
+    return EXIT_OK
+
+
+def cmd_shadow(args) -> int:
+    from .runner.data import DataError
+    from .runner.shadow import ShadowSettings, human_text, read_record, record_from_log, run_shadow, write_record
+
+    if args.export_record:
+        if args.record or args.identified:
+            raise BadInput("--export-record LOG.mcap OUT takes no RECORD or --identified")
+        log, out = (Path(p) for p in args.export_record)
+        if out.resolve() == log.resolve():
+            raise BadInput("--export-record: OUT must be a new file, not the log itself")
+        if args.rate is not None and not args.rate >= 10.0:
+            raise BadInput(f"--rate: {args.rate!r} Hz; a record needs >= 10 Hz")
+        try:
+            rec = record_from_log(log, args.rate)
+        except DataError as exc:
+            raise BadInput(str(exc)) from None
+        write_record(out, rec)
+        print(f"wrote {rec.n} samples at {1.0 / rec.step_s:.4g} Hz to {out}")
+        return EXIT_OK
+    if not args.record:
+        raise BadInput("give a RECORD.(csv|mcap), or --export-record LOG.mcap OUT.csv")
+    settings = ShadowSettings(args.drift_mm, args.window, args.settle_tol_mm, args.dwell_s, args.block_s)
+    try:
+        settings.check()
+    except ValueError as exc:
+        raise BadInput(str(exc)) from None
+    args.delta_r4 = args.delta_r5 = None
+    model = _table_model(args)
+    try:
+        rec = read_record(Path(args.record))
+    except DataError as exc:
+        raise BadInput(str(exc)) from None
+    from .runner.twin_system import ensure_fmus
+
+    result = run_shadow(rec, model, settings, Path(args.out) if args.out else None, ensure_fmus()["SwingTable"],
+                        reference_given=bool(args.identified))
+    if args.json:
+        _print_json(result)
+    else:
+        print("\n".join(human_text(result)))
+        if args.out:
+            print(f"wrote {', '.join(result['files'])} to {args.out}")
+    return EXIT_OK
+
+
+def _add_twin_beside_table_parsers(sub) -> None:
+    from .runner.scenario import CONTROLLERS
+
+    c = sub.add_parser("commands", help="cylinder set points for a real table's controller, per target pose")
+    c.add_argument("--targets", metavar="FILE", help="CSV with columns pitch_deg,roll_deg")
+    c.add_argument("--design", type=int, metavar="N", help="the uniform design U_N(N^2) over ±5 deg")
+    c.add_argument("--pitch", type=float, metavar="DEG")
+    c.add_argument("--roll", type=float, metavar="DEG")
+    c.add_argument("--identified", metavar="identification.json", help="written by twin identify --out DIR")
+    c.add_argument("--delta-r4", type=float, metavar="MM", help="side difference Δr4 (instead of --identified)")
+    c.add_argument("--delta-r5", type=float, metavar="MM", help="side difference Δr5 (instead of --identified)")
+    c.add_argument("--mode", choices=list(CONTROLLERS), default="compensated")
+    c.add_argument("--payload", type=float, default=0.0, metavar="KG", help="payload for load_aware (default 0)")
+    c.add_argument("--csv", metavar="OUT", help="write the set points as CSV here")
+    c.add_argument("--json", action="store_true")
+    c.set_defaults(func=cmd_commands)
+
+    v = sub.add_parser("validate", help="the campaign's validation report from a real table's measured poses")
+    v.add_argument("measured", metavar="MEASURED.csv")
+    v.add_argument("--out", default=None, help="write validation.json and the figures here")
+    v.add_argument("--json", action="store_true")
+    v.add_argument("--baseline", default="linear", help="controller the reductions compare against (default linear)")
+    v.add_argument("--seed", type=int, default=0, help="bootstrap seed (default 0)")
+    v.add_argument("--bootstrap", type=int, default=2000, metavar="N", help="bootstrap replicates (default 2000)")
+    v.set_defaults(func=cmd_validate)
+
+    s = sub.add_parser("shadow", help="run the twin beside a real table's record: residuals, Δr tracking, drift")
+    s.add_argument("record", nargs="?", metavar="RECORD.(csv|mcap)")
+    s.add_argument("--identified", metavar="identification.json", help="written by twin identify --out DIR")
+    s.add_argument("--out", default=None, help="write shadow.json, shadow.mcap, shadow.rrd, shadow.png here")
+    s.add_argument("--json", action="store_true")
+    s.add_argument("--drift-mm", type=float, default=0.02, help="drift threshold beyond the 95%% CI [mm] (0.02)")
+    s.add_argument("--window", type=int, default=8, metavar="N", help="settled poses per estimate (default 8)")
+    s.add_argument("--settle-tol-mm", type=float, default=0.02, help="stroke band of a settled pose [mm] (0.02)")
+    s.add_argument("--dwell-s", type=float, default=0.2, help="minimum duration of a settled pose [s] (0.2)")
+    s.add_argument("--block-s", type=float, default=5.0, help="residual statistics per block of this length [s]")
+    s.add_argument("--export-record", nargs=2, metavar=("LOG.mcap", "OUT"),
+                   help="export a twin run's log as a record (OUT .csv or .mcap) and exit")
+    s.add_argument("--rate", type=float, default=None, metavar="HZ", help="with --export-record: decimate to HZ")
+    s.set_defaults(func=cmd_shadow)
+# -- end of issue 16 block -------------------------------------------------------------------------------------
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .core.geometry import PITCH, ROLL
 
@@ -355,6 +540,7 @@ def build_parser() -> argparse.ArgumentParser:
     fb.add_argument("--out", default="build/fmu", help="output folder (default build/fmu)")
     fb.add_argument("--json", action="store_true")
     fb.set_defaults(func=cmd_fmu_build)
+    _add_twin_beside_table_parsers(sub)   # issue 16
     return p
 
 

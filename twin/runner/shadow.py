@@ -1,0 +1,481 @@
+"""`twin shadow`: the twin beside a recorded time series of a real table.
+
+A record holds, at a constant sample rate ≥ 10 Hz, the four actual cylinder lengths, the payload and the
+inclinometer reading (``RECORD_COLUMNS``), as CSV or as MCAP (topic ``/record``, protobuf ``hltst.TableRecord``,
+``RECORD_PROTO``). The recorded strokes and payload drive the SwingTable FMU through our master, one FMU step
+per sample at the record's rate, with the identified table model as its parameters and a noise-free
+inclinometer: its reading is the twin's prediction. Residuals (measured − predicted) per axis, their bias and
+RMSE overall and per time block; settled poses, Δr4/Δr5 re-estimated over a sliding window of them, drift events
+(``twin.core.tracking``). The prediction is logged beside the measurement to ``shadow.mcap``
+(/fmu/table: the FMU's own signals; /fmu/shadow: measured, predicted and residual angles) and to ``shadow.rrd``
+(Rerun: /shadow/<axis>/{measured,predicted,residual}_deg overlaid in one view per axis).
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..core.geometry import END_STOP_MARGIN_MM, G_M_PER_S2, LAYERS
+from ..core.tracking import DriftTracker, fit_side_differences, pose_rows, poses_from_record, t95
+from .data import DataError
+from .identified import TableModel
+
+LENGTHS = ("len_pitch_side1_mm", "len_pitch_side2_mm", "len_roll_side1_mm", "len_roll_side2_mm")
+RECORD_COLUMNS = ("time_s", *LENGTHS, "payload_kg", "pitch_measured_deg", "roll_measured_deg")
+RECORD_TOPIC = "/record"
+RECORD_MESSAGE = "TableRecord"
+RECORD_PACKAGE = "hltst"
+RECORD_PROTO = """syntax = "proto3";
+
+package hltst;
+
+// One sample of a real table's record (twin shadow). log_time = publish_time = time_s in ns.
+message TableRecord {
+  double time_s = 1;              // [s] sample time, constant rate >= 10 Hz
+  double len_pitch_side1_mm = 2;  // [mm] actual hinge-to-hinge length, pitch cylinder side 1
+  double len_pitch_side2_mm = 3;  // [mm] pitch cylinder side 2
+  double len_roll_side1_mm = 4;   // [mm] roll cylinder side 1
+  double len_roll_side2_mm = 5;   // [mm] roll cylinder side 2
+  double payload_kg = 6;          // [kg] payload on the table
+  double pitch_measured_deg = 7;  // [deg] inclinometer, pitch
+  double roll_measured_deg = 8;   // [deg] inclinometer, roll
+}
+"""
+SHADOW_FIELDS = ("pitch_measured_deg", "pitch_predicted_deg", "pitch_residual_deg", "roll_measured_deg",
+                 "roll_predicted_deg", "roll_residual_deg")
+MIN_RATE_HZ = 10.0
+
+
+@dataclass
+class Record:
+    """A record's samples; ``where[i]`` says where sample i came from ("FILE:LINE" or "FILE: message N")."""
+
+    time_s: np.ndarray
+    lengths_mm: np.ndarray       # (n, 4) in LENGTHS order
+    payload_kg: np.ndarray
+    pitch_measured_deg: np.ndarray
+    roll_measured_deg: np.ndarray
+    where: list = field(default_factory=list)
+    source: str = ""
+
+    @property
+    def n(self) -> int:
+        return len(self.time_s)
+
+    @property
+    def step_s(self) -> float:
+        return float((self.time_s[-1] - self.time_s[0]) / (self.n - 1))
+
+    def column(self, name: str) -> np.ndarray:
+        if name in LENGTHS:
+            return self.lengths_mm[:, LENGTHS.index(name)]
+        return getattr(self, name)
+
+    def table(self) -> np.ndarray:
+        return np.column_stack([self.column(c) for c in RECORD_COLUMNS])
+
+
+# -- reading and checking ------------------------------------------------------------------------------------
+def check_record(rec: Record) -> None:
+    """DataError naming the sample for: NaN/inf, non-increasing time, a rate that is not constant or < 10 Hz,
+    a stroke beyond the cylinders' end stops, a negative payload."""
+    if rec.n < 2:
+        raise DataError(f"{rec.source}: {rec.n} samples; a record needs at least 2")
+    for name in RECORD_COLUMNS:
+        v = rec.column(name)
+        bad = np.flatnonzero(~np.isfinite(v))
+        if bad.size:
+            raise DataError(f"{rec.where[bad[0]]}: {name}: {v[bad[0]]!r} is not a finite number")
+    dt = np.diff(rec.time_s)
+    bad = np.flatnonzero(dt <= 0)
+    if bad.size:
+        i = bad[0] + 1
+        raise DataError(f"{rec.where[i]}: time_s: {rec.time_s[i]!r} s does not increase (previous sample "
+                        f"{rec.time_s[i - 1]!r} s)")
+    step = rec.step_s
+    bad = np.flatnonzero(np.abs(dt - step) > 1e-3 * step + 1e-9)
+    if bad.size:
+        i = bad[0] + 1
+        raise DataError(f"{rec.where[i]}: time_s: interval {dt[bad[0]]:.6g} s differs from the record's mean "
+                        f"{step:.6g} s; the record must have a constant sample rate (resample it first)")
+    if step > 1.0 / MIN_RATE_HZ + 1e-9:
+        raise DataError(f"{rec.source}: sample rate {1.0 / step:.4g} Hz is below {MIN_RATE_HZ:g} Hz")
+    for j, name in enumerate(LENGTHS):
+        g = LAYERS["pitch" if "pitch" in name else "roll"]
+        lo, hi = g.s_min_mm - END_STOP_MARGIN_MM, g.s_max_mm + END_STOP_MARGIN_MM
+        v = rec.lengths_mm[:, j]
+        bad = np.flatnonzero((v < lo) | (v > hi))
+        if bad.size:
+            raise DataError(f"{rec.where[bad[0]]}: {name}: {v[bad[0]]:.4f} mm is outside the mechanism (end stops "
+                            f"[{lo:.1f}, {hi:.1f}] mm)")
+    bad = np.flatnonzero(rec.payload_kg < 0)
+    if bad.size:
+        raise DataError(f"{rec.where[bad[0]]}: payload_kg: {rec.payload_kg[bad[0]]!r} is negative")
+
+
+def _from_table(a: np.ndarray, where: list, source: str) -> Record:
+    return Record(a[:, 0].copy(), a[:, 1:5].copy(), a[:, 5].copy(), a[:, 6].copy(), a[:, 7].copy(), where, source)
+
+
+def read_record(path) -> Record:
+    """A record from CSV (columns ``RECORD_COLUMNS``) or MCAP (topic /record); checked (``check_record``)."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: no such file")
+    if path.suffix.lower() == ".mcap":
+        rec = _read_record_mcap(path)
+    else:
+        from .csvtable import read_csv_columns
+
+        cols, lines = read_csv_columns(path, RECORD_COLUMNS, finite=False)
+        rec = _from_table(np.column_stack([cols[c] for c in RECORD_COLUMNS]), [f"{path}:{n}" for n in lines],
+                          str(path))
+    check_record(rec)
+    return rec
+
+
+def _read_record_mcap(path: Path) -> Record:
+    from ..log.fastreader import readable
+    from ..log.replay import read_log
+
+    problem = readable(path)
+    if problem:
+        raise DataError(f"{path}: cannot read the record ({problem}); twin verify --recover repairs a damaged log")
+    try:
+        log = read_log(path)
+    except Exception as exc:
+        raise DataError(f"{path}: cannot decode: {type(exc).__name__}: {exc}") from None
+    chans = log.topic(RECORD_TOPIC)
+    if not chans:
+        if log.fmu("table") is not None:
+            raise DataError(f"{path}: a twin run's log, not a record: export it first with "
+                            f"twin shadow --export-record {path} OUT.csv")
+        raise DataError(f"{path}: no {RECORD_TOPIC} topic (schema {RECORD_PACKAGE}.{RECORD_MESSAGE}, see README)")
+    msgs = chans[0].messages
+    if not msgs:
+        raise DataError(f"{path}: {RECORD_TOPIC} holds no messages")
+    names = {f.name for f in msgs[0].DESCRIPTOR.fields}
+    missing = [c for c in RECORD_COLUMNS if c not in names]
+    if missing:
+        raise DataError(f"{path}: {RECORD_TOPIC}: message lacks field(s) {', '.join(missing)}")
+    a = np.array([[getattr(m, c) for c in RECORD_COLUMNS] for m in msgs], dtype=float)
+    return _from_table(a, [f"{path}: {RECORD_TOPIC} message {i + 1}" for i in range(len(msgs))], str(path))
+
+
+def write_record(path: Path, rec: Record) -> Path:
+    """Write a record as CSV or (suffix .mcap) MCAP, atomically."""
+    from .outfiles import atomic_write_csv, temp_path_for
+
+    path = Path(path)
+    if path.suffix.lower() != ".mcap":
+        rows = [[repr(float(v)) for v in row] for row in rec.table()]
+        return atomic_write_csv(path, list(RECORD_COLUMNS), rows)
+    from mcap.writer import CompressionType, Writer
+
+    from ..log.proto import RecordEncoder, file_descriptor, file_descriptor_set
+
+    tmp = temp_path_for(path)
+    enc = RecordEncoder(len(RECORD_COLUMNS))
+    try:
+        with open(tmp, "wb") as fh:
+            w = Writer(fh, compression=CompressionType.ZSTD)
+            w.start(profile="", library="hltst-twin")
+            sid = w.register_schema(f"{RECORD_PACKAGE}.{RECORD_MESSAGE}", "protobuf",
+                                    file_descriptor_set(file_descriptor(RECORD_MESSAGE, list(RECORD_COLUMNS),
+                                                                        package=RECORD_PACKAGE)))
+            cid = w.register_channel(RECORD_TOPIC, "protobuf", sid)
+            for i, row in enumerate(rec.table()):
+                t_ns = int(round(row[0] * 1e9))
+                w.add_message(cid, log_time=t_ns, data=enc.encode(row), publish_time=t_ns, sequence=i)
+            w.add_attachment(create_time=0, log_time=0, name="proto/hltst/TableRecord.proto",
+                             media_type="text/x-protobuf", data=RECORD_PROTO.encode())
+            w.finish()
+        tmp.replace(path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
+def record_from_log(log_path: Path, rate_hz: float | None = None) -> Record:
+    """A record from a twin run's MCAP log: actual cylinder lengths (/fmu/cyl_*.length_mm), the table's payload
+    input and inclinometer reading (/fmu/table), at the log's rate or decimated to ``rate_hz``."""
+    from ..fmu.ssp import CYLINDERS
+    from ..log.fastreader import readable
+    from ..log.replay import read_log
+
+    log_path = Path(log_path)
+    if not log_path.is_file():
+        raise DataError(f"{log_path}: no such file")
+    problem = readable(log_path)
+    if problem:
+        raise DataError(f"{log_path}: cannot read the log ({problem}); twin verify says why, --recover repairs it")
+    log = read_log(log_path)
+    table = log.fmu("table")
+    cyl = {c: log.fmu(c) for c in CYLINDERS}
+    if table is None or any(v is None for v in cyl.values()):
+        raise DataError(f"{log_path}: not a twin run's log (needs /fmu/table and /fmu/cyl_*)")
+    t = table.times_s
+    for c, ch in cyl.items():
+        if len(ch.times_ns) != len(t):
+            raise DataError(f"{log_path}: /fmu/{c} has {len(ch.times_ns)} messages, /fmu/table {len(t)}")
+    a = np.column_stack([t, *(cyl[c].columns["length_mm"] for c in ("cyl_pitch_1", "cyl_pitch_2", "cyl_roll_1",
+                                                                     "cyl_roll_2")),
+                         table.columns["payload_kg"], np.degrees(table.columns["pitch_measured_rad"]),
+                         np.degrees(table.columns["roll_measured_rad"])])
+    if rate_hz is not None:
+        step = float(np.median(np.diff(t)))
+        k = round(1.0 / (rate_hz * step))
+        if k < 1 or abs(k * step * rate_hz - 1.0) > 1e-6:
+            raise DataError(f"--rate {rate_hz:g} Hz: the log's rate {1 / step:g} Hz is not an integer multiple")
+        a = a[::k]
+    return _from_table(a, [f"{log_path}: sample {i + 1}" for i in range(len(a))], str(log_path))
+
+
+# -- the twin beside the record ------------------------------------------------------------------------------
+@dataclass
+class ShadowSettings:
+    drift_mm: float = 0.02
+    window: int = 8                 # settled poses per estimate
+    settle_tol_mm: float = 0.02
+    dwell_s: float = 0.2
+    block_s: float = 5.0            # residual statistics per block of this length
+
+    def check(self) -> None:
+        if not (self.drift_mm > 0 and math.isfinite(self.drift_mm)):
+            raise ValueError(f"--drift-mm must be > 0, got {self.drift_mm}")
+        if self.window < 2:
+            raise ValueError(f"--window must be >= 2 poses, got {self.window}")
+        if not self.settle_tol_mm > 0 or not self.dwell_s > 0 or not self.block_s > 0:
+            raise ValueError("--settle-tol-mm, --dwell-s and --block-s must be > 0")
+
+
+class _ShadowChannel:
+    """Master observer (after the MCAP logger): /fmu/shadow, one message per step with the measured, predicted
+    and residual angles [deg]."""
+
+    def __init__(self, logger, rec: Record, predicted: dict):
+        self.logger, self.rec, self.pred = logger, rec, predicted
+
+    def on_start(self, master):
+        from ..log.proto import RecordEncoder, file_descriptor, file_descriptor_set
+
+        w = self.logger.writer
+        sid = w.register_schema("hltst.fmu.Shadow", "protobuf",
+                                file_descriptor_set(file_descriptor("Shadow", list(SHADOW_FIELDS))))
+        self.cid = w.register_channel("/fmu/shadow", "protobuf", sid, {"instance": "shadow", "model": "Shadow"})
+        self.enc = RecordEncoder(len(SHADOW_FIELDS))
+        self._write(master)
+
+    def on_step(self, master):
+        self._write(master)
+
+    def _write(self, master):
+        k = master.step_index
+        p = math.degrees(master.values[self.pred["pitch"]])
+        r = math.degrees(master.values[self.pred["roll"]])
+        mp, mr = float(self.rec.pitch_measured_deg[k]), float(self.rec.roll_measured_deg[k])
+        t_ns = int(round((master.time_offset_s + master.time_s) * 1e9))
+        self.logger.writer.add_message(self.cid, log_time=t_ns, publish_time=t_ns, sequence=k,
+                                       data=self.enc.encode([mp, p, mp - p, mr, r, mr - r]))
+
+    def on_end(self, master, status):
+        pass
+
+
+def predict(rec: Record, model: TableModel, fmu_path: Path, mcap_path: Path | None = None,
+            meta: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Drive the SwingTable FMU with the record (one step per sample at the record's rate); returns its
+    inclinometer output [rad] per sample (noise-free: the twin's prediction). Logs to ``mcap_path`` if given."""
+    from ..cosim.master import Master
+    from ..cosim.ssp import Component, SystemDescription
+    from ..fmu.ssp import parameter_bindings
+
+    step = rec.step_s
+    params = parameter_bindings(model.plant_params())["table"]
+    params.update({name: float(rec.lengths_mm[0, j]) for j, name in enumerate(LENGTHS)})
+    params["payload_kg"] = float(rec.payload_kg[0])
+    system = SystemDescription("shadow", {"table": Component("table", Path(fmu_path), {})}, [], step)
+    master = Master(system, step_s=step, order=["table"], parameters={"table": params})
+    master.time_offset_s = float(rec.time_s[0])
+    ip, ir = master.index("table", "pitch_measured_rad"), master.index("table", "roll_measured_rad")
+    logger = None
+    if mcap_path is not None:
+        from ..log.mcap_log import McapLogger
+
+        artifacts = {"SwingTable.fmu": (Path(fmu_path).read_bytes(), "application/zip"),
+                     "proto/hltst/TableRecord.proto": (RECORD_PROTO.encode(), "text/x-protobuf")}
+        logger = McapLogger(mcap_path, {"kind": "shadow", **(meta or {})},
+                            {f"model.{k}": v for k, v in model.as_dict().items()}, artifacts)
+        master.observers = [logger, _ShadowChannel(logger, rec, {"pitch": ip, "roll": ir})]
+    pitch = np.empty(rec.n)
+    roll = np.empty(rec.n)
+    status = "error"
+    try:
+        master.initialize()
+        pitch[0], roll[0] = master.values[ip], master.values[ir]
+        names = [(name, j) for j, name in enumerate(LENGTHS)]
+        L, M = rec.lengths_mm, rec.payload_kg
+        for k in range(1, rec.n):
+            for name, j in names:
+                master.set_input("table", name, float(L[k, j]))
+            master.set_input("table", "payload_kg", float(M[k]))
+            master.step()
+            pitch[k], roll[k] = master.values[ip], master.values[ir]
+        status = "ok"
+    finally:
+        master.terminate(status)
+        if logger is not None:
+            logger.close(status)
+    return pitch, roll
+
+
+def residual_stats(res_deg: np.ndarray) -> dict:
+    return {"n": int(res_deg.size), "bias_deg": float(np.mean(res_deg)), "rmse_deg": float(np.sqrt(np.mean(res_deg**2))),
+            "std_deg": float(np.std(res_deg)), "max_abs_deg": float(np.max(np.abs(res_deg)))}
+
+
+def analyse(rec: Record, model: TableModel, pitch_pred_rad: np.ndarray, roll_pred_rad: np.ndarray,
+            settings: ShadowSettings, reference_given: bool) -> dict:
+    """Residuals, settled poses, window estimates and drift events (the JSON of ``twin shadow --json``)."""
+    res = {"pitch": rec.pitch_measured_deg - np.degrees(pitch_pred_rad),
+           "roll": rec.roll_measured_deg - np.degrees(roll_pred_rad)}
+    t = rec.time_s
+    blocks = []
+    edges = np.arange(t[0], t[-1] + settings.block_s, settings.block_s)
+    for a, b in zip(edges[:-1], edges[1:]):
+        sel = (t >= a) & (t < b) if b < t[-1] else (t >= a)
+        if np.any(sel):
+            blocks.append({"t_start_s": float(a), "t_end_s": float(min(b, t[-1])),
+                           **{ax: residual_stats(res[ax][sel]) for ax in ("pitch", "roll")}})
+    poses = poses_from_record(t, rec.lengths_mm, rec.payload_kg, np.radians(rec.pitch_measured_deg),
+                              np.radians(rec.roll_measured_deg), pitch_pred_rad, roll_pred_rad,
+                              settings.settle_tol_mm, settings.dwell_s)
+    mean_delta = None if model.mean_delta4_mm is None else model.mean_deltas_mm()
+    plant = model.plant_params()
+    compliance = model.compliance_mm_per_kg or G_M_PER_S2 / (2.0 * plant.pulleys_per_side *
+                                                             plant.contact_stiffness_N_per_mm)
+    fit_model = {"mean_delta_mm": "tied to delta_r/2" if mean_delta is None else list(mean_delta),
+                 "compliance_mm_per_kg": compliance}
+    estimates, trackers = [], None
+    ref = {"delta_r4_mm": model.delta_r4_mm, "delta_r5_mm": model.delta_r5_mm}
+    n_win = settings.window
+    for i in range(n_win - 1, len(poses)):
+        window = poses[i - n_win + 1:i + 1]
+        est = fit_side_differences(pose_rows(window), mean_delta, compliance, model.L4_mm, model.L5_mm,
+                                   (model.delta_r4_mm, model.delta_r5_mm))
+        e = {"time_s": window[-1].t_end_s, "pose": i + 1, "first_pose": i - n_win + 2, "n_poses": n_win,
+             "delta_r4_mm": float(est.delta_r_mm[0]), "delta_r4_se_mm": float(est.std_err_mm[0]),
+             "delta_r5_mm": float(est.delta_r_mm[1]), "delta_r5_se_mm": float(est.std_err_mm[1]),
+             "sigma_mm": est.sigma_mm, "condition_number": est.condition_number}
+        if trackers is None:
+            if reference_given:
+                intervals = {p: tuple(model.ci95_mm[j]) for j, p in enumerate(ref)}
+            else:   # no identification given: the table as first recorded (the first window) is the reference
+                tq = t95(est.n_rows - 2)
+                ref = {p: e[p] for p in ref}
+                intervals = {p: (e[p] - tq * e[p.replace("_mm", "_se_mm")], e[p] + tq * e[p.replace("_mm", "_se_mm")])
+                             for p in ref}
+            trackers = [DriftTracker(p, ref[p], intervals[p], settings.drift_mm) for p in ref]
+        estimates.append(e)
+        for tr in trackers:
+            tr.update(e["time_s"], e[tr.parameter], e["pose"])
+    events = sorted((ev for tr in (trackers or []) for ev in tr.events), key=lambda ev: (ev["time_s"], ev["parameter"]))
+    return {
+        "samples": rec.n,
+        "sample_rate_hz": 1.0 / rec.step_s,
+        "duration_s": float(t[-1] - t[0]),
+        "poses": len(poses),
+        "model": model.as_dict(),
+        "window_model": fit_model,
+        "reference": {"delta_r4_mm": ref["delta_r4_mm"], "delta_r5_mm": ref["delta_r5_mm"],
+                      "interval_mm": [list(tr.interval_mm) for tr in trackers] if trackers else None,
+                      "source": "identified" if reference_given else "first window"},
+        "settings": settings.__dict__,
+        "residual": {ax: residual_stats(res[ax]) for ax in ("pitch", "roll")},
+        "residual_blocks": blocks,
+        "pose_list": [{"pose": i + 1, "t_start_s": p.t_start_s, "t_end_s": p.t_end_s,
+                       "pitch_measured_deg": math.degrees(p.pitch_measured_rad),
+                       "roll_measured_deg": math.degrees(p.roll_measured_rad),
+                       "pitch_residual_deg": math.degrees(p.pitch_measured_rad - p.pitch_predicted_rad),
+                       "roll_residual_deg": math.degrees(p.roll_measured_rad - p.roll_predicted_rad),
+                       "payload_kg": p.payload_kg} for i, p in enumerate(poses)],
+        "estimates": estimates,
+        "drift_events": events,
+    }
+
+
+def run_shadow(rec: Record, model: TableModel, settings: ShadowSettings, out_dir: Path | None,
+               fmu_path: Path, reference_given: bool) -> dict:
+    """Predict, analyse, and with ``out_dir`` write shadow.json, shadow.mcap (+ manifest), shadow.rrd, shadow.png."""
+    from .outfiles import atomic_write_text, temp_path_for
+
+    files = []
+    mcap_tmp = None
+    if out_dir is not None:
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        mcap_tmp = temp_path_for(out_dir / "shadow.mcap")
+    try:
+        pitch, roll = predict(rec, model, fmu_path, mcap_tmp, {"record": rec.source})
+    except BaseException:
+        if mcap_tmp is not None:
+            mcap_tmp.unlink(missing_ok=True)
+            _manifest_of(mcap_tmp).unlink(missing_ok=True)
+        raise
+    result = analyse(rec, model, pitch, roll, settings, reference_given)
+    if out_dir is not None:
+        mcap = out_dir / "shadow.mcap"
+        mcap_tmp.replace(mcap)
+        man = _manifest_of(mcap_tmp)
+        if man.exists():
+            doc = json.loads(man.read_text())
+            doc["log"] = mcap.name
+            atomic_write_text(out_dir / "shadow.manifest.json", json.dumps(doc, indent=2))
+            man.unlink()
+        files += ["shadow.mcap", "shadow.manifest.json"]
+        from .shadow_replay import shadow_png, shadow_recording
+
+        rrd_tmp = temp_path_for(out_dir / "shadow.rrd")
+        shadow_recording(mcap, rrd_tmp)
+        rrd_tmp.replace(out_dir / "shadow.rrd")
+        png_tmp = temp_path_for(out_dir / "shadow.png")
+        shadow_png(png_tmp, rec, pitch, roll, result)
+        png_tmp.replace(out_dir / "shadow.png")
+        files += ["shadow.rrd", "shadow.png", "shadow.json"]
+        result["files"] = files
+        result["out"] = str(out_dir)
+        atomic_write_text(out_dir / "shadow.json", json.dumps(result, indent=2))
+    return result
+
+
+def _manifest_of(mcap_path: Path) -> Path:
+    from ..log.mcap_log import manifest_path
+
+    return manifest_path(mcap_path)
+
+
+def human_text(result: dict) -> list[str]:
+    r = result["residual"]
+    lines = [f"{result['samples']} samples at {result['sample_rate_hz']:.4g} Hz ({result['duration_s']:.1f} s), "
+             f"{result['poses']} settled poses; model {result['model']['model']} (Δr4 "
+             f"{result['model']['delta_r4_mm']:+.5f}, Δr5 {result['model']['delta_r5_mm']:+.5f} mm)"]
+    for ax in ("pitch", "roll"):
+        lines.append(f"residual {ax}: bias {r[ax]['bias_deg'] * 1e3:+.2f} mdeg, RMSE {r[ax]['rmse_deg'] * 1e3:.2f} "
+                     f"mdeg, max |r| {r[ax]['max_abs_deg'] * 1e3:.2f} mdeg")
+    if result["estimates"]:
+        e = result["estimates"][-1]
+        lines.append(f"last window (poses {e['first_pose']}–{e['pose']}): Δr4 {e['delta_r4_mm']:+.5f} ± "
+                     f"{e['delta_r4_se_mm']:.5f} mm, Δr5 {e['delta_r5_mm']:+.5f} ± {e['delta_r5_se_mm']:.5f} mm")
+    else:
+        lines.append(f"fewer than {result['settings']['window']} settled poses: no window estimate")
+    for ev in result["drift_events"]:
+        lines.append(f"DRIFT at t = {ev['time_s']:.3f} s (pose {ev['pose']}): {ev['parameter']} "
+                     f"{ev['from_mm']:+.5f} -> {ev['to_mm']:+.5f} mm")
+    if not result["drift_events"]:
+        lines.append("no drift event: the table still matches the model")
+    return lines

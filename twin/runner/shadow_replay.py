@@ -1,0 +1,86 @@
+"""Rerun recording and PNG of a shadow run (``twin shadow --out DIR``): the twin's predicted inclinometer reading
+overlaid on the measured one.
+
+Entities (timeline ``sim_time`` = record time): /shadow/pitch/{measured,predicted,residual}_deg and the same
+for roll, from the log's /fmu/shadow channel; the SwingTable FMU's own signals under /twin/table; a blueprint
+with one view per axis (measured and predicted overlaid) and one of the residuals.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..log.replay import read_log, write_recording
+
+
+def _scene(rec, log) -> None:
+    import rerun as rr
+
+    ch = log.fmu("shadow")
+    if ch is None:
+        return
+    t = rr.TimeColumn("sim_time", duration=ch.times_s)
+    for axis in ("pitch", "roll"):
+        for kind in ("measured", "predicted", "residual"):
+            rec.send_columns(f"/shadow/{axis}/{kind}_deg", indexes=[t],
+                             columns=rr.Scalars.columns(scalars=ch.columns[f"{axis}_{kind}_deg"]))
+
+
+def _blueprint():
+    import rerun.blueprint as rrb
+
+    return rrb.Blueprint(rrb.Vertical(
+        rrb.TimeSeriesView(name="pitch: measured vs twin [deg]", origin="/shadow/pitch",
+                           contents=["/shadow/pitch/measured_deg", "/shadow/pitch/predicted_deg"]),
+        rrb.TimeSeriesView(name="roll: measured vs twin [deg]", origin="/shadow/roll",
+                           contents=["/shadow/roll/measured_deg", "/shadow/roll/predicted_deg"]),
+        rrb.TimeSeriesView(name="residuals (measured − twin) [deg]", origin="/shadow",
+                           contents=["/shadow/pitch/residual_deg", "/shadow/roll/residual_deg"]),
+    ), collapse_panels=True)
+
+
+def shadow_recording(mcap_path: Path, rrd_path: Path) -> Path:
+    log = read_log(mcap_path)
+    # /fmu/shadow goes only through the scene (under /shadow/<axis>/…); the FMU's own signals under /twin/table
+    rest = type(log)({cid: c for cid, c in log.channels.items() if c.topic != "/fmu/shadow"}, log.metadata)
+
+    def scene(rec, _rest):
+        _scene(rec, log)
+
+    return write_recording(rest, rrd_path, {"table": "/twin/table"}, scene=scene, blueprint=_blueprint())
+
+
+def shadow_png(path: Path, rec, pitch_pred_rad, roll_pred_rad, result: dict) -> None:
+    """Residuals over time per axis, and the window estimates of Δr4, Δr5 with ±1.96 se and the drift events."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(3, 1, figsize=(8.0, 7.5), dpi=100, sharex=True)
+    t = rec.time_s
+    for ax, (name, pred) in zip(axes[:2], (("pitch", pitch_pred_rad), ("roll", roll_pred_rad))):
+        res = getattr(rec, f"{name}_measured_deg") - np.degrees(pred)
+        ax.plot(t, res * 1e3, lw=0.5, label="sample")
+        for b in result["residual_blocks"]:
+            ax.hlines([b[name]["bias_deg"] * 1e3], b["t_start_s"], b["t_end_s"], colors="k", lw=1.5)
+        ax.set_ylabel(f"{name} residual [mdeg]")
+        ax.set_title(f"{name}: measured − twin (black: bias per {result['settings']['block_s']:g} s block)")
+    ax = axes[2]
+    est = result["estimates"]
+    if est:
+        te = np.array([e["time_s"] for e in est])
+        for p, c in (("delta_r4", "C0"), ("delta_r5", "C1")):
+            v = np.array([e[f"{p}_mm"] for e in est])
+            se = np.array([e[f"{p}_se_mm"] for e in est])
+            ax.plot(te, v, "o-", ms=3, color=c, label=p.replace("delta_r", "Δr"))
+            ax.fill_between(te, v - 1.96 * se, v + 1.96 * se, color=c, alpha=0.2)
+    for ev in result["drift_events"]:
+        ax.axvline(ev["time_s"], color="r", lw=1)
+    ax.set_ylabel("window estimate [mm]")
+    ax.set_xlabel("record time [s]")
+    ax.legend(loc="best")
+    fig.tight_layout()
+    fig.savefig(path, format="png")
+    plt.close(fig)

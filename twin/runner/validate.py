@@ -1,0 +1,209 @@
+"""`twin validate`: the campaign report's validation part from a real table's measurements.
+
+Input: one row per validation pose, columns ``controller, payload_kg, target_pitch_deg, target_roll_deg,
+measured_pitch_deg, measured_roll_deg`` (any number of controllers and payloads). The metrics are the campaign's
+own functions (``campaign.axis_metrics`` through ``validation_metrics``, ``reductions``,
+``report.load_sensitivity``): percent errors (actual − target)/target·100 over targets with |angle| ≥ 0.5°,
+mean/max absolute error, RMSE, reductions against the baseline controller, rated ÷ no-load ratios.
+
+Confidence intervals: a percentile bootstrap over poses (``replicates`` resamples, seeded). Within a payload, the
+controllers that ran the same targets in the same order are resampled *paired* (one index draw for all of them:
+a reduction compares the same poses), the others independently; the rated ÷ no-load ratio resamples the two
+payloads independently. Each replicate recomputes the statistic exactly as the point estimate does.
+"""
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from .campaign import PERCENT_MIN_TARGET_DEG, reductions, validation_metrics
+from .csvtable import read_csv_columns
+from .data import DataError
+
+NUMERIC = ("payload_kg", "target_pitch_deg", "target_roll_deg", "measured_pitch_deg", "measured_roll_deg")
+CI_METRICS = ("mean_error_percent", "mean_abs_error_percent", "max_abs_error_percent", "mean_abs_error_rad",
+              "rmse_rad")
+CI_REDUCTIONS = ("mean_abs_error_reduction_percent", "mean_abs_error_rad_reduction_percent", "rmse_reduction_percent")
+
+
+def load_measured_csv(path) -> list[dict]:
+    """Rows in the campaign's row format (angles in rad, ``run`` = pose number within its controller/payload)."""
+    cols, lines = read_csv_columns(path, NUMERIC, ("controller",))
+    for c, v in zip(cols["controller"], lines):
+        if not c:
+            raise DataError(f"{path}:{v}: controller: empty name")
+    bad = np.flatnonzero(cols["payload_kg"] < 0)
+    if bad.size:
+        raise DataError(f"{path}:{lines[bad[0]]}: payload_kg: {cols['payload_kg'][bad[0]]!r} is negative")
+    rows, count = [], {}
+    for i in range(len(lines)):
+        key = (float(cols["payload_kg"][i]), cols["controller"][i])
+        count[key] = count.get(key, 0) + 1
+        rows.append({"payload_kg": key[0], "controller": key[1], "run": count[key],
+                     "target_pitch_rad": math.radians(cols["target_pitch_deg"][i]),
+                     "target_roll_rad": math.radians(cols["target_roll_deg"][i]),
+                     "pitch_measured_rad": math.radians(cols["measured_pitch_deg"][i]),
+                     "roll_measured_rad": math.radians(cols["measured_roll_deg"][i]), "line": int(lines[i])})
+    return rows
+
+
+# -- vectorised statistics of one axis over bootstrap index draws --------------------------------------------
+def _axis_stats(target: np.ndarray, actual: np.ndarray, idx: np.ndarray) -> dict:
+    """The statistics of ``campaign.axis_metrics`` for each row of ``idx`` (B × n indices) at once."""
+    t, a = target[idx], actual[idx]
+    err = a - t
+    use = np.abs(np.degrees(t)) >= PERCENT_MIN_TARGET_DEG
+    n_use = use.sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        pct = np.where(use, err / np.where(use, t, 1.0) * 100.0, 0.0)
+        mean_pct = np.where(n_use > 0, pct.sum(axis=1) / n_use, np.nan)
+        mean_abs_pct = np.where(n_use > 0, np.abs(pct).sum(axis=1) / n_use, np.nan)
+    max_abs_pct = np.where(n_use > 0, np.max(np.where(use, np.abs(pct), -np.inf), axis=1), np.nan)
+    return {"mean_error_percent": mean_pct, "mean_abs_error_percent": mean_abs_pct,
+            "max_abs_error_percent": max_abs_pct, "mean_abs_error_rad": np.mean(np.abs(err), axis=1),
+            "rmse_rad": np.sqrt(np.mean(err**2, axis=1))}
+
+
+def _ci(samples: np.ndarray) -> list | None:
+    s = np.asarray(samples, dtype=float)
+    s = s[np.isfinite(s)]
+    if s.size < 2:
+        return None
+    return [float(np.percentile(s, 2.5)), float(np.percentile(s, 97.5))]
+
+
+def _reduction(m: np.ndarray, b: np.ndarray) -> np.ndarray:
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(b != 0, (1.0 - m / b) * 100.0, np.nan)
+
+
+def bootstrap(rows: list[dict], baseline: str | None, replicates: int, seed: int) -> dict:
+    """Bootstrap replicates of every statistic: {(payload, controller, axis): {metric: array(B)}}, the reductions'
+    replicates {(payload, controller, axis): {key: array(B)}}, and which payloads were resampled paired."""
+    rng = np.random.default_rng(seed)
+    groups: dict = {}
+    for r in rows:
+        groups.setdefault(r["payload_kg"], {}).setdefault(r["controller"], []).append(r)
+    stats, paired = {}, {}
+    for payload, by_ctrl in groups.items():
+        ref = next(iter(by_ctrl.values()))
+        same = all(len(g) == len(ref) and all(abs(x["target_pitch_rad"] - y["target_pitch_rad"]) < 1e-12 and
+                                              abs(x["target_roll_rad"] - y["target_roll_rad"]) < 1e-12
+                                              for x, y in zip(g, ref)) for g in by_ctrl.values())
+        paired[payload] = bool(same and len(by_ctrl) > 1)
+        shared = rng.integers(0, len(ref), size=(replicates, len(ref))) if same else None
+        for ctrl, g in by_ctrl.items():
+            idx = shared if same else rng.integers(0, len(g), size=(replicates, len(g)))
+            for axis in ("pitch", "roll"):
+                t = np.array([r[f"target_{axis}_rad"] for r in g])
+                a = np.array([r[f"{axis}_measured_rad"] for r in g])
+                stats[(payload, ctrl, axis)] = _axis_stats(t, a, idx)
+    reds = {}
+    if baseline is not None:
+        for (payload, ctrl, axis), s in stats.items():
+            b = stats.get((payload, baseline, axis))
+            if ctrl == baseline or b is None:
+                continue
+            reds[(payload, ctrl, axis)] = {
+                "mean_abs_error_reduction_percent": _reduction(s["mean_abs_error_percent"], b["mean_abs_error_percent"]),
+                "mean_abs_error_rad_reduction_percent": _reduction(s["mean_abs_error_rad"], b["mean_abs_error_rad"]),
+                "rmse_reduction_percent": _reduction(s["rmse_rad"], b["rmse_rad"])}
+    return {"stats": stats, "reductions": reds, "paired": paired}
+
+
+def run_validate(rows: list[dict], baseline: str = "linear", replicates: int = 2000, seed: int = 0,
+                 out_dir: Path | None = None) -> dict:
+    """The validation report of measured rows; with ``out_dir`` also validation.json and the PNG figures."""
+    from .report import load_sensitivity
+
+    controllers = list(dict.fromkeys(r["controller"] for r in rows))
+    metrics = validation_metrics(rows, "measured")
+    base = baseline if baseline in controllers else None
+    reds = reductions(metrics, base) if base else []
+    ratios = load_sensitivity(metrics)
+    boot = bootstrap(rows, base, replicates, seed) if replicates > 0 else None
+    if boot:
+        for m in metrics:
+            s = boot["stats"][(m["payload_kg"], m["controller"], m["axis"])]
+            m["ci95"] = {k: _ci(s[k]) for k in CI_METRICS}
+        for r in reds:
+            s = boot["reductions"][(r["payload_kg"], r["controller"], r["axis"])]
+            r["ci95"] = {k: _ci(s[k]) for k in CI_REDUCTIONS}
+        payloads = sorted({m["payload_kg"] for m in metrics})
+        for q in ratios:
+            hi = boot["stats"][(q["payload_kg"], q["controller"], q["axis"])]["mean_abs_error_percent"]
+            lo = boot["stats"][(payloads[0], q["controller"], q["axis"])]["mean_abs_error_percent"]
+            with np.errstate(invalid="ignore", divide="ignore"):
+                q["ci95"] = _ci(hi / lo)
+    result = {
+        "rows": len(rows),
+        "controllers": controllers,
+        "payloads_kg": sorted({r["payload_kg"] for r in rows}),
+        "baseline": base,
+        "validation": metrics,
+        "reductions": reds,
+        "load_sensitivity": ratios,
+        "bootstrap": {"replicates": replicates, "seed": seed, "confidence": 0.95, "method": "percentile",
+                      "paired_payloads_kg": [p for p, v in (boot["paired"].items() if boot else []) if v]},
+        "percent_error_note": (f"percent errors are (measured − target)/target × 100 per axis, over targets with "
+                               f"|angle| ≥ {PERCENT_MIN_TARGET_DEG}°; smaller targets count in RMSE and absolute "
+                               f"errors only"),
+    }
+    if baseline and base is None:
+        result["note"] = f"no controller named {baseline!r} in the data: no reductions"
+    if out_dir is not None:
+        result["figures"] = write_outputs(Path(out_dir), rows, result)
+    return result
+
+
+def write_outputs(out: Path, rows: list[dict], result: dict) -> list[str]:
+    """validation.json and the Fig. 11/12-style PNGs, each written under a temporary name and renamed."""
+    import json
+
+    from .outfiles import atomic_write_text
+    from .report import validation_figures
+
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".validate-", dir=out))
+    try:
+        figs = validation_figures(tmp, rows, result["validation"])
+        for name in figs:
+            os.replace(tmp / name, out / name)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    atomic_write_text(out / "validation.json", json.dumps({**result, "figures": figs}, indent=2))
+    return figs
+
+
+def human_text(result: dict) -> list[str]:
+    def f(v, spec=".3f"):
+        return "—" if v is None else format(v, spec)
+
+    def ci(m, key, scale=1.0, spec=".3f"):
+        c = (m.get("ci95") or {}).get(key)
+        return "" if not c else f" [{c[0] * scale:{spec}}, {c[1] * scale:{spec}}]"
+
+    lines = [f"{result['rows']} poses, controllers {', '.join(result['controllers'])}, payloads "
+             f"{', '.join(f'{p:g}' for p in result['payloads_kg'])} kg; 95 % CIs: bootstrap over poses, "
+             f"{result['bootstrap']['replicates']} replicates, seed {result['bootstrap']['seed']}"]
+    for m in result["validation"]:
+        lines.append(f"{m['payload_kg']:6g} kg {m['controller']:<12s} {m['axis']:<5s} mean |err| "
+                     f"{f(m['mean_abs_error_percent'])} %{ci(m, 'mean_abs_error_percent')}  max |err| "
+                     f"{f(m['max_abs_error_percent'])} %  RMSE {math.degrees(m['rmse_rad']):.5f} deg"
+                     f"{ci(m, 'rmse_rad', math.degrees(1.0), '.5f')}")
+    for r in result["reductions"]:
+        lines.append(f"{r['payload_kg']:6g} kg {r['controller']:<12s} {r['axis']:<5s} reduction of mean |err| vs "
+                     f"{r['baseline']}: {f(r['mean_abs_error_reduction_percent'], '.2f')} %"
+                     f"{ci(r, 'mean_abs_error_reduction_percent', spec='.2f')}")
+    for q in result["load_sensitivity"]:
+        c = q.get("ci95")
+        lines.append(f"rated ÷ no-load mean |err| {q['controller']:<12s} {q['axis']:<5s} "
+                     f"{q['rated_over_no_load_mean_abs_error']:.3f}" + (f" [{c[0]:.3f}, {c[1]:.3f}]" if c else ""))
+    if result.get("note"):
+        lines.append(result["note"])
+    return lines
