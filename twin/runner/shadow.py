@@ -89,18 +89,18 @@ def check_record(rec: Record) -> None:
         v = rec.column(name)
         bad = np.flatnonzero(~np.isfinite(v))
         if bad.size:
-            raise DataError(f"{rec.where[bad[0]]}: {name}: {v[bad[0]]!r} is not a finite number")
+            raise DataError(f"{rec.where[bad[0]]}: {name}: {float(v[bad[0]])!r} is not a finite number")
     dt = np.diff(rec.time_s)
     bad = np.flatnonzero(dt <= 0)
     if bad.size:
         i = bad[0] + 1
-        raise DataError(f"{rec.where[i]}: time_s: {rec.time_s[i]!r} s does not increase (previous sample "
-                        f"{rec.time_s[i - 1]!r} s)")
-    step = rec.step_s
+        raise DataError(f"{rec.where[i]}: time_s: {float(rec.time_s[i])!r} s does not increase (previous sample "
+                        f"{float(rec.time_s[i - 1])!r} s)")
+    step = float(np.median(dt))
     bad = np.flatnonzero(np.abs(dt - step) > 1e-3 * step + 1e-9)
     if bad.size:
         i = bad[0] + 1
-        raise DataError(f"{rec.where[i]}: time_s: interval {dt[bad[0]]:.6g} s differs from the record's mean "
+        raise DataError(f"{rec.where[i]}: time_s: interval {dt[bad[0]]:.6g} s differs from the record's "
                         f"{step:.6g} s; the record must have a constant sample rate (resample it first)")
     if step > 1.0 / MIN_RATE_HZ + 1e-9:
         raise DataError(f"{rec.source}: sample rate {1.0 / step:.4g} Hz is below {MIN_RATE_HZ:g} Hz")
@@ -114,7 +114,7 @@ def check_record(rec: Record) -> None:
                             f"[{lo:.1f}, {hi:.1f}] mm)")
     bad = np.flatnonzero(rec.payload_kg < 0)
     if bad.size:
-        raise DataError(f"{rec.where[bad[0]]}: payload_kg: {rec.payload_kg[bad[0]]!r} is negative")
+        raise DataError(f"{rec.where[bad[0]]}: payload_kg: {float(rec.payload_kg[bad[0]])!r} is negative")
 
 
 def _from_table(a: np.ndarray, where: list, source: str) -> Record:
