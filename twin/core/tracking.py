@@ -2,7 +2,7 @@
 over a sliding window of them, and drift events. Pure numpy/scipy.
 
 Settled pose: a maximal run of samples over which every one of the four strokes stays within a band of width
-``tol_mm`` (max − min ≤ tol) and the payload is constant, lasting at least ``dwell_s``. Its values are the means
+``tol_mm`` (max − min ≤ tol) and the payload is constant, lasting at least ``dwell_s`` (n samples last n·Δt). Its values are the means
 over the run.
 
 Window estimate: the identification model of ``twin.core.identify`` (its load variant,
@@ -66,6 +66,7 @@ def settled_segments(time_s, lengths_mm, payload_kg, tol_mm: float, dwell_s: flo
     s = np.asarray(lengths_mm, dtype=float)
     m = np.asarray(payload_kg, dtype=float)
     n = len(t)
+    step = float((t[-1] - t[0]) / (n - 1)) if n > 1 else 0.0
     out = []
     start = 0
     lo, hi = s[0].copy(), s[0].copy()
@@ -75,7 +76,7 @@ def settled_segments(time_s, lengths_mm, payload_kg, tol_mm: float, dwell_s: flo
             if np.all(new_hi - new_lo <= tol_mm) and m[k] == m[start]:
                 lo, hi = new_lo, new_hi
                 continue
-        if t[k - 1] - t[start] >= dwell_s - 1e-9:
+        if t[k - 1] - t[start] + step >= dwell_s - 1e-9:     # each sample stands for one interval
             out.append((start, k - 1))
         if k == n:
             break
