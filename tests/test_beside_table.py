@@ -229,7 +229,7 @@ def records(tmp_path_factory):
 
 
 def _shadow(*args):
-    return json.loads(run_twin("shadow", *args, "--json", check_code=0).stdout)
+    return json.loads(run_twin("shadow", *args, "--json", "--no-log", check_code=0).stdout)
 
 
 def test_export_record_has_the_documented_columns(records):
@@ -342,3 +342,24 @@ def test_shadow_bad_input(records, tmp_path):
         read_record(records["logs"]["a"])
     p = run_twin("shadow", f, "--window", 1, check_code=2)
     assert "twin: error: --window must be >= 2" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_validate_uneven_data_and_missing_baseline(tmp_path):
+    """Controllers not measured at every payload, no linear baseline: numbers for what is there, a note, figures
+    of the complete ones, no traceback."""
+    f = tmp_path / "m.csv"
+    lines = ["controller,payload_kg,target_pitch_deg,target_roll_deg,measured_pitch_deg,measured_roll_deg"]
+    for payload in (0, 2500):
+        for c in (("compensated", "mine") if payload == 0 else ("compensated",)):
+            for p, r in ((2, -3), (-4, 1), (0.2, 4)):
+                lines.append(f"{c},{payload},{p},{r},{p * 1.01},{r * 0.99}")
+    f.write_text("\n".join(lines) + "\n")
+    res = json.loads(run_twin("validate", f, "--json", "--out", tmp_path / "o", "--bootstrap", 200,
+                              check_code=0).stdout)
+    assert len(res["validation"]) == 6 and res["reductions"] == [] and "no controller named 'linear'" in res["note"]
+    assert "mine" in res["note"] and [q["controller"] for q in res["load_sensitivity"]] == ["compensated"] * 2
+    m = next(x for x in res["validation"] if x["controller"] == "mine" and x["axis"] == "pitch")
+    assert m["mean_abs_error_percent"] == pytest.approx(1.0) and m["n_percent_points"] == 2
+    assert (tmp_path / "o" / "errors_pitch_2500kg.png").exists()
+    res = json.loads(run_twin("validate", f, "--json", "--baseline", "mine", "--bootstrap", 0, check_code=0).stdout)
+    assert len(res["reductions"]) == 2 and "ci95" not in res["reductions"][0]

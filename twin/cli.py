@@ -405,14 +405,14 @@ def cmd_shadow(args) -> int:
         raise BadInput(str(exc)) from None
     from .runner.twin_system import ensure_fmus
 
-    result = run_shadow(rec, model, settings, Path(args.out) if args.out else None, ensure_fmus()["SwingTable"],
-                        reference_given=bool(args.identified))
+    out = None if args.no_log else Path(args.out or Path("logs") / "shadow" / Path(args.record).stem)
+    result = run_shadow(rec, model, settings, out, ensure_fmus()["SwingTable"], reference_given=bool(args.identified))
     if args.json:
         _print_json(result)
     else:
         print("\n".join(human_text(result)))
-        if args.out:
-            print(f"wrote {', '.join(result['files'])} to {args.out}")
+        if out is not None:
+            print(f"wrote {', '.join(result['files'])} to {out}")
     return EXIT_OK
 
 
@@ -445,7 +445,9 @@ def _add_twin_beside_table_parsers(sub) -> None:
     s = sub.add_parser("shadow", help="run the twin beside a real table's record: residuals, Δr tracking, drift")
     s.add_argument("record", nargs="?", metavar="RECORD.(csv|mcap)")
     s.add_argument("--identified", metavar="identification.json", help="written by twin identify --out DIR")
-    s.add_argument("--out", default=None, help="write shadow.json, shadow.mcap, shadow.rrd, shadow.png here")
+    s.add_argument("--out", default=None,
+                   help="write shadow.json, shadow.mcap, shadow.rrd, shadow.png here (default logs/shadow/<record>)")
+    s.add_argument("--no-log", action="store_true", help="write nothing (no MCAP log, recording, plot)")
     s.add_argument("--json", action="store_true")
     s.add_argument("--drift-mm", type=float, default=0.02, help="drift threshold beyond the 95%% CI [mm] (0.02)")
     s.add_argument("--window", type=int, default=8, metavar="N", help="settled poses per estimate (default 8)")

@@ -214,7 +214,10 @@ def record_from_log(log_path: Path, rate_hz: float | None = None) -> Record:
     problem = readable(log_path)
     if problem:
         raise DataError(f"{log_path}: cannot read the log ({problem}); twin verify says why, --recover repairs it")
-    log = read_log(log_path)
+    try:
+        log = read_log(log_path)
+    except Exception as exc:
+        raise DataError(f"{log_path}: cannot decode the log: {type(exc).__name__}: {exc}") from None
     table = log.fmu("table")
     cyl = {c: log.fmu(c) for c in CYLINDERS}
     if table is None or any(v is None for v in cyl.values()):
@@ -223,10 +226,13 @@ def record_from_log(log_path: Path, rate_hz: float | None = None) -> Record:
     for c, ch in cyl.items():
         if len(ch.times_ns) != len(t):
             raise DataError(f"{log_path}: /fmu/{c} has {len(ch.times_ns)} messages, /fmu/table {len(t)}")
-    a = np.column_stack([t, *(cyl[c].columns["length_mm"] for c in ("cyl_pitch_1", "cyl_pitch_2", "cyl_roll_1",
-                                                                     "cyl_roll_2")),
-                         table.columns["payload_kg"], np.degrees(table.columns["pitch_measured_rad"]),
-                         np.degrees(table.columns["roll_measured_rad"])])
+    try:
+        a = np.column_stack([t, *(cyl[c].columns["length_mm"] for c in ("cyl_pitch_1", "cyl_pitch_2", "cyl_roll_1",
+                                                                         "cyl_roll_2")),
+                             table.columns["payload_kg"], np.degrees(table.columns["pitch_measured_rad"]),
+                             np.degrees(table.columns["roll_measured_rad"])])
+    except KeyError as exc:
+        raise DataError(f"{log_path}: the log lacks the signal {exc} (not a hltst-twin run's log?)") from None
     if rate_hz is not None:
         step = float(np.median(np.diff(t)))
         k = round(1.0 / (rate_hz * step))
@@ -361,13 +367,17 @@ def analyse(rec: Record, model: TableModel, pitch_pred_rad: np.ndarray, roll_pre
                                                              plant.contact_stiffness_N_per_mm)
     fit_model = {"mean_delta_mm": "tied to delta_r/2" if mean_delta is None else list(mean_delta),
                  "compliance_mm_per_kg": compliance}
-    estimates, trackers = [], None
+    estimates, trackers, skipped = [], None, []
     ref = {"delta_r4_mm": model.delta_r4_mm, "delta_r5_mm": model.delta_r5_mm}
     n_win = settings.window
     for i in range(n_win - 1, len(poses)):
         window = poses[i - n_win + 1:i + 1]
-        est = fit_side_differences(pose_rows(window), mean_delta, compliance, model.L4_mm, model.L5_mm,
-                                   (model.delta_r4_mm, model.delta_r5_mm))
+        try:
+            est = fit_side_differences(pose_rows(window), mean_delta, compliance, model.L4_mm, model.L5_mm,
+                                       (model.delta_r4_mm, model.delta_r5_mm))
+        except (ValueError, np.linalg.LinAlgError) as exc:     # a window the model cannot fit: no estimate
+            skipped.append({"pose": i + 1, "reason": str(exc)})
+            continue
         e = {"time_s": window[-1].t_end_s, "pose": i + 1, "first_pose": i - n_win + 2, "n_poses": n_win,
              "delta_r4_mm": float(est.delta_r_mm[0]), "delta_r4_se_mm": float(est.std_err_mm[0]),
              "delta_r5_mm": float(est.delta_r_mm[1]), "delta_r5_se_mm": float(est.std_err_mm[1]),
@@ -405,6 +415,7 @@ def analyse(rec: Record, model: TableModel, pitch_pred_rad: np.ndarray, roll_pre
                        "roll_residual_deg": math.degrees(p.roll_measured_rad - p.roll_predicted_rad),
                        "payload_kg": p.payload_kg} for i, p in enumerate(poses)],
         "estimates": estimates,
+        "skipped_windows": skipped,
         "drift_events": events,
     }
 

@@ -39,7 +39,7 @@ def load_measured_csv(path) -> list[dict]:
             raise DataError(f"{path}:{v}: controller: empty name")
     bad = np.flatnonzero(cols["payload_kg"] < 0)
     if bad.size:
-        raise DataError(f"{path}:{lines[bad[0]]}: payload_kg: {cols['payload_kg'][bad[0]]!r} is negative")
+        raise DataError(f"{path}:{lines[bad[0]]}: payload_kg: {float(cols['payload_kg'][bad[0]])!r} is negative")
     rows, count = [], {}
     for i in range(len(lines)):
         key = (float(cols["payload_kg"][i]), cols["controller"][i])
@@ -122,10 +122,14 @@ def run_validate(rows: list[dict], baseline: str = "linear", replicates: int = 2
     from .report import load_sensitivity
 
     controllers = list(dict.fromkeys(r["controller"] for r in rows))
+    payloads = sorted({r["payload_kg"] for r in rows})
     metrics = validation_metrics(rows, "measured")
     base = baseline if baseline in controllers else None
     reds = reductions(metrics, base) if base else []
-    ratios = load_sensitivity(metrics)
+    # ratios and figures over the controllers measured at every payload
+    present = {(m["payload_kg"], m["controller"]) for m in metrics}
+    complete = [c for c in controllers if all((p, c) in present for p in payloads)]
+    ratios = load_sensitivity([m for m in metrics if m["controller"] in complete])
     boot = bootstrap(rows, base, replicates, seed) if replicates > 0 else None
     if boot:
         for m in metrics:
@@ -134,7 +138,6 @@ def run_validate(rows: list[dict], baseline: str = "linear", replicates: int = 2
         for r in reds:
             s = boot["reductions"][(r["payload_kg"], r["controller"], r["axis"])]
             r["ci95"] = {k: _ci(s[k]) for k in CI_REDUCTIONS}
-        payloads = sorted({m["payload_kg"] for m in metrics})
         for q in ratios:
             hi = boot["stats"][(q["payload_kg"], q["controller"], q["axis"])]["mean_abs_error_percent"]
             lo = boot["stats"][(payloads[0], q["controller"], q["axis"])]["mean_abs_error_percent"]
@@ -154,14 +157,21 @@ def run_validate(rows: list[dict], baseline: str = "linear", replicates: int = 2
                                f"|angle| ≥ {PERCENT_MIN_TARGET_DEG}°; smaller targets count in RMSE and absolute "
                                f"errors only"),
     }
+    notes = []
     if baseline and base is None:
-        result["note"] = f"no controller named {baseline!r} in the data: no reductions"
+        notes.append(f"no controller named {baseline!r} in the data: no reductions")
+    if len(complete) < len(controllers):
+        notes.append(f"controllers {', '.join(c for c in controllers if c not in complete)} were not measured at "
+                     f"every payload: left out of the rated ÷ no-load ratios and the figures")
+    if notes:
+        result["note"] = "; ".join(notes)
     if out_dir is not None:
-        result["figures"] = write_outputs(Path(out_dir), rows, result)
+        result["figures"] = write_outputs(Path(out_dir), [r for r in rows if r["controller"] in complete],
+                                          [m for m in metrics if m["controller"] in complete], result)
     return result
 
 
-def write_outputs(out: Path, rows: list[dict], result: dict) -> list[str]:
+def write_outputs(out: Path, rows: list[dict], metrics: list[dict], result: dict) -> list[str]:
     """validation.json and the Fig. 11/12-style PNGs, each written under a temporary name and renamed."""
     import json
 
@@ -171,7 +181,7 @@ def write_outputs(out: Path, rows: list[dict], result: dict) -> list[str]:
     out.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".validate-", dir=out))
     try:
-        figs = validation_figures(tmp, rows, result["validation"])
+        figs = validation_figures(tmp, rows, metrics) if rows else []
         for name in figs:
             os.replace(tmp / name, out / name)
     finally:
