@@ -298,6 +298,10 @@ def test_shadow_detects_a_change_of_delta_r4(records):
     # the roll residual shows the change: the coupling of 0.05 mm over L4 = 132.4 mm is 0.0216°
     late = [b for b in r["residual_blocks"] if b["t_start_s"] >= t_change + 1.0]
     assert all(0.015 < b["roll"]["bias_deg"] < 0.028 for b in late), late
+    # without an identification the table as first recorded is the reference: the same single event
+    r0 = _shadow(records["dir"] / "ab.csv")
+    assert r0["reference"]["source"] == "first window" and abs(r0["reference"]["delta_r4_mm"] + 0.25) < 0.003
+    assert [(e["parameter"], e["pose"]) for e in r0["drift_events"]] == [("delta_r4_mm", ev["pose"])]
 
 
 def test_shadow_bad_input(records, tmp_path):
