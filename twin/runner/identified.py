@@ -16,6 +16,10 @@ from ..core.geometry import G_M_PER_S2, PITCH, ROLL, PlantParams
 from .twin_system import Controller
 
 
+#: Support stiffness used when the identified compliance is not positive [N/mm].
+RIGID_N_PER_MM = 1e12
+
+
 class IdentifiedError(ValueError):
     """identification.json cannot be used; the message names the file and the key."""
 
@@ -98,7 +102,7 @@ class TableModel:
 
     def plant_params(self, base: PlantParams | None = None, noise_free: bool = True) -> PlantParams:
         """The table as the twin's plant: δ1 = δ̄ − Δr/2, δ2 = δ̄ + Δr/2 per layer; the support stiffness from the
-        compliance, k_c = g / (2 n c) (else ``base``'s); a noise-free, unbiased, unquantised inclinometer
+        compliance, k_c = g / (2 n c) (rigid for c ≤ 0; ``base``'s when none was identified); a noise-free, unbiased, unquantised inclinometer
         (what the model predicts the reading to be) unless ``noise_free`` is False."""
         base = base or PlantParams()
         d4, d5 = self.mean_deltas_mm()
@@ -106,8 +110,9 @@ class TableModel:
         kw.update(delta_pitch_side1_mm=d4 - 0.5 * self.delta_r4_mm, delta_pitch_side2_mm=d4 + 0.5 * self.delta_r4_mm,
                   delta_roll_side1_mm=d5 - 0.5 * self.delta_r5_mm, delta_roll_side2_mm=d5 + 0.5 * self.delta_r5_mm,
                   L4_mm=self.L4_mm, L5_mm=self.L5_mm)
-        if self.compliance_mm_per_kg:
-            kw["contact_stiffness_N_per_mm"] = G_M_PER_S2 / (2.0 * base.pulleys_per_side * self.compliance_mm_per_kg)
+        if self.compliance_mm_per_kg is not None:   # c ≤ 0 (a noisy fit of a stiff table): rigid supports
+            c = self.compliance_mm_per_kg
+            kw["contact_stiffness_N_per_mm"] = G_M_PER_S2 / (2.0 * base.pulleys_per_side * c) if c > 0 else RIGID_N_PER_MM
         if noise_free:
             kw.update(incl_bias_pitch_deg=0.0, incl_bias_roll_deg=0.0, incl_noise_deg=0.0, incl_quantum_deg=0.0)
         return PlantParams(**kw)

@@ -363,8 +363,8 @@ def analyse(rec: Record, model: TableModel, pitch_pred_rad: np.ndarray, roll_pre
                               settings.settle_tol_mm, settings.dwell_s)
     mean_delta = None if model.mean_delta4_mm is None else model.mean_deltas_mm()
     plant = model.plant_params()
-    compliance = model.compliance_mm_per_kg or G_M_PER_S2 / (2.0 * plant.pulleys_per_side *
-                                                             plant.contact_stiffness_N_per_mm)
+    compliance = max(model.compliance_mm_per_kg, 0.0) if model.compliance_mm_per_kg is not None else \
+        G_M_PER_S2 / (2.0 * plant.pulleys_per_side * plant.contact_stiffness_N_per_mm)
     fit_model = {"mean_delta_mm": "tied to delta_r/2" if mean_delta is None else list(mean_delta),
                  "compliance_mm_per_kg": compliance}
     estimates, trackers, skipped = [], None, []
