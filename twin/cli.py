@@ -181,19 +181,25 @@ def cmd_campaign(args) -> int:
 
 
 def cmd_verify(args) -> int:
+    from .log.recover import RecoverError, check_target
     from .log.verify import recover, verify
 
     path = Path(args.log)
     if not path.is_file():
         raise BadInput(f"{path}: no such file")
+    if args.recover:
+        try:
+            check_target(path, Path(args.recover))  # before any work: never overwrite, folder must exist
+        except RecoverError as exc:
+            raise BadInput(str(exc)) from None
     checks = verify(path)
     ok = all(c.ok for c in checks)
     out = {"log": str(path), "ok": ok, "checks": [c.__dict__ for c in checks]}
     if args.recover:
-        target = Path(args.recover)
-        if target.resolve() == path.resolve():
-            raise BadInput("--recover must name a new file, not the log itself")
-        out["recovered"] = recover(path, target)
+        try:
+            out["recovered"] = recover(path, Path(args.recover))
+        except RecoverError as exc:
+            raise BadInput(str(exc)) from None
     if args.json:
         _print_json(out)
     else:
@@ -201,9 +207,32 @@ def cmd_verify(args) -> int:
             print(f"{'PASS' if c.ok else 'FAIL'} {c.name:<12s} {c.detail}")
         if args.recover:
             r = out["recovered"]
-            print(f"recovered {r['messages']} messages from {r['chunks']} chunks into {r['out']}")
-        print(f"verdict: {'OK' if ok else 'FAILED'} ({path})")
+            print(f"recovered {r['messages']} messages from {r['chunks']} intact chunks and {r['attachments']} "
+                  f"attachments into {r['out']} (manifest {Path(r['manifest']).name})")
+            for d in r["damaged_regions"]:
+                print(f"  damaged bytes {d['start']}–{d['end']}: {d['why']}")
+            for topic, e in r["lost"].items():
+                ranges = ", ".join(_ns_range(a, b) for a, b in e["time_ranges_ns"][:4])
+                print(f"  lost {e['messages']} messages on {topic}" + (f" at {ranges}" if ranges else ""))
+            if r["attachments_lost"]:
+                print(f"  lost attachments: {', '.join(r['attachments_lost'])}")
+            if not r["lost"]:
+                print("  no messages lost" + (" before the truncation" if r["truncated"] else ""))
+            if r["truncated"]:
+                t = r["last_time_ns"]
+                print("  the file is truncated: what it held after " +
+                      ("its start" if t is None else f"t = {t / 1e9:.3f} s") + " is unknown")
+        rec = next((c for c in checks if c.name == "recovered"), None)
+        note = f"; {rec.detail.split(';')[0]}" if rec is not None and ok else ""
+        print(f"verdict: {'OK' if ok else 'FAILED'} ({path}{note})")
     return EXIT_OK if ok else EXIT_FAIL
+
+
+def _ns_range(a, b) -> str:
+    def s(t, edge):
+        return edge if t is None else f"{t / 1e9:.3f}"
+
+    return f"{s(a, 'start')}–{s(b, 'end of file')} s"
 
 
 def cmd_replay(args) -> int:

@@ -10,9 +10,13 @@ Checks, each reported as one line:
 5. ``attachments``: every attachment's SHA-256 equals its entry in the ``artifacts`` metadata, and every
    artifact is attached;
 6. ``manifest``: the SHA-256 of the file equals ``<stem>.manifest.json`` (the external hash catches
-   tampering that rewrites CRCs).
-``recover`` copies every message, schema, channel, attachment and metadata record that can still be read into
-a new, well-formed MCAP file. Knows MCAP only.
+   tampering that rewrites CRCs);
+7. ``recovered`` (only in a file written by ``--recover``): the source and how many messages were lost per
+   topic. Counts and sequences of such a file are checked against steps minus the declared losses, so a
+   recovered file verifies OK when it is intact and says what it lacks; it never claims counts = steps.
+Hostile metadata (a non-numeric ``steps``, missing keys, a manifest that is a folder) fails a check with the
+reason. ``recover`` (``twin.log.recover``) resynchronises after damage and keeps every intact chunk and
+attachment in a new, well-formed MCAP file. Knows MCAP only.
 """
 from __future__ import annotations
 
@@ -147,25 +151,52 @@ def verify(path: Path) -> list[Check]:
         checks.append(Check("summary", False, "no summary section (file not finished)"))
     end = s.metadata.get("run_end")
     per_step = {cid: ch for cid, ch in s.channels.items() if ch.topic.startswith(PER_STEP_PREFIXES)}
+    largest = max((max(v) + 1 for cid, v in s.messages.items() if cid in per_step and v), default=0)
+    steps, source, steps_problem = largest, "largest sequence (no run_end record)", None
     if end is not None:
-        steps = int(end.get("steps", "-1"))
-        source = "run_end"
-    else:
-        steps = max((max(v) + 1 for cid, v in s.messages.items() if cid in per_step and v), default=0)
-        source = "largest sequence (no run_end record)"
-    bad = [f"{ch.topic}[{cid}] {len(s.messages.get(cid, []))}" for cid, ch in per_step.items()
-           if len(s.messages.get(cid, [])) != steps]
-    checks.append(Check("counts", not bad and bool(per_step),
-                        f"{len(per_step)} per-step channels, {steps} steps ({source})" +
-                        (f"; wrong counts: {', '.join(bad)}" if bad else "")))
+        raw = end.get("steps")
+        try:
+            steps, source = int(str(raw).strip()), "run_end"
+            if steps < 0:
+                raise ValueError
+        except (TypeError, ValueError):
+            steps, steps_problem = largest, f"run_end steps {str(raw)[:40]!r} is not a step count"
+    recovered, lost_by_topic = _recovered(s.metadata.get("recovered"))
+    if recovered is not None and not recovered.ok:
+        lost_by_topic = {}
+    checks_counts_bad = []
+    for cid, ch in per_step.items():
+        want = steps - lost_by_topic.get(ch.topic, 0)
+        have = len(s.messages.get(cid, []))
+        if have != want:
+            checks_counts_bad.append(f"{ch.topic}[{cid}] {have}" + (f" (expected {want})" if want != steps else ""))
+    detail = f"{len(per_step)} per-step channels, {steps} steps ({source})"
+    if lost_by_topic:
+        detail += "; the recovery declares " + ", ".join(f"{t}: {n} lost" for t, n in sorted(lost_by_topic.items())
+                                                         if n) + "; counts = steps - lost"
+    if steps_problem:
+        detail += f"; {steps_problem}"
+    if checks_counts_bad:
+        detail += f"; wrong counts: {', '.join(checks_counts_bad)}"
+    checks.append(Check("counts", not checks_counts_bad and bool(per_step) and steps_problem is None, detail))
     gaps = []
     for cid, ch in per_step.items():
         seqs = s.messages.get(cid, [])
-        if seqs != list(range(len(seqs))):
+        declared = lost_by_topic.get(ch.topic, 0)
+        if declared:  # a recovered log: gaps exactly where messages were declared lost, no repeats
+            ok = seqs == sorted(set(seqs)) and all(0 <= q < steps for q in seqs) and steps - len(seqs) == declared
+            if not ok:
+                gaps.append(f"{ch.topic}[{cid}] sequences do not match the {declared} declared lost")
+        elif seqs != list(range(len(seqs))):
             ss = sorted(seqs)
             missing = next((i for i, q in enumerate(ss) if q != i), len(ss))
             gaps.append(f"{ch.topic}[{cid}] first gap at sequence {missing}")
-    checks.append(Check("sequence", not gaps, "no gaps" if not gaps else "; ".join(gaps)))
+    n_declared = sum(lost_by_topic.get(t, 0) for t in {ch.topic for ch in per_step.values()})
+    checks.append(Check("sequence", not gaps, ("no gaps" if not n_declared else
+                                                f"gaps only where the recovery declares losses ({n_declared})")
+                        if not gaps else "; ".join(gaps)))
+    if recovered is not None:
+        checks.append(recovered)
     artifacts = s.metadata.get("artifacts")
     if artifacts is None:
         checks.append(Check("attachments", False, "no artifacts metadata record"))
@@ -189,15 +220,46 @@ def verify(path: Path) -> list[Check]:
         checks.append(Check("manifest", False, f"no manifest {mpath.name} next to the log"))
     else:
         try:
-            manifest = json.loads(mpath.read_text())
+            manifest = json.loads(mpath.read_bytes())
             want = manifest["sha256"]
+            if not isinstance(want, str):
+                raise TypeError("sha256 is not a string")
+        except OSError as exc:
+            checks.append(Check("manifest", False, f"cannot read {mpath}: {exc.strerror or exc}"))
         except (ValueError, KeyError, TypeError) as exc:
-            checks.append(Check("manifest", False, f"{mpath.name} is not a valid manifest: {exc}"))
+            checks.append(Check("manifest", False, f"{mpath.name} is not a valid manifest: "
+                                                   f"{type(exc).__name__}: {str(exc)[:200]}"))
         else:
             got = sha256_file(path)
             checks.append(Check("manifest", got == want, "file SHA-256 matches the manifest" if got == want
                                 else f"file SHA-256 {got[:16]}… differs from the manifest's {want[:16]}…"))
     return checks
+
+
+def _recovered(meta) -> tuple[Check | None, dict]:
+    """The ``recovered`` metadata of a file written by ``twin verify --recover``: a check stating the losses,
+    and lost messages per topic."""
+    if meta is None:
+        return None, {}
+    try:
+        n = int(meta.get("lost_messages", ""))
+        by_topic = json.loads(meta.get("lost_by_topic", "{}"))
+        if n < 0 or not isinstance(by_topic, dict) or not all(
+                isinstance(k, str) and isinstance(v, int) and v >= 0 for k, v in by_topic.items()):
+            raise ValueError("lost counts are not counts")
+    except (ValueError, TypeError) as exc:
+        return Check("recovered", False, f"recovered metadata does not read: {exc}"), {}
+    src = str(meta.get("source", "?"))[:200]
+    tail = ""
+    if meta.get("truncated") == "true":
+        t = meta.get("last_time_ns", "")
+        tail = (f"; the source was truncated: what it held after t = {int(t) / 1e9:.3f} s is unknown"
+                if t.isdigit() else "; the source was truncated: what it held after its last message is unknown")
+    if n == 0:
+        return Check("recovered", True, f"recovered from {src}: no messages lost{tail}"), by_topic
+    worst = ", ".join(f"{t} {k}" for t, k in sorted(by_topic.items(), key=lambda kv: -kv[1])[:6] if k)
+    return Check("recovered", True, f"recovered from {src}: {n} messages lost ({worst}); the counts and sequence "
+                                    f"checks hold against these declared losses{tail}"), by_topic
 
 
 def _summary_crc(path: Path, footer: Footer) -> tuple[bool, str]:
@@ -216,28 +278,7 @@ def _summary_crc(path: Path, footer: Footer) -> tuple[bool, str]:
 
 
 def recover(path: Path, out_path: Path) -> dict:
-    """Write every readable message (with its schema and channel), attachment and metadata record to a new file."""
-    from mcap.writer import CompressionType, IndexType, Writer
+    """See ``twin.log.recover.recover``: every intact record into a new file, with what was lost."""
+    from .recover import recover as _recover
 
-    from .mcap_log import _Unbuffered
-
-    msgs: list[Message] = []
-    s = scan(path, validate=True, on_message=msgs.append)
-    out_path = Path(out_path)
-    with open(out_path, "wb", buffering=0) as raw:
-        w = Writer(_Unbuffered(raw), compression=CompressionType.ZSTD, index_types=IndexType.ALL,
-                   enable_crcs=True, enable_data_crcs=True)
-        w.start(library="hltst-twin recover")
-        schema_ids = {sid: w.register_schema(sc.name, sc.encoding, sc.data) for sid, sc in s.schemas.items()}
-        chan_ids = {cid: w.register_channel(ch.topic, ch.message_encoding, schema_ids.get(ch.schema_id, 0),
-                                            dict(ch.metadata)) for cid, ch in s.channels.items()}
-        for name, meta in s.metadata.items():
-            w.add_metadata(name, meta)
-        w.add_metadata("recovered", {"source": Path(path).name, "error": s.error or "", "messages": str(len(msgs))})
-        for a in s.attachments:
-            w.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
-        for m in msgs:
-            if m.channel_id in chan_ids:
-                w.add_message(chan_ids[m.channel_id], m.log_time, m.data, m.publish_time, m.sequence)
-        w.finish()
-    return {"messages": len(msgs), "chunks": s.chunks_ok, "error": s.error, "out": str(out_path)}
+    return _recover(path, out_path)
