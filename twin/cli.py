@@ -406,6 +406,17 @@ def main(argv=None) -> int:
 
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return EXIT_OK
+    except OSError as exc:  # a full disk, a read-only output folder, …: one sentence naming the file
+        import errno
+
+        from .log.atomic import write_failure
+
+        if exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EROFS):
+            print(f"twin: error: {write_failure(exc)}", file=sys.stderr)
+        else:
+            print(f"twin: error: {exc.filename or ''}{': ' if exc.filename else ''}{exc.strerror or exc}",
+                  file=sys.stderr)
+        return EXIT_FAIL
 
 
 if __name__ == "__main__":

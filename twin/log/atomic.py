@@ -28,12 +28,12 @@ def write_atomic(path: Path, data: bytes | str, exclusive: bool = False) -> Path
             tmp.unlink()
         else:
             os.replace(tmp, path)
-    except OSError as exc:
+    except BaseException as exc:
         try:
             tmp.unlink()
         except OSError:
             pass
-        if exc.filename is None or str(exc.filename) == str(tmp):
+        if isinstance(exc, OSError) and (exc.filename is None or str(exc.filename) == str(tmp)):
             exc.filename = str(path)
         raise
     return path

@@ -233,9 +233,14 @@ class _Unbuffered:
 
     def write(self, data) -> int:
         view = memoryview(data)
-        while view:
-            n = self._raw.write(view)
-            view = view[n:]
+        try:
+            while view:
+                n = self._raw.write(view)
+                view = view[n:]
+        except OSError as exc:  # full disk, …: name the file (what is on disk so far stays recoverable)
+            if exc.filename is None:
+                exc.filename = getattr(self._raw, "name", None)
+            raise
         return len(data)
 
     def tell(self) -> int:

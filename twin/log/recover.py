@@ -472,24 +472,31 @@ def recover(path: Path, out_path: Path) -> dict:
         try:
             write_atomic(manifest_path(out_path), json.dumps(manifest, indent=2), exclusive=True)
         except BaseException:
-            out_path.unlink(missing_ok=True)  # ours: linked above
+            _drop(out_path)  # ours: linked above
             raise
     except FileExistsError as exc:
-        tmp.unlink(missing_ok=True)
+        _drop(tmp)
         raise RecoverError(f"{exc.filename} appeared while recovering; --recover never overwrites a file") from None
     except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        if exc.filename is None:
+        _drop(tmp)
+        if exc.filename is None or str(exc.filename) == str(tmp):
             exc.filename = str(out_path)
         raise
     except BaseException:
-        tmp.unlink(missing_ok=True)
+        _drop(tmp)
         raise
     return {"messages": kept, "chunks": len(f.chunks_ok), "truncated": f.truncated,
             "last_time_ns": last_t, "chunks_lost": len(f.bad_chunks),
             "attachments": len(f.attachments), "attachments_lost": missing_att, "metadata_lost": missing_meta,
             "damaged_regions": f.damaged, "lost": lost, "lost_messages": lost_total, "out": str(out_path),
             "manifest": str(manifest_path(out_path))}
+
+
+def _drop(p: Path) -> None:
+    try:
+        p.unlink(missing_ok=True)
+    except OSError:  # e.g. a read-only folder where nothing was created
+        pass
 
 
 def _link_new(tmp: Path, out: Path) -> None:

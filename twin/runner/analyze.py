@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..log.atomic import write_atomic
 from ..core import analysis
 from ..core.geometry import LAYERS
 from ..core.kinematics import linear_fit, theta_m_rad
@@ -80,5 +81,5 @@ def run_analysis(settings: AnalysisSettings, out_dir: Path | None = None) -> dic
         "classes": [c.summary() for c in mc],
     }
     if out_dir is not None:
-        (out_dir / "analysis.json").write_text(json.dumps(result, indent=2))
+        write_atomic(out_dir / "analysis.json", json.dumps(result, indent=2))
     return result

@@ -50,6 +50,10 @@ class RunContext:
     time_s: float = 0.0              # end of the last session on the run's time line
     stop: StopFlag = field(default_factory=StopFlag)
     faults: list = field(default_factory=list)     # pending faults of the run, sorted by time
+    #: results so far, by file stem ("identification", "identification_rated_load", "validation", "trajectory"):
+    #: rows appended as each move ends, so a fault or a stop still writes them (``twin.runner.run``)
+    partial: dict = field(default_factory=dict)
+    phase: str = "simulation"        # "simulation", then "analysis" (a stop signal then interrupts at once)
 
     def session(self, scenario: Scenario, controller: Controller, payload_kg: float) -> TwinSession:
         self.stop.check()
@@ -84,9 +88,18 @@ def _closing(ctx: RunContext, session: TwinSession, fn):
     return out
 
 
+def identification_rows_data(rows: list[dict]) -> IdentificationData:
+    """IdentificationData from the rows that ``run_identification`` collects in ``RunContext.partial``."""
+    return IdentificationData(*(np.array([r[k] for r in rows]) for k in
+                                ("layer", "target_pitch_rad", "target_roll_rad", "actual_pitch_rad",
+                                 "actual_roll_rad", "stroke_mm", "payload_kg")))
+
+
 def run_identification(scenario: Scenario, ctx: RunContext, controller: Controller | None = None,
-                       payload_kg: float | None = None) -> tuple[IdentificationData, list[SettledPose]]:
-    """The identification experiment: one settled pose per protocol step; rows in the CSV format of SPEC §5."""
+                       payload_kg: float | None = None, part: str = "identification"
+                       ) -> tuple[IdentificationData, list[SettledPose]]:
+    """The identification experiment: one settled pose per protocol step; rows in the CSV format of SPEC §5
+    (also collected in ``ctx.partial[part]`` as they come)."""
     exp = scenario.experiment
     targets = identification_targets_deg(exp["layers"], exp["step_deg"], exp["max_deg"])
     controller = controller or Controller("linear")
@@ -94,11 +107,18 @@ def run_identification(scenario: Scenario, ctx: RunContext, controller: Controll
     payload = scenario.load["payload_kg"] if payload_kg is None else payload_kg
     session = ctx.session(scenario, controller, payload)
 
+    done = ctx.partial.setdefault(part, [])
+
     def go():
         poses = []
         for layer, p, r in targets:
             session.master.emit("info", f"identification row: layer {layer}")
-            poses.append(session.move(math.radians(p), math.radians(r)))
+            pose = session.move(math.radians(p), math.radians(r))
+            poses.append(pose)
+            done.append({"layer": layer, "target_pitch_rad": pose.target_pitch_rad,
+                         "target_roll_rad": pose.target_roll_rad, "actual_pitch_rad": pose.pitch_measured_rad,
+                         "actual_roll_rad": pose.roll_measured_rad, "payload_kg": float(payload),
+                         "stroke_mm": pose.stroke_pitch_mm if layer == "pitch" else pose.stroke_roll_mm})
             ctx.tick()
         return poses
 
@@ -121,6 +141,7 @@ def run_uniform(scenario: Scenario, ctx: RunContext, controllers: dict[str, Cont
     for c in controllers.values():
         c.check_targets(targets_rad, scenario.plant_params())
     rows = []
+    done = ctx.partial.setdefault("validation", [])
     for payload in payloads_kg:
         for name, controller in controllers.items():
             session = ctx.session(scenario, controller, payload)
@@ -130,6 +151,7 @@ def run_uniform(scenario: Scenario, ctx: RunContext, controllers: dict[str, Cont
                 for i, (p, r) in enumerate(targets_rad, start=1):
                     pose = session.move(float(p), float(r))
                     out.append({"payload_kg": float(payload), "controller": name, "run": i, **asdict(pose)})
+                    done.append(out[-1])
                     session.move(0.0, 0.0)
                     ctx.tick()
                 return out
@@ -146,6 +168,8 @@ def run_trajectory(scenario: Scenario, ctx: RunContext) -> list[dict]:
     controller.check_targets([(math.radians(p), math.radians(r)) for _, p, r in points], scenario.plant_params())
     session = ctx.session(scenario, controller, scenario.load["payload_kg"])
     m = session.master
+
+    done = ctx.partial.setdefault("trajectory", [])
 
     def go():
         out = []
@@ -166,6 +190,7 @@ def run_trajectory(scenario: Scenario, ctx: RunContext) -> list[dict]:
                         "roll_deg": math.degrees(m.get("table", "roll_rad")),
                         "pitch_measured_deg": math.degrees(m.get("table", "pitch_measured_rad")),
                         "roll_measured_deg": math.degrees(m.get("table", "roll_measured_rad"))})
+            done.append(out[-1])
             ctx.tick()
         return out
 
@@ -266,7 +291,8 @@ def run_campaign(scenario: Scenario, ctx: RunContext) -> dict:
         rated = max(exp["payloads_kg"])
         if rated <= 0:
             raise ValueError("the load_aware controller needs a payload > 0 in experiment.payloads_kg")
-        data_loaded, _ = run_identification(scenario, ctx, Controller("linear"), payload_kg=rated)
+        data_loaded, _ = run_identification(scenario, ctx, Controller("linear"), payload_kg=rated,
+                                            part="identification_rated_load")
         both = _concat(data, data_loaded)
         load_fit = fit(both, scenario.plant["L4_mm"], scenario.plant["L5_mm"], model="load")
     controllers = {name: controller_from_fit(name, plain, extended, load_fit) for name in exp["controllers"]}

@@ -72,12 +72,17 @@ def load_identification_csv(path) -> IdentificationData:
 
 
 def write_identification_csv(path, data: IdentificationData) -> None:
-    """Write rows in the same format (used by the twin's identification runs)."""
-    with open(path, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(COLUMNS + ("payload_kg",))
-        step = {name: 0 for name in LAYER_CODES}
-        for i in range(data.n_rows):
-            step[data.layer[i]] += 1
-            w.writerow([data.layer[i], step[data.layer[i]]] +
-                       [f"{getattr(data, c)[i]:.9f}" for c in FLOAT_COLUMNS] + [f"{data.payload_kg[i]:g}"])
+    """Write rows in the same format (used by the twin's identification runs), atomically."""
+    import io
+
+    from ..log.atomic import write_atomic
+
+    fh = io.StringIO(newline="")
+    w = csv.writer(fh)
+    w.writerow(COLUMNS + ("payload_kg",))
+    step = {name: 0 for name in LAYER_CODES}
+    for i in range(data.n_rows):
+        step[data.layer[i]] += 1
+        w.writerow([data.layer[i], step[data.layer[i]]] +
+                   [f"{getattr(data, c)[i]:.9f}" for c in FLOAT_COLUMNS] + [f"{data.payload_kg[i]:g}"])
+    write_atomic(path, fh.getvalue())

@@ -19,7 +19,7 @@ def heat_map_png(path: Path, stroke_mm, param_mm, values_percent, title: str, yl
     ax.set_ylabel(ylabel)
     ax.set_title(title)
     fig.tight_layout()
-    fig.savefig(path)
+    _save(fig, path)
     plt.close(fig)
 
 
@@ -35,7 +35,7 @@ def residual_png(path: Path, layer, stroke_mm, residual_mm, title: str) -> None:
     ax.set_title(title)
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path)
+    _save(fig, path)
     plt.close(fig)
 
 
@@ -53,7 +53,7 @@ def bars_png(path: Path, labels, groups: dict, ylabel: str, title: str) -> None:
     ax.set_title(title)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path)
+    _save(fig, path)
     plt.close(fig)
 
 
@@ -70,5 +70,16 @@ def scatter_design_png(path: Path, points_deg, title: str) -> None:
     ax.set_title(title)
     ax.grid(True, lw=0.3)
     fig.tight_layout()
-    fig.savefig(path)
+    _save(fig, path)
     plt.close(fig)
+
+
+def _save(fig, path: Path) -> None:
+    """PNG bytes rendered in memory, then written atomically (a full disk never leaves half a figure)."""
+    import io
+
+    from ..log.atomic import write_atomic
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    write_atomic(path, buf.getvalue())

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..log.atomic import write_atomic
 from ..core.identify import FitResult, IdentificationData, compensated_model_text, fit
 from .figures import residual_png
 
@@ -81,8 +82,8 @@ def run_identify(data: IdentificationData, L4_mm: float, L5_mm: float, extended:
         for f in fits:
             residual_png(out_dir / f"residuals_{f.model}.png", f.layer, None, f.residual_mm,
                          f"identification residuals ({f.model} model)")
-        (out_dir / "identification.json").write_text(json.dumps(result, indent=2))
-        (out_dir / "compensated_model.txt").write_text("\n".join(result["compensated_model"]) + "\n")
+        write_atomic(out_dir / "identification.json", json.dumps(result, indent=2))
+        write_atomic(out_dir / "compensated_model.txt", "\n".join(result["compensated_model"]) + "\n")
     return result
 
 

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 from pathlib import Path
@@ -9,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core.identify import compensated_model_text
+from ..log.atomic import write_atomic
 from .campaign import PERCENT_MIN_TARGET_DEG, reductions, validation_metrics
 from .figures import bars_png, residual_png, scatter_design_png
 from .identification import fit_summary
@@ -19,12 +21,14 @@ def _fmt(v, spec=".3f"):
 
 
 def write_rows_csv(path: Path, rows: list[dict]) -> None:
+    """Rows as CSV, written atomically (temp + rename)."""
     if not rows:
         return
-    with open(path, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    fh = io.StringIO(newline="")
+    w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+    w.writeheader()
+    w.writerows(rows)
+    write_atomic(path, fh.getvalue())
 
 
 def design_table(design) -> dict:
@@ -66,8 +70,10 @@ def validation_figures(out: Path, rows: list[dict], metrics: list[dict]) -> list
     return files
 
 
-def campaign_report(out: Path, scenario, result: dict, truth: dict, analysis: dict | None = None) -> dict:
-    """Write report.json, report.md, CSVs and figures for a campaign; returns the report dict."""
+def campaign_report(out: Path, scenario, result: dict, truth: dict, analysis: dict | None = None,
+                    partial: str | None = None) -> dict:
+    """Write report.json, report.md, CSVs and figures for a campaign; returns the report dict. ``partial``:
+    why the report is incomplete (it then carries ``"partial": true`` and the reason)."""
     fit_ = result["fit"]
     rows = result["rows"]
     metrics = validation_metrics(rows, "measured")
@@ -76,6 +82,7 @@ def campaign_report(out: Path, scenario, result: dict, truth: dict, analysis: di
     ident = fit_summary(fit_)
     ident["compensated_model"] = compensated_model_text(fit_.beta, scenario.plant["L4_mm"], scenario.plant["L5_mm"])
     report = {
+        **({"partial": True, "partial_reason": partial} if partial else {}),
         "scenario": scenario.as_dict(),
         "identified": {"delta_r4_mm": float(fit_.beta[0]), "delta_r5_mm": float(fit_.beta[1]),
                        "std_err_mm": fit_.std_err.tolist(), "ci95_mm": fit_.ci95().tolist(), "fit": ident},
@@ -110,8 +117,8 @@ def campaign_report(out: Path, scenario, result: dict, truth: dict, analysis: di
     figs += ["identification_residuals.png", "design.png"]
     report["figures"] = figs
     write_rows_csv(out / "validation.csv", rows)
-    (out / "report.json").write_text(json.dumps(report, indent=2, default=_json_default))
-    (out / "report.md").write_text(campaign_markdown(report))
+    write_atomic(out / "report.json", json.dumps(report, indent=2, default=_json_default))
+    write_atomic(out / "report.md", campaign_markdown(report))
     return report
 
 
@@ -142,6 +149,7 @@ def _json_default(o):
 def campaign_markdown(r: dict) -> str:
     ident, truth = r["identified"], r["truth"]
     lines = [f"# Campaign report: {r['scenario']['name']}", "",
+             *([f"**Partial report**: {r['partial_reason']}.", ""] if r.get("partial") else []),
              "## Identification (on the twin, no load, linear baseline controller)", "",
              "Model: M7 with the layers' mean contour errors δ̄ free (unbiased for any δ1, δ2; the paper's M7 "
              "fixes δ̄ = Δr/2, i.e. δ1 = 0). The paper's plain fit is in report.json, `identified_paper_model`.", "",

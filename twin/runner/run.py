@@ -17,8 +17,9 @@ from pathlib import Path
 from ..core.geometry import PlantParams
 from ..core.identify import fit
 from ..cosim.master import FMIError
-from .campaign import (RunContext, progress_total, run_campaign, run_identification, run_trajectory, run_uniform,
-                       validation_metrics, reductions)
+from ..log.atomic import write_atomic, write_failure
+from .campaign import (RunContext, identification_rows_data, progress_total, run_campaign, run_identification,
+                       run_trajectory, run_uniform, validation_metrics, reductions)
 from .data import write_identification_csv
 from .faults import Fault, FaultDetected
 from .report import campaign_report, design_table, write_rows_csv
@@ -62,55 +63,136 @@ def _truth(plant: PlantParams) -> dict:
             "delta_roll_side1_mm": plant.delta_roll_side1_mm, "delta_roll_side2_mm": plant.delta_roll_side2_mm}
 
 
+#: Signals that stop a run like Ctrl-C: between steps during the simulation, at once during the analysis.
+STOP_SIGNALS = tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, n))
+
+
 def execute(scenario: Scenario, out_root: Path, progress: bool = True, build_dir: Path | None = None,
             log: bool = True, analysis: bool = True, extra_observers=()) -> RunResult:
     """Run ``scenario``; results and the MCAP log (``<run-id>.mcap`` + manifest) go to a new run folder.
-    Interrupts (Ctrl-C) stop between steps and keep what was recorded so far."""
+
+    SIGINT (Ctrl-C), SIGTERM and SIGHUP stop between steps (during a campaign's analysis phase: at once); a
+    stop, a fault, a refusal or a write error (full disk, read-only folder) ends the run with the log finished
+    (``run_end``), the results so far (CSV rows done, ``report.json`` marked partial) and ``status.json``.
+    Every result file is written atomically."""
     paths = ensure_fmus(build_dir) if build_dir else ensure_fmus()
     run_id, run_dir = new_run_dir(out_root, run_id_for(scenario))
-    (run_dir / "scenario.json").write_text(json.dumps(scenario.as_dict(), indent=2))
-    observers = list(extra_observers)
-    if log:
-        from .logsetup import make_logger
-
-        observers.insert(0, make_logger(run_id, run_dir, paths, scenario))
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=progress_total(scenario), desc=f"{scenario.kind} {run_id}", unit="move", leave=False)
-    ctx = RunContext(paths["HLTST"], observers, bar.update if bar else None,
-                     faults=sorted((Fault(**f) for f in scenario.faults), key=lambda f: f.time_s))
     result = RunResult(run_id, run_dir, "ok")
+    ctx = RunContext(paths["HLTST"], [], None,
+                     faults=sorted((Fault(**f) for f in scenario.faults), key=lambda f: f.time_s))
+    got = []                                  # names of the stop signals received
 
-    def on_sigint(signum, frame):
+    def on_signal(signum, frame):
+        got.append(signal.Signals(signum).name)
         ctx.stop.requested = True
+        if ctx.phase == "analysis":
+            ctx.phase = "stopping"
+            raise KeyboardInterrupt
 
-    previous = signal.signal(signal.SIGINT, on_sigint) if threading.current_thread() is threading.main_thread() \
-        else None
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in STOP_SIGNALS:
+            previous[sig] = signal.signal(sig, on_signal)
+    observers = list(extra_observers)
+    bar = None
     try:
+        write_atomic(run_dir / "scenario.json", json.dumps(scenario.as_dict(), indent=2))
+        # status "running" now: a killed run says so, and the final status can reuse its space on a full disk
+        write_atomic(run_dir / "status.json", json.dumps({"run_id": run_id, "status": "running"}).ljust(1024))
+        if log:
+            from .logsetup import make_logger
+
+            observers.insert(0, make_logger(run_id, run_dir, paths, scenario))
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=progress_total(scenario), desc=f"{scenario.kind} {run_id}", unit="move", leave=False)
+        ctx.observers, ctx.progress = observers, (bar.update if bar else None)
         result.summary = _dispatch(scenario, ctx, run_dir, analysis)
+        ctx.stop.check()  # a stop that came after the last step: the run did not end on its own
     except KeyboardInterrupt:
-        result.status, result.error = "interrupted", "interrupted by the user (Ctrl-C); results so far are kept"
+        how = got[0] if got else "SIGINT"
+        how = "the user (Ctrl-C)" if how == "SIGINT" else how
+        result.status, result.error = "interrupted", f"interrupted by {how}; results so far are kept"
     except FaultDetected as exc:
         result.status, result.error = "fault", str(exc)
     except ValueError as exc:  # a check that could only run mid-run, e.g. identified Δr make a target unreachable
         result.status, result.error = "failed", f"refused: {exc}"
     except FMIError as exc:
         result.status, result.error = "failed", str(exc)
+    except OSError as exc:  # full disk, read-only folder, …: say which file
+        result.status, result.error = "failed", write_failure(exc)
     finally:
-        if previous is not None:
-            signal.signal(signal.SIGINT, previous)
+        ctx.phase = "stopping"              # from here on a signal is only recorded
         if bar is not None:
             bar.close()
+        problems = []
         for obs in observers:
             close = getattr(obs, "close", None)
             if close is not None:
-                close(result.status)
-    status = {"run_id": run_id, "status": result.status, "error": result.error, "sim_time_s": ctx.time_s}
-    (run_dir / "status.json").write_text(json.dumps(status, indent=2))
-    result.files = sorted(p.name for p in run_dir.iterdir())
+                try:
+                    close(result.status)
+                except OSError as exc:
+                    why = write_failure(exc)
+                    problems.append("the log could not be finished" + ("" if why == result.error else f" ({why})")
+                                    + "; twin verify --recover reads what it holds")
+        if result.status != "ok":
+            try:
+                _write_partial(run_dir, scenario, ctx, result)
+            except OSError as exc:
+                problems.append(f"the results so far could not be written ({write_failure(exc)})")
+        if problems:
+            result.error = "; ".join([result.error or "failed"] + problems)
+            result.status = "failed" if result.status == "ok" else result.status
+        status = {"run_id": run_id, "status": result.status, "error": result.error, "sim_time_s": ctx.time_s,
+                  "signals": got}
+        try:
+            _write_status(run_dir / "status.json", json.dumps(status, indent=2))
+        except OSError as exc:
+            result.error = f"{result.error or result.status}; status.json could not be written ({write_failure(exc)})"
+            result.status = "failed" if result.status == "ok" else result.status
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    try:
+        result.files = sorted(p.name for p in run_dir.iterdir())
+    except OSError:
+        result.files = []
     return result
+
+
+def _write_status(path: Path, text: str) -> None:
+    """Atomically; on a full disk, in place over the "running" status written at the start (its space)."""
+    import errno
+
+    try:
+        write_atomic(path, text)
+    except OSError as exc:
+        if exc.errno != errno.ENOSPC or not path.exists():
+            raise
+        with open(path, "r+b") as fh:
+            fh.write(text.encode())
+            fh.truncate()
+
+
+def _write_partial(run_dir: Path, scenario: Scenario, ctx: RunContext, result: RunResult) -> None:
+    """The rows done so far (files not yet written in full) and a ``report.json`` marked partial."""
+    written = []
+    for stem, rows in ctx.partial.items():
+        path = run_dir / f"{stem}.csv"
+        if not rows or path.exists():
+            continue
+        if stem.startswith("identification"):
+            write_identification_csv(path, identification_rows_data(rows))
+        else:
+            write_rows_csv(path, rows)
+        written.append(path.name)
+    if not (run_dir / "report.json").exists():
+        report = {"kind": scenario.kind, "partial": True, "status": result.status, "error": result.error,
+                  "sim_time_s": ctx.time_s, "rows_done": {k: len(v) for k, v in ctx.partial.items()},
+                  "files_written_partial": written}
+        if scenario.kind == "trajectory":
+            report["points"] = ctx.partial.get("trajectory", [])
+        write_atomic(run_dir / "report.json", json.dumps(report, indent=2, default=str))
 
 
 def _dispatch(scenario: Scenario, ctx: RunContext, run_dir: Path, analysis: bool) -> dict:
@@ -127,7 +209,7 @@ def _dispatch(scenario: Scenario, ctx: RunContext, run_dir: Path, analysis: bool
         paper = fit(data, plant.L4_mm, plant.L5_mm, model="plain")
         summary = {"kind": kind, "identified": fit_summary(res), "identified_paper_model": fit_summary(paper),
                    "truth": _truth(plant)}
-        (run_dir / "report.json").write_text(json.dumps(summary, indent=2))
+        write_atomic(run_dir / "report.json", json.dumps(summary, indent=2))
         return summary
     if kind == "uniform_design":
         controllers = {name: Controller.from_section(name, c) for name in scenario.experiment["controllers"]}
@@ -137,13 +219,13 @@ def _dispatch(scenario: Scenario, ctx: RunContext, run_dir: Path, analysis: bool
         metrics = validation_metrics(rows)
         summary = {"kind": kind, "validation": metrics, "reductions": reductions(metrics),
                    "design": design_table(design), "scenario": scenario.as_dict()}
-        (run_dir / "report.json").write_text(json.dumps(summary, indent=2))
+        write_atomic(run_dir / "report.json", json.dumps(summary, indent=2))
         return summary
     if kind == "trajectory":
         rows = run_trajectory(scenario, ctx)
         write_rows_csv(run_dir / "trajectory.csv", rows)
         summary = {"kind": kind, "points": rows}
-        (run_dir / "report.json").write_text(json.dumps(summary, indent=2))
+        write_atomic(run_dir / "report.json", json.dumps(summary, indent=2))
         return summary
     # campaign
     result = run_campaign(scenario, ctx)
@@ -154,7 +236,17 @@ def _dispatch(scenario: Scenario, ctx: RunContext, run_dir: Path, analysis: bool
     if analysis:
         from .analyze import AnalysisSettings, run_analysis
 
-        an = run_analysis(AnalysisSettings(mc_tables=500, seed=scenario.run["seed"]), run_dir / "analysis")
+        ctx.phase = "analysis"               # the simulation is over: a stop now interrupts at once
+        try:
+            ctx.stop.check()
+            an = run_analysis(AnalysisSettings(mc_tables=500, seed=scenario.run["seed"]), run_dir / "analysis")
+        except KeyboardInterrupt:
+            ctx.phase = "stopping"
+            campaign_report(run_dir, scenario, result, _truth(plant), None,
+                            partial="interrupted during the analysis phase: the simulation results are complete, "
+                                    "the numerical analysis is missing")
+            raise
+        ctx.phase = "writing"
     report = campaign_report(run_dir, scenario, result, _truth(plant), an)
     return {"kind": kind, **{k: report[k] for k in ("identified", "truth", "truth_within_ci95", "validation",
                                                     "reductions")}}
