@@ -29,7 +29,12 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
+import re
+import shutil
 import traceback
+import sys
+import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -37,16 +42,68 @@ import numpy as np
 
 from .scenario import NUM, Field, ScenarioError, _check_value, _line_of, _non_negative, _positive
 
+#: Names become folder and file names (the sweep folder, task ids): the rule of run names, never a path.
+SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}")
+MAX_SAMPLES = 10_000          # tables per class
+MAX_CLASSES = 100
+MAX_TASKS = 100_000           # samples × classes
+MAX_SEED = 2**32 - 1
+MAX_TOLERANCE_MM = 100.0
+MAX_PAYLOAD_KG = 1e6
+
+
+def _safe_name(v):
+    return None if SAFE_NAME.fullmatch(v) else ("must be 1-64 characters of letters, digits, '_', '-', '.', not "
+                                               "starting with '.' or '-' (it names a folder; never a path)")
+
+
+def _samples(v):
+    return None if 1 <= v <= MAX_SAMPLES else f"must be 1 … {MAX_SAMPLES}"
+
+
+def _seed(v):
+    return None if 0 <= v <= MAX_SEED else f"must be 0 … {MAX_SEED} (2^32 − 1)"
+
+
+def _payload_range(v):
+    ok = len(v) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and
+                             0 <= x <= MAX_PAYLOAD_KG for x in v) and v[0] <= v[1]
+    return None if ok else f"must be [min, max] with 0 <= min <= max <= {MAX_PAYLOAD_KG:g}"
+
+
 SWEEP_SCHEMA = {
-    "": {"name": Field((str,), None), "base": Field((str,), "campaign.toml"), "samples": Field((int,), 8, _positive),
-         "seed": Field((int,), 0), "spec_percent": Field(NUM, 1.0, _positive), "description": Field((str,), "")},
+    "": {"name": Field((str,), None, _safe_name), "base": Field((str,), "campaign.toml"),
+         "samples": Field((int,), 8, _samples), "seed": Field((int,), 0, _seed),
+         "spec_percent": Field(NUM, 1.0, lambda v: None if 0 < v <= 1000 else "must be > 0 and <= 1000"),
+         "description": Field((str,), "")},
     "draw": {"distribution": Field((str,), "uniform", lambda v: None if v in ("uniform", "normal") else
                                    "must be 'uniform' or 'normal'"),
-             "payload_kg": Field((list,), [2500.0, 2500.0], lambda v: None if len(v) == 2 and all(
-                 isinstance(x, (int, float)) and not isinstance(x, bool) and x >= 0 for x in v) and v[0] <= v[1]
-                 else "must be [min, max] with 0 <= min <= max")},
+             "payload_kg": Field((list,), [2500.0, 2500.0], _payload_range)},
 }
-CLASS_FIELDS = {"name": Field((str,), None), "tolerance_mm": Field(NUM, None, _non_negative)}
+CLASS_FIELDS = {"name": Field((str,), None, _safe_name),
+                "tolerance_mm": Field(NUM, None, lambda v: None if 0 <= v <= MAX_TOLERANCE_MM else
+                                      f"must be 0 … {MAX_TOLERANCE_MM:g} mm")}
+
+
+def _class_line(text: str, index: int, key: str | None) -> int | None:
+    """Line of ``key`` in the index-th [[classes]] table (or of its header; or of an inline ``classes =``)."""
+    seen, in_it, header = -1, False, None
+    for i, raw in enumerate(text.splitlines(), start=1):
+        s = raw.strip()
+        if s.startswith("[[") and s.rstrip("]").strip("[ ").strip() == "classes":
+            seen += 1
+            in_it = seen == index
+            if in_it:
+                header = i
+                if key is None:
+                    return i
+            continue
+        if s.startswith("["):
+            in_it = False
+            continue
+        if in_it and key is not None and re.match(rf'^["\']?{re.escape(key)}["\']?\s*=', s):
+            return i
+    return header or _line_of(text, "", "classes")
 
 
 @dataclass
@@ -73,7 +130,10 @@ def load_sweep(path, samples: int | None = None) -> Sweep:
     except (OSError, UnicodeDecodeError) as exc:
         raise ScenarioError(str(path), "", None, f"cannot read: {exc}") from None
     except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(str(path), "", None, f"not valid TOML: {exc}") from None
+        m = re.search(r"line (\d+)", str(exc))
+        raise ScenarioError(str(path), "", int(m.group(1)) if m else None, f"not valid TOML: {exc}") from None
+    except RecursionError:
+        raise ScenarioError(str(path), "", None, "not valid TOML: nested too deeply") from None
     src = str(path)
     out = {"": {}, "draw": {}}
     for key, value in data.items():
@@ -95,15 +155,34 @@ def load_sweep(path, samples: int | None = None) -> Sweep:
     for section, fields_ in SWEEP_SCHEMA.items():
         for k, f in fields_.items():
             out[section].setdefault(k, f.default)
+    raw_classes = data.get("classes", [])
+    if not isinstance(raw_classes, list):
+        raise ScenarioError(src, "classes", _class_line(text, 0, None), "must be [[classes]] tables")
+    if len(raw_classes) > MAX_CLASSES:
+        raise ScenarioError(src, "classes", _class_line(text, MAX_CLASSES, None), f"at most {MAX_CLASSES} classes")
     classes = []
-    for i, c in enumerate(data.get("classes", [])):
+    for i, c in enumerate(raw_classes):
         if not isinstance(c, dict) or set(c) != set(CLASS_FIELDS):
-            raise ScenarioError(src, f"classes[{i}]", None, "needs exactly name and tolerance_mm")
+            extra = sorted(set(c) - set(CLASS_FIELDS)) if isinstance(c, dict) else []
+            raise ScenarioError(src, f"classes[{i}]" + (f".{extra[0]}" if extra else ""),
+                                _class_line(text, i, extra[0] if extra else None),
+                                "needs exactly name and tolerance_mm")
         for k, f in CLASS_FIELDS.items():
-            _check_value(src, text, "classes", k, c[k], f, line=0)
+            _check_value(src, text, "", f"classes[{i}].{k}", c[k], f, line=_class_line(text, i, k))
+        if c["name"] in (n for n, _ in classes):
+            raise ScenarioError(src, f"classes[{i}].name", _class_line(text, i, "name"),
+                                f"{c['name']!r} is used by an earlier class (names must differ)")
         classes.append((c["name"], float(c["tolerance_mm"])))
     if not classes:
         raise ScenarioError(src, "classes", None, "needs at least one [[classes]] entry")
+    n_samples = out[""]["samples"] if samples is None else samples
+    skey, sline = ("--samples", None) if samples is not None else ("samples", _line_of(text, "", "samples"))
+    if not 1 <= n_samples <= MAX_SAMPLES:
+        raise ScenarioError(src, skey, sline, f"must be 1 … {MAX_SAMPLES}")
+    if n_samples * len(classes) > MAX_TASKS:
+        raise ScenarioError(src, skey, sline,
+                            f"{n_samples} × {len(classes)} classes = {n_samples * len(classes)} tables; "
+                            f"at most {MAX_TASKS}")
     sets = data.get("set", {})
     if not isinstance(sets, dict):
         raise ScenarioError(src, "set", None, "must be a table of \"section.key\" = value")
@@ -115,7 +194,7 @@ def load_sweep(path, samples: int | None = None) -> Sweep:
     if base_scenario.kind != "campaign":
         raise ScenarioError(src, "base", _line_of(text, "", "base"), f"{base} is not a campaign scenario")
     d = out["draw"]
-    return Sweep(out[""]["name"], base, int(samples or out[""]["samples"]), out[""]["seed"], out[""]["spec_percent"],
+    return Sweep(out[""]["name"], base, int(n_samples), out[""]["seed"], out[""]["spec_percent"],
                  d["distribution"], tuple(float(x) for x in d["payload_kg"]), classes, overrides, src)
 
 
@@ -141,32 +220,78 @@ def make_tasks(sweep: Sweep) -> list[dict]:
 
 
 def run_task(task: dict, out_root: str) -> dict:
-    """One table: a full campaign in this (worker) process. Never raises: errors are part of the result."""
+    """One table: a full campaign in this (worker) process. Never raises: errors are part of the result.
+
+    The run is written under ``runs/.tmp-<task-id>-<attempt>/`` and its folder renamed to ``runs/<run-id>`` when
+    the run has ended; a folder of that name from an earlier, unrecorded attempt (a killed task, a worker that
+    died after the rename) is replaced, never suffixed ``-r2``. Every attempt appends a line to
+    ``tasks/<task-id>.attempts``, so a silent reschedule by Dask is counted."""
+    from ..log.atomic import write_atomic
     from .campaign import preflight
     from .run import execute
     from .scenario import load_scenario
 
+    root = Path(out_root)
+    tasks_dir, runs = root / "tasks", root / "runs"
+    tasks_dir.mkdir(parents=True, exist_ok=True)
+    runs.mkdir(parents=True, exist_ok=True)
+    attempt = _count_attempt(tasks_dir / f"{task['task_id']}.attempts")
     d = task["deltas_mm"]
     sets = list(task["overrides"]) + [
         f"plant.delta_pitch_side1_mm={d[0]!r}", f"plant.delta_pitch_side2_mm={d[1]!r}",
         f"plant.delta_roll_side1_mm={d[2]!r}", f"plant.delta_roll_side2_mm={d[3]!r}",
         f"plant.seed={task['seed']}", f"run.seed={task['seed']}",
         f"experiment.payloads_kg=[0.0, {task['payload_kg']!r}]"]
-    out = {"task": task}
+    out = {"task": task, "attempt": attempt}
+    tmp_root = runs / f".tmp-{task['task_id']}-{uuid.uuid4().hex[:8]}"
     try:
         scenario = load_scenario(task["base"], sets)
         preflight(scenario)
-        res = execute(scenario, Path(out_root) / "runs", progress=False, analysis=False)
-        out.update(run_id=res.run_id, run_dir=str(res.run_dir), status=res.status, error=res.error,
+        res = execute(scenario, tmp_root, progress=False, analysis=False)
+        final = _move_into_place(res.run_dir, runs / res.run_id)
+        out.update(run_id=res.run_id, run_dir=str(final), status=res.status, error=res.error,
                    summary=res.summary)
     except Exception as exc:  # recorded, the sweep goes on
         out.update(status="failed", error=f"{type(exc).__name__}: {exc}", trace=traceback.format_exc(limit=3))
-    path = Path(out_root) / "tasks" / f"{task['task_id']}.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".part")
-    tmp.write_text(json.dumps(out, default=str))
-    tmp.replace(path)
+    finally:
+        shutil.rmtree(tmp_root, ignore_errors=True)
+    write_atomic(tasks_dir / f"{task['task_id']}.json", json.dumps(out, default=str))
     return out
+
+
+def _count_attempt(path: Path) -> int:
+    """Append one line for this attempt; the number of lines is the attempt number (1 = first)."""
+    with open(path, "a") as fh:
+        fh.write(f"{os.getpid()}\n")
+    with open(path) as fh:
+        return sum(1 for _ in fh)
+
+
+def _move_into_place(src: Path, dst: Path) -> Path:
+    """Rename the finished run folder ``src`` to ``dst``, replacing an earlier incomplete one of that name."""
+    if dst.exists():
+        trash = dst.with_name(f".old-{dst.name}-{uuid.uuid4().hex[:8]}")
+        os.rename(dst, trash)
+        shutil.rmtree(trash, ignore_errors=True)
+    os.rename(src, dst)
+    return dst
+
+
+def _load_done(path: Path, task: dict) -> tuple[dict | None, str | None]:
+    """The recorded result of ``task``, or (None, why it cannot be used: then the task runs again)."""
+    try:
+        r = json.loads(path.read_bytes())
+    except (OSError, ValueError) as exc:
+        return None, f"{path}: unreadable ({type(exc).__name__}); the task runs again"
+    ok = isinstance(r, dict) and isinstance(r.get("task"), dict) and r["task"].get("task_id") == task["task_id"] \
+        and r.get("status") in ("ok", "failed", "fault", "interrupted")
+    if ok and r["status"] == "ok":
+        ok = isinstance(r.get("summary"), dict) and isinstance(r["summary"].get("validation"), list)
+    if not ok:
+        return None, f"{path}: not a result of task {task['task_id']}; the task runs again"
+    if r["status"] == "interrupted":
+        return None, None  # not an answer: run it again, silently
+    return r, None
 
 
 def _stats(v) -> dict:
@@ -219,19 +344,27 @@ def run_sweep(sweep: Sweep, out: Path, workers: int | None = None, scheduler: st
     """Run every task not done yet on Dask (a LocalCluster of ``workers`` processes, or ``scheduler``)."""
     from dask.distributed import Client, LocalCluster, as_completed
 
+    from ..log.atomic import write_atomic
     from .twin_system import ensure_fmus
 
     ensure_fmus()  # build once, here, before workers start using the build
     sweep_dir = Path(out) / sweep.name
     (sweep_dir / "tasks").mkdir(parents=True, exist_ok=True)
+    (sweep_dir / "runs").mkdir(parents=True, exist_ok=True)
+    _clean_temporaries(sweep_dir / "runs")   # attempts killed in an earlier sweep
     tasks = make_tasks(sweep)
-    done, todo = [], []
+    done, todo, warnings = [], [], []
     for t in tasks:
         p = sweep_dir / "tasks" / f"{t['task_id']}.json"
-        if p.exists():
-            done.append(json.loads(p.read_text()))
-        else:
-            todo.append(t)
+        if p.exists() or p.is_symlink():
+            r, why = _load_done(p, t)
+            if why:
+                warnings.append(why)
+                print(f"twin: warning: {why}", file=sys.stderr)
+            if r is not None:
+                done.append(r)
+                continue
+        todo.append(t)
     cluster = None
     if scheduler:
         client = Client(scheduler)
@@ -265,10 +398,21 @@ def run_sweep(sweep: Sweep, out: Path, workers: int | None = None, scheduler: st
         client.close()
         if cluster is not None:
             cluster.close()
+    _clean_temporaries(sweep_dir / "runs")   # attempts of workers that died during this sweep
     order = {t["task_id"]: i for i, t in enumerate(tasks)}
     results.sort(key=lambda r: order.get(r["task"]["task_id"], len(order)))
+    ran = {t["task_id"] for t in todo}
+    retries = {r["task"]["task_id"]: r["attempt"] - 1 for r in results
+               if r["task"].get("task_id") in ran and isinstance(r.get("attempt"), int) and r["attempt"] > 1}
     summary = {"sweep": sweep.name, "tasks": len(tasks), "completed": sum(r.get("status") == "ok" for r in results),
                "failed": sum(r.get("status") != "ok" for r in results), "skipped_existing": len(done),
+               "retries": sum(retries.values()), "retried_tasks": retries, "warnings": warnings,
                "scheduler": address, "out": str(sweep_dir), **aggregate(results, sweep.spec_percent)}
-    (sweep_dir / "sweep.json").write_text(json.dumps(summary, indent=2, default=str))
+    write_atomic(sweep_dir / "sweep.json", json.dumps(summary, indent=2, default=str))
     return summary
+
+
+def _clean_temporaries(runs: Path) -> None:
+    """Remove the temporary folders of attempts that never finished (``.tmp-*``, ``.old-*``)."""
+    for p in list(runs.glob(".tmp-*")) + list(runs.glob(".old-*")):
+        shutil.rmtree(p, ignore_errors=True)
