@@ -1,5 +1,6 @@
 """Sweeps on a local Dask cluster with 2 workers (small N)."""
 import json
+import re
 
 from conftest import ROOT, run_twin
 
@@ -37,8 +38,24 @@ def test_sweep_runs_records_failures_and_resumes(tmp_path):
     assert res["worst_cases"][0]["run_id"].startswith("campaign-")
     runs = list((out / "tiny" / "runs").glob("*/*.mcap"))
     assert len(runs) >= 1  # each task wrote its own log
-    again = json.loads(run_twin("sweep", f, "--workers", "2", "--out", out, "--json").stdout)
-    assert again["skipped_existing"] == 2 and again["completed"] == 1
+    assert res["retries"] == 0 and not res["warnings"]
+    # damage before resuming: the ok task's result truncated, the mark of a killed attempt, a stale file in its
+    # finished run folder; the failed task's result intact (skipped)
+    ok_task = next(p for p in (out / "tiny" / "tasks").glob("ok-*.json"))
+    run_dir = out / "tiny" / "runs" / json.loads(ok_task.read_text())["run_id"]
+    ok_task.write_text('{"task": {"task_id"')
+    (out / "tiny" / "runs" / f".tmp-{ok_task.stem}-dead").mkdir()
+    (run_dir / "stale.txt").write_text("from an earlier attempt")
+    folders = sorted(p.name for p in (out / "tiny" / "runs").iterdir() if not p.name.startswith("."))
+    proc = run_twin("sweep", f, "--workers", "2", "--out", out, "--json")
+    assert "Traceback" not in proc.stderr and "warning" in proc.stderr and ok_task.name in proc.stderr
+    again = json.loads(proc.stdout)
+    assert again["skipped_existing"] == 1 and again["completed"] == 1 and again["failed"] == 1
+    assert again["retries"] == 1 and again["retried_tasks"] == {ok_task.stem: 1} and again["warnings"]
+    # the rerun replaced the run folder: same names, no -r2, no temporaries, no stale file
+    assert sorted(p.name for p in (out / "tiny" / "runs").iterdir()) == folders
+    assert not (run_dir / "stale.txt").exists() and (run_dir / "status.json").exists()
+    assert json.loads(ok_task.read_text())["attempt"] == 2
 
 
 def test_sweep_bad_file(tmp_path):
@@ -57,3 +74,54 @@ def test_shipped_sweep_file_is_valid():
     assert len(tasks) == 3 * s.samples and len({t["task_id"] for t in tasks}) == len(tasks)
     assert make_tasks(s) == tasks  # deterministic draws
     assert max(abs(d) for t in tasks if t["class"] == "pm0.01" for d in t["deltas_mm"]) <= 0.01
+
+
+# -- reliability: the sweep file is checked before anything runs; reruns replace incomplete outputs ----------
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from twin.runner.scenario import ScenarioError
+from twin.runner.sweep import MAX_SEED, SAFE_NAME, load_sweep
+
+BASE = ROOT / "scenarios" / "campaign.toml"
+
+
+def _sweep_file(tmp_path, top="", classes='[[classes]]\nname = "a"\ntolerance_mm = 0.1\n'):
+    f = tmp_path / "s.toml"
+    f.write_text(f'base = "{BASE}"\n{top}\n{classes}')
+    return f
+
+
+@settings(max_examples=25, deadline=None)
+@given(name=st.text(max_size=70), seed=st.integers(-2**70, 2**70))
+def test_sweep_names_and_seeds_are_checked(tmp_path_factory, name, seed):
+    tmp = tmp_path_factory.mktemp("sw")
+    quoted = "".join(c if c.isprintable() and c not in '"\\' else f"\\U{ord(c):08x}" for c in name)
+    f = _sweep_file(tmp, f'name = "{quoted}"\nseed = {seed}')
+    good = bool(SAFE_NAME.fullmatch(name)) and 0 <= seed <= MAX_SEED
+    try:
+        s = load_sweep(f)
+    except ScenarioError as exc:
+        assert not good, exc
+        assert re.match(rf"{re.escape(str(f))}:\d+: (name|seed): ", str(exc)), exc
+        return
+    assert good and s.name == name and s.seed == seed
+
+
+@pytest.mark.parametrize("top,classes,key", [
+    ('name = "s"', '[[classes]]\nname = "../x"\ntolerance_mm = 0.1\n', "classes[0].name"),
+    ('name = "s"', '[[classes]]\nname = "a/b"\ntolerance_mm = 0.1\n', "classes[0].name"),
+    ('name = "s"', '[[classes]]\nname = "a"\ntolerance_mm = 0.1\n[[classes]]\nname = "a"\ntolerance_mm = 0.2\n',
+     "classes[1].name"),
+    ('name = "s"', '[[classes]]\nname = "a"\ntolerance_mm = 1e9\n', "classes[0].tolerance_mm"),
+    ('name = "s"\nsamples = 100000', None, "samples"),
+    ('name = "s"\nspec_percent = nan', None, "spec_percent"),
+    ('name = "s"\n[draw]\npayload_kg = [0, 1e300]', None, "draw.payload_kg"),
+    ('name = "/etc"', None, "name"),
+])
+def test_sweep_file_errors_name_line_and_key(tmp_path, top, classes, key):
+    f = _sweep_file(tmp_path, top, *([classes] if classes else []))
+    proc = run_twin("sweep", f, "--out", tmp_path / "out")
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert re.search(rf"{re.escape(str(f))}:\d+: {re.escape(key)}: ", proc.stderr), proc.stderr
+    assert not (tmp_path / "out").exists()

@@ -154,8 +154,14 @@ def _load_scenario(path, overrides):
 def _execute(args, scenario) -> int:
     from .runner.run import execute, headline
 
-    result = execute(scenario, Path(args.out), progress=not args.json and sys.stderr.isatty() or args.progress,
-                     log=not args.no_log)
+    try:
+        result = execute(scenario, Path(args.out), progress=not args.json and sys.stderr.isatty() or args.progress,
+                         log=not args.no_log)
+    except OSError as exc:  # before the run folder exists (a read-only or full --out): nothing was written
+        from .log.atomic import write_failure
+
+        print(f"twin: error: {write_failure(exc)} (no run folder, so no status.json)", file=sys.stderr)
+        return EXIT_FAIL
     if args.json:
         _print_json({"run_id": result.run_id, "run_dir": str(result.run_dir), "status": result.status,
                      "error": result.error, "files": result.files, **result.summary})

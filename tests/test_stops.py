@@ -1,0 +1,164 @@
+"""Stops and write errors keep what was recorded: SIGTERM/SIGHUP/SIGINT on a real `twin` process, a fault, a full
+disk (2 MiB tmpfs) and a read-only output folder."""
+import csv
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import uuid
+from pathlib import Path
+
+import pytest
+
+from twin.log.verify import verify
+
+from conftest import ROOT, run_twin
+
+SMALL_ID = ["run", str(ROOT / "scenarios" / "identification.toml"), "--set", "experiment.max_deg=2"]
+SMALL_CAMPAIGN = ["campaign", "--set", "experiment.step_deg=2.5", "--set", "experiment.max_deg=2.5", "--set",
+                  "experiment.runs=3", "--set", "experiment.payloads_kg=[0.0]", "--set",
+                  'experiment.controllers=["linear"]']
+
+
+def _start(args, out):
+    return subprocess.Popen([sys.executable, "-m", "twin.cli", *args, "--out", str(out), "--progress"], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONPATH": str(ROOT)})
+
+
+def _wait_moves(proc, n):
+    """Read the progress bar on stderr until n moves are done; returns what was read."""
+    buf = ""
+    while True:
+        ch = proc.stderr.read(1)
+        if not ch:
+            raise AssertionError(f"the run ended before {n} moves: {buf[-2000:]}")
+        buf += ch
+        if ch in "\r\n":
+            done = re.findall(r"\| (\d+)/(\d+)", buf)
+            if done and int(done[-1][0]) >= n:
+                return buf
+
+
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGHUP"])
+def test_sigterm_and_sighup_stop_like_ctrl_c(tmp_path, sig):
+    proc = _start(SMALL_ID, tmp_path)
+    _wait_moves(proc, 2)
+    proc.send_signal(getattr(signal, sig))
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 1 and "Traceback" not in err, err
+    assert f"interrupted by {sig}" in err
+    run_dir = next(tmp_path.iterdir())
+    status = json.loads((run_dir / "status.json").read_text())
+    assert status["status"] == "interrupted" and status["signals"] == [sig] and status["sim_time_s"] > 0
+    rows = list(csv.DictReader(open(run_dir / "identification.csv")))
+    report = json.loads((run_dir / "report.json").read_text())
+    assert report["partial"] and report["rows_done"]["identification"] == len(rows) >= 2
+    log = run_dir / f"{run_dir.name}.mcap"
+    checks = {c.name: c for c in verify(log)}
+    assert all(c.ok for c in checks.values()), checks  # the log was finished: run_end, summary, manifest
+    assert "run_end" in checks["counts"].detail
+
+
+def test_sigint_during_the_analysis_phase_interrupts(tmp_path):
+    proc = _start(SMALL_CAMPAIGN, tmp_path)
+    import time
+
+    deadline = time.time() + 120
+    while not list(tmp_path.glob("*/analysis")) and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    run_dir = next(tmp_path.iterdir())
+    status = json.loads((run_dir / "status.json").read_text())
+    assert proc.returncode == 1 and status["status"] == "interrupted", (status, err[-2000:])
+    report = json.loads((run_dir / "report.json").read_text())
+    assert report["partial"] and "analysis" in report["partial_reason"] and "analysis" not in report
+    assert report["validation"]  # the simulation results are all there
+    assert (run_dir / "validation.csv").stat().st_size > 0 and (run_dir / "identification.csv").stat().st_size > 0
+    assert "Partial report" in (run_dir / "report.md").read_text()
+
+
+def test_a_fault_writes_the_rows_done(tmp_path):
+    scen = tmp_path / "f.toml"
+    scen.write_text((ROOT / "scenarios" / "identification.toml").read_text() +
+                    '\n[[faults]]\ntime_s = 2.0\ninstance = "cyl_roll_1"\nkind = "fmu_error"\n')
+    proc = run_twin("run", scen, "--out", tmp_path / "out", "--set", "experiment.max_deg=2", "--json")
+    assert proc.returncode == 1
+    res = json.loads(proc.stdout)
+    run_dir = Path(res["run_dir"])
+    rows = list(csv.DictReader(open(run_dir / "identification.csv")))
+    report = json.loads((run_dir / "report.json").read_text())
+    assert res["status"] == "failed" and report["partial"] and report["status"] == "failed"
+    assert 1 <= len(rows) == report["rows_done"]["identification"] < 18
+
+
+def _root_mount(*args):
+    if os.geteuid() != 0 or shutil.which("mount") is None:
+        pytest.skip("needs root to mount a test file system (tmpfs / read-only bind mount)")
+    proc = subprocess.run(["mount", *args], capture_output=True, text=True)
+    if proc.returncode != 0:
+        pytest.skip(f"mount {' '.join(args)} is not possible here: {proc.stderr.strip()}")
+
+
+@pytest.fixture
+def full_disk(tmp_path):
+    d = tmp_path / "tiny"
+    d.mkdir()
+    _root_mount("-t", "tmpfs", "-o", "size=2m", f"tmpfs-{uuid.uuid4().hex[:6]}", str(d))
+    try:
+        yield d
+    finally:
+        subprocess.run(["umount", str(d)], check=False)
+
+
+@pytest.fixture
+def read_only(tmp_path):
+    src, d = tmp_path / "src", tmp_path / "ro"
+    src.mkdir()
+    d.mkdir()
+    _root_mount("--bind", str(src), str(d))
+    try:
+        if subprocess.run(["mount", "-o", "remount,bind,ro", str(d)], capture_output=True).returncode != 0:
+            pytest.skip("cannot remount the bind mount read-only")
+        yield d
+    finally:
+        subprocess.run(["umount", str(d)], check=False)
+
+
+def test_full_disk_says_so_and_keeps_the_log_recoverable(full_disk, tmp_path):
+    proc = run_twin("run", ROOT / "scenarios" / "trajectory_demo.toml", "--out", full_disk,
+                    "--set", "run.hold_s=4.0")
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr[-3000:]
+    assert "no space left on device while writing" in proc.stderr and ".mcap" in proc.stderr
+    run_dir = next(full_disk.iterdir())
+    assert json.loads((run_dir / "scenario.json").read_text())["name"]  # never a 0-byte scenario.json
+    status = json.loads((run_dir / "status.json").read_text())
+    assert status["status"] == "failed" and "no space left on device" in status["error"]
+    log = run_dir / f"{run_dir.name}.mcap"
+    code = run_twin("verify", log, "--recover", tmp_path / "rec.mcap", "--json")
+    res = json.loads(code.stdout)
+    assert res["recovered"]["chunks"] >= 1 and res["recovered"]["attachments"] >= 5
+    assert all(c.ok for c in verify(tmp_path / "rec.mcap"))
+    assert not list(run_dir.glob(".*.tmp"))
+
+
+@pytest.mark.parametrize("args", [
+    ["run", str(ROOT / "scenarios" / "identification.toml"), "--set", "experiment.max_deg=1"],
+    ["campaign"],
+    ["identify", str(ROOT / "tests" / "data" / "identification_experiments.csv"), "--out", "{ro}/id"],
+    ["analyze", "--out", "{ro}/an", "--stroke-step", "50", "--mc-tables", "10"],
+    ["verify", "{log}", "--recover", "{ro}/r.mcap"],
+])
+def test_read_only_output_is_one_clear_sentence(read_only, tmp_path, args):
+    log = tmp_path / "src.mcap"
+    log.write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 40)
+    args = [a.format(ro=read_only, log=log) for a in args]
+    if args[0] in ("run", "campaign"):
+        args += ["--out", str(read_only)]
+    proc = run_twin(*args)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr[-3000:]
+    assert re.search(rf"cannot write {re.escape(str(read_only))}\S*: read-only file system", proc.stderr), proc.stderr
