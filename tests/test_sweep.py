@@ -125,3 +125,31 @@ def test_sweep_file_errors_name_line_and_key(tmp_path, top, classes, key):
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert re.search(rf"{re.escape(str(f))}:\d+: {re.escape(key)}: ", proc.stderr), proc.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_killed_worker_is_rescheduled_without_a_duplicate_run_folder(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    f = tmp_path / "one.toml"
+    f.write_text(SWEEP.format(base=BASE).replace('[[classes]]\nname = "huge"\ntolerance_mm = 40.0\n', ""))
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "twin.cli", "sweep", str(f), "--workers", "1", "--out", str(out),
+                             "--json"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONPATH": str(ROOT)})
+    deadline = time.time() + 180
+    while time.time() < deadline and proc.poll() is None:  # the task is logging (attachments + a first chunk)
+        logs = list(out.glob("tiny/runs/.tmp-*/*/*.mcap"))
+        if logs and logs[0].stat().st_size > 1_500_000:
+            break
+        time.sleep(0.02)
+    (attempts,) = out.glob("tiny/tasks/*.attempts")
+    os.kill(int(attempts.read_text().split()[0]), signal.SIGKILL)  # the worker process running the task
+    stdout, stderr = proc.communicate(timeout=300)
+    res = json.loads(stdout)
+    assert proc.returncode == 0 and res["completed"] == 1, stderr[-2000:]
+    assert res["retries"] == 1 and res["retried_tasks"] == {attempts.name.split(".")[0]: 1}
+    assert len(list((out / "tiny" / "runs").iterdir())) == 1  # one folder, no -r2, no temporaries
