@@ -63,6 +63,19 @@ def test_sigterm_and_sighup_stop_like_ctrl_c(tmp_path, sig):
     assert "run_end" in checks["counts"].detail
 
 
+def test_sigkill_leaves_status_running_and_a_recoverable_log(tmp_path):
+    proc = _start(SMALL_ID, tmp_path / "out")
+    _wait_moves(proc, 6)  # > 1 chunk (~850 steps) written
+    proc.kill()
+    proc.communicate(timeout=60)
+    run_dir = next((tmp_path / "out").iterdir())
+    assert json.loads((run_dir / "status.json").read_text())["status"] == "running"
+    res = json.loads(run_twin("verify", run_dir / f"{run_dir.name}.mcap", "--recover", tmp_path / "r.mcap",
+                              "--json").stdout)
+    assert res["recovered"]["chunks"] >= 1 and res["recovered"]["truncated"]
+    assert all(c.ok for c in verify(tmp_path / "r.mcap"))
+
+
 def test_sigint_during_the_analysis_phase_interrupts(tmp_path):
     proc = _start(SMALL_CAMPAIGN, tmp_path)
     import time
