@@ -212,3 +212,13 @@ def test_hostile_recovered_metadata_fails(tmp_path, meta):
         w.add_metadata("recovered", meta)
         w.finish()
     assert not next(c for c in verify(p) if c.name == "recovered").ok
+
+
+def test_a_recovered_log_recovered_again_keeps_its_declared_losses(log, tmp_path):
+    path, data, chunks, *_ = log
+    r1, out1 = _recover_ok(_damage(tmp_path, data, "mid", _where(chunks, data, "middle_chunk")), tmp_path)
+    assert r1["lost_messages"] > 0
+    r2, out2 = _recover_ok(out1, tmp_path)
+    assert r2["lost_messages"] == 0 and _messages(out2) == _messages(out1)
+    rec = next(c for c in verify(out2) if c.name == "recovered")
+    assert f"{r1['lost_messages']} messages lost" in rec.detail

@@ -308,7 +308,9 @@ def _topic(f: Found, cid: int) -> str:
 
 
 def losses(f: Found) -> dict:
-    """Per channel: messages lost and their time ranges [ns]; see the module docstring for the sources."""
+    """Per channel: messages lost and their time ranges [ns]; see the module docstring for the sources. Losses
+    an earlier recovery already declared (a recovered log recovered again) are not counted again."""
+    already = _earlier_losses(f.metadata.get("recovered"))
     got: dict[int, list] = {}
     for cid, seq, t, _pub, _d in f.messages:
         got.setdefault(cid, []).append((seq, t))
@@ -350,7 +352,7 @@ def losses(f: Found) -> dict:
         pairs = sorted(got.get(cid, []))
         want = steps if steps is not None else (pairs[-1][0] + 1 if pairs else 0)
         have = {s for s, _ in pairs}
-        missing = want - len(have)
+        missing = want - len(have) - already.get(ch.topic, 0)
         if missing > 0 and (cid not in out or out[cid]["messages"] < missing):
             e = entry(cid)
             e["messages"] = missing
@@ -408,6 +410,8 @@ def check_target(source: Path, out: Path) -> None:
     from .mcap_log import manifest_path
 
     out = Path(out)
+    if Path(source).resolve() == out.resolve():
+        raise RecoverError("--recover must name a new file, not the log itself")
     for p in (out, manifest_path(out)):
         if p.exists() or p.is_symlink():
             raise RecoverError(f"{p} exists; --recover never overwrites a file (name a new one)")
@@ -415,8 +419,6 @@ def check_target(source: Path, out: Path) -> None:
         raise RecoverError(f"{out.parent} is not a folder (create it first)")
     if out.suffix != ".mcap":
         raise RecoverError(f"{out}: the recovered file must end in .mcap (its manifest is <stem>.manifest.json)")
-    if Path(source).resolve() == out.resolve():
-        raise RecoverError("--recover must name a new file, not the log itself")
 
 
 def recover(path: Path, out_path: Path) -> dict:
@@ -449,12 +451,12 @@ def recover(path: Path, out_path: Path) -> dict:
             for name, meta in f.metadata.items():
                 if name != "recovered":
                     w.add_metadata(name, meta)
-            by_topic: dict[str, int] = {}
+            by_topic: dict[str, int] = _earlier_losses(f.metadata.get("recovered"))  # a recovered log again
             for key, e in lost.items():
                 topic = key.rsplit("[", 1)[0] if key.endswith("]") else key
                 by_topic[topic] = by_topic.get(topic, 0) + e["messages"]
             w.add_metadata("recovered", {"source": path.name, "source_sha256": sha256_file(path),
-                                         "lost_messages": str(lost_total), "lost_by_topic": json.dumps(by_topic),
+                                         "lost_messages": str(sum(by_topic.values())), "lost_by_topic": json.dumps(by_topic),
                                          "damaged_regions": json.dumps(f.damaged),
                                          "attachments_lost": json.dumps(missing_att),
                                          "truncated": "true" if f.truncated else "false",
@@ -490,6 +492,15 @@ def recover(path: Path, out_path: Path) -> dict:
             "attachments": len(f.attachments), "attachments_lost": missing_att, "metadata_lost": missing_meta,
             "damaged_regions": f.damaged, "lost": lost, "lost_messages": lost_total, "out": str(out_path),
             "manifest": str(manifest_path(out_path))}
+
+
+def _earlier_losses(meta) -> dict:
+    """Losses declared by an earlier recovery of the same log (they add up)."""
+    try:
+        d = json.loads((meta or {}).get("lost_by_topic", "{}"))
+        return {k: v for k, v in d.items() if isinstance(k, str) and isinstance(v, int) and v > 0}
+    except (ValueError, AttributeError):
+        return {}
 
 
 def _drop(p: Path) -> None:
