@@ -172,6 +172,14 @@ def test_read_only_output_is_one_clear_sentence(read_only, tmp_path, args):
     args = [a.format(ro=read_only, log=log) for a in args]
     if args[0] in ("run", "campaign"):
         args += ["--out", str(read_only)]
-    proc = run_twin(*args)
-    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr[-3000:]
-    assert re.search(rf"cannot write {re.escape(str(read_only))}\S*: read-only file system", proc.stderr), proc.stderr
+    import contextlib
+    import io
+
+    from twin.cli import main
+
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        code = main(args)  # in-process: the same main() as the `twin` command, without a new interpreter
+    err = err.getvalue()
+    assert code == 1 and "Traceback" not in err, err[-3000:]
+    assert re.search(rf"cannot write {re.escape(str(read_only))}\S*: read-only file system", err), err
