@@ -224,8 +224,6 @@ def walk(path: Path) -> Found:
                 start_ns, end_ns = struct.unpack_from("<QQ", buf, p + 9)
                 f.bad_chunks.append({"offset": p, "start_ns": start_ns, "end_ns": end_ns})
                 lost_chunk_pending = True
-            elif data[p] == Opcode.ATTACHMENT:
-                lost_chunk_pending = lost_chunk_pending  # an attachment carries no messages
             # 1. the damaged record's own length, if it lands on an acceptable record
             q = None
             if p + 9 <= n:
@@ -445,7 +443,8 @@ def recover(path: Path, out_path: Path) -> dict:
             w = FastWriter(_Unbuffered(raw), chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD,
                            index_types=IndexType.ALL, enable_crcs=True, enable_data_crcs=True)
             w.start(library="hltst-twin recover")
-            schema_ids = {sid: w.register_schema(sc.name, sc.encoding, sc.data) for sid, sc in sorted(f.schemas.items())}
+            schema_ids = {sid: w.register_schema(sc.name, sc.encoding, sc.data)
+                          for sid, sc in sorted(f.schemas.items())}
             chan_ids = {cid: w.register_channel(ch.topic, ch.message_encoding, schema_ids.get(ch.schema_id, 0),
                                                 dict(ch.metadata)) for cid, ch in sorted(f.channels.items())}
             for name, meta in f.metadata.items():
@@ -456,7 +455,8 @@ def recover(path: Path, out_path: Path) -> dict:
                 topic = key.rsplit("[", 1)[0] if key.endswith("]") else key
                 by_topic[topic] = by_topic.get(topic, 0) + e["messages"]
             w.add_metadata("recovered", {"source": path.name, "source_sha256": sha256_file(path),
-                                         "lost_messages": str(sum(by_topic.values())), "lost_by_topic": json.dumps(by_topic),
+                                         "lost_messages": str(sum(by_topic.values())),
+                                         "lost_by_topic": json.dumps(by_topic),
                                          "damaged_regions": json.dumps(f.damaged),
                                          "attachments_lost": json.dumps(missing_att),
                                          "truncated": "true" if f.truncated else "false",

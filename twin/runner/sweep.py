@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .scenario import NUM, Field, ScenarioError, _check_value, _line_of, _non_negative, _positive
+from .scenario import NUM, Field, ScenarioError, _check_value, _line_of
 
 #: Names become folder and file names (the sweep folder, task ids): the rule of run names, never a path.
 SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}")
