@@ -163,7 +163,7 @@ def test_full_disk_says_so_and_keeps_the_log_recoverable(full_disk, tmp_path):
     ["run", str(ROOT / "scenarios" / "identification.toml"), "--set", "experiment.max_deg=1"],
     ["campaign"],
     ["identify", str(ROOT / "tests" / "data" / "identification_experiments.csv"), "--out", "{ro}/id"],
-    ["analyze", "--out", "{ro}/an", "--stroke-step", "50", "--mc-tables", "10"],
+    ["analyze", "--out", "{ro}/an", "--stroke-step", "10", "--mc-tables", "10"],
     ["verify", "{log}", "--recover", "{ro}/r.mcap"],
 ])
 def test_read_only_output_is_one_clear_sentence(read_only, tmp_path, args):
@@ -183,3 +183,36 @@ def test_read_only_output_is_one_clear_sentence(read_only, tmp_path, args):
     err = err.getvalue()
     assert code == 1 and "Traceback" not in err, err[-3000:]
     assert re.search(rf"cannot write {re.escape(str(read_only))}\S*: read-only file system", err), err
+
+
+@pytest.mark.parametrize("args", [
+    ["run", str(ROOT / "scenarios" / "identification.toml"), "--out", "{d}"],
+    ["identify", str(ROOT / "tests" / "data" / "identification_experiments.csv"), "--out", "{d}/id"],
+    ["analyze", "--out", "{d}/an", "--stroke-step", "10", "--mc-tables", "10"],
+    ["verify", "{log}", "--recover", "{d}/r.mcap"],
+])
+def test_a_disk_already_full_is_one_clear_sentence(full_disk, tmp_path, args):
+    import contextlib
+    import io
+
+    from twin.cli import main
+
+    with open(full_disk / "filler", "wb") as fh:  # fill the 2 MiB file system
+        try:
+            while True:
+                fh.write(b"\0" * 65536)
+                fh.flush()
+        except OSError:
+            pass
+    log = tmp_path / "src.mcap"
+    log.write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 40)
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        code = main([a.format(d=full_disk, log=log) for a in args])
+    err = err.getvalue()
+    assert code == 1 and "Traceback" not in err, err[-3000:]
+    assert re.search(rf"no space left on device while writing {re.escape(str(full_disk))}/\S+", err), err
+    if args[0] == "run":  # not even status.json fits: the message says so
+        assert "status.json could not be written" in err
+    leftovers = [p.name for p in full_disk.rglob("*") if p.name.startswith(".")]
+    assert not leftovers  # no temporaries left behind
