@@ -88,7 +88,7 @@ BASE = ROOT / "scenarios" / "campaign.toml"
 
 def _sweep_file(tmp_path, top="", classes='[[classes]]\nname = "a"\ntolerance_mm = 0.1\n'):
     f = tmp_path / "s.toml"
-    f.write_text(f'base = "{BASE}"\n{top}\n{classes}')
+    f.write_text(("" if "base =" in top else f'base = "{BASE}"\n') + f"{top}\n{classes}")
     return f
 
 
@@ -118,6 +118,7 @@ def test_sweep_names_and_seeds_are_checked(tmp_path_factory, name, seed):
     ('name = "s"\nspec_percent = nan', None, "spec_percent"),
     ('name = "s"\n[draw]\npayload_kg = [0, 1e300]', None, "draw.payload_kg"),
     ('name = "/etc"', None, "name"),
+    ('name = "s"\nbase = "/no/such/base.toml"', None, "base"),
 ])
 def test_sweep_file_errors_name_line_and_key(tmp_path, top, classes, key):
     f = _sweep_file(tmp_path, top, *([classes] if classes else []))

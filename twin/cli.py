@@ -270,8 +270,8 @@ def cmd_sweep(args) -> int:
         raise BadInput("give --workers or --scheduler, not both")
     if args.samples is not None and args.samples < 1:
         raise BadInput("--samples must be >= 1")
-    if args.workers is not None and args.workers < 1:
-        raise BadInput("--workers must be >= 1")
+    if args.workers is not None and not 1 <= args.workers <= 256:
+        raise BadInput("--workers must be 1 … 256 (local worker processes)")
     try:
         sweep = load_sweep(Path(args.sweep) if args.sweep else DEFAULT_SWEEP, args.samples)
     except ScenarioError as exc:

@@ -190,6 +190,8 @@ def load_sweep(path, samples: int | None = None) -> Sweep:
     base = (path.parent / out[""]["base"]).resolve()
     from .scenario import load_scenario
 
+    if not base.is_file():
+        raise ScenarioError(src, "base", _line_of(text, "", "base"), f"{base} is not a file")
     base_scenario = load_scenario(base, overrides)  # checked now, before anything runs
     if base_scenario.kind != "campaign":
         raise ScenarioError(src, "base", _line_of(text, "", "base"), f"{base} is not a campaign scenario")
