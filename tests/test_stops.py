@@ -95,18 +95,23 @@ def test_sigint_during_the_analysis_phase_interrupts(tmp_path):
     assert "Partial report" in (run_dir / "report.md").read_text()
 
 
-def test_a_fault_writes_the_rows_done(tmp_path):
+@pytest.mark.parametrize("scenario,sets,stem,total", [
+    ("identification.toml", ["--set", "experiment.max_deg=2"], "identification", 18),
+    ("trajectory_demo.toml", [], "trajectory", 5),
+])
+def test_a_fault_writes_the_rows_done(tmp_path, scenario, sets, stem, total):
     scen = tmp_path / "f.toml"
-    scen.write_text((ROOT / "scenarios" / "identification.toml").read_text() +
-                    '\n[[faults]]\ntime_s = 2.0\ninstance = "cyl_roll_1"\nkind = "fmu_error"\n')
-    proc = run_twin("run", scen, "--out", tmp_path / "out", "--set", "experiment.max_deg=2", "--json")
+    scen.write_text((ROOT / "scenarios" / scenario).read_text() +
+                    '\n[[faults]]\ntime_s = 3.2\ninstance = "cyl_roll_1"\nkind = "fmu_error"\n')
+    proc = run_twin("run", scen, "--out", tmp_path / "out", *sets, "--json")
     assert proc.returncode == 1
     res = json.loads(proc.stdout)
     run_dir = Path(res["run_dir"])
-    rows = list(csv.DictReader(open(run_dir / "identification.csv")))
+    rows = list(csv.DictReader(open(run_dir / f"{stem}.csv")))
     report = json.loads((run_dir / "report.json").read_text())
     assert res["status"] == "failed" and report["partial"] and report["status"] == "failed"
-    assert 1 <= len(rows) == report["rows_done"]["identification"] < 18
+    assert 1 <= len(rows) == report["rows_done"][stem] < total
+    assert float(rows[-1].get("time_s", 0.0)) <= 3.2
 
 
 def _root_mount(*args):
