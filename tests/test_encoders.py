@@ -90,3 +90,35 @@ def test_fast_reader_yields_what_mcap_reads(tmp_path):
     assert readable(p) is None
     p.write_bytes(p.read_bytes()[:-100])
     assert readable(p) is not None
+
+
+def test_step_block_same_bytes_as_add_step():
+    """A StepBlock (records laid out once, values scattered in) writes what add_step writes from the encoder."""
+    from twin.log.fastwriter import StepBlock
+
+    sizes = [3, 22, 15, 1]                       # one- and two-byte protobuf keys
+    enc = StepEncoder(sizes)
+    rng = np.random.default_rng(1)
+
+    def write(use_block):
+        b = io.BytesIO()
+        w = FastWriter(b, compression=CompressionType.ZSTD, chunk_size=2048, enable_crcs=True, enable_data_crcs=True)
+        w.start()
+        sid = w.register_schema("x", "protobuf", b"")
+        chans = [w.register_channel(f"/c{i}", "protobuf", sid) for i in range(len(sizes) + 1)]
+        block = StepBlock(chans[:-1], enc.layouts)
+        for step in range(300):
+            vals = rng.standard_normal(sum(sizes)) * 10.0 ** rng.integers(-300, 300)
+            extra = rng.bytes(int(rng.integers(0, 50)))
+            if use_block:
+                w.add_block(block, vals, step * 7919, step, [chans[-1]], [extra])
+            else:
+                w.add_step(chans, step * 7919, enc.encode(vals) + [extra], step)
+        w.finish()
+        return b.getvalue()
+
+    state = rng.bit_generator.state
+    a = write(True)
+    rng.bit_generator.state = state
+    assert a == write(False)
+    assert len(_messages(a)) == 300 * (len(sizes) + 1)

@@ -1,23 +1,35 @@
-"""mcap's ``Writer`` with a faster ``add_message``.
+"""mcap's ``Writer`` with a faster per-message path and a one-buffer path for a whole co-simulation step.
 
-mcap 1.6.0 spends ~9 µs per message in Python (a dataclass, five ``struct.pack`` calls and two seeks); a run
-writes seven messages per 1 ms step. ``FastWriter.add_message`` appends the same Message record with one
-``struct.pack`` and updates the same statistics, chunk message indexes and chunk-size check as the original,
-through the writer's own (name-mangled) state. Everything else (chunks, compression, CRCs, indexes, summary)
-is mcap's code. The bytes are identical to the original's (a test writes the same messages both ways), and
-``pyproject.toml`` pins mcap to the version this was checked against. ``add_step`` adds one step's messages
-(one per channel, publish time = log time) in one call; it checks the chunk size once per step, so chunks end
-between steps.
+mcap 1.6.0 spends ~9 µs per message in Python (a dataclass, five ``struct.pack`` calls and two seeks) and ~2 µs
+per message index entry when it closes a chunk (two ``struct.pack`` calls per entry); a run writes seven
+messages per 1 ms step. Here, through the writer's own (name-mangled) state:
+
+- ``add_message`` appends the same Message record with one ``struct.pack`` and updates the same statistics,
+  chunk message indexes and chunk-size check as the original;
+- ``add_step`` adds one step's messages (one per channel, publish time = log time) in one call;
+- ``add_block`` adds the fixed-size messages of a ``StepBlock`` (records laid out once; per step one numpy
+  scatter of the values and of the (sequence, log time, publish time) fields, one write), then variable ones;
+- closing a chunk writes each message index with one ``struct.pack``; ``zstd_level`` picks the chunk
+  compression level (mcap's default, 3, unless given).
+
+Chunks, CRCs, indexes and summary are mcap's records. With the default level the bytes are identical to the
+original's (a test writes the same messages both ways), and ``pyproject.toml`` pins mcap to the version this was
+checked against. ``add_step``/``add_block`` check the chunk size once per step, so chunks end between steps.
 """
 from __future__ import annotations
 
 import struct
+import zlib
+from itertools import chain
 
+import numpy as np
 from mcap.opcode import Opcode
-from mcap.records import MessageIndex
-from mcap.writer import Writer
+from mcap.records import Chunk, ChunkIndex, MessageIndex
+from mcap.writer import CompressionType, IndexType, Writer
 
 _MESSAGE_HEADER = struct.Struct("<BQHIQQ")
+_MESSAGE_TIMES = struct.Struct("<IQQ")     # sequence, log_time, publish_time: bytes 11..31 of a Message record
+_INDEX_HEADER = struct.Struct("<BQHI")
 
 
 def _widen(holder, first: bool, t: int) -> None:
@@ -28,7 +40,46 @@ def _widen(holder, first: bool, t: int) -> None:
         holder.message_end_time = t
 
 
+class StepBlock:
+    """The Message records of one step's fixed-size messages, one per channel, back to back in one buffer.
+
+    ``payloads[k]`` = (template bytes of channel k's message, offsets of its 8-byte little-endian doubles in
+    the template); the doubles of all messages are given in that order to ``fill``.
+    """
+
+    def __init__(self, channels: list[int], payloads: list[tuple[bytes, list[int]]]):
+        if len(channels) != len(payloads):
+            raise ValueError("one payload layout per channel")
+        buf, starts, value_pos = bytearray(), [], []
+        for ch, (template, offsets) in zip(channels, payloads):
+            starts.append(len(buf))
+            buf += _MESSAGE_HEADER.pack(Opcode.MESSAGE, 22 + len(template), ch, 0, 0, 0)
+            value_pos += [len(buf) + o for o in offsets]
+            buf += template
+        self.channels = list(channels)
+        self.starts = starts
+        self.n_values = len(value_pos)
+        self._buf = buf
+        self._u8 = np.frombuffer(buf, dtype=np.uint8)
+        self._values_at = (np.asarray(value_pos, dtype=np.intp)[:, None] + np.arange(8)).ravel()
+        self._times_at = (np.asarray(starts, dtype=np.intp)[:, None] + 11 + np.arange(20)).ravel()
+        self._times_src = np.zeros((len(starts), 20), dtype=np.uint8)
+
+    def fill(self, values, log_time: int, sequence: int) -> bytes:
+        """The block's bytes with these values, sequence and log time (= publish time)."""
+        self._u8[self._values_at] = np.ascontiguousarray(values, dtype="<f8").view(np.uint8)
+        self._times_src[:] = np.frombuffer(_MESSAGE_TIMES.pack(sequence, log_time, log_time), dtype=np.uint8)
+        self._u8[self._times_at] = self._times_src.ravel()
+        return bytes(self._buf)
+
+
 class FastWriter(Writer):
+    def __init__(self, *args, zstd_level: int = 3, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._zstd_level = int(zstd_level)
+        self._zstd = None
+        self._message_indexes = bool(self._Writer__index_types & IndexType.MESSAGE)
+
     def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0):
         cb = self._Writer__chunk_builder
         if cb is None:  # unchunked files: the original path
@@ -50,32 +101,97 @@ class FastWriter(Writer):
 
     def add_step(self, channels, log_time: int, datas, sequence: int) -> None:
         """Add one message per channel (same time and sequence): the per-step batch of a co-simulation log."""
-        st = self._Writer__statistics
+        self.add_block(None, None, log_time, sequence, channels, datas)
+
+    def add_block(self, block: StepBlock | None, values, log_time: int, sequence: int, channels=(), datas=()) -> None:
+        """Add ``block`` filled with ``values`` (if given), then one message per (channel, data), all with this
+        log time (= publish time) and sequence; then the chunk-size check."""
         cb = self._Writer__chunk_builder
         if cb is None:
+            if block is not None:
+                raise ValueError("add_block needs a chunked writer")
             for ch, data in zip(channels, datas):
                 Writer.add_message(self, ch, log_time, data, log_time, sequence)
             return
+        st = self._Writer__statistics
         _widen(st, st.message_count == 0, log_time)
         _widen(cb, cb.num_messages == 0, log_time)
         counts = st.channel_message_counts
         indices = cb.message_indices
         buf = cb.record_writer._buffer
-        pack = _MESSAGE_HEADER.pack
         write = buf.write
         pos = buf.tell()
         n = 0
+        if block is not None:
+            for ch, start in zip(block.channels, block.starts):
+                counts[ch] += 1
+                index = indices.get(ch)
+                if not index:
+                    index = indices[ch] = MessageIndex(channel_id=ch, records=[])
+                index.records.append((log_time, pos + start))
+            data = block.fill(values, log_time, sequence)
+            write(data)
+            pos += len(data)
+            n += len(block.channels)
+        pack = _MESSAGE_HEADER.pack
         for ch, data in zip(channels, datas):
             counts[ch] += 1
             index = indices.get(ch)
             if not index:
                 index = indices[ch] = MessageIndex(channel_id=ch, records=[])
             index.records.append((log_time, pos))
-            header = pack(Opcode.MESSAGE, 22 + len(data), ch, sequence, log_time, log_time)
-            write(header)
+            write(pack(Opcode.MESSAGE, 22 + len(data), ch, sequence, log_time, log_time))
             write(data)
             pos += 31 + len(data)
             n += 1
         st.message_count += n
         cb.num_messages += n
         self._Writer__maybe_finalize_chunk()
+
+    def _compress(self, data: bytes) -> tuple[str, bytes]:
+        compression = self._Writer__compression
+        if compression == CompressionType.ZSTD:
+            if self._zstd is None:
+                import zstandard
+
+                self._zstd = zstandard.ZstdCompressor(level=self._zstd_level)
+            return "zstd", self._zstd.compress(data)
+        if compression == CompressionType.LZ4:
+            import lz4.frame
+
+            return "lz4", lz4.frame.compress(data)
+        return "", data
+
+    def _Writer__finalize_chunk(self):
+        """mcap's ``__finalize_chunk`` (same records, same order), each message index packed in one call."""
+        cb = self._Writer__chunk_builder
+        if not cb or cb.num_messages == 0:
+            return
+        self._Writer__statistics.chunk_count += 1
+        chunk_data = cb.end()
+        compression, compressed = self._compress(chunk_data)
+        chunk = Chunk(compression=compression, data=compressed, message_start_time=cb.message_start_time,
+                      message_end_time=cb.message_end_time,
+                      uncompressed_crc=zlib.crc32(chunk_data) if self._Writer__enable_crcs else 0,
+                      uncompressed_size=len(chunk_data))
+        rb = self._Writer__record_builder
+        stream = self._Writer__stream
+        self._Writer__flush()
+        chunk_start = stream.tell()
+        chunk.write(rb)
+        chunk_index = ChunkIndex(message_start_time=chunk.message_start_time, message_end_time=chunk.message_end_time,
+                                 chunk_start_offset=chunk_start, chunk_length=rb.count, message_index_offsets={},
+                                 message_index_length=0, compression=chunk.compression,
+                                 compressed_size=len(compressed), uncompressed_size=chunk.uncompressed_size)
+        self._Writer__flush()
+        index_start = stream.tell()
+        if self._message_indexes:
+            for ch, index in cb.message_indices.items():
+                chunk_index.message_index_offsets[ch] = index_start + rb.count
+                n = len(index.records)
+                rb.write(_INDEX_HEADER.pack(Opcode.MESSAGE_INDEX, 6 + 16 * n, ch, 16 * n))
+                rb.write(struct.pack(f"<{2 * n}Q", *chain.from_iterable(index.records)))
+        chunk_index.message_index_length = rb.count
+        self._Writer__flush()
+        self._Writer__chunk_indices.append(chunk_index)
+        cb.reset()

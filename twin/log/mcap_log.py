@@ -24,8 +24,8 @@ from typing import Callable
 from google.protobuf import descriptor_pb2
 from mcap.writer import CompressionType, IndexType
 
-from .fastwriter import FastWriter
-from .proto import FrameTransformEncoder, StepEncoder, file_descriptor, file_descriptor_set, message_class, proto_text
+from .fastwriter import FastWriter, StepBlock
+from .proto import FrameTransformEncoder, double_message_layout, file_descriptor, file_descriptor_set, message_class, proto_text
 
 CHUNK_SIZE = 1024 * 1024
 LEVELS = {"debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
@@ -154,13 +154,11 @@ class McapLogger:
         self.message_count += 1
 
     def _write_step(self, master, t_ns: int, seq: int) -> None:
+        """Every instance's message (one ``StepBlock``: one numpy pass over ``master.values``) and the /tf ones."""
         values = master.values
-        datas = self._step_encoder.encode(values)
-        for spec, enc in zip(self.transforms, self._tf_encoders):
-            translation, rotation = spec.fn(values, master)
-            datas.append(enc.encode(t_ns, translation, rotation))
-        self.writer.add_step(self._step_channels, t_ns, datas, seq)
-        self.message_count += len(datas)
+        datas = [enc.encode(t_ns, *spec.fn(values, master)) for spec, enc in self._tf_pairs]
+        self.writer.add_block(self._step_block, values, t_ns, seq, self._tf_channels, datas)
+        self.message_count += self._step_messages
 
     def _write_header_records(self, master) -> None:
         w = self.writer
@@ -188,8 +186,10 @@ class McapLogger:
         # master.values holds the instances' recorded variables back to back in layout order
         layout = list(master.layout.items())
         assert all(off == sum(len(n) for _, (_, n) in layout[:i]) for i, (_, (off, _)) in enumerate(layout))
-        self._step_encoder = StepEncoder([len(names) for _, (_, names) in layout])
-        self._step_channels = [self._channels[name] for name, _ in layout] + self._tf_channels
+        self._step_block = StepBlock([self._channels[name] for name, _ in layout],
+                                     [double_message_layout(len(names)) for _, (_, names) in layout])
+        self._tf_pairs = list(zip(self.transforms, self._tf_encoders))
+        self._step_messages = len(layout) + len(self._tf_channels)
         log_schema = w.register_schema("foxglove.Log", "protobuf", self._fds(self._Log).SerializeToString())
         self._events_ch = w.register_channel("/events", "protobuf", log_schema)
         for pname, data in protos.items():

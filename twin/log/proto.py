@@ -66,6 +66,8 @@ def message_class(fd: descriptor_pb2.FileDescriptorProto, message: str):
 
 def _varint(value: int) -> bytes:
     """Protobuf base-128 varint (negative values as their 64-bit two's complement)."""
+    if 0 <= value < 0x80:
+        return _SMALL_VARINTS[value]
     out = bytearray()
     value &= (1 << 64) - 1
     while True:
@@ -76,6 +78,9 @@ def _varint(value: int) -> bytes:
         else:
             out.append(b)
             return bytes(out)
+
+
+_SMALL_VARINTS = [bytes((i,)) for i in range(0x80)]
 
 
 def _key_bytes(number: int) -> bytes:
@@ -115,6 +120,9 @@ _VEC3 = struct.Struct("<BdBdBd")
 _QUAT = struct.Struct("<BdBdBdBd")
 
 
+_NANOS: dict[int, bytes] = {}   # nanos -> its Timestamp field bytes (a run repeats the same few)
+
+
 class FrameTransformEncoder:
     """``foxglove.FrameTransform`` bytes for fixed frame ids, written directly (the generated class costs
     ~8 µs per message to fill and serialise; this ~1 µs). Same field numbers as foxglove's schema:
@@ -127,39 +135,56 @@ class FrameTransformEncoder:
 
     def encode(self, t_ns: int, translation, rotation) -> bytes:
         sec, nanos = divmod(int(t_ns), 1_000_000_000)
-        ts = (b"\x08" + _varint(sec) if sec else b"") + (b"\x10" + _varint(nanos) if nanos else b"")
+        ts = _NANOS.get(nanos)
+        if ts is None:
+            if len(_NANOS) > 100_000:
+                _NANOS.clear()
+            ts = _NANOS[nanos] = b"\x10" + _varint(nanos) if nanos else b""
+        if sec:
+            ts = b"\x08" + _varint(sec) + ts
         return b"".join((b"\x0a", _varint(len(ts)), ts, self._frames,
                          b"\x22\x1b", _VEC3.pack(0x09, translation[0], 0x11, translation[1], 0x19, translation[2]),
                          b"\x2a\x24", _QUAT.pack(0x09, rotation[0], 0x11, rotation[1], 0x19, rotation[2],
                                                  0x21, rotation[3])))
 
 
+def double_message_layout(n_fields: int) -> tuple[bytes, list[int]]:
+    """(template, value offsets) of the message of ``file_descriptor`` with n double fields: the bytes with every
+    value 0.0, and the byte offset of field i+1's 8 value bytes (keys of 1 byte for fields 1..15, 2 above)."""
+    if not 1 <= n_fields <= 2047:
+        raise ValueError("a double message has 1..2047 fields")
+    out, offsets = bytearray(), []
+    for i in range(1, n_fields + 1):
+        out += _key_bytes(i)
+        offsets.append(len(out))
+        out += bytes(8)
+    return bytes(out), offsets
+
+
 class StepEncoder:
-    """Encodes consecutive groups of doubles (one message per group, fields 1..n_i) in one numpy assignment,
-    when every group has at most 15 fields (one-byte keys); else group by group with ``RecordEncoder``."""
+    """Encodes consecutive groups of doubles (one message per group, fields 1..n_i) with one numpy scatter of
+    every value's 8 bytes into a buffer that holds all groups' keys (any field count: 1- and 2-byte keys)."""
 
     def __init__(self, group_sizes: list[int]):
         self.sizes = list(group_sizes)
-        self._single = all(1 <= n <= 15 for n in self.sizes)
-        if not self._single:
-            self._encoders = [RecordEncoder(n) for n in self.sizes]
-            return
-        total = sum(self.sizes)
-        self._buf = bytearray(9 * total)
-        rec = np.frombuffer(self._buf, dtype=np.dtype([("k", "u1"), ("v", "<f8")]), count=total)
-        rec["k"] = [_key_bytes(i)[0] for n in self.sizes for i in range(1, n + 1)]
-        self._v = rec["v"]
-        bounds = np.cumsum([0] + self.sizes) * 9
-        self._slices = [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
+        parts, positions, bounds = [], [], [0]
+        for n in self.sizes:
+            template, offsets = double_message_layout(n)
+            positions += [bounds[-1] + o for o in offsets]
+            parts.append(template)
+            bounds.append(bounds[-1] + len(template))
+        self.layouts = [double_message_layout(n) for n in self.sizes]
+        self._buf = bytearray(b"".join(parts))
+        self._u8 = np.frombuffer(self._buf, dtype=np.uint8)
+        self._index = (np.asarray(positions, dtype=np.intp)[:, None] + np.arange(8)).ravel()
+        self._slices = list(zip(bounds[:-1], bounds[1:]))
+        self._n = len(positions)
 
     def encode(self, values) -> list[bytes]:
         """One protobuf message per group; ``values`` holds all groups' values back to back."""
-        if not self._single:
-            out, o = [], 0
-            for enc, n in zip(self._encoders, self.sizes):
-                out.append(enc.encode(values[o:o + n]))
-                o += n
-            return out
-        self._v[:] = values
+        v = np.ascontiguousarray(values, dtype="<f8")
+        if v.shape != (self._n,):
+            raise ValueError(f"expected {self._n} values, got shape {v.shape}")
+        self._u8[self._index] = v.view(np.uint8)
         blob = bytes(self._buf)
         return [blob[a:b] for a, b in self._slices]
