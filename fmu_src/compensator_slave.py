@@ -64,6 +64,10 @@ class Compensator(HltstSlave):
         self.add("payload_estimate_kg", 0.0, OUTPUT, "kg", "payload estimated from the chamber pressures (mode 4)")
         self.add_fault_port()
         self._last_clamped = None
+        self._last_inputs = None   # inputs of the outputs now published (a step with the same ones skips the math)
+
+    def restore_hidden(self, state):
+        self._last_inputs = None   # the restored outputs belong to the restored inputs: recompute next step
 
     def setup(self):
         if int(self.mode) not in MODES:
@@ -100,9 +104,12 @@ class Compensator(HltstSlave):
 
     def _update(self):
         x4, y5 = self.target_pitch_rad, self.target_roll_rad
+        mode = int(self.mode)
+        key = (x4, y5, self.payload_estimate_kg if mode == 4 else 0.0)
+        if key == self._last_inputs:  # outputs depend on these only (NaN never equals: the check below runs)
+            return
         check_finite(target_pitch_rad=x4, target_roll_rad=y5)
         pitch_g, roll_g = self._geom
-        mode = int(self.mode)
         if mode == 0:
             s4 = linear_inverse_mm(x4, self._fits[0], pitch_g, check=False)
             s5 = linear_inverse_mm(y5, self._fits[1], roll_g, check=False)
@@ -128,6 +135,7 @@ class Compensator(HltstSlave):
             self.predicted_coupling_roll_rad = coupling_rad(self.delta_r4_mm, x4, self.L4_mm)
         else:
             self.predicted_coupling_pitch_rad = self.predicted_coupling_roll_rad = 0.0
+        self._last_inputs = key
 
     def _clamp(self, s, geom, x4, y5):
         lo, hi = geom.s_min_mm - END_STOP_MARGIN_MM, geom.s_max_mm + END_STOP_MARGIN_MM

@@ -35,6 +35,7 @@ class HltstSlave(Fmi2Slave):
         super().__init__(**kwargs)
         self._units = {}
         self._failed = None
+        self.fault_fail = 0.0   # a registered input once ``add_fault_port`` is called
 
     # -- declaration ------------------------------------------------------------------------------
     def add(self, name, start, kind, unit, description, integer=False):
@@ -113,20 +114,19 @@ class HltstSlave(Fmi2Slave):
         """The fault-injection input every slave has: > 0.5 makes the next doStep fail (fmi2Discard + message)."""
         self.add("fault_fail", 0.0, INPUT, "1", "fault injection: > 0.5 makes doStep fail (tests a host's error path)")
 
-    def _fail_if_asked(self):
-        if getattr(self, "fault_fail", 0.0) > 0.5:
-            raise RuntimeError("injected fault (input fault_fail)")
-
     def do_step(self, current_time, step_size):
         if self._failed is not None:
             self.log(f"{self.instance_name}: doStep after an error: {self._failed}", Fmi2Status.error)
             return False
-        ok = self.guarded(f"doStep at t={current_time:.6f} s", self._step_checked, current_time, step_size)
-        return ok
-
-    def _step_checked(self, t, dt):
-        self._fail_if_asked()
-        self.step(t, dt)
+        try:  # ``guarded`` inlined: the message is formatted only when the step fails
+            if self.fault_fail > 0.5:
+                raise RuntimeError("injected fault (input fault_fail)")
+            self.step(current_time, step_size)
+            return True
+        except Exception as exc:  # reported to the host through the FMI logger, never raised into it
+            self._failed = f"{self.instance_name}: doStep at t={current_time:.6f} s: {type(exc).__name__}: {exc}"
+            self.log(self._failed, Fmi2Status.error)
+            return False
 
     def _get_fmu_state(self):
         state = super()._get_fmu_state()

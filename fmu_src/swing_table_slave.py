@@ -1,6 +1,8 @@
 """SwingTable.fmu: the twin's plant (SPEC §6) as an FMI 2.0 co-simulation slave; a thin adapter over
 ``hltst_core.plant``. Inputs: the four actual cylinder lengths and the payload; outputs: true and measured
 pose, the four cylinder loads."""
+from math import isfinite
+
 import numpy as np
 
 from hltst_core import plant
@@ -69,8 +71,10 @@ class SwingTable(HltstSlave):
 
     def _update(self):
         lens = (self.len_pitch_side1_mm, self.len_pitch_side2_mm, self.len_roll_side1_mm, self.len_roll_side2_mm)
-        check_finite(len_pitch_side1_mm=lens[0], len_pitch_side2_mm=lens[1], len_roll_side1_mm=lens[2],
-                     len_roll_side2_mm=lens[3], payload_kg=self.payload_kg)
+        if not (isfinite(lens[0]) and isfinite(lens[1]) and isfinite(lens[2]) and isfinite(lens[3])
+                and isfinite(self.payload_kg)):
+            check_finite(len_pitch_side1_mm=lens[0], len_pitch_side2_mm=lens[1], len_roll_side1_mm=lens[2],
+                         len_roll_side2_mm=lens[3], payload_kg=self.payload_kg)
         if self.payload_kg < 0:
             raise ValueError(f"input payload_kg must be >= 0, got {self.payload_kg!r}")
         p = self._params

@@ -27,11 +27,12 @@ per-call overhead would dominate.
 """
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import asdict, dataclass
 
 _P_LAMINAR_PA = 5.0e4
+_SQRT_LAMINAR = math.sqrt(_P_LAMINAR_PA)
+_INV_SQRT_LAMINAR = 1.0 / math.sqrt(_P_LAMINAR_PA)
 
 
 @dataclass(frozen=True)
@@ -160,9 +161,18 @@ def measured_extension_mm(p: CylinderParams, s: CylinderState, offset_mm: float 
     return round(e / q) * q if q > 0 else e
 
 
-@functools.lru_cache(maxsize=256)
 def _constants(p: CylinderParams, dt_s: float) -> tuple:
-    """Everything ``advance`` derives from the parameters and the step, computed once per (params, step)."""
+    """Everything ``advance`` derives from the parameters and the step, computed once per (params, step) and kept
+    on the (frozen) params object: hashing the 21-field dataclass for a cache lookup costs ~1 µs a call."""
+    cached = p.__dict__.get("_advance_constants")
+    if cached is not None and cached[0] == dt_s:
+        return cached[1]
+    consts = _compute_constants(p, dt_s)
+    object.__setattr__(p, "_advance_constants", (dt_s, consts))
+    return consts
+
+
+def _compute_constants(p: CylinderParams, dt_s: float) -> tuple:
     n = max(1, math.ceil(dt_s / p.max_substep_s - 1e-9))
     h = dt_s / n
     return (n, h, p.area_a_m2, p.area_b_m2, p.tank_pressure_Pa,
@@ -187,6 +197,7 @@ def advance(p: CylinderParams, s: CylinderState, length_cmd_mm: float, load_N: f
     n, h, a, b, pt, k_valve, beta, v0, stroke, m, c, fc, vs, leak, spool_decay, p_max, q, lmin, inv_esat, deadband = \
         _constants(p, dt_s)
     ps = p.supply_pressure_Pa * supply_scale
+    sqrt, tanh = math.sqrt, math.tanh
     x, v, pa, pb, xv = s.x_m, s.v_m_s, s.p_a_Pa, s.p_b_Pa, s.spool
     for _ in range(n):
         ext = x * 1e3 + sensor_offset_mm
@@ -198,18 +209,40 @@ def advance(p: CylinderParams, s: CylinderState, length_cmd_mm: float, load_N: f
             u = e * inv_esat
             u = 1.0 if u > 1.0 else (-1.0 if u < -1.0 else u)
         xv = u + (xv - u) * spool_decay
+        kx = k_valve * xv
         if xv >= 0.0:
             da, db = ps - pa, pb - pt
-            qa = k_valve * xv * _sqrt_dp(da)
-            qb = -k_valve * xv * _sqrt_dp(db)
-            dqa = -k_valve * xv * _dsqrt_dp(da)
-            dqb = -k_valve * xv * _dsqrt_dp(db)
         else:
             da, db = pa - pt, ps - pb
-            qa = k_valve * xv * _sqrt_dp(da)
-            qb = -k_valve * xv * _sqrt_dp(db)
-            dqa = k_valve * xv * _dsqrt_dp(da)
-            dqb = k_valve * xv * _dsqrt_dp(db)
+        # _sqrt_dp and _dsqrt_dp of both lands, inlined (one sqrt each; the same floating-point operations)
+        if da >= _P_LAMINAR_PA:
+            sa = sqrt(da)
+            dsa = 0.5 / sa
+        elif da <= -_P_LAMINAR_PA:
+            sa = sqrt(-da)
+            dsa = 0.5 / sa
+            sa = -sa
+        else:
+            sa = da / _SQRT_LAMINAR
+            dsa = _INV_SQRT_LAMINAR
+        if db >= _P_LAMINAR_PA:
+            sb = sqrt(db)
+            dsb = 0.5 / sb
+        elif db <= -_P_LAMINAR_PA:
+            sb = sqrt(-db)
+            dsb = 0.5 / sb
+            sb = -sb
+        else:
+            sb = db / _SQRT_LAMINAR
+            dsb = _INV_SQRT_LAMINAR
+        qa = kx * sa
+        qb = -kx * sb
+        if xv >= 0.0:
+            dqa = -kx * dsa
+            dqb = -kx * dsb
+        else:
+            dqa = kx * dsa
+            dqb = kx * dsb
         ql = leak * (pa - pb)
         ka = beta / (v0 + a * x)
         kb = beta / (v0 + b * (stroke - x))
@@ -219,7 +252,7 @@ def advance(p: CylinderParams, s: CylinderState, length_cmd_mm: float, load_N: f
         pa = 0.0 if pa < 0.0 else (p_max if pa > p_max else pa)
         pb = 0.0 if pb < 0.0 else (p_max if pb > p_max else pb)
         # semi-implicit velocity: friction linearised about the old velocity
-        th = math.tanh(v / vs)
+        th = tanh(v / vs)
         dfric = c + fc * (1.0 - th * th) / vs
         force = pa * a - pb * b - load_N - c * v - fc * th
         v += h * force / (m + h * dfric)

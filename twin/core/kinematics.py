@@ -9,7 +9,6 @@ When every argument is a Python float, the same expressions are evaluated with `
 """
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import dataclass
 
@@ -59,11 +58,19 @@ def _finite(x, name: str) -> np.ndarray:
     return a
 
 
-@functools.lru_cache(maxsize=64)
 def theta_m_rad(geom: LayerGeometry) -> float:
-    """Start angle θ_m = arccos((r² + m² − s_m²) / (2 r m))  (M1) [rad]."""
+    """Start angle θ_m = arccos((r² + m² − s_m²) / (2 r m))  (M1) [rad].
+
+    Kept on the (frozen, so never changing) geometry object after the first call: an FMU step needs it several
+    times, and hashing the dataclass for a cache lookup costs more than the lookup saves."""
+    try:
+        return geom.__dict__["_theta_m_rad"]
+    except KeyError:
+        pass
     arg = (geom.r_mm**2 + geom.m_mm**2 - geom.s_m_mm**2) / (2.0 * geom.r_mm * geom.m_mm)
-    return float(_checked_arccos(np.asarray(arg), f"{geom.name} s_m_mm", np.asarray(geom.s_m_mm), "mm"))
+    theta = float(_checked_arccos(np.asarray(arg), f"{geom.name} s_m_mm", np.asarray(geom.s_m_mm), "mm"))
+    object.__setattr__(geom, "_theta_m_rad", theta)
+    return theta
 
 
 def forward_rad(stroke_mm, geom: LayerGeometry, delta_mm=0.0):

@@ -47,6 +47,8 @@ def solve_pose_rad(s4_mm, s5_mm, radius_offset4_mm, radius_offset5_mm, delta_r4_
     """
     x4 = forward_rad(s4_mm, pitch, radius_offset4_mm)
     y5 = forward_rad(s5_mm, roll, radius_offset5_mm)
+    if all(type(v) is float for v in (x4, y5, delta_r4_mm, delta_r5_mm, L4_mm, L5_mm)):
+        return _solve_scalar(x4, y5, delta_r4_mm, delta_r5_mm, L4_mm, L5_mm)
     p, r = x4, y5
     for _ in range(_MAX_ITER):
         p_new = x4 + coupling_rad(delta_r5_mm, r, L5_mm)
@@ -58,6 +60,20 @@ def solve_pose_rad(s4_mm, s5_mm, radius_offset4_mm, radius_offset5_mm, delta_r4_
     if np.ndim(p) == 0 and np.ndim(r) == 0:
         return float(p), float(r)
     return np.asarray(p), np.asarray(r)
+
+
+def _solve_scalar(x4: float, y5: float, dr4: float, dr5: float, L4: float, L5: float) -> tuple[float, float]:
+    """``solve_pose_rad``'s iteration for Python floats with ``math`` inlined (same operations, same stop)."""
+    atan, cos = math.atan, math.cos
+    p, r = x4, y5
+    for _ in range(_MAX_ITER):
+        p_new = x4 + atan(dr5 * cos(r) / L5)
+        r_new = y5 + atan(dr4 * cos(p_new) / L4)
+        done = abs(p_new - p) <= _TOL_RAD and abs(r_new - r) <= _TOL_RAD
+        p, r = p_new, r_new
+        if done:
+            break
+    return p, r
 
 
 def _largest_change(new, old) -> float:

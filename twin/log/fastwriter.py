@@ -62,14 +62,17 @@ class StepBlock:
         self._buf = buf
         self._u8 = np.frombuffer(buf, dtype=np.uint8)
         self._values_at = (np.asarray(value_pos, dtype=np.intp)[:, None] + np.arange(8)).ravel()
-        self._times_at = (np.asarray(starts, dtype=np.intp)[:, None] + 11 + np.arange(20)).ravel()
-        self._times_src = np.zeros((len(starts), 20), dtype=np.uint8)
+        self._times_at = np.asarray(starts, dtype=np.intp)[:, None] + 11 + np.arange(20)   # (messages, 20)
+        self._uint8 = np.uint8
 
     def fill(self, values, log_time: int, sequence: int) -> bytes:
         """The block's bytes with these values, sequence and log time (= publish time)."""
-        self._u8[self._values_at] = np.ascontiguousarray(values, dtype="<f8").view(np.uint8)
-        self._times_src[:] = np.frombuffer(_MESSAGE_TIMES.pack(sequence, log_time, log_time), dtype=np.uint8)
-        self._u8[self._times_at] = self._times_src.ravel()
+        u8 = self._u8
+        if type(values) is np.ndarray and values.dtype == np.float64 and values.flags.c_contiguous:
+            u8[self._values_at] = values.view(self._uint8)
+        else:
+            u8[self._values_at] = np.ascontiguousarray(values, dtype="<f8").view(np.uint8)
+        u8[self._times_at] = np.frombuffer(_MESSAGE_TIMES.pack(sequence, log_time, log_time), dtype=self._uint8)
         return bytes(self._buf)
 
 
