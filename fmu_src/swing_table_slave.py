@@ -90,10 +90,11 @@ class SwingTable(HltstSlave):
         elif mode > 1.5:
             self.pitch_measured_rad = self.roll_measured_rad = float("nan")
         # stuck (1): the readings keep their last values
-        self.force_pitch_side1_N = plant.cylinder_force_N(pitch, lens[0], self.payload_kg, pitch_g)
-        self.force_pitch_side2_N = plant.cylinder_force_N(pitch, lens[1], self.payload_kg, pitch_g)
-        self.force_roll_side1_N = plant.cylinder_force_N(roll, lens[2], self.payload_kg, roll_g)
-        self.force_roll_side2_N = plant.cylinder_force_N(roll, lens[3], self.payload_kg, roll_g)
+        payload = float(self.payload_kg)
+        self.force_pitch_side1_N, self.force_pitch_side2_N = plant.layer_forces_N(pitch, lens[0], lens[1], payload,
+                                                                                   pitch_g)
+        self.force_roll_side1_N, self.force_roll_side2_N = plant.layer_forces_N(roll, lens[2], lens[3], payload,
+                                                                                roll_g)
         self.contact_deflection_mm = plant.contact_deflection_mm(self.payload_kg, p)
 
     def hidden_state(self):

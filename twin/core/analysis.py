@@ -15,6 +15,9 @@ from .kinematics import forward_rad, inverse_mm, theta_m_rad
 from .plant import solve_pose_rad
 
 
+_BLOCK_POINTS = 1 << 15   # grid points per block of the heat map (256 KiB of float64)
+
+
 def stroke_grid_mm(geom: LayerGeometry, step_mm: float = 1.0, exclude_s_m: bool = True) -> np.ndarray:
     """Strokes s_m + k·step inside [s_min, s_max]; s_m itself dropped when ``exclude_s_m`` (M9 is singular there)."""
     if not step_mm > 0:
@@ -47,11 +50,12 @@ class HeatMap:
 
 
 def independent_heat_map(geom: LayerGeometry, stroke_mm: np.ndarray, delta_mm: np.ndarray) -> HeatMap:
-    """E(δ, s) of M9 on the grid δ × s (paper Fig. 8), in place on one array.
+    """E(δ, s) of M9 on the grid δ × s (paper Fig. 8).
 
     The arccos argument of M4 separates: (r'² + m² − s²)/(2 r' m) = a(δ) − s²·b(δ) with a = (r'² + m²)/(2 r' m),
-    b = 1/(2 r' m), so the grid costs one multiply-add, one arccos and two scalings per point
-    (``independent_error_percent`` on the broadcast grid gives the same numbers; a test checks).
+    b = 1/(2 r' m), so the grid costs one multiply-add (a (δ, 2) × (2, s) matrix product), one arccos and two
+    scalings per point, done block by block of rows that stay in the CPU cache (``independent_error_percent``
+    on the broadcast grid gives the same numbers to 1e-9; a test checks).
     """
     s = np.asarray(stroke_mm, dtype=float)
     d = np.asarray(delta_mm, dtype=float)
@@ -62,14 +66,26 @@ def independent_heat_map(geom: LayerGeometry, stroke_mm: np.ndarray, delta_mm: n
         raise ValueError(f"{geom.name} delta_mm must be finite")
     r = geom.r_mm + d[:, None]
     m = geom.m_mm
-    grid = np.multiply(-1.0 / (2.0 * r * m), (s * s)[None, :])
-    grid += (r * r + m * m) / (2.0 * r * m)
-    lo, hi = float(grid.min()), float(grid.max())
-    if lo < -1.0 or hi > 1.0:  # some (δ, s) is outside the mechanism: let the checked path name it
+    # row i: argument = b_i·s² + a_i, as a (δ, 2) × (2, s) matrix product (one pass over the grid)
+    coef = np.hstack([-1.0 / (2.0 * r * m), (r * r + m * m) / (2.0 * r * m)])
+    s2 = np.vstack([s * s, np.ones_like(s)])
+    # the argument is monotone in s² on each row: its extremes are at the smallest and largest s²
+    ends = coef @ s2[:, [int(np.argmin(s2[0])), int(np.argmax(s2[0]))]] if s.size else np.zeros((d.size, 0))
+    clip = bool(ends.size) and (ends.min() < -1.0 or ends.max() > 1.0)
+    if clip:  # outside the mechanism: the checked path names it; if it passes, that was the product's rounding
         independent_error_percent(s[None, :], d[:, None], geom)
-    np.arccos(grid, out=grid)
-    grid -= (theta_m_rad(geom) + x)[None, :]
-    grid *= (100.0 / x)[None, :]
+    shift = theta_m_rad(geom) + x
+    scale = 100.0 / x
+    grid = np.empty((d.size, s.size))
+    rows = max(1, _BLOCK_POINTS // max(1, s.size))   # a block of rows stays in the CPU cache across the passes
+    for i in range(0, d.size, rows):
+        g = grid[i:i + rows]
+        np.matmul(coef[i:i + rows], s2, out=g)
+        if clip:
+            np.clip(g, -1.0, 1.0, out=g)
+        np.arccos(g, out=g)
+        g -= shift
+        g *= scale
     return HeatMap(s, d, grid)
 
 

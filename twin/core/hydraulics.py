@@ -27,6 +27,7 @@ per-call overhead would dominate.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import asdict, dataclass
 
@@ -85,15 +86,15 @@ class CylinderParams:
         if not self.tank_pressure_Pa < self.supply_pressure_Pa:
             raise ValueError("tank_pressure_Pa must be < supply_pressure_Pa")
 
-    @property
+    @functools.cached_property   # frozen: computed once, kept in the instance __dict__
     def area_a_m2(self) -> float:
         return math.pi / 4.0 * (self.bore_mm * 1e-3) ** 2
 
-    @property
+    @functools.cached_property   # frozen: computed once, kept in the instance __dict__
     def area_b_m2(self) -> float:
         return math.pi / 4.0 * ((self.bore_mm * 1e-3) ** 2 - (self.rod_mm * 1e-3) ** 2)
 
-    @property
+    @functools.cached_property   # frozen: computed once, kept in the instance __dict__
     def stroke_m(self) -> float:
         return (self.length_max_mm - self.length_min_mm) * 1e-3
 

@@ -47,7 +47,8 @@ def solve_pose_rad(s4_mm, s5_mm, radius_offset4_mm, radius_offset5_mm, delta_r4_
     """
     x4 = forward_rad(s4_mm, pitch, radius_offset4_mm)
     y5 = forward_rad(s5_mm, roll, radius_offset5_mm)
-    if all(type(v) is float for v in (x4, y5, delta_r4_mm, delta_r5_mm, L4_mm, L5_mm)):
+    if (type(x4) is float and type(y5) is float and type(delta_r4_mm) is float and type(delta_r5_mm) is float
+            and type(L4_mm) is float and type(L5_mm) is float):
         return _solve_scalar(x4, y5, delta_r4_mm, delta_r5_mm, L4_mm, L5_mm)
     p, r = x4, y5
     for _ in range(_MAX_ITER):
@@ -87,7 +88,8 @@ def pose_rad(len_pitch_side1_mm, len_pitch_side2_mm, len_roll_side1_mm, len_roll
              params: PlantParams, payload_kg=0.0, pitch: LayerGeometry = PITCH, roll: LayerGeometry = ROLL):
     """True (pitch, roll) [rad] of the table from the four actual cylinder lengths [mm] (SPEC §6)."""
     d = contact_deflection_mm(payload_kg, params)
-    if all(type(v) is float for v in (len_pitch_side1_mm, len_pitch_side2_mm, len_roll_side1_mm, len_roll_side2_mm)):
+    if (type(len_pitch_side1_mm) is float and type(len_pitch_side2_mm) is float and type(len_roll_side1_mm) is float
+            and type(len_roll_side2_mm) is float):
         s4 = 0.5 * (len_pitch_side1_mm + len_pitch_side2_mm)
         s5 = 0.5 * (len_roll_side1_mm + len_roll_side2_mm)
     else:
@@ -111,6 +113,14 @@ def cylinder_force_N(angle_rad, length_mm, payload_kg, geom: LayerGeometry):
     arm_mm = geom.r_mm * geom.m_mm * np.sin(x + theta_m_rad(geom)) / np.asarray(length_mm, dtype=float)
     out = 0.5 * np.asarray(payload_kg, float) * G_M_PER_S2 * geom.l_mm * np.sin(x) / arm_mm
     return out if out.ndim else float(out)
+
+
+def layer_forces_N(angle_rad: float, length1_mm: float, length2_mm: float, payload_kg: float,
+                   geom: LayerGeometry) -> tuple[float, float]:
+    """``cylinder_force_N`` of a layer's two cylinders (Python floats), the angle's sines computed once [N]."""
+    num = 0.5 * payload_kg * G_M_PER_S2 * geom.l_mm * math.sin(angle_rad)
+    rms = geom.r_mm * geom.m_mm * math.sin(angle_rad + theta_m_rad(geom))
+    return num / (rms / length1_mm), num / (rms / length2_mm)
 
 
 def quantise(value, quantum):
