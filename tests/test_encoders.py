@@ -100,25 +100,45 @@ def test_step_block_same_bytes_as_add_step():
     enc = StepEncoder(sizes)
     rng = np.random.default_rng(1)
 
-    def write(use_block):
+    def write(mode):
         b = io.BytesIO()
         w = FastWriter(b, compression=CompressionType.ZSTD, chunk_size=2048, enable_crcs=True, enable_data_crcs=True)
         w.start()
         sid = w.register_schema("x", "protobuf", b"")
         chans = [w.register_channel(f"/c{i}", "protobuf", sid) for i in range(len(sizes) + 1)]
         block = StepBlock(chans[:-1], enc.layouts)
+        batch = []
+        cut = np.random.default_rng(2)   # batch sizes (not from ``rng``: every mode draws the same values)
+
+        def flush():  # add_rows: a batch of steps at once (the writer calls this before any other record)
+            if batch:
+                rows = np.array([v for v, _, _ in batch])
+                filled = block.fill_rows(rows, [t for _, t, _ in batch], [t // 7919 for _, t, _ in batch])
+                w.add_rows(block, filled, [t for _, t, _ in batch], [t // 7919 for _, t, _ in batch],
+                           [chans[-1]], [[e] for _, _, e in batch])
+                batch.clear()
+
+        w.before_write = flush
         for step in range(300):
             vals = rng.standard_normal(sum(sizes)) * 10.0 ** rng.integers(-300, 300)
             extra = rng.bytes(int(rng.integers(0, 50)))
-            if use_block:
+            if mode == "block":
                 w.add_block(block, vals, step * 7919, step, [chans[-1]], [extra])
+            elif mode == "rows":
+                batch.append((vals, step * 7919, extra))
+                if len(batch) == int(cut.integers(1, 40)):
+                    flush()
             else:
                 w.add_step(chans, step * 7919, enc.encode(vals) + [extra], step)
+            if step % 97 == 0:   # another record between steps: the batch goes in first
+                w.add_message(chans[0], step * 7919, b"event", step * 7919, step)
         w.finish()
         return b.getvalue()
 
     state = rng.bit_generator.state
-    a = write(True)
-    rng.bit_generator.state = state
-    assert a == write(False)
-    assert len(_messages(a)) == 300 * (len(sizes) + 1)
+    ref = write("step")
+    for mode in ("block", "rows"):
+        rng.bit_generator.state = state
+        assert write(mode) == ref, mode
+    a = ref
+    assert len(_messages(a)) == 300 * (len(sizes) + 1) + 4

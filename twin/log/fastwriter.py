@@ -30,6 +30,7 @@ from mcap.writer import CompressionType, IndexType, Writer
 _MESSAGE_HEADER = struct.Struct("<BQHIQQ")
 _MESSAGE_TIMES = struct.Struct("<IQQ")     # sequence, log_time, publish_time: bytes 11..31 of a Message record
 _INDEX_HEADER = struct.Struct("<BQHI")
+_TIMES_DTYPE = np.dtype([("seq", "<u4"), ("log", "<u8"), ("pub", "<u8")])
 
 
 def _widen(holder, first: bool, t: int) -> None:
@@ -64,6 +65,23 @@ class StepBlock:
         self._values_at = (np.asarray(value_pos, dtype=np.intp)[:, None] + np.arange(8)).ravel()
         self._times_at = np.asarray(starts, dtype=np.intp)[:, None] + 11 + np.arange(20)   # (messages, 20)
         self._uint8 = np.uint8
+        self._rows_buf = None
+        self.size = len(buf)
+
+    def fill_rows(self, rows: np.ndarray, log_times, sequences) -> np.ndarray:
+        """The block of k steps at once: row i of the result is ``fill(rows[i], log_times[i], sequences[i])``."""
+        k = len(rows)
+        if self._rows_buf is None or len(self._rows_buf) < k:
+            self._rows_buf = np.tile(self._u8, (max(k, 1), 1))
+        out = self._rows_buf[:k]
+        r = np.ascontiguousarray(rows, dtype="<f8")
+        out[:, self._values_at] = r.view(np.uint8).reshape(k, -1)
+        times = np.empty(k, dtype=_TIMES_DTYPE)
+        times["seq"] = sequences
+        times["log"] = log_times
+        times["pub"] = log_times
+        out[:, self._times_at] = times.view(np.uint8).reshape(k, 1, 20)
+        return out
 
     def fill(self, values, log_time: int, sequence: int) -> bytes:
         """The block's bytes with these values, sequence and log time (= publish time)."""
@@ -82,8 +100,83 @@ class FastWriter(Writer):
         self._zstd_level = int(zstd_level)
         self._zstd = None
         self._message_indexes = bool(self._Writer__index_types & IndexType.MESSAGE)
+        self.before_write = None   # called before any record is added: a caller's batched steps go in first
+
+    def _drain(self) -> None:
+        if self.before_write is not None:
+            self.before_write()
+
+    def add_attachment(self, *args, **kwargs):
+        self._drain()
+        return super().add_attachment(*args, **kwargs)
+
+    def add_metadata(self, *args, **kwargs):
+        self._drain()
+        return super().add_metadata(*args, **kwargs)
+
+    def register_channel(self, *args, **kwargs):
+        self._drain()
+        return super().register_channel(*args, **kwargs)
+
+    def register_schema(self, *args, **kwargs):
+        self._drain()
+        return super().register_schema(*args, **kwargs)
+
+    def finish(self):
+        self._drain()
+        return super().finish()
+
+    def add_rows(self, block: StepBlock, filled: np.ndarray, log_times, sequences, channels=(), datas=()) -> None:
+        """k steps at once: step i is ``block``'s row ``filled[i]`` (from ``StepBlock.fill_rows``), then one message
+        per (channel, datas[i][j]); the same records, statistics, indexes and chunk boundaries as k ``add_block``."""
+        cb = self._Writer__chunk_builder
+        if cb is None:
+            raise ValueError("add_rows needs a chunked writer")
+        st = self._Writer__statistics
+        counts = st.channel_message_counts
+        size = block.size
+        mv = memoryview(filled).cast("B")
+        if filled.strides != (size, 1):
+            raise ValueError("filled rows must be C-contiguous")
+        n_block = len(block.channels)
+        n = n_block + len(channels)
+        index_on = self._message_indexes
+        limit = self._Writer__chunk_size
+        pack = _MESSAGE_HEADER.pack
+        pairs = list(zip(block.channels, block.starts))
+        for i, (log_time, sequence) in enumerate(zip(log_times, sequences)):
+            _widen(st, st.message_count == 0, log_time)
+            _widen(cb, cb.num_messages == 0, log_time)
+            buf = cb.record_writer._buffer
+            pos = buf.tell()
+            indices = cb.message_indices
+            for ch, start in pairs:
+                counts[ch] += 1
+                if index_on:
+                    index = indices.get(ch)
+                    if not index:
+                        index = indices[ch] = MessageIndex(channel_id=ch, records=[])
+                    index.records.append((log_time, pos + start))
+            buf.write(mv[i * size:(i + 1) * size])
+            pos += size
+            if channels:
+                for ch, data in zip(channels, datas[i]):
+                    counts[ch] += 1
+                    if index_on:
+                        index = indices.get(ch)
+                        if not index:
+                            index = indices[ch] = MessageIndex(channel_id=ch, records=[])
+                        index.records.append((log_time, pos))
+                    buf.write(pack(Opcode.MESSAGE, 22 + len(data), ch, sequence, log_time, log_time))
+                    buf.write(data)
+                    pos += 31 + len(data)
+            st.message_count += n
+            cb.num_messages += n
+            if pos > limit:
+                self._Writer__finalize_chunk()
 
     def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0):
+        self._drain()
         cb = self._Writer__chunk_builder
         if cb is None:  # unchunked files: the original path
             return super().add_message(channel_id, log_time, data, publish_time, sequence)
@@ -109,6 +202,7 @@ class FastWriter(Writer):
     def add_block(self, block: StepBlock | None, values, log_time: int, sequence: int, channels=(), datas=()) -> None:
         """Add ``block`` filled with ``values`` (if given), then one message per (channel, data), all with this
         log time (= publish time) and sequence; then the chunk-size check."""
+        self._drain()
         cb = self._Writer__chunk_builder
         if cb is None:
             if block is not None:

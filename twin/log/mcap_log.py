@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
 from google.protobuf import descriptor_pb2
 from mcap.writer import CompressionType, IndexType
 
@@ -28,12 +29,15 @@ from .fastwriter import FastWriter, StepBlock
 from .proto import FrameTransformEncoder, double_message_layout, file_descriptor, file_descriptor_set, message_class, proto_text
 
 CHUNK_SIZE = 1024 * 1024
+BATCH_STEPS = 128      # steps queued before they are encoded together (a killed run loses at most these)
 LEVELS = {"debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
 
 
 @dataclass
 class TransformSpec:
-    """A /tf transform computed from the master's values: fn(values) -> ((x, y, z) [m], (qx, qy, qz, qw))."""
+    """A /tf transform computed from the master's values, for a batch of steps at once:
+    fn(rows, master) -> (translations [m], rotations); ``rows`` is (k, n) (row i = ``master.values`` of the
+    i-th step of the batch), translations (k, 3) or one (x, y, z), rotations (k, 4) as (qx, qy, qz, qw)."""
 
     parent: str
     child: str
@@ -154,11 +158,44 @@ class McapLogger:
         self.message_count += 1
 
     def _write_step(self, master, t_ns: int, seq: int) -> None:
-        """Every instance's message (one ``StepBlock``: one numpy pass over ``master.values``) and the /tf ones."""
-        values = master.values
-        datas = [enc.encode(t_ns, *spec.fn(values, master)) for spec, enc in self._tf_pairs]
-        self.writer.add_block(self._step_block, values, t_ns, seq, self._tf_channels, datas)
+        """Queue the step: ``master.values`` copied into the batch (one memoryview copy); every
+        ``BATCH_STEPS`` steps, and before any other record is written, ``_flush_steps`` encodes the batch."""
+        if master is not self._rows_master:
+            self._flush_steps()
+            if master.values.size != self._rows.shape[1]:
+                raise ValueError(f"a session with {master.values.size} recorded values in a log of "
+                                 f"{self._rows.shape[1]}")
+            self._rows_master = master
+            self._values_mv = memoryview(master.values).cast("B")
+        k = self._pending
+        nb = self._row_bytes
+        self._rows_mv[k * nb:(k + 1) * nb] = self._values_mv
+        self._times.append(t_ns)
+        self._seqs.append(seq)
+        self._pending = k + 1
         self.message_count += self._step_messages
+        if k + 1 == BATCH_STEPS:
+            self._flush_steps()
+
+    def _flush_steps(self) -> None:
+        """Write the queued steps: every instance's message from one ``StepBlock.fill_rows`` over the batch,
+        the /tf ones from the transforms evaluated on the whole batch; same records as step by step."""
+        k = self._pending
+        if not k:
+            return
+        self._pending = 0
+        rows = self._rows[:k]
+        times, seqs = self._times, self._seqs
+        self._times, self._seqs = [], []
+        filled = self._step_block.fill_rows(rows, times, seqs)
+        per_tf = []
+        for spec, enc in self._tf_pairs:
+            translation, rotation = spec.fn(rows, self._rows_master)
+            tr = np.broadcast_to(np.asarray(translation, dtype=float), (k, 3)).tolist()
+            rot = np.broadcast_to(np.asarray(rotation, dtype=float), (k, 4)).tolist()
+            per_tf.append([enc.encode(t, a, b) for t, a, b in zip(times, tr, rot)])
+        self.writer.add_rows(self._step_block, filled, times, seqs, self._tf_channels,
+                             list(zip(*per_tf)) if per_tf else ())
 
     def _write_header_records(self, master) -> None:
         w = self.writer
@@ -190,6 +227,11 @@ class McapLogger:
                                      [double_message_layout(len(names)) for _, (_, names) in layout])
         self._tf_pairs = list(zip(self.transforms, self._tf_encoders))
         self._step_messages = len(layout) + len(self._tf_channels)
+        self._rows = np.zeros((BATCH_STEPS, master.n_recorded))
+        self._rows_mv = memoryview(self._rows).cast("B")
+        self._row_bytes = 8 * master.n_recorded
+        self._rows_master, self._pending, self._times, self._seqs = None, 0, [], []
+        w.before_write = self._flush_steps
         log_schema = w.register_schema("foxglove.Log", "protobuf", self._fds(self._Log).SerializeToString())
         self._events_ch = w.register_channel("/events", "protobuf", log_schema)
         for pname, data in protos.items():

@@ -7,6 +7,8 @@ import subprocess
 from importlib import metadata
 from pathlib import Path
 
+import numpy as np
+
 from ..fmu.build import ROOT
 from ..log.mcap_log import McapLogger, TransformSpec
 
@@ -43,6 +45,13 @@ def table_quaternion(pitch_rad: float, roll_rad: float) -> tuple:
     return (cy * sx, sy * cx, -sy * sx, cy * cx)
 
 
+def table_quaternions(pitch_rad: np.ndarray, roll_rad: np.ndarray) -> np.ndarray:
+    """``table_quaternion`` over arrays: (k, 4) rows (x, y, z, w)."""
+    cy, sy = np.cos(pitch_rad / 2), np.sin(pitch_rad / 2)
+    cx, sx = np.cos(roll_rad / 2), np.sin(roll_rad / 2)
+    return np.stack([cy * sx, sy * cx, -sy * sx, cy * cx], axis=-1)
+
+
 def flatten(d: dict, prefix: str = "") -> dict:
     out = {}
     for k, v in d.items():
@@ -65,11 +74,12 @@ def make_logger(run_id: str, run_dir: Path, paths: dict, scenario) -> McapLogger
 
     cache = {}
 
-    def table_tf(values, master):
+    def table_tf(rows, master):
+        """The table's pose for a batch of steps (rows of ``master.values``)."""
         idx = cache.get(id(master))
         if idx is None:
             idx = cache[id(master)] = (master.index("table", "pitch_rad"), master.index("table", "roll_rad"))
-        return (0.0, 0.0, 0.0), table_quaternion(values[idx[0]], values[idx[1]])
+        return (0.0, 0.0, 0.0), table_quaternions(rows[:, idx[0]], rows[:, idx[1]])
 
     return McapLogger(Path(run_dir) / f"{run_id}.mcap", meta, flatten(scenario.as_dict()), artifacts,
                       [TransformSpec("world", "table", table_tf)])
