@@ -8,7 +8,7 @@ Layout of a log (SPEC §9):
 - ``/tf``: ``foxglove.FrameTransform`` messages from the transform callbacks the caller supplies;
 - ``/events``: ``foxglove.Log`` run events.
 Time base: log_time = publish_time = simulation time in ns; sequence = step (over the whole run). No wall
-clock inside the file: the same run gives the same bytes. zstd chunks of ~1 MiB, chunk and message indexes,
+clock inside the file: the same run gives the same bytes. zstd chunks of ~1 MiB, chunk (no message) indexes,
 summary, chunk and data CRCs. The file is written unbuffered, so a killed process leaves every finished chunk
 on disk. The logger knows MCAP and the master's observer interface, nothing of the table.
 """
@@ -29,6 +29,7 @@ from .fastwriter import FastWriter, StepBlock
 from .proto import FrameTransformEncoder, double_message_layout, file_descriptor, file_descriptor_set, message_class, proto_text
 
 CHUNK_SIZE = 1024 * 1024
+INDEX_TYPES = IndexType.CHUNK | IndexType.ATTACHMENT | IndexType.METADATA   # no message indexes (README)
 BATCH_STEPS = 128      # steps queued before they are encoded together (a killed run loses at most these)
 LEVELS = {"debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
 
@@ -93,7 +94,7 @@ class McapLogger:
         self.path = Path(path)
         self._fh = _Unbuffered(open(self.path, "wb", buffering=0))
         self.writer = FastWriter(self._fh, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD,
-                             index_types=IndexType.ALL, use_chunking=True, use_statistics=True,
+                             index_types=INDEX_TYPES, use_chunking=True, use_statistics=True,
                              use_summary_offsets=True, enable_crcs=True, enable_data_crcs=True)
         self.writer.start(profile="", library="hltst-twin")
         self.run_meta = {k: str(v) for k, v in run_meta.items()}
