@@ -156,7 +156,13 @@ def test_truncated_log_is_reported_and_recovered(logged, tmp_path):
     src = _log_path(res)
     cut = tmp_path / "cut.mcap"
     data = src.read_bytes()
-    cut.write_bytes(data[: int(len(data) * 0.85)])  # inside the last chunks
+    from mcap.reader import make_reader
+
+    with open(src, "rb") as fh:
+        chunks = make_reader(fh).get_summary().chunk_indexes
+    assert len(chunks) >= 3
+    last_but_one = chunks[-2]
+    cut.write_bytes(data[: last_but_one.chunk_start_offset + last_but_one.chunk_length // 2])  # inside the last chunks
     proc = run_twin("verify", cut, "--recover", tmp_path / "rec.mcap", "--json")
     assert proc.returncode == 1
     out = json.loads(proc.stdout)
