@@ -1,9 +1,15 @@
 """The benchmarks behind ``twin bench``: every figure is a ratio of two things measured side by side in this
 run on this machine (ours vs. a baseline), never a number compared with a constant.
 
-Keys (ratios are ours ÷ theirs unless named otherwise): realtime_factor, master_overhead_ratio,
-vs_libcosim_ratio, vs_ecos_ratio, analysis_speedup, heatmap_points_per_s, logging_overhead_ratio,
-mcap_messages_per_s, mcap_writer_messages_per_s, campaign_s, sweep_speedup_2_workers.
+Keys (ratios are ours ÷ theirs unless named otherwise): realtime_factor, step_over_floor_ratio,
+logging_overhead_ratio, master_overhead_ratio, vs_libcosim_ratio, vs_ecos_ratio, analysis_speedup,
+heatmap_over_arccos_ratio, heatmap_points_per_s, mcap_messages_per_s, mcap_writer_messages_per_s,
+mcap_bytes_per_message, campaign_s, sweep_speedup_2_workers; ``targets``: every target with its value and met.
+
+Step times (the FMI-call floor, our master on trivial FMUs, the real system without and with the logger) are
+measured interleaved in rounds, as the thread's CPU time (``time.thread_time``: the machine may be shared, and
+time spent descheduled is not the code's), and each figure is the fastest round; the real-time factor is wall
+clock over all logged rounds.
 """
 from __future__ import annotations
 
@@ -48,75 +54,137 @@ def _time_steps(m: Master, n: int) -> float:
     return time.perf_counter() - t0
 
 
-def bench_cosim(steps: int) -> dict:
-    """Real-time factor with logging, logging overhead, and the logger's message rate."""
+def _floor_loop(m: Master, n: int) -> None:
+    """The FMI calls of n steps of ``m`` (set inputs, doStep, get) in a minimal ctypes loop: no master."""
+    insts = m._ordered
+    t, h = m.time_s, m.step_s
+    for _ in range(n):
+        for inst in insts:
+            c = inst.slave.component
+            inst._set(c, inst.in_vrs, inst.n_in, inst._in_ptr)
+            inst._do(c, t, h, 1)
+            inst._get(c, inst.rec_vrs, inst.n_rec, inst.rec_ptr)
+        t += h
+    m.time_s = t
+
+
+def _data_bytes(path: Path) -> tuple[int, int, int]:
+    """(chunk bytes, message index bytes, messages) of an MCAP file, from its summary."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    chunks = sum(c.chunk_length for c in summary.chunk_indexes)
+    indexes = sum(c.message_index_length for c in summary.chunk_indexes)
+    return chunks, indexes, summary.statistics.message_count
+
+
+def bench_steps(steps: int, rounds: int = 9) -> dict:
+    """Step cost of: the FMI-call floor (trivial FMUs of the same topology, minimal ctypes loop), our master on
+    those trivial FMUs, the real system without and with the MCAP logger; interleaved rounds, fastest round."""
+    from bench.trivial import build_trivial
+
     paths = ensure_fmus()
     scenario = load_scenario(ROOT / "scenarios" / "trajectory_demo.toml")
+    n = max(1, steps // rounds)
     with tempfile.TemporaryDirectory() as d:
+        trivial = build_trivial(Path(d) / "trivial")
+        triv, _ = _master(trivial["HLTST"])
         bare, _ = _master(paths["HLTST"])
-        bare.run(50)
-        wall_bare = _time_steps(bare, steps)
-        bare.terminate()
         logged, logger = _master(paths["HLTST"], d, scenario, paths)
-        logged.run(50)
+        for m in (triv, bare, logged):
+            m.run(50)
+        cpu = {"floor": [], "trivial_master": [], "bare": [], "logged": []}
+        wall_logged = 0.0
         n0 = logger.message_count
-        wall_logged = _time_steps(logged, steps)
-        msgs = logger.message_count - n0
-        logged.terminate()
+        runs = {"floor": lambda: _floor_loop(triv, n), "trivial_master": lambda: triv.run(n),
+                "bare": lambda: bare.run(n), "logged": lambda: logged.run(n)}
+        for _ in range(rounds):
+            for key, fn in runs.items():
+                w0, c0 = time.perf_counter(), time.thread_time()
+                fn()
+                c1, w1 = time.thread_time(), time.perf_counter()
+                cpu[key].append((c1 - c0) / n)
+                if key == "logged":
+                    wall_logged += w1 - w0
+        msgs_per_step = (logger.message_count - n0) / (n * rounds)
+        for m in (triv, bare, logged):
+            m.terminate()
         logger.close()
-    sim_s = steps * 1e-3
-    return {"realtime_factor": sim_s / wall_logged, "realtime_factor_without_logging": sim_s / wall_bare,
-            "step_us_with_logging": wall_logged / steps * 1e6, "step_us_without_logging": wall_bare / steps * 1e6,
-            "logging_overhead_ratio": wall_logged / wall_bare,
-            "mcap_messages_per_s": msgs / (wall_logged - wall_bare) if wall_logged > wall_bare else float("inf")}
+        chunk_b, index_b, count = _data_bytes(logger.path)
+        file_b = logger.path.stat().st_size
+    best = {k: min(v) for k, v in cpu.items()}
+    return {"realtime_factor": n * rounds * 1e-3 / wall_logged,
+            "step_us_with_logging": best["logged"] * 1e6, "step_us_without_logging": best["bare"] * 1e6,
+            "fmi_floor_step_us": best["floor"] * 1e6, "master_step_us_trivial": best["trivial_master"] * 1e6,
+            "step_over_floor_ratio": best["logged"] / best["floor"],
+            "logging_overhead_ratio": best["logged"] / best["bare"],
+            "master_overhead_ratio": best["trivial_master"] / best["floor"],
+            "step_median_us_with_logging": float(np.median(cpu["logged"])) * 1e6,
+            "step_median_us_without_logging": float(np.median(cpu["bare"])) * 1e6,
+            "fmi_floor_median_step_us": float(np.median(cpu["floor"])) * 1e6,
+            "mcap_messages_per_s": (msgs_per_step / (best["logged"] - best["bare"])
+                                    if best["logged"] > best["bare"] else float("inf")),
+            "mcap_bytes_per_message": (chunk_b + index_b) / count, "mcap_file_bytes_per_message": file_b / count,
+            "step_rounds": rounds, "steps_per_round": n}
 
 
-def bench_writer(n: int) -> dict:
-    """Raw MCAP writer rate: our FastWriter vs mcap's Writer, same messages, zstd + CRCs."""
+def bench_message_indexes(steps: int) -> dict:
+    """The same logged run with and without MCAP message indexes: data bytes per message and step cost."""
+    from mcap.writer import IndexType
+
+    import twin.log.mcap_log as mcap_log
+
+    paths = ensure_fmus()
+    scenario = load_scenario(ROOT / "scenarios" / "trajectory_demo.toml")
+    out = {}
+    chosen = mcap_log.INDEX_TYPES
+    with tempfile.TemporaryDirectory() as d:
+        for name, types in (("with", IndexType.ALL), ("without", IndexType.ALL & ~IndexType.MESSAGE)):
+            mcap_log.INDEX_TYPES = types
+            try:
+                Path(d, name).mkdir()
+                m, logger = _master(paths["HLTST"], Path(d, name), scenario, paths)
+                c0 = time.thread_time()
+                m.run(steps)
+                m.terminate()
+                logger.close()
+                cpu = time.thread_time() - c0
+            finally:
+                mcap_log.INDEX_TYPES = chosen
+            chunk_b, index_b, count = _data_bytes(logger.path)
+            out[name] = ((chunk_b + index_b) / count, index_b / (chunk_b + index_b), cpu / steps)
+    return {"mcap_bytes_per_message_with_message_indexes": out["with"][0],
+            "mcap_bytes_per_message_without_message_indexes": out["without"][0],
+            "mcap_message_index_share": out["with"][1],
+            "logged_step_us_with_message_indexes": out["with"][2] * 1e6,
+            "logged_step_us_without_message_indexes": out["without"][2] * 1e6,
+            "log_message_indexes": bool(chosen & IndexType.MESSAGE)}
+
+
+def bench_writer(n: int, rounds: int = 3) -> dict:
+    """Raw MCAP writer rate: our FastWriter vs mcap's Writer, same messages, zstd + CRCs; interleaved rounds,
+    thread CPU time, fastest round."""
     import io
 
     from mcap.writer import CompressionType, Writer
 
     from twin.log.fastwriter import FastWriter
 
-    out = {}
+    best = {"mcap": 0.0, "fast": 0.0}
     data = bytes(126)
-    for name, cls in (("mcap", Writer), ("fast", FastWriter)):
-        w = cls(io.BytesIO(), compression=CompressionType.ZSTD, enable_crcs=True, enable_data_crcs=True)
-        w.start()
-        cid = w.register_channel("/a", "protobuf", w.register_schema("x", "protobuf", b""))
-        t0 = time.perf_counter()
-        for i in range(n):
-            w.add_message(cid, i * 1000, data, i * 1000, i)
-        out[name] = n / (time.perf_counter() - t0)
-        w.finish()
-    return {"mcap_writer_messages_per_s": out["fast"], "mcap_library_writer_messages_per_s": out["mcap"],
-            "writer_speedup": out["fast"] / out["mcap"]}
-
-
-def bench_master_overhead(steps: int) -> dict:
-    """Our master ÷ a minimal ctypes loop making the same FMI calls, both on trivial FMUs of the same topology."""
-    from bench.trivial import build_trivial
-
-    with tempfile.TemporaryDirectory() as d:
-        paths = build_trivial(Path(d))
-        m, _ = _master(paths["HLTST"])
-        m.run(20)
-        wall_master = _time_steps(m, steps)
-        insts = m._ordered
-        t, h = m.time_s, m.step_s
-        t0 = time.perf_counter()
-        for k in range(steps):
-            for inst in insts:
-                c = inst.slave.component
-                inst._set(c, inst.in_vrs, inst.n_in, inst._in_ptr)
-                inst._do(c, t, h, 1)
-                inst._get(c, inst.rec_vrs, inst.n_rec, inst.rec_ptr)
-            t += h
-        wall_floor = time.perf_counter() - t0
-        m.terminate()
-    return {"master_overhead_ratio": wall_master / wall_floor, "master_step_us_trivial": wall_master / steps * 1e6,
-            "fmi_floor_step_us": wall_floor / steps * 1e6}
+    for _ in range(rounds):
+        for name, cls in (("mcap", Writer), ("fast", FastWriter)):
+            w = cls(io.BytesIO(), compression=CompressionType.ZSTD, enable_crcs=True, enable_data_crcs=True)
+            w.start()
+            cid = w.register_channel("/a", "protobuf", w.register_schema("x", "protobuf", b""))
+            t0 = time.thread_time()
+            for i in range(n):
+                w.add_message(cid, i * 1000, data, i * 1000, i)
+            best[name] = max(best[name], n / (time.thread_time() - t0))
+            w.finish()
+    return {"mcap_writer_messages_per_s": best["fast"], "mcap_library_writer_messages_per_s": best["mcap"],
+            "writer_speedup": best["fast"] / best["mcap"]}
 
 
 def _other(which: str, ssp: Path, stop_s: float) -> float:
@@ -159,19 +227,29 @@ def _loop_heat_map(strokes, deltas) -> list:
     return out
 
 
-def bench_analysis(n: int) -> dict:
+def bench_analysis(n: int, repeats: int = 15) -> dict:
     strokes = np.linspace(PITCH.s_min_mm, PITCH.s_max_mm, n)
     strokes = strokes[np.abs(strokes - PITCH.s_m_mm) > 1e-3]
     deltas = np.linspace(-0.5, 0.5, n)
-    t0 = time.perf_counter()
     hm = independent_heat_map(PITCH, strokes, deltas)
-    t_vec = time.perf_counter() - t0
+    args = np.linspace(-0.999, 0.999, hm.values_percent.size)
+    t_map, t_acos = [], []
+    for _ in range(repeats):  # interleaved: the heat map and numpy's float64 arccos over as many points
+        t0 = time.perf_counter()
+        independent_heat_map(PITCH, strokes, deltas)
+        t1 = time.perf_counter()
+        np.arccos(args)
+        t2 = time.perf_counter()
+        t_map.append(t1 - t0)
+        t_acos.append(t2 - t1)
+    t_vec, t_arccos = min(t_map), min(t_acos)
     t0 = time.perf_counter()
     ref = _loop_heat_map(strokes.tolist(), deltas.tolist())
     t_loop = time.perf_counter() - t0
     assert np.allclose(hm.values_percent, np.array(ref), rtol=1e-9, atol=1e-9)
     return {"analysis_speedup": t_loop / t_vec, "heatmap_points": int(hm.values_percent.size),
-            "heatmap_s": t_vec, "heatmap_points_per_s": hm.values_percent.size / t_vec}
+            "heatmap_s": t_vec, "heatmap_points_per_s": hm.values_percent.size / t_vec,
+            "heatmap_over_arccos_ratio": t_vec / t_arccos, "arccos_s": t_arccos}
 
 
 def bench_campaign(quick: bool) -> dict:
@@ -205,34 +283,48 @@ def bench_sweep(tasks: int) -> dict:
             "sweep_s_2_workers": walls[2], "sweep_tasks": tasks}
 
 
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def machine() -> dict:
     import os
 
     return {"machine": f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}",
-            "processor": platform.processor() or platform.machine()}
+            "processor": cpu_model(), "cores": os.cpu_count(), "python": platform.python_version()}
 
 
 def run_all(quick: bool = False) -> dict:
     steps = 2000 if quick else 10000
     out = machine()
-    out.update(bench_cosim(steps))
-    out.update(bench_writer(50_000 if quick else 200_000))
-    out.update(bench_master_overhead(steps))
+    out["quick"] = quick
+    out.update(bench_steps(steps))
+    out.update(bench_message_indexes(1000 if quick else 3000))
+    out.update(bench_writer(20_000 if quick else 70_000))
     out.update(bench_vs_others(1.0 if quick else 3.0))
     out.update(bench_analysis(300 if quick else 1000))
     out.update(bench_campaign(quick))
     out.update(bench_sweep(2 if quick else 6))
+    out["targets"] = check_targets(out)
     return out
 
 
 TARGETS = [  # key, target text, check
     ("realtime_factor", "≥ 15", lambda v: v >= 15),
+    ("step_over_floor_ratio", "≤ 2.0", lambda v: v <= 2.0),
+    ("logging_overhead_ratio", "≤ 1.2", lambda v: v <= 1.2),
     ("master_overhead_ratio", "≤ 1.3", lambda v: v <= 1.3),
     ("vs_libcosim_ratio", "≤ 1.0", lambda v: v <= 1.0),
     ("vs_ecos_ratio", "≤ 1.0", lambda v: v <= 1.0),
     ("analysis_speedup", "≥ 100", lambda v: v >= 100),
     ("heatmap_s", "< 1 s for 10⁶ points", lambda v: v < 1.0),
-    ("logging_overhead_ratio", "≤ 1.2", lambda v: v <= 1.2),
+    ("heatmap_over_arccos_ratio", "≤ 1.5", lambda v: v <= 1.5),
     ("mcap_messages_per_s", "≥ 250 000", lambda v: v >= 250_000),
     ("mcap_writer_messages_per_s", "≥ 250 000", lambda v: v >= 250_000),
     ("campaign_s", "< 300 s", lambda v: v < 300),
@@ -240,12 +332,19 @@ TARGETS = [  # key, target text, check
 ]
 
 
+def check_targets(results: dict) -> list[dict]:
+    """Every target whose figure was measured: {key, value, target, met}."""
+    return [{"key": key, "value": results[key], "target": target, "met": bool(ok(results[key]))}
+            for key, target, ok in TARGETS if key in results]
+
+
 def table(results: dict) -> str:
-    lines = [f"machine: {results['machine']}", "", f"{'figure':<28s} {'value':>14s}  {'target':<22s} met"]
-    for key, target, ok in TARGETS:
-        if key in results:
-            v = results[key]
-            lines.append(f"{key:<28s} {v:>14.3f}  {target:<22s} {'yes' if ok(v) else 'NO'}")
+    targets = results.get("targets") or check_targets(results)
+    lines = [f"machine: {results['machine']} ({results.get('processor', '?')})", "",
+             f"{'figure':<28s} {'value':>14s}  {'target':<22s} met"]
+    for t in targets:
+        lines.append(f"{t['key']:<28s} {t['value']:>14.3f}  {t['target']:<22s} {'met' if t['met'] else 'NOT MET'}")
+    shown = {t["key"] for t in targets} | {"targets"}
     lines += ["", "details: " + ", ".join(f"{k}={v:.2f}" if isinstance(v, float) else f"{k}={v}"
-                                        for k, v in results.items() if k not in dict((t[0], 0) for t in TARGETS))]
+                                        for k, v in results.items() if k not in shown)]
     return "\n".join(lines)

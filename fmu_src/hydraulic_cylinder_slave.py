@@ -71,7 +71,7 @@ class HydraulicCylinder(HltstSlave):
             p = self._leaky(self.fault_leakage_m3_per_s_Pa)
         self.sensor_offset_mm += self.fault_sensor_drift_mm_s * dt
         self._state = hy.advance(p, self._state, self.length_cmd_mm + self.fault_cmd_offset_mm, self.load_N, dt,
-                                 supply_scale=self.fault_supply_scale, sensor_offset_mm=self.sensor_offset_mm)
+                                 self.fault_supply_scale, self.sensor_offset_mm)
         self._publish()
 
     def _leaky(self, extra):

@@ -24,6 +24,7 @@ _PLANT_DOC = {
     "incl_quantum_deg": "inclinometer resolution",
 }
 _UNITS = {"mm": "mm", "N_per_mm": "N/mm", "deg": "deg"}
+_NOISE_PAIRS = 256   # inclinometer noise samples drawn at a time (pairs: pitch, roll)
 
 
 class SwingTable(HltstSlave):
@@ -58,12 +59,14 @@ class SwingTable(HltstSlave):
                  "fault injection: inclinometer 0 healthy, 1 stuck (readings freeze), 2 dropped out (readings NaN)")
         self.add_fault_port()
         self._rng = None
+        self._noise, self._noise_used, self._noise_start = [], 0, None
 
     def setup(self):
         self._geom = geometry_from(self)
         kw = {name: float(getattr(self, name)) for name in _PLANT_DOC}
         self._params = PlantParams(pulleys_per_side=int(self.pulleys_per_side), seed=int(self.seed), **kw)
         self._rng = np.random.default_rng(int(self.seed))
+        self._noise, self._noise_used, self._noise_start = [], 0, None
         self._update()
 
     def step(self, t, dt):
@@ -80,7 +83,7 @@ class SwingTable(HltstSlave):
         p = self._params
         pitch_g, roll_g = self._geom
         pitch, roll = plant.pose_rad(*lens, p, float(self.payload_kg), pitch_g, roll_g)
-        n0, n1 = self._rng.standard_normal(2).tolist()
+        n0, n1 = self._noise_pair()
         noise = (n0 * p.incl_noise_deg, n1 * p.incl_noise_deg)
         self.pitch_rad, self.roll_rad = pitch, roll
         mode = self.fault_incl_mode
@@ -97,11 +100,32 @@ class SwingTable(HltstSlave):
                                                                                 roll_g)
         self.contact_deflection_mm = plant.contact_deflection_mm(self.payload_kg, p)
 
+    def _noise_pair(self):
+        """The next two standard normal samples of the inclinometer noise: the same sequence as drawing two per
+        step, drawn ``_NOISE_PAIRS`` pairs at a time (a numpy call per step costs more than the model)."""
+        i = self._noise_used
+        if i >= len(self._noise):
+            self._noise_start = self._rng.bit_generator.state
+            self._noise = self._rng.standard_normal(2 * _NOISE_PAIRS).tolist()
+            i = 0
+        self._noise_used = i + 2
+        return self._noise[i], self._noise[i + 1]
+
     def hidden_state(self):
-        return {"rng": self._rng.bit_generator.state if self._rng is not None else None}
+        if self._rng is None:
+            return {"rng": None}
+        if self._noise_start is None:
+            return {"rng": self._rng.bit_generator.state}
+        return {"rng_block_start": self._noise_start, "noise_used": self._noise_used}
 
     def restore_hidden(self, state):
-        if state.get("rng") is not None:
-            if self._rng is None:
-                self._rng = np.random.default_rng(0)
+        if self._rng is None and (state.get("rng") is not None or state.get("rng_block_start") is not None):
+            self._rng = np.random.default_rng(0)
+        if state.get("rng_block_start") is not None:   # redraw the block, continue where the state was taken
+            self._rng.bit_generator.state = state["rng_block_start"]
+            self._noise_start = state["rng_block_start"]
+            self._noise = self._rng.standard_normal(2 * _NOISE_PAIRS).tolist()
+            self._noise_used = int(state["noise_used"])
+        elif state.get("rng") is not None:
             self._rng.bit_generator.state = state["rng"]
+            self._noise, self._noise_used, self._noise_start = [], 0, None

@@ -142,3 +142,11 @@ def test_step_block_same_bytes_as_add_step():
         assert write(mode) == ref, mode
     a = ref
     assert len(_messages(a)) == 300 * (len(sizes) + 1) + 4
+
+
+def test_frame_transform_rows_same_as_one_by_one():
+    enc = FrameTransformEncoder("world", "table")
+    rng = np.random.default_rng(3)
+    times = [0, 1, 999_999_999, 1_000_000_000, 12_345_678_901, 5_000_000]
+    tr, rot = rng.standard_normal((6, 3)), rng.standard_normal((6, 4))
+    assert enc.encode_rows(times, tr, rot) == [enc.encode(t, a, b) for t, a, b in zip(times, tr.tolist(), rot.tolist())]

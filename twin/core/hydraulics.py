@@ -195,10 +195,13 @@ def advance(p: CylinderParams, s: CylinderState, length_cmd_mm: float, load_N: f
         raise ValueError(f"non-finite input: length_cmd_mm={length_cmd_mm!r}, load_N={load_N!r}, dt={dt_s!r}")
     if dt_s <= 0:
         return s
+    cached = p.__dict__.get("_advance_constants")
+    consts = cached[1] if cached is not None and cached[0] == dt_s else _constants(p, dt_s)
     n, h, a, b, pt, k_valve, beta, v0, stroke, m, c, fc, vs, leak, spool_decay, p_max, q, lmin, inv_esat, deadband = \
-        _constants(p, dt_s)
+        consts
     ps = p.supply_pressure_Pa * supply_scale
     sqrt, tanh = math.sqrt, math.tanh
+    p_lam, sqrt_lam, inv_sqrt_lam = _P_LAMINAR_PA, _SQRT_LAMINAR, _INV_SQRT_LAMINAR
     x, v, pa, pb, xv = s.x_m, s.v_m_s, s.p_a_Pa, s.p_b_Pa, s.spool
     for _ in range(n):
         ext = x * 1e3 + sensor_offset_mm
@@ -212,38 +215,34 @@ def advance(p: CylinderParams, s: CylinderState, length_cmd_mm: float, load_N: f
         xv = u + (xv - u) * spool_decay
         kx = k_valve * xv
         if xv >= 0.0:
-            da, db = ps - pa, pb - pt
+            da, db, kd = ps - pa, pb - pt, -kx
         else:
-            da, db = pa - pt, ps - pb
+            da, db, kd = pa - pt, ps - pb, kx
         # _sqrt_dp and _dsqrt_dp of both lands, inlined (one sqrt each; the same floating-point operations)
-        if da >= _P_LAMINAR_PA:
+        if da >= p_lam:
             sa = sqrt(da)
             dsa = 0.5 / sa
-        elif da <= -_P_LAMINAR_PA:
+        elif da <= -p_lam:
             sa = sqrt(-da)
             dsa = 0.5 / sa
             sa = -sa
         else:
-            sa = da / _SQRT_LAMINAR
-            dsa = _INV_SQRT_LAMINAR
-        if db >= _P_LAMINAR_PA:
+            sa = da / sqrt_lam
+            dsa = inv_sqrt_lam
+        if db >= p_lam:
             sb = sqrt(db)
             dsb = 0.5 / sb
-        elif db <= -_P_LAMINAR_PA:
+        elif db <= -p_lam:
             sb = sqrt(-db)
             dsb = 0.5 / sb
             sb = -sb
         else:
-            sb = db / _SQRT_LAMINAR
-            dsb = _INV_SQRT_LAMINAR
+            sb = db / sqrt_lam
+            dsb = inv_sqrt_lam
         qa = kx * sa
         qb = -kx * sb
-        if xv >= 0.0:
-            dqa = -kx * dsa
-            dqb = -kx * dsb
-        else:
-            dqa = kx * dsa
-            dqb = kx * dsb
+        dqa = kd * dsa
+        dqb = kd * dsb
         ql = leak * (pa - pb)
         ka = beta / (v0 + a * x)
         kb = beta / (v0 + b * (stroke - x))

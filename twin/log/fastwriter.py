@@ -132,48 +132,60 @@ class FastWriter(Writer):
         cb = self._Writer__chunk_builder
         if cb is None:
             raise ValueError("add_rows needs a chunked writer")
-        st = self._Writer__statistics
-        counts = st.channel_message_counts
+        k = len(log_times)
+        if not k:
+            return
         size = block.size
+        if filled.shape != (k, size) or filled.strides != (size, 1):
+            raise ValueError("filled rows must be the C-contiguous (k, block size) result of fill_rows")
+        st = self._Writer__statistics
+        _widen(st, st.message_count == 0, min(log_times))
+        _widen(st, False, max(log_times))
         mv = memoryview(filled).cast("B")
-        if filled.strides != (size, 1):
-            raise ValueError("filled rows must be C-contiguous")
-        n_block = len(block.channels)
-        n = n_block + len(channels)
+        n = len(block.channels) + len(channels)
         index_on = self._message_indexes
         limit = self._Writer__chunk_size
         pack = _MESSAGE_HEADER.pack
         pairs = list(zip(block.channels, block.starts))
-        for i, (log_time, sequence) in enumerate(zip(log_times, sequences)):
-            _widen(st, st.message_count == 0, log_time)
-            _widen(cb, cb.num_messages == 0, log_time)
-            buf = cb.record_writer._buffer
-            pos = buf.tell()
-            indices = cb.message_indices
-            for ch, start in pairs:
-                counts[ch] += 1
-                if index_on:
+        buf = cb.record_writer._buffer
+        write = buf.write
+        pos = buf.tell()
+        for i in range(k):
+            log_time = log_times[i]
+            if cb.num_messages == 0 or log_time < cb.message_start_time:
+                cb.message_start_time = log_time
+            if log_time > cb.message_end_time:
+                cb.message_end_time = log_time
+            if index_on:
+                indices = cb.message_indices
+                for ch, start in pairs:
                     index = indices.get(ch)
                     if not index:
                         index = indices[ch] = MessageIndex(channel_id=ch, records=[])
                     index.records.append((log_time, pos + start))
-            buf.write(mv[i * size:(i + 1) * size])
+            write(mv[i * size:(i + 1) * size])
             pos += size
             if channels:
+                sequence = sequences[i]
                 for ch, data in zip(channels, datas[i]):
-                    counts[ch] += 1
                     if index_on:
                         index = indices.get(ch)
                         if not index:
                             index = indices[ch] = MessageIndex(channel_id=ch, records=[])
                         index.records.append((log_time, pos))
-                    buf.write(pack(Opcode.MESSAGE, 22 + len(data), ch, sequence, log_time, log_time))
-                    buf.write(data)
+                    write(pack(Opcode.MESSAGE, 22 + len(data), ch, sequence, log_time, log_time))
+                    write(data)
                     pos += 31 + len(data)
-            st.message_count += n
             cb.num_messages += n
             if pos > limit:
                 self._Writer__finalize_chunk()
+                buf = cb.record_writer._buffer
+                write = buf.write
+                pos = buf.tell()
+        counts = st.channel_message_counts
+        for ch in chain(block.channels, channels):
+            counts[ch] += k
+        st.message_count += n * k
 
     def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0):
         self._drain()

@@ -192,9 +192,8 @@ class McapLogger:
         per_tf = []
         for spec, enc in self._tf_pairs:
             translation, rotation = spec.fn(rows, self._rows_master)
-            tr = np.broadcast_to(np.asarray(translation, dtype=float), (k, 3)).tolist()
-            rot = np.broadcast_to(np.asarray(rotation, dtype=float), (k, 4)).tolist()
-            per_tf.append([enc.encode(t, a, b) for t, a, b in zip(times, tr, rot)])
+            per_tf.append(enc.encode_rows(times, np.broadcast_to(np.asarray(translation, dtype=float), (k, 3)),
+                                          np.broadcast_to(np.asarray(rotation, dtype=float), (k, 4))))
         self.writer.add_rows(self._step_block, filled, times, seqs, self._tf_channels,
                              list(zip(*per_tf)) if per_tf else ())
 

@@ -120,6 +120,10 @@ _VEC3 = struct.Struct("<BdBdBd")
 _QUAT = struct.Struct("<BdBdBdBd")
 
 
+# translation {x, y, z} and rotation {x, y, z, w} fields of a FrameTransform: 67 bytes, 7 doubles
+_POSE_TEMPLATE = np.frombuffer(b"\x22\x1b" + _VEC3.pack(0x09, 0, 0x11, 0, 0x19, 0) + b"\x2a\x24"
+                               + _QUAT.pack(0x09, 0, 0x11, 0, 0x19, 0, 0x21, 0), dtype=np.uint8)
+_POSE_AT = (np.array([3, 12, 21, 32, 41, 50, 59])[:, None] + np.arange(8)).ravel()
 _NANOS: dict[int, bytes] = {}   # nanos -> its Timestamp field bytes (a run repeats the same few)
 
 
@@ -146,6 +150,30 @@ class FrameTransformEncoder:
                          b"\x22\x1b", _VEC3.pack(0x09, translation[0], 0x11, translation[1], 0x19, translation[2]),
                          b"\x2a\x24", _QUAT.pack(0x09, rotation[0], 0x11, rotation[1], 0x19, rotation[2],
                                                  0x21, rotation[3])))
+
+    def encode_rows(self, times_ns, translations, rotations) -> list[bytes]:
+        """``encode`` for k steps: translations (k, 3), rotations (k, 4); the pose fields of all steps in one numpy
+        scatter, the (variable-length) timestamps per step."""
+        tr = np.ascontiguousarray(translations, dtype="<f8")
+        rot = np.ascontiguousarray(rotations, dtype="<f8")
+        k = len(times_ns)
+        if tr.shape != (k, 3) or rot.shape != (k, 4):
+            raise ValueError(f"expected ({k}, 3) translations and ({k}, 4) rotations")
+        tails = np.tile(_POSE_TEMPLATE, (k, 1))
+        tails[:, _POSE_AT] = np.hstack([tr, rot]).view(np.uint8).reshape(k, 56)
+        blob = tails.tobytes()
+        frames, out, n = self._frames, [], len(_POSE_TEMPLATE)
+        for i, t_ns in enumerate(times_ns):
+            sec, nanos = divmod(int(t_ns), 1_000_000_000)
+            ts = _NANOS.get(nanos)
+            if ts is None:
+                if len(_NANOS) > 100_000:
+                    _NANOS.clear()
+                ts = _NANOS[nanos] = b"\x10" + _varint(nanos) if nanos else b""
+            if sec:
+                ts = b"\x08" + _varint(sec) + ts
+            out.append(b"".join((b"\x0a", _varint(len(ts)), ts, frames, blob[n * i:n * i + n])))
+        return out
 
 
 def double_message_layout(n_fields: int) -> tuple[bytes, list[int]]:

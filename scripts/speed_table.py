@@ -1,0 +1,174 @@
+"""Regenerate the README's speed table from the JSON of a `twin bench` run (never edited by hand).
+
+    python3 -m twin bench --json > bench.json && python3 scripts/speed_table.py bench.json
+
+(or ``… --json | python3 scripts/speed_table.py -``). Replaces what lies between ``<!-- speed:begin -->`` and
+``<!-- speed:end -->`` in README.md (``--readme`` for another file) with the machine the run was made on and
+one row per figure: ours, the baseline measured side by side, the ratio, the target and whether the bench found
+it met. The file is written atomically (temp name + rename). Bad input: exit 2 with ``FILE: message``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+BEGIN, END = "<!-- speed:begin -->", "<!-- speed:end -->"
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+class BadInput(Exception):
+    pass
+
+
+def _num(v, fmt: str) -> str:
+    if v is None:
+        return "—"
+    if isinstance(v, float) and math.isinf(v):
+        return "∞"
+    return format(v, fmt)
+
+
+def _rate(v) -> str:
+    return "—" if v is None else f"{v / 1000:.0f} k/s"
+
+
+def rows(r: dict) -> list[tuple]:
+    """(figure, ours, baseline, ratio, target key or None, target text) for every figure the run measured."""
+    g = r.get
+    out = []
+    if "realtime_factor" in r:
+        out.append(("real-time factor, 6 instances, 1 ms step, logging on (wall clock)",
+                    f"{_num(1000.0 / r['realtime_factor'], '.0f')} µs/step", "real time: 1000 µs/step",
+                    f"{_num(r['realtime_factor'], '.1f')}×", "realtime_factor"))
+    if "step_over_floor_ratio" in r:
+        out.append(("step with logging ÷ FMI-call floor (trivial pythonfmu FMUs, same calls)",
+                    f"{_num(g('step_us_with_logging'), '.1f')} µs/step", f"{_num(g('fmi_floor_step_us'), '.1f')} µs/step",
+                    _num(r["step_over_floor_ratio"], ".2f"), "step_over_floor_ratio"))
+    if "logging_overhead_ratio" in r:
+        out.append(("logging cost: step with ÷ without the MCAP logger",
+                    f"{_num(g('step_us_with_logging'), '.1f')} µs/step",
+                    f"{_num(g('step_us_without_logging'), '.1f')} µs/step",
+                    _num(r["logging_overhead_ratio"], ".3f"), "logging_overhead_ratio"))
+    if "master_overhead_ratio" in r:
+        out.append(("master on trivial FMUs ÷ minimal ctypes loop (same calls)",
+                    f"{_num(g('master_step_us_trivial'), '.1f')} µs/step", f"{_num(g('fmi_floor_step_us'), '.1f')} µs/step",
+                    _num(r["master_overhead_ratio"], ".3f"), "master_overhead_ratio"))
+    for key, name, theirs in (("vs_libcosim_ratio", "libcosimpy", "libcosim_step_us"),
+                              ("vs_ecos_ratio", "ecospy", "ecos_step_us")):
+        if key in r:
+            out.append((f"vs {name} (same SSP, 1 ms, no logging, wall clock)", f"{_num(g('ours_step_us'), '.0f')} µs/step",
+                        f"{_num(g(theirs), '.0f')} µs/step", _num(r[key], ".2f"), key))
+    if "heatmap_over_arccos_ratio" in r:
+        out.append((f"heat map E, {_num(g('heatmap_points'), ',d')} points ÷ numpy float64 arccos of as many",
+                    f"{_num(g('heatmap_s', 0) * 1e3, '.2f')} ms", f"{_num(g('arccos_s', 0) * 1e3, '.2f')} ms",
+                    _num(r["heatmap_over_arccos_ratio"], ".2f"), "heatmap_over_arccos_ratio"))
+    if "analysis_speedup" in r:
+        out.append(("heat map E vs a plain Python double loop", f"{_num(g('heatmap_s', 0) * 1e3, '.2f')} ms",
+                    "Python loop", f"{_num(r['analysis_speedup'], '.0f')}× faster", "analysis_speedup"))
+        out.append(("heat map E, time", f"{_num(g('heatmap_s'), '.4f')} s", "—", "—", "heatmap_s"))
+    if "mcap_messages_per_s" in r:
+        out.append(("MCAP messages/s, logger end to end (encode + write)", _rate(r["mcap_messages_per_s"]), "—", "—",
+                    "mcap_messages_per_s"))
+    if "mcap_writer_messages_per_s" in r:
+        out.append(("MCAP messages/s, writer (one message per call)", _rate(r["mcap_writer_messages_per_s"]),
+                    f"mcap's Writer: {_rate(g('mcap_library_writer_messages_per_s'))}",
+                    f"{_num(g('writer_speedup'), '.1f')}×", "mcap_writer_messages_per_s"))
+    if "mcap_bytes_per_message_without_message_indexes" in r:
+        out.append(("MCAP data bytes per message (chunks + message indexes ÷ messages)",
+                    f"{_num(r['mcap_bytes_per_message_without_message_indexes'], '.1f')} B without message indexes",
+                    f"{_num(g('mcap_bytes_per_message_with_message_indexes'), '.1f')} B with them",
+                    _num(r["mcap_bytes_per_message_without_message_indexes"]
+                         / r["mcap_bytes_per_message_with_message_indexes"], ".2f")
+                    if g("mcap_bytes_per_message_with_message_indexes") else "—", None))
+    if "campaign_s" in r:
+        out.append(("default campaign" + (" (reduced, --quick)" if g("campaign_reduced") else ""),
+                    f"{_num(r['campaign_s'], '.0f')} s", "—", "—", "campaign_s"))
+    if "sweep_speedup_2_workers" in r:
+        out.append((f"sweep, {g('sweep_tasks', '?')} tables, 1 → 2 Dask workers", f"{_num(g('sweep_s_2_workers'), '.1f')} s",
+                    f"{_num(g('sweep_s_1_worker'), '.1f')} s", f"{_num(r['sweep_speedup_2_workers'], '.2f')}× speed-up",
+                    "sweep_speedup_2_workers"))
+    return out
+
+
+def render(results: dict) -> str:
+    if not isinstance(results, dict) or "machine" not in results:
+        raise BadInput("not the JSON of `twin bench --json` (no 'machine' key)")
+    targets = {t["key"]: t for t in results.get("targets", []) if isinstance(t, dict) and "key" in t}
+    table = rows(results)
+    if not table:
+        raise BadInput("no benchmark figures in the JSON")
+    run = "`twin bench --quick`" if results.get("quick") else "`twin bench` (full sizes)"
+    lines = [BEGIN,
+             f"Generated by `scripts/speed_table.py` from a {run} run on: {results.get('processor', '?')}, "
+             f"{results.get('cores', '?')} cores, Python {results.get('python', '?')} ({results['machine']}). "
+             f"Step times are thread CPU time, fastest of {results.get('step_rounds', '?')} interleaved rounds.",
+             "",
+             "| figure | ours | baseline | ratio | target | met |",
+             "|---|---|---|---|---|---|"]
+    for figure, ours, base, ratio, key in table:
+        t = targets.get(key) if key else None
+        target = t["target"] if t else "measured"
+        met = ("yes" if t["met"] else "no") if t else "—"
+        lines.append(f"| {figure} | {ours} | {base} | {ratio} | {target} | {met} |")
+    lines.append(END)
+    return "\n".join(lines)
+
+
+def replace_block(text: str, block: str, name: str) -> str:
+    a, b = text.find(BEGIN), text.find(END)
+    if a < 0 or b < 0 or b < a:
+        raise BadInput(f"{name}: no {BEGIN} … {END} markers")
+    return text[:a] + block + text[b + len(END):]
+
+
+def write_atomic(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("bench_json", help="output of `twin bench --json` (- for stdin)")
+    p.add_argument("--readme", type=Path, default=README, help="the file to update (default: the repo's README.md)")
+    args = p.parse_args(argv)
+    name = "<stdin>" if args.bench_json == "-" else args.bench_json
+    try:
+        try:
+            raw = sys.stdin.read() if args.bench_json == "-" else Path(args.bench_json).read_text(encoding="utf-8")
+        except OSError as exc:
+            raise BadInput(f"{name}: {exc.strerror}") from None
+        try:
+            results = json.loads(raw)
+        except json.JSONDecodeError as exc:
+            raise BadInput(f"{name}:{exc.lineno}: not JSON: {exc.msg}") from None
+        try:
+            block = render(results)
+        except BadInput as exc:
+            raise BadInput(f"{name}: {exc}") from None
+        except (KeyError, TypeError, ValueError) as exc:
+            raise BadInput(f"{name}: unexpected value in the bench JSON: {exc!r}") from None
+        try:
+            text = args.readme.read_text(encoding="utf-8")
+        except OSError as exc:
+            raise BadInput(f"{args.readme}: {exc.strerror}") from None
+        write_atomic(args.readme, replace_block(text, block, str(args.readme)))
+    except BadInput as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"{args.readme}: speed table updated ({len(block.splitlines()) - 5} rows)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
