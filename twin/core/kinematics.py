@@ -96,6 +96,18 @@ def forward_rad(stroke_mm, geom: LayerGeometry, delta_mm=0.0):
     return x if x.ndim else float(x)
 
 
+def forward_scalar_rad(stroke_mm: float, geom: LayerGeometry, delta_mm: float = 0.0) -> float:
+    """``forward_rad`` for Python floats with no dispatch (the same operations; bad values go to
+    ``forward_rad`` for its error)."""
+    if not (math.isfinite(stroke_mm) and math.isfinite(delta_mm)):
+        return forward_rad(stroke_mm, geom, delta_mm)
+    r, m = geom.r_mm + delta_mm, geom.m_mm
+    arg = (r * r + m * m - stroke_mm * stroke_mm) / (2.0 * r * m)
+    if not -1.0 <= arg <= 1.0:
+        return forward_rad(stroke_mm, geom, delta_mm)
+    return math.acos(arg) - theta_m_rad(geom)
+
+
 def check_stroke_range(stroke_mm, geom: LayerGeometry, what: str = "stroke") -> None:
     """Raise ValueError if a stroke lies beyond the cylinders' end stops, [s_min, s_max] ± END_STOP_MARGIN_MM."""
     lo, hi = geom.s_min_mm - END_STOP_MARGIN_MM, geom.s_max_mm + END_STOP_MARGIN_MM

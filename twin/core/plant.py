@@ -22,7 +22,7 @@ import math
 import numpy as np
 
 from .geometry import G_M_PER_S2, PITCH, ROLL, LayerGeometry, PlantParams
-from .kinematics import coupling_rad, forward_rad, theta_m_rad
+from .kinematics import coupling_rad, forward_rad, forward_scalar_rad, theta_m_rad
 
 _MAX_ITER = 50
 _TOL_RAD = 1e-15
@@ -89,7 +89,19 @@ def pose_rad(len_pitch_side1_mm, len_pitch_side2_mm, len_roll_side1_mm, len_roll
     """True (pitch, roll) [rad] of the table from the four actual cylinder lengths [mm] (SPEC §6)."""
     d = contact_deflection_mm(payload_kg, params)
     if (type(len_pitch_side1_mm) is float and type(len_pitch_side2_mm) is float and type(len_roll_side1_mm) is float
-            and type(len_roll_side2_mm) is float):
+            and type(len_roll_side2_mm) is float and type(d) is float):
+        # one FMU step: the same operations as below with the dispatch of the array path left out
+        off4 = 0.5 * (params.delta_pitch_side1_mm + params.delta_pitch_side2_mm) - d
+        off5 = 0.5 * (params.delta_roll_side1_mm + params.delta_roll_side2_mm) - d
+        x4 = forward_scalar_rad(0.5 * (len_pitch_side1_mm + len_pitch_side2_mm), pitch, off4)
+        y5 = forward_scalar_rad(0.5 * (len_roll_side1_mm + len_roll_side2_mm), roll, off5)
+        dr4, dr5, L4, L5 = params.delta_r4_mm, params.delta_r5_mm, params.L4_mm, params.L5_mm
+        if type(dr4) is float and type(dr5) is float and type(L4) is float and type(L5) is float:
+            return _solve_scalar(x4, y5, dr4, dr5, L4, L5)
+        s4 = 0.5 * (len_pitch_side1_mm + len_pitch_side2_mm)
+        s5 = 0.5 * (len_roll_side1_mm + len_roll_side2_mm)
+    elif (type(len_pitch_side1_mm) is float and type(len_pitch_side2_mm) is float
+            and type(len_roll_side1_mm) is float and type(len_roll_side2_mm) is float):
         s4 = 0.5 * (len_pitch_side1_mm + len_pitch_side2_mm)
         s5 = 0.5 * (len_roll_side1_mm + len_roll_side2_mm)
     else:
