@@ -38,7 +38,7 @@ def _rate(v) -> str:
 
 
 def rows(r: dict) -> list[tuple]:
-    """(figure, ours, baseline, ratio, target key or None, target text) for every figure the run measured."""
+    """(figure, ours, baseline, ratio, target key or None) for every figure the run measured."""
     g = r.get
     out = []
     if "realtime_factor" in r:
@@ -47,7 +47,8 @@ def rows(r: dict) -> list[tuple]:
                     f"{_num(r['realtime_factor'], '.1f')}×", "realtime_factor"))
     if "step_over_floor_ratio" in r:
         out.append(("step with logging ÷ FMI-call floor (trivial pythonfmu FMUs, same calls)",
-                    f"{_num(g('step_us_with_logging'), '.1f')} µs/step", f"{_num(g('fmi_floor_step_us'), '.1f')} µs/step",
+                    f"{_num(g('step_us_with_logging'), '.1f')} µs/step",
+                    f"{_num(g('fmi_floor_step_us'), '.1f')} µs/step",
                     _num(r["step_over_floor_ratio"], ".2f"), "step_over_floor_ratio"))
     if "logging_overhead_ratio" in r:
         out.append(("logging cost: step with ÷ without the MCAP logger",
@@ -56,12 +57,14 @@ def rows(r: dict) -> list[tuple]:
                     _num(r["logging_overhead_ratio"], ".3f"), "logging_overhead_ratio"))
     if "master_overhead_ratio" in r:
         out.append(("master on trivial FMUs ÷ minimal ctypes loop (same calls)",
-                    f"{_num(g('master_step_us_trivial'), '.1f')} µs/step", f"{_num(g('fmi_floor_step_us'), '.1f')} µs/step",
+                    f"{_num(g('master_step_us_trivial'), '.1f')} µs/step",
+                    f"{_num(g('fmi_floor_step_us'), '.1f')} µs/step",
                     _num(r["master_overhead_ratio"], ".3f"), "master_overhead_ratio"))
     for key, name, theirs in (("vs_libcosim_ratio", "libcosimpy", "libcosim_step_us"),
                               ("vs_ecos_ratio", "ecospy", "ecos_step_us")):
         if key in r:
-            out.append((f"vs {name} (same SSP, 1 ms, no logging, wall clock)", f"{_num(g('ours_step_us'), '.0f')} µs/step",
+            out.append((f"vs {name} (same SSP, 1 ms, no logging, wall clock)",
+                        f"{_num(g('ours_step_us'), '.0f')} µs/step",
                         f"{_num(g(theirs), '.0f')} µs/step", _num(r[key], ".2f"), key))
     if "heatmap_over_arccos_ratio" in r:
         out.append((f"heat map E, {_num(g('heatmap_points'), ',d')} points ÷ numpy float64 arccos of as many",
@@ -72,8 +75,8 @@ def rows(r: dict) -> list[tuple]:
                     "Python loop", f"{_num(r['analysis_speedup'], '.0f')}× faster", "analysis_speedup"))
         out.append(("heat map E, time", f"{_num(g('heatmap_s'), '.4f')} s", "—", "—", "heatmap_s"))
     if "mcap_messages_per_s" in r:
-        out.append(("MCAP messages/s, logger end to end (encode + write)", _rate(r["mcap_messages_per_s"]), "—", "—",
-                    "mcap_messages_per_s"))
+        out.append(("MCAP messages/s, logger end to end (encode + write)", _rate(r["mcap_messages_per_s"]), "—",
+                    "—", "mcap_messages_per_s"))
     if "mcap_writer_messages_per_s" in r:
         out.append(("MCAP messages/s, writer (one message per call)", _rate(r["mcap_writer_messages_per_s"]),
                     f"mcap's Writer: {_rate(g('mcap_library_writer_messages_per_s'))}",
@@ -89,9 +92,9 @@ def rows(r: dict) -> list[tuple]:
         out.append(("default campaign" + (" (reduced, --quick)" if g("campaign_reduced") else ""),
                     f"{_num(r['campaign_s'], '.0f')} s", "—", "—", "campaign_s"))
     if "sweep_speedup_2_workers" in r:
-        out.append((f"sweep, {g('sweep_tasks', '?')} tables, 1 → 2 Dask workers", f"{_num(g('sweep_s_2_workers'), '.1f')} s",
-                    f"{_num(g('sweep_s_1_worker'), '.1f')} s", f"{_num(r['sweep_speedup_2_workers'], '.2f')}× speed-up",
-                    "sweep_speedup_2_workers"))
+        out.append((f"sweep, {g('sweep_tasks', '?')} tables, 1 → 2 Dask workers",
+                    f"{_num(g('sweep_s_2_workers'), '.1f')} s", f"{_num(g('sweep_s_1_worker'), '.1f')} s",
+                    f"{_num(r['sweep_speedup_2_workers'], '.2f')}× speed-up", "sweep_speedup_2_workers"))
     return out
 
 

@@ -26,7 +26,8 @@ from google.protobuf import descriptor_pb2
 from mcap.writer import CompressionType, IndexType
 
 from .fastwriter import FastWriter, StepBlock
-from .proto import FrameTransformEncoder, double_message_layout, file_descriptor, file_descriptor_set, message_class, proto_text
+from .proto import (FrameTransformEncoder, double_message_layout, file_descriptor, file_descriptor_set, message_class,
+                    proto_text)
 
 CHUNK_SIZE = 1024 * 1024
 INDEX_TYPES = IndexType.CHUNK | IndexType.ATTACHMENT | IndexType.METADATA   # no message indexes (README)
