@@ -8,8 +8,9 @@ mcap_bytes_per_message, campaign_s, sweep_speedup_2_workers; ``targets``: every 
 
 Step times (the FMI-call floor, our master on trivial FMUs, the real system without and with the logger) are
 measured interleaved in rounds, as the thread's CPU time (``time.thread_time``: the machine may be shared, and
-time spent descheduled is not the code's), and each figure is the fastest round; the real-time factor is wall
-clock over all logged rounds.
+time spent descheduled is not the code's), and each figure is the fastest round; the heat map, numpy's arccos and
+the Python loop likewise in process CPU time (fastest of interleaved repeats). The real-time factor, the
+libcosimpy/ecospy comparison, the campaign and the sweep are wall clock.
 """
 from __future__ import annotations
 
@@ -227,25 +228,26 @@ def _loop_heat_map(strokes, deltas) -> list:
     return out
 
 
-def bench_analysis(n: int, repeats: int = 15) -> dict:
+def bench_analysis(n: int, repeats: int = 31) -> dict:
     strokes = np.linspace(PITCH.s_min_mm, PITCH.s_max_mm, n)
     strokes = strokes[np.abs(strokes - PITCH.s_m_mm) > 1e-3]
     deltas = np.linspace(-0.5, 0.5, n)
     hm = independent_heat_map(PITCH, strokes, deltas)
     args = np.linspace(-0.999, 0.999, hm.values_percent.size)
     t_map, t_acos = [], []
+    clock = time.process_time  # CPU time of the process (all threads, should BLAS use several)
     for _ in range(repeats):  # interleaved: the heat map and numpy's float64 arccos over as many points
-        t0 = time.perf_counter()
+        t0 = clock()
         independent_heat_map(PITCH, strokes, deltas)
-        t1 = time.perf_counter()
+        t1 = clock()
         np.arccos(args)
-        t2 = time.perf_counter()
+        t2 = clock()
         t_map.append(t1 - t0)
         t_acos.append(t2 - t1)
     t_vec, t_arccos = min(t_map), min(t_acos)
-    t0 = time.perf_counter()
+    t0 = clock()
     ref = _loop_heat_map(strokes.tolist(), deltas.tolist())
-    t_loop = time.perf_counter() - t0
+    t_loop = clock() - t0
     assert np.allclose(hm.values_percent, np.array(ref), rtol=1e-9, atol=1e-9)
     return {"analysis_speedup": t_loop / t_vec, "heatmap_points": int(hm.values_percent.size),
             "heatmap_s": t_vec, "heatmap_points_per_s": hm.values_percent.size / t_vec,
