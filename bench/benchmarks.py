@@ -200,14 +200,18 @@ def _other(which: str, ssp: Path, stop_s: float) -> float:
     return json.loads(line[0][6:])
 
 
-def bench_vs_others(stop_s: float) -> dict:
+def bench_vs_others(stop_s: float, rounds: int = 2) -> dict:
+    """Our master, libcosimpy and ecospy on the same SSP (wall clock, in rounds taken in turn; fastest round)."""
     paths = ensure_fmus()
-    m, _ = _master(paths["HLTST"])
     steps = int(round(stop_s / 1e-3))
-    ours = _time_steps(m, steps) / steps
-    m.terminate()
-    lib = _other("libcosim", paths["HLTST"], stop_s)
-    eco = _other("ecos", paths["HLTST"], stop_s)
+    ours, lib, eco = [], [], []
+    for _ in range(rounds):
+        m, _ = _master(paths["HLTST"])
+        ours.append(_time_steps(m, steps) / steps)
+        m.terminate()
+        lib.append(_other("libcosim", paths["HLTST"], stop_s))
+        eco.append(_other("ecos", paths["HLTST"], stop_s))
+    ours, lib, eco = min(ours), min(lib), min(eco)
     return {"vs_libcosim_ratio": ours / lib, "vs_ecos_ratio": ours / eco, "ours_step_us": ours * 1e6,
             "libcosim_step_us": lib * 1e6, "ecos_step_us": eco * 1e6}
 
