@@ -1,6 +1,8 @@
 """SwingTable.fmu: the twin's plant (SPEC §6) as an FMI 2.0 co-simulation slave; a thin adapter over
 ``hltst_core.plant``. Inputs: the four actual cylinder lengths and the payload; outputs: true and measured
 pose, the four cylinder loads."""
+from math import isfinite
+
 import numpy as np
 
 from hltst_core import plant
@@ -22,6 +24,7 @@ _PLANT_DOC = {
     "incl_quantum_deg": "inclinometer resolution",
 }
 _UNITS = {"mm": "mm", "N_per_mm": "N/mm", "deg": "deg"}
+_NOISE_PAIRS = 256   # inclinometer noise samples drawn at a time (pairs: pitch, roll)
 
 
 class SwingTable(HltstSlave):
@@ -56,12 +59,14 @@ class SwingTable(HltstSlave):
                  "fault injection: inclinometer 0 healthy, 1 stuck (readings freeze), 2 dropped out (readings NaN)")
         self.add_fault_port()
         self._rng = None
+        self._noise, self._noise_used, self._noise_start = [], 0, None
 
     def setup(self):
         self._geom = geometry_from(self)
         kw = {name: float(getattr(self, name)) for name in _PLANT_DOC}
         self._params = PlantParams(pulleys_per_side=int(self.pulleys_per_side), seed=int(self.seed), **kw)
         self._rng = np.random.default_rng(int(self.seed))
+        self._noise, self._noise_used, self._noise_start = [], 0, None
         self._update()
 
     def step(self, t, dt):
@@ -69,14 +74,16 @@ class SwingTable(HltstSlave):
 
     def _update(self):
         lens = (self.len_pitch_side1_mm, self.len_pitch_side2_mm, self.len_roll_side1_mm, self.len_roll_side2_mm)
-        check_finite(len_pitch_side1_mm=lens[0], len_pitch_side2_mm=lens[1], len_roll_side1_mm=lens[2],
-                     len_roll_side2_mm=lens[3], payload_kg=self.payload_kg)
+        if not (isfinite(lens[0]) and isfinite(lens[1]) and isfinite(lens[2]) and isfinite(lens[3])
+                and isfinite(self.payload_kg)):
+            check_finite(len_pitch_side1_mm=lens[0], len_pitch_side2_mm=lens[1], len_roll_side1_mm=lens[2],
+                         len_roll_side2_mm=lens[3], payload_kg=self.payload_kg)
         if self.payload_kg < 0:
             raise ValueError(f"input payload_kg must be >= 0, got {self.payload_kg!r}")
         p = self._params
         pitch_g, roll_g = self._geom
         pitch, roll = plant.pose_rad(*lens, p, float(self.payload_kg), pitch_g, roll_g)
-        n0, n1 = self._rng.standard_normal(2).tolist()
+        n0, n1 = self._noise_pair()
         noise = (n0 * p.incl_noise_deg, n1 * p.incl_noise_deg)
         self.pitch_rad, self.roll_rad = pitch, roll
         mode = self.fault_incl_mode
@@ -86,17 +93,39 @@ class SwingTable(HltstSlave):
         elif mode > 1.5:
             self.pitch_measured_rad = self.roll_measured_rad = float("nan")
         # stuck (1): the readings keep their last values
-        self.force_pitch_side1_N = plant.cylinder_force_N(pitch, lens[0], self.payload_kg, pitch_g)
-        self.force_pitch_side2_N = plant.cylinder_force_N(pitch, lens[1], self.payload_kg, pitch_g)
-        self.force_roll_side1_N = plant.cylinder_force_N(roll, lens[2], self.payload_kg, roll_g)
-        self.force_roll_side2_N = plant.cylinder_force_N(roll, lens[3], self.payload_kg, roll_g)
+        payload = float(self.payload_kg)
+        self.force_pitch_side1_N, self.force_pitch_side2_N = plant.layer_forces_N(pitch, lens[0], lens[1], payload,
+                                                                                   pitch_g)
+        self.force_roll_side1_N, self.force_roll_side2_N = plant.layer_forces_N(roll, lens[2], lens[3], payload,
+                                                                                roll_g)
         self.contact_deflection_mm = plant.contact_deflection_mm(self.payload_kg, p)
 
+    def _noise_pair(self):
+        """The next two standard normal samples of the inclinometer noise: the same sequence as drawing two per
+        step, drawn ``_NOISE_PAIRS`` pairs at a time (a numpy call per step costs more than the model)."""
+        i = self._noise_used
+        if i >= len(self._noise):
+            self._noise_start = self._rng.bit_generator.state
+            self._noise = self._rng.standard_normal(2 * _NOISE_PAIRS).tolist()
+            i = 0
+        self._noise_used = i + 2
+        return self._noise[i], self._noise[i + 1]
+
     def hidden_state(self):
-        return {"rng": self._rng.bit_generator.state if self._rng is not None else None}
+        if self._rng is None:
+            return {"rng": None}
+        if self._noise_start is None:
+            return {"rng": self._rng.bit_generator.state}
+        return {"rng_block_start": self._noise_start, "noise_used": self._noise_used}
 
     def restore_hidden(self, state):
-        if state.get("rng") is not None:
-            if self._rng is None:
-                self._rng = np.random.default_rng(0)
+        if self._rng is None and (state.get("rng") is not None or state.get("rng_block_start") is not None):
+            self._rng = np.random.default_rng(0)
+        if state.get("rng_block_start") is not None:   # redraw the block, continue where the state was taken
+            self._rng.bit_generator.state = state["rng_block_start"]
+            self._noise_start = state["rng_block_start"]
+            self._noise = self._rng.standard_normal(2 * _NOISE_PAIRS).tolist()
+            self._noise_used = int(state["noise_used"])
+        elif state.get("rng") is not None:
             self._rng.bit_generator.state = state["rng"]
+            self._noise, self._noise_used, self._noise_start = [], 0, None

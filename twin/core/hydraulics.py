@@ -32,6 +32,8 @@ import math
 from dataclasses import asdict, dataclass
 
 _P_LAMINAR_PA = 5.0e4
+_SQRT_LAMINAR = math.sqrt(_P_LAMINAR_PA)
+_INV_SQRT_LAMINAR = 1.0 / math.sqrt(_P_LAMINAR_PA)
 
 
 @dataclass(frozen=True)
@@ -84,15 +86,15 @@ class CylinderParams:
         if not self.tank_pressure_Pa < self.supply_pressure_Pa:
             raise ValueError("tank_pressure_Pa must be < supply_pressure_Pa")
 
-    @property
+    @functools.cached_property   # frozen: computed once, kept in the instance __dict__
     def area_a_m2(self) -> float:
         return math.pi / 4.0 * (self.bore_mm * 1e-3) ** 2
 
-    @property
+    @functools.cached_property   # frozen: computed once, kept in the instance __dict__
     def area_b_m2(self) -> float:
         return math.pi / 4.0 * ((self.bore_mm * 1e-3) ** 2 - (self.rod_mm * 1e-3) ** 2)
 
-    @property
+    @functools.cached_property   # frozen: computed once, kept in the instance __dict__
     def stroke_m(self) -> float:
         return (self.length_max_mm - self.length_min_mm) * 1e-3
 
@@ -160,9 +162,18 @@ def measured_extension_mm(p: CylinderParams, s: CylinderState, offset_mm: float 
     return round(e / q) * q if q > 0 else e
 
 
-@functools.lru_cache(maxsize=256)
 def _constants(p: CylinderParams, dt_s: float) -> tuple:
-    """Everything ``advance`` derives from the parameters and the step, computed once per (params, step)."""
+    """Everything ``advance`` derives from the parameters and the step, computed once per (params, step) and kept
+    on the (frozen) params object: hashing the 21-field dataclass for a cache lookup costs ~1 µs a call."""
+    cached = p.__dict__.get("_advance_constants")
+    if cached is not None and cached[0] == dt_s:
+        return cached[1]
+    consts = _compute_constants(p, dt_s)
+    object.__setattr__(p, "_advance_constants", (dt_s, consts))
+    return consts
+
+
+def _compute_constants(p: CylinderParams, dt_s: float) -> tuple:
     n = max(1, math.ceil(dt_s / p.max_substep_s - 1e-9))
     h = dt_s / n
     return (n, h, p.area_a_m2, p.area_b_m2, p.tank_pressure_Pa,
@@ -184,9 +195,13 @@ def advance(p: CylinderParams, s: CylinderState, length_cmd_mm: float, load_N: f
         raise ValueError(f"non-finite input: length_cmd_mm={length_cmd_mm!r}, load_N={load_N!r}, dt={dt_s!r}")
     if dt_s <= 0:
         return s
+    cached = p.__dict__.get("_advance_constants")
+    consts = cached[1] if cached is not None and cached[0] == dt_s else _constants(p, dt_s)
     n, h, a, b, pt, k_valve, beta, v0, stroke, m, c, fc, vs, leak, spool_decay, p_max, q, lmin, inv_esat, deadband = \
-        _constants(p, dt_s)
+        consts
     ps = p.supply_pressure_Pa * supply_scale
+    sqrt, tanh = math.sqrt, math.tanh
+    p_lam, sqrt_lam, inv_sqrt_lam = _P_LAMINAR_PA, _SQRT_LAMINAR, _INV_SQRT_LAMINAR
     x, v, pa, pb, xv = s.x_m, s.v_m_s, s.p_a_Pa, s.p_b_Pa, s.spool
     for _ in range(n):
         ext = x * 1e3 + sensor_offset_mm
@@ -198,18 +213,36 @@ def advance(p: CylinderParams, s: CylinderState, length_cmd_mm: float, load_N: f
             u = e * inv_esat
             u = 1.0 if u > 1.0 else (-1.0 if u < -1.0 else u)
         xv = u + (xv - u) * spool_decay
+        kx = k_valve * xv
         if xv >= 0.0:
-            da, db = ps - pa, pb - pt
-            qa = k_valve * xv * _sqrt_dp(da)
-            qb = -k_valve * xv * _sqrt_dp(db)
-            dqa = -k_valve * xv * _dsqrt_dp(da)
-            dqb = -k_valve * xv * _dsqrt_dp(db)
+            da, db, kd = ps - pa, pb - pt, -kx
         else:
-            da, db = pa - pt, ps - pb
-            qa = k_valve * xv * _sqrt_dp(da)
-            qb = -k_valve * xv * _sqrt_dp(db)
-            dqa = k_valve * xv * _dsqrt_dp(da)
-            dqb = k_valve * xv * _dsqrt_dp(db)
+            da, db, kd = pa - pt, ps - pb, kx
+        # _sqrt_dp and _dsqrt_dp of both lands, inlined (one sqrt each; the same floating-point operations)
+        if da >= p_lam:
+            sa = sqrt(da)
+            dsa = 0.5 / sa
+        elif da <= -p_lam:
+            sa = sqrt(-da)
+            dsa = 0.5 / sa
+            sa = -sa
+        else:
+            sa = da / sqrt_lam
+            dsa = inv_sqrt_lam
+        if db >= p_lam:
+            sb = sqrt(db)
+            dsb = 0.5 / sb
+        elif db <= -p_lam:
+            sb = sqrt(-db)
+            dsb = 0.5 / sb
+            sb = -sb
+        else:
+            sb = db / sqrt_lam
+            dsb = inv_sqrt_lam
+        qa = kx * sa
+        qb = -kx * sb
+        dqa = kd * dsa
+        dqb = kd * dsb
         ql = leak * (pa - pb)
         ka = beta / (v0 + a * x)
         kb = beta / (v0 + b * (stroke - x))
@@ -219,7 +252,7 @@ def advance(p: CylinderParams, s: CylinderState, length_cmd_mm: float, load_N: f
         pa = 0.0 if pa < 0.0 else (p_max if pa > p_max else pa)
         pb = 0.0 if pb < 0.0 else (p_max if pb > p_max else pb)
         # semi-implicit velocity: friction linearised about the old velocity
-        th = math.tanh(v / vs)
+        th = tanh(v / vs)
         dfric = c + fc * (1.0 - th * th) / vs
         force = pa * a - pb * b - load_N - c * v - fc * th
         v += h * force / (m + h * dfric)

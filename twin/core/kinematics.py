@@ -9,7 +9,6 @@ When every argument is a Python float, the same expressions are evaluated with `
 """
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import dataclass
 
@@ -59,11 +58,19 @@ def _finite(x, name: str) -> np.ndarray:
     return a
 
 
-@functools.lru_cache(maxsize=64)
 def theta_m_rad(geom: LayerGeometry) -> float:
-    """Start angle θ_m = arccos((r² + m² − s_m²) / (2 r m))  (M1) [rad]."""
+    """Start angle θ_m = arccos((r² + m² − s_m²) / (2 r m))  (M1) [rad].
+
+    Kept on the (frozen, so never changing) geometry object after the first call: an FMU step needs it several
+    times, and hashing the dataclass for a cache lookup costs more than the lookup saves."""
+    try:
+        return geom.__dict__["_theta_m_rad"]
+    except KeyError:
+        pass
     arg = (geom.r_mm**2 + geom.m_mm**2 - geom.s_m_mm**2) / (2.0 * geom.r_mm * geom.m_mm)
-    return float(_checked_arccos(np.asarray(arg), f"{geom.name} s_m_mm", np.asarray(geom.s_m_mm), "mm"))
+    theta = float(_checked_arccos(np.asarray(arg), f"{geom.name} s_m_mm", np.asarray(geom.s_m_mm), "mm"))
+    object.__setattr__(geom, "_theta_m_rad", theta)
+    return theta
 
 
 def forward_rad(stroke_mm, geom: LayerGeometry, delta_mm=0.0):
@@ -87,6 +94,18 @@ def forward_rad(stroke_mm, geom: LayerGeometry, delta_mm=0.0):
         return math.acos(arg) - theta_m_rad(geom)
     x = _checked_arccos(arg, f"{geom.name} stroke", s, "mm") - theta_m_rad(geom)
     return x if x.ndim else float(x)
+
+
+def forward_scalar_rad(stroke_mm: float, geom: LayerGeometry, delta_mm: float = 0.0) -> float:
+    """``forward_rad`` for Python floats with no dispatch (the same operations; bad values go to
+    ``forward_rad`` for its error)."""
+    if not (math.isfinite(stroke_mm) and math.isfinite(delta_mm)):
+        return forward_rad(stroke_mm, geom, delta_mm)
+    r, m = geom.r_mm + delta_mm, geom.m_mm
+    arg = (r * r + m * m - stroke_mm * stroke_mm) / (2.0 * r * m)
+    if not -1.0 <= arg <= 1.0:
+        return forward_rad(stroke_mm, geom, delta_mm)
+    return math.acos(arg) - theta_m_rad(geom)
 
 
 def check_stroke_range(stroke_mm, geom: LayerGeometry, what: str = "stroke") -> None:

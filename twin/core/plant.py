@@ -22,7 +22,7 @@ import math
 import numpy as np
 
 from .geometry import G_M_PER_S2, PITCH, ROLL, LayerGeometry, PlantParams
-from .kinematics import coupling_rad, forward_rad, theta_m_rad
+from .kinematics import coupling_rad, forward_rad, forward_scalar_rad, theta_m_rad
 
 _MAX_ITER = 50
 _TOL_RAD = 1e-15
@@ -47,6 +47,9 @@ def solve_pose_rad(s4_mm, s5_mm, radius_offset4_mm, radius_offset5_mm, delta_r4_
     """
     x4 = forward_rad(s4_mm, pitch, radius_offset4_mm)
     y5 = forward_rad(s5_mm, roll, radius_offset5_mm)
+    if (type(x4) is float and type(y5) is float and type(delta_r4_mm) is float and type(delta_r5_mm) is float
+            and type(L4_mm) is float and type(L5_mm) is float):
+        return _solve_scalar(x4, y5, delta_r4_mm, delta_r5_mm, L4_mm, L5_mm)
     p, r = x4, y5
     for _ in range(_MAX_ITER):
         p_new = x4 + coupling_rad(delta_r5_mm, r, L5_mm)
@@ -60,6 +63,20 @@ def solve_pose_rad(s4_mm, s5_mm, radius_offset4_mm, radius_offset5_mm, delta_r4_
     return np.asarray(p), np.asarray(r)
 
 
+def _solve_scalar(x4: float, y5: float, dr4: float, dr5: float, L4: float, L5: float) -> tuple[float, float]:
+    """``solve_pose_rad``'s iteration for Python floats with ``math`` inlined (same operations, same stop)."""
+    atan, cos = math.atan, math.cos
+    p, r = x4, y5
+    for _ in range(_MAX_ITER):
+        p_new = x4 + atan(dr5 * cos(r) / L5)
+        r_new = y5 + atan(dr4 * cos(p_new) / L4)
+        done = abs(p_new - p) <= _TOL_RAD and abs(r_new - r) <= _TOL_RAD
+        p, r = p_new, r_new
+        if done:
+            break
+    return p, r
+
+
 def _largest_change(new, old) -> float:
     """max |new − old| (plain ``abs`` for Python floats: one FMU step solves scalars)."""
     if type(new) is float and type(old) is float:
@@ -71,7 +88,20 @@ def pose_rad(len_pitch_side1_mm, len_pitch_side2_mm, len_roll_side1_mm, len_roll
              params: PlantParams, payload_kg=0.0, pitch: LayerGeometry = PITCH, roll: LayerGeometry = ROLL):
     """True (pitch, roll) [rad] of the table from the four actual cylinder lengths [mm] (SPEC §6)."""
     d = contact_deflection_mm(payload_kg, params)
-    if all(type(v) is float for v in (len_pitch_side1_mm, len_pitch_side2_mm, len_roll_side1_mm, len_roll_side2_mm)):
+    if (type(len_pitch_side1_mm) is float and type(len_pitch_side2_mm) is float and type(len_roll_side1_mm) is float
+            and type(len_roll_side2_mm) is float and type(d) is float):
+        # one FMU step: the same operations as below with the dispatch of the array path left out
+        off4 = 0.5 * (params.delta_pitch_side1_mm + params.delta_pitch_side2_mm) - d
+        off5 = 0.5 * (params.delta_roll_side1_mm + params.delta_roll_side2_mm) - d
+        x4 = forward_scalar_rad(0.5 * (len_pitch_side1_mm + len_pitch_side2_mm), pitch, off4)
+        y5 = forward_scalar_rad(0.5 * (len_roll_side1_mm + len_roll_side2_mm), roll, off5)
+        dr4, dr5, L4, L5 = params.delta_r4_mm, params.delta_r5_mm, params.L4_mm, params.L5_mm
+        if type(dr4) is float and type(dr5) is float and type(L4) is float and type(L5) is float:
+            return _solve_scalar(x4, y5, dr4, dr5, L4, L5)
+        s4 = 0.5 * (len_pitch_side1_mm + len_pitch_side2_mm)
+        s5 = 0.5 * (len_roll_side1_mm + len_roll_side2_mm)
+    elif (type(len_pitch_side1_mm) is float and type(len_pitch_side2_mm) is float
+            and type(len_roll_side1_mm) is float and type(len_roll_side2_mm) is float):
         s4 = 0.5 * (len_pitch_side1_mm + len_pitch_side2_mm)
         s5 = 0.5 * (len_roll_side1_mm + len_roll_side2_mm)
     else:
@@ -95,6 +125,14 @@ def cylinder_force_N(angle_rad, length_mm, payload_kg, geom: LayerGeometry):
     arm_mm = geom.r_mm * geom.m_mm * np.sin(x + theta_m_rad(geom)) / np.asarray(length_mm, dtype=float)
     out = 0.5 * np.asarray(payload_kg, float) * G_M_PER_S2 * geom.l_mm * np.sin(x) / arm_mm
     return out if out.ndim else float(out)
+
+
+def layer_forces_N(angle_rad: float, length1_mm: float, length2_mm: float, payload_kg: float,
+                   geom: LayerGeometry) -> tuple[float, float]:
+    """``cylinder_force_N`` of a layer's two cylinders (Python floats), the angle's sines computed once [N]."""
+    num = 0.5 * payload_kg * G_M_PER_S2 * geom.l_mm * math.sin(angle_rad)
+    rms = geom.r_mm * geom.m_mm * math.sin(angle_rad + theta_m_rad(geom))
+    return num / (rms / length1_mm), num / (rms / length2_mm)
 
 
 def quantise(value, quantum):

@@ -8,7 +8,7 @@ Layout of a log (SPEC §9):
 - ``/tf``: ``foxglove.FrameTransform`` messages from the transform callbacks the caller supplies;
 - ``/events``: ``foxglove.Log`` run events.
 Time base: log_time = publish_time = simulation time in ns; sequence = step (over the whole run). No wall
-clock inside the file: the same run gives the same bytes. zstd chunks of ~1 MiB, chunk and message indexes,
+clock inside the file: the same run gives the same bytes. zstd chunks of ~1 MiB, chunk (no message) indexes,
 summary, chunk and data CRCs. The file is written unbuffered, so a killed process leaves every finished chunk
 on disk. The logger knows MCAP and the master's observer interface, nothing of the table.
 """
@@ -21,19 +21,25 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
 from google.protobuf import descriptor_pb2
 from mcap.writer import CompressionType, IndexType
 
-from .fastwriter import FastWriter
-from .proto import FrameTransformEncoder, StepEncoder, file_descriptor, file_descriptor_set, message_class, proto_text
+from .fastwriter import FastWriter, StepBlock
+from .proto import (FrameTransformEncoder, double_message_layout, file_descriptor, file_descriptor_set, message_class,
+                    proto_text)
 
 CHUNK_SIZE = 1024 * 1024
+INDEX_TYPES = IndexType.CHUNK | IndexType.ATTACHMENT | IndexType.METADATA   # no message indexes (README)
+BATCH_STEPS = 128      # steps queued before they are encoded together (a killed run loses at most these)
 LEVELS = {"debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
 
 
 @dataclass
 class TransformSpec:
-    """A /tf transform computed from the master's values: fn(values) -> ((x, y, z) [m], (qx, qy, qz, qw))."""
+    """A /tf transform computed from the master's values, for a batch of steps at once:
+    fn(rows, master) -> (translations [m], rotations); ``rows`` is (k, n) (row i = ``master.values`` of the
+    i-th step of the batch), translations (k, 3) or one (x, y, z), rotations (k, 4) as (qx, qy, qz, qw)."""
 
     parent: str
     child: str
@@ -89,7 +95,7 @@ class McapLogger:
         self.path = Path(path)
         self._fh = _Unbuffered(open(self.path, "wb", buffering=0))
         self.writer = FastWriter(self._fh, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD,
-                             index_types=IndexType.ALL, use_chunking=True, use_statistics=True,
+                             index_types=INDEX_TYPES, use_chunking=True, use_statistics=True,
                              use_summary_offsets=True, enable_crcs=True, enable_data_crcs=True)
         self.writer.start(profile="", library="hltst-twin")
         self.run_meta = {k: str(v) for k, v in run_meta.items()}
@@ -154,13 +160,43 @@ class McapLogger:
         self.message_count += 1
 
     def _write_step(self, master, t_ns: int, seq: int) -> None:
-        values = master.values
-        datas = self._step_encoder.encode(values)
-        for spec, enc in zip(self.transforms, self._tf_encoders):
-            translation, rotation = spec.fn(values, master)
-            datas.append(enc.encode(t_ns, translation, rotation))
-        self.writer.add_step(self._step_channels, t_ns, datas, seq)
-        self.message_count += len(datas)
+        """Queue the step: ``master.values`` copied into the batch (one memoryview copy); every
+        ``BATCH_STEPS`` steps, and before any other record is written, ``_flush_steps`` encodes the batch."""
+        if master is not self._rows_master:
+            self._flush_steps()
+            if master.values.size != self._rows.shape[1]:
+                raise ValueError(f"a session with {master.values.size} recorded values in a log of "
+                                 f"{self._rows.shape[1]}")
+            self._rows_master = master
+            self._values_mv = memoryview(master.values).cast("B")
+        k = self._pending
+        nb = self._row_bytes
+        self._rows_mv[k * nb:(k + 1) * nb] = self._values_mv
+        self._times.append(t_ns)
+        self._seqs.append(seq)
+        self._pending = k + 1
+        self.message_count += self._step_messages
+        if k + 1 == BATCH_STEPS:
+            self._flush_steps()
+
+    def _flush_steps(self) -> None:
+        """Write the queued steps: every instance's message from one ``StepBlock.fill_rows`` over the batch,
+        the /tf ones from the transforms evaluated on the whole batch; same records as step by step."""
+        k = self._pending
+        if not k:
+            return
+        self._pending = 0
+        rows = self._rows[:k]
+        times, seqs = self._times, self._seqs
+        self._times, self._seqs = [], []
+        filled = self._step_block.fill_rows(rows, times, seqs)
+        per_tf = []
+        for spec, enc in self._tf_pairs:
+            translation, rotation = spec.fn(rows, self._rows_master)
+            per_tf.append(enc.encode_rows(times, np.broadcast_to(np.asarray(translation, dtype=float), (k, 3)),
+                                          np.broadcast_to(np.asarray(rotation, dtype=float), (k, 4))))
+        self.writer.add_rows(self._step_block, filled, times, seqs, self._tf_channels,
+                             list(zip(*per_tf)) if per_tf else ())
 
     def _write_header_records(self, master) -> None:
         w = self.writer
@@ -188,8 +224,15 @@ class McapLogger:
         # master.values holds the instances' recorded variables back to back in layout order
         layout = list(master.layout.items())
         assert all(off == sum(len(n) for _, (_, n) in layout[:i]) for i, (_, (off, _)) in enumerate(layout))
-        self._step_encoder = StepEncoder([len(names) for _, (_, names) in layout])
-        self._step_channels = [self._channels[name] for name, _ in layout] + self._tf_channels
+        self._step_block = StepBlock([self._channels[name] for name, _ in layout],
+                                     [double_message_layout(len(names)) for _, (_, names) in layout])
+        self._tf_pairs = list(zip(self.transforms, self._tf_encoders))
+        self._step_messages = len(layout) + len(self._tf_channels)
+        self._rows = np.zeros((BATCH_STEPS, master.n_recorded))
+        self._rows_mv = memoryview(self._rows).cast("B")
+        self._row_bytes = 8 * master.n_recorded
+        self._rows_master, self._pending, self._times, self._seqs = None, 0, [], []
+        w.before_write = self._flush_steps
         log_schema = w.register_schema("foxglove.Log", "protobuf", self._fds(self._Log).SerializeToString())
         self._events_ch = w.register_channel("/events", "protobuf", log_schema)
         for pname, data in protos.items():
