@@ -6,9 +6,14 @@ Layout of a log (SPEC §9):
 - ``/fmu/<instance>``: one protobuf message per instance and step with every Real input, output and local;
 - ``/params``: the parameters of every instance at the start of each session;
 - ``/tf``: ``foxglove.FrameTransform`` messages from the transform callbacks the caller supplies;
-- ``/events``: ``foxglove.Log`` run events.
-Time base: log_time = publish_time = simulation time in ns; sequence = step (over the whole run). No wall
-clock inside the file: the same run gives the same bytes. zstd chunks of ~1 MiB, chunk and message indexes,
+- ``/events``: ``foxglove.Log`` run events;
+- ``/moves``: ``hltst.Move`` records (``kind`` "session_start", "move", "session_end") the runner passes to
+  ``on_move``: one per settled pose and one per session start and end;
+- attachment ``report.json`` (the run's report, added by ``attach_report`` after the analysis) and metadata
+  ``run_end`` with its SHA-256.
+Time base: log_time = publish_time = simulation time in ns; sequence = the step the message belongs to (over
+the whole run): for /fmu/* and /tf the step written, for /events, /moves and /params the last step written
+before them (the state they describe). No wall clock inside the file: the same run gives the same bytes. zstd chunks of ~1 MiB, chunk and message indexes,
 summary, chunk and data CRCs. The file is written unbuffered, so a killed process leaves every finished chunk
 on disk. The logger knows MCAP and the master's observer interface, nothing of the table.
 """
@@ -50,6 +55,53 @@ def sha256_file(path: Path) -> str:
         for block in iter(lambda: fh.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
+
+
+#: /moves: field name → (number, protobuf type, repeated). Times in ns on the log's time line, angles in rad.
+MOVE_FIELDS = [
+    ("kind", 1, "string", False),               # "session_start", "move", "session_end"
+    ("session", 2, "uint32", False),            # 0-based index of the session in the run
+    ("experiment", 3, "string", False),         # identification / uniform_design / return_to_level / trajectory
+    ("row", 4, "int32", False),                 # identification row (0-based in its session) / design run (1-based)
+    ("layer", 5, "string", False),              # identification rows: "pitch" or "roll"
+    ("controller", 6, "string", False),         # controller mode
+    ("controller_parameter_names", 7, "string", True),
+    ("controller_parameter_values", 8, "double", True),   # full precision
+    ("payload_kg", 9, "double", False),
+    ("target_pitch_rad", 10, "double", False),
+    ("target_roll_rad", 11, "double", False),
+    ("move_start_ns", 12, "int64", False),       # time of the step before the move's first step
+    ("window_start_ns", 13, "int64", False),     # first step of the reading window
+    ("window_end_ns", 14, "int64", False),       # last step of the reading window (= the settle step)
+    ("pitch_measured_rad", 15, "double", False),  # mean over the reading window
+    ("roll_measured_rad", 16, "double", False),
+    ("pitch_rad", 17, "double", False),           # true pose at the settle step
+    ("roll_rad", 18, "double", False),
+    ("stroke_pitch_mm", 19, "double", False),     # measured strokes at the settle step (mean of the pair)
+    ("stroke_roll_mm", 20, "double", False),
+    ("settle_time_s", 21, "double", False),       # settle step − move start
+    ("settled", 22, "bool", False),
+    ("status", 23, "string", False),              # session_end: "ok" / "error"
+]
+
+MOVES_PROTO = """syntax = "proto3";
+
+package hltst;
+
+// One record of /moves: kind = "session_start" | "move" | "session_end". Times in ns on the log's time line.
+message Move {
+""" + "".join(f"  {'repeated ' if rep else ''}{typ} {name} = {num};\n" for name, num, typ, rep in MOVE_FIELDS) + "}\n"
+
+
+def _moves_descriptor() -> descriptor_pb2.FileDescriptorProto:
+    F = descriptor_pb2.FieldDescriptorProto
+    types = {"string": F.TYPE_STRING, "double": F.TYPE_DOUBLE, "int64": F.TYPE_INT64, "int32": F.TYPE_INT32,
+             "uint32": F.TYPE_UINT32, "bool": F.TYPE_BOOL}
+    fd = descriptor_pb2.FileDescriptorProto(name="hltst/Move.proto", package="hltst", syntax="proto3")
+    m = fd.message_type.add(name="Move")
+    for name, num, typ, rep in MOVE_FIELDS:
+        m.field.add(name=name, number=num, type=types[typ], label=F.LABEL_REPEATED if rep else F.LABEL_OPTIONAL)
+    return fd
 
 
 def _params_descriptor() -> descriptor_pb2.FileDescriptorProto:
@@ -100,6 +152,9 @@ class McapLogger:
         self._FrameTransform, self._Log = FrameTransform, Log
         self._fds = build_file_descriptor_set
         self._params_cls = message_class(_params_descriptor(), "Parameters")
+        self._move_cls = message_class(_moves_descriptor(), "Move")
+        self._t0 = time.monotonic()
+        self.report_sha256 = None
         self._started = False
         self._closed = False
         self.step_count = 0          # steps written over the whole run
@@ -140,7 +195,14 @@ class McapLogger:
         t_ns = self._t_ns(master)
         log = self._Log(level=LEVELS.get(level, 2), message=message, name=source)
         log.timestamp.FromNanoseconds(t_ns)
-        self._add(self._events_ch, t_ns, log.SerializeToString(), self.step_count)
+        self._add(self._events_ch, t_ns, log.SerializeToString(), max(self.step_count - 1, 0))
+
+    def on_move(self, master, record: dict) -> None:
+        """A /moves record (fields of ``MOVE_FIELDS``) at the current step."""
+        if not self._started:
+            return
+        t_ns = self._t_ns(master)
+        self._add(self._moves_ch, t_ns, self._move_cls(**record).SerializeToString(), max(self.step_count - 1, 0))
 
     def on_end(self, master, status: str) -> None:
         self.on_event(master, "info" if status == "ok" else "error", f"session end: {status}")
@@ -164,7 +226,7 @@ class McapLogger:
 
     def _write_header_records(self, master) -> None:
         w = self.writer
-        protos = {"hltst/Parameters.proto": PARAMS_PROTO.encode()}
+        protos = {"hltst/Parameters.proto": PARAMS_PROTO.encode(), "hltst/Move.proto": MOVES_PROTO.encode()}
         schema_of_model = {}
         for name in master.order:
             inst = master.instances[name]
@@ -192,6 +254,8 @@ class McapLogger:
         self._step_channels = [self._channels[name] for name, _ in layout] + self._tf_channels
         log_schema = w.register_schema("foxglove.Log", "protobuf", self._fds(self._Log).SerializeToString())
         self._events_ch = w.register_channel("/events", "protobuf", log_schema)
+        moves_schema = w.register_schema("hltst.Move", "protobuf", file_descriptor_set(_moves_descriptor()))
+        self._moves_ch = w.register_channel("/moves", "protobuf", moves_schema)
         for pname, data in protos.items():
             self.artifacts[f"proto/{pname}"] = (data, "text/x-protobuf")
         hashes = {name: sha256_bytes(data) for name, (data, _) in sorted(self.artifacts.items())}
@@ -202,14 +266,33 @@ class McapLogger:
         for name, (data, media) in sorted(self.artifacts.items()):
             w.add_attachment(create_time=0, log_time=0, name=name, media_type=media, data=data)
 
+    def end_simulation(self) -> None:
+        """The last step is written: write the open chunk and make the file durable (fsync), so a process killed
+        during the analysis that follows loses no message."""
+        if self._closed or not self._started:
+            return
+        self.writer._Writer__finalize_chunk()
+        self._fh.sync()
+
+    def attach_report(self, data: bytes, name: str = "report.json") -> None:
+        """Attach the run's report (after ``end_simulation``); its SHA-256 goes into ``run_end`` and the
+        manifest."""
+        if self._closed or not self._started:
+            return
+        self.end_simulation()
+        self.writer.add_attachment(create_time=0, log_time=0, name=name, media_type="application/json", data=data)
+        self.report_sha256 = sha256_bytes(data)
+
     def close(self, status: str = "ok") -> None:
         """Finish the file (summary, indexes) and write ``<stem>.manifest.json`` next to it."""
         if self._closed:
             return
         self._closed = True
         if self._started:
-            self.writer.add_metadata("run_end", {"status": status, "steps": str(self.step_count),
-                                                 "messages": str(self.message_count)})
+            end = {"status": status, "steps": str(self.step_count), "messages": str(self.message_count)}
+            if self.report_sha256:
+                end["report_sha256"] = self.report_sha256
+            self.writer.add_metadata("run_end", end)
         self.writer.finish()
         self._fh.close()
         manifest = {
@@ -219,9 +302,14 @@ class McapLogger:
             "artifacts": getattr(self, "artifact_hashes", {}),
             "status": status,
             "steps": self.step_count,
+            "report_sha256": self.report_sha256,
             "written_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "wall_clock_s": round(time.monotonic() - self._t0, 3),
         }
-        manifest_path(self.path).write_text(json.dumps(manifest, indent=2))
+        mpath = manifest_path(self.path)
+        tmp = mpath.with_name(mpath.name + ".tmp")
+        tmp.write_text(json.dumps(manifest, indent=2))
+        tmp.replace(mpath)
 
 
 class _Unbuffered:
@@ -240,6 +328,11 @@ class _Unbuffered:
 
     def tell(self) -> int:
         return self._raw.tell()
+
+    def sync(self) -> None:
+        import os
+
+        os.fsync(self._raw.fileno())
 
     def flush(self) -> None:
         pass

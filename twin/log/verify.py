@@ -7,8 +7,8 @@ Checks, each reported as one line:
 3. ``counts``: every /fmu/* and /tf channel has one message per step (steps from ``run_end``, else from the
    largest sequence);
 4. ``sequence``: no gap and no repeat in the sequence numbers of those channels;
-5. ``attachments``: every attachment's SHA-256 equals its entry in the ``artifacts`` metadata, and every
-   artifact is attached;
+5. ``attachments``: every attachment's SHA-256 equals its entry in the ``artifacts`` metadata (the report
+   attached at the end: ``run_end``'s ``report_sha256``), and every artifact is attached;
 6. ``manifest``: the SHA-256 of the file equals ``<stem>.manifest.json`` (the external hash catches
    tampering that rewrites CRCs).
 ``recover`` copies every message, schema, channel, attachment and metadata record that can still be read into
@@ -172,13 +172,16 @@ def verify(path: Path) -> list[Check]:
     else:
         problems = []
         attached = set()
+        expected = dict(artifacts)
+        if end is not None and end.get("report_sha256"):   # the report, attached at the end of the run
+            expected["report.json"] = end["report_sha256"]
         for a in s.attachments:
             attached.add(a.name)
             digest = hashlib.sha256(a.data).hexdigest()
-            if artifacts.get(a.name) != digest:
+            if expected.get(a.name) != digest:
                 problems.append(f"{a.name}: SHA-256 {digest[:12]}… does not match artifacts "
-                                f"({str(artifacts.get(a.name))[:12]}…)")
-        for name in artifacts:
+                                f"({str(expected.get(a.name))[:12]}…)")
+        for name in expected:
             if name not in attached:
                 problems.append(f"{name}: listed in artifacts but not attached")
         checks.append(Check("attachments", not problems,

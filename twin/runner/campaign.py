@@ -50,17 +50,23 @@ class RunContext:
     time_s: float = 0.0              # end of the last session on the run's time line
     stop: StopFlag = field(default_factory=StopFlag)
     faults: list = field(default_factory=list)     # pending faults of the run, sorted by time
+    sessions: int = 0                # sessions started so far
 
-    def session(self, scenario: Scenario, controller: Controller, payload_kg: float) -> TwinSession:
+    def session(self, scenario: Scenario, controller: Controller, payload_kg: float,
+                experiment: str = "") -> TwinSession:
         self.stop.check()
         s = TwinSession(self.ssp, scenario.plant_params(), controller, payload_kg, scenario.run, self.observers,
                         time_offset_s=self.time_s, stop=self.stop, faults=self.faults)
+        s.session_index = self.sessions
+        self.sessions += 1
+        s.record("session_start", experiment=experiment)
         s.master.emit("info", f"mode change: session with controller {controller.mode} "
                               f"(Δr4 {controller.delta_r4_mm:+.5f} mm, Δr5 {controller.delta_r5_mm:+.5f} mm), "
                               f"payload {payload_kg:g} kg")
         return s
 
     def close(self, session: TwinSession, status: str = "ok") -> None:
+        session.record("session_end", status=status)
         self.time_s += session.master.time_s
         session.close(status)
 
@@ -92,13 +98,13 @@ def run_identification(scenario: Scenario, ctx: RunContext, controller: Controll
     controller = controller or Controller("linear")
     controller.check_targets([(math.radians(p), math.radians(r)) for _, p, r in targets], scenario.plant_params())
     payload = scenario.load["payload_kg"] if payload_kg is None else payload_kg
-    session = ctx.session(scenario, controller, payload)
+    session = ctx.session(scenario, controller, payload, "identification")
 
     def go():
         poses = []
-        for layer, p, r in targets:
+        for i, (layer, p, r) in enumerate(targets):
             session.master.emit("info", f"identification row: layer {layer}")
-            poses.append(session.move(math.radians(p), math.radians(r)))
+            poses.append(session.move(math.radians(p), math.radians(r), "identification", i, layer))
             ctx.tick()
         return poses
 
@@ -123,14 +129,14 @@ def run_uniform(scenario: Scenario, ctx: RunContext, controllers: dict[str, Cont
     rows = []
     for payload in payloads_kg:
         for name, controller in controllers.items():
-            session = ctx.session(scenario, controller, payload)
+            session = ctx.session(scenario, controller, payload, "uniform_design")
 
             def go():
                 out = []
                 for i, (p, r) in enumerate(targets_rad, start=1):
-                    pose = session.move(float(p), float(r))
+                    pose = session.move(float(p), float(r), "uniform_design", i)
                     out.append({"payload_kg": float(payload), "controller": name, "run": i, **asdict(pose)})
-                    session.move(0.0, 0.0)
+                    session.move(0.0, 0.0, "return_to_level", i)
                     ctx.tick()
                 return out
 
@@ -144,7 +150,7 @@ def run_trajectory(scenario: Scenario, ctx: RunContext) -> list[dict]:
     controller = Controller.from_section(scenario.controller["mode"], scenario.controller)
     points = scenario.experiment["points"]
     controller.check_targets([(math.radians(p), math.radians(r)) for _, p, r in points], scenario.plant_params())
-    session = ctx.session(scenario, controller, scenario.load["payload_kg"])
+    session = ctx.session(scenario, controller, scenario.load["payload_kg"], "trajectory")
     m = session.master
 
     def go():
@@ -156,11 +162,20 @@ def run_trajectory(scenario: Scenario, ctx: RunContext) -> list[dict]:
             m.set_input("compensator", "target_pitch_rad", math.radians(p))
             m.set_input("compensator", "target_roll_rad", math.radians(r))
             m.emit("info", f"move start: target pitch {p:+.4f} deg, roll {r:+.4f} deg")
+            k0, t0 = m.step_index, m.time_s
             end = points[i + 1][0] if i + 1 < len(points) else t + max(scenario.run["hold_s"], 0.5)
             while m.time_s < end - 1e-12:
                 ctx.stop.check()
                 session.step_with_faults()
                 session.check_pairs()
+            s4, s5 = session.measured_strokes_mm()
+            session.record("move", experiment="trajectory", row=i, target_pitch_rad=math.radians(p),
+                           target_roll_rad=math.radians(r), move_start_ns=session._ns(k0),
+                           window_start_ns=session._ns(m.step_index), window_end_ns=session._ns(m.step_index),
+                           pitch_measured_rad=m.get("table", "pitch_measured_rad"),
+                           roll_measured_rad=m.get("table", "roll_measured_rad"), pitch_rad=m.get("table", "pitch_rad"),
+                           roll_rad=m.get("table", "roll_rad"), stroke_pitch_mm=s4, stroke_roll_mm=s5,
+                           settle_time_s=m.time_s - t0, settled=False)
             out.append({"time_s": m.time_s, "target_pitch_deg": p, "target_roll_deg": r,
                         "pitch_deg": math.degrees(m.get("table", "pitch_rad")),
                         "roll_deg": math.degrees(m.get("table", "roll_rad")),

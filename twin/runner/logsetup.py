@@ -1,6 +1,7 @@
 """Setting up the MCAP log of a run: metadata, artifacts and the table's /tf transform."""
 from __future__ import annotations
 
+import json
 import math
 import platform
 import subprocess
@@ -44,14 +45,37 @@ def table_quaternion(pitch_rad: float, roll_rad: float) -> tuple:
 
 
 def flatten(d: dict, prefix: str = "") -> dict:
+    """Nested tables as dotted keys; every value as JSON text (floats round-trip exactly)."""
     out = {}
     for k, v in d.items():
         key = f"{prefix}{k}"
         if isinstance(v, dict):
             out.update(flatten(v, key + "."))
         else:
-            out[key] = repr(v) if isinstance(v, float) else str(v)
+            out[key] = json.dumps(v, allow_nan=True)
     return out
+
+
+#: The rules a reader of the log needs to rebuild every result from the raw /fmu/* signals (``twin audit``).
+RULES = {
+    "rule.moves": "a move starts at the step after the compensator's target inputs are set and ends at its settle "
+                  "step; moves follow each other without a gap inside a session; sessions start at their /params "
+                  "records",
+    "rule.settle": "settled at the first step of the move at which |velocity_mm_s| of every cylinder has been below "
+                   "run.settle_velocity_mm_s for dwell = max(1, round(run.settle_dwell_s / step_s)) consecutive "
+                   "steps of the move; after round(run.max_move_s / step_s) steps the move ends unsettled",
+    "rule.reading_window": "measured pitch/roll = mean of table.*_measured_rad over the last "
+                           "max(1, min(dwell, round(run.read_window_s / step_s))) steps of the move, ending at its "
+                           "settle step; true pose and strokes at the settle step; stroke = length_min_mm (/params) "
+                           "+ extension_measured_mm, mean of the layer's two cylinders",
+    "rule.sessions": "campaign: session 0 = identification at 0 kg with the linear controller, then (when "
+                     "load_aware is validated) identification at the largest payload, then one validation session "
+                     "per payload and controller in experiment order; identification moves follow the protocol "
+                     "0, +step … +max … 0, −step … −max … 0 per layer",
+    "rule.validation_runs": "in a validation session, moves 1, 3, 5 … are the design runs 1, 2, 3 … of "
+                            "U_runs(runs²) (the validation rows); moves 2, 4, 6 … return to level (0, 0) and are "
+                            "not scored",
+}
 
 
 def make_logger(run_id: str, run_dir: Path, paths: dict, scenario) -> McapLogger:
@@ -61,7 +85,7 @@ def make_logger(run_id: str, run_dir: Path, paths: dict, scenario) -> McapLogger
     artifacts["scenario.toml"] = ((scenario.text or "").encode(), "application/toml")
     meta = {"run_id": run_id, "scenario": scenario.name, "kind": scenario.kind, "git_commit": git_commit(),
             "seed": scenario.run["seed"], "python": platform.python_version(),
-            **{f"version.{k}": v for k, v in package_versions().items()}}
+            **{f"version.{k}": v for k, v in package_versions().items()}, **RULES}
 
     cache = {}
 

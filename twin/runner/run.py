@@ -88,8 +88,14 @@ def execute(scenario: Scenario, out_root: Path, progress: bool = True, build_dir
 
     previous = signal.signal(signal.SIGINT, on_sigint) if threading.current_thread() is threading.main_thread() \
         else None
+
+    def end_simulation():
+        """After the last step: every message durable on disk before the (long) analysis."""
+        for obs in observers:
+            getattr(obs, "end_simulation", lambda: None)()
+
     try:
-        result.summary = _dispatch(scenario, ctx, run_dir, analysis)
+        result.summary = _dispatch(scenario, ctx, run_dir, analysis, end_simulation)
     except KeyboardInterrupt:
         result.status, result.error = "interrupted", "interrupted by the user (Ctrl-C); results so far are kept"
     except FaultDetected as exc:
@@ -103,6 +109,11 @@ def execute(scenario: Scenario, out_root: Path, progress: bool = True, build_dir
             signal.signal(signal.SIGINT, previous)
         if bar is not None:
             bar.close()
+        end_simulation()
+        report = run_dir / "report.json"
+        for obs in observers:   # the log ends with the report (whatever report the run wrote)
+            if report.is_file() and hasattr(obs, "attach_report"):
+                obs.attach_report(report.read_bytes())
         for obs in observers:
             close = getattr(obs, "close", None)
             if close is not None:
@@ -113,7 +124,7 @@ def execute(scenario: Scenario, out_root: Path, progress: bool = True, build_dir
     return result
 
 
-def _dispatch(scenario: Scenario, ctx: RunContext, run_dir: Path, analysis: bool) -> dict:
+def _dispatch(scenario: Scenario, ctx: RunContext, run_dir: Path, analysis: bool, end_simulation=lambda: None) -> dict:
     kind = scenario.kind
     plant = scenario.plant_params()
     c = scenario.controller
@@ -150,6 +161,7 @@ def _dispatch(scenario: Scenario, ctx: RunContext, run_dir: Path, analysis: bool
     write_identification_csv(run_dir / "identification.csv", result["identification_data"])
     if result.get("identification_data_loaded") is not None:
         write_identification_csv(run_dir / "identification_rated_load.csv", result["identification_data_loaded"])
+    end_simulation()
     an = None
     if analysis:
         from .analyze import AnalysisSettings, run_analysis

@@ -181,14 +181,37 @@ class TwinSession:
         self.divergence_mm = float(run.get("pair_divergence_mm", 1.0))
         self._last_settled = None
 
+    session_index = 0    # set by the run (RunContext.session)
+
+    def record(self, kind: str, **fields) -> None:
+        """Pass a /moves record (kind "session_start", "move" or "session_end") to the observers that take them,
+        with the session, controller (mode and parameters, full precision) and payload filled in."""
+        c = asdict(self.controller)
+        mode = c.pop("mode")
+        rec = {"kind": kind, "session": int(self.session_index), "controller": mode,
+               "controller_parameter_names": list(c), "controller_parameter_values": [float(v) for v in c.values()],
+               "payload_kg": self.payload_kg, **fields}
+        for obs in self.master.observers:
+            on_move = getattr(obs, "on_move", None)
+            if on_move is not None:
+                on_move(self.master, rec)
+
+    def _ns(self, step_index: int) -> int:
+        """Log time [ns] of a step of this session (as the logger stamps it)."""
+        m = self.master
+        return int(round((m.time_offset_s + step_index * m.step_s) * 1e9))
+
     def measured_strokes_mm(self) -> tuple[float, float]:
         v = self.master.values
         s = {c: self._lmin[c] + v[self._ext[c]] for c in CYLINDERS}
         return 0.5 * (s["cyl_pitch_1"] + s["cyl_pitch_2"]), 0.5 * (s["cyl_roll_1"] + s["cyl_roll_2"])
 
-    def move(self, pitch_rad: float, roll_rad: float) -> SettledPose:
-        """Command a target pose and step until settled (or ``max_move_s``)."""
+    def move(self, pitch_rad: float, roll_rad: float, experiment: str = "", row: int = 0,
+             layer: str = "") -> SettledPose:
+        """Command a target pose and step until settled (or ``max_move_s``); ``experiment``, ``row`` and
+        ``layer`` label its /moves record."""
         m = self.master
+        k0 = m.step_index
         m.set_input("compensator", "target_pitch_rad", pitch_rad)
         m.set_input("compensator", "target_roll_rad", roll_rad)
         m.emit("info", f"move start: target pitch {math.degrees(pitch_rad):+.4f} deg, "
@@ -210,10 +233,17 @@ class TwinSession:
                 settled = True
                 break
         n = k + 1
-        avg = self._buf[max(0, n - self.window_steps):n].mean(axis=0)
+        w = min(n, self.window_steps)
+        avg = self._buf[n - w:n].mean(axis=0)
         s4, s5 = self.measured_strokes_mm()
         pose = SettledPose(pitch_rad, roll_rad, float(values[self._true[0]]), float(values[self._true[1]]),
                            float(avg[0]), float(avg[1]), s4, s5, t0, m.time_s, settled)
+        self.record("move", experiment=experiment, row=int(row), layer=layer, target_pitch_rad=float(pitch_rad),
+                    target_roll_rad=float(roll_rad), move_start_ns=self._ns(k0),
+                    window_start_ns=self._ns(m.step_index - w + 1), window_end_ns=self._ns(m.step_index),
+                    pitch_measured_rad=pose.pitch_measured_rad, roll_measured_rad=pose.roll_measured_rad,
+                    pitch_rad=pose.pitch_rad, roll_rad=pose.roll_rad, stroke_pitch_mm=s4, stroke_roll_mm=s5,
+                    settle_time_s=m.time_s - t0, settled=settled)
         self._check_inclinometer(pose)
         if settled:
             m.emit("info", f"settled after {m.time_s - t0:.3f} s: pitch {math.degrees(pose.pitch_measured_rad):+.4f} "
