@@ -216,7 +216,13 @@ def cmd_replay(args) -> int:
     problem = readable(path)
     if problem:
         raise BadInput(f"{path}: cannot read the log ({problem}); twin verify says why, --recover repairs it")
-    result = replay(path, Path(args.save) if args.save else None)
+    if args.every is not None and args.rate is not None:
+        raise BadInput("give --every or --rate, not both")
+    if args.every is not None and not 1 <= args.every <= 10**9:
+        raise BadInput(f"--every must be an integer in [1, 1e9], got {args.every}")
+    if args.rate is not None and not (0 < args.rate <= 1e9):
+        raise BadInput(f"--rate must be a number of Hz in (0, 1e9], got {args.rate}")
+    result = replay(path, Path(args.save) if args.save else None, every=args.every, rate_hz=args.rate)
     if args.json:
         _print_json(result)
     else:
@@ -332,6 +338,10 @@ def build_parser() -> argparse.ArgumentParser:
     rp = sub.add_parser("replay", help="MCAP log -> Rerun recording (viewer when a display exists)")
     rp.add_argument("log")
     rp.add_argument("--save", metavar="OUT.rrd", help="write the recording here instead of opening the viewer")
+    rp.add_argument("--every", type=int, default=None, metavar="N",
+                    help="replay every N-th step of the per-step series (1 = every step)")
+    rp.add_argument("--rate", type=float, default=None, metavar="HZ",
+                    help="replay the per-step series at HZ (first step of each 1/HZ; default 100)")
     rp.add_argument("--json", action="store_true")
     rp.set_defaults(func=cmd_replay)
 

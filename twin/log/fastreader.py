@@ -87,3 +87,34 @@ def _iterate(path: Path, chunk_indexes):
                     ch, _seq, log_time, _pub = _MSG.unpack_from(records, p)
                     yield ch, log_time, records[p + 22:p + ln]
                 p += ln
+
+
+def iter_chunk_batches(path: Path, summary=None, batch_messages: int = 50_000):
+    """Yield one dict per chunk, channel id -> (log times [ns] as an int64 array, list of data), in file order.
+    Files without a chunk index go through mcap's reader in batches of ``batch_messages``."""
+    import numpy as np
+
+    summary = summary if summary is not None else read_summary(path)
+    if summary is not None and summary.chunk_indexes:
+        for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+            out = {}
+            for ch, t, data in _iterate(Path(path), [ci]):
+                entry = out.get(ch)
+                if entry is None:
+                    entry = out[ch] = ([], [])
+                entry[0].append(t)
+                entry[1].append(data)
+            yield {ch: (np.array(ts, dtype=np.int64), ds) for ch, (ts, ds) in out.items()}
+        return
+    with open(path, "rb") as fh:
+        out, n = {}, 0
+        for _schema, channel, message in make_reader(fh).iter_messages(log_time_order=False):
+            entry = out.setdefault(channel.id, ([], []))
+            entry[0].append(message.log_time)
+            entry[1].append(message.data)
+            n += 1
+            if n >= batch_messages:
+                yield {ch: (np.array(ts, dtype=np.int64), ds) for ch, (ts, ds) in out.items()}
+                out, n = {}, 0
+        if out:
+            yield {ch: (np.array(ts, dtype=np.int64), ds) for ch, (ts, ds) in out.items()}

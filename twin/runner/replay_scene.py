@@ -5,7 +5,12 @@ series, and the default blueprint.
 table hangs from O like a cradle: its centre is l below O; the two layers are boxes posed by the logged pitch
 (pitch layer) and the full /tf rotation (table top). Each cylinder is an arrow from its base hinge (at m from
 O) to its rod end on the groove circle (at r from O), from the logged cylinder lengths and the forward
-kinematics, drawn at 100 Hz.
+kinematics, drawn on an exact 10 ms grid plus the run's last step. The payload box is shown while the table
+carries a payload (logged at each change of ``table.payload_kg``, cleared at 0 kg).
+
+What is replayed (to keep the .rrd small): every /fmu field, /tf and the derived series at ``--rate`` (default
+100 Hz: the first step of every 10 ms, and the last step), all /events, /params and the run metadata; ``--every
+1`` replays every step.
 """
 from __future__ import annotations
 
@@ -19,10 +24,11 @@ import numpy as np
 from ..core.geometry import LAYERS
 from ..core.kinematics import forward_rad, theta_m_rad
 from ..fmu.ssp import CYLINDERS
-from ..log.replay import read_log, write_recording
+from ..log.replay import time_column, write_recording
 
 ENTITY_ROOT = {"table": "/table", "compensator": "/compensator", **{c: f"/cylinders/{c}" for c in CYLINDERS}}
-SCENE_RATE_HZ = 100.0
+ARROW_GRID_NS = 10_000_000      # cylinder arrows every 10 ms (exact on the log's integer-ns times)
+DEFAULT_RATE_HZ = 100.0
 
 
 def _cylinder_points(layer: str, side: int, length_mm: np.ndarray):
@@ -44,80 +50,142 @@ def _cylinder_points(layer: str, side: int, length_mm: np.ndarray):
     return base, end - base
 
 
-def scene(rec, log) -> None:
-    import rerun as rr
+class Scene:
+    """The table's 3-D scene and derived series, fed batch by batch by ``write_recording``."""
 
-    table = log.fmu("table")
-    comp = log.fmu("compensator")
-    l4 = LAYERS["pitch"].l_mm / 1e3
-    rec.log("/world/pitch_layer/box", rr.Boxes3D(centers=[[0, 0, -l4 + 0.03]], half_sizes=[[0.25, 0.22, 0.02]],
-                                                  colors=[[90, 140, 200]], labels=["pitch layer"]), static=True)
-    rec.log("/world/table/box", rr.Boxes3D(centers=[[0, 0, -l4 + 0.08]], half_sizes=[[0.24, 0.24, 0.02]],
-                                            colors=[[220, 160, 60]], labels=["table (roll layer)"]), static=True)
-    rec.log("/world/table/payload", rr.Boxes3D(centers=[[0, 0, -l4 + 0.2]], half_sizes=[[0.15, 0.15, 0.1]],
-                                                colors=[[160, 160, 160]]), static=True)
-    if table is not None:
-        t = rr.TimeColumn("sim_time", duration=table.times_s)
-        pitch = table.columns["pitch_rad"]
-        q = np.column_stack([np.zeros_like(pitch), np.sin(pitch / 2), np.zeros_like(pitch), np.cos(pitch / 2)])
-        rec.send_columns("/world/pitch_layer", indexes=[t], columns=rr.Transform3D.columns(quaternion=q))
-        for axis in ("pitch", "roll"):
-            for key in (f"{axis}_rad", f"{axis}_measured_rad"):
-                rec.send_columns(f"/table/deg/{key.replace('_rad', '_deg')}", indexes=[t],
-                                 columns=rr.Scalars.columns(scalars=np.degrees(table.columns[key])))
-            if comp is not None and len(comp.times_ns) == len(table.times_ns):
-                target = comp.columns[f"target_{axis}_rad"]
-                rec.send_columns(f"/table/deg/target_{axis}_deg", indexes=[t],
-                                 columns=rr.Scalars.columns(scalars=np.degrees(target)))
-                rec.send_columns(f"/table/error/{axis}_deg", indexes=[t], columns=rr.Scalars.columns(
-                    scalars=np.degrees(table.columns[f"{axis}_measured_rad"] - target)))
-    for inst, (layer, side) in CYLINDERS.items():
-        ch = log.fmu(inst)
-        if ch is None:
-            continue
-        ts = ch.times_s
-        keep = np.flatnonzero(np.diff(np.floor(ts * SCENE_RATE_HZ), prepend=-1) > 0)
-        base, vec = _cylinder_points(layer, side, ch.columns["length_mm"][keep])
-        rec.send_columns(f"/world/cylinders/{inst}", indexes=[rr.TimeColumn("sim_time", duration=ts[keep])],
-                         columns=rr.Arrows3D.columns(origins=base, vectors=vec))
+    def __init__(self):
+        self.payload_kg = None
+
+    def start(self, rec, metadata) -> None:
+        import rerun as rr
+
+        l4 = LAYERS["pitch"].l_mm / 1e3
+        rec.log("/world/pitch_layer/box", rr.Boxes3D(centers=[[0, 0, -l4 + 0.03]], half_sizes=[[0.25, 0.22, 0.02]],
+                                                      colors=[[90, 140, 200]], labels=["pitch layer"]), static=True)
+        rec.log("/world/table/box", rr.Boxes3D(centers=[[0, 0, -l4 + 0.08]], half_sizes=[[0.24, 0.24, 0.02]],
+                                                colors=[[220, 160, 60]], labels=["table (roll layer)"]), static=True)
+
+    def batch(self, rec, batch) -> None:
+        import rerun as rr
+
+        table = batch.fmu.get("table")
+        comp = batch.fmu.get("compensator")
+        if table is not None:
+            t_ns, cols = table
+            tc = time_column(t_ns)
+            pitch = cols["pitch_rad"]
+            q = np.column_stack([np.zeros_like(pitch), np.sin(pitch / 2), np.zeros_like(pitch), np.cos(pitch / 2)])
+            rec.send_columns("/world/pitch_layer", indexes=[tc], columns=rr.Transform3D.columns(quaternion=q))
+            for axis in ("pitch", "roll"):
+                for key in (f"{axis}_rad", f"{axis}_measured_rad"):
+                    rec.send_columns(f"/table/deg/{key.replace('_rad', '_deg')}", indexes=[tc],
+                                     columns=rr.Scalars.columns(scalars=np.degrees(cols[key])))
+            if "payload_kg" in cols:
+                self._payload(rec, t_ns, cols["payload_kg"])
+            if comp is not None:
+                tcomp, ccols = comp
+                both, it, ic = np.intersect1d(t_ns, tcomp, assume_unique=True, return_indices=True)
+                tb = time_column(both)
+                for axis in ("pitch", "roll"):
+                    target = ccols[f"target_{axis}_rad"]
+                    rec.send_columns(f"/table/deg/target_{axis}_deg", indexes=[time_column(tcomp)],
+                                     columns=rr.Scalars.columns(scalars=np.degrees(target)))
+                    if len(both):
+                        rec.send_columns(f"/table/error/{axis}_deg", indexes=[tb], columns=rr.Scalars.columns(
+                            scalars=np.degrees(cols[f"{axis}_measured_rad"][it] - target[ic])))
+        for inst, (layer, side) in CYLINDERS.items():
+            ch = batch.fmu.get(inst)
+            if ch is None:
+                continue
+            t_ns, cols = ch
+            keep = t_ns % ARROW_GRID_NS == 0
+            if batch.last:
+                keep[-1] = True
+            if not keep.any():
+                continue
+            base, vec = _cylinder_points(layer, side, cols["length_mm"][keep])
+            rec.send_columns(f"/world/cylinders/{inst}", indexes=[time_column(t_ns[keep])],
+                             columns=rr.Arrows3D.columns(origins=base, vectors=vec))
+
+    def _payload(self, rec, t_ns, payload_kg) -> None:
+        """The payload box from each change of the payload on: drawn when > 0 kg, cleared at 0 kg."""
+        import rerun as rr
+
+        l4 = LAYERS["pitch"].l_mm / 1e3
+        prev = np.concatenate([[np.nan if self.payload_kg is None else self.payload_kg], payload_kg[:-1]])
+        for k in np.flatnonzero(payload_kg != prev):
+            kg = float(payload_kg[k])
+            rec.set_time("sim_time", duration=np.timedelta64(int(t_ns[k]), "ns"))
+            if kg > 0:
+                rec.log("/world/table/payload", rr.Boxes3D(centers=[[0, 0, -l4 + 0.2]], half_sizes=[[0.15, 0.15, 0.1]],
+                                                            colors=[[160, 160, 160]], labels=[f"payload {kg:g} kg"]))
+            else:
+                rec.log("/world/table/payload", rr.Clear(recursive=False))
+        self.payload_kg = float(payload_kg[-1])
+
+
+def view_specs() -> list[dict]:
+    """The default blueprint's views: kind, name, origin and the entity queries (explicit paths or a subtree
+    ``…/**``; Rerun 0.41 has no wildcard inside a path). ``blueprint()`` builds from this list."""
+    lengths = [f"/cylinders/{c}/{f}" for c in CYLINDERS for f in ("length_mm", "length_cmd_mm")]
+    pressures = [f"/cylinders/{c}/{f}" for c in CYLINDERS for f in ("p_a_Pa", "p_b_Pa")]
+    return [
+        {"kind": "Spatial3DView", "name": "table", "origin": "/world", "contents": ["/world/**"]},
+        {"kind": "TextLogView", "name": "events", "origin": "/events", "contents": ["/events/**"]},
+        {"kind": "TextDocumentView", "name": "run metadata", "origin": "/run", "contents": ["/run/**"]},
+        {"kind": "TimeSeriesView", "name": "angles [deg]", "origin": "/table/deg", "contents": ["/table/deg/**"]},
+        {"kind": "TimeSeriesView", "name": "errors (measured − target) [deg]", "origin": "/table/error",
+         "contents": ["/table/error/**"]},
+        {"kind": "TimeSeriesView", "name": "cylinder lengths [mm]", "origin": "/cylinders", "contents": lengths},
+        {"kind": "TimeSeriesView", "name": "chamber pressures [Pa]", "origin": "/cylinders", "contents": pressures},
+    ]
 
 
 def blueprint():
     import rerun.blueprint as rrb
 
+    views = {v["name"]: getattr(rrb, v["kind"])(name=v["name"], origin=v["origin"], contents=v["contents"])
+             for v in view_specs()}
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Vertical(rrb.Spatial3DView(name="table", origin="/world"),
-                         rrb.TextLogView(name="events", origin="/events")),
-            rrb.Vertical(
-                rrb.TimeSeriesView(name="angles [deg]", origin="/table/deg"),
-                rrb.TimeSeriesView(name="errors (measured − target) [deg]", origin="/table/error"),
-                rrb.TimeSeriesView(name="cylinder lengths [mm]", origin="/cylinders",
-                                   contents=["/cylinders/*/length_mm", "/cylinders/*/length_cmd_mm"]),
-                rrb.TimeSeriesView(name="chamber pressures [Pa]", origin="/cylinders",
-                                   contents=["/cylinders/*/p_a_Pa", "/cylinders/*/p_b_Pa"]),
-            ),
+            rrb.Vertical(views["table"], rrb.Tabs(views["events"], views["run metadata"]), row_shares=[3, 2]),
+            rrb.Vertical(views["angles [deg]"], views["errors (measured − target) [deg]"],
+                         views["cylinder lengths [mm]"], views["chamber pressures [Pa]"]),
             column_shares=[2, 3],
         ),
         collapse_panels=True,
     )
 
 
+def query_matches(query: str, entity_path: str) -> bool:
+    """Rerun's entity path filter for one query: an exact path, or ``prefix/**`` for a subtree."""
+    if query.endswith("/**"):
+        root = query[:-3]
+        return entity_path == root or entity_path.startswith(root + "/")
+    return entity_path == query
+
+
 def has_display() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
-def replay(log_path: Path, save: Path | None = None) -> dict:
-    """Write the recording (``save`` or LOG.rrd next to the log); open the viewer when a display exists and no
+def replay(log_path: Path, save: Path | None = None, every: int | None = None, rate_hz: float | None = None) -> dict:
+    """Write the recording (``save`` or LOG.rrd next to the log), streaming the log; per-step series at
+    ``rate_hz`` (default 100 Hz) or every ``every``-th step. Open the viewer when a display exists and no
     ``save`` was asked for."""
+    from mcap.reader import make_reader
+
     log_path = Path(log_path)
-    log = read_log(log_path)
     out = Path(save) if save else log_path.with_suffix(".rrd")
-    run_id = log.metadata.get("run", {}).get("run_id")
-    write_recording(log, out, ENTITY_ROOT, scene=scene, blueprint=blueprint(), recording_id=run_id)
+    with open(log_path, "rb") as fh:
+        run_meta = {m.name: dict(m.metadata) for m in make_reader(fh).iter_metadata()}.get("run", {})
+    if every is None and rate_hz is None:
+        rate_hz = DEFAULT_RATE_HZ
+    counts = write_recording(log_path, out, ENTITY_ROOT, scene=Scene(), blueprint=blueprint(),
+                             recording_id=run_meta.get("run_id"), every=every or 1, rate_hz=rate_hz)
     opened = False
     if save is None and has_display() and shutil.which("rerun"):
         subprocess.Popen(["rerun", str(out)])
         opened = True
-    counts = {c.topic: len(c.times_ns) for c in log.channels.values()}
-    return {"rrd": str(out), "viewer": opened, "messages": counts}
+    return {"rrd": str(out), "viewer": opened, "messages": counts["messages"], "rows_sent": counts["rows_sent"],
+            "every": every, "rate_hz": rate_hz}
