@@ -230,6 +230,20 @@ def cmd_replay(args) -> int:
     return EXIT_OK
 
 
+def cmd_audit(args) -> int:
+    from .runner.audit import audit, human_text
+
+    path = Path(args.log)
+    if not path.is_file():
+        raise BadInput(f"{path}: no such file")
+    result = audit(path)
+    if args.json:
+        _print_json(result)
+    else:
+        print(human_text(result))
+    return EXIT_OK if result["ok"] else EXIT_FAIL
+
+
 DEFAULT_SWEEP = Path(__file__).resolve().parents[1] / "scenarios" / "sweep_tolerance.toml"
 
 
@@ -334,6 +348,12 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--recover", metavar="OUT.mcap", help="write every readable message into a new file")
     v.add_argument("--json", action="store_true")
     v.set_defaults(func=cmd_verify)
+
+    au = sub.add_parser("audit", help="rebuild a run's fit and tables from the log's raw signals and compare "
+                                      "with its attached report (exit 1 on a mismatch)")
+    au.add_argument("log")
+    au.add_argument("--json", action="store_true")
+    au.set_defaults(func=cmd_audit)
 
     rp = sub.add_parser("replay", help="MCAP log -> Rerun recording (viewer when a display exists)")
     rp.add_argument("log")
