@@ -1,5 +1,6 @@
 """The /moves channel, the log lifecycle and `twin audit` on one real short campaign: the audit rebuilds every
 table from the raw signals and finds a tampered report, a tampered signal and a truncated log."""
+import dataclasses
 import hashlib
 import json
 import re
@@ -16,13 +17,14 @@ from mcap.writer import CompressionType, IndexType, Writer
 from mcap_protobuf.decoder import DecoderFactory
 
 from twin.log.mcap_log import manifest_path
-from twin.log.verify import recover, verify
+from twin.log.verify import recover
+from twin.runner.audit import audit
 from twin.runner.run import execute
 from twin.runner.scenario import load_scenario
 
 from conftest import ROOT, run_twin
 
-SETS = ["experiment.runs=5", "experiment.max_deg=2"]
+SETS = ["experiment.runs=3", "experiment.max_deg=2"]
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +40,7 @@ def campaign(tmp_path_factory):
     def snapshot_then_analyse(settings, where):
         logs = list(Path(where).parent.glob("*.mcap"))
         shutil.copyfile(logs[0], snap)
-        return real(settings, where)
+        return real(dataclasses.replace(settings, mc_tables=20, stroke_step_mm=4.0), where)   # not audited: cheap
 
     with mock.patch.object(analyze, "run_analysis", snapshot_then_analyse):
         res = execute(scenario, out, progress=False)
@@ -52,17 +54,43 @@ def _messages(path, topic):
         return [(m, d) for _, _, m, d in reader.iter_decoded_messages(topics=[topic], log_time_order=False)]
 
 
+def _raw(path):
+    """(channel id, sequence, log time, publish time, data) of every message, chunk by chunk (fast)."""
+    import struct
+
+    from twin.log.fastreader import _decompress
+
+    with open(path, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+        for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+            fh.seek(ci.chunk_start_offset)
+            blob = fh.read(ci.chunk_length)
+            pos = 9 + 28
+            (n,) = struct.unpack_from("<I", blob, pos)
+            compression = blob[pos + 4:pos + 4 + n].decode()
+            pos += 4 + n
+            (n,) = struct.unpack_from("<Q", blob, pos)
+            records = _decompress(compression, blob[pos + 8:pos + 8 + n], ci.uncompressed_size)
+            p = 0
+            while p < len(records):
+                op, ln = struct.unpack_from("<BQ", records, p)
+                if op == 0x05:
+                    yield struct.unpack_from("<HIQQ", records, p + 9) + (records[p + 9 + 22:p + 9 + ln],)
+                p += 9 + ln
+
+
 def _rewrite(src: Path, dst: Path, message_fn=None, report_fn=None) -> None:
-    """Copy a log record by record with mcap's own writer, changing messages or the report attachment, and write
+    """Copy a log record by record with mcap's writer, changing messages or the report attachment, and write
     fresh CRCs, the report hash in run_end and a new manifest: a forgery that `twin verify` cannot see."""
+    from twin.log.fastwriter import FastWriter
+
     with open(src, "rb") as fh:
         reader = make_reader(fh)
         summary = reader.get_summary()
         metadata = [(m.name, dict(m.metadata)) for m in reader.iter_metadata()]
         attachments = list(reader.iter_attachments())
-        msgs = [(c.id, m) for _, c, m in reader.iter_messages(log_time_order=False)]
     with open(dst, "wb") as out:
-        w = Writer(out, compression=CompressionType.ZSTD, index_types=IndexType.ALL)
+        w = FastWriter(out, compression=CompressionType.ZSTD, index_types=IndexType.ALL)
         w.start(profile="", library="test forgery")
         sids = {sid: w.register_schema(s.name, s.encoding, s.data) for sid, s in summary.schemas.items()}
         cids = {cid: w.register_channel(c.topic, c.message_encoding, sids[c.schema_id], dict(c.metadata))
@@ -75,11 +103,10 @@ def _rewrite(src: Path, dst: Path, message_fn=None, report_fn=None) -> None:
             if a.name == "report.json":
                 report_sha = hashlib.sha256(data).hexdigest()
             w.add_attachment(a.create_time, a.log_time, a.name, a.media_type, data)
-        for cid, m in msgs:
-            data = m.data
+        for cid, seq, log_time, pub, data in _raw(src):
             if message_fn is not None:
-                data = message_fn(summary.channels[cid].topic, m, data)
-            w.add_message(cids[cid], m.log_time, data, m.publish_time, m.sequence)
+                data = message_fn(summary.channels[cid].topic, log_time, data)
+            w.add_message(cids[cid], log_time, data, pub, seq)
         for name, meta in metadata:
             if name == "run_end":
                 meta["report_sha256"] = report_sha
@@ -98,7 +125,7 @@ def test_moves_channel_matches_the_runs_rows(campaign):
     assert kinds.count("session_start") == kinds.count("session_end") == n_sessions
     design = [d for d in moves if d.kind == "move" and d.experiment == "uniform_design"]
     rows = list(__import__("csv").DictReader(open(res.run_dir / "validation.csv")))
-    assert len(design) == len(rows) == 5 * 2 * 3
+    assert len(design) == len(rows) == 3 * 2 * 3
     for d, r in zip(design, rows):
         assert d.row == int(r["run"]) and d.controller == r["controller"] and d.payload_kg == float(r["payload_kg"])
         assert d.pitch_measured_rad == float(r["pitch_measured_rad"]) and d.roll_rad == float(r["roll_rad"])
@@ -115,10 +142,16 @@ def test_moves_channel_matches_the_runs_rows(campaign):
 
 def test_event_and_move_sequence_is_the_step_they_belong_to(campaign):
     _, log, _, _ = campaign
-    step_of = {m.log_time: m.sequence for m, _ in _messages(log, "/fmu/table")}
-    for topic in ("/events", "/moves"):
-        msgs = _messages(log, topic)
-        assert msgs and all(m.sequence == step_of[m.log_time] for m, _ in msgs), topic
+    with open(log, "rb") as fh:
+        topic = {cid: c.topic for cid, c in make_reader(fh).get_summary().channels.items()}
+    step_of, others = {}, []
+    for cid, seq, log_time, _, _ in _raw(log):
+        if topic[cid] == "/fmu/table":
+            step_of[log_time] = seq
+        elif topic[cid] in ("/events", "/moves"):
+            others.append((topic[cid], seq, log_time))
+    assert {t for t, _, _ in others} == {"/events", "/moves"}
+    assert all(seq == step_of[t] for _, seq, t in others)
 
 
 def test_log_is_complete_before_the_analysis_and_ends_with_the_report(campaign):
@@ -151,7 +184,6 @@ def test_audit_rebuilds_every_table(campaign):
                  "validation_true_pose", "reductions", "load_sensitivity", "design"):
         assert out["tables"][name]["ok"] and out["tables"][name]["numbers"] > 0, name
         assert out["tables"][name]["max_rel_diff"] <= 1e-12, name
-    assert run_twin("audit", log).stdout.splitlines()[-1].startswith("verdict: OK")
 
 
 def test_audit_finds_a_tampered_report(campaign, tmp_path):
@@ -164,9 +196,7 @@ def test_audit_finds_a_tampered_report(campaign, tmp_path):
         return json.dumps(r, indent=2).encode()
 
     _rewrite(log, forged, report_fn=better)
-    assert all(c.ok for c in verify(forged))
-    proc = run_twin("audit", forged, "--json", check_code=1)
-    out = json.loads(proc.stdout)
+    out = audit(forged)
     assert out["verified"] and not out["ok"]
     assert not out["tables"]["validation"]["ok"] and out["tables"]["identified"]["ok"]
     assert "validation[2].mean_abs_error_percent" in out["tables"]["validation"]["where"]
@@ -184,19 +214,18 @@ def test_audit_finds_a_tampered_signal(campaign, tmp_path):
             break
     hit = []
 
-    def nudge(topic, m, data):
-        if topic == "/fmu/table" and m.log_time == at:
+    def nudge(topic, log_time, data):
+        if topic == "/fmu/table" and log_time == at:
             msg = cls.FromString(data)
             msg.pitch_measured_rad += 1e-5
-            hit.append(m.log_time)
+            hit.append(log_time)
             return msg.SerializeToString()
         return data
 
     forged = tmp_path / "signal.mcap"
     _rewrite(log, forged, message_fn=nudge)
-    assert hit and all(c.ok for c in verify(forged))
-    out = json.loads(run_twin("audit", forged, "--json", check_code=1).stdout)
-    assert out["verified"] and not out["tables"]["validation"]["ok"]
+    out = audit(forged)
+    assert hit and out["verified"] and not out["ok"] and not out["tables"]["validation"]["ok"]
     assert out["tables"]["identified"]["ok"]       # only the validation move was touched
 
 

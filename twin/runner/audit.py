@@ -94,6 +94,11 @@ def segment_moves(log, run: dict, moves: bool = True) -> list[dict]:
     max_steps = int(round(run["max_move_s"] / step_s))
     speed = np.max(np.abs(np.column_stack([cyl[c].columns["velocity_mm_s"] for c in CYLINDERS])), axis=1)
     slow = speed < float(run["settle_velocity_mm_s"])
+    # run length of slow steps ending at each step; a move starting at k has counted min(run, j − k + 1) at j,
+    # so it settles at the first j >= k + dwell − 1 whose run is >= dwell
+    idx = np.arange(len(slow))
+    runs = idx - np.maximum.accumulate(np.where(slow, -1, idx))
+    settle_candidates = np.flatnonzero(runs >= dwell)
     tp, tr = comp.columns["target_pitch_rad"], comp.columns["target_roll_rad"]
     mp, mr = table.columns["pitch_measured_rad"], table.columns["roll_measured_rad"]
     sessions = _sessions(log)
@@ -106,12 +111,10 @@ def segment_moves(log, run: dict, moves: bool = True) -> list[dict]:
         mode = MODE_NAME.get(int(s["params"]["compensator"]["mode"]), "?")
         found, k = [], first
         while moves and k <= last:
-            count, end, settled = 0, None, False
-            for j in range(k, min(k + max_steps, last + 1)):
-                count = count + 1 if slow[j] else 0
-                if count >= dwell:
-                    end, settled = j, True
-                    break
+            end, settled = None, False
+            c = int(np.searchsorted(settle_candidates, k + dwell - 1))
+            if c < len(settle_candidates) and settle_candidates[c] <= min(k + max_steps - 1, last):
+                end, settled = int(settle_candidates[c]), True
             if end is None:
                 end = k + max_steps - 1
                 if end > last:   # the session (run) ended inside this move: not a finished move
