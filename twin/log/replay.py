@@ -179,6 +179,7 @@ def write_recording(path: Path, out_rrd: Path, entity_root: dict, application_id
 
     path = Path(path)
     rec = rr.RecordingStream(application_id, recording_id=recording_id)
+    rec.set_log_time_enabled(False)   # one timeline, sim_time: no wall clock in the recording
     tmp = Path(out_rrd).with_name(Path(out_rrd).name + ".tmp")
     rec.save(str(tmp), default_blueprint=blueprint)
     factory = DecoderFactory()

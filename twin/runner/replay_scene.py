@@ -153,6 +153,7 @@ def blueprint():
                          views["cylinder lengths [mm]"], views["chamber pressures [Pa]"]),
             column_shares=[2, 3],
         ),
+        rrb.TimePanel(state="collapsed", timeline="sim_time", play_state="following"),
         collapse_panels=True,
     )
 
@@ -189,3 +190,34 @@ def replay(log_path: Path, save: Path | None = None, every: int | None = None, r
         opened = True
     return {"rrd": str(out), "viewer": opened, "messages": counts["messages"], "rows_sent": counts["rows_sent"],
             "every": every, "rate_hz": rate_hz}
+
+
+def viewer_unavailable() -> str | None:
+    """Why the Rerun viewer cannot render headless here (None when it can): it needs the ``rerun`` binary,
+    ``xvfb-run`` (Debian ``xvfb``) and a Vulkan driver (``mesa-vulkan-drivers``, ``libvulkan1``)."""
+    if not shutil.which("rerun"):
+        return "no rerun binary on PATH"
+    if not shutil.which("xvfb-run"):
+        return "no xvfb-run (apt-get install xvfb)"
+    icd = [p for d in ("/usr/share/vulkan/icd.d", "/etc/vulkan/icd.d") for p in Path(d).glob("*.json")] \
+        if any(Path(d).is_dir() for d in ("/usr/share/vulkan/icd.d", "/etc/vulkan/icd.d")) else []
+    if not icd:
+        return "no Vulkan driver (apt-get install mesa-vulkan-drivers libvulkan1)"
+    return None
+
+
+def screenshot(rrd: Path, png: Path, size: str = "1600x1000", timeout_s: float = 300.0) -> Path:
+    """Render ``rrd`` in the real viewer headless (Xvfb, software Vulkan) and save a screenshot to ``png``.
+    The virtual screen is twice the window so the pointer (at the screen's centre) stays off the window."""
+    w, h = (int(v) for v in size.lower().split("x"))
+    png = Path(png)
+    png.unlink(missing_ok=True)
+    env = {**os.environ, "WGPU_BACKEND": "vulkan"}
+    env.pop("DISPLAY", None)
+    env.pop("WAYLAND_DISPLAY", None)
+    cmd = ["xvfb-run", "-a", "-s", f"-screen 0 {2 * w + 64}x{2 * h + 64}x24", "rerun", "--window-size", size,
+           "--screenshot-to", str(png), str(rrd)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, env=env)
+    if proc.returncode != 0 or not png.is_file():
+        raise RuntimeError(f"rerun --screenshot-to failed (exit {proc.returncode}): {proc.stderr[-2000:]}")
+    return png
