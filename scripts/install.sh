@@ -1,12 +1,20 @@
 #!/usr/bin/env bash
 # Installs everything hltst-twin needs on a fresh machine, from this repository's own files.
 # - Debian's libtbb12 for ecospy (the independent FMI master used by the tests), when apt-get is usable;
+# - Debian's xvfb, mesa-vulkan-drivers and libvulkan1 so the Rerun viewer renders headless (the replay
+#   screenshot test and scripts/replay_screenshot.py), when apt-get is usable;
 # - the package itself with its test extra (pyproject.toml pins the FMI, MCAP and Rerun versions).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = "0" ] && ! ldconfig -p 2>/dev/null | grep -q libtbb.so.12; then
   apt-get update -qq >/dev/null 2>&1 || true
   DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libtbb12 >/dev/null 2>&1 || echo "install.sh: could not install libtbb12 (ecospy tests will fail)" >&2
+fi
+if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = "0" ] && \
+   { ! command -v xvfb-run >/dev/null 2>&1 || ! ls /usr/share/vulkan/icd.d/*.json >/dev/null 2>&1; }; then
+  apt-get update -qq >/dev/null 2>&1 || true
+  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq xvfb mesa-vulkan-drivers libvulkan1 >/dev/null 2>&1 || \
+    echo "install.sh: could not install xvfb/mesa-vulkan-drivers (the headless viewer test will be skipped)" >&2
 fi
 python3 -m pip install -q --disable-pip-version-check -e ".[test]"
 # pyenv puts console scripts behind shims; make sure `twin` has one

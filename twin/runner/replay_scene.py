@@ -141,11 +141,21 @@ def view_specs() -> list[dict]:
     ]
 
 
-def blueprint():
+def blueprint(end_ns: int | None = None):
+    """The default layout; with ``end_ns`` (the log's last time) the plots open on the whole run [0, end]."""
+    import rerun as rr
     import rerun.blueprint as rrb
 
-    views = {v["name"]: getattr(rrb, v["kind"])(name=v["name"], origin=v["origin"], contents=v["contents"])
-             for v in view_specs()}
+    axis = None
+    if end_ns:
+        axis = rrb.archetypes.TimeAxis(view_range=rr.TimeRange(start=rr.TimeRangeBoundary.absolute(nanos=0),
+                                                               end=rr.TimeRangeBoundary.absolute(nanos=int(end_ns))))
+
+    def make(v):
+        extra = {"axis_x": axis} if v["kind"] == "TimeSeriesView" and axis is not None else {}
+        return getattr(rrb, v["kind"])(name=v["name"], origin=v["origin"], contents=v["contents"], **extra)
+
+    views = {v["name"]: make(v) for v in view_specs()}
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(views["table"], rrb.Tabs(views["events"], views["run metadata"]), row_shares=[3, 2]),
@@ -179,10 +189,13 @@ def replay(log_path: Path, save: Path | None = None, every: int | None = None, r
     log_path = Path(log_path)
     out = Path(save) if save else log_path.with_suffix(".rrd")
     with open(log_path, "rb") as fh:
-        run_meta = {m.name: dict(m.metadata) for m in make_reader(fh).iter_metadata()}.get("run", {})
+        reader = make_reader(fh)
+        run_meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}.get("run", {})
+        stats = reader.get_summary().statistics
     if every is None and rate_hz is None:
         rate_hz = DEFAULT_RATE_HZ
-    counts = write_recording(log_path, out, ENTITY_ROOT, scene=Scene(), blueprint=blueprint(),
+    counts = write_recording(log_path, out, ENTITY_ROOT, scene=Scene(),
+                             blueprint=blueprint(stats.message_end_time if stats else None),
                              recording_id=run_meta.get("run_id"), every=every or 1, rate_hz=rate_hz)
     opened = False
     if save is None and has_display() and shutil.which("rerun"):
