@@ -222,6 +222,8 @@ def run_all(quick: bool = False) -> dict:
     out.update(bench_analysis(300 if quick else 1000))
     out.update(bench_campaign(quick))
     out.update(bench_sweep(2 if quick else 6))
+    from bench.replay_bench import bench_replay  # replay at scale: bench/replay_bench.py
+    out.update(bench_replay(quick))
     return out
 
 

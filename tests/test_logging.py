@@ -184,7 +184,7 @@ def test_cli_verify_ok_and_not_mcap(logged, tmp_path):
 def test_replay_recording_verifies_and_reads_back(logged, tmp_path):
     res, rec, _ = logged
     rrd = tmp_path / "out.rrd"
-    run_twin("replay", _log_path(res), "--save", rrd, check_code=0)
+    run_twin("replay", _log_path(res), "--save", rrd, "--every", "1", check_code=0)
     proc = subprocess.run(["rerun", "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     from rerun.chunk import RrdReader
@@ -196,5 +196,5 @@ def test_replay_recording_verifies_and_reads_back(logged, tmp_path):
     assert rows["/table/pitch_rad"] == n and rows["/cylinders/cyl_roll_2/p_a_Pa"] == n
     assert rows["/compensator/target_pitch_rad"] == n and rows["/table/error/pitch_deg"] == n
     assert rows["/world/table"] == n and rows["/events"] >= 3
-    assert 0 < rows["/world/cylinders/cyl_pitch_1"] <= n // 10 + 1
+    assert rows["/world/cylinders/cyl_pitch_1"] == (n - 1) // 10 + 1 + ((n - 1) % 10 != 0)   # 10 ms grid + last
     assert "/world/table/box" in rows and "/world/pitch_layer" in rows
