@@ -233,7 +233,7 @@ def test_audit_refuses_a_truncated_log(campaign, tmp_path):
     _, log, _, _ = campaign
     cut = tmp_path / "cut.mcap"
     data = log.read_bytes()
-    cut.write_bytes(data[: len(data) * 2 // 3])
+    cut.write_bytes(data[: len(data) // 3])
     proc = run_twin("audit", cut, check_code=1)
     assert "FAIL verify" in proc.stdout and "MISMATCH" in proc.stdout
     assert "Traceback" not in proc.stderr

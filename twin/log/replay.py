@@ -171,7 +171,7 @@ def _metadata_text(metadata: dict) -> str:
 
 def write_recording(path: Path, out_rrd: Path, entity_root: dict, application_id: str = "hltst-twin",
                     scene=None, blueprint=None, recording_id: str | None = None, every: int = 1,
-                    rate_hz: float | None = None, flush_rows: int = 20_000) -> dict:
+                    rate_hz: float | None = None, flush_rows: int = 5_000) -> dict:
     """Stream the log at ``path`` into ``out_rrd``; ``entity_root`` maps an FMU instance to its entity path
     (default /fmu/<instance>). Kept rows are sent in batches of up to ``flush_rows`` steps (few large Rerun
     chunks keep the .rrd small; memory stays bounded). Returns message counts read and rows sent per topic."""
@@ -259,6 +259,7 @@ def write_recording(path: Path, out_rrd: Path, entity_root: dict, application_id
                                  columns=rr.Transform3D.columns(translation=tr, quaternion=q))
         if scene is not None and batch.fmu:
             scene.batch(rec, batch)
+        rec.flush()   # hand the batch to the file sink now: the SDK's buffers stay bounded
 
     def other(cid, times, datas):
         name = schema_name[cid]

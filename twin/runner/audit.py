@@ -349,15 +349,19 @@ def audit(path: Path) -> dict:
     if failed:
         out["error"] = "the log fails twin verify"
         return out
-    report = _report_of(path)
+    try:
+        report = _report_of(path)
+    except ValueError as exc:
+        out["error"] = f"the attached report.json is not JSON: {exc}"
+        return out
     if report is None:
         out["error"] = "no report.json attached to the log (the run did not finish its report)"
         return out
     log = read_log(path)
-    scenario = _unflatten(log.metadata.get("parameters", {}))
     try:
+        scenario = _unflatten(log.metadata.get("parameters", {}))
         tables, consistency = recompute(log, scenario)
-    except (AuditError, KeyError) as exc:
+    except (AuditError, KeyError, IndexError, TypeError, ValueError) as exc:   # a log of another shape
         out["error"] = f"cannot rebuild the run from the log: {exc}"
         return out
     tables = json.loads(json.dumps(tables, default=_plain))   # the report's JSON types
