@@ -13,7 +13,7 @@ from unittest import mock
 import numpy as np
 import pytest
 from mcap.reader import make_reader
-from mcap.writer import CompressionType, IndexType, Writer
+from mcap.writer import CompressionType, IndexType
 from mcap_protobuf.decoder import DecoderFactory
 
 from twin.log.mcap_log import manifest_path

@@ -1,7 +1,6 @@
 """Replays of a real short run: what the recording holds (integer-ns times equal to the MCAP's, the 10 ms arrow
 grid with the last step, the payload only while it is on, /params and metadata, every blueprint view's
 queries matched by recorded entities) and the real Rerun viewer rendering it headless."""
-import shutil
 
 import numpy as np
 import pytest

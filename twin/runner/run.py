@@ -158,10 +158,10 @@ def _dispatch(scenario: Scenario, ctx: RunContext, run_dir: Path, analysis: bool
         return summary
     # campaign
     result = run_campaign(scenario, ctx)
+    end_simulation()
     write_identification_csv(run_dir / "identification.csv", result["identification_data"])
     if result.get("identification_data_loaded") is not None:
         write_identification_csv(run_dir / "identification_rated_load.csv", result["identification_data_loaded"])
-    end_simulation()
     an = None
     if analysis:
         from .analyze import AnalysisSettings, run_analysis
