@@ -14,8 +14,9 @@ Layout of a log (SPEC §9):
 Time base: log_time = publish_time = simulation time in ns; sequence = the step the message belongs to (over
 the whole run): for /fmu/* and /tf the step written, for /events, /moves and /params the last step written
 before them (the state they describe). No wall clock inside the file: the same run gives the same bytes.
-zstd chunks of ~1 MiB, chunk and message indexes, summary, chunk and data CRCs. The file is written unbuffered, so a killed process leaves every finished chunk
-on disk. The logger knows MCAP and the master's observer interface, nothing of the table.
+zstd chunks of ~1 MiB, chunk and message indexes, summary, chunk and data CRCs. The file is written
+unbuffered, so a killed process leaves every finished chunk on disk; ``end_simulation`` writes the open chunk
+and fsyncs after the last step. The logger knows MCAP and the master's observer interface, nothing of the table.
 """
 from __future__ import annotations
 
