@@ -24,7 +24,8 @@ from twin.runner.scenario import load_scenario
 
 from conftest import ROOT, run_twin
 
-SETS = ["experiment.runs=3", "experiment.max_deg=2"]
+# short moves, and rules other than the defaults: the audit must take them from the log
+SETS = ["experiment.runs=3", "experiment.max_deg=2", "run.settle_dwell_s=0.12", "run.read_window_s=0.05"]
 
 
 @pytest.fixture(scope="module")
@@ -130,8 +131,8 @@ def test_moves_channel_matches_the_runs_rows(campaign):
         assert d.row == int(r["run"]) and d.controller == r["controller"] and d.payload_kg == float(r["payload_kg"])
         assert d.pitch_measured_rad == float(r["pitch_measured_rad"]) and d.roll_rad == float(r["roll_rad"])
         assert d.target_pitch_rad == float(r["target_pitch_rad"])
-        assert d.window_end_ns - d.window_start_ns == 99_000_000          # 100 steps of 1 ms
-        assert d.settled and d.settle_time_s > 0.2
+        assert d.window_end_ns - d.window_start_ns == 49_000_000          # 50 steps of 1 ms
+        assert d.settled and d.settle_time_s > 0.12
     ident = [d for d in moves if d.kind == "move" and d.experiment == "identification"]
     assert [d.layer for d in ident[:9]] == ["pitch"] * 9 and ident[9].layer == "roll"
     comp = [d for d in moves if d.kind == "move" and d.controller == "compensated"][0]
