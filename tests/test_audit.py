@@ -257,3 +257,13 @@ def test_readme_moves_example_runs(campaign):
     first = lines[0].split()
     assert first[1] == rows[0]["controller"] and float(first[-1]) == pytest.approx(
         np.degrees(float(rows[0]["pitch_measured_rad"])), rel=1e-9)
+
+
+def test_audit_of_an_identification_run(tmp_path):
+    scenario = load_scenario(ROOT / "scenarios" / "identification.toml", ["experiment.max_deg=1"])
+    res = execute(scenario, tmp_path, progress=False)
+    assert res.status == "ok", res.error
+    out = audit(res.run_dir / f"{res.run_id}.mcap")
+    assert out["ok"], out
+    assert set(out["tables"]) == {"identified", "identified_paper_model"}
+    assert out["tables"]["identified"]["numbers"] > 10

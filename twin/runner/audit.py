@@ -37,7 +37,7 @@ from .campaign import (controller_from_fit, design_targets_deg, identification_t
                        validation_metrics)
 from .identification import fit_summary
 from .scenario import CONTROLLERS
-from .twin_system import CYLINDERS
+from .twin_system import CYLINDERS, Controller
 
 REL_TOL = 1e-9
 ABS_TOL = 1e-15
@@ -209,6 +209,12 @@ def recompute(log, scenario: dict) -> tuple[dict, dict]:
         rows = _validation_rows(sessions, exp, checks)
         metrics = validation_metrics(rows)
         tables["validation"], tables["reductions"] = metrics, reductions(metrics)
+        names = [c for _ in exp["payloads_kg"] for c in exp["controllers"]]
+        for s, name in zip(sessions, names):   # each session ran the scenario's controller section
+            c = asdict(Controller.from_section(name, scenario["controller"]))
+            c.pop("mode")
+            logged = s["params"]["compensator"]
+            checks.setdefault("controller_parameters", []).append(max(abs(v - float(logged[k])) for k, v in c.items()))
     elif kind == "campaign":
         from .report import design_table, load_sensitivity
 
