@@ -102,6 +102,13 @@ def test_payload_only_while_on_and_params_and_metadata(replayed):
     assert not events[0][1] and events[0][0] <= starts[1]          # 0 kg session: cleared
     on = [t for t, d in events if d]
     assert on and all(t > starts[1] for t in on)                     # box only in the 2500 kg session
+    from twin.log.replay import read_log
+
+    table = read_log(log).fmu("table")
+    kg = table.columns["payload_kg"]
+    t = np.asarray(table.times_ns)
+    change = np.flatnonzero(np.diff(kg, prepend=np.nan) != 0)       # every step where the payload changes
+    assert events == [(int(t[k]), bool(kg[k] > 0)) for k in change]
     assert "/run" in chunks and any("/params/" in p for p in chunks)
     text = chunks["/run"][0].column("TextDocument:text").to_pylist()[0][0]
     assert "rule.settle" in text and "run_id" in text

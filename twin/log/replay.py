@@ -11,7 +11,8 @@ run's last step is always kept) and sends each batch on the ``sim_time`` timelin
 (exactly the MCAP log_time): every /fmu/<instance> field as a scalar series under the entity root the caller
 maps the instance to, /tf as Transform3D, /events as TextLog (never thinned), /params as one TextDocument per
 instance and session, the metadata records as a static TextDocument at /run. The caller's ``scene`` gets every
-aligned batch (``scene.batch(rec, batch)``) and the metadata (``scene.start(rec, metadata)``). Memory holds one
+aligned batch (``scene.batch(rec, batch)``), the metadata (``scene.start(rec, metadata)``) and, for the
+instances it lists in ``full_rate_instances``, every step (``scene.full_rate``). Memory holds one
 chunk (~1 MiB of records) plus the viewer's write buffer, whatever the log's length. Knows MCAP and Rerun,
 nothing of the table.
 """
@@ -213,6 +214,8 @@ def write_recording(path: Path, out_rrd: Path, entity_root: dict, application_id
             cols = np.array([[getattr(m, n) for n in names] for m in msgs], dtype=float).reshape(len(msgs), -1)
         return {n: cols[:, j] for j, n in enumerate(names)}
 
+    # instances whose every step the scene wants (scene.full_rate(rec, instance, times, columns), not thinned)
+    full_rate = {inst: True for inst in getattr(scene, "full_rate_instances", ())}
     outbuf = {cid: ([], []) for cid in per_step}    # kept rows waiting to be sent (bounded by flush_rows)
 
     def send_aligned(upto_ns, last):
@@ -223,6 +226,8 @@ def write_recording(path: Path, out_rrd: Path, entity_root: dict, application_id
             pending[cid] = (t[n:], datas[n:])
             if not len(take_t):
                 continue
+            if full_rate.get(topic[cid][len("/fmu/"):]) and topic[cid].startswith("/fmu/"):
+                scene.full_rate(rec, topic[cid][len("/fmu/"):], take_t, columns_of(cid, take_d))
             keep = dec[cid].keep(take_t)
             if last:
                 keep[-1] = True

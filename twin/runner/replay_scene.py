@@ -6,7 +6,7 @@ table hangs from O like a cradle: its centre is l below O; the two layers are bo
 (pitch layer) and the full /tf rotation (table top). Each cylinder is an arrow from its base hinge (at m from
 O) to its rod end on the groove circle (at r from O), from the logged cylinder lengths and the forward
 kinematics, drawn on an exact 10 ms grid plus the run's last step. The payload box is shown while the table
-carries a payload (logged at each change of ``table.payload_kg``, cleared at 0 kg).
+carries a payload (logged at the step of each change of ``table.payload_kg``, at full rate; cleared at 0 kg).
 
 What is replayed (to keep the .rrd small): every /fmu field, /tf and the derived series at ``--rate`` (default
 100 Hz: the first step of every 10 ms, and the last step), all /events, /params and the run metadata; ``--every
@@ -80,8 +80,6 @@ class Scene:
                 for key in (f"{axis}_rad", f"{axis}_measured_rad"):
                     rec.send_columns(f"/table/deg/{key.replace('_rad', '_deg')}", indexes=[tc],
                                      columns=rr.Scalars.columns(scalars=np.degrees(cols[key])))
-            if "payload_kg" in cols:
-                self._payload(rec, t_ns, cols["payload_kg"])
             if comp is not None:
                 tcomp, ccols = comp
                 both, it, ic = np.intersect1d(t_ns, tcomp, assume_unique=True, return_indices=True)
@@ -106,6 +104,13 @@ class Scene:
             base, vec = _cylinder_points(layer, side, cols["length_mm"][keep])
             rec.send_columns(f"/world/cylinders/{inst}", indexes=[time_column(t_ns[keep])],
                              columns=rr.Arrows3D.columns(origins=base, vectors=vec))
+
+    full_rate_instances = ("table",)
+
+    def full_rate(self, rec, instance, t_ns, cols) -> None:
+        """Every step of the table: the payload box follows ``payload_kg`` to the step."""
+        if instance == "table" and "payload_kg" in cols:
+            self._payload(rec, t_ns, cols["payload_kg"])
 
     def _payload(self, rec, t_ns, payload_kg) -> None:
         """The payload box from each change of the payload on: drawn when > 0 kg, cleared at 0 kg."""
