@@ -270,12 +270,32 @@ def cmd_replay(args) -> int:
     problem = readable(path)
     if problem:
         raise BadInput(f"{path}: cannot read the log ({problem}); twin verify says why, --recover repairs it")
-    result = replay(path, Path(args.save) if args.save else None)
+    if args.every is not None and args.rate is not None:
+        raise BadInput("give --every or --rate, not both")
+    if args.every is not None and not 1 <= args.every <= 10**9:
+        raise BadInput(f"--every must be an integer in [1, 1e9], got {args.every}")
+    if args.rate is not None and not (0 < args.rate <= 1e9):
+        raise BadInput(f"--rate must be a number of Hz in (0, 1e9], got {args.rate}")
+    result = replay(path, Path(args.save) if args.save else None, every=args.every, rate_hz=args.rate)
     if args.json:
         _print_json(result)
     else:
         print(f"wrote {result['rrd']}" + (" and opened the viewer" if result["viewer"] else ""))
     return EXIT_OK
+
+
+def cmd_audit(args) -> int:
+    from .runner.audit import audit, human_text
+
+    path = Path(args.log)
+    if not path.is_file():
+        raise BadInput(f"{path}: no such file")
+    result = audit(path)
+    if args.json:
+        _print_json(result)
+    else:
+        print(human_text(result))
+    return EXIT_OK if result["ok"] else EXIT_FAIL
 
 
 DEFAULT_SWEEP = Path(__file__).resolve().parents[1] / "scenarios" / "sweep_tolerance.toml"
@@ -570,9 +590,19 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--json", action="store_true")
     v.set_defaults(func=cmd_verify)
 
+    au = sub.add_parser("audit", help="rebuild a run's fit and tables from the log's raw signals and compare "
+                                      "with its attached report (exit 1 on a mismatch)")
+    au.add_argument("log")
+    au.add_argument("--json", action="store_true")
+    au.set_defaults(func=cmd_audit)
+
     rp = sub.add_parser("replay", help="MCAP log -> Rerun recording (viewer when a display exists)")
     rp.add_argument("log")
     rp.add_argument("--save", metavar="OUT.rrd", help="write the recording here instead of opening the viewer")
+    rp.add_argument("--every", type=int, default=None, metavar="N",
+                    help="replay every N-th step of the per-step series (1 = every step)")
+    rp.add_argument("--rate", type=float, default=None, metavar="HZ",
+                    help="replay the per-step series at HZ (first step of each 1/HZ; default 100)")
     rp.add_argument("--json", action="store_true")
     rp.set_defaults(func=cmd_replay)
 

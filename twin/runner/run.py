@@ -95,6 +95,12 @@ def execute(scenario: Scenario, out_root: Path, progress: bool = True, build_dir
             previous[sig] = signal.signal(sig, on_signal)
     observers = list(extra_observers)
     bar = None
+
+    def end_simulation():
+        """After the last step: every message durable on disk before the (long) analysis."""
+        for obs in observers:
+            getattr(obs, "end_simulation", lambda: None)()
+
     try:
         write_atomic(run_dir / "scenario.json", json.dumps(scenario.as_dict(), indent=2))
         # status "running" now: a killed run says so, and the final status can reuse its space on a full disk
@@ -108,7 +114,7 @@ def execute(scenario: Scenario, out_root: Path, progress: bool = True, build_dir
 
             bar = tqdm(total=progress_total(scenario), desc=f"{scenario.kind} {run_id}", unit="move", leave=False)
         ctx.observers, ctx.progress = observers, (bar.update if bar else None)
-        result.summary = _dispatch(scenario, ctx, run_dir, analysis)
+        result.summary = _dispatch(scenario, ctx, run_dir, analysis, end_simulation)
         ctx.stop.check()  # a stop that came after the last step: the run did not end on its own
     except KeyboardInterrupt:
         how = got[0] if got else "SIGINT"
@@ -127,20 +133,24 @@ def execute(scenario: Scenario, out_root: Path, progress: bool = True, build_dir
         if bar is not None:
             bar.close()
         problems = []
-        for obs in observers:
-            close = getattr(obs, "close", None)
-            if close is not None:
-                try:
-                    close(result.status)
-                except OSError as exc:
-                    why = write_failure(exc)
-                    problems.append("the log could not be finished" + ("" if why == result.error else f" ({why})")
-                                    + "; twin verify --recover reads what it holds")
         if result.status != "ok":
             try:
                 _write_partial(run_dir, scenario, ctx, result)
             except OSError as exc:
                 problems.append(f"the results so far could not be written ({write_failure(exc)})")
+        report = run_dir / "report.json"
+        for obs in observers:
+            close = getattr(obs, "close", None)
+            if close is not None:
+                try:
+                    getattr(obs, "end_simulation", lambda: None)()
+                    if report.is_file() and hasattr(obs, "attach_report"):  # the log ends with the report
+                        obs.attach_report(report.read_bytes())
+                    close(result.status)
+                except OSError as exc:
+                    why = write_failure(exc)
+                    problems.append("the log could not be finished" + ("" if why == result.error else f" ({why})")
+                                    + "; twin verify --recover reads what it holds")
         if problems:
             result.error = "; ".join([result.error or "failed"] + problems)
             result.status = "failed" if result.status == "ok" else result.status
@@ -195,7 +205,8 @@ def _write_partial(run_dir: Path, scenario: Scenario, ctx: RunContext, result: R
         write_atomic(run_dir / "report.json", json.dumps(report, indent=2, default=str))
 
 
-def _dispatch(scenario: Scenario, ctx: RunContext, run_dir: Path, analysis: bool) -> dict:
+def _dispatch(scenario: Scenario, ctx: RunContext, run_dir: Path, analysis: bool,
+              end_simulation=lambda: None) -> dict:
     kind = scenario.kind
     plant = scenario.plant_params()
     c = scenario.controller
@@ -229,6 +240,7 @@ def _dispatch(scenario: Scenario, ctx: RunContext, run_dir: Path, analysis: bool
         return summary
     # campaign
     result = run_campaign(scenario, ctx)
+    end_simulation()
     write_identification_csv(run_dir / "identification.csv", result["identification_data"])
     if result.get("identification_data_loaded") is not None:
         write_identification_csv(run_dir / "identification_rated_load.csv", result["identification_data_loaded"])
