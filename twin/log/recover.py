@@ -339,7 +339,11 @@ def losses(f: Found) -> dict:
                 entry(cid)["messages"] = lost
     # chunk time ranges for channels with no message index of a lost chunk
     for ci in idx_lost:
-        for cid in ci.message_index_offsets:
+        # without message indexes (the logger writes none) the chunk index does not say which channels the chunk
+        # held: a channel with losses and no surviving message strictly inside the chunk's time range lost there
+        cids = ci.message_index_offsets or [
+            cid for cid in out if not any(ci.message_start_time < t < ci.message_end_time for _, t in got.get(cid, ()))]
+        for cid in cids:
             if cid not in f.lost_index and cid in out:
                 out[cid]["time_ranges_ns"].append([ci.message_start_time, ci.message_end_time])
     # sequence gaps of per-step channels (truncated files, or no index at all)

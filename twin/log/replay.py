@@ -174,7 +174,7 @@ def write_recording(path: Path, out_rrd: Path, entity_root: dict, application_id
                     scene=None, blueprint=None, recording_id: str | None = None, every: int = 1,
                     rate_hz: float | None = None, flush_rows: int = 5_000) -> dict:
     """Stream the log at ``path`` into ``out_rrd``; ``entity_root`` maps an FMU instance to its entity path
-    (default /fmu/<instance>). Kept rows are sent in batches of up to ``flush_rows`` steps (few large Rerun
+    (default /fmu/<instance>; ``None``: its columns go to the scene only). Kept rows are sent in batches of up to ``flush_rows`` steps (few large Rerun
     chunks keep the .rrd small; memory stays bounded). Returns message counts read and rows sent per topic."""
     import rerun as rr
 
@@ -251,7 +251,7 @@ def write_recording(path: Path, out_rrd: Path, entity_root: dict, application_id
                 inst = topic[cid][len("/fmu/"):]
                 root = entity_root.get(inst, f"/fmu/{inst}")
                 cols = columns_of(cid, datas_k)
-                for name, values in cols.items():
+                for name, values in cols.items() if root is not None else ():   # None: only the scene gets it
                     rec.send_columns(f"{root}/{name}", indexes=[tc], columns=rr.Scalars.columns(scalars=values))
                 batch.fmu[inst] = (tk, cols)
             elif schema_name[cid] == "foxglove.FrameTransform":

@@ -11,20 +11,28 @@ from pathlib import Path
 
 import numpy as np
 
-from ..log.replay import read_log, write_recording
+from ..log.replay import time_column, write_recording
 
 
-def _scene(rec, log) -> None:
-    import rerun as rr
+class _ShadowScene:
+    """The /fmu/shadow columns of each replayed batch under /shadow/<axis>/{measured,predicted,residual}_deg."""
 
-    ch = log.fmu("shadow")
-    if ch is None:
-        return
-    t = rr.TimeColumn("sim_time", duration=ch.times_s)
-    for axis in ("pitch", "roll"):
-        for kind in ("measured", "predicted", "residual"):
-            rec.send_columns(f"/shadow/{axis}/{kind}_deg", indexes=[t],
-                             columns=rr.Scalars.columns(scalars=ch.columns[f"{axis}_{kind}_deg"]))
+    full_rate_instances = ()
+
+    def start(self, rec, metadata) -> None:
+        pass
+
+    def batch(self, rec, batch) -> None:
+        import rerun as rr
+
+        if "shadow" not in batch.fmu:
+            return
+        times_ns, cols = batch.fmu["shadow"]
+        t = time_column(times_ns)
+        for axis in ("pitch", "roll"):
+            for kind in ("measured", "predicted", "residual"):
+                rec.send_columns(f"/shadow/{axis}/{kind}_deg", indexes=[t],
+                                 columns=rr.Scalars.columns(scalars=cols[f"{axis}_{kind}_deg"]))
 
 
 def _blueprint():
@@ -40,15 +48,11 @@ def _blueprint():
     ), collapse_panels=True)
 
 
-def shadow_recording(mcap_path: Path, rrd_path: Path) -> Path:
-    log = read_log(mcap_path)
-    # /fmu/shadow goes only through the scene (under /shadow/<axis>/…); the FMU's own signals under /twin/table
-    rest = type(log)({cid: c for cid, c in log.channels.items() if c.topic != "/fmu/shadow"}, log.metadata)
-
-    def scene(rec, _rest):
-        _scene(rec, log)
-
-    return write_recording(rest, rrd_path, {"table": "/twin/table"}, scene=scene, blueprint=_blueprint())
+def shadow_recording(mcap_path: Path, rrd_path: Path) -> dict:
+    """Stream the shadow log into ``rrd_path``: the overlay under /shadow/…, the FMU's own signals under
+    /twin/table, every sample (records are 10–1000 Hz)."""
+    return write_recording(mcap_path, rrd_path, {"table": "/twin/table", "shadow": None}, scene=_ShadowScene(),
+                           blueprint=_blueprint())
 
 
 def shadow_png(path: Path, rec, pitch_pred_rad, roll_pred_rad, result: dict) -> None:
