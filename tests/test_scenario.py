@@ -43,7 +43,7 @@ def test_defaults_filled_and_overrides_applied():
     (lambda t: t.replace("[plant]", "[plnat]"), "plnat", 7, "unknown section"),
     (lambda t: t.replace('kind = "uniform_design"', 'kind = "uniform"'), "kind", 2, "unknown kind"),
     (lambda t: t.replace('name = "t"\n', ""), "name", None, "missing"),
-    (lambda t: t + "\n[load]\npayload_kg = -5\n", "load.payload_kg", 16, ">= 0"),
+    (lambda t: t + "\n[load]\npayload_kg = -5\n", "load.payload_kg", 16, "within [0, 5000] kg"),
     (lambda t: t.replace("runs = 5", "points = []"), "experiment.points", 11, "not used by kind"),
 ])
 def test_errors_name_file_key_and_line(mutate, key, line, needle):

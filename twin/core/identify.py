@@ -31,6 +31,16 @@ from .kinematics import compensated_inverse_mm, coupling_rad, inverse_with_radiu
 
 LAYER_CODES = ("pitch", "roll")
 
+#: A fit is refused as not identifiable when a layer has fewer distinct poses (or distinct strokes) than this,
+MIN_DISTINCT_POSES = 2
+#: or when the condition number of the column-scaled JᵀJ exceeds this (a near-singular fit: its standard
+#: errors and intervals would mean nothing), or when the covariance is not finite.
+MAX_SCALED_CONDITION = 1e10
+
+
+class NotIdentifiable(ValueError):
+    """The data cannot determine the model's parameters; the message says why."""
+
 
 @dataclass(frozen=True)
 class IdentificationData:
@@ -179,6 +189,7 @@ def fit(data: IdentificationData, L4_mm: float = PITCH.L_mm, L5_mm: float = ROLL
         raise ValueError(f"the {model} model needs rows of both layers")
     if model == "load" and np.ptp(data.payload_kg) <= 0:
         raise ValueError("the load model needs rows at two or more payloads (column payload_kg)")
+    _check_poses(data, p)
 
     def resid(beta):
         return data.stroke_mm - _model_mm(beta, data, L4_mm, L5_mm, model, pitch, roll)
@@ -198,9 +209,45 @@ def fit(data: IdentificationData, L4_mm: float = PITCH.L_mm, L5_mm: float = ROLL
             "pitch": float(-sol.x[2] * linear_fit(pitch).slope_deg_per_mm),
             "roll": float(-sol.x[3] * linear_fit(roll).slope_deg_per_mm),
         }
-    if np.linalg.matrix_rank(result.jtj) < p:
-        raise ValueError("the data do not determine the parameters (JᵀJ is singular)")
+    _check_fit(result)
     return result
+
+
+def _check_poses(data: IdentificationData, p: int) -> None:
+    """Refuse data with too few distinct poses: per layer ≥ MIN_DISTINCT_POSES poses and strokes, > p in all."""
+    poses = np.round(np.column_stack([data.actual_pitch_rad, data.actual_roll_rad]), 9)
+    n_all = len(np.unique(poses, axis=0))
+    for name in LAYER_CODES:
+        sel = data.layer == name
+        if not np.any(sel):
+            continue
+        n_pose = len(np.unique(poses[sel], axis=0))
+        n_stroke = len(np.unique(np.round(data.stroke_mm[sel], 9)))
+        if min(n_pose, n_stroke) < MIN_DISTINCT_POSES:
+            raise NotIdentifiable(f"not identifiable: the {int(sel.sum())} {name} rows have {n_pose} distinct pose(s) "
+                                  f"and {n_stroke} distinct stroke(s); need at least {MIN_DISTINCT_POSES} of each")
+    if n_all <= p:
+        raise NotIdentifiable(f"not identifiable: {n_all} distinct poses cannot determine {p} parameters")
+
+
+def _check_fit(res: FitResult) -> None:
+    """Refuse a fit whose JᵀJ is (nearly) singular or whose covariance is not finite."""
+    J = res.jacobian
+    norms = np.linalg.norm(J, axis=0)
+    if not np.all(np.isfinite(J)) or np.any(norms == 0):
+        zero = [n for n, v in zip(res.names, norms) if not v > 0]
+        raise NotIdentifiable(f"not identifiable: the data do not depend on {', '.join(zero) or 'the parameters'}")
+    cond = float(np.linalg.cond((J / norms).T @ (J / norms)))
+    if not cond <= MAX_SCALED_CONDITION:
+        raise NotIdentifiable(f"not identifiable: JᵀJ is singular or nearly so (scaled condition number {cond:.3g} "
+                              f"> {MAX_SCALED_CONDITION:g}); the poses do not separate {', '.join(res.names)}")
+    with np.errstate(all="ignore"):
+        try:
+            se = res.std_err
+        except np.linalg.LinAlgError:
+            se = np.array([np.nan])
+    if not np.all(np.isfinite(se)):
+        raise NotIdentifiable("not identifiable: the covariance of the estimate is not finite")
 
 
 def compensated_model_text(beta, L4_mm: float, L5_mm: float, pitch: LayerGeometry = PITCH,

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..core.geometry import ANGLE_LIMIT_RAD, END_STOP_MARGIN_MM, LAYERS
 from ..core.identify import LAYER_CODES, IdentificationData
 
 COLUMNS = ("layer", "step", "target_pitch_rad", "target_roll_rad", "actual_pitch_rad", "actual_roll_rad",
@@ -19,13 +20,56 @@ COLUMNS = ("layer", "step", "target_pitch_rad", "target_roll_rad", "actual_pitch
 FLOAT_COLUMNS = COLUMNS[2:]
 
 
+#: A row is refused when an angle is beyond the working range (±5°) by more than this [deg] (measured angles of
+#: a compensated table stay within ~0.1° of their ±5° targets; 0.5° leaves room for an uncompensated one).
+ROW_ANGLE_MARGIN_DEG = 0.5
+#: At most this many rows and bytes per file.
+MAX_ROWS = 100_000
+MAX_CSV_BYTES = 64 << 20
+#: payload_kg of a row: as a scenario's payload.
+MAX_PAYLOAD_KG = 5000.0
+
+
+def row_limits_text() -> list[tuple[str, str, str]]:
+    """(column, allowed range, note) of the row checks, for README "Limits"."""
+    a = math.degrees(ANGLE_LIMIT_RAD) + ROW_ANGLE_MARGIN_DEG
+    out = [(f"stroke_mm ({name} rows)", f"[{g.s_min_mm - END_STOP_MARGIN_MM:g}, {g.s_max_mm + END_STOP_MARGIN_MM:g}] mm",
+            f"s_min/s_max ∓ {END_STOP_MARGIN_MM:g} mm (the end stops)") for name, g in LAYERS.items()]
+    out.append(("target_*_rad, actual_*_rad", f"[{-a:g}, {a:g}] deg (as rad)",
+                f"working range ± {ROW_ANGLE_MARGIN_DEG:g} deg"))
+    out.append(("payload_kg", f"[0, {MAX_PAYLOAD_KG:g}] kg", ""))
+    out.append(("rows", f"[1, {MAX_ROWS}]", f"file at most {MAX_CSV_BYTES >> 20} MiB; a column at most once"))
+    return out
+
+
 class DataError(ValueError):
     """Bad input data; the message names file, row and column."""
+
+
+def _row_problem(layer: str, column: str, v: float) -> str | None:
+    """Why a value cannot come from the mechanism (None when it can)."""
+    if column == "stroke_mm":
+        g = LAYERS[layer]
+        lo, hi = g.s_min_mm - END_STOP_MARGIN_MM, g.s_max_mm + END_STOP_MARGIN_MM
+        if not lo <= v <= hi:
+            return f"{v:g} mm is outside the {layer} cylinder's range [{lo:g}, {hi:g}] mm"
+    elif column == "payload_kg":
+        if not 0.0 <= v <= MAX_PAYLOAD_KG:
+            return f"{v:g} kg is outside [0, {MAX_PAYLOAD_KG:g}] kg"
+    else:
+        a = ANGLE_LIMIT_RAD + math.radians(ROW_ANGLE_MARGIN_DEG)
+        if abs(v) > a:
+            return (f"{v:g} rad ({math.degrees(v):.4g} deg) is beyond the working range ±5 deg "
+                    f"(+ {ROW_ANGLE_MARGIN_DEG:g} deg margin)")
+    return None
 
 
 def load_identification_csv(path) -> IdentificationData:
     path = Path(path)
     try:
+        size = path.stat().st_size
+        if size > MAX_CSV_BYTES:
+            raise DataError(f"{path}: {size} bytes; identification data are at most {MAX_CSV_BYTES >> 20} MiB")
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise DataError(f"{path}: cannot read as UTF-8 text: {exc}") from None
@@ -36,6 +80,11 @@ def load_identification_csv(path) -> IdentificationData:
         header = [h.strip() for h in next(reader)]
     except StopIteration:
         raise DataError(f"{path}: empty file, expected a header with columns {', '.join(COLUMNS)}") from None
+    except csv.Error as exc:
+        raise DataError(f"{path}: row 1: {exc}") from None
+    dupes = sorted({h for h in header if header.count(h) > 1})
+    if dupes:
+        raise DataError(f"{path}: row 1: column(s) {', '.join(repr(d[:40]) for d in dupes)} given more than once")
     missing = [c for c in COLUMNS if c not in header]
     if missing:
         raise DataError(f"{path}: row 1: missing column(s) {', '.join(missing)}")
@@ -44,14 +93,17 @@ def load_identification_csv(path) -> IdentificationData:
     if has_payload:
         idx["payload_kg"] = header.index("payload_kg")
     values = {c: [] for c in COLUMNS + ("payload_kg",)}
-    for rowno, row in enumerate(reader, start=2):
+    rows = _rows(reader, path)
+    for rowno, row in rows:
+        if rowno - 1 > MAX_ROWS:
+            raise DataError(f"{path}: row {rowno}: more than {MAX_ROWS} data rows")
         if not row or all(not c.strip() for c in row):
             continue
         if len(row) != len(header):
             raise DataError(f"{path}: row {rowno}: {len(row)} cells, header has {len(header)}")
         layer = row[idx["layer"]].strip()
         if layer not in LAYER_CODES:
-            raise DataError(f"{path}: row {rowno}, column layer: unknown layer {layer!r} (expected pitch or roll)")
+            raise DataError(f"{path}: row {rowno}, column layer: unknown layer {_short(layer)} (expected pitch or roll)")
         values["layer"].append(layer)
         values["step"].append(row[idx["step"]].strip())
         for c in FLOAT_COLUMNS + (("payload_kg",) if has_payload else ()):
@@ -59,16 +111,32 @@ def load_identification_csv(path) -> IdentificationData:
             try:
                 v = float(cell)
             except ValueError:
-                raise DataError(f"{path}: row {rowno}, column {c}: {cell!r} is not a number") from None
+                raise DataError(f"{path}: row {rowno}, column {c}: {_short(cell)} is not a number") from None
             if not math.isfinite(v):
-                raise DataError(f"{path}: row {rowno}, column {c}: {cell!r} is not a finite number")
-            if c == "payload_kg" and v < 0:
-                raise DataError(f"{path}: row {rowno}, column payload_kg: {cell!r} is negative")
+                raise DataError(f"{path}: row {rowno}, column {c}: {_short(cell)} is not a finite number")
+            if (msg := _row_problem(layer, c, v)):
+                raise DataError(f"{path}: row {rowno}, column {c}: {msg} (not a pose of the table)")
             values[c].append(v)
     if not values["layer"]:
         raise DataError(f"{path}: no data rows")
     return IdentificationData(np.array(values["layer"]), *(np.array(values[c]) for c in FLOAT_COLUMNS),
                               payload_kg=np.array(values["payload_kg"]) if has_payload else None)
+
+
+def _short(cell: str) -> str:
+    return repr(cell) if len(cell) <= 40 else repr(cell[:37]) + f"... ({len(cell)} characters)"
+
+
+def _rows(reader, path):
+    """(row number, cells) of a csv reader, its errors (a field over the csv module's limit) as DataError."""
+    while True:
+        try:
+            row = next(reader)
+        except StopIteration:
+            return
+        except csv.Error as exc:
+            raise DataError(f"{path}: row {reader.line_num}: {exc}") from None
+        yield reader.line_num, row
 
 
 def write_identification_csv(path, data: IdentificationData) -> None:

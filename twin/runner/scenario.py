@@ -13,11 +13,128 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..core.geometry import ANGLE_LIMIT_RAD, PlantParams
+from ..core.geometry import ANGLE_LIMIT_RAD, G_M_PER_S2, PlantParams
 
 KINDS = ("identification", "uniform_design", "trajectory", "campaign")
 CONTROLLERS = {"linear": 0, "nominal": 1, "compensated": 2, "extended": 3, "load_aware": 4}
 ANGLE_LIMIT_DEG = math.degrees(ANGLE_LIMIT_RAD)
+
+
+#: FMU Integer parameters are 32-bit signed (FMI 2.0 fmi2Integer): seeds are 0 … 2^31 − 1.
+INT32_MAX = 2**31 - 1
+#: Scenario files larger than this are refused before parsing [bytes].
+MAX_FILE_BYTES = 1 << 20
+#: Longest string value (description, --set value) [characters].
+MAX_STRING_CHARS = 4096
+#: Simulated steps per move (``run.max_move_s / run.step_s``) and per trajectory (its end time / step_s).
+MAX_MOVE_STEPS = 1_000_000
+MAX_TRAJECTORY_STEPS = 10_000_000
+#: Support deflection under the largest payload of a scenario may not exceed this [mm] (the mechanism's
+#: radius stays defined; the contour errors are bounded the same way).
+MAX_DEFLECTION_MM = 5.0
+
+
+@dataclass(frozen=True)
+class Limit:
+    """A documented bound of one number: ``lo`` … ``hi`` (``lo`` itself excluded when ``lo_open``)."""
+
+    lo: float
+    hi: float
+    unit: str = ""
+    why: str = ""
+    lo_open: bool = False
+
+    def text(self) -> str:
+        u = f" {self.unit}" if self.unit else ""
+        return f"{'(' if self.lo_open else '['}{self.lo:g}, {self.hi:g}]{u}"
+
+    def problem(self, value) -> str | None:
+        """None when ``value`` is a finite number within the bound, else the message."""
+        if isinstance(value, float) and not math.isfinite(value):
+            return f"must be finite, got {value!r}"
+        ok = (value > self.lo if self.lo_open else value >= self.lo) and value <= self.hi
+        return None if ok else f"must be within {self.text()}, got {show(value)}"
+
+
+def show(value, width: int = 40) -> str:
+    """repr() of a user value, shortened (an integer of 5000 digits must not flood the message)."""
+    if isinstance(value, int) and not isinstance(value, bool) and abs(value) > 10**18:
+        return f"an integer of {len(str(abs(value))) if abs(value) < 10**4000 else 'over 4000'} digits"
+    text = repr(value)
+    return text if len(text) <= width else text[:width - 3] + "..."
+
+
+_MM5 = Limit(-5.0, 5.0, "mm", "contour error of one side; the mechanism stays defined")
+_DR = Limit(-10.0, 10.0, "mm", "a side difference (two contour errors)")
+_L = Limit(50.0, 1000.0, "mm", "groove spacing (Table 1: 132.4 / 250.9)")
+_SEED = Limit(0, INT32_MAX, "", "FMU Integer (32-bit signed)")
+_PAYLOAD = Limit(0.0, 5000.0, "kg", "2x the rated 2500 kg")
+
+#: Every number a user can give, in one table: "section.key" (scenario), "--option" of a command (CLI),
+#: "identify: column" (CSV rows). README "Limits" is generated from it (a test compares).
+LIMITS = {
+    "run.step_s": Limit(1e-5, 0.01, "s", "master step"),
+    "run.seed": _SEED,
+    "run.max_move_s": Limit(0.0, 60.0, "s", f"also max_move_s/step_s <= {MAX_MOVE_STEPS:g} steps", lo_open=True),
+    "run.settle_velocity_mm_s": Limit(0.0, 100.0, "mm/s", "", lo_open=True),
+    "run.settle_dwell_s": Limit(0.0, 10.0, "s", "and < max_move_s", lo_open=True),
+    "run.read_window_s": Limit(0.0, 10.0, "s", "", lo_open=True),
+    "run.hold_s": Limit(0.0, 3600.0, "s", "trajectory end (last point + max(hold_s, 0.5)) <= 3600 s"),
+    "run.pair_divergence_mm": Limit(0.0, 100.0, "mm", "", lo_open=True),
+    "plant.delta_pitch_side1_mm": _MM5, "plant.delta_pitch_side2_mm": _MM5,
+    "plant.delta_roll_side1_mm": _MM5, "plant.delta_roll_side2_mm": _MM5,
+    "plant.L4_mm": _L, "plant.L5_mm": _L,
+    "plant.contact_stiffness_N_per_mm": Limit(1e3, 1e9, "N/mm",
+                                              f"and the deflection at the largest payload <= {MAX_DEFLECTION_MM:g} mm"),
+    "plant.pulleys_per_side": Limit(1, 16, "", "FMU Integer"),
+    "plant.incl_bias_pitch_deg": Limit(-2.0, 2.0, "deg"), "plant.incl_bias_roll_deg": Limit(-2.0, 2.0, "deg"),
+    "plant.incl_noise_deg": Limit(0.0, 0.5, "deg"),
+    "plant.incl_quantum_deg": Limit(0.0, 0.1, "deg", "below the 0.2 deg per mm of stroke the stuck detection uses"),
+    "plant.seed": _SEED,
+    "controller.delta_r4_mm": _DR, "controller.delta_r5_mm": _DR,
+    "controller.offset_stroke4_mm": Limit(-10.0, 10.0, "mm"), "controller.offset_stroke5_mm": Limit(-10.0, 10.0, "mm"),
+    "controller.mean_delta4_mm": _MM5, "controller.mean_delta5_mm": _MM5,
+    "controller.compliance_mm_per_kg": Limit(0.0, 2e-3, "mm/kg", "5 mm at the rated load"),
+    "load.payload_kg": _PAYLOAD,
+    "experiment.step_deg": Limit(0.0, 5.0, "deg", "and max_deg/step_deg <= 100", lo_open=True),
+    "experiment.max_deg": Limit(0.0, 5.0, "deg", "working range", lo_open=True),
+    "experiment.runs": Limit(2, 200, "", "uniform design U_runs(runs^2)"),
+    "experiment.payloads_kg": _PAYLOAD,
+    "experiment.payloads_kg count": Limit(1, 10, "entries"),
+    "experiment.controllers count": Limit(1, 5, "entries", "each at most once"),
+    "experiment.layers count": Limit(1, 2, "entries", "each at most once"),
+    "experiment.points count": Limit(1, 10000, "points"),
+    "experiment.points time": Limit(0.0, 3600.0, "s", "strictly increasing, at least step_s apart; "
+                                    f"end/step_s <= {MAX_TRAJECTORY_STEPS:g} steps"),
+    "experiment.points angle": Limit(-5.0, 5.0, "deg", "working range"),
+    "faults count": Limit(0, 100, "entries"),
+    "faults.time_s": Limit(0.0, 3600.0, "s"),
+    "faults.value sensor_drift": Limit(-100.0, 100.0, "mm/s"),
+    "faults.value supply_loss": Limit(0.0, 1.0, "", "fraction of the supply pressure left"),
+    "faults.value leakage": Limit(0.0, 1e-9, "m³/(s·Pa)", "negative leakage would create oil"),
+    "faults.value end_stop": Limit(-200.0, 200.0, "mm"),
+    "scenario file size": Limit(0, MAX_FILE_BYTES, "bytes"),
+    "string values": Limit(0, MAX_STRING_CHARS, "characters"),
+    "analyze --stroke-step": Limit(0.05, 5.0, "mm", "grid <= ~1000 strokes per layer"),
+    "analyze --bound": Limit(0.0, 100.0, "%", "", lo_open=True),
+    "analyze --mc-tables": Limit(1, 100000, "tables"),
+    "analyze --seed": _SEED,
+    "design --runs": Limit(2, 1000, "runs", "2 s at 1000"),
+    "design --factors": Limit(1, 10, "factors"),
+    "identify --L4": _L, "identify --L5": _L,
+    "sweep --samples": Limit(1, 10000, "tables per class"),
+    "sweep --workers": Limit(1, 256, "processes"),
+}
+
+
+def limits_markdown() -> str:
+    """The README "Limits" table (generated from ``LIMITS`` and the identification row bounds)."""
+    from .data import row_limits_text
+
+    rows = ["| value | allowed | note |", "|---|---|---|"]
+    rows += [f"| `{k}` | {v.text()} | {v.why} |" for k, v in LIMITS.items()]
+    rows += [f"| `identify: {k}` | {text} | {why} |" for k, text, why in row_limits_text()]
+    return "\n".join(rows)
 
 
 class ScenarioError(ValueError):
@@ -37,6 +154,7 @@ class Field:
     default: object = None
     check: object = None
     doc: str = ""
+    items: tuple | None = None      # element types of a list
 
 
 def _positive(v):
@@ -55,40 +173,47 @@ def _controller(v):
     return None if v in CONTROLLERS else f"unknown controller {v!r}; one of {', '.join(CONTROLLERS)}"
 
 
+def _unique(v):
+    seen = set()
+    for x in v:
+        if x in seen:
+            return f"{x!r} is given twice"
+        seen.add(x)
+    return None
+
+
 def _controllers(v):
-    if not v:
-        return "needs at least one controller"
     for c in v:
         if (msg := _controller(c)):
             return msg
-    return None
+    return _unique(v)
 
 
 def _layers(v):
-    if not v or any(x not in ("pitch", "roll") for x in v):
+    if any(x not in ("pitch", "roll") for x in v):
         return "must be a non-empty list of 'pitch' and/or 'roll'"
-    return None
-
-
-def _payloads(v):
-    if not v or any(not isinstance(x, (int, float)) or isinstance(x, bool) or x < 0 for x in v):
-        return "must be a non-empty list of masses >= 0 kg"
-    return None
+    return _unique(v)
 
 
 def _points(v):
-    last = -1.0
+    """Shape, finiteness, bounds and order of trajectory points [[time_s, pitch_deg, roll_deg], …]."""
+    t_lim = LIMITS["experiment.points time"]
+    last = None
     for i, p in enumerate(v):
         if not (isinstance(p, list) and len(p) == 3 and all(isinstance(x, (int, float)) and not isinstance(x, bool)
                                                              for x in p)):
-            return f"point {i + 1} must be [time_s, pitch_deg, roll_deg]"
-        if p[0] < last:
-            return f"point {i + 1}: times must not decrease"
+            return f"point {i + 1} must be [time_s, pitch_deg, roll_deg] (three numbers), got {show(p)}"
+        if (msg := t_lim.problem(p[0])):
+            return f"point {i + 1}: time {msg}"
+        if last is not None and not p[0] > last:
+            return f"point {i + 1}: times must increase ({show(p[0])} s after {show(last)} s)"
         last = p[0]
         for a in p[1:]:
+            if isinstance(a, float) and not math.isfinite(a):
+                return f"point {i + 1}: angle must be finite, got {a!r}"
             if (msg := _angle(a)):
                 return f"point {i + 1}: {msg}"
-    return None if v else "needs at least one point"
+    return None
 
 
 NUM = (int, float)
@@ -130,13 +255,13 @@ SCHEMA = {
     },
     "load": {"payload_kg": Field(NUM, 0.0, _non_negative)},
     "experiment": {
-        "layers": Field((list,), ["pitch", "roll"], _layers),
+        "layers": Field((list,), ["pitch", "roll"], _layers, items=(str,)),
         "step_deg": Field(NUM, 1.0, _positive),
         "max_deg": Field(NUM, 5.0, lambda v: _positive(v) or _angle(v)),
         "runs": Field((int,), 13, lambda v: None if 2 <= v <= 200 else "must be within [2, 200]"),
-        "payloads_kg": Field((list,), [0.0, 2500.0], _payloads),
-        "controllers": Field((list,), ["linear", "compensated"], _controllers),
-        "points": Field((list,), [], None),
+        "payloads_kg": Field((list,), [0.0, 2500.0], None, items=NUM),
+        "controllers": Field((list,), ["linear", "compensated"], _controllers, items=(str,)),
+        "points": Field((list,), [], _points, items=(list,)),
     },
 }
 
@@ -203,6 +328,10 @@ def _line_of(text: str, section: str, key: str | None) -> int | None:
         if current == section and key is not None:
             if re.match(rf'^["\']?{re.escape(key)}["\']?\s*=', s):
                 return i
+    if key is not None and header_line is None:  # dotted keys (run.seed = 1) or inline tables (run = {seed = 1})
+        for i, raw in enumerate(lines, start=1):
+            if re.search(rf'(^|[.{{,\s])["\']?{re.escape(key)}["\']?\s*=', raw):
+                return i
     return header_line
 
 
@@ -220,27 +349,63 @@ def _type_name(types) -> str:
     return {str: "a string", int: "an integer", list: "a list", bool: "true/false"}.get(types[0], str(types))
 
 
-def _check_value(source, text, section, key, value, spec: Field, line=None):
-    full = f"{section}.{key}" if section else key
+def _check_value(source, text, section, key, value, spec: Field, line=None, name=None):
+    """Type, finiteness, ``LIMITS`` bound (of the value, or of each entry and the count of a list) and the
+    field's own check; returns the value (numbers of NUM fields as float)."""
+    full = name or (f"{section}.{key}" if section else key)
     line = line if line is not None else _line_of(text, section, key)
+
+    def fail(msg):
+        raise ScenarioError(source, full, line or None, msg)
+
     if not _type_ok(value, spec.types):
-        raise ScenarioError(source, full, line, f"must be {_type_name(spec.types)}, got {value!r}")
+        fail(f"must be {_type_name(spec.types)}, got {show(value)}")
     if isinstance(value, float) and not math.isfinite(value):
-        raise ScenarioError(source, full, line, f"must be finite, got {value!r}")
+        fail(f"must be finite, got {value!r}")
+    if isinstance(value, str) and len(value) > MAX_STRING_CHARS:
+        fail(f"at most {MAX_STRING_CHARS} characters, got {len(value)}")
+    limit = LIMITS.get(f"{section}.{key}")
+    if isinstance(value, list):
+        count = LIMITS.get(f"{section}.{key} count")
+        if count is not None and (msg := count.problem(len(value))):
+            fail(f"number of entries {msg}")
+        if not value and spec.items is not None:
+            fail("needs at least one entry")
+        if spec.items is not None:
+            for i, x in enumerate(value):
+                if not _type_ok(x, spec.items):
+                    fail(f"entry {i + 1} must be {_type_name(spec.items)}, got {show(x)}")
+                if isinstance(x, float) and not math.isfinite(x):
+                    fail(f"entry {i + 1} must be finite, got {x!r}")
+                if spec.items == NUM and limit is not None and (msg := limit.problem(x)):
+                    fail(f"entry {i + 1} {msg}")
+    elif limit is not None and isinstance(value, (int, float)) and (msg := limit.problem(value)):
+        fail(msg)
     if spec.check is not None and (msg := spec.check(value)):
-        raise ScenarioError(source, full, line, msg)
-    return float(value) if spec.types == NUM else value
+        fail(msg)
+    if spec.types == NUM:
+        try:
+            return float(value)
+        except OverflowError:
+            fail(f"too large for a float, got {show(value)}")
+    if spec.items == NUM:
+        return [float(x) for x in value]
+    return value
 
 
 def parse_scenario(text: str, source: str = "<string>", overrides: list[str] | None = None) -> Scenario:
     """Parse and validate scenario TOML text; apply ``--set section.key=value`` overrides."""
+    if len(text) > MAX_FILE_BYTES:
+        raise ScenarioError(source, "", None, f"{len(text)} characters; a scenario is at most {MAX_FILE_BYTES} bytes")
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         m = re.search(r"line (\d+)", str(exc))
         raise ScenarioError(source, "", int(m.group(1)) if m else None, f"not valid TOML: {exc}") from None
+    except RecursionError:
+        raise ScenarioError(source, "", None, "not valid TOML: nested too deeply") from None
     except (UnicodeDecodeError, ValueError) as exc:
-        raise ScenarioError(source, "", None, f"not valid TOML: {exc}") from None
+        raise ScenarioError(source, "", None, f"not valid TOML: {show(str(exc), 200)}") from None
     faults = data.pop("faults", [])
     if not isinstance(faults, list) or not all(isinstance(f, dict) for f in faults):
         raise ScenarioError(source, "faults", _fault_line(text, 0, None), "must be [[faults]] tables")
@@ -266,13 +431,13 @@ def parse_scenario(text: str, source: str = "<string>", overrides: list[str] | N
             if key not in fields_:
                 raise ScenarioError(source, f"{section}.{key}" if section else key, _line_of(text, section, key),
                                     f"unknown key in [{section}]; known: {', '.join(fields_)}")
+            if section == "experiment" and key not in EXPERIMENT_KEYS[(kind := out[""]["kind"])]:
+                raise ScenarioError(source, f"experiment.{key}", _line_of(text, "experiment", key),
+                                    f"not used by kind {kind!r} (it uses: {', '.join(sorted(EXPERIMENT_KEYS[kind]))})")
             out[section][key] = _check_value(source, text, section, key, value, fields_[key])
     kind = out[""]["kind"]
-    for key in out["experiment"]:
-        if key not in EXPERIMENT_KEYS[kind]:
-            raise ScenarioError(source, f"experiment.{key}", _line_of(text, "experiment", key),
-                                f"not used by kind {kind!r} (it uses: {', '.join(sorted(EXPERIMENT_KEYS[kind]))})")
     applied = []
+    overridden = set()
     for item in overrides or []:
         section, key, value = _parse_override(item)
         fields_ = SCHEMA.get(section)
@@ -285,6 +450,7 @@ def parse_scenario(text: str, source: str = "<string>", overrides: list[str] | N
             raise ScenarioError("--set", f"{section}.{key}", None, f"not used by kind {kind!r}")
         out[section][key] = _check_value("--set", "", section, key, value, fields_[key], line=0)
         applied.append(f"{section}.{key}={value!r}")
+        overridden.add(f"{section}.{key}")
     # defaults
     for section, fields_ in SCHEMA.items():
         for key, spec in fields_.items():
@@ -300,32 +466,73 @@ def parse_scenario(text: str, source: str = "<string>", overrides: list[str] | N
                 raise ScenarioError(source, f"faults[{k}].{key}", _fault_line(text, k, key),
                                     f"unknown key; known: {', '.join(FAULT_FIELDS)}")
             item[key] = _check_value(source, text, "faults", key, value, FAULT_FIELDS[key],
-                                     line=_fault_line(text, k, key))
+                                     line=_fault_line(text, k, key), name=f"faults[{k}].{key}")
         for key in ("time_s", "instance", "kind"):
             if key not in item:
                 raise ScenarioError(source, f"faults[{k}].{key}", _fault_line(text, k, None), "missing value (required)")
-        from .faults import check_fault
+        from .faults import KINDS, check_fault
 
         if (msg := check_fault(item)):
             raise ScenarioError(source, f"faults[{k}].kind", _fault_line(text, k, "kind"), msg)
+        if "value" in item:
+            where = (source, f"faults[{k}].value", _fault_line(text, k, "value"))
+            if KINDS[item["kind"]][2] is not None:
+                raise ScenarioError(*where, f"fault {item['kind']} takes no value")
+            if (msg := LIMITS[f"faults.value {item['kind']}"].problem(item["value"])):
+                raise ScenarioError(*where, msg)
         checked_faults.append(item)
-    e = out["experiment"]
-    if "step_deg" in e and "max_deg" in e and e["max_deg"] / e["step_deg"] > 100:
-        raise ScenarioError(source, "experiment.step_deg", _line_of(text, "experiment", "step_deg"),
-                            f"{e['step_deg']} deg gives more than 100 steps up to {e['max_deg']} deg")
-    if len(e.get("points", [])) > 10000:
-        raise ScenarioError(source, "experiment.points", _line_of(text, "experiment", "points"),
-                            "at most 10000 points")
-    if len(checked_faults) > 100:
+    if len(checked_faults) > LIMITS["faults count"].hi:
         raise ScenarioError(source, "faults", _fault_line(text, 100, None), "at most 100 faults")
-    if kind == "trajectory" and (msg := _points(out["experiment"]["points"])):
-        raise ScenarioError(source, "experiment.points", _line_of(text, "experiment", "points"), msg)
+    _check_together(out, kind, source, text, overridden)
     try:
         PlantParams(**out["plant"])
     except ValueError as exc:
         raise ScenarioError(source, "plant", _line_of(text, "plant", None), str(exc)) from None
     return Scenario(out[""]["name"], kind, out[""].get("description", ""), out["run"], out["plant"],
                     out["controller"], out["load"], out["experiment"], checked_faults, source, text, applied)
+
+
+def _check_together(out: dict, kind: str, source: str, text: str, overridden: set) -> None:
+    """Bounds that involve several values (each one alone is within its LIMITS entry)."""
+
+    def fail(section, key, msg):
+        if f"{section}.{key}" in overridden:
+            raise ScenarioError("--set", f"{section}.{key}", None, msg)
+        raise ScenarioError(source, f"{section}.{key}", _line_of(text, section, key), msg)
+
+    run, e, plant = out["run"], out["experiment"], out["plant"]
+    steps = run["max_move_s"] / run["step_s"]
+    if steps > MAX_MOVE_STEPS:
+        fail("run", "max_move_s", f"{run['max_move_s']:g} s at step_s {run['step_s']:g} s is {steps:.3g} steps; "
+             f"at most {MAX_MOVE_STEPS} per move")
+    if run["settle_dwell_s"] >= run["max_move_s"]:
+        fail("run", "settle_dwell_s", f"{run['settle_dwell_s']:g} s must be shorter than run.max_move_s "
+             f"({run['max_move_s']:g} s), or no move could settle")
+    if "step_deg" in e and "max_deg" in e and e["max_deg"] / e["step_deg"] > 100:
+        fail("experiment", "step_deg", f"{e['step_deg']} deg gives more than 100 steps up to {e['max_deg']} deg")
+    payloads = [out["load"]["payload_kg"], *e.get("payloads_kg", [])]
+    deflection = max(payloads) * G_M_PER_S2 / (2.0 * plant["pulleys_per_side"]) / plant["contact_stiffness_N_per_mm"]
+    if deflection > MAX_DEFLECTION_MM:
+        fail("plant", "contact_stiffness_N_per_mm",
+             f"{plant['contact_stiffness_N_per_mm']:g} N/mm deflects {deflection:.3g} mm under {max(payloads):g} kg "
+             f"on {plant['pulleys_per_side']} pulley(s) per side; at most {MAX_DEFLECTION_MM:g} mm")
+    if kind == "trajectory":
+        points = e["points"]
+        if not points:
+            fail("experiment", "points", "a trajectory needs at least one point")
+        gaps = [b[0] - a[0] for a, b in zip(points, points[1:])]
+        if gaps and min(gaps) < run["step_s"] - 1e-12:
+            i = gaps.index(min(gaps))
+            fail("experiment", "points", f"point {i + 2}: {gaps[i]:g} s after point {i + 1}, less than one step "
+                 f"(run.step_s = {run['step_s']:g} s): nothing would be simulated for it")
+        end = points[-1][0] + max(run["hold_s"], 0.5)
+        t_max = LIMITS["experiment.points time"].hi
+        if end > t_max:
+            section, key = ("run", "hold_s") if run["hold_s"] > 0.5 else ("experiment", "points")
+            fail(section, key, f"the trajectory ends at {end:g} s (last point + max(hold_s, 0.5 s)); at most {t_max:g} s")
+        if end / run["step_s"] > MAX_TRAJECTORY_STEPS:
+            fail("run", "step_s", f"the trajectory is {end / run['step_s']:.3g} steps of {run['step_s']:g} s; "
+                 f"at most {MAX_TRAJECTORY_STEPS:g}")
 
 
 def _fault_line(text: str, index: int, key: str | None) -> int | None:
@@ -359,16 +566,25 @@ def _parse_override(item: str):
     parts = path.strip().split(".")
     if len(parts) != 2 or not all(parts):
         raise ScenarioError("--set", path, None, "expected section.key=value (e.g. plant.delta_pitch_side2_mm=-0.3)")
+    if len(raw) > MAX_STRING_CHARS:
+        raise ScenarioError("--set", path, None, f"value of {len(raw)} characters; at most {MAX_STRING_CHARS}")
     try:
         value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw.strip()  # a bare word such as compensated
+    except RecursionError:
+        raise ScenarioError("--set", path, None, "value nested too deeply") from None
+    except ValueError as exc:  # e.g. an integer of more than 4300 digits
+        raise ScenarioError("--set", path, None, f"not a value: {show(str(exc), 200)}") from None
     return parts[0], parts[1], value
 
 
 def load_scenario(path, overrides: list[str] | None = None) -> Scenario:
     path = Path(path)
     try:
+        if path.is_file() and path.stat().st_size > MAX_FILE_BYTES:
+            raise ScenarioError(str(path), "", None, f"{path.stat().st_size} bytes; a scenario is at most "
+                                f"{MAX_FILE_BYTES} bytes")
         raw = path.read_bytes()
     except OSError as exc:
         raise ScenarioError(str(path), "", None, f"cannot read: {exc.strerror or exc}") from None
