@@ -274,6 +274,24 @@ def cmd_bench(args) -> int:
     return EXIT_OK
 
 
+def _bounded(option: str, kind=float):
+    """argparse type: a number within ``LIMITS[option]`` (finite; bounds in README "Limits"), else exit 2 naming
+    the option."""
+    from .runner.scenario import LIMITS
+
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            shown = repr(text) if len(text) <= 40 else repr(text[:37]) + "..."
+            raise argparse.ArgumentTypeError(f"{shown} is not {'an integer' if kind is int else 'a number'}") from None
+        if (msg := LIMITS[option].problem(value)):
+            raise argparse.ArgumentTypeError(msg)
+        return value
+
+    return parse
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .core.geometry import PITCH, ROLL
 
@@ -283,10 +301,10 @@ def build_parser() -> argparse.ArgumentParser:
     a = sub.add_parser("analyze", help="numerical analysis: heat maps, volatility, tolerance, Monte Carlo")
     a.add_argument("--out", default="logs/analysis", help="output folder (default logs/analysis)")
     a.add_argument("--json", action="store_true", help="print one JSON object")
-    a.add_argument("--stroke-step", type=float, default=1.0, help="stroke grid step [mm] (default 1)")
-    a.add_argument("--bound", type=float, default=0.26, help="|E| bound for the tolerance design [%%]")
-    a.add_argument("--mc-tables", type=int, default=2000, help="Monte Carlo tables per tolerance class")
-    a.add_argument("--seed", type=int, default=0)
+    a.add_argument("--stroke-step", type=_bounded("analyze --stroke-step"), default=1.0, help="stroke grid step [mm] (default 1)")
+    a.add_argument("--bound", type=_bounded("analyze --bound"), default=0.26, help="|E| bound for the tolerance design [%%]")
+    a.add_argument("--mc-tables", type=_bounded("analyze --mc-tables", int), default=2000, help="Monte Carlo tables per tolerance class")
+    a.add_argument("--seed", type=_bounded("analyze --seed", int), default=0)
     a.set_defaults(func=cmd_analyze)
 
     i = sub.add_parser("identify", help="fit Δr4, Δr5 from identification data (CSV or a run's MCAP log)")
@@ -298,13 +316,13 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--load", action="store_true",
                    help="also fit the support compliance (needs a payload_kg column with two or more payloads)")
     i.add_argument("--out", default=None, help="write identification.json, the model and residual plots here")
-    i.add_argument("--L4", type=float, default=PITCH.L_mm, help="pitch groove spacing [mm]")
-    i.add_argument("--L5", type=float, default=ROLL.L_mm, help="roll groove spacing [mm]")
+    i.add_argument("--L4", type=_bounded("identify --L4"), default=PITCH.L_mm, help="pitch groove spacing [mm]")
+    i.add_argument("--L5", type=_bounded("identify --L5"), default=ROLL.L_mm, help="roll groove spacing [mm]")
     i.set_defaults(func=cmd_identify)
 
     d = sub.add_parser("design", help="uniform design U_N(N^K) by good lattice points")
-    d.add_argument("--runs", type=int, default=13)
-    d.add_argument("--factors", type=int, default=2)
+    d.add_argument("--runs", type=_bounded("design --runs", int), default=13)
+    d.add_argument("--factors", type=_bounded("design --factors", int), default=2)
     d.add_argument("--json", action="store_true")
     d.set_defaults(func=cmd_design)
 
@@ -337,8 +355,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     sw = sub.add_parser("sweep", help="many manufactured tables, one campaign each, on Dask distributed")
     sw.add_argument("sweep", nargs="?", default=None, help="sweep TOML (default scenarios/sweep_tolerance.toml)")
-    sw.add_argument("--samples", type=int, default=None, help="tables per tolerance class")
-    sw.add_argument("--workers", type=int, default=None, help="local worker processes (default: one per core)")
+    sw.add_argument("--samples", type=_bounded("sweep --samples", int), default=None, help="tables per tolerance class")
+    sw.add_argument("--workers", type=_bounded("sweep --workers", int), default=None, help="local worker processes (default: one per core)")
     sw.add_argument("--scheduler", default=None, help="address of an existing Dask scheduler (tcp://host:8786)")
     sw.add_argument("--out", default="logs", help="output root (default logs)")
     sw.add_argument("--json", action="store_true")

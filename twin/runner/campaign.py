@@ -153,6 +153,8 @@ def run_trajectory(scenario: Scenario, ctx: RunContext) -> list[dict]:
             while m.time_s < t - 1e-12:
                 ctx.stop.check()
                 session.step_with_faults()
+                session.check_pairs()
+                session.watch_inclinometer()
             m.set_input("compensator", "target_pitch_rad", math.radians(p))
             m.set_input("compensator", "target_roll_rad", math.radians(r))
             m.emit("info", f"move start: target pitch {p:+.4f} deg, roll {r:+.4f} deg")
@@ -161,6 +163,7 @@ def run_trajectory(scenario: Scenario, ctx: RunContext) -> list[dict]:
                 ctx.stop.check()
                 session.step_with_faults()
                 session.check_pairs()
+                session.watch_inclinometer()
             out.append({"time_s": m.time_s, "target_pitch_deg": p, "target_roll_deg": r,
                         "pitch_deg": math.degrees(m.get("table", "pitch_rad")),
                         "roll_deg": math.degrees(m.get("table", "roll_rad")),

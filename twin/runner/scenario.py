@@ -46,7 +46,10 @@ class Limit:
 
     def text(self) -> str:
         u = f" {self.unit}" if self.unit else ""
-        return f"{'(' if self.lo_open else '['}{self.lo:g}, {self.hi:g}]{u}"
+        def fmt(x):
+            return str(x) if isinstance(x, int) else f"{x:g}"
+
+        return f"{'(' if self.lo_open else '['}{fmt(self.lo)}, {fmt(self.hi)}]{u}"
 
     def problem(self, value) -> str | None:
         """None when ``value`` is a finite number within the bound, else the message."""

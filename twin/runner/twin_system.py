@@ -180,6 +180,10 @@ class TwinSession:
         self._len = [m.index(c, "length_mm") for c in CYLINDERS]
         self.divergence_mm = float(run.get("pair_divergence_mm", 1.0))
         self._last_settled = None
+        ext = [self._ext[c] for c in CYLINDERS]
+        # inclinometer watch per layer: (reading index, extension indices, last reading, stroke range since then)
+        self._watch = [[self._meas[0], ext[0], ext[1], math.nan, 0.0, 0.0],
+                       [self._meas[1], ext[2], ext[3], math.nan, 0.0, 0.0]]
 
     def measured_strokes_mm(self) -> tuple[float, float]:
         v = self.master.values
@@ -206,6 +210,7 @@ class TwinSession:
             self._buf[k, 0] = values[i0]
             self._buf[k, 1] = values[i1]
             self.check_pairs()
+            self.watch_inclinometer()
             if self._detector.update(values):
                 settled = True
                 break
@@ -221,6 +226,36 @@ class TwinSession:
         else:
             m.emit("warning", f"not settled within {self.run['max_move_s']} s")
         return pose
+
+    #: A layer whose measured stroke moved over a range of more than this [mm] while its inclinometer reading
+    #: stayed exactly the same has a stuck inclinometer (1 mm ≈ 0.2°, above the largest allowed quantum 0.1°).
+    STUCK_STROKE_MM = 1.0
+
+    def watch_inclinometer(self) -> None:
+        """Per step: a NaN reading is a dropout; a reading unchanged while the layer's stroke (mean of its two
+        cylinders) moved over more than STUCK_STROKE_MM is stuck. Either emits an error and raises FaultDetected."""
+        v = self.master.values
+        for w in self._watch:
+            reading = v[w[0]]
+            if reading != reading:
+                self._incl_fault("inclinometer reading lost (NaN)", "move stopped")
+            s = 0.5 * (v[w[1]] + v[w[2]])
+            if reading != w[3]:
+                w[3], w[4], w[5] = reading, s, s
+            else:
+                if s < w[4]:
+                    w[4] = s
+                elif s > w[5]:
+                    w[5] = s
+                if w[5] - w[4] > self.STUCK_STROKE_MM:
+                    self._incl_fault(f"inclinometer stuck (strokes moved {w[5] - w[4]:.2f} mm, readings unchanged)",
+                                     "move stopped")
+
+    def _incl_fault(self, what: str, action: str) -> None:
+        m = self.master
+        msg = f"fault: {what} at t={m.time_offset_s + m.time_s:.3f} s; {action}"
+        m.emit("error", msg)
+        raise FaultDetected(msg)
 
     def step_with_faults(self) -> None:
         """One master step, first injecting every fault whose time has come."""
