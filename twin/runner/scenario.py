@@ -70,7 +70,7 @@ def show(value, width: int = 40) -> str:
 _MM5 = Limit(-5.0, 5.0, "mm", "contour error of one side; the mechanism stays defined")
 _DR = Limit(-10.0, 10.0, "mm", "a side difference (two contour errors)")
 _L = Limit(50.0, 1000.0, "mm", "groove spacing (Table 1: 132.4 / 250.9)")
-_SEED = Limit(0, INT32_MAX, "", "FMU Integer (32-bit signed)")
+_SEED = Limit(0, INT32_MAX, "", "a seed; FMU Integers are 32-bit signed")
 _PAYLOAD = Limit(0.0, 5000.0, "kg", "2x the rated 2500 kg")
 
 #: Every number a user can give, in one table: "section.key" (scenario), "--option" of a command (CLI),
@@ -122,7 +122,7 @@ LIMITS = {
     "analyze --bound": Limit(0.0, 100.0, "%", "", lo_open=True),
     "analyze --mc-tables": Limit(1, 100000, "tables"),
     "analyze --seed": _SEED,
-    "design --runs": Limit(2, 1000, "runs", "2 s at 1000"),
+    "design --runs": Limit(2, 1000, "runs", "the generator search grows with runs²"),
     "design --factors": Limit(1, 10, "factors"),
     "identify --L4": _L, "identify --L5": _L,
     "sweep --samples": Limit(1, 10000, "tables per class"),
