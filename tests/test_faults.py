@@ -79,3 +79,42 @@ def test_sigkill_leaves_a_recoverable_log(tmp_path):
     assert res["recovered"]["messages"] > 1000
     checks = {c.name: c.ok for c in verify(tmp_path / "rec.mcap")}
     assert checks["records"] and checks["summary"] and checks["sequence"] and checks["attachments"]
+
+
+TRAJECTORY = """name = "traj_{kind}"
+kind = "trajectory"
+[experiment]
+points = [[0.0, 2.0, 0.0], [1.0, -2.0, 1.0], [2.0, 0.0, 0.0]]
+[[faults]]
+time_s = 0.3
+instance = "table"
+kind = "{kind}"
+"""
+
+
+@pytest.mark.parametrize("kind, needle, before_s", [
+    ("incl_dropout", "inclinometer reading lost (NaN) at t=0.301 s", 0.31),
+    ("incl_stuck", "inclinometer stuck", 2.0),
+])
+def test_inclinometer_faults_are_detected_in_a_trajectory(tmp_path, kind, needle, before_s):
+    scen = tmp_path / "t.toml"
+    scen.write_text(TRAJECTORY.format(kind=kind))
+    proc = run_twin("run", scen, "--out", tmp_path / "out", "--json")
+    assert proc.returncode == 1, proc.stderr
+    res = json.loads(proc.stdout)
+    assert res["status"] == "fault" and needle in res["error"], res["error"]
+    t = float(res["error"].split("at t=")[1].split(" s")[0])
+    assert 0.3 <= t <= before_s
+    log = tmp_path / "out" / res["run_id"] / f"{res['run_id']}.mcap"
+    assert all(c.ok for c in verify(log))
+
+
+def test_healthy_noise_free_inclinometer_is_not_called_stuck(tmp_path):
+    """No noise and the coarsest quantum allowed: readings stay constant between quantum steps; a 0.1° step
+    table must still not be reported stuck."""
+    scen = tmp_path / "t.toml"
+    scen.write_text('name = "quiet"\nkind = "trajectory"\n[plant]\nincl_noise_deg = 0.0\nincl_quantum_deg = 0.1\n'
+                    '[experiment]\npoints = [[0.0, 0.1, 0.0], [0.6, 0.2, -0.1], [1.2, 0.3, -0.2], [1.8, -0.3, 0.3]]\n')
+    proc = run_twin("run", scen, "--out", tmp_path / "out", "--json", "--no-log")
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["status"] == "ok"
