@@ -195,6 +195,11 @@ TRAJ = 'name = "t"\nkind = "trajectory"\n'
      "ends at 4000 s"),
     (TRAJ + '[run]\nstep_s = 1e-5\n[experiment]\npoints = [[0, 1, 0], [1000, 1, 0]]\n', "run.step_s", 4, "steps"),
     (CAMPAIGN + 'description = "' + "x" * 5000 + '"\n', "description", 3, "at most 4096 characters"),
+    (CAMPAIGN + '[experiment]\nlayers = ["pitch"]\n', "experiment.layers", 4, "both layers"),
+    (CAMPAIGN + '[experiment]\nlayers = ["pitch", "pitch"]\n', "experiment.layers", 4, "given twice"),
+    ('name = "t"\nkind = "identification"\n[experiment]\nstep_deg = 3\nmax_deg = 2\n', "experiment.step_deg", 4,
+     "larger than experiment.max_deg"),
+    (CAMPAIGN + 'run = 5\n', "run", 3, "must be a [run] table"),
 ])
 def test_issue_examples_refused_at_load(text, key, line, needle):
     with pytest.raises(ScenarioError) as exc:

@@ -70,7 +70,7 @@ def load_identification_csv(path) -> IdentificationData:
         size = path.stat().st_size
         if size > MAX_CSV_BYTES:
             raise DataError(f"{path}: {size} bytes; identification data are at most {MAX_CSV_BYTES >> 20} MiB")
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")
     except (OSError, UnicodeDecodeError) as exc:
         raise DataError(f"{path}: cannot read as UTF-8 text: {exc}") from None
     if "\x00" in text:

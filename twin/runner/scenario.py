@@ -391,8 +391,6 @@ def _check_value(source, text, section, key, value, spec: Field, line=None, name
             return float(value)
         except OverflowError:
             fail(f"too large for a float, got {show(value)}")
-    if spec.items == NUM:
-        return [float(x) for x in value]
     return value
 
 
@@ -417,6 +415,9 @@ def parse_scenario(text: str, source: str = "<string>", overrides: list[str] | N
             if key not in SCHEMA or key == "":
                 raise ScenarioError(source, key, _line_of(text, key, None),
                                     f"unknown section [{key}]; known: {', '.join(s for s in SCHEMA if s)}")
+        elif key in SCHEMA:
+            raise ScenarioError(source, key, _line_of(text, "", key) or _line_of(text, key, None),
+                                f"must be a [{key}] table, got {show(value)}")
         elif key not in SCHEMA[""]:
             raise ScenarioError(source, key, _line_of(text, "", key),
                                 f"unknown key; known top-level keys: {', '.join(SCHEMA[''])}")
@@ -513,6 +514,11 @@ def _check_together(out: dict, kind: str, source: str, text: str, overridden: se
              f"({run['max_move_s']:g} s), or no move could settle")
     if "step_deg" in e and "max_deg" in e and e["max_deg"] / e["step_deg"] > 100:
         fail("experiment", "step_deg", f"{e['step_deg']} deg gives more than 100 steps up to {e['max_deg']} deg")
+    if "step_deg" in e and "max_deg" in e and e["step_deg"] > e["max_deg"] + 1e-9:
+        fail("experiment", "step_deg", f"{e['step_deg']:g} deg is larger than experiment.max_deg ({e['max_deg']:g} deg): "
+             "the protocol would hold every layer at 0 deg only")
+    if kind == "campaign" and sorted(e["layers"]) != ["pitch", "roll"]:
+        fail("experiment", "layers", "a campaign identifies both layers (its model fits Δr4 and Δr5 from both)")
     payloads = [out["load"]["payload_kg"], *e.get("payloads_kg", [])]
     deflection = max(payloads) * G_M_PER_S2 / (2.0 * plant["pulleys_per_side"]) / plant["contact_stiffness_N_per_mm"]
     if deflection > MAX_DEFLECTION_MM:
