@@ -166,6 +166,7 @@ TRAJ = 'name = "t"\nkind = "trajectory"\n'
     (CAMPAIGN + '[run]\nstep_s = 1e-5\nmax_move_s = 50\n', "run.max_move_s", 5, "steps"),
     (CAMPAIGN + '[run]\nsettle_dwell_s = 5\n', "run.settle_dwell_s", 4, "shorter than run.max_move_s"),
     (CAMPAIGN + '[run]\nseed = -1\n', "run.seed", 4, "within [0, 2147483647]"),
+    (CAMPAIGN + '[run]\nmax_move_s = 2e-5\nsettle_dwell_s = 1e-5\n', "run.settle_dwell_s", 5, "shorter than one step"),
     (CAMPAIGN + 'run.seed = -1\n', "run.seed", 3, "within [0, 2147483647]"),
     (CAMPAIGN + '[plant]\nseed = 4294967296\n', "plant.seed", 4, "within [0, 2147483647]"),
     (CAMPAIGN + '[plant]\nseed = 2147483648\n', "plant.seed", 4, "within [0, 2147483647]"),
@@ -284,6 +285,7 @@ def test_cli_numbers_are_bounded(option, text):
     (["analyze", "--stroke-step", "-1"], "--stroke-step: must be within"),
     (["analyze", "--bound", "nan"], "--bound: must be finite"),
     (["design", "--runs", "100000"], "--runs: must be within [2, 1000]"),
+    (["design", "--runs", "1000", "--factors", "3"], "the generator search would take 6e+10 operations"),
     (["identify", str(DATA / "identification_experiments.csv"), "--L5", "-50"], "--L5: must be within [50, 1000] mm"),
 ])
 def test_cli_number_examples(argv, needle):

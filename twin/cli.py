@@ -103,6 +103,14 @@ def cmd_design(args) -> int:
     from .core.geometry import ANGLE_LIMIT_RAD
     import numpy as np
 
+    from .core.design import search_work
+    from .runner.scenario import MAX_DESIGN_WORK
+
+    work = search_work(args.runs, args.factors)
+    if work > MAX_DESIGN_WORK:
+        raise BadInput(f"U_{args.runs}({args.runs}^{args.factors}): the generator search would take {work:.3g} "
+                       f"operations (candidates × runs² × factors), at most {MAX_DESIGN_WORK:g}; use fewer runs "
+                       f"or factors")
     try:
         d = uniform_design(args.runs, args.factors)
     except ValueError as exc:

@@ -47,6 +47,14 @@ def glp_levels(runs: int, generator) -> np.ndarray:
     return u
 
 
+def search_work(runs: int, factors: int) -> int:
+    """Work of the generator search ~ candidates × runs² × factors (one CD2 per candidate is O(n² k))."""
+    n_coprime = sum(1 for h in range(2, runs) if math.gcd(h, runs) == 1)
+    if factors - 1 > n_coprime:
+        return 0
+    return min(math.comb(n_coprime, factors - 1), MAX_GENERATORS) * runs * runs * factors
+
+
 def uniform_design(runs: int, factors: int = 2, seed: int = 0) -> UniformDesign:
     """U_runs(runs^factors) by good lattice points with minimum centred L2 discrepancy."""
     if runs < 2:

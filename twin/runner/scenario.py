@@ -32,6 +32,8 @@ MAX_TRAJECTORY_STEPS = 10_000_000
 #: Support deflection under the largest payload of a scenario may not exceed this [mm] (the mechanism's
 #: radius stays defined; the contour errors are bounded the same way).
 MAX_DEFLECTION_MM = 5.0
+#: Largest generator search of ``twin design`` (candidates × runs² × factors, candidates <= 20000; at most ~10 s).
+MAX_DESIGN_WORK = 1e9
 
 
 @dataclass(frozen=True)
@@ -80,7 +82,7 @@ LIMITS = {
     "run.seed": _SEED,
     "run.max_move_s": Limit(0.0, 60.0, "s", f"also max_move_s/step_s <= {MAX_MOVE_STEPS:g} steps", lo_open=True),
     "run.settle_velocity_mm_s": Limit(0.0, 100.0, "mm/s", "", lo_open=True),
-    "run.settle_dwell_s": Limit(0.0, 10.0, "s", "and < max_move_s", lo_open=True),
+    "run.settle_dwell_s": Limit(0.0, 10.0, "s", "and step_s <= settle_dwell_s < max_move_s", lo_open=True),
     "run.read_window_s": Limit(0.0, 10.0, "s", "", lo_open=True),
     "run.hold_s": Limit(0.0, 3600.0, "s", "trajectory end (last point + max(hold_s, 0.5)) <= 3600 s"),
     "run.pair_divergence_mm": Limit(0.0, 100.0, "mm", "", lo_open=True),
@@ -123,7 +125,8 @@ LIMITS = {
     "analyze --mc-tables": Limit(1, 100000, "tables"),
     "analyze --seed": _SEED,
     "design --runs": Limit(2, 1000, "runs", "the generator search grows with runs²"),
-    "design --factors": Limit(1, 10, "factors"),
+    "design --factors": Limit(1, 10, "factors", "and the generator search (candidates × runs² × factors) "
+                              f"<= {MAX_DESIGN_WORK:g} (at most ~10 s)"),
     "identify --L4": _L, "identify --L5": _L,
     "sweep --samples": Limit(1, 10000, "tables per class"),
     "sweep --workers": Limit(1, 256, "processes"),
@@ -509,6 +512,9 @@ def _check_together(out: dict, kind: str, source: str, text: str, overridden: se
     if steps > MAX_MOVE_STEPS:
         fail("run", "max_move_s", f"{run['max_move_s']:g} s at step_s {run['step_s']:g} s is {steps:.3g} steps; "
              f"at most {MAX_MOVE_STEPS} per move")
+    if run["settle_dwell_s"] < run["step_s"]:
+        fail("run", "settle_dwell_s", f"{run['settle_dwell_s']:g} s is shorter than one step (run.step_s = "
+             f"{run['step_s']:g} s)")
     if run["settle_dwell_s"] >= run["max_move_s"]:
         fail("run", "settle_dwell_s", f"{run['settle_dwell_s']:g} s must be shorter than run.max_move_s "
              f"({run['max_move_s']:g} s), or no move could settle")
