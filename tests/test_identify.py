@@ -98,3 +98,23 @@ def test_cli_identify_bad_input(paper_csv, tmp_path, mutate, needle):
     assert needle in proc.stderr and str(bad) in proc.stderr
     assert "Traceback" not in proc.stderr
     assert not out_dir.exists()
+
+
+def test_identify_refuses_fits_no_table_can_give(tmp_path):
+    """Δr far beyond ±10 mm, or residuals of tens of mm, mean the rows are not from this mechanism: exit 2."""
+    from twin.runner.identification import run_identify
+
+    with pytest.raises(ValueError, match=r"delta_r4_mm = \+15.*beyond ±10 mm"):
+        run_identify(synthetic(15.0, -0.65, 0.005, 1), 132.4, 250.9, False)
+    import csv
+
+    from conftest import DATA
+
+    rows = list(csv.reader((DATA / "identification_experiments.csv").read_text().splitlines()))
+    pitch = [r for r in rows[1:] if r[0] == "pitch"]
+    for r, s in zip(pitch, [r[6] for r in pitch][::-1]):   # strokes in reverse order: still in range, wrong
+        r[6] = s
+    p = tmp_path / "rev.csv"
+    p.write_text("\n".join(",".join(r) for r in rows) + "\n")
+    proc = run_twin("identify", p)
+    assert proc.returncode == 2 and "does not fit the pitch rows (RMS residual 28" in proc.stderr, proc.stderr

@@ -34,6 +34,35 @@ def fit_summary(res: FitResult) -> dict:
     return out
 
 
+#: A fit whose residuals in one layer have a larger RMS than this [mm] does not describe the rows (the largest
+#: inclinometer noise a scenario allows, 0.5°, is ~2.4 mm of stroke).
+MAX_RESIDUAL_RMS_MM = 5.0
+
+
+def check_plausible(res: FitResult) -> None:
+    """Refuse (ValueError) a fit no table of this design can give: estimates beyond the bounds a controller
+    accepts (README "Limits": |Δr| <= 10 mm, |δ̄| <= 5 mm, …) or a layer's RMS residual above MAX_RESIDUAL_RMS_MM;
+    either means the rows do not come from this mechanism."""
+    from .scenario import LIMITS
+
+    for layer in np.unique(res.layer):
+        r = res.residual_mm[res.layer == layer]
+        rms = float(np.sqrt(np.mean(r**2)))
+        if not rms <= MAX_RESIDUAL_RMS_MM:
+            raise ValueError(f"the {res.model} model does not fit the {layer} rows (RMS residual {rms:.3g} mm, more "
+                             f"than {MAX_RESIDUAL_RMS_MM:g} mm; R² {res.r2.get(str(layer), float('nan')):.3g}): the rows "
+                             "do not come from this table (check the columns, their units and the layer)")
+
+    for name, value in zip(res.names, res.beta):
+        limit = LIMITS.get(f"controller.{name}")
+        if limit is None:
+            continue
+        bound = max(abs(limit.lo), abs(limit.hi))
+        if not abs(value) <= bound:
+            raise ValueError(f"the {res.model} fit gives {name} = {value:+.4g}, beyond ±{bound:g} {limit.unit}: "
+                             "the rows do not come from this table (check the columns, their units and the layer)")
+
+
 def run_identify(data: IdentificationData, L4_mm: float, L5_mm: float, extended: bool,
                  out_dir: Path | None = None, mean_radius: bool = False, load: bool = False) -> dict:
     """Fit the plain model (and the extended / mean-radius / load ones when asked); write JSON, model text, plots.
@@ -50,12 +79,14 @@ def run_identify(data: IdentificationData, L4_mm: float, L5_mm: float, extended:
         data = IdentificationData(*(getattr(data, k)[keep] for k in ("layer", "target_pitch_rad", "target_roll_rad",
                                     "actual_pitch_rad", "actual_roll_rad", "stroke_mm", "payload_kg")))
     plain = fit(data, L4_mm, L5_mm, model="plain")
+    check_plausible(plain)
     result = fit_summary(plain)
     result["compensated_model"] = compensated_model_text(plain.beta, L4_mm, L5_mm)
     result["L_mm"] = {"L4": L4_mm, "L5": L5_mm}
     fits = [plain]
     if extended:
         ext = fit(data, L4_mm, L5_mm, model="extended")
+        check_plausible(ext)
         fits.append(ext)
         result["extended"] = fit_summary(ext)
         d_aic = ext.aic - plain.aic
@@ -67,6 +98,7 @@ def run_identify(data: IdentificationData, L4_mm: float, L5_mm: float, extended:
         }
     if mean_radius:
         rad = fit(data, L4_mm, L5_mm, model="radius")
+        check_plausible(rad)
         fits.append(rad)
         result["mean_radius"] = fit_summary(rad)
         result["mean_radius"]["aic_vs_plain"] = rad.aic - plain.aic
@@ -74,6 +106,7 @@ def run_identify(data: IdentificationData, L4_mm: float, L5_mm: float, extended:
         result["note"] = note
     if load:
         lf = fit(all_data, L4_mm, L5_mm, model="load")
+        check_plausible(lf)
         fits.append(lf)
         result["load"] = fit_summary(lf)
     if out_dir is not None:
