@@ -82,7 +82,7 @@ def load_identification_csv(path) -> IdentificationData:
         raise DataError(f"{path}: empty file, expected a header with columns {', '.join(COLUMNS)}") from None
     except csv.Error as exc:
         raise DataError(f"{path}: row 1: {exc}") from None
-    dupes = sorted({h for h in header if header.count(h) > 1})
+    dupes = sorted({h for h in header if h and header.count(h) > 1})
     if dupes:
         raise DataError(f"{path}: row 1: column(s) {', '.join(repr(d[:40]) for d in dupes)} given more than once")
     missing = [c for c in COLUMNS if c not in header]

@@ -172,11 +172,11 @@ def _non_negative(v):
 
 
 def _angle(v):
-    return None if abs(v) <= ANGLE_LIMIT_DEG + 1e-9 else f"{v} deg is beyond the ±{ANGLE_LIMIT_DEG:g} deg working range"
+    return None if abs(v) <= ANGLE_LIMIT_DEG + 1e-9 else f"{show(v)} deg is beyond the ±{ANGLE_LIMIT_DEG:g} deg working range"
 
 
 def _controller(v):
-    return None if v in CONTROLLERS else f"unknown controller {v!r}; one of {', '.join(CONTROLLERS)}"
+    return None if v in CONTROLLERS else f"unknown controller {show(v)}; one of {', '.join(CONTROLLERS)}"
 
 
 def _unique(v):
@@ -235,7 +235,7 @@ SCHEMA = {
         "name": Field((str,), None, lambda v: None if re.fullmatch(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}", v) else
                       "must be 1-64 characters of letters, digits, '_', '-', '.', not starting with '.' or '-'",
                       "scenario name (run ids start with it)"),
-        "kind": Field((str,), None, lambda v: None if v in KINDS else f"unknown kind {v!r}; one of {', '.join(KINDS)}"),
+        "kind": Field((str,), None, lambda v: None if v in KINDS else f"unknown kind {show(v)}; one of {', '.join(KINDS)}"),
         "description": Field((str,), ""),
     },
     "run": {
