@@ -74,7 +74,8 @@ def load_identification_csv(path) -> IdentificationData:
     except (OSError, UnicodeDecodeError) as exc:
         raise DataError(f"{path}: cannot read as UTF-8 text: {exc}") from None
     if "\x00" in text:
-        raise DataError(f"{path}: not a CSV text file (contains NUL bytes)")
+        raise DataError(f"{path}: row {text.count(chr(10), 0, text.index(chr(0))) + 1}: not a CSV text file "
+                        "(contains NUL bytes)")
     reader = csv.reader(text.splitlines())
     try:
         header = [h.strip() for h in next(reader)]
