@@ -211,14 +211,14 @@ def test_issue_examples_refused_at_load(text, key, line, needle):
 
 
 @pytest.mark.parametrize("text, needle", [
-    (CAMPAIGN + "x = " + "[" * 5000 + "]" * 5000 + "\n", "nested too deeply"),
-    (CAMPAIGN + "[plant]\nseed = " + "9" * 5000 + "\n", "not valid TOML"),
-    ("#" * (1 << 20) + "\n", "at most 1048576 bytes"),
+    (CAMPAIGN + "x = " + "[" * 5000 + "]" * 5000 + "\n", "h.toml:3: not valid TOML: nested too deeply"),
+    (CAMPAIGN + "[plant]\nseed = " + "9" * 5000 + "\n", "h.toml:4: not valid TOML: an integer of more than 4000"),
+    ("#" * (1 << 20) + "\n", "h.toml: 1048577 characters; a scenario is at most 1048576 bytes"),
 ])
 def test_deep_huge_and_long_files(text, needle):
-    with pytest.raises(ScenarioError, match=re.escape(needle)) as exc:
+    with pytest.raises(ScenarioError) as exc:
         parse_scenario(text, "h.toml")
-    assert str(exc.value).startswith("h.toml")
+    assert str(exc.value).startswith(needle), str(exc.value)
 
 
 @pytest.mark.parametrize("override, needle", [

@@ -407,8 +407,12 @@ def parse_scenario(text: str, source: str = "<string>", overrides: list[str] | N
         m = re.search(r"line (\d+)", str(exc))
         raise ScenarioError(source, "", int(m.group(1)) if m else None, f"not valid TOML: {exc}") from None
     except RecursionError:
-        raise ScenarioError(source, "", None, "not valid TOML: nested too deeply") from None
+        raise ScenarioError(source, "", _deep_line(text), "not valid TOML: nested too deeply") from None
     except (UnicodeDecodeError, ValueError) as exc:
+        m = re.search(r"\d{4000,}", text)
+        if m:
+            raise ScenarioError(source, "", text.count("\n", 0, m.start()) + 1,
+                                "not valid TOML: an integer of more than 4000 digits") from None
         raise ScenarioError(source, "", None, f"not valid TOML: {show(str(exc), 200)}") from None
     faults = data.pop("faults", [])
     if not isinstance(faults, list) or not all(isinstance(f, dict) for f in faults):
@@ -497,6 +501,17 @@ def parse_scenario(text: str, source: str = "<string>", overrides: list[str] | N
         raise ScenarioError(source, "plant", _line_of(text, "plant", None), str(exc)) from None
     return Scenario(out[""]["name"], kind, out[""].get("description", ""), out["run"], out["plant"],
                     out["controller"], out["load"], out["experiment"], checked_faults, source, text, applied)
+
+
+def _deep_line(text: str, depth_limit: int = 100) -> int | None:
+    """Line where brackets/braces first nest deeper than ``depth_limit`` (approximate: strings not skipped)."""
+    depth = 0
+    for i, line in enumerate(text.splitlines(), start=1):
+        for ch in line:
+            depth += 1 if ch in "[{" else -1 if ch in "]}" else 0
+            if depth > depth_limit:
+                return i
+    return None
 
 
 def _check_together(out: dict, kind: str, source: str, text: str, overridden: set) -> None:
