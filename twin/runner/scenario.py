@@ -2,7 +2,9 @@
 
 Every problem raises ``ScenarioError`` naming the file, the key (``section.key``) and the line of the key in
 the file (or ``--set`` for a command-line override). The schema is ``SCHEMA`` below; README "Scenarios"
-documents it for users.
+documents it for users. Every number a user can give (scenario keys, list entries, trajectory points, fault
+values, CLI options) has its bound in ``LIMITS``; bounds that involve several values are ``_check_together``.
+README "Reliability" → "Limits" is generated from ``LIMITS`` (``limits_markdown``).
 """
 from __future__ import annotations
 
