@@ -201,6 +201,10 @@ TRAJ = 'name = "t"\nkind = "trajectory"\n'
     ('name = "t"\nkind = "identification"\n[experiment]\nstep_deg = 3\nmax_deg = 2\n', "experiment.step_deg", 4,
      "larger than experiment.max_deg"),
     (CAMPAIGN + 'run = 5\n', "run", 3, "must be a [run] table"),
+    (CAMPAIGN + '[experiment]\ncontrollers = ["linear", "load_aware"]\npayloads_kg = [0]\n', "experiment.controllers",
+     4, "needs a payload > 0"),
+    (TRAJ + '[experiment]\npoints = [[0, 1, 0]]\n[[faults]]\ntime_s = 0.5\ninstance = "table"\nkind = "incl_stuck"\n',
+     "faults[0].time_s", 6, "would never start"),
 ])
 def test_issue_examples_refused_at_load(text, key, line, needle):
     with pytest.raises(ScenarioError) as exc:

@@ -497,6 +497,14 @@ def parse_scenario(text: str, source: str = "<string>", overrides: list[str] | N
     if len(checked_faults) > LIMITS["faults count"].hi:
         raise ScenarioError(source, "faults", _fault_line(text, 100, None), "at most 100 faults")
     _check_together(out, kind, source, text, overridden)
+    if kind == "trajectory" and out["experiment"]["points"]:
+        p = out["experiment"]["points"]
+        end = p[-1][0] + max(out["run"]["hold_s"], 0.5)
+        for k, f in enumerate(checked_faults):
+            if f["time_s"] >= end:
+                raise ScenarioError(source, f"faults[{k}].time_s", _fault_line(text, k, "time_s"),
+                                    f"{f['time_s']:g} s is not before the trajectory's end ({end:g} s): the fault "
+                                    "would never start")
     try:
         PlantParams(**out["plant"])
     except ValueError as exc:
@@ -540,6 +548,9 @@ def _check_together(out: dict, kind: str, source: str, text: str, overridden: se
     if "step_deg" in e and "max_deg" in e and e["step_deg"] > e["max_deg"] + 1e-9:
         fail("experiment", "step_deg", f"{e['step_deg']:g} deg is larger than experiment.max_deg ({e['max_deg']:g} deg): "
              "the protocol would hold every layer at 0 deg only")
+    if kind == "campaign" and "load_aware" in e["controllers"] and max(e["payloads_kg"]) <= 0:
+        fail("experiment", "controllers", "the load_aware controller needs a payload > 0 in experiment.payloads_kg "
+             "(its compliance is identified at the largest payload)")
     if kind == "campaign" and sorted(e["layers"]) != ["pitch", "roll"]:
         fail("experiment", "layers", "a campaign identifies both layers (its model fits Δr4 and Δr5 from both)")
     payloads = [out["load"]["payload_kg"], *e.get("payloads_kg", [])]
