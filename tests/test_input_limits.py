@@ -366,6 +366,13 @@ def _refused(tmp_path, rows, needle, *extra):
     return err
 
 
+def test_identify_refuses_unreadable_paths(tmp_path):
+    for path, needle in ((tmp_path / ("a" * 5000 + ".csv"), "cannot read: File name too long"),
+                         (tmp_path, "Is a directory")):
+        code, _, err = _identify(path)
+        assert code == 2 and needle in err, err
+
+
 def test_identify_refuses_impossible_rows(tmp_path):
     rows = _rows()
     rows[3][6] = "5000"

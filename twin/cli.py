@@ -81,7 +81,11 @@ def cmd_identify(args) -> int:
 def _load_identification(path: Path):
     from .runner.data import DataError, load_identification_csv
 
-    if not path.exists():
+    try:
+        exists = path.exists()
+    except OSError as exc:  # e.g. a file name too long
+        raise BadInput(f"{str(path)[:200]}: cannot read: {exc.strerror or exc}") from None
+    if not exists:
         raise BadInput(f"{path}: no such file")
     if path.suffix == ".mcap":
         from .runner.logdata import identification_from_mcap
