@@ -2,7 +2,8 @@
 
 Every generated case gives either success with every value inside its documented bound (``LIMITS``), or exit 2 /
 an error naming the file, key and line (``--set: key``, or the CSV row and column): never a traceback, never a
-silently wrong result. All cases here fail before any FMU is loaded.
+silently wrong result. All cases here but the last fail before any FMU is loaded; the last runs the
+real FMUs at a corner of the limits.
 """
 import contextlib
 import csv
@@ -416,3 +417,17 @@ def test_readme_limits_table_is_generated_from_the_code():
     readme = (ROOT / "README.md").read_text()
     assert limits_markdown() in readme
     assert readme.index("## Reliability") > readme.index("## Faults")
+
+
+def test_the_fmus_hold_the_extremes_the_limits_allow(tmp_path):
+    """A corner of README "Limits" runs on the real FMUs (the FMU Integer takes seed 2^31 − 1, the plant stays
+    defined at |δ| = 5 mm, L = 50 mm, the largest payload on the softest allowed support)."""
+    scen = tmp_path / "c.toml"
+    scen.write_text('name = "corner"\nkind = "trajectory"\n[run]\nstep_s = 0.01\nseed = 2147483647\n'
+                    '[plant]\nseed = 2147483647\ndelta_pitch_side1_mm = -5.0\ndelta_pitch_side2_mm = 5.0\n'
+                    'delta_roll_side2_mm = -5.0\nL4_mm = 50.0\nL5_mm = 1000.0\npulleys_per_side = 16\n'
+                    'contact_stiffness_N_per_mm = 1000.0\nincl_noise_deg = 0.5\nincl_bias_roll_deg = -2.0\n'
+                    '[load]\npayload_kg = 5000.0\n[experiment]\npoints = [[0.0, 2.0, -1.0], [1.0, -1.0, 2.0]]\n')
+    proc = run_twin("run", scen, "--out", tmp_path / "out", "--json", "--no-log")
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["status"] == "ok"
