@@ -118,3 +118,15 @@ def test_healthy_noise_free_inclinometer_is_not_called_stuck(tmp_path):
     proc = run_twin("run", scen, "--out", tmp_path / "out", "--json", "--no-log")
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout)["status"] == "ok"
+
+
+@pytest.mark.parametrize("kind, needle", [("incl_dropout", "inclinometer reading lost"),
+                                          ("incl_stuck", "inclinometer stuck")])
+def test_inclinometer_faults_are_detected_in_a_uniform_design(tmp_path, kind, needle):
+    scen = tmp_path / "u.toml"
+    scen.write_text(f'name = "u_{kind}"\nkind = "uniform_design"\n[experiment]\nruns = 3\npayloads_kg = [0]\n'
+                    f'controllers = ["linear"]\n[[faults]]\ntime_s = 0.5\ninstance = "table"\nkind = "{kind}"\n')
+    proc = run_twin("run", scen, "--out", tmp_path / "out", "--json", "--no-log")
+    assert proc.returncode == 1, proc.stderr
+    res = json.loads(proc.stdout)
+    assert res["status"] == "fault" and needle in res["error"], res["error"]
