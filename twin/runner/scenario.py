@@ -336,10 +336,14 @@ def _line_of(text: str, section: str, key: str | None) -> int | None:
         if current == section and key is not None:
             if re.match(rf'^["\']?{re.escape(key)}["\']?\s*=', s):
                 return i
-    if key is not None and header_line is None:  # dotted keys (run.seed = 1) or inline tables (run = {seed = 1})
-        for i, raw in enumerate(lines, start=1):
-            if re.search(rf'(^|[.{{,\s])["\']?{re.escape(key)}["\']?\s*=', raw):
-                return i
+    if key is not None and header_line is None and section:  # dotted keys (run.seed = 1), inline tables
+        k, sec = re.escape(key), re.escape(section)
+        for pattern in (rf'^\s*["\']?{sec}["\']?\s*\.\s*["\']?{k}["\']?\s*=',
+                        rf'^\s*["\']?{sec}["\']?\s*=.*[{{,\s]["\']?{k}["\']?\s*=',
+                        rf'(^|[.{{,\s])["\']?{k}["\']?\s*='):
+            for i, raw in enumerate(lines, start=1):
+                if re.search(pattern, raw):
+                    return i
     return header_line
 
 
