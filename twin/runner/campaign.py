@@ -183,6 +183,8 @@ def run_trajectory(scenario: Scenario, ctx: RunContext) -> list[dict]:
             while m.time_s < t - 1e-12:
                 ctx.stop.check()
                 session.step_with_faults()
+                session.check_pairs()
+                session.watch_inclinometer()
             m.set_input("compensator", "target_pitch_rad", math.radians(p))
             m.set_input("compensator", "target_roll_rad", math.radians(r))
             m.emit("info", f"move start: target pitch {p:+.4f} deg, roll {r:+.4f} deg")
@@ -192,6 +194,7 @@ def run_trajectory(scenario: Scenario, ctx: RunContext) -> list[dict]:
                 ctx.stop.check()
                 session.step_with_faults()
                 session.check_pairs()
+                session.watch_inclinometer()
             s4, s5 = session.measured_strokes_mm()
             session.record("move", experiment="trajectory", row=i, target_pitch_rad=math.radians(p),
                            target_roll_rad=math.radians(r), move_start_ns=session._ns(k0),
