@@ -1,7 +1,6 @@
 """The FMUs in a native FMI 2.0 host (issue 12): our own C host (tests/native_host/fmi2_host.c), started with an
 empty environment, runs the same plan as fmpy and must print exactly fmpy's numbers and exit with status 0."""
 import math
-import os
 import shutil
 import subprocess
 import sys

@@ -168,7 +168,7 @@ def test_full_disk_says_so_and_keeps_the_log_recoverable(full_disk, tmp_path):
     ["run", str(ROOT / "scenarios" / "identification.toml"), "--set", "experiment.max_deg=1"],
     ["campaign"],
     ["identify", str(ROOT / "tests" / "data" / "identification_experiments.csv"), "--out", "{ro}/id"],
-    ["analyze", "--out", "{ro}/an", "--stroke-step", "10", "--mc-tables", "10"],
+    ["analyze", "--out", "{ro}/an", "--stroke-step", "5", "--mc-tables", "10"],
     ["verify", "{log}", "--recover", "{ro}/r.mcap"],
 ])
 def test_read_only_output_is_one_clear_sentence(read_only, tmp_path, args):
@@ -193,7 +193,7 @@ def test_read_only_output_is_one_clear_sentence(read_only, tmp_path, args):
 @pytest.mark.parametrize("args", [
     ["run", str(ROOT / "scenarios" / "identification.toml"), "--out", "{d}"],
     ["identify", str(ROOT / "tests" / "data" / "identification_experiments.csv"), "--out", "{d}/id"],
-    ["analyze", "--out", "{d}/an", "--stroke-step", "10", "--mc-tables", "10"],
+    ["analyze", "--out", "{d}/an", "--stroke-step", "5", "--mc-tables", "10"],
     ["verify", "{log}", "--recover", "{d}/r.mcap"],
 ])
 def test_a_disk_already_full_is_one_clear_sentence(full_disk, tmp_path, args):
