@@ -582,15 +582,12 @@ def _check_together(out: dict, kind: str, source: str, text: str, overridden: se
                  f"at most {MAX_TRAJECTORY_STEPS:g}")
 
 
-def _fault_line(text: str, index: int, key: str | None) -> int | None:
-    """Line of ``key`` in the index-th [[faults]] table (or of its header)."""
-    lines = text.splitlines()
-    seen = -1
-    in_it = False
-    header = None
-    for i, raw in enumerate(lines, start=1):
+def array_table_line(text: str, table: str, index: int, key: str | None) -> int | None:
+    """Line of ``key`` in the index-th ``[[table]]`` of a TOML text (or of that table's header; None if absent)."""
+    seen, in_it, header = -1, False, None
+    for i, raw in enumerate(text.splitlines(), start=1):
         s = raw.strip()
-        if s.startswith("[[") and s.rstrip("]").strip("[ ").strip() == "faults":
+        if s.startswith("[[") and s.rstrip("]").strip("[ ").strip() == table:
             seen += 1
             in_it = seen == index
             if in_it:
@@ -604,6 +601,11 @@ def _fault_line(text: str, index: int, key: str | None) -> int | None:
         if in_it and key is not None and re.match(rf'^["\']?{re.escape(key)}["\']?\s*=', s):
             return i
     return header
+
+
+def _fault_line(text: str, index: int, key: str | None) -> int | None:
+    """Line of ``key`` in the index-th [[faults]] table (or of its header)."""
+    return array_table_line(text, "faults", index, key)
 
 
 def _parse_override(item: str):

@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .scenario import NUM, Field, ScenarioError, _check_value, _line_of
+from .scenario import NUM, Field, ScenarioError, _check_value, _line_of, array_table_line
 
 #: Names become folder and file names (the sweep folder, task ids): the rule of run names, never a path.
 SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}")
@@ -87,23 +87,7 @@ CLASS_FIELDS = {"name": Field((str,), None, _safe_name),
 
 def _class_line(text: str, index: int, key: str | None) -> int | None:
     """Line of ``key`` in the index-th [[classes]] table (or of its header; or of an inline ``classes =``)."""
-    seen, in_it, header = -1, False, None
-    for i, raw in enumerate(text.splitlines(), start=1):
-        s = raw.strip()
-        if s.startswith("[[") and s.rstrip("]").strip("[ ").strip() == "classes":
-            seen += 1
-            in_it = seen == index
-            if in_it:
-                header = i
-                if key is None:
-                    return i
-            continue
-        if s.startswith("["):
-            in_it = False
-            continue
-        if in_it and key is not None and re.match(rf'^["\']?{re.escape(key)}["\']?\s*=', s):
-            return i
-    return header or _line_of(text, "", "classes")
+    return array_table_line(text, "classes", index, key) or _line_of(text, "", "classes")
 
 
 @dataclass
