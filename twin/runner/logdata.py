@@ -20,15 +20,21 @@ from .twin_system import CYLINDERS
 ROW_EVENT = "identification row: layer "
 
 
-def identification_from_mcap(path: Path) -> IdentificationData:
+def load_log(path: Path, what: str = "the log"):
+    """Every message of a readable MCAP file (``twin.log.replay.read_log``), or a DataError that says why not."""
     path = Path(path)
     problem = readable(path)
     if problem:
-        raise DataError(f"{path}: cannot read the log ({problem}); twin verify says why, --recover repairs it")
+        raise DataError(f"{path}: cannot read {what} ({problem}); twin verify says why, --recover repairs it")
     try:
-        log = read_log(path)
+        return read_log(path)
     except Exception as exc:
-        raise DataError(f"{path}: cannot decode the log: {type(exc).__name__}: {exc}") from None
+        raise DataError(f"{path}: cannot decode {what}: {type(exc).__name__}: {exc}") from None
+
+
+def identification_from_mcap(path: Path) -> IdentificationData:
+    path = Path(path)
+    log = load_log(path)
     table, comp = log.fmu("table"), log.fmu("compensator")
     events = log.topic("/events")
     params = log.topic("/params")

@@ -139,16 +139,9 @@ def read_record(path) -> Record:
 
 
 def _read_record_mcap(path: Path) -> Record:
-    from ..log.fastreader import readable
-    from ..log.replay import read_log
+    from .logdata import load_log
 
-    problem = readable(path)
-    if problem:
-        raise DataError(f"{path}: cannot read the record ({problem}); twin verify --recover repairs a damaged log")
-    try:
-        log = read_log(path)
-    except Exception as exc:
-        raise DataError(f"{path}: cannot decode: {type(exc).__name__}: {exc}") from None
+    log = load_log(path, "the record")
     chans = log.topic(RECORD_TOPIC)
     if not chans:
         if log.fmu("table") is not None:
@@ -205,19 +198,12 @@ def record_from_log(log_path: Path, rate_hz: float | None = None) -> Record:
     """A record from a twin run's MCAP log: actual cylinder lengths (/fmu/cyl_*.length_mm), the table's payload
     input and inclinometer reading (/fmu/table), at the log's rate or decimated to ``rate_hz``."""
     from ..fmu.ssp import CYLINDERS
-    from ..log.fastreader import readable
-    from ..log.replay import read_log
+    from .logdata import load_log
 
     log_path = Path(log_path)
     if not log_path.is_file():
         raise DataError(f"{log_path}: no such file")
-    problem = readable(log_path)
-    if problem:
-        raise DataError(f"{log_path}: cannot read the log ({problem}); twin verify says why, --recover repairs it")
-    try:
-        log = read_log(log_path)
-    except Exception as exc:
-        raise DataError(f"{log_path}: cannot decode the log: {type(exc).__name__}: {exc}") from None
+    log = load_log(log_path)
     table = log.fmu("table")
     cyl = {c: log.fmu(c) for c in CYLINDERS}
     if table is None or any(v is None for v in cyl.values()):
