@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -288,7 +289,17 @@ def cmd_replay(args) -> int:
         raise BadInput(f"--every must be an integer in [1, 1e9], got {args.every}")
     if args.rate is not None and not (0 < args.rate <= 1e9):
         raise BadInput(f"--rate must be a number of Hz in (0, 1e9], got {args.rate}")
-    result = replay(path, Path(args.save) if args.save else None, every=args.every, rate_hz=args.rate)
+    if args.save:
+        folder = Path(args.save).resolve().parent
+        if not folder.is_dir():
+            raise BadInput(f"--save {args.save}: no folder {folder}")
+        if not os.access(folder, os.W_OK):
+            raise BadInput(f"--save {args.save}: cannot write in {folder}")
+    try:
+        result = replay(path, Path(args.save) if args.save else None, every=args.every, rate_hz=args.rate)
+    except RuntimeError as exc:  # the Rerun SDK reports file errors as RuntimeError
+        print(f"twin: error: the recording could not be written: {exc}", file=sys.stderr)
+        return EXIT_FAIL
     if args.json:
         _print_json(result)
     else:
@@ -431,8 +442,8 @@ def cmd_commands(args) -> int:
     else:
         if args.pitch is None or args.roll is None:
             raise BadInput("--pitch and --roll go together")
-        if not (math.isfinite(args.pitch) and math.isfinite(args.roll)):
-            raise BadInput("--pitch/--roll must be finite numbers")
+        if not (abs(args.pitch) <= 90.0 and abs(args.roll) <= 90.0):
+            raise BadInput(f"--pitch/--roll must be finite angles within ±90 deg, got {args.pitch:g}, {args.roll:g}")
         targets = np.array([[args.pitch, args.roll]])
     rows = command_rows(targets, model, args.mode, args.payload)
     refused = sum(r["status"] != "ok" for r in rows)
@@ -525,7 +536,8 @@ def _add_twin_beside_table_parsers(sub) -> None:
 
     c = sub.add_parser("commands", help="cylinder set points for a real table's controller, per target pose")
     c.add_argument("--targets", metavar="FILE", help="CSV with columns pitch_deg,roll_deg")
-    c.add_argument("--design", type=int, metavar="N", help="the uniform design U_N(N^2) over ±5 deg")
+    c.add_argument("--design", type=_bounded("design --runs", int), metavar="N",
+                   help="the uniform design U_N(N^2) over ±5 deg")
     c.add_argument("--pitch", type=float, metavar="DEG")
     c.add_argument("--roll", type=float, metavar="DEG")
     c.add_argument("--identified", metavar="identification.json", help="written by twin identify --out DIR")
@@ -675,8 +687,6 @@ def main(argv=None) -> int:
         print("twin: interrupted", file=sys.stderr)
         return EXIT_FAIL
     except BrokenPipeError:  # `twin … | head`: the reader left, nothing went wrong here
-        import os
-
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return EXIT_OK
     except OSError as exc:  # a full disk, a read-only output folder, …: one sentence naming the file
@@ -689,6 +699,12 @@ def main(argv=None) -> int:
         else:
             print(f"twin: error: {exc.filename or ''}{': ' if exc.filename else ''}{exc.strerror or exc}",
                   file=sys.stderr)
+        return EXIT_FAIL
+    except Exception as exc:  # a defect of ours: one sentence, the traceback only when asked for
+        if os.environ.get("TWIN_DEBUG"):
+            raise
+        print(f"twin: internal error: {type(exc).__name__}: {exc} (a defect of twin; TWIN_DEBUG=1 shows the "
+              f"traceback)", file=sys.stderr)
         return EXIT_FAIL
 
 
