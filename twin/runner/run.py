@@ -128,6 +128,8 @@ def execute(scenario: Scenario, out_root: Path, progress: bool = True, build_dir
         result.status, result.error = "failed", str(exc)
     except OSError as exc:  # full disk, read-only folder, …: say which file
         result.status, result.error = "failed", write_failure(exc)
+    except Exception as exc:  # a defect of ours: the log is still finished and status.json tells the truth
+        result.status, result.error = "failed", f"internal error: {type(exc).__name__}: {exc}"
     finally:
         ctx.phase = "stopping"              # from here on a signal is only recorded
         if bar is not None:
