@@ -337,6 +337,7 @@ TARGETS = [  # key, target text, check
     ("mcap_writer_messages_per_s", "≥ 250 000", lambda v: v >= 250_000),
     ("campaign_s", "< 300 s", lambda v: v < 300),
     ("sweep_speedup_2_workers", "near-linear (→ 2)", lambda v: v >= 1.6),
+    ("replay_rss_growth_ratio", "≤ 1.5 for a log 100× (quick: 10×) as long", lambda v: v <= 1.5),
 ]
 
 

@@ -95,6 +95,18 @@ def rows(r: dict) -> list[tuple]:
         out.append((f"sweep, {g('sweep_tasks', '?')} tables, 1 → 2 Dask workers",
                     f"{_num(g('sweep_s_2_workers'), '.1f')} s", f"{_num(g('sweep_s_1_worker'), '.1f')} s",
                     f"{_num(r['sweep_speedup_2_workers'], '.2f')}× speed-up", "sweep_speedup_2_workers"))
+    sizes = sorted(int(k[len("replay_"):-len("s_peak_rss_mb")]) for k in r
+                   if k.startswith("replay_") and k.endswith("s_peak_rss_mb"))
+    for s in sizes:
+        out.append((f"replay to Rerun, {s} s simulated ({_num(g(f'replay_{s}s_mcap_mb'), '.1f')} MB MCAP, default "
+                    f"100 Hz; wall clock)", f"{_num(g(f'replay_{s}s_seconds'), '.1f')} s, peak RSS "
+                    f"{_num(g(f'replay_{s}s_peak_rss_mb'), '.0f')} MB",
+                    "—", f".rrd {_num(g(f'replay_{s}s_rrd_over_mcap'), '.2f')}× the MCAP", None))
+    if "replay_rss_growth_ratio" in r and sizes:
+        out.append((f"replay peak RSS, {sizes[-1]} s ÷ {sizes[0]} s simulated (memory bounded)",
+                    f"{_num(g(f'replay_{sizes[-1]}s_peak_rss_mb'), '.0f')} MB",
+                    f"{_num(g(f'replay_{sizes[0]}s_peak_rss_mb'), '.0f')} MB",
+                    _num(r["replay_rss_growth_ratio"], ".2f"), "replay_rss_growth_ratio"))
     return out
 
 
