@@ -78,14 +78,20 @@ def independent_heat_map(geom: LayerGeometry, stroke_mm: np.ndarray, delta_mm: n
     scale = 100.0 / x
     grid = np.empty((d.size, s.size))
     rows = max(1, _BLOCK_POINTS // max(1, s.size))   # a block of rows stays in the CPU cache across the passes
+    # the per-stroke constants as whole blocks: a same-shape operand is ~2× faster in numpy than broadcasting a
+    # row over the block, and the three blocks together still fit the L2 cache
+    rows_tile = min(rows, d.size)
+    shift_tile = np.tile(shift, (rows_tile, 1))
+    scale_tile = np.tile(scale, (rows_tile, 1))
     for i in range(0, d.size, rows):
         g = grid[i:i + rows]
+        k = g.shape[0]
         np.matmul(coef[i:i + rows], s2, out=g)
         if clip:
             np.clip(g, -1.0, 1.0, out=g)
         np.arccos(g, out=g)
-        g -= shift
-        g *= scale
+        np.subtract(g, shift_tile[:k], out=g)
+        np.multiply(g, scale_tile[:k], out=g)
     return HeatMap(s, d, grid)
 
 
