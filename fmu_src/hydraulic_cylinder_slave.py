@@ -69,7 +69,9 @@ class HydraulicCylinder(HltstSlave):
         p = self._params
         if self.fault_leakage_m3_per_s_Pa != 0.0:
             p = self._leaky(self.fault_leakage_m3_per_s_Pa)
-        self.sensor_offset_mm += self.fault_sensor_drift_mm_s * dt
+        drift = self.fault_sensor_drift_mm_s
+        if drift != 0.0:   # (offset + 0.0 is the offset: skipping it changes no bit)
+            self.sensor_offset_mm += drift * dt
         self._state = hy.advance(p, self._state, self.length_cmd_mm + self.fault_cmd_offset_mm, self.load_N, dt,
                                  self.fault_supply_scale, self.sensor_offset_mm)
         self._publish()
@@ -84,16 +86,21 @@ class HydraulicCylinder(HltstSlave):
         return cached[1]
 
     def _publish(self):
+        """The outputs of the state: ``hy.length_mm``, ``hy.measured_extension_mm`` and ``hy.hydraulic_force_N``
+        inlined (the same floating-point operations; three calls cost ~0.3 µs a step)."""
         p, s = self._params, self._state
-        self.length_mm = hy.length_mm(p, s)
-        self.extension_measured_mm = hy.measured_extension_mm(p, s, self.sensor_offset_mm)
+        x_mm = s.x_m * 1e3
+        lmin = p.length_min_mm
+        self.length_mm = lmin + x_mm
+        e = x_mm + self.sensor_offset_mm
+        q = p.sensor_quantum_mm
+        measured = self.extension_measured_mm = round(e / q) * q if q > 0 else e
         self.velocity_mm_s = s.v_m_s * 1e3
-        self.p_a_Pa = s.p_a_Pa
-        self.p_b_Pa = s.p_b_Pa
-        self.force_N = hy.hydraulic_force_N(p, s)
+        pa = self.p_a_Pa = s.p_a_Pa
+        pb = self.p_b_Pa = s.p_b_Pa
+        self.force_N = pa * p.area_a_m2 - pb * p.area_b_m2
         self.spool_position = s.spool
-        self.position_error_mm = self.length_cmd_mm + self.fault_cmd_offset_mm - (p.length_min_mm +
-                                                                                 self.extension_measured_mm)
+        self.position_error_mm = self.length_cmd_mm + self.fault_cmd_offset_mm - (lmin + measured)
 
     def hidden_state(self):
         return {"cyl": list(self._state.as_tuple()) if self._state is not None else None}

@@ -67,6 +67,20 @@ class StepBlock:
         self._uint8 = np.uint8
         self._rows_buf = None
         self.size = len(buf)
+        # the value positions as runs of equal spacing (9 bytes apart for 1-byte keys, 10 for 2-byte ones):
+        # (first value, count, byte position, spacing); ``fill_rows`` writes each run as one strided float64 view
+        runs = []
+        for j, pos in enumerate(value_pos):
+            if runs:
+                j0, n, p0, gap = runs[-1]
+                if n == 1 and pos - p0 >= 8:
+                    runs[-1] = (j0, 2, p0, pos - p0)
+                    continue
+                if n > 1 and pos == p0 + n * gap:
+                    runs[-1] = (j0, n + 1, p0, gap)
+                    continue
+            runs.append((j, 1, pos, 8))
+        self._runs = runs
 
     def fill_rows(self, rows: np.ndarray, log_times, sequences) -> np.ndarray:
         """The block of k steps at once: row i of the result is ``fill(rows[i], log_times[i], sequences[i])``."""
@@ -75,7 +89,11 @@ class StepBlock:
             self._rows_buf = np.tile(self._u8, (max(k, 1), 1))
         out = self._rows_buf[:k]
         r = np.ascontiguousarray(rows, dtype="<f8")
-        out[:, self._values_at] = r.view(np.uint8).reshape(k, -1)
+        if r.shape != (k, self.n_values):
+            raise ValueError(f"expected ({k}, {self.n_values}) values, got {r.shape}")
+        size, buf = self.size, self._rows_buf
+        for j0, n, pos, gap in self._runs:   # unaligned strided views: a copy of doubles, not a byte scatter
+            np.ndarray((k, n), "<f8", buf, pos, (size, gap))[...] = r[:, j0:j0 + n]
         times = np.empty(k, dtype=_TIMES_DTYPE)
         times["seq"] = sequences
         times["log"] = log_times
