@@ -62,7 +62,7 @@ class HydraulicCylinder(HltstSlave):
     def setup(self):
         self._params = hy.CylinderParams(**{name: float(getattr(self, name)) for name in _DOC})
         check_finite(load_N=self.load_N, length_cmd_mm=self.length_cmd_mm)
-        self._state = hy.initial_state(self._params, self.load_N)
+        self._state = hy.initial_state(self._params, self.load_N).as_tuple()   # (x, v, p_a, p_b, spool)
         self._publish()
 
     def step(self, t, dt):
@@ -72,8 +72,8 @@ class HydraulicCylinder(HltstSlave):
         drift = self.fault_sensor_drift_mm_s
         if drift != 0.0:   # (offset + 0.0 is the offset: skipping it changes no bit)
             self.sensor_offset_mm += drift * dt
-        self._state = hy.advance(p, self._state, self.length_cmd_mm + self.fault_cmd_offset_mm, self.load_N, dt,
-                                 self.fault_supply_scale, self.sensor_offset_mm)
+        self._state = hy.advance_values(p, self._state, self.length_cmd_mm + self.fault_cmd_offset_mm, self.load_N,
+                                        dt, self.fault_supply_scale, self.sensor_offset_mm)
         self._publish()
 
     def _leaky(self, extra):
@@ -88,23 +88,24 @@ class HydraulicCylinder(HltstSlave):
     def _publish(self):
         """The outputs of the state: ``hy.length_mm``, ``hy.measured_extension_mm`` and ``hy.hydraulic_force_N``
         inlined (the same floating-point operations; three calls cost ~0.3 µs a step)."""
-        p, s = self._params, self._state
-        x_mm = s.x_m * 1e3
+        p = self._params
+        x, v, pa, pb, spool = self._state
+        x_mm = x * 1e3
         lmin = p.length_min_mm
         self.length_mm = lmin + x_mm
         e = x_mm + self.sensor_offset_mm
         q = p.sensor_quantum_mm
         measured = self.extension_measured_mm = round(e / q) * q if q > 0 else e
-        self.velocity_mm_s = s.v_m_s * 1e3
-        pa = self.p_a_Pa = s.p_a_Pa
-        pb = self.p_b_Pa = s.p_b_Pa
+        self.velocity_mm_s = v * 1e3
+        self.p_a_Pa = pa
+        self.p_b_Pa = pb
         self.force_N = pa * p.area_a_m2 - pb * p.area_b_m2
-        self.spool_position = s.spool
+        self.spool_position = spool
         self.position_error_mm = self.length_cmd_mm + self.fault_cmd_offset_mm - (lmin + measured)
 
     def hidden_state(self):
-        return {"cyl": list(self._state.as_tuple()) if self._state is not None else None}
+        return {"cyl": list(self._state) if self._state is not None else None}
 
     def restore_hidden(self, state):
         if state.get("cyl") is not None:
-            self._state = hy.CylinderState(*state["cyl"])
+            self._state = tuple(float(v) for v in state["cyl"])

@@ -191,10 +191,19 @@ def advance(p: CylinderParams, s: CylinderState, length_cmd_mm: float, load_N: f
     ``supply_scale`` scales the supply pressure (1 = nominal; a fault can drop it) and ``sensor_offset_mm`` is
     added to the displacement reading the controller sees (sensor drift).
     """
+    old = s.as_tuple()
+    new = advance_values(p, old, length_cmd_mm, load_N, dt_s, supply_scale, sensor_offset_mm)
+    return s if new is old else CylinderState(*new)
+
+
+def advance_values(p: CylinderParams, state: tuple, length_cmd_mm: float, load_N: float, dt_s: float,
+                   supply_scale: float = 1.0, sensor_offset_mm: float = 0.0) -> tuple:
+    """``advance`` on the state as the tuple (x_m, v_m_s, p_a_Pa, p_b_Pa, spool) (``CylinderState.as_tuple``); the
+    FMU keeps its state this way (no dataclass built per step). ``state`` itself is returned when dt_s <= 0."""
     if not (math.isfinite(length_cmd_mm) and math.isfinite(load_N) and math.isfinite(dt_s)):
         raise ValueError(f"non-finite input: length_cmd_mm={length_cmd_mm!r}, load_N={load_N!r}, dt={dt_s!r}")
     if dt_s <= 0:
-        return s
+        return state
     cached = p.__dict__.get("_advance_constants")
     consts = cached[1] if cached is not None and cached[0] == dt_s else _constants(p, dt_s)
     n, h, a, b, pt, k_valve, beta, v0, stroke, m, c, fc, vs, leak, spool_decay, p_max, q, lmin, inv_esat, deadband = \
@@ -202,7 +211,7 @@ def advance(p: CylinderParams, s: CylinderState, length_cmd_mm: float, load_N: f
     ps = p.supply_pressure_Pa * supply_scale
     sqrt, tanh = math.sqrt, math.tanh
     p_lam, sqrt_lam, inv_sqrt_lam = _P_LAMINAR_PA, _SQRT_LAMINAR, _INV_SQRT_LAMINAR
-    x, v, pa, pb, xv = s.x_m, s.v_m_s, s.p_a_Pa, s.p_b_Pa, s.spool
+    x, v, pa, pb, xv = state
     for _ in range(n):
         ext = x * 1e3 + sensor_offset_mm
         meas = round(ext / q) * q if q > 0 else ext
@@ -265,4 +274,4 @@ def advance(p: CylinderParams, s: CylinderState, length_cmd_mm: float, load_N: f
             x = stroke
             if v > 0.0:
                 v = 0.0
-    return CylinderState(x, v, pa, pb, xv)
+    return (x, v, pa, pb, xv)
