@@ -166,14 +166,11 @@ class FastWriter(Writer):
         pack = _MESSAGE_HEADER.pack
         pairs = list(zip(block.channels, block.starts))
         buf = cb.record_writer._buffer
-        write = buf.write
         pos = buf.tell()
+        parts, first = [], 0   # the records of steps first..i, written at once when the chunk ends or at the end
+        append = parts.append
         for i in range(k):
             log_time = log_times[i]
-            if cb.num_messages == 0 or log_time < cb.message_start_time:
-                cb.message_start_time = log_time
-            if log_time > cb.message_end_time:
-                cb.message_end_time = log_time
             if index_on:
                 indices = cb.message_indices
                 for ch, start in pairs:
@@ -181,7 +178,7 @@ class FastWriter(Writer):
                     if not index:
                         index = indices[ch] = MessageIndex(channel_id=ch, records=[])
                     index.records.append((log_time, pos + start))
-            write(mv[i * size:(i + 1) * size])
+            append(mv[i * size:(i + 1) * size])
             pos += size
             if channels:
                 sequence = sequences[i]
@@ -191,19 +188,33 @@ class FastWriter(Writer):
                         if not index:
                             index = indices[ch] = MessageIndex(channel_id=ch, records=[])
                         index.records.append((log_time, pos))
-                    write(pack(Opcode.MESSAGE, 22 + len(data), ch, sequence, log_time, log_time))
-                    write(data)
+                    append(pack(Opcode.MESSAGE, 22 + len(data), ch, sequence, log_time, log_time))
+                    append(data)
                     pos += 31 + len(data)
-            cb.num_messages += n
-            if pos > limit:
-                self._Writer__finalize_chunk()
-                buf = cb.record_writer._buffer
-                write = buf.write
-                pos = buf.tell()
+            if pos > limit or i == k - 1:
+                self._add_steps(cb, buf, parts, log_times[first:i + 1], n)
+                parts, first = [], i + 1
+                append = parts.append
+                if pos > limit:
+                    self._Writer__finalize_chunk()
+                    buf = cb.record_writer._buffer
+                    pos = buf.tell()
         counts = st.channel_message_counts
         for ch in chain(block.channels, channels):
             counts[ch] += k
         st.message_count += n * k
+
+    @staticmethod
+    def _add_steps(cb, buf, parts, log_times, n: int) -> None:
+        """Write the records of consecutive steps in one call and do the chunk's bookkeeping of those steps (the
+        same start/end times and message count as step by step)."""
+        lo, hi = min(log_times), max(log_times)
+        if cb.num_messages == 0 or lo < cb.message_start_time:
+            cb.message_start_time = lo
+        if hi > cb.message_end_time:
+            cb.message_end_time = hi
+        cb.num_messages += n * len(log_times)
+        buf.write(b"".join(parts))
 
     def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0):
         self._drain()

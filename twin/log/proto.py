@@ -125,6 +125,7 @@ _POSE_TEMPLATE = np.frombuffer(b"\x22\x1b" + _VEC3.pack(0x09, 0, 0x11, 0, 0x19, 
                                + _QUAT.pack(0x09, 0, 0x11, 0, 0x19, 0, 0x21, 0), dtype=np.uint8)
 _POSE_AT = (np.array([3, 12, 21, 32, 41, 50, 59])[:, None] + np.arange(8)).ravel()
 _NANOS: dict[int, bytes] = {}   # nanos -> its Timestamp field bytes (a run repeats the same few)
+_SECS: dict[int, bytes] = {}    # seconds -> its Timestamp field bytes
 
 
 class FrameTransformEncoder:
@@ -163,16 +164,23 @@ class FrameTransformEncoder:
         tails[:, _POSE_AT] = np.hstack([tr, rot]).view(np.uint8).reshape(k, 56)
         blob = tails.tobytes()
         frames, out, n = self._frames, [], len(_POSE_TEMPLATE)
+        append, join, nanos_bytes, sec_bytes, small = out.append, b"".join, _NANOS, _SECS, _SMALL_VARINTS
         for i, t_ns in enumerate(times_ns):
             sec, nanos = divmod(int(t_ns), 1_000_000_000)
-            ts = _NANOS.get(nanos)
+            ts = nanos_bytes.get(nanos)
             if ts is None:
-                if len(_NANOS) > 100_000:
-                    _NANOS.clear()
-                ts = _NANOS[nanos] = b"\x10" + _varint(nanos) if nanos else b""
+                if len(nanos_bytes) > 100_000:
+                    nanos_bytes.clear()
+                ts = nanos_bytes[nanos] = b"\x10" + _varint(nanos) if nanos else b""
             if sec:
-                ts = b"\x08" + _varint(sec) + ts
-            out.append(b"".join((b"\x0a", _varint(len(ts)), ts, frames, blob[n * i:n * i + n])))
+                sb = sec_bytes.get(sec)
+                if sb is None:
+                    if len(sec_bytes) > 100_000:
+                        sec_bytes.clear()
+                    sb = sec_bytes[sec] = b"\x08" + _varint(sec)
+                ts = sb + ts
+            # a Timestamp is at most 17 bytes: its length is one varint byte
+            append(join((b"\x0a", small[len(ts)], ts, frames, blob[n * i:n * i + n])))
         return out
 
 
