@@ -193,6 +193,7 @@ class Master:
             inst._in_ptr = ctypes.cast(inst.in_buf, _c_double_p)
             inst.n_in, inst.n_rec = n_in, len(inst.recorded)
         self._ordered = [self.instances[n] for n in self.order]
+        self._plan = None   # per instance, what ``step`` needs, as one tuple (after ``initialize``: the components)
 
     def _check(self, inst: Instance, function: str, status: int) -> None:
         if status > 1:
@@ -228,6 +229,7 @@ class Master:
             self._call(inst, "fmi2ExitInitializationMode", inst.slave.exitInitializationMode)
             self._check(inst, "fmi2GetReal", inst._get(inst.slave.component, inst.rec_vrs, len(inst.recorded),
                                                        inst.rec_ptr))
+        self._plan = None
         for obs in self.observers:
             obs.on_start(self)
 
@@ -265,22 +267,30 @@ class Master:
     def get(self, instance: str, variable: str) -> float:
         return float(self.values[self.index(instance, variable)])
 
+    def _step_plan(self) -> list[tuple]:
+        """Per instance in order: (instance, component, input count, input buffer, gather, fmi2SetReal, input value
+        references, input pointer, fmi2DoStep, fmi2GetReal, recorded value references and count, record pointer) —
+        read once instead of a dozen attribute look-ups per instance and step."""
+        return [(inst, inst.slave.component, inst.n_in, inst.in_buf, inst.in_gather, inst._set, inst.in_vrs,
+                 inst._in_ptr, inst._do, inst._get, inst.rec_vrs, inst.n_rec, inst.rec_ptr) for inst in self._ordered]
+
     def step(self) -> None:
         """One communication step, Gauss–Seidel over ``order``."""
         t, h = self.time_s, self.step_s
         mv = self._sources_mv
-        for inst in self._ordered:
-            comp = inst.slave.component
-            n = inst.n_in
+        plan = self._plan
+        if plan is None:   # built at the first step (``initialize`` sets the components and resets it)
+            plan = self._plan = self._step_plan()
+        for inst, comp, n, buf, gather, set_real, in_vrs, in_ptr, do_step, get_real, rec_vrs, n_rec, rec_ptr in plan:
             if n:
-                inst.in_buf[:] = inst.in_gather(mv)
-                status = inst._set(comp, inst.in_vrs, n, inst._in_ptr)
+                buf[:] = gather(mv)
+                status = set_real(comp, in_vrs, n, in_ptr)
                 if status > 1:
                     self._check(inst, "fmi2SetReal", status)
-            status = inst._do(comp, t, h, 1)
+            status = do_step(comp, t, h, 1)
             if status > 1:
                 self._check(inst, "fmi2DoStep", status)
-            status = inst._get(comp, inst.rec_vrs, inst.n_rec, inst.rec_ptr)
+            status = get_real(comp, rec_vrs, n_rec, rec_ptr)
             if status > 1:
                 self._check(inst, "fmi2GetReal", status)
         self.step_index += 1
