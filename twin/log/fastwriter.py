@@ -67,6 +67,20 @@ class StepBlock:
         self._uint8 = np.uint8
         self._rows_buf = None
         self.size = len(buf)
+        # the value positions as runs of equal spacing (9 bytes apart for 1-byte keys, 10 for 2-byte ones):
+        # (first value, count, byte position, spacing); ``fill_rows`` writes each run as one strided float64 view
+        runs = []
+        for j, pos in enumerate(value_pos):
+            if runs:
+                j0, n, p0, gap = runs[-1]
+                if n == 1 and pos - p0 >= 8:
+                    runs[-1] = (j0, 2, p0, pos - p0)
+                    continue
+                if n > 1 and pos == p0 + n * gap:
+                    runs[-1] = (j0, n + 1, p0, gap)
+                    continue
+            runs.append((j, 1, pos, 8))
+        self._runs = runs
 
     def fill_rows(self, rows: np.ndarray, log_times, sequences) -> np.ndarray:
         """The block of k steps at once: row i of the result is ``fill(rows[i], log_times[i], sequences[i])``."""
@@ -75,7 +89,11 @@ class StepBlock:
             self._rows_buf = np.tile(self._u8, (max(k, 1), 1))
         out = self._rows_buf[:k]
         r = np.ascontiguousarray(rows, dtype="<f8")
-        out[:, self._values_at] = r.view(np.uint8).reshape(k, -1)
+        if r.shape != (k, self.n_values):
+            raise ValueError(f"expected ({k}, {self.n_values}) values, got {r.shape}")
+        size, buf = self.size, self._rows_buf
+        for j0, n, pos, gap in self._runs:   # unaligned strided views: a copy of doubles, not a byte scatter
+            np.ndarray((k, n), "<f8", buf, pos, (size, gap))[...] = r[:, j0:j0 + n]
         times = np.empty(k, dtype=_TIMES_DTYPE)
         times["seq"] = sequences
         times["log"] = log_times
@@ -148,14 +166,11 @@ class FastWriter(Writer):
         pack = _MESSAGE_HEADER.pack
         pairs = list(zip(block.channels, block.starts))
         buf = cb.record_writer._buffer
-        write = buf.write
         pos = buf.tell()
+        parts, first = [], 0   # the records of steps first..i, written at once when the chunk ends or at the end
+        append = parts.append
         for i in range(k):
             log_time = log_times[i]
-            if cb.num_messages == 0 or log_time < cb.message_start_time:
-                cb.message_start_time = log_time
-            if log_time > cb.message_end_time:
-                cb.message_end_time = log_time
             if index_on:
                 indices = cb.message_indices
                 for ch, start in pairs:
@@ -163,7 +178,7 @@ class FastWriter(Writer):
                     if not index:
                         index = indices[ch] = MessageIndex(channel_id=ch, records=[])
                     index.records.append((log_time, pos + start))
-            write(mv[i * size:(i + 1) * size])
+            append(mv[i * size:(i + 1) * size])
             pos += size
             if channels:
                 sequence = sequences[i]
@@ -173,19 +188,33 @@ class FastWriter(Writer):
                         if not index:
                             index = indices[ch] = MessageIndex(channel_id=ch, records=[])
                         index.records.append((log_time, pos))
-                    write(pack(Opcode.MESSAGE, 22 + len(data), ch, sequence, log_time, log_time))
-                    write(data)
+                    append(pack(Opcode.MESSAGE, 22 + len(data), ch, sequence, log_time, log_time))
+                    append(data)
                     pos += 31 + len(data)
-            cb.num_messages += n
-            if pos > limit:
-                self._Writer__finalize_chunk()
-                buf = cb.record_writer._buffer
-                write = buf.write
-                pos = buf.tell()
+            if pos > limit or i == k - 1:
+                self._add_steps(cb, buf, parts, log_times[first:i + 1], n)
+                parts, first = [], i + 1
+                append = parts.append
+                if pos > limit:
+                    self._Writer__finalize_chunk()
+                    buf = cb.record_writer._buffer
+                    pos = buf.tell()
         counts = st.channel_message_counts
         for ch in chain(block.channels, channels):
             counts[ch] += k
         st.message_count += n * k
+
+    @staticmethod
+    def _add_steps(cb, buf, parts, log_times, n: int) -> None:
+        """Write the records of consecutive steps in one call and do the chunk's bookkeeping of those steps (the
+        same start/end times and message count as step by step)."""
+        lo, hi = min(log_times), max(log_times)
+        if cb.num_messages == 0 or lo < cb.message_start_time:
+            cb.message_start_time = lo
+        if hi > cb.message_end_time:
+            cb.message_end_time = hi
+        cb.num_messages += n * len(log_times)
+        buf.write(b"".join(parts))
 
     def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0):
         self._drain()
