@@ -18,14 +18,19 @@ ROOT = Path(__file__).resolve().parents[1]
 FULL_S = (10.0, 100.0, 1000.0)
 QUICK_S = (5.0, 20.0, 50.0)
 
+# Peak RSS from /proc/self/status VmHWM (this process's own high-water mark): getrusage's ru_maxrss also counts the
+# parent's RSS at fork on Linux (it survives exec), which would hide the replay's own memory behind the bench's.
 _CHILD = """
 import json, resource, sys, time
 from twin.cli import main
 t0 = time.perf_counter()
 rc = main(["replay", sys.argv[1], "--save", sys.argv[2]] + sys.argv[3:])
 wall = time.perf_counter() - t0
-print("RESULT " + json.dumps({"rc": rc, "replay_s": wall,
-                              "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+try:
+    hwm_kb = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM:"))
+except (OSError, StopIteration):
+    hwm_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+print("RESULT " + json.dumps({"rc": rc, "replay_s": wall, "peak_rss_mb": hwm_kb / 1024}))
 """
 
 
