@@ -105,7 +105,7 @@ LIMITS = {
     "load.payload_kg": _PAYLOAD,
     "experiment.step_deg": Limit(0.0, 5.0, "deg", "and max_deg/step_deg <= 100", lo_open=True),
     "experiment.max_deg": Limit(0.0, 5.0, "deg", "working range", lo_open=True),
-    "experiment.runs": Limit(2, 200, "", "uniform design U_runs(runs^2)"),
+    "experiment.runs": Limit(3, 200, "", "uniform design U_runs(runs^2): two factors need a generator besides 1"),
     "experiment.payloads_kg": _PAYLOAD,
     "experiment.payloads_kg count": Limit(1, 10, "entries"),
     "experiment.controllers count": Limit(1, 5, "entries", "each at most once"),
