@@ -128,24 +128,6 @@ def initial_state(p: CylinderParams, load_N: float = 0.0) -> CylinderState:
     return CylinderState(x, 0.0, pa, pb, 0.0)
 
 
-def _sqrt_dp(dp: float) -> float:
-    """sign(dp)·sqrt(|dp|), linear below _P_LAMINAR_PA (continuous at the joint)."""
-    if dp >= _P_LAMINAR_PA:
-        return math.sqrt(dp)
-    if dp <= -_P_LAMINAR_PA:
-        return -math.sqrt(-dp)
-    return dp / math.sqrt(_P_LAMINAR_PA)
-
-
-def _dsqrt_dp(dp: float) -> float:
-    """d/d(dp) of ``_sqrt_dp`` (≥ 0)."""
-    if dp >= _P_LAMINAR_PA:
-        return 0.5 / math.sqrt(dp)
-    if dp <= -_P_LAMINAR_PA:
-        return 0.5 / math.sqrt(-dp)
-    return 1.0 / math.sqrt(_P_LAMINAR_PA)
-
-
 def hydraulic_force_N(p: CylinderParams, s: CylinderState) -> float:
     return s.p_a_Pa * p.area_a_m2 - s.p_b_Pa * p.area_b_m2
 
@@ -227,7 +209,8 @@ def advance_values(p: CylinderParams, state: tuple, length_cmd_mm: float, load_N
             da, db, kd = ps - pa, pb - pt, -kx
         else:
             da, db, kd = pa - pt, ps - pb, kx
-        # _sqrt_dp and _dsqrt_dp of both lands, inlined (one sqrt each; the same floating-point operations)
+        # orifice flow of both lands: sign(dp)·sqrt(|dp|), linear below the laminar pressure (continuous at the
+        # joint), and its derivative; inlined, one sqrt each
         if da >= p_lam:
             sa = sqrt(da)
             dsa = 0.5 / sa

@@ -32,8 +32,6 @@ from .geometry import PITCH, ROLL
 from .identify import IdentificationData
 from .kinematics import coupling_rad, inverse_with_radius_mm
 
-PARAMETERS = ("delta_r4_mm", "delta_r5_mm")
-
 
 @dataclass(frozen=True)
 class Pose:

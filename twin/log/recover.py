@@ -75,8 +75,6 @@ class Found:
     bytes_total: int = 0
     footer_at: int | None = None                          # byte offset of the footer record
     footer: Footer | None = None
-    data_end_at: int | None = None
-    summary_trusted: bool = True                          # False when the summary CRC does not match
     truncated: bool = False                               # the file does not end with footer + magic
 
 
@@ -278,7 +276,6 @@ def walk(path: Path) -> Found:
             f.metadata_names.add(rec.name)
         elif op == Opcode.DATA_END:
             lost_chunk_pending = False
-            f.data_end_at = p
         elif op == Opcode.FOOTER:
             f.footer_at, f.footer = p, rec
         p = end
@@ -293,8 +290,7 @@ def _check_summary(data: bytes, f: Found) -> None:
     if ft is None or not ft.summary_start or ft.summary_start >= f.footer_at:
         return
     if ft.summary_crc and zlib.crc32(data[ft.summary_start:f.footer_at + 9 + 16]) != ft.summary_crc:
-        f.summary_trusted = False
-        f.statistics, f.chunk_indexes = None, []
+        f.statistics, f.chunk_indexes = None, []  # the summary CRC does not match: trust none of it
         f.attachment_names, f.metadata_names = set(), set()
         f.damaged.append({"start": ft.summary_start, "end": f.footer_at,
                           "why": "summary CRC mismatch: its statistics and indexes are not used"})

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import math
 import platform
 import subprocess
 from importlib import metadata
@@ -39,15 +38,9 @@ def package_versions() -> dict:
     return out
 
 
-def table_quaternion(pitch_rad: float, roll_rad: float) -> tuple:
-    """Rotation of the table: pitch about the world y axis, then roll about the pitched x axis (x, y, z, w)."""
-    cy, sy = math.cos(pitch_rad / 2), math.sin(pitch_rad / 2)
-    cx, sx = math.cos(roll_rad / 2), math.sin(roll_rad / 2)
-    return (cy * sx, sy * cx, -sy * sx, cy * cx)
-
-
 def table_quaternions(pitch_rad: np.ndarray, roll_rad: np.ndarray) -> np.ndarray:
-    """``table_quaternion`` over arrays: (k, 4) rows (x, y, z, w)."""
+    """Rotation of the table: pitch about the world y axis, then roll about the pitched x axis, as (k, 4) rows
+    (x, y, z, w) (scalars give one row)."""
     cy, sy = np.cos(pitch_rad / 2), np.sin(pitch_rad / 2)
     cx, sx = np.cos(roll_rad / 2), np.sin(roll_rad / 2)
     return np.stack([cy * sx, sy * cx, -sy * sx, cy * cx], axis=-1)
