@@ -145,7 +145,6 @@ def execute(scenario: Scenario, out_root: Path, progress: bool = True, build_dir
             close = getattr(obs, "close", None)
             if close is not None:
                 try:
-                    getattr(obs, "end_simulation", lambda: None)()
                     if report.is_file() and hasattr(obs, "attach_report"):  # the log ends with the report
                         obs.attach_report(report.read_bytes())
                     close(result.status)
