@@ -233,29 +233,38 @@ def _loop_heat_map(strokes, deltas) -> list:
 
 
 def bench_analysis(n: int, repeats: int = 31) -> dict:
+    """The heat map of E over n δ × ~n strokes, interleaved with numpy's float64 arccos over as many points.
+
+    Timed: the default path (a verified Chebyshev interpolant in δ, see ``independent_heat_map``), the direct
+    path (M9 at every point: one arccos per point plus the argument and two scalings), and the arccos alone.
+    """
     strokes = np.linspace(PITCH.s_min_mm, PITCH.s_max_mm, n)
     strokes = strokes[np.abs(strokes - PITCH.s_m_mm) > 1e-3]
     deltas = np.linspace(-0.5, 0.5, n)
     hm = independent_heat_map(PITCH, strokes, deltas)
     args = np.linspace(-0.999, 0.999, hm.values_percent.size)
-    t_map, t_acos = [], []
+    t_map, t_direct, t_acos = [], [], []
     clock = time.process_time  # CPU time of the process (all threads, should BLAS use several)
-    for _ in range(repeats):  # interleaved: the heat map and numpy's float64 arccos over as many points
+    for _ in range(repeats):  # interleaved: both heat map paths and numpy's float64 arccos over as many points
         t0 = clock()
         independent_heat_map(PITCH, strokes, deltas)
         t1 = clock()
-        np.arccos(args)
+        independent_heat_map(PITCH, strokes, deltas, method="direct")
         t2 = clock()
+        np.arccos(args)
+        t3 = clock()
         t_map.append(t1 - t0)
-        t_acos.append(t2 - t1)
-    t_vec, t_arccos = min(t_map), min(t_acos)
+        t_direct.append(t2 - t1)
+        t_acos.append(t3 - t2)
+    t_vec, t_dir, t_arccos = min(t_map), min(t_direct), min(t_acos)
     t0 = clock()
     ref = _loop_heat_map(strokes.tolist(), deltas.tolist())
     t_loop = clock() - t0
     assert np.allclose(hm.values_percent, np.array(ref), rtol=1e-9, atol=1e-9)
     return {"analysis_speedup": t_loop / t_vec, "heatmap_points": int(hm.values_percent.size),
             "heatmap_s": t_vec, "heatmap_points_per_s": hm.values_percent.size / t_vec,
-            "heatmap_over_arccos_ratio": t_vec / t_arccos, "arccos_s": t_arccos}
+            "heatmap_over_arccos_ratio": t_vec / t_arccos, "arccos_s": t_arccos,
+            "heatmap_direct_s": t_dir, "heatmap_direct_over_arccos_ratio": t_dir / t_arccos}
 
 
 def bench_campaign(quick: bool) -> dict:

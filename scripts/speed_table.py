@@ -70,6 +70,10 @@ def rows(r: dict) -> list[tuple]:
         out.append((f"heat map E, {_num(g('heatmap_points'), ',d')} points ÷ numpy float64 arccos of as many",
                     f"{_num(g('heatmap_s', 0) * 1e3, '.2f')} ms", f"{_num(g('arccos_s', 0) * 1e3, '.2f')} ms",
                     _num(r["heatmap_over_arccos_ratio"], ".2f"), "heatmap_over_arccos_ratio"))
+    if "heatmap_direct_over_arccos_ratio" in r:
+        out.append(("heat map E by M9 at every point (`method=\"direct\"`) ÷ the same arccos",
+                    f"{_num(g('heatmap_direct_s', 0) * 1e3, '.2f')} ms", f"{_num(g('arccos_s', 0) * 1e3, '.2f')} ms",
+                    _num(r["heatmap_direct_over_arccos_ratio"], ".2f"), "heatmap_direct_over_arccos_ratio"))
     if "analysis_speedup" in r:
         out.append(("heat map E vs a plain Python double loop", f"{_num(g('heatmap_s', 0) * 1e3, '.2f')} ms",
                     "Python loop", f"{_num(r['analysis_speedup'], '.0f')}× faster", "analysis_speedup"))

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import brentq
 
-from .errors import coupling_error_percent, independent_error_percent
+from .errors import coupling_error_percent, independent_error_percent, independent_error_precise_percent
 from .geometry import ANGLE_LIMIT_RAD, PITCH, ROLL, LayerGeometry, PlantParams
 from .kinematics import forward_rad, inverse_mm, theta_m_rad
 from .plant import solve_pose_rad
@@ -49,14 +49,23 @@ class HeatMap:
         return float(np.max(self.values_percent) - np.min(self.values_percent))
 
 
-def independent_heat_map(geom: LayerGeometry, stroke_mm: np.ndarray, delta_mm: np.ndarray) -> HeatMap:
+def independent_heat_map(geom: LayerGeometry, stroke_mm: np.ndarray, delta_mm: np.ndarray,
+                          method: str = "auto") -> HeatMap:
     """E(δ, s) of M9 on the grid δ × s (paper Fig. 8).
 
-    The arccos argument of M4 separates: (r'² + m² − s²)/(2 r' m) = a(δ) − s²·b(δ) with a = (r'² + m²)/(2 r' m),
-    b = 1/(2 r' m), so the grid costs one multiply-add (a (δ, 2) × (2, s) matrix product), one arccos and two
-    scalings per point, done block by block of rows that stay in the CPU cache (``independent_error_percent``
-    on the broadcast grid gives the same numbers to 1e-9; a test checks).
+    On each stroke column E is an analytic function of δ (far from the mechanism's ends), so a grid with many
+    δ rows is evaluated as a Chebyshev interpolant in δ: E exactly (``independent_error_precise_percent``) at
+    N Chebyshev points of [min δ, max δ], coefficients by the discrete cosine sum, then every row at once as
+    one (δ, N) × (N, s) matrix product. N = 12, 16, 24, 32, 48 is tried in turn; an N is taken only when its
+    last two coefficients are below ``_CHEB_TAIL`` of the column's largest and the interpolant equals the
+    exact E on the grid's own two end rows and seven rows between them to ``_CHEB_CHECK`` of the column's
+    largest |E| (1e-12: below M9's own rounding, which loses up to ~5 digits to the subtraction x' − x).
+    Otherwise, for grids of fewer than ``_CHEB_MIN_ROWS`` rows, and with ``method="direct"``, every point is
+    evaluated by M9 directly (``_direct_grid``). Either way the values agree with ``independent_error_percent``
+    on the broadcast grid to that function's rounding; tests check both paths against a 50-digit reference.
     """
+    if method not in ("auto", "direct"):
+        raise ValueError(f"heat map method must be 'auto' or 'direct', got {method!r}")
     s = np.asarray(stroke_mm, dtype=float)
     d = np.asarray(delta_mm, dtype=float)
     x = np.asarray(forward_rad(s, geom))                   # nominal angles; validates the strokes
@@ -64,6 +73,64 @@ def independent_heat_map(geom: LayerGeometry, stroke_mm: np.ndarray, delta_mm: n
         independent_error_percent(s, 0.0, geom)           # raises the singular-point error
     if not np.all(np.isfinite(d)):
         raise ValueError(f"{geom.name} delta_mm must be finite")
+    grid = _chebyshev_grid(geom, s, d) if method == "auto" and d.size >= _CHEB_MIN_ROWS and s.size else None
+    return HeatMap(s, d, _direct_grid(geom, s, d, x) if grid is None else grid)
+
+
+_CHEB_MIN_ROWS = 64          # below this many δ rows the direct grid costs less than nodes + checks
+_CHEB_ORDERS = (12, 16, 24, 32, 48)
+_CHEB_TAIL = 1e-13           # last two Chebyshev coefficients ÷ the column's largest coefficient
+_CHEB_CHECK = 1e-12          # |interpolant − exact| on the check rows ÷ the column's largest |E|
+_CHEB_CHECK_ROWS = 9
+
+
+def _chebyshev_grid(geom: LayerGeometry, s: np.ndarray, d: np.ndarray) -> np.ndarray | None:
+    """The grid as a verified Chebyshev interpolant in δ, or None when none of ``_CHEB_ORDERS`` converges."""
+    lo, hi = float(d.min()), float(d.max())
+    center, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    if not half > 0:
+        return None
+    t = np.clip((d - center) / half, -1.0, 1.0)          # δ on [−1, 1]
+    # check rows: the two ends and the grid rows nearest to seven points evenly spaced between them
+    check = np.unique(np.abs(t[:, None] - np.linspace(-1.0, 1.0, _CHEB_CHECK_ROWS)[None, :]).argmin(axis=0))
+    exact_check = None
+    for n in _CHEB_ORDERS:
+        angle = np.pi * (np.arange(n) + 0.5) / n          # Chebyshev points of the first kind
+        rows = center + half * np.cos(angle)
+        if exact_check is None:                            # the check rows with the first nodes, in one call
+            rows = np.concatenate([rows, d[check]])
+        try:
+            exact = independent_error_precise_percent(s[None, :], rows[:, None], geom)
+        except ValueError:
+            return None                                   # outside the mechanism: the direct path names it
+        if exact_check is None:
+            exact, exact_check = exact[:n], exact[n:]
+        coef = (2.0 / n) * (np.cos(np.outer(np.arange(n), angle)) @ exact)   # (n, s)
+        coef[0] *= 0.5
+        scale = np.max(np.abs(coef), axis=0)
+        if not (np.all(np.isfinite(coef)) and np.all(np.abs(coef[-2:]) <= _CHEB_TAIL * scale)):
+            continue
+        basis = np.empty((d.size, n))                     # T_k(t), k < n, by the three-term recurrence
+        basis[:, 0] = 1.0
+        basis[:, 1] = t
+        for k in range(2, n):
+            np.multiply(basis[:, k - 1], 2.0 * t, out=basis[:, k])
+            basis[:, k] -= basis[:, k - 2]
+        grid = basis @ coef
+        worst = np.max(np.abs(grid[check] - exact_check), axis=0)
+        if np.all(worst <= _CHEB_CHECK * np.max(np.abs(exact_check), axis=0)):
+            return grid
+    return None
+
+
+def _direct_grid(geom: LayerGeometry, s: np.ndarray, d: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """M9 at every grid point, x the nominal angles at ``s``.
+
+    The arccos argument of M4 separates: (r'² + m² − s²)/(2 r' m) = a(δ) − s²·b(δ) with a = (r'² + m²)/(2 r' m),
+    b = 1/(2 r' m), so the grid costs one multiply-add (a (δ, 2) × (2, s) matrix product), one arccos and two
+    scalings per point, done block by block of rows that stay in the CPU cache (``independent_error_percent``
+    on the broadcast grid gives the same numbers to 1e-9; a test checks).
+    """
     r = geom.r_mm + d[:, None]
     m = geom.m_mm
     # row i: argument = b_i·s² + a_i, as a (δ, 2) × (2, s) matrix product (one pass over the grid)
@@ -92,7 +159,7 @@ def independent_heat_map(geom: LayerGeometry, stroke_mm: np.ndarray, delta_mm: n
         np.arccos(g, out=g)
         np.subtract(g, shift_tile[:k], out=g)
         np.multiply(g, scale_tile[:k], out=g)
-    return HeatMap(s, d, grid)
+    return grid
 
 
 def coupling_heat_map(geom: LayerGeometry, stroke_mm: np.ndarray, delta_r_mm: np.ndarray, L_mm: float) -> HeatMap:
