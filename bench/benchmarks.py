@@ -35,6 +35,10 @@ from twin.runner.scenario import load_scenario
 from twin.runner.twin_system import ORDER, ensure_fmus
 
 TARGET = (math.radians(2.0), math.radians(-1.5))
+#: the moving workload of ``bench_steps``: the target alternates between these every MOVE_EVERY steps (0.25 s),
+#: so the cylinders never settle (a 3.5° move takes longer than that)
+MOVING_TARGETS = ((math.radians(2.0), math.radians(-1.5)), (math.radians(-1.5), math.radians(2.0)))
+MOVE_EVERY = 250
 
 
 def _master(ssp, logger_dir=None, scenario=None, paths=None):
@@ -47,6 +51,18 @@ def _master(ssp, logger_dir=None, scenario=None, paths=None):
     m.set_input("compensator", "target_pitch_rad", TARGET[0])
     m.set_input("compensator", "target_roll_rad", TARGET[1])
     return m, logger
+
+
+def _run_moving(m: Master, n: int) -> None:
+    """n steps of ``m`` with the target switched between ``MOVING_TARGETS`` every ``MOVE_EVERY`` steps."""
+    done = 0
+    while done < n:
+        k = min(n - done, MOVE_EVERY - m.step_index % MOVE_EVERY)
+        pitch, roll = MOVING_TARGETS[(m.step_index // MOVE_EVERY) % 2]
+        m.set_input("compensator", "target_pitch_rad", pitch)
+        m.set_input("compensator", "target_roll_rad", roll)
+        m.run(k)
+        done += k
 
 
 def _time_steps(m: Master, n: int) -> float:
@@ -82,7 +98,14 @@ def _data_bytes(path: Path) -> tuple[int, int, int]:
 
 def bench_steps(steps: int, rounds: int = 9) -> dict:
     """Step cost of: the FMI-call floor (trivial FMUs of the same topology, minimal ctypes loop), our master on
-    those trivial FMUs, the real system without and with the MCAP logger; interleaved rounds, fastest round."""
+    those trivial FMUs, the real system without and with the MCAP logger; interleaved rounds, fastest round.
+
+    The real system runs two workloads. The headline figures (no suffix) are the moving one: the target switches
+    every 0.25 s (``_run_moving``), so every model computes every step. ``*_holding`` holds one target
+    (``TARGET``, reached within ~1.5 s of the 10 s measured): a table at rest, where the cylinders and the
+    table skip their bitwise fixed point; reported, not judged (a campaign's holds rarely get there: ~4 % of
+    its cylinder steps).
+    """
     from bench.trivial import build_trivial
 
     paths = ensure_fmus()
@@ -93,33 +116,44 @@ def bench_steps(steps: int, rounds: int = 9) -> dict:
         triv, _ = _master(trivial["HLTST"])
         bare, _ = _master(paths["HLTST"])
         logged, logger = _master(paths["HLTST"], d, scenario, paths)
-        for m in (triv, bare, logged):
+        hold_bare, _ = _master(paths["HLTST"])
+        Path(d, "holding").mkdir()
+        hold_logged, hold_logger = _master(paths["HLTST"], Path(d, "holding"), scenario, paths)
+        masters = (triv, bare, logged, hold_bare, hold_logged)
+        for m in masters:
             m.run(50)
-        cpu = {"floor": [], "trivial_master": [], "bare": [], "logged": []}
-        wall_logged = 0.0
+        cpu = {"floor": [], "trivial_master": [], "bare": [], "logged": [], "hold_bare": [], "hold_logged": []}
+        wall = {"logged": 0.0, "hold_logged": 0.0}
         n0 = logger.message_count
         runs = {"floor": lambda: _floor_loop(triv, n), "trivial_master": lambda: triv.run(n),
-                "bare": lambda: bare.run(n), "logged": lambda: logged.run(n)}
+                "bare": lambda: _run_moving(bare, n), "logged": lambda: _run_moving(logged, n),
+                "hold_bare": lambda: hold_bare.run(n), "hold_logged": lambda: hold_logged.run(n)}
         for _ in range(rounds):
             for key, fn in runs.items():
                 w0, c0 = time.perf_counter(), time.thread_time()
                 fn()
                 c1, w1 = time.thread_time(), time.perf_counter()
                 cpu[key].append((c1 - c0) / n)
-                if key == "logged":
-                    wall_logged += w1 - w0
+                if key in wall:
+                    wall[key] += w1 - w0
         msgs_per_step = (logger.message_count - n0) / (n * rounds)
-        for m in (triv, bare, logged):
+        for m in masters:
             m.terminate()
         logger.close()
+        hold_logger.close()
         chunk_b, index_b, count = _data_bytes(logger.path)
         file_b = logger.path.stat().st_size
     best = {k: min(v) for k, v in cpu.items()}
-    return {"realtime_factor": n * rounds * 1e-3 / wall_logged,
+    return {"realtime_factor": n * rounds * 1e-3 / wall["logged"],
+            "realtime_factor_holding": n * rounds * 1e-3 / wall["hold_logged"],
             "step_us_with_logging": best["logged"] * 1e6, "step_us_without_logging": best["bare"] * 1e6,
             "fmi_floor_step_us": best["floor"] * 1e6, "master_step_us_trivial": best["trivial_master"] * 1e6,
             "step_over_floor_ratio": best["logged"] / best["floor"],
             "logging_overhead_ratio": best["logged"] / best["bare"],
+            "step_us_with_logging_holding": best["hold_logged"] * 1e6,
+            "step_us_without_logging_holding": best["hold_bare"] * 1e6,
+            "step_over_floor_ratio_holding": best["hold_logged"] / best["floor"],
+            "logging_overhead_ratio_holding": best["hold_logged"] / best["hold_bare"],
             "master_overhead_ratio": best["trivial_master"] / best["floor"],
             "step_median_us_with_logging": float(np.median(cpu["logged"])) * 1e6,
             "step_median_us_without_logging": float(np.median(cpu["bare"])) * 1e6,

@@ -1,5 +1,6 @@
 """HydraulicCylinder.fmu: one valve-controlled differential cylinder with its P position loop (SPEC §7);
 a thin adapter over ``hltst_core.hydraulics``. Four instances drive the table."""
+import struct
 from dataclasses import fields
 
 from hltst_core import hydraulics as hy
@@ -30,6 +31,7 @@ _DOC = {
     "max_substep_s": ("s", "largest internal integration sub-step"),
 }
 assert set(_DOC) == {f.name for f in fields(hy.CylinderParams)}
+_BITS = struct.Struct("5d").pack   # a step's inputs or the state, as bytes: bitwise comparison (0.0 vs −0.0)
 
 
 class HydraulicCylinder(HltstSlave):
@@ -58,8 +60,10 @@ class HydraulicCylinder(HltstSlave):
         self.add("sensor_offset_mm", 0.0, LOCAL, "mm", "accumulated displacement-sensor drift")
         self.add_fault_port()
         self._state = None
+        self._rest = None   # (params, input bytes) of which the state is a fixed point, else None
 
     def setup(self):
+        self._rest = None
         self._params = hy.CylinderParams(**{name: float(getattr(self, name)) for name in _DOC})
         check_finite(load_N=self.load_N, length_cmd_mm=self.length_cmd_mm)
         self._state = hy.initial_state(self._params, self.load_N).as_tuple()   # (x, v, p_a, p_b, spool)
@@ -72,8 +76,19 @@ class HydraulicCylinder(HltstSlave):
         drift = self.fault_sensor_drift_mm_s
         if drift != 0.0:   # (offset + 0.0 is the offset: skipping it changes no bit)
             self.sensor_offset_mm += drift * dt
-        self._state = hy.advance_values(p, self._state, self.length_cmd_mm + self.fault_cmd_offset_mm, self.load_N,
-                                        dt, self.fault_supply_scale, self.sensor_offset_mm)
+        cmd = self.length_cmd_mm + self.fault_cmd_offset_mm
+        rest = self._rest
+        if rest is not None:
+            if rest[0] is p and rest[1] == _BITS(cmd, self.load_N, dt, self.fault_supply_scale, self.sensor_offset_mm):
+                return   # advancing a fixed point with the same inputs returns it again: state and outputs stay
+            self._rest = None
+        old = self._state
+        self._state = new = hy.advance_values(p, old, cmd, self.load_N, dt, self.fault_supply_scale,
+                                              self.sensor_offset_mm)
+        # a table holding its pose reaches a bitwise fixed point (quantised sensor, deadband): remember it
+        # (``==`` first, which fails at once while the cylinder moves; the bytes then tell 0.0 from −0.0)
+        if new == old and _BITS(*new) == _BITS(*old):
+            self._rest = (p, _BITS(cmd, self.load_N, dt, self.fault_supply_scale, self.sensor_offset_mm))
         self._publish()
 
     def _leaky(self, extra):
@@ -107,5 +122,6 @@ class HydraulicCylinder(HltstSlave):
         return {"cyl": list(self._state) if self._state is not None else None}
 
     def restore_hidden(self, state):
+        self._rest = None
         if state.get("cyl") is not None:
             self._state = tuple(float(v) for v in state["cyl"])

@@ -1,6 +1,7 @@
 """SwingTable.fmu: the twin's plant (SPEC §6) as an FMI 2.0 co-simulation slave; a thin adapter over
 ``hltst_core.plant``. Inputs: the four actual cylinder lengths and the payload; outputs: true and measured
 pose, the four cylinder loads."""
+import struct
 from math import isfinite
 
 import numpy as np
@@ -25,6 +26,7 @@ _PLANT_DOC = {
 }
 _UNITS = {"mm": "mm", "N_per_mm": "N/mm", "deg": "deg"}
 _NOISE_PAIRS = 256   # inclinometer noise samples drawn at a time (pairs: pitch, roll)
+_BITS = struct.Struct("5d").pack   # the four lengths and the payload as bytes: bitwise comparison
 
 
 class SwingTable(HltstSlave):
@@ -60,6 +62,7 @@ class SwingTable(HltstSlave):
         self.add_fault_port()
         self._rng = None
         self._noise, self._noise_used, self._noise_start = [], 0, None
+        self._posed = None   # inputs (four lengths, payload) of the pose and forces now published
 
     def setup(self):
         self._geom = geometry_from(self)
@@ -67,6 +70,7 @@ class SwingTable(HltstSlave):
         self._params = PlantParams(pulleys_per_side=int(self.pulleys_per_side), seed=int(self.seed), **kw)
         self._rng = np.random.default_rng(int(self.seed))
         self._noise, self._noise_used, self._noise_start = [], 0, None
+        self._posed = None
         self._update()
 
     def step(self, t, dt):
@@ -81,11 +85,25 @@ class SwingTable(HltstSlave):
         if self.payload_kg < 0:
             raise ValueError(f"input payload_kg must be >= 0, got {self.payload_kg!r}")
         p = self._params
-        pitch_g, roll_g = self._geom
-        pitch, roll = plant.pose_rad(*lens, p, float(self.payload_kg), pitch_g, roll_g)
+        payload = float(self.payload_kg)
+        posed = (*lens, payload)
+        last = self._posed
+        # pose, forces and deflection depend on these inputs only (the parameters are fixed): the same inputs,
+        # bit for bit (``==`` first; the bytes then tell 0.0 from −0.0), keep the outputs published
+        if posed == last and _BITS(*posed) == _BITS(*last):
+            pitch, roll = self.pitch_rad, self.roll_rad
+        else:
+            pitch_g, roll_g = self._geom
+            pitch, roll = plant.pose_rad(*lens, p, payload, pitch_g, roll_g)
+            self.pitch_rad, self.roll_rad = pitch, roll
+            self.force_pitch_side1_N, self.force_pitch_side2_N = plant.layer_forces_N(pitch, lens[0], lens[1],
+                                                                                       payload, pitch_g)
+            self.force_roll_side1_N, self.force_roll_side2_N = plant.layer_forces_N(roll, lens[2], lens[3],
+                                                                                    payload, roll_g)
+            self.contact_deflection_mm = plant.contact_deflection_mm(payload, p)
+            self._posed = posed
         n0, n1 = self._noise_pair()
         noise = (n0 * p.incl_noise_deg, n1 * p.incl_noise_deg)
-        self.pitch_rad, self.roll_rad = pitch, roll
         mode = self.fault_incl_mode
         if mode < 0.5:
             self.pitch_measured_rad = plant.inclinometer_rad(pitch, p.incl_bias_pitch_deg, noise[0], p.incl_quantum_deg)
@@ -93,12 +111,6 @@ class SwingTable(HltstSlave):
         elif mode > 1.5:
             self.pitch_measured_rad = self.roll_measured_rad = float("nan")
         # stuck (1): the readings keep their last values
-        payload = float(self.payload_kg)
-        self.force_pitch_side1_N, self.force_pitch_side2_N = plant.layer_forces_N(pitch, lens[0], lens[1], payload,
-                                                                                   pitch_g)
-        self.force_roll_side1_N, self.force_roll_side2_N = plant.layer_forces_N(roll, lens[2], lens[3], payload,
-                                                                                roll_g)
-        self.contact_deflection_mm = plant.contact_deflection_mm(self.payload_kg, p)
 
     def _noise_pair(self):
         """The next two standard normal samples of the inclinometer noise: the same sequence as drawing two per
@@ -119,6 +131,7 @@ class SwingTable(HltstSlave):
         return {"rng_block_start": self._noise_start, "noise_used": self._noise_used}
 
     def restore_hidden(self, state):
+        self._posed = None   # the restored outputs are recomputed from the restored inputs at the next step
         if self._rng is None and (state.get("rng") is not None or state.get("rng_block_start") is not None):
             self._rng = np.random.default_rng(0)
         if state.get("rng_block_start") is not None:   # redraw the block, continue where the state was taken

@@ -42,11 +42,11 @@ def rows(r: dict) -> list[tuple]:
     g = r.get
     out = []
     if "realtime_factor" in r:
-        out.append(("real-time factor, 6 instances, 1 ms step, logging on (wall clock)",
+        out.append(("real-time factor, 6 instances, 1 ms step, logging on, table moving (wall clock)",
                     f"{_num(1000.0 / r['realtime_factor'], '.0f')} µs/step", "real time: 1000 µs/step",
                     f"{_num(r['realtime_factor'], '.1f')}×", "realtime_factor"))
     if "step_over_floor_ratio" in r:
-        out.append(("step with logging ÷ FMI-call floor (trivial pythonfmu FMUs, same calls)",
+        out.append(("step with logging ÷ FMI-call floor (trivial pythonfmu FMUs, same calls), table moving",
                     f"{_num(g('step_us_with_logging'), '.1f')} µs/step",
                     f"{_num(g('fmi_floor_step_us'), '.1f')} µs/step",
                     _num(r["step_over_floor_ratio"], ".2f"), "step_over_floor_ratio"))
@@ -55,6 +55,11 @@ def rows(r: dict) -> list[tuple]:
                     f"{_num(g('step_us_with_logging'), '.1f')} µs/step",
                     f"{_num(g('step_us_without_logging'), '.1f')} µs/step",
                     _num(r["logging_overhead_ratio"], ".3f"), "logging_overhead_ratio"))
+    if "step_over_floor_ratio_holding" in r:
+        out.append(("the same, table holding one pose (models skip their bitwise fixed point; reported)",
+                    f"{_num(g('step_us_with_logging_holding'), '.1f')} µs/step",
+                    f"{_num(g('fmi_floor_step_us'), '.1f')} µs/step",
+                    _num(r["step_over_floor_ratio_holding"], ".2f"), "step_over_floor_ratio_holding"))
     if "master_overhead_ratio" in r:
         out.append(("master on trivial FMUs ÷ minimal ctypes loop (same calls)",
                     f"{_num(g('master_step_us_trivial'), '.1f')} µs/step",

@@ -221,3 +221,43 @@ def test_a_disk_already_full_is_one_clear_sentence(full_disk, tmp_path, args):
         assert "status.json could not be written" in err
     leftovers = [p.name for p in full_disk.rglob("*") if p.name.startswith(".")]
     assert not leftovers  # no temporaries left behind
+
+
+def test_a_stop_inside_an_import_of_the_analysis_still_interrupts(tmp_path, monkeypatch):
+    """Ctrl-C that lands inside an extension module's import surfaces as that import's error (e.g. "ImportError:
+    initialization failed"), not as KeyboardInterrupt: with a stop requested it is a stop, not an internal error."""
+    import time
+
+    import twin.runner.analyze as analyze
+    from twin.runner.run import execute
+    from twin.runner.scenario import load_scenario
+
+    def interrupted_import(*args, **kwargs):
+        try:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(5)
+        except KeyboardInterrupt as exc:
+            raise ImportError("initialization failed") from exc
+        raise AssertionError("no stop arrived")
+
+    monkeypatch.setattr(analyze, "run_analysis", interrupted_import)
+    overrides = [a for a in SMALL_CAMPAIGN[1:] if a != "--set"]
+    scenario = load_scenario(ROOT / "scenarios" / "campaign.toml", overrides)
+    result = execute(scenario, tmp_path, progress=False)
+    assert result.status == "interrupted", result.error
+    report = json.loads((result.run_dir / "report.json").read_text())
+    assert report["partial"] and "analysis" in report["partial_reason"]
+
+
+def test_an_analysis_error_without_a_stop_is_still_an_internal_error(tmp_path, monkeypatch):
+    import twin.runner.analyze as analyze
+    from twin.runner.run import execute
+    from twin.runner.scenario import load_scenario
+
+    def broken(*args, **kwargs):
+        raise ImportError("initialization failed")
+
+    monkeypatch.setattr(analyze, "run_analysis", broken)
+    overrides = [a for a in SMALL_CAMPAIGN[1:] if a != "--set"]
+    result = execute(load_scenario(ROOT / "scenarios" / "campaign.toml", overrides), tmp_path, progress=False)
+    assert result.status == "failed" and "internal error: ImportError" in result.error
