@@ -77,18 +77,18 @@ class HydraulicCylinder(HltstSlave):
         if drift != 0.0:   # (offset + 0.0 is the offset: skipping it changes no bit)
             self.sensor_offset_mm += drift * dt
         cmd = self.length_cmd_mm + self.fault_cmd_offset_mm
+        load, scale, offset = self.load_N, self.fault_supply_scale, self.sensor_offset_mm
         rest = self._rest
         if rest is not None:
-            if rest[0] is p and rest[1] == _BITS(cmd, self.load_N, dt, self.fault_supply_scale, self.sensor_offset_mm):
+            if rest[0] is p and rest[1] == _BITS(cmd, load, dt, scale, offset):
                 return   # advancing a fixed point with the same inputs returns it again: state and outputs stay
             self._rest = None
         old = self._state
-        self._state = new = hy.advance_values(p, old, cmd, self.load_N, dt, self.fault_supply_scale,
-                                              self.sensor_offset_mm)
+        self._state = new = hy.advance_values(p, old, cmd, load, dt, scale, offset)
         # a table holding its pose reaches a bitwise fixed point (quantised sensor, deadband): remember it
         # (``==`` first, which fails at once while the cylinder moves; the bytes then tell 0.0 from −0.0)
         if new == old and _BITS(*new) == _BITS(*old):
-            self._rest = (p, _BITS(cmd, self.load_N, dt, self.fault_supply_scale, self.sensor_offset_mm))
+            self._rest = (p, _BITS(cmd, load, dt, scale, offset))
         self._publish()
 
     def _leaky(self, extra):

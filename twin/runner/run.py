@@ -253,22 +253,16 @@ def _dispatch(scenario: Scenario, ctx: RunContext, run_dir: Path, analysis: bool
         try:
             ctx.stop.check()
             an = run_analysis(AnalysisSettings(mc_tables=500, seed=scenario.run["seed"]), run_dir / "analysis")
-        except Exception as exc:
+        except (KeyboardInterrupt, Exception) as exc:
             # the stop raises KeyboardInterrupt wherever the analysis is; inside an extension module's import
             # that surfaces as that import's error (e.g. "ImportError: initialization failed"): a stop, too
-            if not ctx.stop.requested:
+            if not isinstance(exc, KeyboardInterrupt) and not ctx.stop.requested:
                 raise
-            interrupted = exc
-        except KeyboardInterrupt as exc:
-            interrupted = exc
-        else:
-            interrupted = None
-        if interrupted is not None:
             ctx.phase = "stopping"
             campaign_report(run_dir, scenario, result, _truth(plant), None,
                             partial="interrupted during the analysis phase: the simulation results are complete, "
                                     "the numerical analysis is missing")
-            raise KeyboardInterrupt from interrupted
+            raise KeyboardInterrupt from exc
         ctx.phase = "writing"
     report = campaign_report(run_dir, scenario, result, _truth(plant), an)
     return {"kind": kind, **{k: report[k] for k in ("identified", "truth", "truth_within_ci95", "validation",
