@@ -31,6 +31,7 @@ _DOC = {
     "max_substep_s": ("s", "largest internal integration sub-step"),
 }
 assert set(_DOC) == {f.name for f in fields(hy.CylinderParams)}
+_MAGIC, _LIMIT = hy.ROUND_MAGIC, hy.ROUND_LIMIT
 _BITS = struct.Struct("5d").pack   # a step's inputs or the state, as bytes: bitwise comparison (0.0 vs −0.0)
 
 
@@ -67,7 +68,7 @@ class HydraulicCylinder(HltstSlave):
         self._params = hy.CylinderParams(**{name: float(getattr(self, name)) for name in _DOC})
         check_finite(load_N=self.load_N, length_cmd_mm=self.length_cmd_mm)
         self._state = hy.initial_state(self._params, self.load_N).as_tuple()   # (x, v, p_a, p_b, spool)
-        self._publish()
+        self._publish(self._state, self.length_cmd_mm + self.fault_cmd_offset_mm, self.sensor_offset_mm)
 
     def step(self, t, dt):
         p = self._params
@@ -89,7 +90,7 @@ class HydraulicCylinder(HltstSlave):
         # (``==`` first, which fails at once while the cylinder moves; the bytes then tell 0.0 from −0.0)
         if new == old and _BITS(*new) == _BITS(*old):
             self._rest = (p, _BITS(cmd, load, dt, scale, offset))
-        self._publish()
+        self._publish(new, cmd, offset)
 
     def _leaky(self, extra):
         cached = getattr(self, "_leaky_params", None)
@@ -100,23 +101,27 @@ class HydraulicCylinder(HltstSlave):
                                                           leakage_m3_per_s_Pa=self._params.leakage_m3_per_s_Pa + extra))
         return cached[1]
 
-    def _publish(self):
-        """The outputs of the state: ``hy.length_mm``, ``hy.measured_extension_mm`` and ``hy.hydraulic_force_N``
-        inlined (the same floating-point operations; three calls cost ~0.3 µs a step)."""
+    def _publish(self, state, cmd, offset):
+        """The outputs of ``state`` for the length command ``cmd`` (fault offset included) and the sensor offset
+        ``offset`` [mm]: ``hy.length_mm``, ``hy.measured_extension_mm`` and ``hy.hydraulic_force_N`` inlined (the
+        same results bit for bit; the calls cost ~0.3 µs a step)."""
         p = self._params
-        x, v, pa, pb, spool = self._state
+        x, v, pa, pb, spool = state
         x_mm = x * 1e3
         lmin = p.length_min_mm
         self.length_mm = lmin + x_mm
-        e = x_mm + self.sensor_offset_mm
+        e = x_mm + offset
         q = p.sensor_quantum_mm
-        measured = self.extension_measured_mm = round(e / q) * q if q > 0 else e
+        if q > 0:   # ``hy.quantised_mm`` inlined
+            y = e / q
+            e = ((y + _MAGIC) - _MAGIC) * q if -_LIMIT < y < _LIMIT else round(y) * q
+        measured = self.extension_measured_mm = e
         self.velocity_mm_s = v * 1e3
         self.p_a_Pa = pa
         self.p_b_Pa = pb
         self.force_N = pa * p.area_a_m2 - pb * p.area_b_m2
         self.spool_position = spool
-        self.position_error_mm = self.length_cmd_mm + self.fault_cmd_offset_mm - (lmin + measured)
+        self.position_error_mm = cmd - (lmin + measured)
 
     def hidden_state(self):
         return {"cyl": list(self._state) if self._state is not None else None}

@@ -94,22 +94,19 @@ class SwingTable(HltstSlave):
             pitch, roll = self.pitch_rad, self.roll_rad
         else:
             pitch_g, roll_g = self._geom
-            pitch, roll = plant.pose_rad(*lens, p, payload, pitch_g, roll_g)
+            (pitch, roll, self.force_pitch_side1_N, self.force_pitch_side2_N, self.force_roll_side1_N,
+             self.force_roll_side2_N, self.contact_deflection_mm) = plant.table_outputs_scalar(*posed, p, pitch_g,
+                                                                                               roll_g)
             self.pitch_rad, self.roll_rad = pitch, roll
-            self.force_pitch_side1_N, self.force_pitch_side2_N = plant.layer_forces_N(pitch, lens[0], lens[1],
-                                                                                       payload, pitch_g)
-            self.force_roll_side1_N, self.force_roll_side2_N = plant.layer_forces_N(roll, lens[2], lens[3],
-                                                                                    payload, roll_g)
-            self.contact_deflection_mm = plant.contact_deflection_mm(payload, p)
             self._posed = posed
-        n0, n1 = self._noise_pair()
-        noise = (n0 * p.incl_noise_deg, n1 * p.incl_noise_deg)
         mode = self.fault_incl_mode
         if mode < 0.5:
-            self.pitch_measured_rad = plant.inclinometer_rad(pitch, p.incl_bias_pitch_deg, noise[0], p.incl_quantum_deg)
-            self.roll_measured_rad = plant.inclinometer_rad(roll, p.incl_bias_roll_deg, noise[1], p.incl_quantum_deg)
-        elif mode > 1.5:
-            self.pitch_measured_rad = self.roll_measured_rad = float("nan")
+            n0, n1 = self._noise_pair()
+            self.pitch_measured_rad, self.roll_measured_rad = plant.inclinometer_pair_rad(pitch, roll, n0, n1, p)
+        else:
+            self._noise_pair()   # the noise sequence advances whatever the mode (a healed sensor continues it)
+            if mode > 1.5:
+                self.pitch_measured_rad = self.roll_measured_rad = float("nan")
         # stuck (1): the readings keep their last values
 
     def _noise_pair(self):

@@ -92,9 +92,15 @@ def test_fast_reader_yields_what_mcap_reads(tmp_path):
     assert readable(p) is not None
 
 
-def test_step_block_same_bytes_as_add_step():
-    """A StepBlock (records laid out once, values scattered in) writes what add_step writes from the encoder."""
+@pytest.mark.parametrize("message_indexes", [True, False])
+def test_step_block_same_bytes_as_add_step(message_indexes):
+    """A StepBlock (records laid out once, values scattered in) writes what add_step writes from the encoder,
+    with message indexes (mcap's per-message bookkeeping) and without (the logger's batched path)."""
+    from mcap.writer import IndexType
+
     from twin.log.fastwriter import StepBlock
+
+    index_types = IndexType.ALL if message_indexes else IndexType.ALL & ~IndexType.MESSAGE
 
     sizes = [3, 22, 15, 1]                       # one- and two-byte protobuf keys
     enc = StepEncoder(sizes)
@@ -102,7 +108,8 @@ def test_step_block_same_bytes_as_add_step():
 
     def write(mode):
         b = io.BytesIO()
-        w = FastWriter(b, compression=CompressionType.ZSTD, chunk_size=2048, enable_crcs=True, enable_data_crcs=True)
+        w = FastWriter(b, compression=CompressionType.ZSTD, chunk_size=2048, enable_crcs=True, enable_data_crcs=True,
+                       index_types=index_types)
         w.start()
         sid = w.register_schema("x", "protobuf", b"")
         chans = [w.register_channel(f"/c{i}", "protobuf", sid) for i in range(len(sizes) + 1)]
@@ -115,7 +122,7 @@ def test_step_block_same_bytes_as_add_step():
                 rows = np.array([v for v, _, _ in batch])
                 filled = block.fill_rows(rows, [t for _, t, _ in batch], [t // 7919 for _, t, _ in batch])
                 w.add_rows(block, filled, [t for _, t, _ in batch], [t // 7919 for _, t, _ in batch],
-                           [chans[-1]], [[e] for _, _, e in batch])
+                           [chans[-1]], [[e for _, _, e in batch]])
                 batch.clear()
 
         w.before_write = flush

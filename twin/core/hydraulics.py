@@ -34,6 +34,22 @@ from dataclasses import asdict, dataclass
 _P_LAMINAR_PA = 5.0e4
 _SQRT_LAMINAR = math.sqrt(_P_LAMINAR_PA)
 _INV_SQRT_LAMINAR = 1.0 / math.sqrt(_P_LAMINAR_PA)
+#: round half to even without a call: for |y| < 2**51, (y + 1.5·2**52) − 1.5·2**52 is the integer nearest y (ties
+#: to even), as a float: bit for bit ``float(round(y))`` (``tests/test_inlined_steps.py`` checks it, −0.0 and ties
+#: included); ``round`` costs ~0.1 µs a call and the sensor is read every sub-step
+ROUND_MAGIC = 6755399441055744.0
+ROUND_LIMIT = 2.0 ** 51
+
+
+def quantised_mm(value_mm: float, quantum_mm: float) -> float:
+    """``value_mm`` rounded to a multiple of ``quantum_mm`` (ties to even; quantum 0 = not quantised) [mm]:
+    ``round(value / quantum) * quantum``."""
+    if quantum_mm <= 0:
+        return value_mm
+    y = value_mm / quantum_mm
+    if -ROUND_LIMIT < y < ROUND_LIMIT:
+        return ((y + ROUND_MAGIC) - ROUND_MAGIC) * quantum_mm
+    return round(y) * quantum_mm
 
 
 @dataclass(frozen=True)
@@ -139,9 +155,7 @@ def length_mm(p: CylinderParams, s: CylinderState) -> float:
 
 def measured_extension_mm(p: CylinderParams, s: CylinderState, offset_mm: float = 0.0) -> float:
     """Displacement sensor: extension from the retracted stop, quantised to ``sensor_quantum_mm`` [mm]."""
-    e = s.x_m * 1e3 + offset_mm
-    q = p.sensor_quantum_mm
-    return round(e / q) * q if q > 0 else e
+    return quantised_mm(s.x_m * 1e3 + offset_mm, p.sensor_quantum_mm)
 
 
 def _constants(p: CylinderParams, dt_s: float) -> tuple:
@@ -193,10 +207,15 @@ def advance_values(p: CylinderParams, state: tuple, length_cmd_mm: float, load_N
     ps = p.supply_pressure_Pa * supply_scale
     sqrt, tanh = math.sqrt, math.tanh
     p_lam, sqrt_lam, inv_sqrt_lam = _P_LAMINAR_PA, _SQRT_LAMINAR, _INV_SQRT_LAMINAR
+    magic, limit = ROUND_MAGIC, ROUND_LIMIT
     x, v, pa, pb, xv = state
     for _ in range(n):
         ext = x * 1e3 + sensor_offset_mm
-        meas = round(ext / q) * q if q > 0 else ext
+        if q > 0:   # ``quantised_mm`` inlined
+            meas = ext / q
+            meas = ((meas + magic) - magic) * q if -limit < meas < limit else round(meas) * q
+        else:
+            meas = ext
         e = length_cmd_mm - (lmin + meas)
         if -deadband < e < deadband:
             u = 0.0
@@ -238,9 +257,12 @@ def advance_values(p: CylinderParams, state: tuple, length_cmd_mm: float, load_N
         ql = leak * (pa - pb)
         ka = beta / (v0 + a * x)
         kb = beta / (v0 + b * (stroke - x))
-        # linearly implicit in each chamber's own pressure (the stiff pressure–flow pole)
-        pa += h * ka * (qa - a * v - ql) / (1.0 - h * ka * (dqa - leak))
-        pb += h * kb * (qb + b * v + ql) / (1.0 - h * kb * (dqb - leak))
+        # linearly implicit in each chamber's own pressure (the stiff pressure–flow pole):
+        # pa += h·ka·(qa − a·v − ql) / (1 − h·ka·(dqa − leak)), h·ka computed once (the same product either way)
+        hk = h * ka
+        pa += hk * (qa - a * v - ql) / (1.0 - hk * (dqa - leak))
+        hk = h * kb
+        pb += hk * (qb + b * v + ql) / (1.0 - hk * (dqb - leak))
         pa = 0.0 if pa < 0.0 else (p_max if pa > p_max else pa)
         pb = 0.0 if pb < 0.0 else (p_max if pb > p_max else pb)
         # semi-implicit velocity: friction linearised about the old velocity

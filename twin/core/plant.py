@@ -135,6 +135,65 @@ def layer_forces_N(angle_rad: float, length1_mm: float, length2_mm: float, paylo
     return num / (rms / length1_mm), num / (rms / length2_mm)
 
 
+def table_outputs_scalar(len_pitch_side1_mm: float, len_pitch_side2_mm: float, len_roll_side1_mm: float,
+                         len_roll_side2_mm: float, payload_kg: float, params: PlantParams,
+                         pitch: LayerGeometry = PITCH, roll: LayerGeometry = ROLL) -> tuple:
+    """One FMU step of the plant for Python floats: (pitch_rad, roll_rad, force_pitch_side1_N,
+    force_pitch_side2_N, force_roll_side1_N, force_roll_side2_N, contact_deflection_mm).
+
+    The same floating-point operations, in the same order, as ``pose_rad``, ``layer_forces_N`` (both layers) and
+    ``contact_deflection_mm`` (a test compares them bit for bit), in one call: a step of the SwingTable FMU makes
+    a dozen nested calls otherwise. A length or payload that is not finite, or a stroke no triangle reaches,
+    goes to ``forward_rad`` for its error.
+    """
+    g = G_M_PER_S2
+    d = payload_kg * g / (2.0 * params.pulleys_per_side) / params.contact_stiffness_N_per_mm
+    acos, atan, cos, sin = math.acos, math.atan, math.cos, math.sin
+    # M2 of each layer's mean length with the effective radius r + (δ1 + δ2)/2 − d (``forward_scalar_rad``)
+    s4 = 0.5 * (len_pitch_side1_mm + len_pitch_side2_mm)
+    off4 = 0.5 * (params.delta_pitch_side1_mm + params.delta_pitch_side2_mm) - d
+    r, m = pitch.r_mm + off4, pitch.m_mm
+    arg = (r * r + m * m - s4 * s4) / (2.0 * r * m)
+    if not -1.0 <= arg <= 1.0:   # also NaN: the composed functions raise the error that names the stroke
+        return _table_outputs_composed(len_pitch_side1_mm, len_pitch_side2_mm, len_roll_side1_mm,
+                                       len_roll_side2_mm, payload_kg, params, pitch, roll)
+    theta4 = theta_m_rad(pitch)
+    x4 = acos(arg) - theta4
+    s5 = 0.5 * (len_roll_side1_mm + len_roll_side2_mm)
+    off5 = 0.5 * (params.delta_roll_side1_mm + params.delta_roll_side2_mm) - d
+    r, m = roll.r_mm + off5, roll.m_mm
+    arg = (r * r + m * m - s5 * s5) / (2.0 * r * m)
+    if not -1.0 <= arg <= 1.0:
+        return _table_outputs_composed(len_pitch_side1_mm, len_pitch_side2_mm, len_roll_side1_mm,
+                                       len_roll_side2_mm, payload_kg, params, pitch, roll)
+    theta5 = theta_m_rad(roll)
+    y5 = acos(arg) - theta5
+    # the coupled pose (``_solve_scalar``)
+    dr4, dr5, L4, L5 = params.delta_r4_mm, params.delta_r5_mm, params.L4_mm, params.L5_mm
+    p, q = x4, y5
+    for _ in range(_MAX_ITER):
+        p_new = x4 + atan(dr5 * cos(q) / L5)
+        q_new = y5 + atan(dr4 * cos(p_new) / L4)
+        done = abs(p_new - p) <= _TOL_RAD and abs(q_new - q) <= _TOL_RAD
+        p, q = p_new, q_new
+        if done:
+            break
+    # the cylinder loads (``layer_forces_N``)
+    num = 0.5 * payload_kg * g * pitch.l_mm * sin(p)
+    rms = pitch.r_mm * pitch.m_mm * sin(p + theta4)
+    f41, f42 = num / (rms / len_pitch_side1_mm), num / (rms / len_pitch_side2_mm)
+    num = 0.5 * payload_kg * g * roll.l_mm * sin(q)
+    rms = roll.r_mm * roll.m_mm * sin(q + theta5)
+    return p, q, f41, f42, num / (rms / len_roll_side1_mm), num / (rms / len_roll_side2_mm), d
+
+
+def _table_outputs_composed(l41, l42, l51, l52, payload_kg, params, pitch, roll) -> tuple:
+    """``table_outputs_scalar`` from the functions it inlines (its path for values they refuse)."""
+    p, q = pose_rad(l41, l42, l51, l52, params, payload_kg, pitch, roll)
+    return (p, q, *layer_forces_N(p, l41, l42, payload_kg, pitch), *layer_forces_N(q, l51, l52, payload_kg, roll),
+            contact_deflection_mm(payload_kg, params))
+
+
 def quantise(value, quantum):
     """Round to the sensor quantum (quantum 0 = no quantisation)."""
     if quantum <= 0:
@@ -152,6 +211,19 @@ def inclinometer_rad(true_rad, bias_deg, noise_deg, quantum_deg):
     reading_deg = np.degrees(np.asarray(true_rad, dtype=float)) + bias_deg + np.asarray(noise_deg, float)
     out = np.radians(quantise(reading_deg, quantum_deg))
     return out if np.ndim(out) else float(out)
+
+
+def inclinometer_pair_rad(pitch_rad: float, roll_rad: float, noise_pitch: float, noise_roll: float,
+                          params: PlantParams) -> tuple[float, float]:
+    """``inclinometer_rad`` of both axes for Python floats [rad]; the noise samples are standard normal (scaled
+    by ``incl_noise_deg`` here). The same operations as the two calls (a test compares them bit for bit)."""
+    q, sd = params.incl_quantum_deg, params.incl_noise_deg
+    degrees, radians = math.degrees, math.radians
+    a = degrees(pitch_rad) + params.incl_bias_pitch_deg + noise_pitch * sd
+    b = degrees(roll_rad) + params.incl_bias_roll_deg + noise_roll * sd
+    if q <= 0:
+        return radians(a), radians(b)
+    return radians(round(a / q) * q), radians(round(b / q) * q)
 
 
 def payload_from_forces_kg(forces_N, angles_rad, lengths_mm, geoms) -> tuple[float, float]:

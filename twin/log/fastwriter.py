@@ -30,6 +30,9 @@ from mcap.writer import CompressionType, IndexType, Writer
 _MESSAGE_HEADER = struct.Struct("<BQHIQQ")
 _MESSAGE_TIMES = struct.Struct("<IQQ")     # sequence, log_time, publish_time: bytes 11..31 of a Message record
 _INDEX_HEADER = struct.Struct("<BQHI")
+#: a Message record's header (opcode, record length, channel, sequence, log time, publish time), packed: 31 bytes
+_HEADER_DTYPE = np.dtype([("op", "u1"), ("len", "<u8"), ("ch", "<u2"), ("seq", "<u4"), ("log", "<u8"),
+                          ("pub", "<u8")])
 _TIMES_DTYPE = np.dtype([("seq", "<u4"), ("log", "<u8"), ("pub", "<u8")])
 
 
@@ -144,9 +147,10 @@ class FastWriter(Writer):
         self._drain()
         return super().finish()
 
-    def add_rows(self, block: StepBlock, filled: np.ndarray, log_times, sequences, channels=(), datas=()) -> None:
+    def add_rows(self, block: StepBlock, filled: np.ndarray, log_times, sequences, channels=(), columns=()) -> None:
         """k steps at once: step i is ``block``'s row ``filled[i]`` (from ``StepBlock.fill_rows``), then one message
-        per (channel, datas[i][j]); the same records, statistics, indexes and chunk boundaries as k ``add_block``."""
+        per channel j with data ``columns[j][i]``; the same records, statistics, indexes and chunk boundaries as k
+        ``add_block``."""
         cb = self._Writer__chunk_builder
         if cb is None:
             raise ValueError("add_rows needs a chunked writer")
@@ -162,6 +166,67 @@ class FastWriter(Writer):
         mv = memoryview(filled).cast("B")
         n = len(block.channels) + len(channels)
         index_on = self._message_indexes
+        if len(columns) != len(channels) or any(len(col) != k for col in columns):
+            raise ValueError("one column of k messages per channel")
+        if not index_on:
+            self._add_rows_unindexed(cb, mv, size, n, log_times, sequences, channels, columns)
+        else:
+            self._add_rows_indexed(cb, block, mv, size, n, log_times, sequences, channels, columns)
+        counts = st.channel_message_counts
+        for ch in chain(block.channels, channels):
+            counts[ch] += k
+        st.message_count += n * k
+
+    def _add_rows_unindexed(self, cb, mv, size: int, n: int, log_times, sequences, channels, columns) -> None:
+        """``add_rows`` without message indexes: the variable messages' headers of all steps packed by numpy, the
+        records of consecutive steps joined in one write, the chunk ends found from the steps' cumulative sizes
+        (the same records and boundaries as the per-step loop of ``_add_rows_indexed``)."""
+        k = len(log_times)
+        streams = [[mv[i * size:(i + 1) * size] for i in range(k)]]
+        step_bytes = np.full(k, size, dtype=np.int64)
+        if channels:
+            times = np.asarray(log_times, dtype=np.int64)
+            seqs = np.asarray(sequences, dtype=np.int64)
+            if times.min() < 0 or seqs.min() < 0 or seqs.max() > 0xFFFFFFFF:
+                raise ValueError("log times must be >= 0 and sequences in 0..2**32-1")
+            for ch, col in zip(channels, columns):
+                lens = np.fromiter(map(len, col), dtype=np.int64, count=k)
+                hdr = np.empty(k, dtype=_HEADER_DTYPE)
+                hdr["op"] = Opcode.MESSAGE
+                hdr["len"] = 22 + lens
+                hdr["ch"] = ch
+                hdr["seq"] = seqs
+                hdr["log"] = times
+                hdr["pub"] = times
+                blob = memoryview(hdr.tobytes())
+                streams.append([blob[31 * i:31 * i + 31] for i in range(k)])
+                streams.append(col)
+                step_bytes += 31 + lens
+            parts = list(chain.from_iterable(zip(*streams)))
+        else:
+            parts = streams[0]
+        per = len(streams)
+        cum = np.cumsum(step_bytes)
+        limit = self._Writer__chunk_size
+        buf = cb.record_writer._buffer
+        first = 0
+        while first < k:
+            room = limit - buf.tell() + (int(cum[first - 1]) if first else 0)
+            # the first step after which the chunk holds more than ``limit`` bytes ends it
+            over = max(int(np.searchsorted(cum, room, side="right")), first)
+            last = min(over, k - 1)
+            self._add_steps(cb, buf, parts[first * per:(last + 1) * per], log_times[first:last + 1], n)
+            first = last + 1
+            if over < k:
+                self._Writer__finalize_chunk()
+                buf = cb.record_writer._buffer
+
+    def _add_rows_indexed(self, cb, block: StepBlock, mv, size: int, n: int, log_times, sequences, channels,
+                          columns) -> None:
+        """``add_rows`` with message indexes: one index entry per message, as mcap's writer keeps them."""
+        k = len(log_times)
+        index_on = True
+        datas = list(zip(*columns)) if channels else ()
         limit = self._Writer__chunk_size
         pack = _MESSAGE_HEADER.pack
         pairs = list(zip(block.channels, block.starts))
@@ -199,10 +264,6 @@ class FastWriter(Writer):
                     self._Writer__finalize_chunk()
                     buf = cb.record_writer._buffer
                     pos = buf.tell()
-        counts = st.channel_message_counts
-        for ch in chain(block.channels, channels):
-            counts[ch] += k
-        st.message_count += n * k
 
     @staticmethod
     def _add_steps(cb, buf, parts, log_times, n: int) -> None:

@@ -193,7 +193,7 @@ class McapLogger:
 
     def on_step(self, master) -> None:
         seq = self._step_base + master.step_index
-        self._write_step(master, self._t_ns(master), seq)
+        self._write_step(master, int(round((master.time_offset_s + master.time_s) * 1e9)), seq)   # ``_t_ns``
         self.step_count = seq + 1
 
     def on_event(self, master, level: str, message: str, source: str = "master") -> None:
@@ -258,8 +258,7 @@ class McapLogger:
             translation, rotation = spec.fn(rows, self._rows_master)
             per_tf.append(enc.encode_rows(times, np.broadcast_to(np.asarray(translation, dtype=float), (k, 3)),
                                           np.broadcast_to(np.asarray(rotation, dtype=float), (k, 4))))
-        self.writer.add_rows(self._step_block, filled, times, seqs, self._tf_channels,
-                             list(zip(*per_tf)) if per_tf else ())
+        self.writer.add_rows(self._step_block, filled, times, seqs, self._tf_channels, per_tf)
 
     def _write_header_records(self, master) -> None:
         w = self.writer
