@@ -120,15 +120,23 @@ def test_step_block_same_bytes_as_add_step(message_indexes):
         def flush():  # add_rows: a batch of steps at once (the writer calls this before any other record)
             if batch:
                 rows = np.array([v for v, _, _ in batch])
-                filled = block.fill_rows(rows, [t for _, t, _ in batch], [t // 7919 for _, t, _ in batch])
-                w.add_rows(block, filled, [t for _, t, _ in batch], [t // 7919 for _, t, _ in batch],
-                           [chans[-1]], [[e for _, _, e in batch]])
+                times = [t for _, t, _ in batch]
+                seqs = [t // 7919 for t in times]
+                i = 0
+                while i < len(batch):   # the extra message as a tail: runs of steps whose extras have one length
+                    j = i
+                    while j < len(batch) and len(batch[j][2]) == len(batch[i][2]):
+                        j += 1
+                    data = np.frombuffer(b"".join(e for _, _, e in batch[i:j]), dtype=np.uint8).reshape(j - i, -1)
+                    filled = block.fill_rows(rows[i:j], times[i:j], seqs[i:j], [(chans[-1], data)])
+                    w.add_rows(block, filled, times[i:j], seqs[i:j], [chans[-1]])
+                    i = j
                 batch.clear()
 
         w.before_write = flush
         for step in range(300):
             vals = rng.standard_normal(sum(sizes)) * 10.0 ** rng.integers(-300, 300)
-            extra = rng.bytes(int(rng.integers(0, 50)))
+            extra = rng.bytes(int(rng.choice([7, 7, 7, 7, 7, 7, 7, 0, 33])))   # runs of one length, and changes
             if mode == "block":
                 w.add_block(block, vals, step * 7919, step, [chans[-1]], [extra])
             elif mode == "rows":
@@ -157,3 +165,21 @@ def test_frame_transform_rows_same_as_one_by_one():
     times = [0, 1, 999_999_999, 1_000_000_000, 12_345_678_901, 5_000_000]
     tr, rot = rng.standard_normal((6, 3)), rng.standard_normal((6, 4))
     assert enc.encode_rows(times, tr, rot) == [enc.encode(t, a, b) for t, a, b in zip(times, tr.tolist(), rot.tolist())]
+
+
+def test_frame_transform_runs_over_a_long_run_match_one_by_one():
+    """Consecutive 1 ms steps over 130 s (seconds fields of 1 and 2 bytes, nanos varints of 0, 3, 4 and 5 bytes) and
+    odd times (every varint length): runs of one layout, bytes equal to ``encode`` step by step."""
+    enc = FrameTransformEncoder("world", "table")
+    times = list(range(0, 130_000_000_000, 1_000_000)) + [1, 127, 128, 16_383, 16_384, 2**21, 2**28 - 1, 2**28,
+                                                           999_999_999, 2**40 + 5, 0]
+    rng = np.random.default_rng(5)
+    tr, rot = rng.standard_normal((len(times), 3)), rng.standard_normal((len(times), 4))
+    runs = enc.encode_runs(times, tr, rot)
+    assert [a for a, _, _ in runs][0] == 0 and runs[-1][1] == len(times)
+    assert all(b == a2 for (_, b, _), (a2, _, _) in zip(runs, runs[1:]))
+    assert len(runs) <= 4 * 131 + 11   # consecutive steps share layouts: ≤ 4 a second (nanos 0, 3, 4, 5 bytes)
+    rows = [row.tobytes() for _, _, data in runs for row in data]
+    assert rows == [enc.encode(t, a, b) for t, a, b in zip(times, tr.tolist(), rot.tolist())]
+    with pytest.raises(ValueError):
+        enc.encode_runs([-1], tr[:1], rot[:1])

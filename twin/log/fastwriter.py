@@ -9,6 +9,8 @@ messages per 1 ms step. Here, through the writer's own (name-mangled) state:
 - ``add_step`` adds one step's messages (one per channel, publish time = log time) in one call;
 - ``add_block`` adds the fixed-size messages of a ``StepBlock`` (records laid out once; per step one numpy
   scatter of the values and of the (sequence, log time, publish time) fields, one write), then variable ones;
+- ``add_rows`` adds k steps laid out by ``StepBlock.fill_rows`` (the block's records and fixed-width "tail"
+  messages such as /tf, one row per step): each run of steps up to a chunk's end is one slice, one write;
 - closing a chunk writes each message index with one ``struct.pack``; ``zstd_level`` picks the chunk
   compression level (mcap's default, 3, unless given).
 
@@ -68,7 +70,7 @@ class StepBlock:
         self._values_at = (np.asarray(value_pos, dtype=np.intp)[:, None] + np.arange(8)).ravel()
         self._times_at = np.asarray(starts, dtype=np.intp)[:, None] + 11 + np.arange(20)   # (messages, 20)
         self._uint8 = np.uint8
-        self._rows_buf = None
+        self._row_bufs = {}   # (tail channels, tail widths) -> the (k, width) rows of the last fill_rows
         self.size = len(buf)
         # the value positions as runs of equal spacing (9 bytes apart for 1-byte keys, 10 for 2-byte ones):
         # (first value, count, byte position, spacing); ``fill_rows`` writes each run as one strided float64 view
@@ -85,23 +87,52 @@ class StepBlock:
             runs.append((j, 1, pos, 8))
         self._runs = runs
 
-    def fill_rows(self, rows: np.ndarray, log_times, sequences) -> np.ndarray:
-        """The block of k steps at once: row i of the result is ``fill(rows[i], log_times[i], sequences[i])``."""
+    def fill_rows(self, rows: np.ndarray, log_times, sequences, tails=()) -> np.ndarray:
+        """The block of k steps at once: row i of the result is ``fill(rows[i], log_times[i], sequences[i])``,
+        followed by one Message record per ``tails`` entry (channel, data): ``data`` is (k, w) uint8, the message
+        of that channel in each step, w bytes in every step (same sequence and times as the block's).
+
+        The result is a view of a buffer kept for the next call with the same tail layout: write it before then.
+        """
         k = len(rows)
-        if self._rows_buf is None or len(self._rows_buf) < k:
-            self._rows_buf = np.tile(self._u8, (max(k, 1), 1))
-        out = self._rows_buf[:k]
+        widths = []
+        for ch, data in tails:
+            if np.ndim(data) != 2 or len(data) != k or np.asarray(data).dtype != np.uint8:
+                raise ValueError("a tail is a (k, w) uint8 array of k messages of w bytes")
+            widths.append(data.shape[1])
+        key = (tuple(ch for ch, _ in tails), tuple(widths))
+        size = self.size
+        width = size + sum(31 + w for w in widths)
+        buf = self._row_bufs.get(key)
+        if buf is None or len(buf) < k:
+            if len(self._row_bufs) >= 64:   # a few layouts recur (timestamp varint lengths): a bound, not a cache policy
+                self._row_bufs.clear()
+            buf = np.zeros((max(k, 1), width), dtype=np.uint8)
+            buf[:, :size] = self._u8
+            off = size
+            for (ch, _), w in zip(tails, widths):
+                head = np.zeros(1, dtype=_HEADER_DTYPE)
+                head["op"], head["len"], head["ch"] = Opcode.MESSAGE, 22 + w, ch
+                buf[:, off:off + 31] = head.view(np.uint8)
+                off += 31 + w
+            self._row_bufs[key] = buf
+        out = buf[:k]
         r = np.ascontiguousarray(rows, dtype="<f8")
         if r.shape != (k, self.n_values):
             raise ValueError(f"expected ({k}, {self.n_values}) values, got {r.shape}")
-        size, buf = self.size, self._rows_buf
         for j0, n, pos, gap in self._runs:   # unaligned strided views: a copy of doubles, not a byte scatter
-            np.ndarray((k, n), "<f8", buf, pos, (size, gap))[...] = r[:, j0:j0 + n]
+            np.ndarray((k, n), "<f8", buf, pos, (width, gap))[...] = r[:, j0:j0 + n]
         times = np.empty(k, dtype=_TIMES_DTYPE)
         times["seq"] = sequences
         times["log"] = log_times
         times["pub"] = log_times
-        out[:, self._times_at] = times.view(np.uint8).reshape(k, 1, 20)
+        t20 = times.view(np.uint8).reshape(k, 20)
+        out[:, self._times_at] = t20.reshape(k, 1, 20)
+        off = size
+        for (_, data), w in zip(tails, widths):
+            out[:, off + 11:off + 31] = t20
+            out[:, off + 31:off + 31 + w] = data
+            off += 31 + w
         return out
 
     def fill(self, values, log_time: int, sequence: int) -> bytes:
@@ -147,135 +178,73 @@ class FastWriter(Writer):
         self._drain()
         return super().finish()
 
-    def add_rows(self, block: StepBlock, filled: np.ndarray, log_times, sequences, channels=(), columns=()) -> None:
-        """k steps at once: step i is ``block``'s row ``filled[i]`` (from ``StepBlock.fill_rows``), then one message
-        per channel j with data ``columns[j][i]``; the same records, statistics, indexes and chunk boundaries as k
-        ``add_block``."""
+    def add_rows(self, block: StepBlock, filled: np.ndarray, log_times, sequences, channels=()) -> None:
+        """k steps at once: step i is row ``filled[i]`` of ``block.fill_rows`` (the block's messages, then one for
+        each of ``channels``, the tails' channels in order); the same records, statistics, indexes and chunk
+        boundaries as k ``add_block``. Every row has the same width, so each run of steps up to a chunk's end is one
+        slice of ``filled``, written at once."""
         cb = self._Writer__chunk_builder
         if cb is None:
             raise ValueError("add_rows needs a chunked writer")
         k = len(log_times)
         if not k:
             return
-        size = block.size
-        if filled.shape != (k, size) or filled.strides != (size, 1):
-            raise ValueError("filled rows must be the C-contiguous (k, block size) result of fill_rows")
+        if filled.ndim != 2 or len(filled) != k or filled.strides != (filled.shape[1], 1) or len(sequences) != k:
+            raise ValueError("filled rows must be the C-contiguous (k, width) result of fill_rows")
+        width = filled.shape[1]
+        starts = list(block.starts)   # each message's offset in a row: the block's, then the tails' (their lengths
+        off = block.size              # read from the records themselves)
+        for _ in channels:
+            if off + 9 > width:
+                raise ValueError("filled rows hold fewer tail messages than channels")
+            starts.append(off)
+            off += 9 + int.from_bytes(filled[0, off + 1:off + 9].tobytes(), "little")
+        if off != width:
+            raise ValueError("filled rows are not the block and one tail message per channel")
         st = self._Writer__statistics
         _widen(st, st.message_count == 0, min(log_times))
         _widen(st, False, max(log_times))
         mv = memoryview(filled).cast("B")
-        n = len(block.channels) + len(channels)
-        index_on = self._message_indexes
-        if len(columns) != len(channels) or any(len(col) != k for col in columns):
-            raise ValueError("one column of k messages per channel")
-        if not index_on:
-            self._add_rows_unindexed(cb, mv, size, n, log_times, sequences, channels, columns)
-        else:
-            self._add_rows_indexed(cb, block, mv, size, n, log_times, sequences, channels, columns)
-        counts = st.channel_message_counts
-        for ch in chain(block.channels, channels):
-            counts[ch] += k
-        st.message_count += n * k
-
-    def _add_rows_unindexed(self, cb, mv, size: int, n: int, log_times, sequences, channels, columns) -> None:
-        """``add_rows`` without message indexes: the variable messages' headers of all steps packed by numpy, the
-        records of consecutive steps joined in one write, the chunk ends found from the steps' cumulative sizes
-        (the same records and boundaries as the per-step loop of ``_add_rows_indexed``)."""
-        k = len(log_times)
-        streams = [[mv[i * size:(i + 1) * size] for i in range(k)]]
-        step_bytes = np.full(k, size, dtype=np.int64)
-        if channels:
-            times = np.asarray(log_times, dtype=np.int64)
-            seqs = np.asarray(sequences, dtype=np.int64)
-            if times.min() < 0 or seqs.min() < 0 or seqs.max() > 0xFFFFFFFF:
-                raise ValueError("log times must be >= 0 and sequences in 0..2**32-1")
-            for ch, col in zip(channels, columns):
-                lens = np.fromiter(map(len, col), dtype=np.int64, count=k)
-                hdr = np.empty(k, dtype=_HEADER_DTYPE)
-                hdr["op"] = Opcode.MESSAGE
-                hdr["len"] = 22 + lens
-                hdr["ch"] = ch
-                hdr["seq"] = seqs
-                hdr["log"] = times
-                hdr["pub"] = times
-                blob = memoryview(hdr.tobytes())
-                streams.append([blob[31 * i:31 * i + 31] for i in range(k)])
-                streams.append(col)
-                step_bytes += 31 + lens
-            parts = list(chain.from_iterable(zip(*streams)))
-        else:
-            parts = streams[0]
-        per = len(streams)
-        cum = np.cumsum(step_bytes)
+        chans = list(chain(block.channels, channels))
+        n = len(chans)
         limit = self._Writer__chunk_size
-        buf = cb.record_writer._buffer
+        index_on = self._message_indexes
         first = 0
         while first < k:
-            room = limit - buf.tell() + (int(cum[first - 1]) if first else 0)
-            # the first step after which the chunk holds more than ``limit`` bytes ends it
-            over = max(int(np.searchsorted(cum, room, side="right")), first)
-            last = min(over, k - 1)
-            self._add_steps(cb, buf, parts[first * per:(last + 1) * per], log_times[first:last + 1], n)
-            first = last + 1
-            if over < k:
-                self._Writer__finalize_chunk()
-                buf = cb.record_writer._buffer
-
-    def _add_rows_indexed(self, cb, block: StepBlock, mv, size: int, n: int, log_times, sequences, channels,
-                          columns) -> None:
-        """``add_rows`` with message indexes: one index entry per message, as mcap's writer keeps them."""
-        k = len(log_times)
-        index_on = True
-        datas = list(zip(*columns)) if channels else ()
-        limit = self._Writer__chunk_size
-        pack = _MESSAGE_HEADER.pack
-        pairs = list(zip(block.channels, block.starts))
-        buf = cb.record_writer._buffer
-        pos = buf.tell()
-        parts, first = [], 0   # the records of steps first..i, written at once when the chunk ends or at the end
-        append = parts.append
-        for i in range(k):
-            log_time = log_times[i]
+            buf = cb.record_writer._buffer
+            pos = buf.tell()
+            # steps first..last go in this chunk; the first step after which it holds more than ``limit`` ends it
+            fit = (limit - pos) // width
+            last = min(first + max(fit, 0), k - 1)
             if index_on:
                 indices = cb.message_indices
-                for ch, start in pairs:
+                for ch, start in zip(chans, starts):
                     index = indices.get(ch)
                     if not index:
                         index = indices[ch] = MessageIndex(channel_id=ch, records=[])
-                    index.records.append((log_time, pos + start))
-            append(mv[i * size:(i + 1) * size])
-            pos += size
-            if channels:
-                sequence = sequences[i]
-                for ch, data in zip(channels, datas[i]):
-                    if index_on:
-                        index = indices.get(ch)
-                        if not index:
-                            index = indices[ch] = MessageIndex(channel_id=ch, records=[])
-                        index.records.append((log_time, pos))
-                    append(pack(Opcode.MESSAGE, 22 + len(data), ch, sequence, log_time, log_time))
-                    append(data)
-                    pos += 31 + len(data)
-            if pos > limit or i == k - 1:
-                self._add_steps(cb, buf, parts, log_times[first:i + 1], n)
-                parts, first = [], i + 1
-                append = parts.append
-                if pos > limit:
-                    self._Writer__finalize_chunk()
-                    buf = cb.record_writer._buffer
-                    pos = buf.tell()
+                    index.records.extend(zip(log_times[first:last + 1],
+                                             range(pos + start, pos + start + (last + 1 - first) * width, width)))
+            self._add_steps(cb, buf, mv[first * width:(last + 1) * width], log_times[first:last + 1], n)
+            crossed = pos + (last + 1 - first) * width > limit
+            first = last + 1
+            if crossed:
+                self._Writer__finalize_chunk()
+        counts = st.channel_message_counts
+        for ch in chans:
+            counts[ch] += k
+        st.message_count += n * k
 
     @staticmethod
-    def _add_steps(cb, buf, parts, log_times, n: int) -> None:
-        """Write the records of consecutive steps in one call and do the chunk's bookkeeping of those steps (the
-        same start/end times and message count as step by step)."""
+    def _add_steps(cb, buf, data, log_times, n: int) -> None:
+        """Write the records of consecutive steps (``data``) in one call and do the chunk's bookkeeping of those
+        steps (the same start/end times and message count as step by step)."""
         lo, hi = min(log_times), max(log_times)
         if cb.num_messages == 0 or lo < cb.message_start_time:
             cb.message_start_time = lo
         if hi > cb.message_end_time:
             cb.message_end_time = hi
         cb.num_messages += n * len(log_times)
-        buf.write(b"".join(parts))
+        buf.write(data)
 
     def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0):
         self._drain()

@@ -243,8 +243,9 @@ class McapLogger:
             self._flush_steps()
 
     def _flush_steps(self) -> None:
-        """Write the queued steps: every instance's message from one ``StepBlock.fill_rows`` over the batch,
-        the /tf ones from the transforms evaluated on the whole batch; same records as step by step."""
+        """Write the queued steps: every instance's message and the /tf ones laid out in one row per step by
+        ``StepBlock.fill_rows`` (the transforms evaluated on the whole batch, encoded in runs of equal layout), each
+        run written at once; the same records as step by step."""
         k = self._pending
         if not k:
             return
@@ -252,13 +253,20 @@ class McapLogger:
         rows = self._rows[:k]
         times, seqs = self._times, self._seqs
         self._times, self._seqs = [], []
-        filled = self._step_block.fill_rows(rows, times, seqs)
         per_tf = []
         for spec, enc in self._tf_pairs:
             translation, rotation = spec.fn(rows, self._rows_master)
-            per_tf.append(enc.encode_rows(times, np.broadcast_to(np.asarray(translation, dtype=float), (k, 3)),
+            per_tf.append(enc.encode_runs(times, np.broadcast_to(np.asarray(translation, dtype=float), (k, 3)),
                                           np.broadcast_to(np.asarray(rotation, dtype=float), (k, 4))))
-        self.writer.add_rows(self._step_block, filled, times, seqs, self._tf_channels, per_tf)
+        # the steps where any transform's layout changes split the batch
+        cuts = sorted({a for runs in per_tf for a, _, _ in runs} | {0, k})
+        for a, b in zip(cuts[:-1], cuts[1:]):
+            tails = []
+            for ch, runs in zip(self._tf_channels, per_tf):
+                start, _, data = next(run for run in runs if run[0] <= a < run[1])
+                tails.append((ch, data[a - start:b - start]))
+            filled = self._step_block.fill_rows(rows[a:b], times[a:b], seqs[a:b], tails)
+            self.writer.add_rows(self._step_block, filled, times[a:b], seqs[a:b], self._tf_channels)
 
     def _write_header_records(self, master) -> None:
         w = self.writer

@@ -125,7 +125,7 @@ _POSE_TEMPLATE = np.frombuffer(b"\x22\x1b" + _VEC3.pack(0x09, 0, 0x11, 0, 0x19, 
                                + _QUAT.pack(0x09, 0, 0x11, 0, 0x19, 0, 0x21, 0), dtype=np.uint8)
 _POSE_AT = (np.array([3, 12, 21, 32, 41, 50, 59])[:, None] + np.arange(8)).ravel()
 _NANOS: dict[int, bytes] = {}   # nanos -> its Timestamp field bytes (a run repeats the same few)
-_SECS: dict[int, bytes] = {}    # seconds -> its Timestamp field bytes
+_VARINT_STARTS = np.array([1, 1 << 7, 1 << 14, 1 << 21, 1 << 28, 1 << 35], dtype=np.int64)   # n ≥ [i]: i+1 bytes
 
 
 class FrameTransformEncoder:
@@ -152,36 +152,48 @@ class FrameTransformEncoder:
                          b"\x2a\x24", _QUAT.pack(0x09, rotation[0], 0x11, rotation[1], 0x19, rotation[2],
                                                  0x21, rotation[3])))
 
-    def encode_rows(self, times_ns, translations, rotations) -> list[bytes]:
-        """``encode`` for k steps: translations (k, 3), rotations (k, 4); the pose fields of all steps in one numpy
-        scatter, the (variable-length) timestamps per step."""
+    def encode_runs(self, times_ns, translations, rotations) -> list[tuple[int, int, np.ndarray]]:
+        """``encode`` for k steps, as runs (start, stop, data): data is (stop − start, w) uint8, row i the message
+        of step start + i. Steps whose Timestamp has the same seconds and the same nanos varint length have the
+        same layout; each run of them is filled by numpy (a few runs per batch: consecutive steps share them).
+        translations (k, 3) [m], rotations (k, 4) (qx, qy, qz, qw), times_ns ≥ 0."""
         tr = np.ascontiguousarray(translations, dtype="<f8")
         rot = np.ascontiguousarray(rotations, dtype="<f8")
         k = len(times_ns)
         if tr.shape != (k, 3) or rot.shape != (k, 4):
             raise ValueError(f"expected ({k}, 3) translations and ({k}, 4) rotations")
-        tails = np.tile(_POSE_TEMPLATE, (k, 1))
-        tails[:, _POSE_AT] = np.hstack([tr, rot]).view(np.uint8).reshape(k, 56)
-        blob = tails.tobytes()
-        frames, out, n = self._frames, [], len(_POSE_TEMPLATE)
-        append, join, nanos_bytes, sec_bytes, small = out.append, b"".join, _NANOS, _SECS, _SMALL_VARINTS
-        for i, t_ns in enumerate(times_ns):
-            sec, nanos = divmod(int(t_ns), 1_000_000_000)
-            ts = nanos_bytes.get(nanos)
-            if ts is None:
-                if len(nanos_bytes) > 100_000:
-                    nanos_bytes.clear()
-                ts = nanos_bytes[nanos] = b"\x10" + _varint(nanos) if nanos else b""
-            if sec:
-                sb = sec_bytes.get(sec)
-                if sb is None:
-                    if len(sec_bytes) > 100_000:
-                        sec_bytes.clear()
-                    sb = sec_bytes[sec] = b"\x08" + _varint(sec)
-                ts = sb + ts
-            # a Timestamp is at most 17 bytes: its length is one varint byte
-            append(join((b"\x0a", small[len(ts)], ts, frames, blob[n * i:n * i + n])))
-        return out
+        if not k:
+            return []
+        t = np.asarray(times_ns, dtype=np.int64)
+        if t.min() < 0:
+            raise ValueError("FrameTransform times must be >= 0 ns")
+        sec, nanos = np.divmod(t, 1_000_000_000)
+        nlen = np.searchsorted(_VARINT_STARTS, nanos, side="right")   # bytes of the nanos varint, 0: field left out
+        layout = sec * 8 + nlen
+        cuts = (np.flatnonzero(layout[1:] != layout[:-1]) + 1).tolist()
+        pose = np.hstack([tr, rot]).view(np.uint8).reshape(k, 56)
+        frames = np.frombuffer(self._frames, dtype=np.uint8)
+        f, runs = len(frames), []
+        for a, b in zip([0, *cuts], [*cuts, k]):
+            s, n = int(sec[a]), int(nlen[a])
+            sec_field = b"\x08" + _varint(s) if s else b""
+            head = b"\x0a" + _SMALL_VARINTS[len(sec_field) + (1 + n if n else 0)] + sec_field + (b"\x10" if n else b"")
+            h = len(head)
+            data = np.empty((b - a, h + n + f + len(_POSE_TEMPLATE)), dtype=np.uint8)
+            data[:, :h] = np.frombuffer(head, dtype=np.uint8)
+            ns = nanos[a:b]
+            for j in range(n):   # base-128 varint: 7 bits a byte, least significant first, high bit = more follow
+                data[:, h + j] = ((ns >> (7 * j)) & 0x7F) | (0x80 if j < n - 1 else 0)
+            data[:, h + n:h + n + f] = frames
+            tail = data[:, h + n + f:]
+            tail[:] = _POSE_TEMPLATE
+            tail[:, _POSE_AT] = pose[a:b]
+            runs.append((a, b, data))
+        return runs
+
+    def encode_rows(self, times_ns, translations, rotations) -> list[bytes]:
+        """``encode`` for k steps, one bytes object per step (``encode_runs`` row by row)."""
+        return [row.tobytes() for _, _, data in self.encode_runs(times_ns, translations, rotations) for row in data]
 
 
 def double_message_layout(n_fields: int) -> tuple[bytes, list[int]]:
