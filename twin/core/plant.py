@@ -22,6 +22,7 @@ import math
 import numpy as np
 
 from .geometry import G_M_PER_S2, PITCH, ROLL, LayerGeometry, PlantParams
+from .hydraulics import ROUND_LIMIT, ROUND_MAGIC
 from .kinematics import coupling_rad, forward_rad, forward_scalar_rad, theta_m_rad
 
 _MAX_ITER = 50
@@ -223,7 +224,10 @@ def inclinometer_pair_rad(pitch_rad: float, roll_rad: float, noise_pitch: float,
     b = degrees(roll_rad) + params.incl_bias_roll_deg + noise_roll * sd
     if q <= 0:
         return radians(a), radians(b)
-    return radians(round(a / q) * q), radians(round(b / q) * q)
+    a, b = a / q, b / q   # rounded half to even without a call (``hydraulics.quantised_mm``)
+    a = ((a + ROUND_MAGIC) - ROUND_MAGIC) * q if -ROUND_LIMIT < a < ROUND_LIMIT else round(a) * q
+    b = ((b + ROUND_MAGIC) - ROUND_MAGIC) * q if -ROUND_LIMIT < b < ROUND_LIMIT else round(b) * q
+    return radians(a), radians(b)
 
 
 def payload_from_forces_kg(forces_N, angles_rad, lengths_mm, geoms) -> tuple[float, float]:

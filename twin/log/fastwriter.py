@@ -105,7 +105,7 @@ class StepBlock:
         width = size + sum(31 + w for w in widths)
         buf = self._row_bufs.get(key)
         if buf is None or len(buf) < k:
-            if len(self._row_bufs) >= 64:   # a few layouts recur (timestamp varint lengths): a bound, not a cache policy
+            if len(self._row_bufs) >= 64:   # a few layouts recur (timestamp varint lengths): a bound on memory
                 self._row_bufs.clear()
             buf = np.zeros((max(k, 1), width), dtype=np.uint8)
             buf[:, :size] = self._u8
