@@ -261,3 +261,13 @@ def test_an_analysis_error_without_a_stop_is_still_an_internal_error(tmp_path, m
     overrides = [a for a in SMALL_CAMPAIGN[1:] if a != "--set"]
     result = execute(load_scenario(ROOT / "scenarios" / "campaign.toml", overrides), tmp_path, progress=False)
     assert result.status == "failed" and "internal error: ImportError" in result.error
+
+
+def test_the_report_figures_need_no_import_after_the_simulation():
+    """A stop during the analysis can land inside the first import of an extension module (matplotlib's Agg
+    renderer was one: the partial report then failed with "type RendererAgg is already registered"). Importing
+    the report's figure module loads that renderer, so it is in place before any stop can interrupt it."""
+    code = ("import sys; import twin.runner.run; "
+            "print('matplotlib.backends._backend_agg' in sys.modules)")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+    assert proc.returncode == 0 and proc.stdout.strip() == "True", proc.stderr[-2000:]

@@ -6,6 +6,9 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
+# loaded now, not at the first figure: a stop (KeyboardInterrupt) that lands inside an extension module's first
+# import leaves it half-registered, and the partial report drawn after the stop could not import it again
+from matplotlib.backends import backend_agg  # noqa: E402,F401
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
