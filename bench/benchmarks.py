@@ -100,9 +100,14 @@ def bench_steps(steps: int, rounds: int = 9) -> dict:
     """Step cost of: the FMI-call floor (trivial FMUs of the same topology, minimal ctypes loop), our master on
     those trivial FMUs, the real system without and with the MCAP logger; interleaved rounds, fastest round.
 
+    One untimed round of every workload comes first (the first rounds ran up to 1.5× slower: caches, the
+    interpreter's specialisation, the CPU's clock). A round should be long against the logger's chunk period
+    (~750 steps of this system per 1 MiB chunk): a round shorter than that may hold no chunk compression at all,
+    and the fastest round would then leave it out. ``run_all`` uses 5000 steps a round.
+
     The real system runs two workloads. The headline figures (no suffix) are the moving one: the target switches
     every 0.25 s (``_run_moving``), so every model computes every step. ``*_holding`` holds one target
-    (``TARGET``, reached within ~1.5 s of the 10 s measured): a table at rest, where the cylinders and the
+    (``TARGET``, reached within ~1.5 s of the 45 s measured): a table at rest, where the cylinders and the
     table skip their bitwise fixed point; reported, not judged (a campaign's holds rarely get there: ~4 % of
     its cylinder steps).
     """
@@ -122,12 +127,14 @@ def bench_steps(steps: int, rounds: int = 9) -> dict:
         masters = (triv, bare, logged, hold_bare, hold_logged)
         for m in masters:
             m.run(50)
-        cpu = {"floor": [], "trivial_master": [], "bare": [], "logged": [], "hold_bare": [], "hold_logged": []}
         wall = {"logged": 0.0, "hold_logged": 0.0}
-        n0 = logger.message_count
         runs = {"floor": lambda: _floor_loop(triv, n), "trivial_master": lambda: triv.run(n),
                 "bare": lambda: _run_moving(bare, n), "logged": lambda: _run_moving(logged, n),
                 "hold_bare": lambda: hold_bare.run(n), "hold_logged": lambda: hold_logged.run(n)}
+        for fn in runs.values():   # warm-up, untimed
+            fn()
+        n0 = logger.message_count
+        cpu = {key: [] for key in runs}
         for _ in range(rounds):
             for key, fn in runs.items():
                 w0, c0 = time.perf_counter(), time.thread_time()
@@ -350,10 +357,9 @@ def machine() -> dict:
 
 
 def run_all(quick: bool = False) -> dict:
-    steps = 2000 if quick else 10000
     out = machine()
     out["quick"] = quick
-    out.update(bench_steps(steps))
+    out.update(bench_steps(*((6000, 3) if quick else (45000, 9))))   # 2000 / 5000 steps a round
     out.update(bench_message_indexes(1000 if quick else 3000))
     out.update(bench_writer(20_000 if quick else 70_000))
     out.update(bench_vs_others(1.0 if quick else 3.0))

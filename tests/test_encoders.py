@@ -10,9 +10,9 @@ from twin.log.fastwriter import FastWriter
 from twin.log.proto import (FrameTransformEncoder, RecordEncoder, StepEncoder, file_descriptor, message_class)
 
 
-def _write(cls, batched=False):
+def _write(cls, batched=False, compression=CompressionType.ZSTD):
     b = io.BytesIO()
-    w = cls(b, compression=CompressionType.ZSTD, chunk_size=4096, enable_crcs=True, enable_data_crcs=True)
+    w = cls(b, compression=compression, chunk_size=4096, enable_crcs=True, enable_data_crcs=True)
     w.start()
     sid = w.register_schema("x", "protobuf", b"")
     chans = [w.register_channel(f"/c{i}", "protobuf", sid) for i in range(3)]
@@ -35,11 +35,13 @@ def _messages(data):
     return [(c.topic, m.log_time, m.sequence, m.data) for _, c, m in r.iter_messages(log_time_order=False)]
 
 
-def test_fast_writer_bytes_identical_to_mcap():
-    ref = _write(Writer)
-    assert _write(FastWriter) == ref
+@pytest.mark.parametrize("compression", [CompressionType.ZSTD, CompressionType.LZ4, CompressionType.NONE])
+def test_fast_writer_bytes_identical_to_mcap(compression):
+    """Same bytes as mcap's writer (its buffers reused from chunk to chunk, an uncompressed chunk included)."""
+    ref = _write(Writer, compression=compression)
+    assert _write(FastWriter, compression=compression) == ref
     # a step batch closes chunks only between steps; the messages and their order are the same
-    batched = _write(FastWriter, batched=True)
+    batched = _write(FastWriter, batched=True, compression=compression)
     assert _messages(batched) == _messages(ref)
 
 

@@ -146,9 +146,58 @@ class StepBlock:
         return bytes(self._buf)
 
 
+class _ReusedBuffer:
+    """The ``BytesIO`` that mcap's record builders write into, over one ``bytearray`` kept from chunk to chunk.
+
+    mcap starts a fresh ``BytesIO`` for every chunk and every flush; the pages of ~1.3 MiB of new memory per chunk
+    are then faulted in while the chunk fills (~0.4 page faults and ~0.8 µs of system time per step of a 1 kHz
+    log). ``getvalue`` returns a memoryview of the contents: release it before the next write.
+    """
+
+    def __init__(self, capacity: int = 0):
+        self._buf = bytearray(capacity)
+        self._pos = 0
+        self._end = 0
+
+    def write(self, data) -> int:
+        n = memoryview(data).nbytes
+        pos = self._pos
+        if pos + n > len(self._buf):
+            self._buf.extend(bytes(max(pos + n - len(self._buf), len(self._buf) // 2)))
+        self._buf[pos:pos + n] = data
+        self._pos = pos = pos + n
+        if pos > self._end:
+            self._end = pos
+        return n
+
+    def tell(self) -> int:
+        return self._pos
+
+    def seek(self, pos: int, whence: int = 0) -> int:
+        if whence != 0 or not 0 <= pos <= self._end:
+            raise ValueError("only absolute seeks within the written bytes")
+        self._pos = pos
+        return pos
+
+    def getvalue(self) -> memoryview:
+        return memoryview(self._buf)[:self._end]
+
+    def clear(self) -> None:
+        self._pos = self._end = 0
+
+    def close(self) -> None:
+        pass
+
+
 class FastWriter(Writer):
     def __init__(self, *args, zstd_level: int = 3, **kwargs):
         super().__init__(*args, **kwargs)
+        # one buffer each for the chunk being built and for the records on their way to the stream, reused
+        # (``_Writer__flush`` and ``_Writer__finalize_chunk`` below empty them instead of replacing them)
+        self._Writer__record_builder._buffer = _ReusedBuffer()
+        cb = self._Writer__chunk_builder
+        if cb is not None:
+            cb.record_writer._buffer = _ReusedBuffer(self._Writer__chunk_size + (1 << 16))
         self._zstd_level = int(zstd_level)
         self._zstd = None
         self._message_indexes = bool(self._Writer__index_types & IndexType.MESSAGE)
@@ -330,13 +379,26 @@ class FastWriter(Writer):
             return "lz4", lz4.frame.compress(data)
         return "", data
 
+    def _Writer__flush(self):
+        """mcap's ``__flush`` (the records built so far go to the stream, into the data-section CRC), with the
+        record builder's buffer emptied for reuse instead of replaced."""
+        buf = self._Writer__record_builder._buffer
+        data = buf.getvalue()
+        if self._Writer__enable_data_crcs:
+            self._Writer__data_section_crc = zlib.crc32(data, self._Writer__data_section_crc)
+        self._Writer__stream.write(data)
+        data.release()
+        buf.clear()
+
     def _Writer__finalize_chunk(self):
-        """mcap's ``__finalize_chunk`` (same records, same order), each message index packed in one call."""
+        """mcap's ``__finalize_chunk`` (same records, same order), each message index packed in one call, the
+        chunk's buffer emptied for reuse."""
         cb = self._Writer__chunk_builder
         if not cb or cb.num_messages == 0:
             return
         self._Writer__statistics.chunk_count += 1
-        chunk_data = cb.end()
+        chunk_buf = cb.record_writer._buffer
+        chunk_data = chunk_buf.getvalue()
         compression, compressed = self._compress(chunk_data)
         chunk = Chunk(compression=compression, data=compressed, message_start_time=cb.message_start_time,
                       message_end_time=cb.message_end_time,
@@ -347,10 +409,14 @@ class FastWriter(Writer):
         self._Writer__flush()
         chunk_start = stream.tell()
         chunk.write(rb)
+        compressed_size = len(compressed)
+        chunk.data = compressed = b""
+        chunk_data.release()   # (an uncompressed chunk's data is this view: written to ``rb`` just above)
+        chunk_buf.clear()
         chunk_index = ChunkIndex(message_start_time=chunk.message_start_time, message_end_time=chunk.message_end_time,
                                  chunk_start_offset=chunk_start, chunk_length=rb.count, message_index_offsets={},
                                  message_index_length=0, compression=chunk.compression,
-                                 compressed_size=len(compressed), uncompressed_size=chunk.uncompressed_size)
+                                 compressed_size=compressed_size, uncompressed_size=chunk.uncompressed_size)
         self._Writer__flush()
         index_start = stream.tell()
         if self._message_indexes:
@@ -362,4 +428,7 @@ class FastWriter(Writer):
         chunk_index.message_index_length = rb.count
         self._Writer__flush()
         self._Writer__chunk_indices.append(chunk_index)
-        cb.reset()
+        cb.message_end_time = 0   # ``ChunkBuilder.reset`` without replacing its buffer
+        cb.message_indices.clear()
+        cb.message_start_time = 0
+        cb.num_messages = 0
