@@ -84,6 +84,30 @@ def test_rollback_reproduces(fmus):
     m.terminate()
 
 
+def test_external_inputs_reach_the_fmu_and_roll_back_with_the_state(fmus):
+    """The master gathers only connected inputs at each step; an external one is put in place by set_input and
+    by restore_state: what the FMU holds (recorded back after the step) is what was set, and after a rollback
+    the input set after the snapshot is gone."""
+    m = Master(read_ssp(fmus["HLTST"]), order=ORDER)
+    m.initialize()
+    m.set_input("compensator", "target_pitch_rad", 0.01)
+    m.set_input("cyl_roll_2", "fault_cmd_offset_mm", 0.25)
+    m.run(3)
+    assert m.get("compensator", "target_pitch_rad") == 0.01 and m.get("cyl_roll_2", "fault_cmd_offset_mm") == 0.25
+    snap = m.save_state()
+    m.set_input("compensator", "target_pitch_rad", 0.02)
+    m.set_input("cyl_roll_2", "fault_cmd_offset_mm", -1.0)
+    m.run(5)
+    assert m.get("compensator", "target_pitch_rad") == 0.02 and m.get("cyl_roll_2", "fault_cmd_offset_mm") == -1.0
+    m.restore_state(snap)
+    m.run(5)
+    assert m.get("compensator", "target_pitch_rad") == 0.01 and m.get("cyl_roll_2", "fault_cmd_offset_mm") == 0.25
+    # the connected inputs still follow their sources at every step
+    assert m.get("cyl_pitch_1", "length_cmd_mm") == m.get("compensator", "cmd_pitch_side1_mm")
+    m.free_state(snap)
+    m.terminate()
+
+
 def test_settle_detector():
     d = SettleDetector([0, 1], threshold=0.1, dwell_steps=3)
     seq = [[1, 0], [0.05, 0.0], [0.0, 0.01], [0.0, 0.2], [0, 0], [0, 0], [0, 0]]

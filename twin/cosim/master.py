@@ -63,12 +63,22 @@ class Instance:
     units: dict
     recorded: list                # names of the recorded Real variables, in buffer order
     offset: int = 0               # position of this instance's slice in master.values
-    in_names: list = field(default_factory=list)
+    in_names: list = field(default_factory=list)   # the Real inputs: the connected ones first, then the external
+    n_conn: int = 0               # how many of ``in_names`` are connected (gathered at every step)
     in_vrs: object = None
     in_buf: object = None
     in_src: object = None         # indices into master._sources for each input
     rec_vrs: object = None
     rec_ptr: object = None
+
+
+def _gather(src: list):
+    """A function of a sequence returning the tuple of its items at the positions ``src``."""
+    if len(src) > 1:
+        return operator.itemgetter(*src)
+    if src:
+        return lambda seq, i=src[0]: (seq[i],)
+    return lambda seq: ()
 
 
 def _fmi_fn(dll, name, argtypes):
@@ -163,7 +173,10 @@ class Master:
         ext_index = {}
         for name in self.order:
             inst = self.instances[name]
-            inst.in_names = [n for n in inst.recorded if inst.causality[n] == "input"]
+            inputs = [n for n in inst.recorded if inst.causality[n] == "input"]
+            inst.in_names = [n for n in inputs if (name, n) in connected] + [n for n in inputs
+                                                                            if (name, n) not in connected]
+            inst.n_conn = sum((name, n) in connected for n in inputs)
             src_idx = []
             for n in inst.in_names:
                 if (name, n) in connected:
@@ -182,8 +195,8 @@ class Master:
             inst.in_vrs = (ctypes.c_uint * n_in)(*[inst.vr[n] for n in inst.in_names])
             inst.in_buf = (ctypes.c_double * n_in)()
             src = inst.in_src.tolist()
-            inst.in_gather = (operator.itemgetter(*src) if n_in > 1 else
-                              (lambda seq, i=src[0] if src else 0: (seq[i],)))
+            inst.in_gather = _gather(src)                   # every input (initialisation, restore)
+            inst.conn_gather = _gather(src[:inst.n_conn])   # the connected ones: every step
             inst.rec_vrs = (ctypes.c_uint * len(inst.recorded))(*[inst.vr[n] for n in inst.recorded])
             inst.rec_ptr = ctypes.cast(base + 8 * inst.offset, _c_double_p)
             dll = inst.slave.dll
@@ -193,6 +206,9 @@ class Master:
             inst._in_ptr = ctypes.cast(inst.in_buf, _c_double_p)
             inst.n_in, inst.n_rec = n_in, len(inst.recorded)
         self._ordered = [self.instances[n] for n in self.order]
+        # an external input's slot in its instance's input buffer: ``set_input`` writes it there and in _sources
+        self._ext_slot = {key: (self.instances[key[0]].in_buf, self.instances[key[0]].in_names.index(key[1]))
+                          for key in ext_index}
         self._plan = None   # per instance, what ``step`` needs, as one tuple (after ``initialize``: the components)
 
     def _check(self, inst: Instance, function: str, status: int) -> None:
@@ -253,11 +269,15 @@ class Master:
 
     # -- running --------------------------------------------------------------------------------------
     def set_input(self, instance: str, variable: str, value: float) -> None:
-        """Set an unconnected Real input; it is passed to the FMU at the next step."""
+        """Set an unconnected Real input; it is passed to the FMU at the next step (with every input of that
+        instance: the connected ones are gathered at each step, an external one is kept where this puts it)."""
         try:
-            self._sources[self.external[(instance, variable)]] = value
+            idx = self.external[(instance, variable)]
         except KeyError:
             raise KeyError(f"{instance}.{variable} is not an unconnected Real input") from None
+        self._sources[idx] = value
+        buf, pos = self._ext_slot[(instance, variable)]
+        buf[pos] = self._sources[idx]
 
     def index(self, instance: str, variable: str) -> int:
         """Position of a recorded variable in ``values``."""
@@ -271,8 +291,9 @@ class Master:
         """Per instance in order: (instance, component, input count, input buffer, gather, fmi2SetReal, input value
         references, input pointer, fmi2DoStep, fmi2GetReal, recorded value references and count, record pointer) —
         read once instead of a dozen attribute look-ups per instance and step."""
-        return [(inst, inst.slave.component, inst.n_in, inst.in_buf, inst.in_gather, inst._set, inst.in_vrs,
-                 inst._in_ptr, inst._do, inst._get, inst.rec_vrs, inst.n_rec, inst.rec_ptr) for inst in self._ordered]
+        return [(inst, inst.slave.component, inst.n_in, inst.n_conn, inst.in_buf, inst.conn_gather, inst._set,
+                 inst.in_vrs, inst._in_ptr, inst._do, inst._get, inst.rec_vrs, inst.n_rec, inst.rec_ptr)
+                for inst in self._ordered]
 
     def step(self) -> None:
         """One communication step, Gauss–Seidel over ``order``."""
@@ -281,9 +302,11 @@ class Master:
         plan = self._plan
         if plan is None:   # built at the first step (``initialize`` sets the components and resets it)
             plan = self._plan = self._step_plan()
-        for inst, comp, n, buf, gather, set_real, in_vrs, in_ptr, do_step, get_real, rec_vrs, n_rec, rec_ptr in plan:
+        for (inst, comp, n, n_conn, buf, gather, set_real, in_vrs, in_ptr, do_step, get_real, rec_vrs, n_rec,
+             rec_ptr) in plan:
             if n:
-                buf[:] = gather(mv)
+                if n_conn:
+                    buf[:n_conn] = gather(mv)   # the external inputs are in place (``set_input``)
                 status = set_real(comp, in_vrs, n, in_ptr)
                 if status > 1:
                     self._check(inst, "fmi2SetReal", status)
@@ -327,6 +350,9 @@ class Master:
             self._call(inst, "fmi2SetFMUstate", inst.slave.setFMUstate, st)
         self.time_s, self.step_index = snapshot["time"], snapshot["step"]
         self._sources[:] = snapshot["sources"]
+        for inst in self._ordered:   # the external inputs' slots too
+            if inst.n_in:
+                inst.in_buf[:] = inst.in_gather(self._sources_mv)
 
     def free_state(self, snapshot: dict) -> None:
         for name, st in snapshot["fmu"].items():
