@@ -78,8 +78,7 @@ class SwingTable(HltstSlave):
 
     def _update(self):
         lens = (self.len_pitch_side1_mm, self.len_pitch_side2_mm, self.len_roll_side1_mm, self.len_roll_side2_mm)
-        if not (isfinite(lens[0]) and isfinite(lens[1]) and isfinite(lens[2]) and isfinite(lens[3])
-                and isfinite(self.payload_kg)):
+        if not isfinite(lens[0] + lens[1] + lens[2] + lens[3] + self.payload_kg):   # a finite sum: all finite
             check_finite(len_pitch_side1_mm=lens[0], len_pitch_side2_mm=lens[1], len_roll_side1_mm=lens[2],
                          len_roll_side2_mm=lens[3], payload_kg=self.payload_kg)
         if self.payload_kg < 0:

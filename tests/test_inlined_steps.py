@@ -85,3 +85,18 @@ def test_quantised_mm_is_round_times_quantum_bitwise():
     assert quantised_mm(1.2345, 0.0) == 1.2345
     with pytest.raises(OverflowError):   # as round() itself: an infinite reading has no nearest integer
         quantised_mm(math.inf, q)
+
+
+def test_cylinder_refuses_non_finite_inputs_and_only_those():
+    """One ``isfinite`` of the sum first: a finite sum means finite inputs; an overflowing sum of finite inputs
+    is not refused as non-finite."""
+    from twin.core import hydraulics as hy
+
+    p = hy.CylinderParams()
+    state = hy.initial_state(p).as_tuple()
+    for bad in (math.nan, math.inf, -math.inf):
+        for args in ((bad, 0.0, 1e-3), (p.length_start_mm, bad, 1e-3), (p.length_start_mm, 0.0, bad)):
+            with pytest.raises(ValueError, match="non-finite input"):
+                hy.advance_values(p, state, *args)
+    out = hy.advance_values(p, state, 1.7e308, 1.7e308, 1e-3)   # the sum overflows, every input is finite
+    assert len(out) == 5

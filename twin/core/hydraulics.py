@@ -31,6 +31,7 @@ import functools
 import math
 from dataclasses import asdict, dataclass
 
+_isfinite = math.isfinite   # a module global: one look-up, not two
 _P_LAMINAR_PA = 5.0e4
 _SQRT_LAMINAR = math.sqrt(_P_LAMINAR_PA)
 _INV_SQRT_LAMINAR = 1.0 / math.sqrt(_P_LAMINAR_PA)
@@ -196,7 +197,8 @@ def advance_values(p: CylinderParams, state: tuple, length_cmd_mm: float, load_N
                    supply_scale: float = 1.0, sensor_offset_mm: float = 0.0) -> tuple:
     """``advance`` on the state as the tuple (x_m, v_m_s, p_a_Pa, p_b_Pa, spool) (``CylinderState.as_tuple``); the
     FMU keeps its state this way (no dataclass built per step). ``state`` itself is returned when dt_s <= 0."""
-    if not (math.isfinite(length_cmd_mm) and math.isfinite(load_N) and math.isfinite(dt_s)):
+    if not _isfinite(length_cmd_mm + load_N + dt_s) and not (_isfinite(length_cmd_mm) and _isfinite(load_N)
+                                                            and _isfinite(dt_s)):   # (a finite sum: all finite)
         raise ValueError(f"non-finite input: length_cmd_mm={length_cmd_mm!r}, load_N={load_N!r}, dt={dt_s!r}")
     if dt_s <= 0:
         return state
