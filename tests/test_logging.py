@@ -204,3 +204,43 @@ def test_replay_recording_verifies_and_reads_back(logged, tmp_path):
     assert rows["/world/table"] == n and rows["/events"] >= 3
     assert rows["/world/cylinders/cyl_pitch_1"] == (n - 1) // 10 + 1 + ((n - 1) % 10 != 0)   # 10 ms grid + last
     assert "/world/table/box" in rows and "/world/pitch_layer" in rows
+
+
+def test_a_chunk_reaches_the_disk_at_the_step_that_fills_it(fmus, tmp_path):
+    """Steps are encoded in batches (up to ``BATCH_STEPS``), but a batch ends at the step that fills the open
+    chunk: each chunk is on disk within a few steps of its last message, as if written step by step (a kill
+    loses the open chunk only)."""
+    from mcap.reader import make_reader
+
+    from twin.cosim.master import Master
+    from twin.cosim.ssp import read_ssp
+    from twin.log.mcap_log import BATCH_STEPS
+    from twin.runner.logsetup import make_logger
+    from twin.runner.scenario import load_scenario
+    from twin.runner.twin_system import ORDER
+
+    from conftest import ROOT
+
+    m = Master(read_ssp(fmus["HLTST"]), order=ORDER)
+    logger = make_logger("chunks", tmp_path, fmus, load_scenario(ROOT / "scenarios" / "trajectory_demo.toml"))
+    m.observers.append(logger)
+    m.initialize()
+    m.set_input("compensator", "target_pitch_rad", 0.03)
+    size, appeared = logger.path.stat().st_size, []   # (step, file size) whenever the file grew
+    for step in range(1, 3001):
+        m.step()
+        now = logger.path.stat().st_size
+        if now != size:
+            appeared.append(step)
+            size = now
+    m.terminate()
+    logger.close()
+    with open(logger.path, "rb") as fh:
+        chunks = make_reader(fh).get_summary().chunk_indexes
+    step_ns = round(m.step_s * 1e9)
+    ends = [c.message_end_time // step_ns for c in chunks if c.message_end_time // step_ns < 3000]
+    # fixed batches of BATCH_STEPS would write some chunk hundreds of steps after its end: the check can fail
+    assert len(ends) >= 3 and any(-end % BATCH_STEPS > 10 for end in ends[1:])
+    # chunk i is written at the step after its last one at the latest (a few steps later when /tf grows a byte)
+    for end in ends[1:]:
+        assert any(end <= s <= end + 3 for s in appeared), (end, appeared)

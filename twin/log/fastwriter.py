@@ -203,6 +203,14 @@ class FastWriter(Writer):
         self._message_indexes = bool(self._Writer__index_types & IndexType.MESSAGE)
         self.before_write = None   # called before any record is added: a caller's batched steps go in first
 
+    def chunk_room(self) -> int:
+        """Bytes the open chunk takes before it reaches the chunk size (it is written after the step, or the
+        record, that crosses it); a very large number when the writer does not chunk."""
+        cb = self._Writer__chunk_builder
+        if cb is None:
+            return 1 << 62
+        return self._Writer__chunk_size - cb.record_writer._buffer.tell()
+
     def _drain(self) -> None:
         if self.before_write is not None:
             self.before_write()

@@ -37,7 +37,10 @@ from .proto import (FrameTransformEncoder, double_message_layout, file_descripto
 
 CHUNK_SIZE = 1024 * 1024
 INDEX_TYPES = IndexType.CHUNK | IndexType.ATTACHMENT | IndexType.METADATA   # no message indexes (README)
-BATCH_STEPS = 128      # steps queued before they are encoded together (a killed run loses at most these)
+#: steps queued at most before they are encoded together; a batch also ends at the step that fills the open chunk
+#: (``_next_batch_end``), so batching does not hold back a chunk that would be complete on disk (a kill loses the
+#: open chunk, as without batching)
+BATCH_STEPS = 512
 #: zstd level of the chunks: 1 compresses a chunk of this log ~25 % faster than mcap's default 3 for ~3 % more bytes
 #: (measured on 1 MiB chunks of a moving table: 1.09 vs 1.44 ms per MiB, ratio 5.24 vs 5.42; README "Speed")
 ZSTD_LEVEL = 1
@@ -226,8 +229,8 @@ class McapLogger:
         self.message_count += 1
 
     def _write_step(self, master, t_ns: int, seq: int) -> None:
-        """Queue the step: ``master.values`` copied into the batch (one memoryview copy); every
-        ``BATCH_STEPS`` steps, and before any other record is written, ``_flush_steps`` encodes the batch."""
+        """Queue the step: ``master.values`` copied into the batch (one memoryview copy); at the batch's end
+        (``_next_batch_end``), and before any other record is written, ``_flush_steps`` encodes the batch."""
         if master is not self._rows_master:
             self._flush_steps()
             if master.values.size != self._rows.shape[1]:
@@ -242,7 +245,7 @@ class McapLogger:
         self._seqs.append(seq)
         self._pending = k + 1
         self.message_count += self._step_messages
-        if k + 1 == BATCH_STEPS:
+        if k + 1 >= self._batch_end:
             self._flush_steps()
 
     def _flush_steps(self) -> None:
@@ -270,6 +273,15 @@ class McapLogger:
                 tails.append((ch, data[a - start:b - start]))
             filled = self._step_block.fill_rows(rows[a:b], times[a:b], seqs[a:b], tails)
             self.writer.add_rows(self._step_block, filled, times[a:b], seqs[a:b], self._tf_channels)
+        self._step_bytes = filled.shape[1]
+        self._batch_end = self._next_batch_end()
+
+    def _next_batch_end(self) -> int:
+        """Steps in the next batch: ``BATCH_STEPS``, or fewer when the open chunk fills before: the step after
+        which it holds more than its limit ends the batch (estimated from the last step's size; the /tf message
+        varies by a byte or two, so the chunk is written at most a few steps later than step by step)."""
+        room = self.writer.chunk_room()
+        return max(1, min(BATCH_STEPS, room // self._step_bytes + 1)) if self._step_bytes else BATCH_STEPS
 
     def _write_header_records(self, master) -> None:
         w = self.writer
@@ -305,6 +317,7 @@ class McapLogger:
         self._rows_mv = memoryview(self._rows).cast("B")
         self._row_bytes = 8 * master.n_recorded
         self._rows_master, self._pending, self._times, self._seqs = None, 0, [], []
+        self._step_bytes, self._batch_end = 0, BATCH_STEPS
         w.before_write = self._flush_steps
         log_schema = w.register_schema("foxglove.Log", "protobuf", self._fds(self._Log).SerializeToString())
         self._events_ch = w.register_channel("/events", "protobuf", log_schema)
