@@ -20,6 +20,7 @@ checked against. ``add_step``/``add_block`` check the chunk size once per step, 
 """
 from __future__ import annotations
 
+import io
 import struct
 import zlib
 from itertools import chain
@@ -146,47 +147,22 @@ class StepBlock:
         return bytes(self._buf)
 
 
-class _ReusedBuffer:
-    """The ``BytesIO`` that mcap's record builders write into, over one ``bytearray`` kept from chunk to chunk.
+class _ReusedBuffer(io.BytesIO):
+    """The ``BytesIO`` that mcap's record builders write into, kept from chunk to chunk.
 
     mcap starts a fresh ``BytesIO`` for every chunk and every flush; the pages of ~1.3 MiB of new memory per chunk
     are then faulted in while the chunk fills (~0.4 page faults and ~0.8 µs of system time per step of a 1 kHz
-    log). ``getvalue`` returns a memoryview of the contents: release it before the next write.
+    log). This one is rewound instead (``clear``): writes (C, as ``BytesIO``'s) go over the old bytes in memory
+    already mapped. The contents are the bytes before the position (records are appended; mcap seeks back only to
+    patch a record's length, and returns): ``getvalue`` gives them as a memoryview, to release before the next
+    write.
     """
 
-    def __init__(self, capacity: int = 0):
-        self._buf = bytearray(capacity)
-        self._pos = 0
-        self._end = 0
-
-    def write(self, data) -> int:
-        n = memoryview(data).nbytes
-        pos = self._pos
-        if pos + n > len(self._buf):
-            self._buf.extend(bytes(max(pos + n - len(self._buf), len(self._buf) // 2)))
-        self._buf[pos:pos + n] = data
-        self._pos = pos = pos + n
-        if pos > self._end:
-            self._end = pos
-        return n
-
-    def tell(self) -> int:
-        return self._pos
-
-    def seek(self, pos: int, whence: int = 0) -> int:
-        if whence != 0 or not 0 <= pos <= self._end:
-            raise ValueError("only absolute seeks within the written bytes")
-        self._pos = pos
-        return pos
-
     def getvalue(self) -> memoryview:
-        return memoryview(self._buf)[:self._end]
+        return self.getbuffer()[:self.tell()]
 
     def clear(self) -> None:
-        self._pos = self._end = 0
-
-    def close(self) -> None:
-        pass
+        self.seek(0)
 
 
 class FastWriter(Writer):
@@ -197,7 +173,7 @@ class FastWriter(Writer):
         self._Writer__record_builder._buffer = _ReusedBuffer()
         cb = self._Writer__chunk_builder
         if cb is not None:
-            cb.record_writer._buffer = _ReusedBuffer(self._Writer__chunk_size + (1 << 16))
+            cb.record_writer._buffer = _ReusedBuffer()
         self._zstd_level = int(zstd_level)
         self._zstd = None
         self._message_indexes = bool(self._Writer__index_types & IndexType.MESSAGE)
