@@ -149,7 +149,7 @@ def table_outputs_scalar(len_pitch_side1_mm: float, len_pitch_side2_mm: float, l
     """
     g = G_M_PER_S2
     d = payload_kg * g / (2.0 * params.pulleys_per_side) / params.contact_stiffness_N_per_mm
-    acos, atan, cos, sin = math.acos, math.atan, math.cos, math.sin
+    acos, sin = math.acos, math.sin
     # M2 of each layer's mean length with the effective radius r + (δ1 + δ2)/2 − d (``forward_scalar_rad``)
     s4 = 0.5 * (len_pitch_side1_mm + len_pitch_side2_mm)
     off4 = 0.5 * (params.delta_pitch_side1_mm + params.delta_pitch_side2_mm) - d
@@ -169,16 +169,7 @@ def table_outputs_scalar(len_pitch_side1_mm: float, len_pitch_side2_mm: float, l
                                        len_roll_side2_mm, payload_kg, params, pitch, roll)
     theta5 = theta_m_rad(roll)
     y5 = acos(arg) - theta5
-    # the coupled pose (``_solve_scalar``)
-    dr4, dr5, L4, L5 = params.delta_r4_mm, params.delta_r5_mm, params.L4_mm, params.L5_mm
-    p, q = x4, y5
-    for _ in range(_MAX_ITER):
-        p_new = x4 + atan(dr5 * cos(q) / L5)
-        q_new = y5 + atan(dr4 * cos(p_new) / L4)
-        done = abs(p_new - p) <= _TOL_RAD and abs(q_new - q) <= _TOL_RAD
-        p, q = p_new, q_new
-        if done:
-            break
+    p, q = _solve_scalar(x4, y5, params.delta_r4_mm, params.delta_r5_mm, params.L4_mm, params.L5_mm)   # coupled
     # the cylinder loads (``layer_forces_N``)
     num = 0.5 * payload_kg * g * pitch.l_mm * sin(p)
     rms = pitch.r_mm * pitch.m_mm * sin(p + theta4)
