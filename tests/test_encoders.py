@@ -185,3 +185,46 @@ def test_frame_transform_runs_over_a_long_run_match_one_by_one():
     assert rows == [enc.encode(t, a, b) for t, a, b in zip(times, tr.tolist(), rot.tolist())]
     with pytest.raises(ValueError):
         enc.encode_runs([-1], tr[:1], rot[:1])
+
+
+def test_writer_survives_a_profiler_that_keeps_frames(tmp_path):
+    """The writer reuses its buffers, which refuse a write while any view of them is alive. A sampling profiler
+    (Dask's, in every sweep worker) keeps frames, and so their locals, alive after they return: the views must be
+    released explicitly. Before they were, the second attachment of a log raised BufferError under such a
+    profiler (a sweep's campaign failed with 'internal error: BufferError')."""
+    import os
+    import sys
+
+    from twin.log.fastwriter import StepBlock
+    from twin.log.mcap_log import _Unbuffered
+
+    held = []
+
+    def keep_frames(frame, event, arg):
+        if event == "return":
+            held.append(frame)
+
+    path = tmp_path / "held.mcap"
+    raw = open(path, "wb", buffering=0)
+    enc = StepEncoder([5, 20])
+    sys.setprofile(keep_frames)
+    try:
+        w = FastWriter(_Unbuffered(raw), compression=CompressionType.ZSTD, chunk_size=4096)
+        w.start()
+        sid = w.register_schema("x", "protobuf", b"")
+        chans = [w.register_channel(f"/c{i}", "protobuf", sid) for i in range(2)]
+        block = StepBlock(chans, enc.layouts)
+        for i in range(3):
+            w.add_attachment(create_time=0, log_time=0, name=f"a{i}", media_type="x", data=os.urandom(50_000))
+        for start in range(0, 600, 50):   # chunks of ~4 KiB: a dozen finalised under the profiler
+            times = list(range(start * 1000, (start + 50) * 1000, 1000))
+            rows = np.arange(50 * 25, dtype=float).reshape(50, 25) + start
+            w.add_rows(block, block.fill_rows(rows, times, list(range(start, start + 50))), times,
+                       list(range(start, start + 50)))
+        w.add_metadata("end", {"ok": "1"})
+        w.finish()
+    finally:
+        sys.setprofile(None)
+        raw.close()
+    assert len(held) > 100
+    assert len(_messages(path.read_bytes())) == 600 * 2

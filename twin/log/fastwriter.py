@@ -368,10 +368,12 @@ class FastWriter(Writer):
         record builder's buffer emptied for reuse instead of replaced."""
         buf = self._Writer__record_builder._buffer
         data = buf.getvalue()
-        if self._Writer__enable_data_crcs:
-            self._Writer__data_section_crc = zlib.crc32(data, self._Writer__data_section_crc)
-        self._Writer__stream.write(data)
-        data.release()
+        try:
+            if self._Writer__enable_data_crcs:
+                self._Writer__data_section_crc = zlib.crc32(data, self._Writer__data_section_crc)
+            self._Writer__stream.write(data)
+        finally:   # released even when the write fails (a full disk): the buffer takes writes again
+            data.release()
         buf.clear()
 
     def _Writer__finalize_chunk(self):
@@ -383,19 +385,21 @@ class FastWriter(Writer):
         self._Writer__statistics.chunk_count += 1
         chunk_buf = cb.record_writer._buffer
         chunk_data = chunk_buf.getvalue()
-        compression, compressed = self._compress(chunk_data)
-        chunk = Chunk(compression=compression, data=compressed, message_start_time=cb.message_start_time,
-                      message_end_time=cb.message_end_time,
-                      uncompressed_crc=zlib.crc32(chunk_data) if self._Writer__enable_crcs else 0,
-                      uncompressed_size=len(chunk_data))
         rb = self._Writer__record_builder
         stream = self._Writer__stream
-        self._Writer__flush()
-        chunk_start = stream.tell()
-        chunk.write(rb)
-        compressed_size = len(compressed)
-        chunk.data = compressed = b""
-        chunk_data.release()   # (an uncompressed chunk's data is this view: written to ``rb`` just above)
+        try:
+            compression, compressed = self._compress(chunk_data)
+            chunk = Chunk(compression=compression, data=compressed, message_start_time=cb.message_start_time,
+                          message_end_time=cb.message_end_time,
+                          uncompressed_crc=zlib.crc32(chunk_data) if self._Writer__enable_crcs else 0,
+                          uncompressed_size=len(chunk_data))
+            self._Writer__flush()
+            chunk_start = stream.tell()
+            chunk.write(rb)
+            compressed_size = len(compressed)
+            chunk.data = compressed = b""
+        finally:   # (an uncompressed chunk's data is this view: written to ``rb`` just above)
+            chunk_data.release()
         chunk_buf.clear()
         chunk_index = ChunkIndex(message_start_time=chunk.message_start_time, message_end_time=chunk.message_end_time,
                                  chunk_start_offset=chunk_start, chunk_length=rb.count, message_index_offsets={},

@@ -388,16 +388,20 @@ class _Unbuffered:
         self._raw = raw
 
     def write(self, data) -> int:
-        view = memoryview(data)
-        try:
-            while view:
-                n = self._raw.write(view)
-                view = view[n:]
-        except OSError as exc:  # full disk, …: name the file (what is on disk so far stays recoverable)
-            if exc.filename is None:
-                exc.filename = getattr(self._raw, "name", None)
-            raise
-        return len(data)
+        # the views are released explicitly, not when their frame dies: ``data`` can be a view of the writer's
+        # reused buffer, which refuses the next write while any view of it is alive, and a profiler that samples
+        # frames (Dask's does) can keep this frame's locals alive after it returns
+        with memoryview(data) as view:
+            total, done = view.nbytes, 0
+            try:
+                while done < total:
+                    with view[done:] as rest:
+                        done += self._raw.write(rest)
+            except OSError as exc:  # full disk, …: name the file (what is on disk so far stays recoverable)
+                if exc.filename is None:
+                    exc.filename = getattr(self._raw, "name", None)
+                raise
+        return total
 
     def tell(self) -> int:
         return self._raw.tell()
