@@ -31,7 +31,6 @@ _DOC = {
     "max_substep_s": ("s", "largest internal integration sub-step"),
 }
 assert set(_DOC) == {f.name for f in fields(hy.CylinderParams)}
-_MAGIC, _LIMIT = hy.ROUND_MAGIC, hy.ROUND_LIMIT
 _BITS = struct.Struct("5d").pack   # a step's inputs or the state, as bytes: bitwise comparison (0.0 vs −0.0)
 
 
@@ -103,19 +102,14 @@ class HydraulicCylinder(HltstSlave):
 
     def _publish(self, state, cmd, offset):
         """The outputs of ``state`` for the length command ``cmd`` (fault offset included) and the sensor offset
-        ``offset`` [mm]: ``hy.length_mm``, ``hy.measured_extension_mm`` and ``hy.hydraulic_force_N`` inlined (the
-        same results bit for bit; the calls cost ~0.3 µs a step)."""
+        ``offset`` [mm]: ``hy.length_mm`` and ``hy.hydraulic_force_N`` inlined, the reading by ``hy.quantised``
+        as in ``hy.measured_extension_mm`` (the same results bit for bit; the calls cost ~0.3 µs a step)."""
         p = self._params
         x, v, pa, pb, spool = state
         x_mm = x * 1e3
         lmin = p.length_min_mm
         self.length_mm = lmin + x_mm
-        e = x_mm + offset
-        q = p.sensor_quantum_mm
-        if q > 0:   # ``hy.quantised_mm`` inlined
-            y = e / q
-            e = ((y + _MAGIC) - _MAGIC) * q if -_LIMIT < y < _LIMIT else round(y) * q
-        measured = self.extension_measured_mm = e
+        measured = self.extension_measured_mm = hy.quantised(x_mm + offset, p.sensor_quantum_mm)
         self.velocity_mm_s = v * 1e3
         self.p_a_Pa = pa
         self.p_b_Pa = pb

@@ -98,14 +98,12 @@ class SwingTable(HltstSlave):
                                                                                                roll_g)
             self.pitch_rad, self.roll_rad = pitch, roll
             self._posed = posed
+        n0, n1 = self._noise_pair()   # the noise sequence advances whatever the mode (a healed sensor continues it)
         mode = self.fault_incl_mode
         if mode < 0.5:
-            n0, n1 = self._noise_pair()
             self.pitch_measured_rad, self.roll_measured_rad = plant.inclinometer_pair_rad(pitch, roll, n0, n1, p)
-        else:
-            self._noise_pair()   # the noise sequence advances whatever the mode (a healed sensor continues it)
-            if mode > 1.5:
-                self.pitch_measured_rad = self.roll_measured_rad = float("nan")
+        elif mode > 1.5:
+            self.pitch_measured_rad = self.roll_measured_rad = float("nan")
         # stuck (1): the readings keep their last values
 
     def _noise_pair(self):

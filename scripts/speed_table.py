@@ -45,26 +45,19 @@ def rows(r: dict) -> list[tuple]:
         out.append(("real-time factor, 6 instances, 1 ms step, logging on, table moving (wall clock)",
                     f"{_num(1000.0 / r['realtime_factor'], '.0f')} µs/step", "real time: 1000 µs/step",
                     f"{_num(r['realtime_factor'], '.1f')}×", "realtime_factor"))
-    if "step_over_floor_ratio" in r:
-        out.append(("step with logging ÷ FMI-call floor (trivial pythonfmu FMUs, same calls), table moving",
-                    f"{_num(g('step_us_with_logging'), '.1f')} µs/step",
-                    f"{_num(g('fmi_floor_step_us'), '.1f')} µs/step",
-                    _num(r["step_over_floor_ratio"], ".2f"), "step_over_floor_ratio"))
-    if "logging_overhead_ratio" in r:
-        out.append(("logging cost: step with ÷ without the MCAP logger",
-                    f"{_num(g('step_us_with_logging'), '.1f')} µs/step",
-                    f"{_num(g('step_us_without_logging'), '.1f')} µs/step",
-                    _num(r["logging_overhead_ratio"], ".3f"), "logging_overhead_ratio"))
-    if "step_over_floor_ratio_holding" in r:
-        out.append(("the same, table holding one pose (models skip their bitwise fixed point; reported)",
-                    f"{_num(g('step_us_with_logging_holding'), '.1f')} µs/step",
-                    f"{_num(g('fmi_floor_step_us'), '.1f')} µs/step",
-                    _num(r["step_over_floor_ratio_holding"], ".2f"), "step_over_floor_ratio_holding"))
-    if "master_overhead_ratio" in r:
-        out.append(("master on trivial FMUs ÷ minimal ctypes loop (same calls)",
-                    f"{_num(g('master_step_us_trivial'), '.1f')} µs/step",
-                    f"{_num(g('fmi_floor_step_us'), '.1f')} µs/step",
-                    _num(r["master_overhead_ratio"], ".3f"), "master_overhead_ratio"))
+    # step figures: (ratio key, figure, our µs key, baseline µs key, ratio format)
+    for key, figure, ours, base, fmt in (
+            ("step_over_floor_ratio", "step with logging ÷ FMI-call floor (trivial pythonfmu FMUs, same calls), "
+             "table moving", "step_us_with_logging", "fmi_floor_step_us", ".2f"),
+            ("logging_overhead_ratio", "logging cost: step with ÷ without the MCAP logger",
+             "step_us_with_logging", "step_us_without_logging", ".3f"),
+            ("step_over_floor_ratio_holding", "the same, table holding one pose (models skip their bitwise fixed "
+             "point; reported)", "step_us_with_logging_holding", "fmi_floor_step_us", ".2f"),
+            ("master_overhead_ratio", "master on trivial FMUs ÷ minimal ctypes loop (same calls)",
+             "master_step_us_trivial", "fmi_floor_step_us", ".3f")):
+        if key in r:
+            out.append((figure, f"{_num(g(ours), '.1f')} µs/step", f"{_num(g(base), '.1f')} µs/step",
+                        _num(r[key], fmt), key))
     for key, name, theirs in (("vs_libcosim_ratio", "libcosimpy", "libcosim_step_us"),
                               ("vs_ecos_ratio", "ecospy", "ecos_step_us")):
         if key in r:

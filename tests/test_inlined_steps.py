@@ -67,10 +67,10 @@ def test_inclinometer_pair_equals_two_calls_bitwise():
             assert _bits(inclinometer_pair_rad(p, r, n0, n1, params)) == _bits(want)
 
 
-def test_quantised_mm_is_round_times_quantum_bitwise():
+def test_quantised_is_round_times_quantum_bitwise():
     """The cylinder's sensor quantisation without ``round``: the same bits as round(v / q) * q, ties (to even),
     −0.0, tiny and huge quotients (beyond 2**51 it calls ``round``) included."""
-    from twin.core.hydraulics import ROUND_LIMIT, quantised_mm
+    from twin.core.hydraulics import ROUND_LIMIT, quantised
 
     rng = np.random.default_rng(11)
     q = 0.001
@@ -81,10 +81,10 @@ def test_quantised_mm_is_round_times_quantum_bitwise():
     for quantum in (q, 1.0, 0.25, 3e-7):
         for v in map(float, values):
             want = round(v / quantum) * quantum
-            assert _bits([quantised_mm(v, quantum)]) == _bits([want]), (v, quantum)
-    assert quantised_mm(1.2345, 0.0) == 1.2345
+            assert _bits([quantised(v, quantum)]) == _bits([want]), (v, quantum)
+    assert quantised(1.2345, 0.0) == 1.2345
     with pytest.raises(OverflowError):   # as round() itself: an infinite reading has no nearest integer
-        quantised_mm(math.inf, q)
+        quantised(math.inf, q)
 
 
 def test_cylinder_refuses_non_finite_inputs_and_only_those():

@@ -42,15 +42,16 @@ ROUND_MAGIC = 6755399441055744.0
 ROUND_LIMIT = 2.0 ** 51
 
 
-def quantised_mm(value_mm: float, quantum_mm: float) -> float:
-    """``value_mm`` rounded to a multiple of ``quantum_mm`` (ties to even; quantum 0 = not quantised) [mm]:
-    ``round(value / quantum) * quantum``."""
-    if quantum_mm <= 0:
-        return value_mm
-    y = value_mm / quantum_mm
+def quantised(value: float, quantum: float) -> float:
+    """A Python float rounded to a multiple of ``quantum`` (ties to even; quantum 0 = not quantised), in the
+    value's unit: ``round(value / quantum) * quantum`` bit for bit. The sensors' quantisation (the cylinder's
+    displacement sensor here, the inclinometer in ``plant.quantise``)."""
+    if quantum <= 0:
+        return value
+    y = value / quantum
     if -ROUND_LIMIT < y < ROUND_LIMIT:
-        return ((y + ROUND_MAGIC) - ROUND_MAGIC) * quantum_mm
-    return round(y) * quantum_mm
+        return ((y + ROUND_MAGIC) - ROUND_MAGIC) * quantum
+    return round(y) * quantum
 
 
 @dataclass(frozen=True)
@@ -156,7 +157,7 @@ def length_mm(p: CylinderParams, s: CylinderState) -> float:
 
 def measured_extension_mm(p: CylinderParams, s: CylinderState, offset_mm: float = 0.0) -> float:
     """Displacement sensor: extension from the retracted stop, quantised to ``sensor_quantum_mm`` [mm]."""
-    return quantised_mm(s.x_m * 1e3 + offset_mm, p.sensor_quantum_mm)
+    return quantised(s.x_m * 1e3 + offset_mm, p.sensor_quantum_mm)
 
 
 def _constants(p: CylinderParams, dt_s: float) -> tuple:
@@ -213,7 +214,7 @@ def advance_values(p: CylinderParams, state: tuple, length_cmd_mm: float, load_N
     x, v, pa, pb, xv = state
     for _ in range(n):
         ext = x * 1e3 + sensor_offset_mm
-        if q > 0:   # ``quantised_mm`` inlined
+        if q > 0:   # ``quantised`` inlined (read every sub-step)
             meas = ext / q
             meas = ((meas + magic) - magic) * q if -limit < meas < limit else round(meas) * q
         else:

@@ -22,7 +22,7 @@ import math
 import numpy as np
 
 from .geometry import G_M_PER_S2, PITCH, ROLL, LayerGeometry, PlantParams
-from .hydraulics import ROUND_LIMIT, ROUND_MAGIC
+from .hydraulics import quantised
 from .kinematics import coupling_rad, forward_rad, forward_scalar_rad, theta_m_rad
 
 _MAX_ITER = 50
@@ -191,7 +191,7 @@ def quantise(value, quantum):
     if quantum <= 0:
         return value
     if type(value) is float:
-        return round(value / quantum) * quantum
+        return quantised(value, quantum)
     out = np.round(np.asarray(value, dtype=float) / quantum) * quantum
     return out if out.ndim else float(out)
 
@@ -213,12 +213,7 @@ def inclinometer_pair_rad(pitch_rad: float, roll_rad: float, noise_pitch: float,
     degrees, radians = math.degrees, math.radians
     a = degrees(pitch_rad) + params.incl_bias_pitch_deg + noise_pitch * sd
     b = degrees(roll_rad) + params.incl_bias_roll_deg + noise_roll * sd
-    if q <= 0:
-        return radians(a), radians(b)
-    a, b = a / q, b / q   # rounded half to even without a call (``hydraulics.quantised_mm``)
-    a = ((a + ROUND_MAGIC) - ROUND_MAGIC) * q if -ROUND_LIMIT < a < ROUND_LIMIT else round(a) * q
-    b = ((b + ROUND_MAGIC) - ROUND_MAGIC) * q if -ROUND_LIMIT < b < ROUND_LIMIT else round(b) * q
-    return radians(a), radians(b)
+    return radians(quantised(a, q)), radians(quantised(b, q))
 
 
 def payload_from_forces_kg(forces_N, angles_rad, lengths_mm, geoms) -> tuple[float, float]:

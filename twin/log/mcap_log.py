@@ -199,7 +199,7 @@ class McapLogger:
 
     def on_step(self, master) -> None:
         seq = self._step_base + master.step_index
-        self._write_step(master, int(round((master.time_offset_s + master.time_s) * 1e9)), seq)   # ``_t_ns``
+        self._write_step(master, self._t_ns(master), seq)
         self.step_count = seq + 1
 
     def on_event(self, master, level: str, message: str, source: str = "master") -> None:
