@@ -166,7 +166,7 @@ def cmd_fmu_build(args) -> int:
     return EXIT_OK
 
 
-DEFAULT_CAMPAIGN = Path(__file__).resolve().parents[1] / "scenarios" / "campaign.toml"
+DEFAULT_CAMPAIGN = Path(__file__).resolve().parent / "scenarios" / "campaign.toml"
 
 
 def _load_scenario(path, overrides):
@@ -321,7 +321,7 @@ def cmd_audit(args) -> int:
     return EXIT_OK if result["ok"] else EXIT_FAIL
 
 
-DEFAULT_SWEEP = Path(__file__).resolve().parents[1] / "scenarios" / "sweep_tolerance.toml"
+DEFAULT_SWEEP = Path(__file__).resolve().parent / "scenarios" / "sweep_tolerance.toml"
 
 
 def cmd_sweep(args) -> int:

@@ -25,9 +25,12 @@ from pathlib import Path
 from .native import WIN64_NOTE, compile_loader, install_loader
 from .reproducible import repack_fmu
 
-ROOT = Path(__file__).resolve().parents[2]
-FMU_SRC = ROOT / "fmu_src"
-CORE = ROOT / "twin" / "core"
+#: The installed package (``twin/``) and the folder that holds it: the source checkout, or site-packages.
+PACKAGE = Path(__file__).resolve().parents[1]
+ROOT = PACKAGE.parent
+#: The FMU slave modules and their adapter, shipped as package data (``twin/fmu/slaves/``).
+FMU_SRC = Path(__file__).resolve().parent / "slaves"
+CORE = PACKAGE / "core"
 
 #: The model-core modules an FMU needs (numpy only; analysis/identify/design need scipy and stay out).
 CORE_MODULES = ("__init__.py", "geometry.py", "kinematics.py", "errors.py", "plant.py", "hydraulics.py")

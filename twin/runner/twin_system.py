@@ -21,7 +21,7 @@ from ..core.kinematics import (check_stroke_range, compensated_inverse_mm, inver
                                load_aware_inverse_mm)
 from ..cosim.master import Master, SettleDetector
 from ..cosim.ssp import read_ssp
-from ..fmu.build import CORE, CORE_MODULES, FMU_SRC, ROOT, build_into, build_lock
+from ..fmu.build import CORE, CORE_MODULES, FMU_SRC, PACKAGE, ROOT, build_into, build_lock
 from ..fmu.native import NATIVE_SOURCES
 from ..fmu.ssp import CYLINDERS
 from .faults import FaultDetected
@@ -34,7 +34,7 @@ DEFAULT_BUILD_DIR = ROOT / "build" / "fmu"
 def _source_hash() -> str:
     h = hashlib.sha256()
     for f in sorted(FMU_SRC.glob("*.py")) + [CORE / m for m in CORE_MODULES] + \
-            sorted((ROOT / "twin" / "fmu").glob("*.py")) + list(NATIVE_SOURCES):
+            sorted((PACKAGE / "fmu").glob("*.py")) + list(NATIVE_SOURCES):
         h.update(f.name.encode() + f.read_bytes())
     return h.hexdigest()
 
