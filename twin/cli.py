@@ -578,9 +578,11 @@ def _add_twin_beside_table_parsers(sub) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
     from .core.geometry import PITCH, ROLL
 
     p = argparse.ArgumentParser(prog="twin", description="hltst-twin: digital twin of a heavy-load swing table")
+    p.add_argument("--version", action="version", version=f"twin {__version__}", help="print the version and exit")
     sub = p.add_subparsers(dest="command", required=True)
 
     a = sub.add_parser("analyze", help="numerical analysis: heat maps, volatility, tolerance, Monte Carlo")
