@@ -1,9 +1,9 @@
-"""Regenerate the README's speed table from the JSON of a `twin bench` run (never edited by hand).
+"""Regenerate the speed table of docs/speed.md from the JSON of a `twin bench` run (never edited by hand).
 
     python3 -m twin bench --json > bench.json && python3 scripts/speed_table.py bench.json
 
 (or ``… --json | python3 scripts/speed_table.py -``). Replaces what lies between ``<!-- speed:begin -->`` and
-``<!-- speed:end -->`` in README.md (``--readme`` for another file) with the machine the run was made on and
+``<!-- speed:end -->`` in docs/speed.md (``--readme`` for another file) with the machine the run was made on and
 one row per figure: ours, the baseline measured side by side, the ratio, the target and whether the bench found
 it met. The file is written atomically (temp name + rename). Bad input: exit 2 with ``FILE: message``.
 """
@@ -18,7 +18,7 @@ import tempfile
 from pathlib import Path
 
 BEGIN, END = "<!-- speed:begin -->", "<!-- speed:end -->"
-README = Path(__file__).resolve().parents[1] / "README.md"
+README = Path(__file__).resolve().parents[1] / "docs" / "speed.md"
 
 
 class BadInput(Exception):
@@ -158,7 +158,7 @@ def write_atomic(path: Path, text: str) -> None:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("bench_json", help="output of `twin bench --json` (- for stdin)")
-    p.add_argument("--readme", type=Path, default=README, help="the file to update (default: the repo's README.md)")
+    p.add_argument("--readme", type=Path, default=README, help="the file to update (default: the repo's docs/speed.md)")
     args = p.parse_args(argv)
     name = "<stdin>" if args.bench_json == "-" else args.bench_json
     try:

@@ -244,9 +244,9 @@ def test_audit_refuses_a_truncated_log(campaign, tmp_path):
 README_SNIPPET = re.compile(r"<!-- moves-example -->\s*```python\n(.*?)```", re.S)
 
 
-def test_readme_moves_example_runs(campaign):
+def test_docs_moves_example_runs(campaign):
     res, log, _, _ = campaign
-    code = README_SNIPPET.search((ROOT / "README.md").read_text()).group(1)
+    code = README_SNIPPET.search((ROOT / "docs" / "logs.md").read_text(encoding="utf-8")).group(1)
     assert 'LOG = "logs/' in code
     code = re.sub(r'LOG = ".*?"', f"LOG = {str(log)!r}", code, count=1)
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)

@@ -413,14 +413,14 @@ def test_identify_fit_refuses_a_singular_jacobian():
         fit(data, L4_mm=132.4, L5_mm=1e12)
 
 
-def test_readme_limits_table_is_generated_from_the_code():
-    readme = (ROOT / "README.md").read_text()
-    assert limits_markdown() in readme
-    assert readme.index("## Reliability") > readme.index("## Faults")
+def test_limits_table_in_docs_is_generated_from_the_code():
+    page = (ROOT / "docs" / "reliability.md").read_text(encoding="utf-8")
+    assert limits_markdown() in page
+    assert page.index("## Limits") > page.index("## Stops, disks, logs and sweeps")
 
 
 def test_the_fmus_hold_the_extremes_the_limits_allow(tmp_path):
-    """A corner of README "Limits" runs on the real FMUs (the FMU Integer takes seed 2^31 − 1, the plant stays
+    """A corner of docs/reliability.md "Limits" runs on the real FMUs (the FMU Integer takes seed 2^31 − 1, the plant stays
     defined at |δ| = 5 mm, L = 50 mm, the largest payload on the softest allowed support)."""
     scen = tmp_path / "c.toml"
     scen.write_text('name = "corner"\nkind = "trajectory"\n[run]\nstep_s = 0.01\nseed = 2147483647\n'
