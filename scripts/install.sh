@@ -2,6 +2,7 @@
 # Installs everything hltst-twin needs on a fresh machine, from this repository's own files.
 # - Debian's libtbb12 for ecospy (the independent FMI master used by the tests), when apt-get is usable;
 # - gcc when there is no C compiler (for the FMUs' native loader), likewise;
+# - Debian's gcc-mingw-w64-x86-64 (the FMUs' win64 loader), likewise;
 # - Debian's xvfb, mesa-vulkan-drivers and libvulkan1 so the Rerun viewer renders headless (the replay
 #   screenshot test and scripts/replay_screenshot.py), when apt-get is usable;
 # - the package itself with its test extra (pyproject.toml pins the FMI, MCAP and Rerun versions).
@@ -16,6 +17,12 @@ fi
 if ! command -v cc >/dev/null 2>&1 && command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = "0" ]; then
   apt-get update -qq >/dev/null 2>&1 || true
   DEBIAN_FRONTEND=noninteractive apt-get install -y -qq gcc libc6-dev >/dev/null 2>&1 || echo "install.sh: could not install gcc (the FMUs will run only inside Python hosts)" >&2
+fi
+# MinGW-w64 for the FMUs' win64 loader (the same fmu_loader.c cross-compiled to binaries/win64/<model>.dll);
+# without it, twin fmu build keeps pythonfmu's win64 DLL, which runs only inside a Python host
+if ! command -v x86_64-w64-mingw32-gcc >/dev/null 2>&1 && command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = "0" ]; then
+  apt-get update -qq >/dev/null 2>&1 || true
+  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq gcc-mingw-w64-x86-64 >/dev/null 2>&1 || echo "install.sh: could not install gcc-mingw-w64-x86-64 (the win64 binaries stay pythonfmu's DLL)" >&2
 fi
 if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = "0" ] && \
    { ! command -v xvfb-run >/dev/null 2>&1 || ! ls /usr/share/vulkan/icd.d/*.json >/dev/null 2>&1; }; then

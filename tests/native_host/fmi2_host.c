@@ -16,6 +16,12 @@
  *   save|restore INAME        fmi2GetFMUstate / fmi2SetFMUstate (one slot per instance)
  *   serialize INAME           serialize the saved state, free it, deserialize it into the slot
  *   rewind K                  set the step counter k
+ *   savefile INAME PATH       fmi2GetFMUstate + fmi2SerializeFMUstate, written to PATH (temporary name + rename),
+ *                             state freed; prints "savefile INAME N bytes"
+ *   loadfile INAME PATH       PATH read (at most 64 MiB), fmi2DeSerializeFMUstate + fmi2SetFMUstate + free (as
+ *                             fmusim's --initial-fmu-state-file); prints "loadfile INAME N bytes"
+ *   tryload INAME PATH        as loadfile, but a refusal does not end the host: prints "tryload INAME status S"
+ *   tryset INAME SRC          fmi2SetFMUstate(INAME, the state saved in SRC's slot); prints "tryset INAME status S"
  *   free INAME                fmi2Terminate + fmi2FreeInstance (drops its conns, outs and order entry)
  *   unload NAME               dlclose
  * Every FMI status other than fmi2OK ends the host with exit status 3; the FMU's log messages are printed as
@@ -219,6 +225,49 @@ static void cmd_run(long n, double dt) {
     }
 }
 
+static void cmd_savefile(const char *iname, const char *path) {
+    Inst *in = find_inst(iname);
+    fmi2FMUstate st = NULL;
+    check(in->fmu->GetFMUstate(in->c, &st), "fmi2GetFMUstate", iname);
+    size_t size = 0;
+    check(in->fmu->SerializedFMUstateSize(in->c, st, &size), "fmi2SerializedFMUstateSize", iname);
+    fmi2Byte *bytes = malloc(size ? size : 1);
+    if (!bytes) die("out of memory");
+    check(in->fmu->SerializeFMUstate(in->c, st, bytes, size), "fmi2SerializeFMUstate", iname);
+    check(in->fmu->FreeFMUstate(in->c, &st), "fmi2FreeFMUstate", iname);
+    char tmp[4200];
+    snprintf(tmp, sizeof tmp, "%s.tmp", path);
+    FILE *f = fopen(tmp, "wb");
+    if (!f || fwrite(bytes, 1, size, f) != size || fclose(f) != 0) die("cannot write %s", tmp);
+    if (rename(tmp, path) != 0) die("cannot rename %s to %s", tmp, path);
+    free(bytes);
+    printf("savefile %s %zu bytes\n", iname, size);
+}
+
+/* Returns the status of the first call that failed (fmi2OK when all succeeded); `strict` dies on a failure. */
+static fmi2Status cmd_loadfile(const char *iname, const char *path, int strict) {
+    Inst *in = find_inst(iname);
+    FILE *f = fopen(path, "rb");
+    if (!f) die("cannot open %s", path);
+    size_t cap = 64u << 20, size = 0;
+    fmi2Byte *bytes = malloc(cap);
+    if (!bytes) die("out of memory");
+    size = fread(bytes, 1, cap, f);
+    if (!feof(f)) die("%s is larger than 64 MiB", path);
+    fclose(f);
+    fmi2FMUstate st = NULL;
+    fmi2Status s = in->fmu->DeSerializeFMUstate(in->c, bytes, size, &st);
+    free(bytes);
+    if (strict) check(s, "fmi2DeSerializeFMUstate", iname);
+    if (s != fmi2OK) return s;
+    s = in->fmu->SetFMUstate(in->c, st);
+    if (strict) check(s, "fmi2SetFMUstate", iname);
+    fmi2Status s2 = in->fmu->FreeFMUstate(in->c, &st);
+    if (strict) check(s2, "fmi2FreeFMUstate", iname);
+    if (strict) printf("loadfile %s %zu bytes\n", iname, size);
+    return s != fmi2OK ? s : s2;
+}
+
 int main(int argc, char **argv) {
     if (argc != 2) {
         fprintf(stderr, "usage: %s PLAN\n", argv[0]);
@@ -280,6 +329,12 @@ int main(int argc, char **argv) {
             check(in->fmu->DeSerializeFMUstate(in->c, bytes, size, &in->state), "fmi2DeSerializeFMUstate", a);
             free(bytes);
             printf("serialized %s %zu bytes\n", a, size);
+        } else if (!strcmp(cmd, "savefile")) cmd_savefile(a, b);
+        else if (!strcmp(cmd, "loadfile")) cmd_loadfile(a, b, 1);
+        else if (!strcmp(cmd, "tryload")) printf("tryload %s status %d\n", a, (int)cmd_loadfile(a, b, 0));
+        else if (!strcmp(cmd, "tryset")) {
+            Inst *in = find_inst(a), *src = find_inst(b);
+            printf("tryset %s status %d\n", a, (int)in->fmu->SetFMUstate(in->c, src->state));
         } else if (!strcmp(cmd, "free")) cmd_free(a);
         else if (!strcmp(cmd, "unload")) {
             Fmu *f = find_fmu(a);

@@ -20,6 +20,11 @@
  * too) and calls pythonfmu's own exported finalizePythonInterpreter(), which empties the shared_ptr; the static
  * destructor and the ELF destructor then both find it empty, and the handle is released exactly once.
  *
+ * FMU states: the host gets a State of this loader (registered here) that wraps pythonfmu's state and names the GUID
+ * of the instance it was taken from; fmi2DeSerializeFMUstate checks the header line of the bytes (magic, format,
+ * GUID, length, CRC-32; written by hltst_fmu_base.encode_state) before Python sees them. So a state of another
+ * FMU or build, damaged bytes, or a pointer this binary did not hand out give fmi2Error and a logged message.
+ *
  * Python.h is included for the PyConfig layout only: every Python function is called through dlsym, so this
  * library has no undefined Python symbol and loads in an empty environment.
  */
@@ -438,6 +443,185 @@ static int ensure_ready(char *msg, size_t cap) {
     return 0;
 }
 
+/* ---- instances and FMU states ---------------------------------------------------------------------------------- */
+
+/* What the state functions need of an instance: its GUID (a state names the GUID it was taken with) and the host's
+ * logger (copied at fmi2Instantiate). */
+typedef struct Instance {
+    struct Instance *next;
+    fmi2Component c;
+    char guid[128];
+    char name[128];
+    fmi2CallbackLogger logger;
+    fmi2ComponentEnvironment env;
+} Instance;
+
+typedef struct State {
+    struct State *next;
+    char guid[128];
+    fmi2FMUstate inner; /* pythonfmu's state */
+} State;
+
+static pthread_mutex_t g_reg_lock = PTHREAD_MUTEX_INITIALIZER;
+static Instance *g_instances = NULL;
+static State *g_states = NULL;
+
+/* The serialised state's header line, written by hltst_fmu_base.encode_state:
+ *   HLTST-FMU-STATE <format> <guid> <payload length> <crc32 of the payload, 8 hex digits>\n<JSON payload> */
+#define STATE_MAGIC "HLTST-FMU-STATE"
+#define STATE_FORMAT 1
+
+static void remember_instance(fmi2Component c, fmi2String name, fmi2String guid, const fmi2CallbackFunctions *f) {
+    Instance *in = calloc(1, sizeof *in);
+    if (!in) return; /* then its state functions return fmi2Error */
+    in->c = c;
+    snprintf(in->guid, sizeof in->guid, "%s", guid ? guid : "");
+    for (char *p = in->guid; *p; p++)
+        if (*p == ' ' || *p == '\t' || *p == '\n' || *p == '\r') *p = '_'; /* as the Python side writes it */
+    snprintf(in->name, sizeof in->name, "%s", name ? name : "");
+    in->logger = f ? f->logger : NULL;
+    in->env = f ? f->componentEnvironment : NULL;
+    pthread_mutex_lock(&g_reg_lock);
+    in->next = g_instances;
+    g_instances = in;
+    pthread_mutex_unlock(&g_reg_lock);
+}
+
+static void forget_instance(fmi2Component c) {
+    pthread_mutex_lock(&g_reg_lock);
+    for (Instance **p = &g_instances; *p; p = &(*p)->next)
+        if ((*p)->c == c) {
+            Instance *in = *p;
+            *p = in->next;
+            free(in);
+            break;
+        }
+    pthread_mutex_unlock(&g_reg_lock);
+}
+
+static int lookup_instance(fmi2Component c, Instance *out) {
+    int found = 0;
+    pthread_mutex_lock(&g_reg_lock);
+    for (Instance *in = g_instances; in && !found; in = in->next)
+        if (in->c == c) {
+            *out = *in;
+            found = 1;
+        }
+    pthread_mutex_unlock(&g_reg_lock);
+    return found;
+}
+
+static fmi2Status refuse(const Instance *in, const char *fmt, ...) {
+    char msg[MSG_MAX];
+    va_list ap;
+    va_start(ap, fmt);
+    vsnprintf(msg, sizeof msg, fmt, ap);
+    va_end(ap);
+    /* the message is the logger's format (hosts that print it unformatted, like fmpy's, show it as is): every
+     * '%' doubled */
+    char esc[2 * MSG_MAX + 256];
+    size_t k = 0;
+    for (const char *p = in->name; *p && k < sizeof esc - 8; p++) {
+        if (*p == '%') esc[k++] = '%';
+        esc[k++] = *p;
+    }
+    esc[k++] = ':';
+    esc[k++] = ' ';
+    for (const char *p = msg; *p && k < sizeof esc - 4; p++) {
+        if (*p == '%') esc[k++] = '%';
+        esc[k++] = *p;
+    }
+    esc[k] = '\0';
+    if (in->logger) in->logger(in->env, in->name, fmi2Error, "error", esc);
+    else fprintf(stderr, "%s: %s\n", in->name, msg);
+    return fmi2Error;
+}
+
+static fmi2FMUstate wrap_state(fmi2FMUstate inner, const char *guid) {
+    State *w = calloc(1, sizeof *w);
+    if (!w) return NULL;
+    w->inner = inner;
+    snprintf(w->guid, sizeof w->guid, "%s", guid);
+    pthread_mutex_lock(&g_reg_lock);
+    w->next = g_states;
+    g_states = w;
+    pthread_mutex_unlock(&g_reg_lock);
+    return (fmi2FMUstate)w;
+}
+
+/* The State behind a host's pointer, or NULL when this binary did not hand it out (never dereferenced then). */
+static State *registered_state(fmi2FMUstate s) {
+    State *found = NULL;
+    pthread_mutex_lock(&g_reg_lock);
+    for (State *w = g_states; w && !found; w = w->next)
+        if ((fmi2FMUstate)w == s) found = w;
+    pthread_mutex_unlock(&g_reg_lock);
+    return found;
+}
+
+static State *unregister_state(fmi2FMUstate s) {
+    State *found = NULL;
+    pthread_mutex_lock(&g_reg_lock);
+    for (State **p = &g_states; *p; p = &(*p)->next)
+        if ((fmi2FMUstate)*p == s) {
+            found = *p;
+            *p = found->next;
+            break;
+        }
+    pthread_mutex_unlock(&g_reg_lock);
+    return found;
+}
+
+static unsigned long crc32_of(const unsigned char *p, size_t n) {
+    unsigned long crc = 0xFFFFFFFFul;
+    for (size_t i = 0; i < n; i++) {
+        crc ^= p[i];
+        for (int k = 0; k < 8; k++) crc = (crc >> 1) ^ (0xEDB88320ul & (0ul - (crc & 1ul)));
+    }
+    return crc ^ 0xFFFFFFFFul;
+}
+
+/* 0 when `b` is a serialised state of this build (header, format, GUID, length and CRC-32); else -1 and why. */
+static int check_state_bytes(const char *guid, const fmi2Byte *b, size_t n, char *why, size_t cap) {
+    if (!b) {
+        snprintf(why, cap, "no bytes");
+        return -1;
+    }
+    size_t head = 0;
+    while (head < n && head < 512 && b[head] != '\n') head++;
+    char line[513];
+    if (head >= n || head >= 512 || strncmp(b, STATE_MAGIC " ", sizeof STATE_MAGIC) != 0) {
+        snprintf(why, cap, "not a state of an hltst-twin FMU (%zu bytes without the '" STATE_MAGIC "' header line)",
+                 n);
+        return -1;
+    }
+    memcpy(line, b, head);
+    line[head] = '\0';
+    int format = -1;
+    char their[129] = "";
+    unsigned long long length = 0;
+    unsigned long crc = 0;
+    if (sscanf(line + sizeof STATE_MAGIC, "%d %128s %llu %lx", &format, their, &length, &crc) != 4) {
+        snprintf(why, cap, "malformed header line of the state");
+        return -1;
+    }
+    if (format != STATE_FORMAT) {
+        snprintf(why, cap, "state format %d, this FMU reads format %d", format, STATE_FORMAT);
+        return -1;
+    }
+    if (strcmp(their, guid) != 0) {
+        snprintf(why, cap, "state of another FMU or build: its GUID is %s, this instance's is %s", their, guid);
+        return -1;
+    }
+    size_t payload = n - head - 1;
+    if (length != payload || crc32_of((const unsigned char *)b + head + 1, payload) != crc) {
+        snprintf(why, cap, "the state is truncated or corrupted (%zu payload bytes, the header says %llu; or its "
+                           "CRC-32 differs)", payload, length);
+        return -1;
+    }
+    return 0;
+}
+
 /* ---- the FMI 2.0 co-simulation API ----------------------------------------------------------------------------- */
 
 #define EXPORT __attribute__((visibility("default")))
@@ -471,7 +655,9 @@ EXPORT fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, 
             fprintf(stderr, "%s\n", msg);
         return NULL;
     }
-    return inst(instanceName, fmuType, fmuGUID, fmuResourceLocation, functions, visible, loggingOn);
+    fmi2Component c = inst(instanceName, fmuType, fmuGUID, fmuResourceLocation, functions, visible, loggingOn);
+    if (c) remember_instance(c, instanceName, fmuGUID, functions);
+    return c;
 }
 
 #define FWD(name, ...)                          \
@@ -481,6 +667,7 @@ EXPORT fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, 
     } while (0)
 
 EXPORT void fmi2FreeInstance(fmi2Component c) {
+    forget_instance(c);
     if (c && g_fwd.FreeInstance) g_fwd.FreeInstance(c);
 }
 
@@ -519,17 +706,87 @@ EXPORT fmi2Status fmi2SetBoolean(fmi2Component c, const fmi2ValueReference vr[],
 EXPORT fmi2Status fmi2SetString(fmi2Component c, const fmi2ValueReference vr[], size_t n, const fmi2String v[]) {
     FWD(SetString, c, vr, n, v);
 }
-EXPORT fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *s) { FWD(GetFMUstate, c, s); }
-EXPORT fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate s) { FWD(SetFMUstate, c, s); }
-EXPORT fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate *s) { FWD(FreeFMUstate, c, s); }
+/* FMU states: pythonfmu's fmi2FMUstate is a Python object; the host gets a State (registered here) that wraps
+ * it and names the instance's GUID, so a state pointer that this binary did not hand out, or one of another
+ * build, is refused with fmi2Error and a message instead of being passed to Python as an object. */
+EXPORT fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *s) {
+    if (!g_fwd.GetFMUstate || !s) return fmi2Error;
+    Instance me;
+    if (!lookup_instance(c, &me)) return fmi2Error;
+    State *w = NULL;
+    if (*s) {   /* FMI 2.0: a non-NULL *s is a state to overwrite */
+        w = registered_state(*s);
+        if (!w) return refuse(&me, "fmi2GetFMUstate: the state to overwrite was not created by this FMU");
+    }
+    fmi2FMUstate inner = NULL;
+    fmi2Status st = g_fwd.GetFMUstate(c, &inner);
+    if (st > fmi2Warning || !inner) return st > fmi2Warning ? st : fmi2Error;
+    if (w) {
+        fmi2FMUstate old = w->inner;
+        w->inner = inner;
+        snprintf(w->guid, sizeof w->guid, "%s", me.guid);
+        if (old) g_fwd.FreeFMUstate(c, &old);
+    } else if (!(*s = wrap_state(inner, me.guid))) {
+        g_fwd.FreeFMUstate(c, &inner);
+        return refuse(&me, "fmi2GetFMUstate: out of memory");
+    }
+    return st;
+}
+EXPORT fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate s) {
+    if (!g_fwd.SetFMUstate) return fmi2Error;
+    Instance me;
+    if (!lookup_instance(c, &me)) return fmi2Error;
+    State *w = registered_state(s);
+    if (!w) return refuse(&me, "fmi2SetFMUstate: not a state of this FMU (it was not created by this FMU's "
+                               "fmi2GetFMUstate or fmi2DeSerializeFMUstate)");
+    if (strcmp(w->guid, me.guid) != 0)
+        return refuse(&me, "fmi2SetFMUstate: state of another build: its GUID is %s, this instance's is %s", w->guid,
+                      me.guid);
+    return g_fwd.SetFMUstate(c, w->inner);
+}
+EXPORT fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate *s) {
+    if (!g_fwd.FreeFMUstate) return fmi2Error;
+    if (!s || !*s) return fmi2OK;
+    Instance me;
+    if (!lookup_instance(c, &me)) return fmi2Error;
+    State *w = unregister_state(*s);
+    if (!w) return refuse(&me, "fmi2FreeFMUstate: not a state of this FMU");
+    fmi2Status st = w->inner ? g_fwd.FreeFMUstate(c, &w->inner) : fmi2OK;
+    free(w);
+    *s = NULL;
+    return st;
+}
 EXPORT fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate s, size_t *size) {
-    FWD(SerializedFMUstateSize, c, s, size);
+    if (!g_fwd.SerializedFMUstateSize) return fmi2Error;
+    Instance me;
+    if (!lookup_instance(c, &me)) return fmi2Error;
+    State *w = registered_state(s);
+    if (!w) return refuse(&me, "fmi2SerializedFMUstateSize: not a state of this FMU");
+    return g_fwd.SerializedFMUstateSize(c, w->inner, size);
 }
 EXPORT fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate s, fmi2Byte b[], size_t size) {
-    FWD(SerializeFMUstate, c, s, b, size);
+    if (!g_fwd.SerializeFMUstate) return fmi2Error;
+    Instance me;
+    if (!lookup_instance(c, &me)) return fmi2Error;
+    State *w = registered_state(s);
+    if (!w) return refuse(&me, "fmi2SerializeFMUstate: not a state of this FMU");
+    return g_fwd.SerializeFMUstate(c, w->inner, b, size);
 }
 EXPORT fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte b[], size_t size, fmi2FMUstate *s) {
-    FWD(DeSerializeFMUstate, c, b, size, s);
+    if (!g_fwd.DeSerializeFMUstate || !s) return fmi2Error;
+    Instance me;
+    if (!lookup_instance(c, &me)) return fmi2Error;
+    char why[512];
+    if (check_state_bytes(me.guid, b, size, why, sizeof why) != 0)
+        return refuse(&me, "fmi2DeSerializeFMUstate: %s", why);
+    fmi2FMUstate inner = NULL;
+    fmi2Status st = g_fwd.DeSerializeFMUstate(c, b, size, &inner);
+    if (st > fmi2Warning || !inner) return st > fmi2Warning ? st : fmi2Error;
+    if (!(*s = wrap_state(inner, me.guid))) {
+        g_fwd.FreeFMUstate(c, &inner);
+        return refuse(&me, "fmi2DeSerializeFMUstate: out of memory");
+    }
+    return st;
 }
 EXPORT fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReference u[], size_t nu,
                                                const fmi2ValueReference z[], size_t nz, const fmi2Real dv[],

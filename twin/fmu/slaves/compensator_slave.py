@@ -66,16 +66,24 @@ class Compensator(HltstSlave):
         self._last_clamped = None
         self._last_inputs = None   # inputs of the outputs now published (a step with the same ones skips the math)
 
+    def hidden_state(self):
+        return {"last_clamped": None if self._last_clamped is None else list(self._last_clamped)}
+
     def restore_hidden(self, state):
         self._last_inputs = None   # the restored outputs belong to the restored inputs: recompute next step
+        last = state.get("last_clamped")   # a clamped target is reported once, also across a restore
+        self._last_clamped = None if last is None else tuple(float(v) for v in last)
 
-    def setup(self):
+    def derive(self):
         if int(self.mode) not in MODES:
             raise ValueError(f"parameter mode must be one of {sorted(MODES)}, got {self.mode!r}")
         self._geom = geometry_from(self)
         self._fits = tuple(linear_fit(g) for g in self._geom)
         self._area_a = math.pi / 4.0 * (self.bore_mm * 1e-3) ** 2
         self._area_b = math.pi / 4.0 * ((self.bore_mm * 1e-3) ** 2 - (self.rod_mm * 1e-3) ** 2)
+
+    def setup(self):
+        self.derive()
         self.payload_estimate_kg = float(self.payload_prior_kg)
         self._update()
 

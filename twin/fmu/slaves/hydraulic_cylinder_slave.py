@@ -62,9 +62,13 @@ class HydraulicCylinder(HltstSlave):
         self._state = None
         self._rest = None   # (params, input bytes) of which the state is a fixed point, else None
 
+    def derive(self):
+        self._params = hy.CylinderParams(**{name: float(getattr(self, name)) for name in _DOC})
+        self._leaky_params = None
+
     def setup(self):
         self._rest = None
-        self._params = hy.CylinderParams(**{name: float(getattr(self, name)) for name in _DOC})
+        self.derive()
         check_finite(load_N=self.load_N, length_cmd_mm=self.length_cmd_mm)
         self._state = hy.initial_state(self._params, self.load_N).as_tuple()   # (x, v, p_a, p_b, spool)
         self._publish(self._state, self.length_cmd_mm + self.fault_cmd_offset_mm, self.sensor_offset_mm)

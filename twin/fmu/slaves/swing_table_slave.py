@@ -64,10 +64,13 @@ class SwingTable(HltstSlave):
         self._noise, self._noise_used, self._noise_start = [], 0, None
         self._posed = None   # inputs (four lengths, payload) of the pose and forces now published
 
-    def setup(self):
+    def derive(self):
         self._geom = geometry_from(self)
         kw = {name: float(getattr(self, name)) for name in _PLANT_DOC}
         self._params = PlantParams(pulleys_per_side=int(self.pulleys_per_side), seed=int(self.seed), **kw)
+
+    def setup(self):
+        self.derive()
         self._rng = np.random.default_rng(int(self.seed))
         self._noise, self._noise_used, self._noise_start = [], 0, None
         self._posed = None

@@ -1,0 +1,170 @@
+"""Portable FMU state (issue 23, part 1): a state serialised by one instance resumes in a fresh instance, in this
+process (fmpy) and in a new process (the project's C host from an empty environment), bit for bit as the
+uninterrupted run; a state of another FMU, another build, or damaged bytes is refused with an error status and a
+message, and the refusing instance goes on unharmed."""
+import math
+import struct
+import zlib
+
+import pytest
+from fmpy import read_model_description
+
+from conftest import load_slave
+from test_native_host import MODELS, host, init_lines, run_host, unzipped, vrs  # noqa: F401 (fixtures)
+
+INPUTS = {
+    "SwingTable": {"len_pitch_side1_mm": 190.0, "len_pitch_side2_mm": 190.3, "len_roll_side1_mm": 140.0,
+                   "len_roll_side2_mm": 139.8, "payload_kg": 1200.0},
+    "Compensator": {"target_pitch_rad": math.radians(2.5), "target_roll_rad": math.radians(-1.5)},
+    "HydraulicCylinder": {"length_cmd_mm": 190.0, "load_N": 650.0},
+}
+
+
+def params(name, vr):
+    """Parameters away from their defaults, so that a restore that dropped them would show."""
+    if name == "Compensator":
+        return {vr["mode"]: 2, vr["delta_r4_mm"]: -0.25, vr["delta_r5_mm"]: 0.4}
+    if name == "SwingTable":
+        return {vr["incl_noise_deg"]: 0.01, vr["seed"]: 7, vr["delta_pitch_side1_mm"]: 0.3}
+    return {vr["bore_mm"]: 50.0, vr["supply_pressure_Pa"]: 12e6}
+
+
+def head(unzipped, name, inst="i"):
+    d, md = unzipped[name]
+    return [f"load f {d} {md.coSimulation.modelIdentifier}", f"inst {inst} f {md.guid}"]
+
+
+def io_lines(unzipped, name, with_inputs=True):
+    _, md = unzipped[name]
+    vr = vrs(md)
+    lines = [f"real i {vr[k]} {v!r}" for k, v in INPUTS[name].items()] if with_inputs else []
+    return lines + ["step i"] + [f"out i {v.valueReference}" for v in md.modelVariables if v.causality == "output"]
+
+
+def rows(proc):
+    assert proc.returncode == 0, (proc.returncode, proc.stdout[-3000:], proc.stderr[-3000:])
+    return [line for line in proc.stdout.splitlines() if line.startswith("S ")]
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_a_state_file_resumes_in_a_new_process_bit_for_bit(host, unzipped, tmp_path, name):
+    _, md = unzipped[name]
+    vr = vrs(md)
+    init = init_lines("i", params(name, vr))
+    full = rows(run_host(host, head(unzipped, name) + init + io_lines(unzipped, name) + ["run 1000 0.001"],
+                         tmp_path, name="full.txt"))
+    state = tmp_path / "state.bin"
+    saved = run_host(host, head(unzipped, name) + init + io_lines(unzipped, name)
+                     + ["run 500 0.001", f"savefile i {state}", "free i", "unload f"], tmp_path, name="save.txt")
+    assert rows(saved) == full[:500] and f"savefile i {state.stat().st_size} bytes" in saved.stdout
+    # a fresh instance in a new process, restored as fmusim does it (no initialisation, no inputs set: the state
+    # carries them), and one initialised first with other parameters and inputs (the state's replace them)
+    other = {k: (0 if isinstance(v, int) else v * 1.1) for k, v in params(name, vr).items()}
+    for pre in ([], init_lines("i", other) + [f"real i {vr[k]} {v * 0.9!r}" for k, v in INPUTS[name].items()]):
+        plan = head(unzipped, name) + pre + [f"loadfile i {state}"] + io_lines(unzipped, name, with_inputs=False)
+        resumed = run_host(host, plan + ["rewind 500", "run 500 0.001"], tmp_path, name="resume.txt")
+        assert rows(resumed) == full[500:]   # %.17g text of every output: bit for bit
+    assert full[500] != full[-1]   # the second half moves (the comparison is not of a resting model)
+
+
+def corrupt(data, what):
+    """A damaged copy of a serialised state; 'guid' is a well-formed state of another build (CRC recomputed)."""
+    nl = data.index(b"\n")
+    words, payload = data[:nl].split(b" "), data[nl + 1:]
+    if what == "truncated":
+        return data[:-7]
+    if what == "flipped":
+        i = len(payload) // 2
+        return data[:nl + 1] + payload[:i] + bytes([payload[i] ^ 0x01]) + payload[i + 1:]
+    if what == "format":
+        words[1] = b"99"
+        return b" ".join(words) + b"\n" + payload
+    if what == "guid":
+        guid = b"{00000000-0000-5000-8000-000000000000}"
+        payload = payload.replace(words[2], guid)
+        words[2], words[3], words[4] = guid, str(len(payload)).encode(), b"%08x" % zlib.crc32(payload)
+        return b" ".join(words) + b"\n" + payload
+    if what == "garbage":
+        return b"\x00\xff not a state at all" * 3
+    raise ValueError(what)
+
+
+def test_a_state_of_another_fmu_build_or_damaged_bytes_is_refused(host, unzipped, tmp_path):
+    cyl = tmp_path / "cyl.bin"
+    proc = run_host(host, head(unzipped, "HydraulicCylinder") + init_lines("i") + io_lines(unzipped, "HydraulicCylinder")
+                    + ["run 20 0.001", f"savefile i {cyl}"], tmp_path, name="cyl.txt")
+    rows(proc)
+    table = tmp_path / "table.bin"
+    proc = run_host(host, head(unzipped, "SwingTable") + init_lines("i") + io_lines(unzipped, "SwingTable")
+                    + ["run 20 0.001", f"savefile i {table}"], tmp_path, name="table.txt")
+    rows(proc)
+    files = {"another FMU": cyl}
+    for what in ("truncated", "flipped", "format", "guid", "garbage"):
+        files[what] = tmp_path / f"{what}.bin"
+        files[what].write_bytes(corrupt(table.read_bytes(), what))
+    d, md = unzipped["Compensator"]
+    base = head(unzipped, "SwingTable") + init_lines("i") + io_lines(unzipped, "SwingTable") + ["run 20 0.001"]
+    tries = [f"tryload i {path}" for path in files.values()]
+    tries += [f"load g {d} {md.coSimulation.modelIdentifier}", f"inst c g {md.guid}", *init_lines("c"), "save c",
+              "tryset i c"]
+    proc = run_host(host, base + tries + ["run 30 0.001", "free i", "free c"], tmp_path, name="refuse.txt")
+    out = proc.stdout
+    assert proc.returncode == 0, (proc.returncode, out[-3000:], proc.stderr[-3000:])
+    assert out.count("tryload i status 3") == len(files) and "tryset i status 3" in out
+    errors = [line for line in out.splitlines() if line.startswith("LOG i 3 error: ")]
+    expected = ["state of another FMU or build: its GUID is " + read_model_description(
+                    str(unzipped["HydraulicCylinder"][0] / "modelDescription.xml")).guid,
+                "the state is truncated or corrupted", "the state is truncated or corrupted",
+                "state format 99, this FMU reads format 1",
+                "state of another FMU or build: its GUID is {00000000-0000-5000-8000-000000000000}",
+                "not a state of an hltst-twin FMU", "fmi2SetFMUstate: not a state of this FMU"]
+    assert len(errors) == len(expected)
+    for line, text in zip(errors, expected):
+        assert text in line, (line, text)
+    # the refusing instance is unchanged: its 50 steps equal a run without the refusals
+    clean = run_host(host, base + ["run 30 0.001"], tmp_path, name="clean.txt")
+    assert rows(proc) == rows(clean)
+
+
+def bits(values):
+    return struct.pack(f"{len(values)}d", *values)
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_fmpy_serialised_state_resumes_in_a_new_instance(fmus, name):
+    md = read_model_description(str(fmus[name]))
+    outs = [v.valueReference for v in md.modelVariables if v.causality == "output"]
+    a, vr, _ = load_slave(fmus[name], "a")
+    a.setupExperiment(startTime=0.0)
+    a.enterInitializationMode()
+    for k, v in params(name, vr).items():
+        (a.setInteger if isinstance(v, int) else a.setReal)([k], [v])
+    a.exitInitializationMode()
+    keys = [vr[k] for k in INPUTS[name]]
+    a.setReal(keys, list(INPUTS[name].values()))
+    for k in range(300):
+        a.doStep(k * 1e-3, 1e-3)
+    state = a.getFMUstate()
+    data = a.serializeFMUstate(state)
+    a.freeFMUstate(state)
+    ref = []
+    for k in range(300, 600):
+        a.doStep(k * 1e-3, 1e-3)
+        ref.append(bits(a.getReal(outs)))
+    b, _, messages = load_slave(fmus[name], "b")   # fresh: not initialised, default parameters and inputs
+    state = b.deSerializeFMUstate(data)
+    b.setFMUstate(state)
+    b.freeFMUstate(state)
+    got = []
+    for k in range(300, 600):
+        b.doStep(k * 1e-3, 1e-3)
+        got.append(bits(b.getReal(outs)))
+    assert got == ref and not [m for m in messages if m[0] >= 3]
+    other = "Compensator" if name != "Compensator" else "SwingTable"
+    c, _, messages = load_slave(fmus[other], "c")
+    with pytest.raises(Exception, match="fmi2DeSerializeFMUstate"):
+        c.deSerializeFMUstate(data)
+    assert any(status == 3 and "another FMU or build" in text for status, text in messages)
+    for s in (a, b, c):
+        s.terminate()
+        s.freeInstance()
