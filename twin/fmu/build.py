@@ -22,7 +22,7 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from .native import WIN64_NOTE, compile_loader, install_loader
+from .native import compile_loader, compile_win64_loader, install_loader
 from .reproducible import repack_fmu
 
 #: The installed package (``twin/``) and the folder that holds it: the source checkout, or site-packages.
@@ -152,6 +152,7 @@ def _build_fmus_here(out_dir: Path) -> list[str]:
 
     out_dir.mkdir(parents=True, exist_ok=True)
     loader, note = compile_loader()
+    win64, win64_note = compile_win64_loader()
     with tempfile.TemporaryDirectory(prefix="hltst_fmu_") as tmpd:
         tmp = Path(tmpd)
         old_path = list(sys.path)
@@ -163,12 +164,12 @@ def _build_fmus_here(out_dir: Path) -> list[str]:
                 with _naming(target):
                     path = FmuBuilder.build_FMU(script, dest=target, project_files=project,
                                                 canGetAndSetFMUstate=True, canSerializeFMUstate=True)
-                    repack_fmu(Path(path), None if loader is None else
-                               (lambda entries, model=spec.model: install_loader(entries, model, loader)))
+                    repack_fmu(Path(path), None if loader is None and win64 is None else
+                               (lambda entries, model=spec.model: install_loader(entries, model, loader, win64)))
         finally:
             sys.path[:] = old_path
             _forget_build_modules(FMUS)
-    return [note, WIN64_NOTE]
+    return [note, win64_note]
 
 
 def build_into(out_dir: Path, notes: list[str] | None = None) -> dict[str, Path]:

@@ -6,8 +6,10 @@ pythonfmu's linux64 binary leaves the Python C API undefined, so only a Python p
 FMU is recorded in ``resources/hltst_python.txt``. The compile is deterministic (fixed flags, stripped, no paths
 embedded), so the archives stay byte-reproducible.
 
-win64: no loader is built (that would need a MinGW cross compiler and could not be run here); the FMU keeps
-pythonfmu's DLL, which runs only inside a Python host.
+win64: the same loader (``native/fmu_loader_win32.c`` holds its Windows half) is cross-compiled with MinGW-w64
+(``x86_64-w64-mingw32-gcc``, or $HLTST_MINGW_CC) into ``binaries/win64/<model>.dll``, and pythonfmu's DLL moves
+beside it as ``<model>.pythonfmu.dll``. Without the cross compiler the FMU keeps pythonfmu's DLL, which runs only
+inside a Python host; the build's notes say which of the two each platform got.
 """
 from __future__ import annotations
 
@@ -21,9 +23,11 @@ from pathlib import Path
 
 NATIVE = Path(__file__).resolve().parent / "native"
 LOADER_SOURCE = NATIVE / "fmu_loader.c"
+WIN32_SOURCE = NATIVE / "fmu_loader_win32.c"
 #: every file the compiled loader depends on (part of the build's source hash)
-NATIVE_SOURCES = (LOADER_SOURCE, *sorted((NATIVE / "fmi2").glob("*.h")))
+NATIVE_SOURCES = (LOADER_SOURCE, WIN32_SOURCE, *sorted((NATIVE / "fmi2").glob("*.h")))
 PYTHON_RECORD = "resources/hltst_python.txt"
+MINGW_CC = "x86_64-w64-mingw32-gcc"
 WIN64_NOTE = "win64: pythonfmu's DLL kept (no native loader is built for Windows): it runs only inside a Python host"
 
 
@@ -56,8 +60,38 @@ def compile_loader() -> tuple[bytes | None, str]:
         proc = subprocess.run(cmd, cwd=NATIVE, capture_output=True, text=True, env=env)
         if proc.returncode != 0:
             raise RuntimeError(f"compiling the FMU loader failed ({' '.join(cmd)}):\n{proc.stderr[-4000:]}")
-        return out.read_bytes(), f"linux64: native loader compiled with {Path(cc).name} for Python " \
-                                 f"{sys.version_info[0]}.{sys.version_info[1]}"
+        return out.read_bytes(), (f"linux64: binaries/linux64/<model>.so is the native loader, compiled with "
+                                  f"{Path(cc).name} for Python {sys.version_info[0]}.{sys.version_info[1]}; "
+                                  "pythonfmu's binary beside it as <model>.pythonfmu.so")
+
+
+def mingw_compiler() -> str | None:
+    """The MinGW-w64 cross compiler for win64: $HLTST_MINGW_CC if set, else x86_64-w64-mingw32-gcc on PATH."""
+    return shutil.which(os.environ.get("HLTST_MINGW_CC") or MINGW_CC)
+
+
+def compile_win64_loader() -> tuple[bytes | None, str]:
+    """Cross-compile the loader for win64; returns (DLL bytes, note), bytes None (the note says why) when there is
+    no MinGW-w64 compiler: the FMU then keeps pythonfmu's DLL. Deterministic: no timestamp, fixed image base, the
+    same output name (the export table names it), stripped, static libgcc (the DLL imports KERNEL32 and msvcrt
+    only)."""
+    cc = mingw_compiler()
+    if cc is None:
+        return None, (f"win64: no MinGW-w64 cross compiler ({os.environ.get('HLTST_MINGW_CC') or MINGW_CC}; Debian: "
+                      "gcc-mingw-w64-x86-64) found: " + WIN64_NOTE[len("win64: "):])
+    v = sys.version_info
+    with tempfile.TemporaryDirectory(prefix="hltst_loader_w64_") as tmpd:
+        out = Path(tmpd) / "loader.dll"
+        cmd = [cc, "-std=gnu11", "-O2", "-Wall", "-Wno-format-truncation", "-shared", "-s", "-static-libgcc",
+               f"-DHLTST_PY_MAJOR={v[0]}", f"-DHLTST_PY_MINOR={v[1]}", f"-ffile-prefix-map={NATIVE}=.", "-I", "fmi2",
+               "fmu_loader.c", "-o", str(out), "-Wl,--no-insert-timestamp", "-Wl,--disable-auto-image-base"]
+        env = {**os.environ, "LC_ALL": "C", "SOURCE_DATE_EPOCH": "0"}
+        proc = subprocess.run(cmd, cwd=NATIVE, capture_output=True, text=True, env=env)
+        if proc.returncode != 0:
+            raise RuntimeError(f"cross-compiling the win64 FMU loader failed ({' '.join(cmd)}):\n{proc.stderr[-4000:]}")
+        return out.read_bytes(), (f"win64: binaries/win64/<model>.dll is the native loader, cross-compiled with "
+                                  f"{Path(cc).name} for Python {v[0]}.{v[1]} (python{v[0]}{v[1]}.dll); pythonfmu's "
+                                  "DLL beside it as <model>.pythonfmu.dll (built here, not run: no Windows)")
 
 
 def python_record() -> bytes:
@@ -66,9 +100,14 @@ def python_record() -> bytes:
     return f"executable {sys.executable}\nversion {v[0]}.{v[1]}\n".encode()
 
 
-def install_loader(entries: dict[str, bytes], model: str, loader: bytes) -> None:
-    """Put ``loader`` in place of pythonfmu's linux64 binary (moved to ``<model>.pythonfmu.so``)."""
-    name = f"binaries/linux64/{model}.so"
-    entries[f"binaries/linux64/{model}.pythonfmu.so"] = entries.pop(name)
-    entries[name] = loader
-    entries[PYTHON_RECORD] = python_record()
+def install_loader(entries: dict[str, bytes], model: str, loader: bytes | None, win64: bytes | None = None) -> None:
+    """Put ``loader`` in place of pythonfmu's linux64 binary (moved to ``<model>.pythonfmu.so``) and ``win64`` in
+    place of its win64 DLL (moved to ``<model>.pythonfmu.dll``); a None keeps pythonfmu's binary of that platform."""
+    for platform, binary, ext in (("linux64", loader, "so"), ("win64", win64, "dll")):
+        name = f"binaries/{platform}/{model}.{ext}"
+        if binary is None or name not in entries:
+            continue
+        entries[f"binaries/{platform}/{model}.pythonfmu.{ext}"] = entries.pop(name)
+        entries[name] = binary
+    if loader is not None or win64 is not None:
+        entries[PYTHON_RECORD] = python_record()

@@ -28,6 +28,29 @@
  * Python.h is included for the PyConfig layout only: every Python function is called through dlsym, so this
  * library has no undefined Python symbol and loads in an empty environment.
  */
+#ifdef _WIN32
+/* win64 (cross-compiled with MinGW-w64): no Python.h (the build machine's headers describe another platform);
+ * the Python version this loader accepts comes from the build (-DHLTST_PY_MAJOR/MINOR), the few Python functions
+ * it calls are declared below and resolved with GetProcAddress. */
+#define WIN32_LEAN_AND_MEAN
+#include <windows.h>
+
+#include <stdarg.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <wchar.h>
+
+#define PY_MAJOR_VERSION HLTST_PY_MAJOR
+#define PY_MINOR_VERSION HLTST_PY_MINOR
+#ifndef PATH_MAX
+#define PATH_MAX 4096
+#endif
+typedef SRWLOCK lock_t;
+#define LOCK_INIT SRWLOCK_INIT
+#define lock(m) AcquireSRWLockExclusive(m)
+#define unlock(m) ReleaseSRWLockExclusive(m)
+#else
 #define _GNU_SOURCE
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -50,9 +73,15 @@
 #include <time.h>
 #include <unistd.h>
 
-#include "fmi2Functions.h"
-
 extern char **environ;
+
+typedef pthread_mutex_t lock_t;
+#define LOCK_INIT PTHREAD_MUTEX_INITIALIZER
+#define lock(m) pthread_mutex_lock(m)
+#define unlock(m) pthread_mutex_unlock(m)
+#endif
+
+#include "fmi2Functions.h"
 
 #define MSG_MAX 4096
 
@@ -104,7 +133,7 @@ static const char *const FORWARD_NAMES[] = {
     "fmi2GetStringStatus",
 };
 
-static pthread_mutex_t g_lock = PTHREAD_MUTEX_INITIALIZER;
+static lock_t g_lock = LOCK_INIT;
 static void *g_pythonfmu = NULL; /* pythonfmu's binary, once loaded */
 static Forward g_fwd;
 static int g_atexit_registered = 0;
@@ -120,25 +149,11 @@ static void appendf(char *buf, size_t cap, const char *fmt, ...) {
     va_end(ap);
 }
 
-/* Folder of this library and its file stem (the model identifier). */
-static int self_location(char *dir, size_t dcap, char *stem, size_t scap) {
-    Dl_info info;
-    if (!dladdr((void *)&fmi2Instantiate, &info) || !info.dli_fname) return -1;
+typedef struct {
     char path[PATH_MAX];
-    if (!realpath(info.dli_fname, path)) snprintf(path, sizeof path, "%s", info.dli_fname);
-    char *slash = strrchr(path, '/');
-    const char *base = slash ? slash + 1 : path;
-    snprintf(stem, scap, "%s", base);
-    char *dot = strstr(stem, ".so");
-    if (dot) *dot = '\0';
-    if (slash) {
-        *slash = '\0';
-        snprintf(dir, dcap, "%s", path[0] ? path : "/");
-    } else {
-        snprintf(dir, dcap, ".");
-    }
-    return 0;
-}
+    const char *label;
+    char arg[16]; /* the py launcher's version option (Windows), else empty */
+} Cand;
 
 /* The interpreter recorded at build time: first line "executable <path>" of resources/hltst_python.txt. */
 static int recorded_python(const char *bindir, char *out, size_t cap) {
@@ -160,6 +175,29 @@ static int recorded_python(const char *bindir, char *out, size_t cap) {
     return found;
 }
 
+#ifndef _WIN32
+/* ---- POSIX: where this library is, which interpreters to try, probing and starting one ---------------- */
+
+/* Folder of this library and its file stem (the model identifier). */
+static int self_location(char *dir, size_t dcap, char *stem, size_t scap) {
+    Dl_info info;
+    if (!dladdr((void *)&fmi2Instantiate, &info) || !info.dli_fname) return -1;
+    char path[PATH_MAX];
+    if (!realpath(info.dli_fname, path)) snprintf(path, sizeof path, "%s", info.dli_fname);
+    char *slash = strrchr(path, '/');
+    const char *base = slash ? slash + 1 : path;
+    snprintf(stem, scap, "%s", base);
+    char *dot = strstr(stem, ".so");
+    if (dot) *dot = '\0';
+    if (slash) {
+        *slash = '\0';
+        snprintf(dir, dcap, "%s", path[0] ? path : "/");
+    } else {
+        snprintf(dir, dcap, ".");
+    }
+    return 0;
+}
+
 static int which_python3(char *out, size_t cap) {
     const char *path = getenv("PATH");
     if (!path || !*path) return -1;
@@ -178,6 +216,15 @@ static int which_python3(char *out, size_t cap) {
         if (*p == ':') p++;
     }
     return -1;
+}
+
+/* PATH's candidates after $HLTST_FMU_PYTHON and the recorded interpreter: python3. */
+static int path_candidates(Cand *cand, int n) {
+    if (which_python3(cand[n].path, sizeof cand[n].path) == 0) {
+        cand[n].arg[0] = '\0';
+        cand[n++].label = "python3 on PATH";
+    }
+    return n;
 }
 
 /* ---- probing a candidate interpreter ----------------------------------------------------------------------- */
@@ -210,7 +257,8 @@ typedef struct {
 } Probe;
 
 /* Run `python -c PROBE` (no shell), read at most 8 kB within 60 s. Returns 0 and fills *p, or -1 with why. */
-static int probe_python(const char *python, Probe *p, char *why, size_t wcap) {
+static int probe_python(const Cand *cand, Probe *p, char *why, size_t wcap) {
+    const char *python = cand->path;
     struct stat st;
     if (stat(python, &st) != 0) {
         snprintf(why, wcap, "%s", strerror(errno));
@@ -319,7 +367,8 @@ static int probe_python(const char *python, Probe *p, char *why, size_t wcap) {
 
 #define PYSYM(handle, name) ((__typeof__(&name))dlsym(handle, #name))
 
-static int start_python(const char *python, const Probe *p, char *why, size_t wcap) {
+static int start_python(const Cand *cand, const Probe *p, char *why, size_t wcap) {
+    const char *python = cand->path;
     void *lib = dlopen(p->libpython, RTLD_NOW | RTLD_GLOBAL | RTLD_NODELETE);
     if (!lib) {
         snprintf(why, wcap, "cannot load %s: %s", p->libpython, dlerror());
@@ -357,11 +406,11 @@ static int start_python(const char *python, const Probe *p, char *why, size_t wc
 /* ---- loading pythonfmu's binary ------------------------------------------------------------------------------ */
 
 static void unload_pythonfmu(void) {
-    pthread_mutex_lock(&g_lock);
+    lock(&g_lock);
     void *h = g_pythonfmu;
     g_pythonfmu = NULL;
     memset(&g_fwd, 0, sizeof g_fwd);
-    pthread_mutex_unlock(&g_lock);
+    unlock(&g_lock);
     if (!h) return;
     void (*finalize)(void) = (void (*)(void))dlsym(h, "finalizePythonInterpreter");
     if (finalize) finalize(); /* release pythonfmu's interpreter handle now, once (see the top of this file) */
@@ -399,6 +448,29 @@ static int python_running(void) {
     return is_init && is_init();
 }
 
+/* Several FMUs (several copies of this loader, each with its own statics) may start Python at once from different
+ * threads: serialise that with flock on the host executable, which every copy opens alike (a lock per open file,
+ * released when closed or when the process ends; read access is enough). */
+static int host_lock(void) {
+    int exe = open("/proc/self/exe", O_RDONLY | O_CLOEXEC);
+    if (exe >= 0)
+        while (flock(exe, LOCK_EX) != 0 && errno == EINTR) {
+        }
+    return exe;
+}
+
+static void host_unlock(int exe) {
+    if (exe >= 0) close(exe);
+}
+
+#define HOST_LOCK_T int
+#define HOST_LOCK_NONE (-1)
+#define FIX_HINT "HLTST_FMU_PYTHON=/path/to/python"
+#define LIB_NAME "a shared libpython"
+#else
+#include "fmu_loader_win32.c"
+#endif
+
 /* Make pythonfmu's binary ready; on failure `msg` says what was tried. Called with g_lock held. */
 static int ensure_ready(char *msg, size_t cap) {
     if (g_pythonfmu) return 0;
@@ -409,29 +481,31 @@ static int ensure_ready(char *msg, size_t cap) {
     }
     if (!python_running()) {
         char tried[MSG_MAX] = "";
-        char cand[3][PATH_MAX];
-        const char *label[3];
+        Cand cand[5];
+        memset(cand, 0, sizeof cand);
         int n = 0;
         const char *env = getenv("HLTST_FMU_PYTHON");
         if (env && *env) {
-            snprintf(cand[n], PATH_MAX, "%s", env);
-            label[n++] = "HLTST_FMU_PYTHON";
+            snprintf(cand[n].path, PATH_MAX, "%s", env);
+            cand[n++].label = "HLTST_FMU_PYTHON";
         } else {
-            if (recorded_python(dir, cand[n], PATH_MAX) == 0) label[n++] = "the Python that built the FMU";
-            if (which_python3(cand[n], PATH_MAX) == 0) label[n++] = "python3 on PATH";
+            if (recorded_python(dir, cand[n].path, PATH_MAX) == 0) cand[n++].label = "the Python that built the FMU";
+            n = path_candidates(cand, n);
         }
         int ok = -1;
-        Probe probe;
+        static Probe probe; /* large on Windows (sys.path); g_lock is held */
         for (int i = 0; i < n && ok != 0 && ok != -2; i++) {
-            ok = probe_python(cand[i], &probe, why, sizeof why);
-            if (ok == 0) ok = start_python(cand[i], &probe, why, sizeof why);
-            if (ok != 0) appendf(tried, sizeof tried, "%s%s %s: %s", tried[0] ? "; " : "", label[i], cand[i], why);
+            ok = probe_python(&cand[i], &probe, why, sizeof why);
+            if (ok == 0) ok = start_python(&cand[i], &probe, why, sizeof why);
+            if (ok != 0)
+                appendf(tried, sizeof tried, "%s%s %s%s%s: %s", tried[0] ? "; " : "", cand[i].label, cand[i].path,
+                        cand[i].arg[0] ? " " : "", cand[i].arg, why);
         }
         if (n == 0) snprintf(tried, sizeof tried, "no python3 on PATH and no recorded interpreter");
         if (ok != 0) {
             snprintf(msg, cap,
-                     "%s: no usable Python runtime (CPython %d.%d with numpy and a shared libpython). Tried: %s. "
-                     "Fix: set HLTST_FMU_PYTHON=/path/to/python (such an interpreter) in the host's environment.",
+                     "%s: no usable Python runtime (CPython %d.%d with numpy and " LIB_NAME "). Tried: %s. "
+                     "Fix: set " FIX_HINT " (such an interpreter) in the host's environment.",
                      stem, PY_MAJOR_VERSION, PY_MINOR_VERSION, tried);
             return -1;
         }
@@ -462,7 +536,7 @@ typedef struct State {
     fmi2FMUstate inner; /* pythonfmu's state */
 } State;
 
-static pthread_mutex_t g_reg_lock = PTHREAD_MUTEX_INITIALIZER;
+static lock_t g_reg_lock = LOCK_INIT;
 static Instance *g_instances = NULL;
 static State *g_states = NULL;
 
@@ -481,14 +555,14 @@ static void remember_instance(fmi2Component c, fmi2String name, fmi2String guid,
     snprintf(in->name, sizeof in->name, "%s", name ? name : "");
     in->logger = f ? f->logger : NULL;
     in->env = f ? f->componentEnvironment : NULL;
-    pthread_mutex_lock(&g_reg_lock);
+    lock(&g_reg_lock);
     in->next = g_instances;
     g_instances = in;
-    pthread_mutex_unlock(&g_reg_lock);
+    unlock(&g_reg_lock);
 }
 
 static void forget_instance(fmi2Component c) {
-    pthread_mutex_lock(&g_reg_lock);
+    lock(&g_reg_lock);
     for (Instance **p = &g_instances; *p; p = &(*p)->next)
         if ((*p)->c == c) {
             Instance *in = *p;
@@ -496,18 +570,18 @@ static void forget_instance(fmi2Component c) {
             free(in);
             break;
         }
-    pthread_mutex_unlock(&g_reg_lock);
+    unlock(&g_reg_lock);
 }
 
 static int lookup_instance(fmi2Component c, Instance *out) {
     int found = 0;
-    pthread_mutex_lock(&g_reg_lock);
+    lock(&g_reg_lock);
     for (Instance *in = g_instances; in && !found; in = in->next)
         if (in->c == c) {
             *out = *in;
             found = 1;
         }
-    pthread_mutex_unlock(&g_reg_lock);
+    unlock(&g_reg_lock);
     return found;
 }
 
@@ -542,33 +616,33 @@ static fmi2FMUstate wrap_state(fmi2FMUstate inner, const char *guid) {
     if (!w) return NULL;
     w->inner = inner;
     snprintf(w->guid, sizeof w->guid, "%s", guid);
-    pthread_mutex_lock(&g_reg_lock);
+    lock(&g_reg_lock);
     w->next = g_states;
     g_states = w;
-    pthread_mutex_unlock(&g_reg_lock);
+    unlock(&g_reg_lock);
     return (fmi2FMUstate)w;
 }
 
 /* The State behind a host's pointer, or NULL when this binary did not hand it out (never dereferenced then). */
 static State *registered_state(fmi2FMUstate s) {
     State *found = NULL;
-    pthread_mutex_lock(&g_reg_lock);
+    lock(&g_reg_lock);
     for (State *w = g_states; w && !found; w = w->next)
         if ((fmi2FMUstate)w == s) found = w;
-    pthread_mutex_unlock(&g_reg_lock);
+    unlock(&g_reg_lock);
     return found;
 }
 
 static State *unregister_state(fmi2FMUstate s) {
     State *found = NULL;
-    pthread_mutex_lock(&g_reg_lock);
+    lock(&g_reg_lock);
     for (State **p = &g_states; *p; p = &(*p)->next)
         if ((fmi2FMUstate)*p == s) {
             found = *p;
             *p = found->next;
             break;
         }
-    pthread_mutex_unlock(&g_reg_lock);
+    unlock(&g_reg_lock);
     return found;
 }
 
@@ -624,7 +698,11 @@ static int check_state_bytes(const char *guid, const fmi2Byte *b, size_t n, char
 
 /* ---- the FMI 2.0 co-simulation API ----------------------------------------------------------------------------- */
 
+#ifdef _WIN32
+#define EXPORT __declspec(dllexport)
+#else
 #define EXPORT __attribute__((visibility("default")))
+#endif
 
 EXPORT const char *fmi2GetTypesPlatform(void) { return fmi2TypesPlatform; }
 
@@ -635,18 +713,14 @@ EXPORT fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, 
                                      fmi2Boolean visible, fmi2Boolean loggingOn) {
     char msg[MSG_MAX];
     msg[0] = '\0';
-    pthread_mutex_lock(&g_lock);
-    /* Several FMUs (several copies of this loader, each with its own statics) may start Python at once from
-     * different threads: serialise that with flock on the host executable, which every copy opens alike
-     * (a lock per open file, released when closed or when the process ends; read access is enough). */
-    int exe = g_pythonfmu ? -1 : open("/proc/self/exe", O_RDONLY | O_CLOEXEC);
-    if (exe >= 0)
-        while (flock(exe, LOCK_EX) != 0 && errno == EINTR) {
-        }
+    lock(&g_lock);
+    /* several FMUs (several copies of this loader) may start Python at once from different threads */
+    int first = g_pythonfmu == NULL;
+    HOST_LOCK_T held = first ? host_lock() : HOST_LOCK_NONE;
     int rc = ensure_ready(msg, sizeof msg);
-    if (exe >= 0) close(exe);
+    if (first) host_unlock(held);
     fmi2InstantiateTYPE *inst = g_fwd.Instantiate;
-    pthread_mutex_unlock(&g_lock);
+    unlock(&g_lock);
     if (rc != 0) {
         if (functions && functions->logger)
             functions->logger(functions->componentEnvironment, instanceName ? instanceName : "", fmi2Error, "error",
