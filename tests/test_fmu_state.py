@@ -168,3 +168,77 @@ def test_fmpy_serialised_state_resumes_in_a_new_instance(fmus, name):
     for s in (a, b, c):
         s.terminate()
         s.freeInstance()
+
+
+def base_module():
+    """The FMUs' adapter module, imported from its source (it is shipped into each FMU under a unique name)."""
+    import importlib.util
+
+    from twin.fmu.build import FMU_SRC
+
+    spec = importlib.util.spec_from_file_location("hltst_fmu_base_for_tests", FMU_SRC / "hltst_fmu_base.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_state_bytes_round_trip_exactly_and_bad_bytes_raise_only_state_error():
+    import random
+
+    base = base_module()
+    state = {"format": base.STATE_FORMAT, "guid": "{1234}", "model": "M", "initialised": True, "failed": None,
+             "variables": {"a": -0.0, "b": float("nan"), "c": 5e-324, "d": 1.7976931348623157e308, "e": 2 ** 70},
+             "hidden": {"rng": {"state": 2 ** 127 + 3, "inc": 7}}}
+    data = base.encode_state(state)
+    back = base.decode_state(data)
+    assert bits([back["variables"][k] for k in "abcd"]) == bits([state["variables"][k] for k in "abcd"])
+    assert back["variables"]["e"] == 2 ** 70 and back["hidden"] == state["hidden"]
+    assert base.encode_state(back) == data   # deterministic bytes
+    rnd = random.Random(23)
+    damaged = [data[:n] for n in range(0, len(data), 7)] + [b"", b"\n", bytes(range(256))]
+    for _ in range(300):
+        b = bytearray(data)
+        b[rnd.randrange(len(b))] ^= 1 << rnd.randrange(8)
+        damaged.append(bytes(b))
+    for bad in damaged:
+        try:
+            base.decode_state(bad)
+        except base.StateError:
+            continue
+        assert bad == data   # only the intact bytes decode (a flipped bit is caught by the header or the CRC)
+    with pytest.raises(base.StateError, match="exceeds the limit"):
+        base.decode_state(b"x" * (base.STATE_MAX_BYTES + 1))
+    # the FMI 2.0 glue never raises: a refused state becomes a marker that _set_fmu_state logs
+    assert "__invalid__" in base.HltstSlave._fmu_state_from_bytes(b"garbage")
+
+
+def test_a_well_formed_state_of_other_variables_is_refused_by_python_and_fails_the_next_step(fmus):
+    """Past the loader's checks (right header, GUID, CRC), the payload names variables this FMU does not have:
+    Python changes nothing, logs the reason, and the next doStep fails (pythonfmu 0.7 cannot fail fmi2SetFMUstate)."""
+    s, vr, messages = load_slave(fmus["HydraulicCylinder"], "p")
+    init(s)
+    s.doStep(0.0, 1e-3)
+    taken = s.getFMUstate()
+    data = s.serializeFMUstate(taken)
+    s.freeFMUstate(taken)
+    nl = data.index(b"\n")
+    words, payload = data[:nl].split(b" "), data[nl + 1:]
+    payload = payload.replace(b'"length_cmd_mm"', b'"length_cmd_in"')
+    words[3], words[4] = str(len(payload)).encode(), b"%08x" % zlib.crc32(payload)
+    state = s.deSerializeFMUstate(b" ".join(words) + b"\n" + payload)
+    before = s.getReal([vr["length_mm"]])
+    s.setFMUstate(state)
+    s.freeFMUstate(state)
+    assert any(status == 3 and "the state's variables are not this FMU's variables" in text
+               for status, text in messages)
+    assert s.getReal([vr["length_mm"]]) == before   # nothing was changed
+    with pytest.raises(Exception):
+        s.doStep(1e-3, 1e-3)
+    s.terminate()
+    s.freeInstance()
+
+
+def init(s):
+    s.setupExperiment(startTime=0.0)
+    s.enterInitializationMode()
+    s.exitInitializationMode()
