@@ -3,6 +3,7 @@ process (fmpy) and in a new process (the project's C host from an empty environm
 uninterrupted run; a state of another FMU, another build, or damaged bytes is refused with an error status and a
 message, and the refusing instance goes on unharmed."""
 import math
+import shutil
 import struct
 import zlib
 
@@ -18,6 +19,10 @@ INPUTS = {
     "Compensator": {"target_pitch_rad": math.radians(2.5), "target_roll_rad": math.radians(-1.5)},
     "HydraulicCylinder": {"length_cmd_mm": 190.0, "load_N": 650.0},
 }
+
+
+needs_cc = pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler (cc): the FMUs keep pythonfmu's "
+                                                                   "binary and the native host cannot be built")
 
 
 def params(name, vr):
@@ -46,6 +51,7 @@ def rows(proc):
     return [line for line in proc.stdout.splitlines() if line.startswith("S ")]
 
 
+@needs_cc
 @pytest.mark.parametrize("name", MODELS)
 def test_a_state_file_resumes_in_a_new_process_bit_for_bit(host, unzipped, tmp_path, name):
     _, md = unzipped[name]
@@ -89,6 +95,7 @@ def corrupt(data, what):
     raise ValueError(what)
 
 
+@needs_cc
 def test_a_state_of_another_fmu_build_or_damaged_bytes_is_refused(host, unzipped, tmp_path):
     cyl = tmp_path / "cyl.bin"
     proc = run_host(host, head(unzipped, "HydraulicCylinder") + init_lines("i") + io_lines(unzipped, "HydraulicCylinder")
@@ -130,6 +137,7 @@ def bits(values):
     return struct.pack(f"{len(values)}d", *values)
 
 
+@needs_cc   # the refusal at fmi2DeSerializeFMUstate is the native loader's
 @pytest.mark.parametrize("name", MODELS)
 def test_fmpy_serialised_state_resumes_in_a_new_instance(fmus, name):
     md = read_model_description(str(fmus[name]))
