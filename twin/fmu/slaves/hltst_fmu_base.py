@@ -206,8 +206,16 @@ class HltstSlave(Fmi2Slave):
         failed = state.get("failed")
         self._failed = failed if isinstance(failed, str) else None
         if self._initialised:
-            self.derive()
+            key = self._parameter_key()
+            if key != getattr(self, "_derived_key", None):   # a rollback with the same parameters skips it
+                self.derive()
+                self._derived_key = key
             self.restore_hidden(state["hidden"])
+
+    def _parameter_key(self):
+        """The parameters' values as text (repr tells −0.0 from 0.0): what ``derive`` depends on."""
+        return tuple((v.name, repr(getattr(self, v.name))) for v in self.vars.values()
+                     if v.causality == Fmi2Causality.parameter)
 
     def restore_state(self, data):
         """Restore serialised bytes from ``state_bytes`` (raises ``StateError`` for a state it refuses)."""
@@ -261,6 +269,7 @@ class HltstSlave(Fmi2Slave):
         if not self.guarded("initialisation", self.setup):
             raise RuntimeError(self._failed)
         self._initialised = True
+        self._derived_key = self._parameter_key()
 
     def add_fault_port(self):
         """The fault-injection input every slave has: > 0.5 makes the next doStep fail (fmi2Discard + message)."""
