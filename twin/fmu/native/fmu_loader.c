@@ -1,4 +1,5 @@
-/* The native loader that is each FMU's binaries/linux64/<modelIdentifier>.so (issue 12).
+/* The native loader that is each FMU's binaries/linux64/<modelIdentifier>.so (issue 12) and, cross-compiled with
+ * MinGW-w64, its binaries/win64/<modelIdentifier>.dll (issue 23; the Windows half is fmu_loader_win32.c).
  *
  * pythonfmu's binary (kept beside this one as <modelIdentifier>.pythonfmu.so) leaves the Python C API undefined
  * and expects the host process to be a Python interpreter. This loader makes the FMU usable from any native

@@ -29,7 +29,7 @@ INPUT = "input"
 OUTPUT = "output"
 LOCAL = "local"
 
-#: First word of a serialised state; the native loader checks the header line too (fmu_loader.c, check_state).
+#: First word of a serialised state; the native loader checks the header line too (fmu_loader.c, check_state_bytes).
 STATE_MAGIC = "HLTST-FMU-STATE"
 #: Version of the state layout: bump it when the payload changes meaning (older states are then refused).
 STATE_FORMAT = 1
