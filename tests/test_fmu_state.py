@@ -250,3 +250,45 @@ def init(s):
     s.setupExperiment(startTime=0.0)
     s.enterInitializationMode()
     s.exitInitializationMode()
+
+
+@needs_cc   # the state wrapper is the native loader's
+def test_get_fmu_state_into_an_existing_state_overwrites_it_and_foreign_pointers_are_refused(fmus):
+    """FMI 2.0: fmi2GetFMUstate with a non-NULL *FMUstate overwrites that state (same pointer). Pointers the FMU did
+    not hand out are refused by set, serialise and free with fmi2Error, never dereferenced."""
+    from ctypes import byref, c_size_t, c_void_p
+
+    s, vr, messages = load_slave(fmus["HydraulicCylinder"], "o")
+    init(s)
+    s.setReal([vr["length_cmd_mm"]], [195.0])
+    state = c_void_p()
+    assert s.fmi2GetFMUstate(s.component, byref(state)) == 0
+    first = state.value
+    for k in range(50):
+        s.doStep(k * 1e-3, 1e-3)
+    at_50 = s.getReal([vr["length_mm"], vr["velocity_mm_s"]])
+    assert s.fmi2GetFMUstate(s.component, byref(state)) == 0 and state.value == first   # overwritten in place
+    for k in range(50, 80):
+        s.doStep(k * 1e-3, 1e-3)
+    s.setFMUstate(state)
+    assert s.getReal([vr["length_mm"], vr["velocity_mm_s"]]) == at_50
+    s.freeFMUstate(state)
+    foreign = c_void_p(id(messages))   # a valid address that is no state of this FMU
+    size = c_size_t()
+    assert status_of(s.fmi2SetFMUstate, s.component, foreign) == 3
+    assert status_of(s.fmi2SerializedFMUstateSize, s.component, foreign, byref(size)) == 3
+    assert status_of(s.fmi2FreeFMUstate, s.component, byref(foreign)) == 3
+    assert sum("not a state of this FMU" in text for status, text in messages if status == 3) == 3
+    s.doStep(80e-3, 1e-3)   # the instance is unharmed
+    s.terminate()
+    s.freeInstance()
+
+
+def status_of(fn, *args):
+    """The FMI status of an fmpy-wrapped call (fmpy raises for an error status)."""
+    from fmpy.fmi1 import FMICallException
+
+    try:
+        return fn(*args)
+    except FMICallException as exc:
+        return exc.status
