@@ -184,7 +184,7 @@ class HltstSlave(Fmi2Slave):
             raise StateError(f"state of another FMU or build ({state.get('model')!r}, GUID {state.get('guid')!r}); "
                              f"this is {type(self).__name__}, GUID {mine}")
         values = state.get("variables")
-        names = {v.name: isinstance(v, Integer) for v in self.vars.values()}
+        names = self._integer_flags()
         if not isinstance(values, dict) or set(values) != set(names):
             raise StateError("the state's variables are not this FMU's variables")
         for name, integer in names.items():
@@ -199,7 +199,7 @@ class HltstSlave(Fmi2Slave):
     def apply_state(self, state):
         """Restore a dict from ``state_dict`` (checked first: nothing changes when ``check_state`` refuses it)."""
         self.check_state(state)
-        integer = {v.name: isinstance(v, Integer) for v in self.vars.values()}
+        integer = self._integer_flags()
         for name, value in state["variables"].items():
             setattr(self, name, int(value) if integer[name] else float(value))
         self._initialised = state["initialised"]
@@ -215,7 +215,16 @@ class HltstSlave(Fmi2Slave):
     def _parameter_key(self):
         """The parameters' values as text (repr tells −0.0 from 0.0): what ``derive`` depends on."""
         return tuple((v.name, repr(getattr(self, v.name))) for v in self.vars.values()
-                     if v.causality == Fmi2Causality.parameter)
+                     if getattr(v.causality, "name", None) == "parameter")   # Fmi2Causality or pythonfmu3's
+
+    def _integer_flags(self):
+        """Variable name → whether it holds an integer (from the value's type: the same for pythonfmu's Integer
+        and pythonfmu3's Int32/UInt64..., every variable being a plain attribute)."""
+        flags = {}
+        for v in self.vars.values():
+            value = getattr(self, v.name)
+            flags[v.name] = isinstance(value, int) and not isinstance(value, bool)
+        return flags
 
     def restore_state(self, data):
         """Restore serialised bytes from ``state_bytes`` (raises ``StateError`` for a state it refuses)."""
