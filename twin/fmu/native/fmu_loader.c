@@ -1,4 +1,5 @@
-/* The native loader that is each FMU's binaries/linux64/<modelIdentifier>.so (issue 12).
+/* The native loader that is each FMU's binaries/linux64/<modelIdentifier>.so (issue 12) and, cross-compiled with
+ * MinGW-w64, its binaries/win64/<modelIdentifier>.dll (issue 23; the Windows half is fmu_loader_win32.c).
  *
  * pythonfmu's binary (kept beside this one as <modelIdentifier>.pythonfmu.so) leaves the Python C API undefined
  * and expects the host process to be a Python interpreter. This loader makes the FMU usable from any native
@@ -20,9 +21,37 @@
  * too) and calls pythonfmu's own exported finalizePythonInterpreter(), which empties the shared_ptr; the static
  * destructor and the ELF destructor then both find it empty, and the handle is released exactly once.
  *
+ * FMU states: the host gets a State of this loader (registered here) that wraps pythonfmu's state and names the GUID
+ * of the instance it was taken from; fmi2DeSerializeFMUstate checks the header line of the bytes (magic, format,
+ * GUID, length, CRC-32; written by hltst_fmu_base.encode_state) before Python sees them. So a state of another
+ * FMU or build, damaged bytes, or a pointer this binary did not hand out give fmi2Error and a logged message.
+ *
  * Python.h is included for the PyConfig layout only: every Python function is called through dlsym, so this
  * library has no undefined Python symbol and loads in an empty environment.
  */
+#ifdef _WIN32
+/* win64 (cross-compiled with MinGW-w64): no Python.h (the build machine's headers describe another platform);
+ * the Python version this loader accepts comes from the build (-DHLTST_PY_MAJOR/MINOR), the few Python functions
+ * it calls are declared below and resolved with GetProcAddress. */
+#define WIN32_LEAN_AND_MEAN
+#include <windows.h>
+
+#include <stdarg.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <wchar.h>
+
+#define PY_MAJOR_VERSION HLTST_PY_MAJOR
+#define PY_MINOR_VERSION HLTST_PY_MINOR
+#ifndef PATH_MAX
+#define PATH_MAX 4096
+#endif
+typedef SRWLOCK lock_t;
+#define LOCK_INIT SRWLOCK_INIT
+#define lock(m) AcquireSRWLockExclusive(m)
+#define unlock(m) ReleaseSRWLockExclusive(m)
+#else
 #define _GNU_SOURCE
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -45,9 +74,15 @@
 #include <time.h>
 #include <unistd.h>
 
-#include "fmi2Functions.h"
-
 extern char **environ;
+
+typedef pthread_mutex_t lock_t;
+#define LOCK_INIT PTHREAD_MUTEX_INITIALIZER
+#define lock(m) pthread_mutex_lock(m)
+#define unlock(m) pthread_mutex_unlock(m)
+#endif
+
+#include "fmi2Functions.h"
 
 #define MSG_MAX 4096
 
@@ -99,7 +134,7 @@ static const char *const FORWARD_NAMES[] = {
     "fmi2GetStringStatus",
 };
 
-static pthread_mutex_t g_lock = PTHREAD_MUTEX_INITIALIZER;
+static lock_t g_lock = LOCK_INIT;
 static void *g_pythonfmu = NULL; /* pythonfmu's binary, once loaded */
 static Forward g_fwd;
 static int g_atexit_registered = 0;
@@ -115,25 +150,11 @@ static void appendf(char *buf, size_t cap, const char *fmt, ...) {
     va_end(ap);
 }
 
-/* Folder of this library and its file stem (the model identifier). */
-static int self_location(char *dir, size_t dcap, char *stem, size_t scap) {
-    Dl_info info;
-    if (!dladdr((void *)&fmi2Instantiate, &info) || !info.dli_fname) return -1;
+typedef struct {
     char path[PATH_MAX];
-    if (!realpath(info.dli_fname, path)) snprintf(path, sizeof path, "%s", info.dli_fname);
-    char *slash = strrchr(path, '/');
-    const char *base = slash ? slash + 1 : path;
-    snprintf(stem, scap, "%s", base);
-    char *dot = strstr(stem, ".so");
-    if (dot) *dot = '\0';
-    if (slash) {
-        *slash = '\0';
-        snprintf(dir, dcap, "%s", path[0] ? path : "/");
-    } else {
-        snprintf(dir, dcap, ".");
-    }
-    return 0;
-}
+    const char *label;
+    char arg[16]; /* the py launcher's version option (Windows), else empty */
+} Cand;
 
 /* The interpreter recorded at build time: first line "executable <path>" of resources/hltst_python.txt. */
 static int recorded_python(const char *bindir, char *out, size_t cap) {
@@ -155,6 +176,29 @@ static int recorded_python(const char *bindir, char *out, size_t cap) {
     return found;
 }
 
+#ifndef _WIN32
+/* ---- POSIX: where this library is, which interpreters to try, probing and starting one ---------------- */
+
+/* Folder of this library and its file stem (the model identifier). */
+static int self_location(char *dir, size_t dcap, char *stem, size_t scap) {
+    Dl_info info;
+    if (!dladdr((void *)&fmi2Instantiate, &info) || !info.dli_fname) return -1;
+    char path[PATH_MAX];
+    if (!realpath(info.dli_fname, path)) snprintf(path, sizeof path, "%s", info.dli_fname);
+    char *slash = strrchr(path, '/');
+    const char *base = slash ? slash + 1 : path;
+    snprintf(stem, scap, "%s", base);
+    char *dot = strstr(stem, ".so");
+    if (dot) *dot = '\0';
+    if (slash) {
+        *slash = '\0';
+        snprintf(dir, dcap, "%s", path[0] ? path : "/");
+    } else {
+        snprintf(dir, dcap, ".");
+    }
+    return 0;
+}
+
 static int which_python3(char *out, size_t cap) {
     const char *path = getenv("PATH");
     if (!path || !*path) return -1;
@@ -173,6 +217,15 @@ static int which_python3(char *out, size_t cap) {
         if (*p == ':') p++;
     }
     return -1;
+}
+
+/* PATH's candidates after $HLTST_FMU_PYTHON and the recorded interpreter: python3. */
+static int path_candidates(Cand *cand, int n) {
+    if (which_python3(cand[n].path, sizeof cand[n].path) == 0) {
+        cand[n].arg[0] = '\0';
+        cand[n++].label = "python3 on PATH";
+    }
+    return n;
 }
 
 /* ---- probing a candidate interpreter ----------------------------------------------------------------------- */
@@ -205,7 +258,8 @@ typedef struct {
 } Probe;
 
 /* Run `python -c PROBE` (no shell), read at most 8 kB within 60 s. Returns 0 and fills *p, or -1 with why. */
-static int probe_python(const char *python, Probe *p, char *why, size_t wcap) {
+static int probe_python(const Cand *cand, Probe *p, char *why, size_t wcap) {
+    const char *python = cand->path;
     struct stat st;
     if (stat(python, &st) != 0) {
         snprintf(why, wcap, "%s", strerror(errno));
@@ -314,7 +368,8 @@ static int probe_python(const char *python, Probe *p, char *why, size_t wcap) {
 
 #define PYSYM(handle, name) ((__typeof__(&name))dlsym(handle, #name))
 
-static int start_python(const char *python, const Probe *p, char *why, size_t wcap) {
+static int start_python(const Cand *cand, const Probe *p, char *why, size_t wcap) {
+    const char *python = cand->path;
     void *lib = dlopen(p->libpython, RTLD_NOW | RTLD_GLOBAL | RTLD_NODELETE);
     if (!lib) {
         snprintf(why, wcap, "cannot load %s: %s", p->libpython, dlerror());
@@ -352,11 +407,11 @@ static int start_python(const char *python, const Probe *p, char *why, size_t wc
 /* ---- loading pythonfmu's binary ------------------------------------------------------------------------------ */
 
 static void unload_pythonfmu(void) {
-    pthread_mutex_lock(&g_lock);
+    lock(&g_lock);
     void *h = g_pythonfmu;
     g_pythonfmu = NULL;
     memset(&g_fwd, 0, sizeof g_fwd);
-    pthread_mutex_unlock(&g_lock);
+    unlock(&g_lock);
     if (!h) return;
     void (*finalize)(void) = (void (*)(void))dlsym(h, "finalizePythonInterpreter");
     if (finalize) finalize(); /* release pythonfmu's interpreter handle now, once (see the top of this file) */
@@ -394,6 +449,29 @@ static int python_running(void) {
     return is_init && is_init();
 }
 
+/* Several FMUs (several copies of this loader, each with its own statics) may start Python at once from different
+ * threads: serialise that with flock on the host executable, which every copy opens alike (a lock per open file,
+ * released when closed or when the process ends; read access is enough). */
+static int host_lock(void) {
+    int exe = open("/proc/self/exe", O_RDONLY | O_CLOEXEC);
+    if (exe >= 0)
+        while (flock(exe, LOCK_EX) != 0 && errno == EINTR) {
+        }
+    return exe;
+}
+
+static void host_unlock(int exe) {
+    if (exe >= 0) close(exe);
+}
+
+#define HOST_LOCK_T int
+#define HOST_LOCK_NONE (-1)
+#define FIX_HINT "HLTST_FMU_PYTHON=/path/to/python"
+#define LIB_NAME "a shared libpython"
+#else
+#include "fmu_loader_win32.c"
+#endif
+
 /* Make pythonfmu's binary ready; on failure `msg` says what was tried. Called with g_lock held. */
 static int ensure_ready(char *msg, size_t cap) {
     if (g_pythonfmu) return 0;
@@ -404,29 +482,31 @@ static int ensure_ready(char *msg, size_t cap) {
     }
     if (!python_running()) {
         char tried[MSG_MAX] = "";
-        char cand[3][PATH_MAX];
-        const char *label[3];
+        Cand cand[5];
+        memset(cand, 0, sizeof cand);
         int n = 0;
         const char *env = getenv("HLTST_FMU_PYTHON");
         if (env && *env) {
-            snprintf(cand[n], PATH_MAX, "%s", env);
-            label[n++] = "HLTST_FMU_PYTHON";
+            snprintf(cand[n].path, PATH_MAX, "%s", env);
+            cand[n++].label = "HLTST_FMU_PYTHON";
         } else {
-            if (recorded_python(dir, cand[n], PATH_MAX) == 0) label[n++] = "the Python that built the FMU";
-            if (which_python3(cand[n], PATH_MAX) == 0) label[n++] = "python3 on PATH";
+            if (recorded_python(dir, cand[n].path, PATH_MAX) == 0) cand[n++].label = "the Python that built the FMU";
+            n = path_candidates(cand, n);
         }
         int ok = -1;
-        Probe probe;
+        static Probe probe; /* large on Windows (sys.path); g_lock is held */
         for (int i = 0; i < n && ok != 0 && ok != -2; i++) {
-            ok = probe_python(cand[i], &probe, why, sizeof why);
-            if (ok == 0) ok = start_python(cand[i], &probe, why, sizeof why);
-            if (ok != 0) appendf(tried, sizeof tried, "%s%s %s: %s", tried[0] ? "; " : "", label[i], cand[i], why);
+            ok = probe_python(&cand[i], &probe, why, sizeof why);
+            if (ok == 0) ok = start_python(&cand[i], &probe, why, sizeof why);
+            if (ok != 0)
+                appendf(tried, sizeof tried, "%s%s %s%s%s: %s", tried[0] ? "; " : "", cand[i].label, cand[i].path,
+                        cand[i].arg[0] ? " " : "", cand[i].arg, why);
         }
         if (n == 0) snprintf(tried, sizeof tried, "no python3 on PATH and no recorded interpreter");
         if (ok != 0) {
             snprintf(msg, cap,
-                     "%s: no usable Python runtime (CPython %d.%d with numpy and a shared libpython). Tried: %s. "
-                     "Fix: set HLTST_FMU_PYTHON=/path/to/python (such an interpreter) in the host's environment.",
+                     "%s: no usable Python runtime (CPython %d.%d with numpy and " LIB_NAME "). Tried: %s. "
+                     "Fix: set " FIX_HINT " (such an interpreter) in the host's environment.",
                      stem, PY_MAJOR_VERSION, PY_MINOR_VERSION, tried);
             return -1;
         }
@@ -438,9 +518,192 @@ static int ensure_ready(char *msg, size_t cap) {
     return 0;
 }
 
+/* ---- instances and FMU states ---------------------------------------------------------------------------------- */
+
+/* What the state functions need of an instance: its GUID (a state names the GUID it was taken with) and the host's
+ * logger (copied at fmi2Instantiate). */
+typedef struct Instance {
+    struct Instance *next;
+    fmi2Component c;
+    char guid[128];
+    char name[128];
+    fmi2CallbackLogger logger;
+    fmi2ComponentEnvironment env;
+} Instance;
+
+typedef struct State {
+    struct State *next;
+    char guid[128];
+    fmi2FMUstate inner; /* pythonfmu's state */
+} State;
+
+static lock_t g_reg_lock = LOCK_INIT;
+static Instance *g_instances = NULL;
+static State *g_states = NULL;
+
+/* The serialised state's header line, written by hltst_fmu_base.encode_state:
+ *   HLTST-FMU-STATE <format> <guid> <payload length> <crc32 of the payload, 8 hex digits>\n<JSON payload> */
+#define STATE_MAGIC "HLTST-FMU-STATE"
+#define STATE_FORMAT 1
+
+static void remember_instance(fmi2Component c, fmi2String name, fmi2String guid, const fmi2CallbackFunctions *f) {
+    Instance *in = calloc(1, sizeof *in);
+    if (!in) return; /* then its state functions return fmi2Error */
+    in->c = c;
+    snprintf(in->guid, sizeof in->guid, "%s", guid ? guid : "");
+    for (char *p = in->guid; *p; p++)
+        if (*p == ' ' || *p == '\t' || *p == '\n' || *p == '\r') *p = '_'; /* as the Python side writes it */
+    snprintf(in->name, sizeof in->name, "%s", name ? name : "");
+    in->logger = f ? f->logger : NULL;
+    in->env = f ? f->componentEnvironment : NULL;
+    lock(&g_reg_lock);
+    in->next = g_instances;
+    g_instances = in;
+    unlock(&g_reg_lock);
+}
+
+static void forget_instance(fmi2Component c) {
+    lock(&g_reg_lock);
+    for (Instance **p = &g_instances; *p; p = &(*p)->next)
+        if ((*p)->c == c) {
+            Instance *in = *p;
+            *p = in->next;
+            free(in);
+            break;
+        }
+    unlock(&g_reg_lock);
+}
+
+static int lookup_instance(fmi2Component c, Instance *out) {
+    int found = 0;
+    lock(&g_reg_lock);
+    for (Instance *in = g_instances; in && !found; in = in->next)
+        if (in->c == c) {
+            *out = *in;
+            found = 1;
+        }
+    unlock(&g_reg_lock);
+    return found;
+}
+
+static fmi2Status refuse(const Instance *in, const char *fmt, ...) {
+    char msg[MSG_MAX];
+    va_list ap;
+    va_start(ap, fmt);
+    vsnprintf(msg, sizeof msg, fmt, ap);
+    va_end(ap);
+    /* the message is the logger's format (hosts that print it unformatted, like fmpy's, show it as is): every
+     * '%' doubled */
+    char esc[2 * MSG_MAX + 256];
+    size_t k = 0;
+    for (const char *p = in->name; *p && k < sizeof esc - 8; p++) {
+        if (*p == '%') esc[k++] = '%';
+        esc[k++] = *p;
+    }
+    esc[k++] = ':';
+    esc[k++] = ' ';
+    for (const char *p = msg; *p && k < sizeof esc - 4; p++) {
+        if (*p == '%') esc[k++] = '%';
+        esc[k++] = *p;
+    }
+    esc[k] = '\0';
+    if (in->logger) in->logger(in->env, in->name, fmi2Error, "error", esc);
+    else fprintf(stderr, "%s: %s\n", in->name, msg);
+    return fmi2Error;
+}
+
+static fmi2FMUstate wrap_state(fmi2FMUstate inner, const char *guid) {
+    State *w = calloc(1, sizeof *w);
+    if (!w) return NULL;
+    w->inner = inner;
+    snprintf(w->guid, sizeof w->guid, "%s", guid);
+    lock(&g_reg_lock);
+    w->next = g_states;
+    g_states = w;
+    unlock(&g_reg_lock);
+    return (fmi2FMUstate)w;
+}
+
+/* The State behind a host's pointer, or NULL when this binary did not hand it out (never dereferenced then). */
+static State *registered_state(fmi2FMUstate s) {
+    State *found = NULL;
+    lock(&g_reg_lock);
+    for (State *w = g_states; w && !found; w = w->next)
+        if ((fmi2FMUstate)w == s) found = w;
+    unlock(&g_reg_lock);
+    return found;
+}
+
+static State *unregister_state(fmi2FMUstate s) {
+    State *found = NULL;
+    lock(&g_reg_lock);
+    for (State **p = &g_states; *p; p = &(*p)->next)
+        if ((fmi2FMUstate)*p == s) {
+            found = *p;
+            *p = found->next;
+            break;
+        }
+    unlock(&g_reg_lock);
+    return found;
+}
+
+static unsigned long crc32_of(const unsigned char *p, size_t n) {
+    unsigned long crc = 0xFFFFFFFFul;
+    for (size_t i = 0; i < n; i++) {
+        crc ^= p[i];
+        for (int k = 0; k < 8; k++) crc = (crc >> 1) ^ (0xEDB88320ul & (0ul - (crc & 1ul)));
+    }
+    return crc ^ 0xFFFFFFFFul;
+}
+
+/* 0 when `b` is a serialised state of this build (header, format, GUID, length and CRC-32); else -1 and why. */
+static int check_state_bytes(const char *guid, const fmi2Byte *b, size_t n, char *why, size_t cap) {
+    if (!b) {
+        snprintf(why, cap, "no bytes");
+        return -1;
+    }
+    size_t head = 0;
+    while (head < n && head < 512 && b[head] != '\n') head++;
+    char line[513];
+    if (head >= n || head >= 512 || strncmp(b, STATE_MAGIC " ", sizeof STATE_MAGIC) != 0) {
+        snprintf(why, cap, "not a state of an hltst-twin FMU (%zu bytes without the '" STATE_MAGIC "' header line)",
+                 n);
+        return -1;
+    }
+    memcpy(line, b, head);
+    line[head] = '\0';
+    int format = -1;
+    char their[129] = "";
+    unsigned long long length = 0;
+    unsigned long crc = 0;
+    if (sscanf(line + sizeof STATE_MAGIC, "%d %128s %llu %lx", &format, their, &length, &crc) != 4) {
+        snprintf(why, cap, "malformed header line of the state");
+        return -1;
+    }
+    if (format != STATE_FORMAT) {
+        snprintf(why, cap, "state format %d, this FMU reads format %d", format, STATE_FORMAT);
+        return -1;
+    }
+    if (strcmp(their, guid) != 0) {
+        snprintf(why, cap, "state of another FMU or build: its GUID is %s, this instance's is %s", their, guid);
+        return -1;
+    }
+    size_t payload = n - head - 1;
+    if (length != payload || crc32_of((const unsigned char *)b + head + 1, payload) != crc) {
+        snprintf(why, cap, "the state is truncated or corrupted (%zu payload bytes, the header says %llu; or its "
+                           "CRC-32 differs)", payload, length);
+        return -1;
+    }
+    return 0;
+}
+
 /* ---- the FMI 2.0 co-simulation API ----------------------------------------------------------------------------- */
 
+#ifdef _WIN32
+#define EXPORT __declspec(dllexport)
+#else
 #define EXPORT __attribute__((visibility("default")))
+#endif
 
 EXPORT const char *fmi2GetTypesPlatform(void) { return fmi2TypesPlatform; }
 
@@ -451,18 +714,14 @@ EXPORT fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, 
                                      fmi2Boolean visible, fmi2Boolean loggingOn) {
     char msg[MSG_MAX];
     msg[0] = '\0';
-    pthread_mutex_lock(&g_lock);
-    /* Several FMUs (several copies of this loader, each with its own statics) may start Python at once from
-     * different threads: serialise that with flock on the host executable, which every copy opens alike
-     * (a lock per open file, released when closed or when the process ends; read access is enough). */
-    int exe = g_pythonfmu ? -1 : open("/proc/self/exe", O_RDONLY | O_CLOEXEC);
-    if (exe >= 0)
-        while (flock(exe, LOCK_EX) != 0 && errno == EINTR) {
-        }
+    lock(&g_lock);
+    /* several FMUs (several copies of this loader) may start Python at once from different threads */
+    int first = g_pythonfmu == NULL;
+    HOST_LOCK_T held = first ? host_lock() : HOST_LOCK_NONE;
     int rc = ensure_ready(msg, sizeof msg);
-    if (exe >= 0) close(exe);
+    if (first) host_unlock(held);
     fmi2InstantiateTYPE *inst = g_fwd.Instantiate;
-    pthread_mutex_unlock(&g_lock);
+    unlock(&g_lock);
     if (rc != 0) {
         if (functions && functions->logger)
             functions->logger(functions->componentEnvironment, instanceName ? instanceName : "", fmi2Error, "error",
@@ -471,7 +730,9 @@ EXPORT fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, 
             fprintf(stderr, "%s\n", msg);
         return NULL;
     }
-    return inst(instanceName, fmuType, fmuGUID, fmuResourceLocation, functions, visible, loggingOn);
+    fmi2Component c = inst(instanceName, fmuType, fmuGUID, fmuResourceLocation, functions, visible, loggingOn);
+    if (c) remember_instance(c, instanceName, fmuGUID, functions);
+    return c;
 }
 
 #define FWD(name, ...)                          \
@@ -481,6 +742,7 @@ EXPORT fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, 
     } while (0)
 
 EXPORT void fmi2FreeInstance(fmi2Component c) {
+    forget_instance(c);
     if (c && g_fwd.FreeInstance) g_fwd.FreeInstance(c);
 }
 
@@ -519,17 +781,87 @@ EXPORT fmi2Status fmi2SetBoolean(fmi2Component c, const fmi2ValueReference vr[],
 EXPORT fmi2Status fmi2SetString(fmi2Component c, const fmi2ValueReference vr[], size_t n, const fmi2String v[]) {
     FWD(SetString, c, vr, n, v);
 }
-EXPORT fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *s) { FWD(GetFMUstate, c, s); }
-EXPORT fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate s) { FWD(SetFMUstate, c, s); }
-EXPORT fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate *s) { FWD(FreeFMUstate, c, s); }
+/* FMU states: pythonfmu's fmi2FMUstate is a Python object; the host gets a State (registered here) that wraps
+ * it and names the instance's GUID, so a state pointer that this binary did not hand out, or one of another
+ * build, is refused with fmi2Error and a message instead of being passed to Python as an object. */
+EXPORT fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *s) {
+    if (!g_fwd.GetFMUstate || !s) return fmi2Error;
+    Instance me;
+    if (!lookup_instance(c, &me)) return fmi2Error;
+    State *w = NULL;
+    if (*s) {   /* FMI 2.0: a non-NULL *s is a state to overwrite */
+        w = registered_state(*s);
+        if (!w) return refuse(&me, "fmi2GetFMUstate: the state to overwrite was not created by this FMU");
+    }
+    fmi2FMUstate inner = NULL;
+    fmi2Status st = g_fwd.GetFMUstate(c, &inner);
+    if (st > fmi2Warning || !inner) return st > fmi2Warning ? st : fmi2Error;
+    if (w) {
+        fmi2FMUstate old = w->inner;
+        w->inner = inner;
+        snprintf(w->guid, sizeof w->guid, "%s", me.guid);
+        if (old) g_fwd.FreeFMUstate(c, &old);
+    } else if (!(*s = wrap_state(inner, me.guid))) {
+        g_fwd.FreeFMUstate(c, &inner);
+        return refuse(&me, "fmi2GetFMUstate: out of memory");
+    }
+    return st;
+}
+EXPORT fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate s) {
+    if (!g_fwd.SetFMUstate) return fmi2Error;
+    Instance me;
+    if (!lookup_instance(c, &me)) return fmi2Error;
+    State *w = registered_state(s);
+    if (!w) return refuse(&me, "fmi2SetFMUstate: not a state of this FMU (it was not created by this FMU's "
+                               "fmi2GetFMUstate or fmi2DeSerializeFMUstate)");
+    if (strcmp(w->guid, me.guid) != 0)
+        return refuse(&me, "fmi2SetFMUstate: state of another build: its GUID is %s, this instance's is %s", w->guid,
+                      me.guid);
+    return g_fwd.SetFMUstate(c, w->inner);
+}
+EXPORT fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate *s) {
+    if (!g_fwd.FreeFMUstate) return fmi2Error;
+    if (!s || !*s) return fmi2OK;
+    Instance me;
+    if (!lookup_instance(c, &me)) return fmi2Error;
+    State *w = unregister_state(*s);
+    if (!w) return refuse(&me, "fmi2FreeFMUstate: not a state of this FMU");
+    fmi2Status st = w->inner ? g_fwd.FreeFMUstate(c, &w->inner) : fmi2OK;
+    free(w);
+    *s = NULL;
+    return st;
+}
 EXPORT fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate s, size_t *size) {
-    FWD(SerializedFMUstateSize, c, s, size);
+    if (!g_fwd.SerializedFMUstateSize) return fmi2Error;
+    Instance me;
+    if (!lookup_instance(c, &me)) return fmi2Error;
+    State *w = registered_state(s);
+    if (!w) return refuse(&me, "fmi2SerializedFMUstateSize: not a state of this FMU");
+    return g_fwd.SerializedFMUstateSize(c, w->inner, size);
 }
 EXPORT fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate s, fmi2Byte b[], size_t size) {
-    FWD(SerializeFMUstate, c, s, b, size);
+    if (!g_fwd.SerializeFMUstate) return fmi2Error;
+    Instance me;
+    if (!lookup_instance(c, &me)) return fmi2Error;
+    State *w = registered_state(s);
+    if (!w) return refuse(&me, "fmi2SerializeFMUstate: not a state of this FMU");
+    return g_fwd.SerializeFMUstate(c, w->inner, b, size);
 }
 EXPORT fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte b[], size_t size, fmi2FMUstate *s) {
-    FWD(DeSerializeFMUstate, c, b, size, s);
+    if (!g_fwd.DeSerializeFMUstate || !s) return fmi2Error;
+    Instance me;
+    if (!lookup_instance(c, &me)) return fmi2Error;
+    char why[512];
+    if (check_state_bytes(me.guid, b, size, why, sizeof why) != 0)
+        return refuse(&me, "fmi2DeSerializeFMUstate: %s", why);
+    fmi2FMUstate inner = NULL;
+    fmi2Status st = g_fwd.DeSerializeFMUstate(c, b, size, &inner);
+    if (st > fmi2Warning || !inner) return st > fmi2Warning ? st : fmi2Error;
+    if (!(*s = wrap_state(inner, me.guid))) {
+        g_fwd.FreeFMUstate(c, &inner);
+        return refuse(&me, "fmi2DeSerializeFMUstate: out of memory");
+    }
+    return st;
 }
 EXPORT fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReference u[], size_t nu,
                                                const fmi2ValueReference z[], size_t nz, const fmi2Real dv[],
