@@ -11,12 +11,16 @@ messages per 1 ms step. Here, through the writer's own (name-mangled) state:
   scatter of the values and of the (sequence, log time, publish time) fields, one write), then variable ones;
 - ``add_rows`` adds k steps laid out by ``StepBlock.fill_rows`` (the block's records and fixed-width "tail"
   messages such as /tf, one row per step): each run of steps up to a chunk's end is one slice, one write;
-- closing a chunk writes each message index with one ``struct.pack``; ``zstd_level`` picks the chunk
-  compression level (mcap's default, 3, unless given).
+- the open chunk's message indexes are kept per channel as runs (``_ChunkIndexer``: a run of steps of
+  ``add_rows`` is one numpy array of (log time, offset) pairs, not a tuple per message); closing a chunk writes
+  each channel's MessageIndex record from them in one piece; ``zstd_level`` picks the chunk compression level
+  (mcap's default, 3, unless given).
 
 Chunks, CRCs, indexes and summary are mcap's records. With the default level the bytes are identical to the
-original's (a test writes the same messages both ways), and ``pyproject.toml`` pins mcap to the version this was
-checked against. ``add_step``/``add_block`` check the chunk size once per step, so chunks end between steps.
+original's (a test writes the same messages both ways), message indexes included: after each chunk one
+MessageIndex record per channel of the chunk, in the order of the channels' first message in it, entries in file
+order, and the chunk index's ``message_index_offsets`` / ``message_index_length`` pointing at them, as mcap
+writes them. ``pyproject.toml`` pins mcap to the version this was checked against. ``add_step``/``add_block`` check the chunk size once per step, so chunks end between steps.
 """
 from __future__ import annotations
 
@@ -27,7 +31,7 @@ from itertools import chain
 
 import numpy as np
 from mcap.opcode import Opcode
-from mcap.records import Chunk, ChunkIndex, MessageIndex
+from mcap.records import Chunk, ChunkIndex
 from mcap.writer import CompressionType, IndexType, Writer
 
 _MESSAGE_HEADER = struct.Struct("<BQHIQQ")
@@ -45,6 +49,49 @@ def _widen(holder, first: bool, t: int) -> None:
         holder.message_start_time = t
     if t > holder.message_end_time:
         holder.message_end_time = t
+
+
+class _MessageIndexEntries:
+    """One channel's message index in the open chunk: its (log time, offset in the chunk's records) pairs in file
+    order, appended one by one (``append``) or as a run of equally spaced messages (``add_run``, one array).
+
+    ``records`` gives them as mcap's ``MessageIndex.records`` (a list of pairs); ``packed`` as the record's
+    entries (little-endian u64 pairs), what ``MessageIndex.write`` writes after the record's header."""
+
+    __slots__ = ("channel_id", "_parts", "_flat", "count")
+
+    def __init__(self, channel_id: int):
+        self.channel_id = channel_id
+        self._parts = []    # packed entries (uint64 arrays) of the runs and of the singles before them, in order
+        self._flat = []     # singles since the last run: log time, offset, log time, offset, ...
+        self.count = 0
+
+    def append(self, log_time: int, offset: int) -> None:
+        self._flat += (log_time, offset)
+        self.count += 1
+
+    def add_run(self, log_times: np.ndarray, first_offset: int, spacing: int) -> None:
+        """Messages at ``first_offset``, ``first_offset + spacing``, ... with these log times (uint64 array)."""
+        n = len(log_times)
+        if self._flat:
+            self._parts.append(np.array(self._flat, dtype="<u8"))
+            self._flat = []
+        pairs = np.empty((n, 2), dtype="<u8")
+        pairs[:, 0] = log_times
+        pairs[:, 1] = np.arange(first_offset, first_offset + n * spacing, spacing, dtype="<u8")
+        self._parts.append(pairs.ravel())
+        self.count += n
+
+    def packed(self) -> bytes:
+        if not self._parts:
+            return struct.pack(f"<{len(self._flat)}Q", *self._flat)
+        parts = self._parts + ([np.array(self._flat, dtype="<u8")] if self._flat else [])
+        return np.concatenate(parts).tobytes() if len(parts) > 1 else parts[0].tobytes()
+
+    @property
+    def records(self) -> list[tuple[int, int]]:
+        flat = np.frombuffer(self.packed(), dtype="<u8").tolist()
+        return list(zip(flat[0::2], flat[1::2]))
 
 
 class StepBlock:
@@ -242,6 +289,7 @@ class FastWriter(Writer):
         n = len(chans)
         limit = self._Writer__chunk_size
         index_on = self._message_indexes
+        times = np.asarray(log_times, dtype="<u8") if index_on else None
         first = 0
         while first < k:
             buf = cb.record_writer._buffer
@@ -249,14 +297,14 @@ class FastWriter(Writer):
             # steps first..last go in this chunk; the first step after which it holds more than ``limit`` ends it
             fit = (limit - pos) // width
             last = min(first + max(fit, 0), k - 1)
-            if index_on:
+            if index_on:   # one run per channel: its message of each step, ``width`` bytes apart
                 indices = cb.message_indices
+                run = times[first:last + 1]
                 for ch, start in zip(chans, starts):
                     index = indices.get(ch)
-                    if not index:
-                        index = indices[ch] = MessageIndex(channel_id=ch, records=[])
-                    index.records.extend(zip(log_times[first:last + 1],
-                                             range(pos + start, pos + start + (last + 1 - first) * width, width)))
+                    if index is None:
+                        index = indices[ch] = _MessageIndexEntries(ch)
+                    index.add_run(run, pos + start, width)
             self._add_steps(cb, buf, mv[first * width:(last + 1) * width], log_times[first:last + 1], n)
             crossed = pos + (last + 1 - first) * width > limit
             first = last + 1
@@ -290,10 +338,10 @@ class FastWriter(Writer):
         st.channel_message_counts[channel_id] += 1
         st.message_count += 1
         index = cb.message_indices.get(channel_id)
-        if not index:
-            index = cb.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+        if index is None:
+            index = cb.message_indices[channel_id] = _MessageIndexEntries(channel_id)
         buf = cb.record_writer._buffer
-        index.records.append((log_time, buf.tell()))
+        index.append(log_time, buf.tell())
         cb.num_messages += 1
         buf.write(_MESSAGE_HEADER.pack(Opcode.MESSAGE, 22 + len(data), channel_id, sequence, log_time, publish_time))
         buf.write(data)
@@ -327,9 +375,9 @@ class FastWriter(Writer):
             for ch, start in zip(block.channels, block.starts):
                 counts[ch] += 1
                 index = indices.get(ch)
-                if not index:
-                    index = indices[ch] = MessageIndex(channel_id=ch, records=[])
-                index.records.append((log_time, pos + start))
+                if index is None:
+                    index = indices[ch] = _MessageIndexEntries(ch)
+                index.append(log_time, pos + start)
             data = block.fill(values, log_time, sequence)
             write(data)
             pos += len(data)
@@ -338,9 +386,9 @@ class FastWriter(Writer):
         for ch, data in zip(channels, datas):
             counts[ch] += 1
             index = indices.get(ch)
-            if not index:
-                index = indices[ch] = MessageIndex(channel_id=ch, records=[])
-            index.records.append((log_time, pos))
+            if index is None:
+                index = indices[ch] = _MessageIndexEntries(ch)
+            index.append(log_time, pos)
             write(pack(Opcode.MESSAGE, 22 + len(data), ch, sequence, log_time, log_time))
             write(data)
             pos += 31 + len(data)
@@ -408,11 +456,11 @@ class FastWriter(Writer):
         self._Writer__flush()
         index_start = stream.tell()
         if self._message_indexes:
-            for ch, index in cb.message_indices.items():
+            for ch, index in cb.message_indices.items():   # mcap's ``MessageIndex.write``, one piece per channel
                 chunk_index.message_index_offsets[ch] = index_start + rb.count
-                n = len(index.records)
+                n = index.count
                 rb.write(_INDEX_HEADER.pack(Opcode.MESSAGE_INDEX, 6 + 16 * n, ch, 16 * n))
-                rb.write(struct.pack(f"<{2 * n}Q", *chain.from_iterable(index.records)))
+                rb.write(index.packed())
         chunk_index.message_index_length = rb.count
         self._Writer__flush()
         self._Writer__chunk_indices.append(chunk_index)

@@ -14,7 +14,7 @@ Layout of a log (SPEC §9):
 Time base: log_time = publish_time = simulation time in ns; sequence = the step the message belongs to (over
 the whole run): for /fmu/* and /tf the step written, for /events, /moves and /params the last step written
 before them (the state they describe). No wall clock inside the file: the same run gives the same bytes.
-zstd chunks of ~1 MiB, chunk (no message) indexes, summary, chunk and data CRCs. The file is written
+zstd chunks of ~1 MiB, chunk and message indexes, summary, chunk and data CRCs. The file is written
 unbuffered, so a killed process leaves every finished chunk on disk; ``end_simulation`` writes the open chunk
 and fsyncs after the last step. The logger knows MCAP and the master's observer interface, nothing of the table.
 """
@@ -36,7 +36,9 @@ from .proto import (FrameTransformEncoder, double_message_layout, file_descripto
                     proto_text)
 
 CHUNK_SIZE = 1024 * 1024
-INDEX_TYPES = IndexType.CHUNK | IndexType.ATTACHMENT | IndexType.METADATA   # no message indexes (README)
+#: every index mcap writes: chunk, message (one MessageIndex record per channel after each chunk: Foxglove's
+#: TypeScript reader needs them), attachment and metadata indexes (docs/logging.md)
+INDEX_TYPES = IndexType.CHUNK | IndexType.MESSAGE | IndexType.ATTACHMENT | IndexType.METADATA
 #: steps queued at most before they are encoded together; a batch also ends at the step that fills the open chunk
 #: (``_next_batch_end``), so batching does not hold back a chunk that would be complete on disk (a kill loses the
 #: open chunk, as without batching)
