@@ -26,3 +26,9 @@ fi
 python3 -m pip install -q --disable-pip-version-check -e ".[test]"
 # pyenv puts console scripts behind shims; make sure `twin` has one
 if command -v pyenv >/dev/null 2>&1; then pyenv rehash >/dev/null 2>&1 || true; fi
+# Foxglove's TypeScript MCAP reader (@mcap/core, zstd) for tests/test_ts_reader.py, at the versions of
+# tests/ts_reader/package-lock.json, when npm is there (the test runs `npm ci` itself when they are missing)
+if command -v npm >/dev/null 2>&1; then
+  (cd tests/ts_reader && npm ci --no-audit --no-fund --loglevel=error >/dev/null) || \
+    echo "install.sh: npm ci in tests/ts_reader failed (tests/test_ts_reader.py will try again)" >&2
+fi
