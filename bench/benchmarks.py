@@ -171,36 +171,61 @@ def bench_steps(steps: int, rounds: int = 9) -> dict:
             "step_rounds": rounds, "steps_per_round": n}
 
 
-def bench_message_indexes(steps: int) -> dict:
-    """The same logged run with and without MCAP message indexes: data bytes per message and step cost."""
+def bench_message_indexes(steps: int, rounds: int = 5) -> dict:
+    """The same logged run with and without MCAP message indexes: data bytes per message and step cost.
+
+    Two logged masters, one writing message indexes and one not, run the moving workload of ``bench_steps``
+    (``_run_moving``) in interleaved rounds of ``steps // rounds`` steps after one untimed round; the step cost is
+    each one's fastest round (thread CPU time). Bytes per message = (chunk records + message index records) ÷
+    messages, from each file's summary (attachments and summary excluded); ``*_holding`` are the same bytes for a
+    table holding ``TARGET`` (its values repeat, so chunks compress far more while an index entry stays 16 B).
+    ``log_message_indexes`` says whether the logger writes them (``mcap_log.INDEX_TYPES``)."""
     from mcap.writer import IndexType
 
     import twin.log.mcap_log as mcap_log
 
     paths = ensure_fmus()
     scenario = load_scenario(ROOT / "scenarios" / "trajectory_demo.toml")
-    out = {}
+    kinds = {"with": IndexType.ALL, "without": IndexType.ALL & ~IndexType.MESSAGE}
     chosen = mcap_log.INDEX_TYPES
+    n = max(1, steps // rounds)
     with tempfile.TemporaryDirectory() as d:
-        for name, types in (("with", IndexType.ALL), ("without", IndexType.ALL & ~IndexType.MESSAGE)):
-            mcap_log.INDEX_TYPES = types
-            try:
-                Path(d, name).mkdir()
-                m, logger = _master(paths["HLTST"], Path(d, name), scenario, paths)
+        runs = {}
+        try:
+            for name, types in kinds.items():
+                for hold in (False, True):
+                    mcap_log.INDEX_TYPES = types   # read when the logger opens its file
+                    folder = Path(d, name + ("_holding" if hold else ""))
+                    folder.mkdir()
+                    runs[name, hold] = _master(paths["HLTST"], folder, scenario, paths)
+        finally:
+            mcap_log.INDEX_TYPES = chosen
+        for (_, hold), (m, _) in runs.items():   # warm-up, untimed
+            m.run(n) if hold else _run_moving(m, n)
+        cpu = {name: [] for name in kinds}
+        for _ in range(rounds):
+            for name in kinds:
+                m = runs[name, False][0]
                 c0 = time.thread_time()
-                m.run(steps)
-                m.terminate()
-                logger.close()
-                cpu = time.thread_time() - c0
-            finally:
-                mcap_log.INDEX_TYPES = chosen
-            chunk_b, index_b, count = _data_bytes(logger.path)
-            out[name] = ((chunk_b + index_b) / count, index_b / (chunk_b + index_b), cpu / steps)
-    return {"mcap_bytes_per_message_with_message_indexes": out["with"][0],
-            "mcap_bytes_per_message_without_message_indexes": out["without"][0],
-            "mcap_message_index_share": out["with"][1],
-            "logged_step_us_with_message_indexes": out["with"][2] * 1e6,
-            "logged_step_us_without_message_indexes": out["without"][2] * 1e6,
+                _run_moving(m, n)
+                cpu[name].append((time.thread_time() - c0) / n)
+        for name in kinds:
+            runs[name, True][0].run(steps)
+        sizes = {}
+        for key, (m, logger) in runs.items():
+            m.terminate()
+            logger.close()
+            sizes[key] = _data_bytes(logger.path)
+    per = {key: (c + i) / count for key, (c, i, count) in sizes.items()}
+    with_b, idx_b, _ = sizes["with", False]
+    return {"mcap_bytes_per_message_with_message_indexes": per["with", False],
+            "mcap_bytes_per_message_without_message_indexes": per["without", False],
+            "mcap_bytes_per_message_with_message_indexes_holding": per["with", True],
+            "mcap_bytes_per_message_without_message_indexes_holding": per["without", True],
+            "mcap_message_index_share": idx_b / (with_b + idx_b),
+            "logged_step_us_with_message_indexes": min(cpu["with"]) * 1e6,
+            "logged_step_us_without_message_indexes": min(cpu["without"]) * 1e6,
+            "message_index_cost_ratio": min(cpu["with"]) / min(cpu["without"]),
             "log_message_indexes": bool(chosen & IndexType.MESSAGE)}
 
 
@@ -360,7 +385,7 @@ def run_all(quick: bool = False) -> dict:
     out = machine()
     out["quick"] = quick
     out.update(bench_steps(*((6000, 3) if quick else (45000, 9))))   # 2000 / 5000 steps a round
-    out.update(bench_message_indexes(1000 if quick else 3000))
+    out.update(bench_message_indexes(5000 if quick else 15000))   # 1000 / 3000 steps a round
     out.update(bench_writer(20_000 if quick else 70_000))
     out.update(bench_vs_others(1.0 if quick else 3.0))
     out.update(bench_analysis(300 if quick else 1000))

@@ -83,13 +83,20 @@ def rows(r: dict) -> list[tuple]:
         out.append(("MCAP messages/s, writer (one message per call)", _rate(r["mcap_writer_messages_per_s"]),
                     f"mcap's Writer: {_rate(g('mcap_library_writer_messages_per_s'))}",
                     f"{_num(g('writer_speedup'), '.1f')}×", "mcap_writer_messages_per_s"))
-    if "mcap_bytes_per_message_without_message_indexes" in r:
-        out.append(("MCAP data bytes per message (chunks + message indexes ÷ messages)",
-                    f"{_num(r['mcap_bytes_per_message_without_message_indexes'], '.1f')} B without message indexes",
-                    f"{_num(g('mcap_bytes_per_message_with_message_indexes'), '.1f')} B with them",
-                    _num(r["mcap_bytes_per_message_without_message_indexes"]
-                         / r["mcap_bytes_per_message_with_message_indexes"], ".2f")
-                    if g("mcap_bytes_per_message_with_message_indexes") else "—", None))
+    if "mcap_bytes_per_message_without_message_indexes" in r:   # ours: what the logger writes
+        b = {True: g("mcap_bytes_per_message_with_message_indexes"),
+             False: r["mcap_bytes_per_message_without_message_indexes"]}
+        on = bool(g("log_message_indexes", False))
+        moving = ", table moving" if "message_index_cost_ratio" in r else ""   # older benches: a held pose
+        out.append((f"MCAP data bytes per message (chunks + message indexes ÷ messages){moving}",
+                    f"{_num(b[on], '.1f')} B {'with' if on else 'without'} message indexes",
+                    f"{_num(b[not on], '.1f')} B {'without' if on else 'with'} them",
+                    _num(b[on] / b[not on], ".2f") if b[on] is not None and b[not on] else "—", None))
+        if moving:
+            out.append(("logged step with ÷ without message indexes, table moving",
+                        f"{_num(g('logged_step_us_with_message_indexes'), '.1f')} µs/step",
+                        f"{_num(g('logged_step_us_without_message_indexes'), '.1f')} µs/step",
+                        _num(r["message_index_cost_ratio"], ".3f"), None))
     if "campaign_s" in r:
         out.append(("default campaign" + (" (reduced, --quick)" if g("campaign_reduced") else ""),
                     f"{_num(r['campaign_s'], '.0f')} s", "—", "—", "campaign_s"))

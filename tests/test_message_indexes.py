@@ -190,3 +190,19 @@ def test_add_rows_gives_mcaps_bytes(chunk_size, channels):
     assert len(summary.chunk_indexes) > (3 if chunk_size < 1 << 20 else 0)
     assert all(ci.message_index_offsets for ci in summary.chunk_indexes)
     assert ours == b2.getvalue()
+
+
+def test_bench_measures_both_layouts():
+    """``bench_message_indexes`` (twin bench) logs the same moving run both ways: each message costs 16 bytes of
+    index entry more with them (plus a record header per channel and chunk), and the default is reported."""
+    from bench.benchmarks import bench_message_indexes
+
+    r = bench_message_indexes(600, rounds=2)
+    extra = r["mcap_bytes_per_message_with_message_indexes"] - r["mcap_bytes_per_message_without_message_indexes"]
+    assert 16.0 <= extra < 17.0
+    extra = (r["mcap_bytes_per_message_with_message_indexes_holding"]
+             - r["mcap_bytes_per_message_without_message_indexes_holding"])
+    assert 16.0 <= extra < 17.0
+    assert r["log_message_indexes"] is True
+    assert r["message_index_cost_ratio"] == pytest.approx(
+        r["logged_step_us_with_message_indexes"] / r["logged_step_us_without_message_indexes"])
