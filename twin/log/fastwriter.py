@@ -11,16 +11,17 @@ messages per 1 ms step. Here, through the writer's own (name-mangled) state:
   scatter of the values and of the (sequence, log time, publish time) fields, one write), then variable ones;
 - ``add_rows`` adds k steps laid out by ``StepBlock.fill_rows`` (the block's records and fixed-width "tail"
   messages such as /tf, one row per step): each run of steps up to a chunk's end is one slice, one write;
-- the open chunk's message indexes are kept per channel as runs (``_ChunkIndexer``: a run of steps of
+- the open chunk's message indexes are kept per channel (``_MessageIndexEntries``: a run of steps of
   ``add_rows`` is one numpy array of (log time, offset) pairs, not a tuple per message); closing a chunk writes
-  each channel's MessageIndex record from them in one piece; ``zstd_level`` picks the chunk compression level
-  (mcap's default, 3, unless given).
+  each channel's MessageIndex record in one piece; ``zstd_level`` picks the chunk compression level (mcap's
+  default, 3, unless given).
 
 Chunks, CRCs, indexes and summary are mcap's records. With the default level the bytes are identical to the
 original's (a test writes the same messages both ways), message indexes included: after each chunk one
 MessageIndex record per channel of the chunk, in the order of the channels' first message in it, entries in file
 order, and the chunk index's ``message_index_offsets`` / ``message_index_length`` pointing at them, as mcap
-writes them. ``pyproject.toml`` pins mcap to the version this was checked against. ``add_step``/``add_block`` check the chunk size once per step, so chunks end between steps.
+writes them. ``pyproject.toml`` pins mcap to the version this was checked against. ``add_step``/``add_block``
+check the chunk size once per step, so chunks end between steps.
 """
 from __future__ import annotations
 
@@ -53,10 +54,9 @@ def _widen(holder, first: bool, t: int) -> None:
 
 class _MessageIndexEntries:
     """One channel's message index in the open chunk: its (log time, offset in the chunk's records) pairs in file
-    order, appended one by one (``append``) or as a run of equally spaced messages (``add_run``, one array).
-
-    ``records`` gives them as mcap's ``MessageIndex.records`` (a list of pairs); ``packed`` as the record's
-    entries (little-endian u64 pairs), what ``MessageIndex.write`` writes after the record's header."""
+    order, appended one by one (``append``) or as a run of equally spaced messages (``add_run``, one array);
+    ``packed`` gives the record's entries (little-endian u64 pairs), what mcap's ``MessageIndex.write`` writes
+    after the record's header."""
 
     __slots__ = ("channel_id", "_parts", "_flat", "count")
 
@@ -87,11 +87,6 @@ class _MessageIndexEntries:
             return struct.pack(f"<{len(self._flat)}Q", *self._flat)
         parts = self._parts + ([np.array(self._flat, dtype="<u8")] if self._flat else [])
         return np.concatenate(parts).tobytes() if len(parts) > 1 else parts[0].tobytes()
-
-    @property
-    def records(self) -> list[tuple[int, int]]:
-        flat = np.frombuffer(self.packed(), dtype="<u8").tolist()
-        return list(zip(flat[0::2], flat[1::2]))
 
 
 class StepBlock:
