@@ -37,7 +37,7 @@ from .proto import (FrameTransformEncoder, double_message_layout, file_descripto
 
 CHUNK_SIZE = 1024 * 1024
 #: every index mcap writes: chunk, message (one MessageIndex record per channel after each chunk: Foxglove's
-#: TypeScript reader needs them), attachment and metadata indexes (docs/logging.md)
+#: TypeScript reader needs them), attachment and metadata indexes (docs/logs.md, "On-disk layout")
 INDEX_TYPES = IndexType.CHUNK | IndexType.MESSAGE | IndexType.ATTACHMENT | IndexType.METADATA
 #: steps queued at most before they are encoded together; a batch also ends at the step that fills the open chunk
 #: (``_next_batch_end``), so batching does not hold back a chunk that would be complete on disk (a kill loses the

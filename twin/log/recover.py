@@ -335,7 +335,7 @@ def losses(f: Found) -> dict:
                 entry(cid)["messages"] = lost
     # chunk time ranges for channels with no message index of a lost chunk
     for ci in idx_lost:
-        # without message indexes (the logger writes none) the chunk index does not say which channels the chunk
+        # without message indexes (logs written before they came back, or a lost message index) the chunk index does not say which channels the chunk
         # held: a channel with losses and no surviving message strictly inside the chunk's time range lost there
         cids = ci.message_index_offsets or [
             cid for cid in out if not any(ci.message_start_time < t < ci.message_end_time for _, t in got.get(cid, ()))]
