@@ -234,17 +234,18 @@ class MonteCarloClass:
 
 def monte_carlo_tolerance(tolerances_mm, n_tables: int = 2000, spec_deg: float = 0.02, seed: int = 0,
                           target_levels: int = 11, pitch: LayerGeometry = PITCH, roll: LayerGeometry = ROLL,
-                          base: PlantParams | None = None) -> list[MonteCarloClass]:
+                          base: PlantParams | None = None,
+                          limit_rad: float = ANGLE_LIMIT_RAD) -> list[MonteCarloClass]:
     """Monte Carlo tolerance analysis (SPEC §4, beyond the paper).
 
     For each tolerance class t, draw n_tables tables with δ41, δ42, δ51, δ52 ~ U(−t, t) independently,
-    command the nominal inverse kinematics (M3) for a target grid over ±5°, solve the plant pose with
+    command the nominal inverse kinematics (M3) for a target grid over ±limit_rad, solve the plant pose with
     coupling (SPEC §6, no load) and record each table's worst |pose − target| per axis. The yield is the
     fraction of tables whose worst error on both axes is within ``spec_deg``.
     """
     base = base or PlantParams()
     rng = np.random.default_rng(seed)
-    tp, tr = target_grid_rad(target_levels)
+    tp, tr = target_grid_rad(target_levels, limit_rad)
     s4 = inverse_mm(tp, pitch)
     s5 = inverse_mm(tr, roll)
     out = []

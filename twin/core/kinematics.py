@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import PITCH, ROLL, END_STOP_MARGIN_MM, LayerGeometry
+from .geometry import PITCH, ROLL, LayerGeometry
 
 
 def _first_bad(values: np.ndarray, bad: np.ndarray) -> float:
@@ -109,8 +109,8 @@ def forward_scalar_rad(stroke_mm: float, geom: LayerGeometry, delta_mm: float = 
 
 
 def check_stroke_range(stroke_mm, geom: LayerGeometry, what: str = "stroke") -> None:
-    """Raise ValueError if a stroke lies beyond the cylinders' end stops, [s_min, s_max] ± END_STOP_MARGIN_MM."""
-    lo, hi = geom.s_min_mm - END_STOP_MARGIN_MM, geom.s_max_mm + END_STOP_MARGIN_MM
+    """Raise ValueError if a stroke lies beyond the cylinders' end stops [end_stop_min_mm, end_stop_max_mm]."""
+    lo, hi = geom.end_stop_min_mm, geom.end_stop_max_mm
     if type(stroke_mm) is float and lo <= stroke_mm <= hi:
         return
     s = np.asarray(stroke_mm, dtype=float)
@@ -119,7 +119,7 @@ def check_stroke_range(stroke_mm, geom: LayerGeometry, what: str = "stroke") -> 
         value = _first_bad(s, bad)
         raise ValueError(
             f"{geom.name} {what} {value:.4f} mm is beyond the stroke range: end stops at "
-            f"[{lo:.1f}, {hi:.1f}] mm (Table 1 limits {geom.s_min_mm}/{geom.s_max_mm} mm ± {END_STOP_MARGIN_MM} mm)"
+            f"[{lo:.1f}, {hi:.1f}] mm (working range {geom.s_min_mm}/{geom.s_max_mm} mm)"
         )
 
 
@@ -146,7 +146,7 @@ def inverse_mm(angle_rad, geom: LayerGeometry, delta_r_mm=0.0, check: bool = Tru
         try:
             check_stroke_range(s, geom, "stroke")
         except ValueError as exc:
-            bad = ~((s >= geom.s_min_mm - END_STOP_MARGIN_MM) & (s <= geom.s_max_mm + END_STOP_MARGIN_MM))
+            bad = ~((s >= geom.end_stop_min_mm) & (s <= geom.end_stop_max_mm))
             angle = _first_bad(x, bad)
             raise ValueError(f"{geom.name} angle {angle:.6f} rad ({np.degrees(angle):.4f} deg): {exc}") from None
     return s if s.ndim else float(s)

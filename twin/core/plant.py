@@ -228,3 +228,45 @@ def payload_from_forces_kg(forces_N, angles_rad, lengths_mm, geoms) -> tuple[flo
         num += c * float(f)
         den += c * c
     return (num / den if den > 0 else 0.0), den
+
+
+def rated_cylinder_load_N(pitch: LayerGeometry, roll: LayerGeometry, payload_kg: float, limit_rad: float,
+                          points: int = 201) -> float:
+    """Largest |gravity load| on one cylinder over the working range ±limit_rad at ``payload_kg`` (either layer,
+    ``cylinder_force_N`` on the nominal strokes) [N]: the design load of the sizing rule."""
+    from .kinematics import inverse_mm
+
+    x = np.linspace(-limit_rad, limit_rad, points)
+    worst = 0.0
+    for g in (pitch, roll):
+        s = inverse_mm(x, g, check=False)
+        worst = max(worst, float(np.max(np.abs(cylinder_force_N(x, s, payload_kg, g)))))
+    return worst
+
+
+def cylinder_capacity_N(p) -> float:
+    """Force a cylinder (``CylinderParams``) holds in either direction at the working pressure, two thirds of the
+    supply–tank difference (a valve-controlled drive's load pressure at its best power transfer), on its smaller
+    (rod-side) area [N]."""
+    return 2.0 / 3.0 * (p.supply_pressure_Pa - p.tank_pressure_Pa) * p.area_b_m2
+
+
+def sized_cylinder(base, pitch: LayerGeometry, roll: LayerGeometry, payload_kg: float, limit_rad: float,
+                   margin: float = 2.0):
+    """``base`` (``CylinderParams``) when it holds ``margin`` × the rated design load (``rated_cylinder_load_N``)
+    at the working pressure (``cylinder_capacity_N``), else the same cylinder scaled in area: bore (rounded up to
+    a whole mm) and rod by √k, and with the area k× the valve's rated flow, the dead volume, the moving mass and
+    both frictions, so that speeds and the hydraulic natural frequency stay those of ``base``."""
+    from dataclasses import replace
+
+    need = margin * rated_cylinder_load_N(pitch, roll, payload_kg, limit_rad)
+    have = cylinder_capacity_N(base)
+    if have >= need:
+        return base
+    bore = math.ceil(base.bore_mm * math.sqrt(need / have))
+    k = (bore / base.bore_mm) ** 2
+    return replace(base, bore_mm=float(bore), rod_mm=base.rod_mm * bore / base.bore_mm,
+                   valve_rated_flow_L_min=base.valve_rated_flow_L_min * k, dead_volume_L=base.dead_volume_L * k,
+                   moving_mass_kg=base.moving_mass_kg * k,
+                   viscous_friction_N_s_per_m=base.viscous_friction_N_s_per_m * k,
+                   coulomb_friction_N=base.coulomb_friction_N * k)

@@ -28,7 +28,7 @@ import numpy as np
 from scipy import stats
 from scipy.optimize import least_squares
 
-from .geometry import PITCH, ROLL
+from .geometry import PITCH, ROLL, LayerGeometry
 from .identify import IdentificationData
 from .kinematics import coupling_rad, inverse_with_radius_mm
 
@@ -128,7 +128,8 @@ class WindowEstimate:
 
 
 def model_strokes_mm(delta_r_mm, data: IdentificationData, mean_delta_mm, compliance_mm_per_kg: float,
-                     L4_mm: float, L5_mm: float) -> np.ndarray:
+                     L4_mm: float, L5_mm: float, pitch: LayerGeometry = PITCH,
+                     roll: LayerGeometry = ROLL) -> np.ndarray:
     """Model stroke of each row's layer: s = M4⁻¹(x − arctan(Δr_other·cos(y)/L_other); δ̄ − c·M) [mm] — the load
     model of ``twin.core.identify``. ``mean_delta_mm`` is (δ̄4, δ̄5), or None to tie δ̄ = Δr/2 (M7's radius, side 1
     the datum, as the paper's plain model)."""
@@ -136,19 +137,21 @@ def model_strokes_mm(delta_r_mm, data: IdentificationData, mean_delta_mm, compli
     d4, d5 = (0.5 * dr4, 0.5 * dr5) if mean_delta_mm is None else mean_delta_mm
     x4, y5 = data.actual_pitch_rad, data.actual_roll_rad
     defl = compliance_mm_per_kg * data.payload_kg
-    s4 = inverse_with_radius_mm(x4 - coupling_rad(dr5, y5, L5_mm), PITCH, d4 - defl, check=False)
-    s5 = inverse_with_radius_mm(y5 - coupling_rad(dr4, x4, L4_mm), ROLL, d5 - defl, check=False)
+    s4 = inverse_with_radius_mm(x4 - coupling_rad(dr5, y5, L5_mm), pitch, d4 - defl, check=False)
+    s5 = inverse_with_radius_mm(y5 - coupling_rad(dr4, x4, L4_mm), roll, d5 - defl, check=False)
     return np.where(data.is_pitch, s4, s5)
 
 
 def fit_side_differences(data: IdentificationData, mean_delta_mm, compliance_mm_per_kg: float,
-                         L4_mm: float = PITCH.L_mm, L5_mm: float = ROLL.L_mm, start_mm=(0.0, 0.0)) -> WindowEstimate:
+                         L4_mm: float = PITCH.L_mm, L5_mm: float = ROLL.L_mm, start_mm=(0.0, 0.0),
+                         pitch: LayerGeometry = PITCH, roll: LayerGeometry = ROLL) -> WindowEstimate:
     """Δr4, Δr5 by Levenberg–Marquardt over ``model_strokes_mm`` (the other parameters held)."""
     if data.n_rows <= 2:
         raise ValueError(f"{data.n_rows} rows cannot identify Δr4 and Δr5")
 
     def resid(beta):
-        return data.stroke_mm - model_strokes_mm(beta, data, mean_delta_mm, compliance_mm_per_kg, L4_mm, L5_mm)
+        return data.stroke_mm - model_strokes_mm(beta, data, mean_delta_mm, compliance_mm_per_kg, L4_mm, L5_mm,
+                                                  pitch, roll)
 
     sol = least_squares(resid, np.asarray(start_mm, dtype=float), method="lm")
     if not sol.success:

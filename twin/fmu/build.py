@@ -171,18 +171,19 @@ def _build_fmus_here(out_dir: Path) -> list[str]:
     return [note, WIN64_NOTE]
 
 
-def build_into(out_dir: Path, notes: list[str] | None = None) -> dict[str, Path]:
+def build_into(out_dir: Path, notes: list[str] | None = None, table=None) -> dict[str, Path]:
     """Build the three FMUs and ``HLTST.ssp`` in a temporary folder inside ``out_dir`` and rename each into
     place (same folder: each rename is atomic). The caller holds ``build_lock(out_dir)``. An error before the
     renames (a full disk, a failed build) leaves ``out_dir`` unchanged; the temporary folder is always removed."""
-    from .ssp import write_ssp
+    from .ssp import parameter_bindings, write_ssp
 
     out_dir = Path(out_dir).resolve()
     tmp = Path(tempfile.mkdtemp(prefix=".build-", dir=out_dir))
     try:
         paths = build_fmus(tmp, notes)
         with _naming(tmp / "HLTST.ssp"):
-            paths["HLTST"] = write_ssp(tmp / "HLTST.ssp", paths)
+            bindings = None if table is None else parameter_bindings(table=table)
+            paths["HLTST"] = write_ssp(tmp / "HLTST.ssp", paths, bindings)
         final = {}
         for name, path in paths.items():
             os.replace(path, out_dir / path.name)
@@ -196,8 +197,9 @@ def build_into(out_dir: Path, notes: list[str] | None = None) -> dict[str, Path]
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def build_all(out_dir: Path, notes: list[str] | None = None) -> dict[str, Path]:
-    """Build the three FMUs and ``HLTST.ssp`` (with the default parameter bindings) into ``out_dir``, atomically
-    and under the folder's build lock; ``notes`` (if given) receives what the build says about its binaries."""
+def build_all(out_dir: Path, notes: list[str] | None = None, table=None) -> dict[str, Path]:
+    """Build the three FMUs and ``HLTST.ssp`` (with the parameter bindings of ``table``, a ``TableSpec``; None:
+    the default table) into ``out_dir``, atomically and under the folder's build lock; ``notes`` (if given)
+    receives what the build says about its binaries."""
     with build_lock(out_dir):
-        return build_into(out_dir, notes)
+        return build_into(out_dir, notes, table)

@@ -10,7 +10,7 @@ import zipfile
 from pathlib import Path
 from xml.etree.ElementTree import Element, SubElement, indent, tostring
 
-from ..core.geometry import END_STOP_MARGIN_MM, LAYERS, PITCH, ROLL, PlantParams
+from ..core.geometry import CYLINDER_KEYS, PAPER_TABLE, PlantParams, TableSpec
 from .build import FMUS
 from .reproducible import ZIP_DATE
 
@@ -44,28 +44,33 @@ def connections() -> list[tuple[str, str, str, str]]:
 
 
 def parameter_bindings(plant: PlantParams | None = None, payload_kg: float = 0.0, mode: int = 0,
-                       delta_r4_mm: float = 0.0, delta_r5_mm: float = 0.0) -> dict[str, dict[str, object]]:
-    """Default parameter values per instance (ints stay ints: they are FMI Integers)."""
-    plant = plant or PlantParams()
-    geometry = {f"{layer}_{k}": getattr(g, k) for layer, g in LAYERS.items()
+                       delta_r4_mm: float = 0.0, delta_r5_mm: float = 0.0,
+                       table: TableSpec = PAPER_TABLE) -> dict[str, dict[str, object]]:
+    """Parameter values per instance for ``table`` (ints stay ints: they are FMI Integers): its geometry in the
+    table and the compensator, its end stops and hydraulics in the cylinders; ``plant`` defaults to the
+    table's own (``TableSpec.plant_params``)."""
+    plant = plant or table.plant_params()
+    geometry = {f"{layer}_{k}": getattr(g, k) for layer, g in table.layers.items()
                 for k in ("r_mm", "m_mm", "s_m_mm", "s_max_mm", "s_min_mm", "l_mm")}
-    table = dict(geometry)
+    table_values = dict(geometry)
     for k in ("delta_pitch_side1_mm", "delta_pitch_side2_mm", "delta_roll_side1_mm", "delta_roll_side2_mm",
               "L4_mm", "L5_mm", "contact_stiffness_N_per_mm", "incl_bias_pitch_deg", "incl_bias_roll_deg",
               "incl_noise_deg", "incl_quantum_deg"):
-        table[k] = float(getattr(plant, k))
-    table["pulleys_per_side"] = int(plant.pulleys_per_side)
-    table["seed"] = int(plant.seed)
-    table["payload_kg"] = float(payload_kg)
+        table_values[k] = float(getattr(plant, k))
+    table_values["pulleys_per_side"] = int(plant.pulleys_per_side)
+    table_values["seed"] = int(plant.seed)
+    table_values["payload_kg"] = float(payload_kg)
     comp = dict(geometry)
-    comp.update(L4_mm=PITCH.L_mm, L5_mm=ROLL.L_mm, delta_r4_mm=delta_r4_mm, delta_r5_mm=delta_r5_mm,
-                mode=int(mode))
-    out = {"compensator": comp, "table": table}
+    for layer, g in table.layers.items():
+        comp[f"{layer}_end_stop_min_mm"], comp[f"{layer}_end_stop_max_mm"] = g.end_stop_min_mm, g.end_stop_max_mm
+    comp.update(L4_mm=table.pitch.L_mm, L5_mm=table.roll.L_mm, delta_r4_mm=delta_r4_mm, delta_r5_mm=delta_r5_mm,
+                bore_mm=table.cylinder.bore_mm, rod_mm=table.cylinder.rod_mm, mode=int(mode))
+    out = {"compensator": comp, "table": table_values}
     for inst, (layer, _side) in CYLINDERS.items():
-        g = LAYERS[layer]
-        out[inst] = {"length_min_mm": g.s_min_mm - END_STOP_MARGIN_MM,
-                     "length_max_mm": g.s_max_mm + END_STOP_MARGIN_MM,
-                     "length_start_mm": g.s_m_mm, "length_cmd_mm": g.s_m_mm}
+        cyl = table.cylinder_params(layer)
+        out[inst] = {"length_min_mm": cyl.length_min_mm, "length_max_mm": cyl.length_max_mm,
+                     "length_start_mm": cyl.length_start_mm, "length_cmd_mm": cyl.length_start_mm,
+                     **{k: float(getattr(cyl, k)) for k in CYLINDER_KEYS}}
     return out
 
 

@@ -8,7 +8,7 @@ least ``estimate_min_angle_deg``; first-order filter) and c the identified suppo
 Both cylinders of a layer get the same command.
 A command beyond the stroke limits is clamped to them and reported once per target as an FMI warning.
 """
-from hltst_core.geometry import PITCH, ROLL, END_STOP_MARGIN_MM
+from hltst_core.geometry import PITCH, ROLL
 import math
 
 from hltst_core.kinematics import (compensated_inverse_mm, coupling_rad, inverse_mm, linear_fit, linear_inverse_mm,
@@ -28,7 +28,7 @@ class Compensator(HltstSlave):
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
-        add_geometry(self)
+        add_geometry(self, end_stops=True)
         self.add("L4_mm", PITCH.L_mm, PARAM, "mm", "groove spacing of the pitch layer")
         self.add("L5_mm", ROLL.L_mm, PARAM, "mm", "groove spacing of the roll layer")
         self.add("delta_r4_mm", 0.0, PARAM, "mm", "identified side difference Δr4 = δ42 − δ41")
@@ -138,11 +138,11 @@ class Compensator(HltstSlave):
         self._last_inputs = key
 
     def _clamp(self, s, geom, x4, y5):
-        lo, hi = geom.s_min_mm - END_STOP_MARGIN_MM, geom.s_max_mm + END_STOP_MARGIN_MM
+        lo, hi = geom.end_stop_min_mm, geom.end_stop_max_mm
         if lo <= s <= hi:
             return s
         if self._last_clamped != (x4, y5):
             self._last_clamped = (x4, y5)
             self.log(f"{self.instance_name}: target ({x4:.6f}, {y5:.6f}) rad needs a {geom.name} stroke of "
-                     f"{s:.3f} mm, beyond [{geom.s_min_mm}, {geom.s_max_mm}] mm: clamped", Fmi2Status.warning)
+                     f"{s:.3f} mm, beyond the end stops [{lo}, {hi}] mm: clamped", Fmi2Status.warning)
         return min(max(s, lo), hi)

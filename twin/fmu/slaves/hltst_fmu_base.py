@@ -184,12 +184,17 @@ GEOMETRY_KEYS = (("r_mm", "groove radius r"), ("m_mm", "hinge radius m"), ("s_m_
                  ("l_mm", "centre radius l (table centre to groove centre)"))
 
 
-def add_geometry(slave):
-    """Register the Table 1 geometry of both layers as parameters pitch_r_mm … roll_l_mm."""
+END_STOP_KEYS = (("end_stop_min_mm", "cylinder length at the retracted end stop"),
+                 ("end_stop_max_mm", "cylinder length at the extended end stop"))
+
+
+def add_geometry(slave, end_stops: bool = False):
+    """Register the Table 1 geometry of both layers as parameters pitch_r_mm … roll_l_mm (and, with
+    ``end_stops``, the cylinders' end stops pitch_end_stop_min_mm … roll_end_stop_max_mm)."""
     from hltst_core.geometry import LAYERS
 
     for layer, geom in LAYERS.items():
-        for key, text in GEOMETRY_KEYS:
+        for key, text in GEOMETRY_KEYS + (END_STOP_KEYS if end_stops else ()):
             slave.add(f"{layer}_{key}", getattr(geom, key), PARAM, "mm", f"{layer} layer: {text} (Table 1)")
 
 
@@ -199,7 +204,8 @@ def geometry_from(slave):
 
     out = []
     for layer, geom in LAYERS.items():
-        kw = {key: float(getattr(slave, f"{layer}_{key}")) for key, _ in GEOMETRY_KEYS}
+        kw = {key: float(getattr(slave, f"{layer}_{key}")) for key, _ in GEOMETRY_KEYS + END_STOP_KEYS
+              if hasattr(slave, f"{layer}_{key}")}
         L = float(getattr(slave, "L4_mm" if layer == "pitch" else "L5_mm"))
         out.append(LayerGeometry(layer, L_mm=L, **kw))
     return tuple(out)
