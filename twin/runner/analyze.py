@@ -9,7 +9,7 @@ import numpy as np
 
 from ..log.atomic import write_atomic
 from ..core import analysis
-from ..core.geometry import LAYERS
+from ..core.geometry import PAPER_TABLE, TableSpec
 from ..core.kinematics import linear_fit, theta_m_rad
 from .figures import heat_map_png
 
@@ -39,15 +39,18 @@ class AnalysisSettings:
             raise ValueError(f"mc_tables must be >= 1, got {self.mc_tables}")
 
 
-def run_analysis(settings: AnalysisSettings, out_dir: Path | None = None) -> dict:
-    """Compute everything; write PNGs and analysis.json into ``out_dir`` when given. Returns the JSON dict."""
+def run_analysis(settings: AnalysisSettings, out_dir: Path | None = None, table: TableSpec = PAPER_TABLE) -> dict:
+    """Compute everything for ``table``; write PNGs and analysis.json into ``out_dir`` when given. Returns the JSON
+    dict (for a table other than the default one, with its description under "table")."""
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
     deltas = np.linspace(settings.delta_min_mm, settings.delta_max_mm, settings.delta_points)
     delta_rs = np.linspace(settings.delta_r_min_mm, settings.delta_r_max_mm, settings.delta_points)
     result: dict = {"settings": {k: v for k, v in settings.__dict__.items()}}
     result["settings"]["mc_tolerances_mm"] = list(settings.mc_tolerances_mm)
-    for name, geom in LAYERS.items():
+    if table != PAPER_TABLE:
+        result["table"] = table.as_dict()
+    for name, geom in table.layers.items():
         strokes = analysis.stroke_grid_mm(geom, settings.stroke_step_mm, exclude_s_m=True)
         indep = analysis.independent_heat_map(geom, strokes, deltas)
         coup = analysis.coupling_heat_map(geom, strokes, delta_rs, geom.L_mm)
@@ -75,9 +78,11 @@ def run_analysis(settings: AnalysisSettings, out_dir: Path | None = None) -> dic
             heat_map_png(out_dir / f"heatmap_coupling_{name}.png", strokes, delta_rs, coup.values_percent,
                          f"{name}: coupling error ε [%]", "side difference Δr [mm]")
     mc = analysis.monte_carlo_tolerance(settings.mc_tolerances_mm, settings.mc_tables, settings.mc_spec_deg,
-                                        settings.seed)
+                                        settings.seed, pitch=table.pitch, roll=table.roll, base=table.plant_params(),
+                                        limit_rad=table.angle_limit_rad)
     result["monte_carlo"] = {
-        "method": "δ per side ~ U(-t, t); nominal inverse kinematics; 11x11 target grid over ±5 deg; no load",
+        "method": "δ per side ~ U(-t, t); nominal inverse kinematics; 11x11 target grid over "
+                  f"±{table.angle_limit_deg:g} deg; no load",
         "classes": [c.summary() for c in mc],
     }
     if out_dir is not None:

@@ -11,7 +11,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from ..core.design import uniform_design
-from ..core.geometry import ANGLE_LIMIT_RAD
+from ..core.geometry import PAPER_TABLE, TableSpec
 from ..core.identify import IdentificationData, fit
 from ..cosim.master import FMI_STATUS, FMIError
 from .scenario import Scenario
@@ -33,10 +33,10 @@ def identification_targets_deg(layers, step_deg: float, max_deg: float) -> list[
     return out
 
 
-def design_targets_deg(runs: int) -> tuple[np.ndarray, object]:
-    """Targets (pitch, roll) [deg] of the uniform design U_runs(runs²) over ±5°."""
+def design_targets_deg(runs: int, table: TableSpec = PAPER_TABLE) -> tuple[np.ndarray, object]:
+    """Targets (pitch, roll) [deg] of the uniform design U_runs(runs²) over the table's working range."""
     d = uniform_design(runs, 2)
-    lim = math.degrees(ANGLE_LIMIT_RAD)
+    lim = table.angle_limit_deg
     return d.scaled(-lim, lim), d
 
 
@@ -60,6 +60,7 @@ class RunContext:
                 experiment: str = "") -> TwinSession:
         self.stop.check()
         s = TwinSession(self.ssp, scenario.plant_params(), controller, payload_kg, scenario.run, self.observers,
+                        table=scenario.table,
                         time_offset_s=self.time_s, stop=self.stop, faults=self.faults)
         s.session_index = self.sessions
         self.sessions += 1
@@ -109,7 +110,7 @@ def run_identification(scenario: Scenario, ctx: RunContext, controller: Controll
     exp = scenario.experiment
     targets = identification_targets_deg(exp["layers"], exp["step_deg"], exp["max_deg"])
     controller = controller or Controller("linear")
-    controller.check_targets([(math.radians(p), math.radians(r)) for _, p, r in targets], scenario.plant_params())
+    controller.check_targets([(math.radians(p), math.radians(r)) for _, p, r in targets], scenario.plant_params(), scenario.table)
     payload = scenario.load["payload_kg"] if payload_kg is None else payload_kg
     session = ctx.session(scenario, controller, payload, "identification")
 
@@ -142,10 +143,10 @@ def run_uniform(scenario: Scenario, ctx: RunContext, controllers: dict[str, Cont
                 runs: int) -> tuple[list[dict], object]:
     """Uniform-design validation: each target from U_runs(runs²), back to 0 between moves, per payload and
     controller. Returns one row per move and the design."""
-    points_deg, design = design_targets_deg(runs)
+    points_deg, design = design_targets_deg(runs, scenario.table)
     targets_rad = np.radians(points_deg)
     for c in controllers.values():
-        c.check_targets(targets_rad, scenario.plant_params())
+        c.check_targets(targets_rad, scenario.plant_params(), scenario.table)
     rows = []
     done = ctx.partial.setdefault("validation", [])
     for payload in payloads_kg:
@@ -171,7 +172,7 @@ def run_trajectory(scenario: Scenario, ctx: RunContext) -> list[dict]:
     point has been held for ``hold_s`` (or settled)."""
     controller = Controller.from_section(scenario.controller["mode"], scenario.controller)
     points = scenario.experiment["points"]
-    controller.check_targets([(math.radians(p), math.radians(r)) for _, p, r in points], scenario.plant_params())
+    controller.check_targets([(math.radians(p), math.radians(r)) for _, p, r in points], scenario.plant_params(), scenario.table)
     session = ctx.session(scenario, controller, scenario.load["payload_kg"], "trajectory")
     m = session.master
 
@@ -298,12 +299,13 @@ def run_campaign(scenario: Scenario, ctx: RunContext) -> dict:
     ``twin.core.identify``); the paper's plain M7 fit is reported next to it.
     """
     exp = scenario.experiment
+    geoms = {"pitch": scenario.table.pitch, "roll": scenario.table.roll}
     data, id_poses = run_identification(scenario, ctx, Controller("linear"), payload_kg=0.0)
-    paper = fit(data, scenario.plant["L4_mm"], scenario.plant["L5_mm"], model="plain")
-    plain = fit(data, scenario.plant["L4_mm"], scenario.plant["L5_mm"], model="radius")
+    paper = fit(data, scenario.plant["L4_mm"], scenario.plant["L5_mm"], model="plain", **geoms)
+    plain = fit(data, scenario.plant["L4_mm"], scenario.plant["L5_mm"], model="radius", **geoms)
     extended = None
     if "extended" in exp["controllers"]:
-        extended = fit(data, scenario.plant["L4_mm"], scenario.plant["L5_mm"], model="extended")
+        extended = fit(data, scenario.plant["L4_mm"], scenario.plant["L5_mm"], model="extended", **geoms)
     load_fit, data_loaded = None, None
     if "load_aware" in exp["controllers"]:
         rated = max(exp["payloads_kg"])
@@ -312,7 +314,7 @@ def run_campaign(scenario: Scenario, ctx: RunContext) -> dict:
         data_loaded, _ = run_identification(scenario, ctx, Controller("linear"), payload_kg=rated,
                                             part="identification_rated_load")
         both = _concat(data, data_loaded)
-        load_fit = fit(both, scenario.plant["L4_mm"], scenario.plant["L5_mm"], model="load")
+        load_fit = fit(both, scenario.plant["L4_mm"], scenario.plant["L5_mm"], model="load", **geoms)
     controllers = {name: controller_from_fit(name, plain, extended, load_fit) for name in exp["controllers"]}
     rows, design = run_uniform(scenario, ctx, controllers, exp["payloads_kg"], exp["runs"])
     return {"identification_data": data, "identification_poses": id_poses, "fit": plain, "fit_paper": paper,
@@ -344,17 +346,17 @@ def preflight(scenario: Scenario) -> None:
     run (ValueError). Compensated controllers of a campaign are checked after identification, before validation."""
     kind, e, c = scenario.kind, scenario.experiment, scenario.controller
     given = Controller.from_section(c["mode"], c)
-    plant = scenario.plant_params()
+    plant, table = scenario.plant_params(), scenario.table
     if kind in ("identification", "campaign"):
         t = [(math.radians(p), math.radians(r)) for _, p, r in
              identification_targets_deg(e["layers"], e["step_deg"], e["max_deg"])]
-        (given if kind == "identification" else Controller("linear")).check_targets(t, plant)
+        (given if kind == "identification" else Controller("linear")).check_targets(t, plant, table)
     if kind in ("uniform_design", "campaign"):
-        pts = np.radians(design_targets_deg(e["runs"])[0])
+        pts = np.radians(design_targets_deg(e["runs"], table)[0])
         for name in e["controllers"]:
             if kind == "uniform_design":
-                Controller.from_section(name, c).check_targets(pts, plant)
+                Controller.from_section(name, c).check_targets(pts, plant, table)
             elif name in ("linear", "nominal"):
-                Controller(name).check_targets(pts, plant)
+                Controller(name).check_targets(pts, plant, table)
     if kind == "trajectory":
-        given.check_targets([(math.radians(p), math.radians(r)) for _, p, r in e["points"]], plant)
+        given.check_targets([(math.radians(p), math.radians(r)) for _, p, r in e["points"]], plant, table)

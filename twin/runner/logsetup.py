@@ -85,7 +85,8 @@ def make_logger(run_id: str, run_dir: Path, paths: dict, scenario) -> McapLogger
                                                                      "application/zip")
                  for name, p in paths.items()}
     artifacts["scenario.toml"] = ((scenario.text or "").encode(), "application/toml")
-    meta = {"run_id": run_id, "scenario": scenario.name, "kind": scenario.kind, "git_commit": git_commit(),
+    meta = {"run_id": run_id, "scenario": scenario.name, "kind": scenario.kind, "table": scenario.table.name,
+            "git_commit": git_commit(),
             "seed": scenario.run["seed"], "python": platform.python_version(),
             **{f"version.{k}": v for k, v in package_versions().items()}, **RULES}
 

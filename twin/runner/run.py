@@ -217,8 +217,9 @@ def _dispatch(scenario: Scenario, ctx: RunContext, run_dir: Path, analysis: bool
         write_identification_csv(run_dir / "identification.csv", data)
         from .identification import fit_summary
 
-        res = fit(data, plant.L4_mm, plant.L5_mm, model="radius")
-        paper = fit(data, plant.L4_mm, plant.L5_mm, model="plain")
+        geoms = {"pitch": scenario.table.pitch, "roll": scenario.table.roll}
+        res = fit(data, plant.L4_mm, plant.L5_mm, model="radius", **geoms)
+        paper = fit(data, plant.L4_mm, plant.L5_mm, model="plain", **geoms)
         summary = {"kind": kind, "identified": fit_summary(res), "identified_paper_model": fit_summary(paper),
                    "truth": _truth(plant)}
         write_atomic(run_dir / "report.json", json.dumps(summary, indent=2))
@@ -252,7 +253,8 @@ def _dispatch(scenario: Scenario, ctx: RunContext, run_dir: Path, analysis: bool
         ctx.phase = "analysis"               # the simulation is over: a stop now interrupts at once
         try:
             ctx.stop.check()
-            an = run_analysis(AnalysisSettings(mc_tables=500, seed=scenario.run["seed"]), run_dir / "analysis")
+            an = run_analysis(AnalysisSettings(mc_tables=500, seed=scenario.run["seed"]), run_dir / "analysis",
+                              scenario.table)
         except (KeyboardInterrupt, Exception) as exc:
             # the stop raises KeyboardInterrupt wherever the analysis is; inside an extension module's import
             # that surfaces as that import's error (e.g. "ImportError: initialization failed"): a stop, too

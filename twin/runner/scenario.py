@@ -8,6 +8,7 @@ README "Reliability" → "Limits" is generated from ``LIMITS`` (``limits_markdow
 """
 from __future__ import annotations
 
+import contextvars
 import copy
 import math
 import re
@@ -15,11 +16,14 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..core.geometry import ANGLE_LIMIT_RAD, G_M_PER_S2, PlantParams
+from ..core.geometry import ANGLE_LIMIT_RAD, G_M_PER_S2, PAPER_TABLE, PlantParams, TableSpec
 
 KINDS = ("identification", "uniform_design", "trajectory", "campaign")
 CONTROLLERS = {"linear": 0, "nominal": 1, "compensated": 2, "extended": 3, "load_aware": 4}
 ANGLE_LIMIT_DEG = math.degrees(ANGLE_LIMIT_RAD)
+#: The table a scenario is being checked against (its working range and rated payload bound the angles and
+#: payloads; ``LIMITS`` gives the default table's bounds).
+_TABLE = contextvars.ContextVar("scenario_table", default=PAPER_TABLE)
 
 
 #: FMU Integer parameters are 32-bit signed (FMI 2.0 fmi2Integer): seeds are 0 … 2^31 − 1.
@@ -174,7 +178,19 @@ def _non_negative(v):
 
 
 def _angle(v):
-    return None if abs(v) <= ANGLE_LIMIT_DEG + 1e-9 else f"{show(v)} deg is beyond the ±{ANGLE_LIMIT_DEG:g} deg working range"
+    lim = _TABLE.get().angle_limit_deg
+    return None if abs(v) <= lim + 1e-9 else f"{show(v)} deg is beyond the ±{lim:g} deg working range"
+
+
+def table_limit(name: str) -> Limit | None:
+    """The bound of a scenario key that follows the table (angles: its working range; payloads: twice its rated
+    payload), or None; for the default table these are the ``LIMITS`` entries."""
+    t = _TABLE.get()
+    if name == "experiment.max_deg":
+        return Limit(0.0, t.angle_limit_deg, "deg", "working range", lo_open=True)
+    if name in ("load.payload_kg", "experiment.payloads_kg"):
+        return Limit(0.0, 2.0 * t.rated_payload_kg, "kg", "2x the rated payload")
+    return None
 
 
 def _controller(v):
@@ -239,6 +255,7 @@ SCHEMA = {
                       "scenario name (run ids start with it)"),
         "kind": Field((str,), None, lambda v: None if v in KINDS else f"unknown kind {show(v)}; one of {', '.join(KINDS)}"),
         "description": Field((str,), ""),
+        "table": Field((str,), None, None, "table description file, relative to the scenario file"),
     },
     "run": {
         "step_s": Field(NUM, 0.001, lambda v: None if 1e-5 <= v <= 0.01 else "must be within [1e-5, 0.01] s"),
@@ -305,6 +322,7 @@ class Scenario:
     source: str = "<defaults>"
     text: str = ""
     overrides: list = field(default_factory=list)
+    table: TableSpec = PAPER_TABLE
 
     def plant_params(self) -> PlantParams:
         return PlantParams(**self.plant)
@@ -312,7 +330,7 @@ class Scenario:
     def as_dict(self) -> dict:
         d = {"name": self.name, "kind": self.kind, "description": self.description,
              "run": self.run, "plant": self.plant, "controller": self.controller, "load": self.load,
-             "experiment": self.experiment, "overrides": self.overrides}
+             "experiment": self.experiment, "overrides": self.overrides, "table": self.table.as_dict()}
         if self.faults:
             d["faults"] = self.faults
         return d
@@ -376,7 +394,7 @@ def _check_value(source, text, section, key, value, spec: Field, line=None, name
         fail(f"must be finite, got {value!r}")
     if isinstance(value, str) and len(value) > MAX_STRING_CHARS:
         fail(f"at most {MAX_STRING_CHARS} characters, got {len(value)}")
-    limit = LIMITS.get(f"{section}.{key}")
+    limit = table_limit(f"{section}.{key}") or LIMITS.get(f"{section}.{key}")
     if isinstance(value, list):
         count = LIMITS.get(f"{section}.{key} count")
         if count is not None and (msg := count.problem(len(value))):
@@ -403,8 +421,12 @@ def _check_value(source, text, section, key, value, spec: Field, line=None, name
     return value
 
 
-def parse_scenario(text: str, source: str = "<string>", overrides: list[str] | None = None) -> Scenario:
-    """Parse and validate scenario TOML text; apply ``--set section.key=value`` overrides."""
+def parse_scenario(text: str, source: str = "<string>", overrides: list[str] | None = None,
+                   table: TableSpec | None = None) -> Scenario:
+    """Parse and validate scenario TOML text; apply ``--set section.key=value`` overrides. The table is ``table``
+    (``--table``) if given, else the file's top-level ``table = "FILE"`` (relative to the scenario file), else the
+    default table; its working range and rated payload bound the scenario's angles and payloads, and its machine
+    parts are the plant's defaults."""
     if len(text) > MAX_FILE_BYTES:
         raise ScenarioError(source, "", None, f"{len(text)} characters; a scenario is at most {MAX_FILE_BYTES} bytes")
     try:
@@ -437,6 +459,36 @@ def parse_scenario(text: str, source: str = "<string>", overrides: list[str] | N
     for key in ("name", "kind"):
         if key not in data:
             raise ScenarioError(source, key, None, "missing value (required)")
+    if table is None:
+        table = _scenario_table(source, text, data.get("table"))
+    token = _TABLE.set(table)
+    try:
+        return _parse_checked(data, faults, text, source, overrides, table)
+    finally:
+        _TABLE.reset(token)
+
+
+def _scenario_table(source: str, text: str, name) -> TableSpec:
+    """The table a scenario names (``table = "FILE"``, relative to the scenario file), or the default table."""
+    from .table_file import default_table, load_table
+
+    if name is None:
+        return default_table()
+    where = (source, "table", _line_of(text, "", "table"))
+    if not isinstance(name, str) or not name or len(name) > MAX_STRING_CHARS:
+        raise ScenarioError(*where, f"must be the path of a table file, got {show(name)}")
+    path = Path(name)
+    if not path.is_absolute() and not source.startswith("<"):
+        path = Path(source).resolve().parent / path
+    try:
+        if not path.is_file():
+            raise ScenarioError(*where, f"{name}: no such table file ({path})")
+    except OSError as exc:
+        raise ScenarioError(*where, f"{show(name)}: cannot read: {exc.strerror or exc}") from None
+    return load_table(path)
+
+
+def _parse_checked(data, faults, text, source, overrides, table) -> Scenario:
     out = {"": {}}
     for section, fields_ in SCHEMA.items():
         given = data if section == "" else data.get(section, {})
@@ -468,13 +520,16 @@ def parse_scenario(text: str, source: str = "<string>", overrides: list[str] | N
         out[section][key] = _check_value("--set", "", section, key, value, fields_[key], line=0)
         applied.append(f"{section}.{key}={value!r}")
         overridden.add(f"{section}.{key}")
-    # defaults
+    # defaults (the plant's machine parts and the campaign's rated payload from the table)
+    table_defaults = {"plant": table.plant_defaults(),
+                      "experiment": {"payloads_kg": [0.0, float(table.rated_payload_kg)]}}
     for section, fields_ in SCHEMA.items():
         for key, spec in fields_.items():
             if section == "experiment" and key not in EXPERIMENT_KEYS[kind]:
                 continue
             if key not in out[section]:
-                out[section][key] = copy.deepcopy(spec.default)
+                default = table_defaults.get(section, {}).get(key, spec.default)
+                out[section][key] = copy.deepcopy(default)
     checked_faults = []
     for k, entry in enumerate(faults):
         item = {}
@@ -514,7 +569,7 @@ def parse_scenario(text: str, source: str = "<string>", overrides: list[str] | N
     except ValueError as exc:
         raise ScenarioError(source, "plant", _line_of(text, "plant", None), str(exc)) from None
     return Scenario(out[""]["name"], kind, out[""].get("description", ""), out["run"], out["plant"],
-                    out["controller"], out["load"], out["experiment"], checked_faults, source, text, applied)
+                    out["controller"], out["load"], out["experiment"], checked_faults, source, text, applied, table)
 
 
 def _deep_line(text: str, depth_limit: int = 100) -> int | None:
@@ -628,7 +683,7 @@ def _parse_override(item: str):
     return parts[0], parts[1], value
 
 
-def load_scenario(path, overrides: list[str] | None = None) -> Scenario:
+def load_scenario(path, overrides: list[str] | None = None, table: TableSpec | None = None) -> Scenario:
     path = Path(path)
     try:
         if path.is_file() and path.stat().st_size > MAX_FILE_BYTES:
@@ -641,4 +696,4 @@ def load_scenario(path, overrides: list[str] | None = None) -> Scenario:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
         raise ScenarioError(str(path), "", None, f"not UTF-8 text: {exc}") from None
-    return parse_scenario(text, str(path), overrides)
+    return parse_scenario(text, str(path), overrides, table)
