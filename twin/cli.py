@@ -28,6 +28,26 @@ def _json_default(o):
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
+def _table(args):
+    """The table of ``--table FILE`` (exit 2 naming FILE:LINE: key on a bad file), or None when not given."""
+    path = getattr(args, "table", None)
+    if path is None:
+        return None
+    from .runner.scenario import ScenarioError
+    from .runner.table_file import load_table
+
+    try:
+        return load_table(Path(path))
+    except ScenarioError as exc:
+        raise BadInput(str(exc)) from None
+
+
+def _table_or_default(args):
+    from .runner.table_file import default_table
+
+    return _table(args) or default_table()
+
+
 def cmd_analyze(args) -> int:
     from .runner.analyze import AnalysisSettings, run_analysis
 
@@ -36,8 +56,9 @@ def cmd_analyze(args) -> int:
                                     mc_tables=args.mc_tables, seed=args.seed)
     except ValueError as exc:
         raise BadInput(str(exc)) from None
+    table = _table_or_default(args)
     out = Path(args.out)
-    result = run_analysis(settings, out)
+    result = run_analysis(settings, out, table)
     if args.json:
         _print_json(result)
     else:
@@ -64,10 +85,13 @@ def cmd_analyze(args) -> int:
 def cmd_identify(args) -> int:
     from .runner.identification import human_text, run_identify
 
-    data = _load_identification(Path(args.data))
+    table = _table(args)
+    data, table = _load_identification(Path(args.data), table)
+    L4 = table.pitch.L_mm if args.L4 is None else args.L4
+    L5 = table.roll.L_mm if args.L5 is None else args.L5
     try:
-        result = run_identify(data, args.L4, args.L5, args.extended, Path(args.out) if args.out else None,
-                              mean_radius=args.mean_radius, load=args.load)
+        result = run_identify(data, L4, L5, args.extended, Path(args.out) if args.out else None,
+                              mean_radius=args.mean_radius, load=args.load, table=table)
     except ValueError as exc:
         raise BadInput(f"{args.data}: {exc}") from None
     if args.json:
@@ -79,8 +103,11 @@ def cmd_identify(args) -> int:
     return EXIT_OK
 
 
-def _load_identification(path: Path):
+def _load_identification(path: Path, table=None):
+    """(rows, table): a CSV's rows checked against ``table`` (default: the default table), or a run's log's rows
+    with the log's own table (``table``, when given, must be the same)."""
     from .runner.data import DataError, load_identification_csv
+    from .runner.table_file import default_table
 
     try:
         exists = path.exists()
@@ -89,14 +116,19 @@ def _load_identification(path: Path):
     if not exists:
         raise BadInput(f"{path}: no such file")
     if path.suffix == ".mcap":
-        from .runner.logdata import identification_from_mcap
+        from .runner.logdata import identification_from_mcap, load_log
+        from .runner.table_file import same_table_or_error, table_from_parameters
 
         try:
-            return identification_from_mcap(path)
+            logged = table_from_parameters(load_log(path).metadata.get("parameters", {}))
+            if table is not None:
+                same_table_or_error(table, logged, f"the run in {path}")
+            return identification_from_mcap(path), logged
         except ValueError as exc:
             raise BadInput(str(exc)) from None
+    table = table or default_table()
     try:
-        return load_identification_csv(path)
+        return load_identification_csv(path, table), table
     except DataError as exc:
         raise BadInput(str(exc)) from None
     except ValueError as exc:
@@ -152,7 +184,7 @@ def cmd_fmu_build(args) -> int:
 
     notes: list[str] = []
     try:
-        paths = build_all(Path(args.out), notes)
+        paths = build_all(Path(args.out), notes, _table(args))
     except OSError as exc:
         print(f"twin: error: {_write_error(exc, args.out)}", file=sys.stderr)
         return EXIT_FAIL
@@ -169,12 +201,12 @@ def cmd_fmu_build(args) -> int:
 DEFAULT_CAMPAIGN = Path(__file__).resolve().parent / "scenarios" / "campaign.toml"
 
 
-def _load_scenario(path, overrides):
+def _load_scenario(path, overrides, table=None):
     from .runner.campaign import preflight
     from .runner.scenario import ScenarioError, load_scenario
 
     try:
-        scenario = load_scenario(path, overrides)
+        scenario = load_scenario(path, overrides, table)
         preflight(scenario)
     except ScenarioError as exc:
         raise BadInput(str(exc)) from None
@@ -207,11 +239,11 @@ def _execute(args, scenario) -> int:
 
 
 def cmd_run(args) -> int:
-    return _execute(args, _load_scenario(Path(args.scenario), args.set))
+    return _execute(args, _load_scenario(Path(args.scenario), args.set, _table(args)))
 
 
 def cmd_campaign(args) -> int:
-    scenario = _load_scenario(Path(args.scenario) if args.scenario else DEFAULT_CAMPAIGN, args.set)
+    scenario = _load_scenario(Path(args.scenario) if args.scenario else DEFAULT_CAMPAIGN, args.set, _table(args))
     if scenario.kind != "campaign":
         raise BadInput(f"{args.scenario}: kind is {scenario.kind!r}; twin campaign runs kind 'campaign' "
                        f"(use twin run for the others)")
@@ -335,7 +367,7 @@ def cmd_sweep(args) -> int:
     if args.workers is not None and not 1 <= args.workers <= 256:
         raise BadInput("--workers must be 1 … 256 (local worker processes)")
     try:
-        sweep = load_sweep(Path(args.sweep) if args.sweep else DEFAULT_SWEEP, args.samples)
+        sweep = load_sweep(Path(args.sweep) if args.sweep else DEFAULT_SWEEP, args.samples, args.table)
     except ScenarioError as exc:
         raise BadInput(str(exc)) from None
     summary = run_sweep(sweep, Path(args.out), args.workers, args.scheduler,
@@ -395,9 +427,10 @@ def _table_model(args):
 
     if args.identified and (args.delta_r4 is not None or args.delta_r5 is not None):
         raise BadInput("give --identified or --delta-r4/--delta-r5, not both")
+    table = _table_or_default(args)
     if args.identified:
         try:
-            return TableModel.from_identification(Path(args.identified))
+            return TableModel.from_identification(Path(args.identified), table)
         except IdentifiedError as exc:
             raise BadInput(str(exc)) from None
     import math
@@ -408,7 +441,7 @@ def _table_model(args):
         if v is not None and not (math.isfinite(v) and abs(v) <= 5.0):
             raise BadInput(f"--{key.replace('_', '-')}: {v!r} must be a finite side difference within ±5 mm")
         values[f"{key}_mm"] = float(v or 0.0)
-    return TableModel(**values)
+    return TableModel.given(table, **values)
 
 
 def cmd_commands(args) -> int:
@@ -436,7 +469,7 @@ def cmd_commands(args) -> int:
         from .runner.campaign import design_targets_deg
 
         try:
-            targets = design_targets_deg(args.design)[0]
+            targets = design_targets_deg(args.design, model.table)[0]
         except ValueError as exc:
             raise BadInput(f"--design: {exc}") from None
     else:
@@ -515,13 +548,14 @@ def cmd_shadow(args) -> int:
     args.delta_r4 = args.delta_r5 = None
     model = _table_model(args)
     try:
-        rec = read_record(Path(args.record))
+        rec = read_record(Path(args.record), model.table)
     except DataError as exc:
         raise BadInput(str(exc)) from None
     from .runner.twin_system import ensure_fmus
 
     out = None if args.no_log else Path(args.out or Path("logs") / "shadow" / Path(args.record).stem)
     result = run_shadow(rec, model, settings, out, ensure_fmus()["SwingTable"], reference_given=bool(args.identified))
+    result.setdefault("table", model.table.name)
     if args.json:
         _print_json(result)
     else:
@@ -547,6 +581,7 @@ def _add_twin_beside_table_parsers(sub) -> None:
     c.add_argument("--payload", type=float, default=0.0, metavar="KG", help="payload for load_aware (default 0)")
     c.add_argument("--csv", metavar="OUT", help="write the set points as CSV here")
     c.add_argument("--json", action="store_true")
+    c.add_argument("--table", metavar="FILE", help="table description file (default tables/paper.toml)")
     c.set_defaults(func=cmd_commands)
 
     v = sub.add_parser("validate", help="the campaign's validation report from a real table's measured poses")
@@ -573,6 +608,7 @@ def _add_twin_beside_table_parsers(sub) -> None:
     s.add_argument("--export-record", nargs=2, metavar=("LOG.mcap", "OUT"),
                    help="export a twin run's log as a record (OUT .csv or .mcap) and exit")
     s.add_argument("--rate", type=float, default=None, metavar="HZ", help="with --export-record: decimate to HZ")
+    s.add_argument("--table", metavar="FILE", help="table description file (default tables/paper.toml)")
     s.set_defaults(func=cmd_shadow)
 # -- end of issue 16 block -------------------------------------------------------------------------------------
 
@@ -590,6 +626,7 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--bound", type=_bounded("analyze --bound"), default=0.26, help="|E| bound for the tolerance design [%%]")
     a.add_argument("--mc-tables", type=_bounded("analyze --mc-tables", int), default=2000, help="Monte Carlo tables per tolerance class")
     a.add_argument("--seed", type=_bounded("analyze --seed", int), default=0)
+    a.add_argument("--table", metavar="FILE", help="table description file (default tables/paper.toml)")
     a.set_defaults(func=cmd_analyze)
 
     i = sub.add_parser("identify", help="fit Δr4, Δr5 from identification data (CSV or a run's MCAP log)")
@@ -601,8 +638,12 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--load", action="store_true",
                    help="also fit the support compliance (needs a payload_kg column with two or more payloads)")
     i.add_argument("--out", default=None, help="write identification.json, the model and residual plots here")
-    i.add_argument("--L4", type=_bounded("identify --L4"), default=PITCH.L_mm, help="pitch groove spacing [mm]")
-    i.add_argument("--L5", type=_bounded("identify --L5"), default=ROLL.L_mm, help="roll groove spacing [mm]")
+    i.add_argument("--L4", type=_bounded("identify --L4"), default=None,
+                   help=f"pitch groove spacing [mm] (default the table's L_mm, {PITCH.L_mm:g} for the paper's)")
+    i.add_argument("--L5", type=_bounded("identify --L5"), default=None,
+                   help=f"roll groove spacing [mm] (default the table's L_mm, {ROLL.L_mm:g} for the paper's)")
+    i.add_argument("--table", metavar="FILE", help="table description file (default tables/paper.toml; for a "
+                                                   "run's .mcap the log's own table)")
     i.set_defaults(func=cmd_identify)
 
     d = sub.add_parser("design", help="uniform design U_N(N^K) by good lattice points")
@@ -624,6 +665,8 @@ def build_parser() -> argparse.ArgumentParser:
         r.add_argument("--json", action="store_true", help="print one JSON object with the results")
         r.add_argument("--progress", action="store_true", help="show the progress bar even when not on a terminal")
         r.add_argument("--no-log", action="store_true", help="do not write the MCAP log (for quick experiments)")
+        r.add_argument("--table", metavar="FILE",
+                       help="table description file (default: the scenario's table = \"FILE\", else tables/paper.toml)")
         r.set_defaults(func=cmd_run if name == "run" else cmd_campaign)
 
     v = sub.add_parser("verify", help="audit an MCAP log: CRCs, summary, counts, sequence, hashes, manifest")
@@ -655,6 +698,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--scheduler", default=None, help="address of an existing Dask scheduler (tcp://host:8786)")
     sw.add_argument("--out", default="logs", help="output root (default logs)")
     sw.add_argument("--json", action="store_true")
+    sw.add_argument("--table", metavar="FILE", help="run every campaign on this table (default: the base scenario's)")
     sw.set_defaults(func=cmd_sweep)
 
     b = sub.add_parser("bench", help="side-by-side benchmarks (SPEC §11); prints ratios measured in this run")
@@ -667,6 +711,7 @@ def build_parser() -> argparse.ArgumentParser:
     fb = fsub.add_parser("build", help="build SwingTable.fmu, Compensator.fmu, HydraulicCylinder.fmu and HLTST.ssp")
     fb.add_argument("--out", default="build/fmu", help="output folder (default build/fmu)")
     fb.add_argument("--json", action="store_true")
+    fb.add_argument("--table", metavar="FILE", help="HLTST.ssp's parameter set for this table (default tables/paper.toml)")
     fb.set_defaults(func=cmd_fmu_build)
     _add_twin_beside_table_parsers(sub)   # issue 16
     return p

@@ -198,13 +198,17 @@ def recompute(log, scenario: dict) -> tuple[dict, dict]:
     """Tables rebuilt from the raw signals (keys as in report.json) and consistency checks (max deviations)."""
     kind, exp, run = scenario["kind"], scenario["experiment"], scenario["run"]
     L4, L5 = float(scenario["plant"]["L4_mm"]), float(scenario["plant"]["L5_mm"])
+    from .table_file import table_from_parameters
+
+    table = table_from_parameters({f"table.{k}": json.dumps(v) for k, v in (scenario.get("table") or {}).items()})
+    geoms = {"pitch": table.pitch, "roll": table.roll}   # the log's own table (older logs: the paper's)
     sessions = segment_moves(log, run, moves=kind != "trajectory")
     checks: dict = {}
     tables: dict = {}
     if kind == "identification":
         data = _identification(sessions[0], exp, "identification", checks)
-        tables["identified"] = fit_summary(fit(data, L4, L5, model="radius"))
-        tables["identified_paper_model"] = fit_summary(fit(data, L4, L5, model="plain"))
+        tables["identified"] = fit_summary(fit(data, L4, L5, model="radius", **geoms))
+        tables["identified_paper_model"] = fit_summary(fit(data, L4, L5, model="plain", **geoms))
     elif kind == "uniform_design":
         rows = _validation_rows(sessions, exp, checks)
         metrics = validation_metrics(rows)
@@ -219,13 +223,13 @@ def recompute(log, scenario: dict) -> tuple[dict, dict]:
         from .report import design_table, load_sensitivity
 
         data = _identification(sessions[0], exp, "identification", checks)
-        plain = fit(data, L4, L5, model="radius")
-        paper = fit(data, L4, L5, model="plain")
+        plain = fit(data, L4, L5, model="radius", **geoms)
+        paper = fit(data, L4, L5, model="plain", **geoms)
         tables["identified"] = {"delta_r4_mm": float(plain.beta[0]), "delta_r5_mm": float(plain.beta[1]),
                                 "std_err_mm": plain.std_err.tolist(), "ci95_mm": plain.ci95().tolist(),
                                 "fit": fit_summary(plain)}
         tables["identified_paper_model"] = fit_summary(paper)
-        extended = fit(data, L4, L5, model="extended") if "extended" in exp["controllers"] else None
+        extended = fit(data, L4, L5, model="extended", **geoms) if "extended" in exp["controllers"] else None
         if extended is not None:
             tables["identified_extended"] = fit_summary(extended)
         val = sessions[1:]
@@ -235,7 +239,7 @@ def recompute(log, scenario: dict) -> tuple[dict, dict]:
             both = IdentificationData(*(np.concatenate([getattr(data, k), getattr(loaded, k)]) for k in
                                         ("layer", "target_pitch_rad", "target_roll_rad", "actual_pitch_rad",
                                          "actual_roll_rad", "stroke_mm", "payload_kg")))
-            load_fit = fit(both, L4, L5, model="load")
+            load_fit = fit(both, L4, L5, model="load", **geoms)
             tables["identified_load_model"] = fit_summary(load_fit)
             val = sessions[2:]
         rows = _validation_rows(val, exp, checks)

@@ -3,8 +3,8 @@
 For each target (pitch, roll) [deg]: the Compensator's command for the chosen mode (the same core functions the
 Compensator FMU calls, ``Controller.commands_mm``; both cylinders of a layer get the layer's command), the pose
 the identified model predicts for those lengths (``twin.core.plant.pose_rad`` on the table the model
-describes), and the range checks: a target beyond ±5° or a command beyond the cylinders' end stops is refused
-with the reason and gets no set points.
+describes), and the range checks: a target beyond the table's working range or a command beyond its cylinders'
+end stops is refused with the reason and gets no set points. The table is the model's (``TableModel.table``).
 """
 from __future__ import annotations
 
@@ -12,7 +12,6 @@ import math
 
 import numpy as np
 
-from ..core.geometry import ANGLE_LIMIT_RAD, LAYERS
 from ..core.kinematics import check_stroke_range
 from ..core.plant import pose_rad
 from .identified import TableModel
@@ -26,25 +25,27 @@ def command_rows(targets_deg, model: TableModel, mode: str, payload_kg: float = 
     """One dict per target with the columns of ``COLUMNS`` (set points and prediction None when refused)."""
     plant = model.plant_params()
     controller = model.controller(mode)
+    table = model.table
     rows = []
     for i, (p_deg, r_deg) in enumerate(np.asarray(targets_deg, dtype=float).reshape(-1, 2), start=1):
         row = {"target": i, "target_pitch_deg": float(p_deg), "target_roll_deg": float(r_deg)}
         reason = None
         for axis, v in (("pitch", p_deg), ("roll", r_deg)):
-            if not abs(math.radians(v)) <= ANGLE_LIMIT_RAD + 1e-12:
-                reason = f"{axis} target {v:+.4f} deg is beyond ±{math.degrees(ANGLE_LIMIT_RAD):g} deg"
+            if not abs(math.radians(v)) <= table.angle_limit_rad + 1e-12:
+                reason = f"{axis} target {v:+.4f} deg is beyond ±{table.angle_limit_deg:g} deg"
                 break
         s4 = s5 = None
         if reason is None:
-            s4, s5 = controller.commands_mm(math.radians(p_deg), math.radians(r_deg), plant, payload_kg)
+            s4, s5 = controller.commands_mm(math.radians(p_deg), math.radians(r_deg), plant, payload_kg, table)
             for s, layer in ((s4, "pitch"), (s5, "roll")):
                 try:
-                    check_stroke_range(float(s), LAYERS[layer], f"{mode} command")
+                    check_stroke_range(float(s), table.layers[layer], f"{mode} command")
                 except ValueError as exc:
                     reason = str(exc)
                     break
         if reason is None:
-            pitch, roll = pose_rad(float(s4), float(s4), float(s5), float(s5), plant, float(payload_kg))
+            pitch, roll = pose_rad(float(s4), float(s4), float(s5), float(s5), plant, float(payload_kg),
+                                   table.pitch, table.roll)
             row.update(dict(zip(SETPOINT_COLUMNS, (float(s4), float(s4), float(s5), float(s5)))))
             row.update(predicted_pitch_deg=math.degrees(pitch), predicted_roll_deg=math.degrees(roll),
                        status="ok", reason="")

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.geometry import ANGLE_LIMIT_RAD, END_STOP_MARGIN_MM, LAYERS
+from ..core.geometry import ANGLE_LIMIT_RAD, END_STOP_MARGIN_MM, LAYERS, PAPER_TABLE, TableSpec
 from ..core.identify import LAYER_CODES, IdentificationData
 
 COLUMNS = ("layer", "step", "target_pitch_rad", "target_roll_rad", "actual_pitch_rad", "actual_roll_rad",
@@ -46,25 +46,29 @@ class DataError(ValueError):
     """Bad input data; the message names file, row and column."""
 
 
-def _row_problem(layer: str, column: str, v: float) -> str | None:
-    """Why a value cannot come from the mechanism (None when it can)."""
+def _row_problem(layer: str, column: str, v: float, table: TableSpec = PAPER_TABLE) -> str | None:
+    """Why a value cannot come from the mechanism of ``table`` (None when it can): a stroke beyond the layer's end
+    stops, an angle beyond the working range by more than ROW_ANGLE_MARGIN_DEG, a payload beyond twice the rated
+    one (at least MAX_PAYLOAD_KG)."""
     if column == "stroke_mm":
-        g = LAYERS[layer]
-        lo, hi = g.s_min_mm - END_STOP_MARGIN_MM, g.s_max_mm + END_STOP_MARGIN_MM
+        g = table.layers[layer]
+        lo, hi = g.end_stop_min_mm, g.end_stop_max_mm
         if not lo <= v <= hi:
             return f"{v:g} mm is outside the {layer} cylinder's range [{lo:g}, {hi:g}] mm"
     elif column == "payload_kg":
-        if not 0.0 <= v <= MAX_PAYLOAD_KG:
-            return f"{v:g} kg is outside [0, {MAX_PAYLOAD_KG:g}] kg"
+        top = max(MAX_PAYLOAD_KG, 2.0 * table.rated_payload_kg)
+        if not 0.0 <= v <= top:
+            return f"{v:g} kg is outside [0, {top:g}] kg"
     else:
-        a = ANGLE_LIMIT_RAD + math.radians(ROW_ANGLE_MARGIN_DEG)
+        a = table.angle_limit_rad + math.radians(ROW_ANGLE_MARGIN_DEG)
         if abs(v) > a:
-            return (f"{v:g} rad ({math.degrees(v):.4g} deg) is beyond the working range ±5 deg "
+            return (f"{v:g} rad ({math.degrees(v):.4g} deg) is beyond the working range ±{table.angle_limit_deg:g} deg "
                     f"(+ {ROW_ANGLE_MARGIN_DEG:g} deg margin)")
     return None
 
 
-def load_identification_csv(path) -> IdentificationData:
+def load_identification_csv(path, table: TableSpec = PAPER_TABLE) -> IdentificationData:
+    """Identification rows of a CSV; every value checked against ``table`` (``_row_problem``)."""
     path = Path(path)
     try:
         size = path.stat().st_size
@@ -115,7 +119,7 @@ def load_identification_csv(path) -> IdentificationData:
                 raise DataError(f"{path}: row {rowno}, column {c}: {_short(cell)} is not a number") from None
             if not math.isfinite(v):
                 raise DataError(f"{path}: row {rowno}, column {c}: {_short(cell)} is not a finite number")
-            if (msg := _row_problem(layer, c, v)):
+            if (msg := _row_problem(layer, c, v, table)):
                 raise DataError(f"{path}: row {rowno}, column {c}: {msg} (not a pose of the table)")
             values[c].append(v)
     if not values["layer"]:

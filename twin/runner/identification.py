@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from ..log.atomic import write_atomic
+from ..core.geometry import PAPER_TABLE, TableSpec
 from ..core.identify import FitResult, IdentificationData, compensated_model_text, fit
 from .figures import residual_png
 
@@ -65,13 +66,17 @@ def check_plausible(res: FitResult) -> None:
 
 
 def run_identify(data: IdentificationData, L4_mm: float, L5_mm: float, extended: bool,
-                 out_dir: Path | None = None, mean_radius: bool = False, load: bool = False) -> dict:
-    """Fit the plain model (and the extended / mean-radius / load ones when asked); write JSON, model text, plots.
+                 out_dir: Path | None = None, mean_radius: bool = False, load: bool = False,
+                 table: TableSpec = PAPER_TABLE) -> dict:
+    """Fit the plain model (and the extended / mean-radius / load ones when asked) on ``table``'s geometry; write
+    JSON (with the table's description under "table": ``commands``/``shadow --identified`` check it), model text,
+    plots.
 
     Rows at several payloads fit one model only with ``load``; otherwise the rows at the smallest payload are
     used (the others would bias a model without compliance), and the result says so.
     """
     all_data = data
+    geoms = {"pitch": table.pitch, "roll": table.roll}
     note = None
     if np.ptp(data.payload_kg) > 0 and not load:
         keep = data.payload_kg == data.payload_kg.min()
@@ -79,14 +84,15 @@ def run_identify(data: IdentificationData, L4_mm: float, L5_mm: float, extended:
                 f"{data.payload_kg.min():g} kg (use --load to fit all with the support compliance)")
         data = IdentificationData(*(getattr(data, k)[keep] for k in ("layer", "target_pitch_rad", "target_roll_rad",
                                     "actual_pitch_rad", "actual_roll_rad", "stroke_mm", "payload_kg")))
-    plain = fit(data, L4_mm, L5_mm, model="plain")
+    plain = fit(data, L4_mm, L5_mm, model="plain", **geoms)
     check_plausible(plain)
     result = fit_summary(plain)
-    result["compensated_model"] = compensated_model_text(plain.beta, L4_mm, L5_mm)
+    result["compensated_model"] = compensated_model_text(plain.beta, L4_mm, L5_mm, **geoms)
     result["L_mm"] = {"L4": L4_mm, "L5": L5_mm}
+    result["table"] = table.as_dict()
     fits = [plain]
     if extended:
-        ext = fit(data, L4_mm, L5_mm, model="extended")
+        ext = fit(data, L4_mm, L5_mm, model="extended", **geoms)
         check_plausible(ext)
         fits.append(ext)
         result["extended"] = fit_summary(ext)
@@ -98,7 +104,7 @@ def run_identify(data: IdentificationData, L4_mm: float, L5_mm: float, extended:
                      "A large condition number means Δr and the offsets trade off against each other."),
         }
     if mean_radius:
-        rad = fit(data, L4_mm, L5_mm, model="radius")
+        rad = fit(data, L4_mm, L5_mm, model="radius", **geoms)
         check_plausible(rad)
         fits.append(rad)
         result["mean_radius"] = fit_summary(rad)
@@ -106,7 +112,7 @@ def run_identify(data: IdentificationData, L4_mm: float, L5_mm: float, extended:
     if note:
         result["note"] = note
     if load:
-        lf = fit(all_data, L4_mm, L5_mm, model="load")
+        lf = fit(all_data, L4_mm, L5_mm, model="load", **geoms)
         check_plausible(lf)
         fits.append(lf)
         result["load"] = fit_summary(lf)

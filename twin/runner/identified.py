@@ -12,7 +12,7 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..core.geometry import G_M_PER_S2, PITCH, ROLL, PlantParams
+from ..core.geometry import G_M_PER_S2, PAPER_TABLE, PITCH, ROLL, PlantParams, TableSpec
 from .twin_system import Controller
 
 
@@ -30,7 +30,7 @@ class TableModel:
     models the layers' mean contour errors δ̄4, δ̄5 [mm] and the support compliance c [mm/kg]; groove spacings.
 
     ``model`` is the identification model the numbers come from ("plain", "radius", "load", or "given" for
-    values typed on the command line).
+    values typed on the command line); ``table`` the table it describes (its geometry, end stops, working range).
     """
 
     delta_r4_mm: float = 0.0
@@ -45,9 +45,17 @@ class TableModel:
     L5_mm: float = ROLL.L_mm
     source: str = ""
     extra: dict = field(default_factory=dict)
+    table: TableSpec = PAPER_TABLE
 
     @classmethod
-    def from_identification(cls, path: Path) -> "TableModel":
+    def given(cls, table: TableSpec = PAPER_TABLE, **values) -> "TableModel":
+        """Values typed on the command line, for ``table`` (groove spacings from it)."""
+        return cls(**values, L4_mm=table.pitch.L_mm, L5_mm=table.roll.L_mm, table=table)
+
+    @classmethod
+    def from_identification(cls, path: Path, table: TableSpec = PAPER_TABLE) -> "TableModel":
+        """The fit in ``path``; IdentifiedError when it was made for another table than ``table`` (a file without a
+        "table" entry was made for the paper's table)."""
         path = Path(path)
         try:
             doc = json.loads(path.read_text(encoding="utf-8"))
@@ -69,10 +77,17 @@ class TableModel:
             se = [float(v) for v in section.get("std_err_mm", [0.0] * len(beta))]
             ci = [tuple(float(x) for x in c) for c in section.get("ci95_mm", [(b, b) for b in beta])]
             L = doc.get("L_mm", {})
-            L4, L5 = float(L.get("L4", PITCH.L_mm)), float(L.get("L5", ROLL.L_mm))
+            L4, L5 = float(L.get("L4", table.pitch.L_mm)), float(L.get("L5", table.roll.L_mm))
         except (KeyError, TypeError, ValueError) as exc:
             raise IdentifiedError(f"{path}: key {exc}: missing or not a number (expected identification.json of "
                                   f"twin identify --out)") from None
+        from .table_file import same_table_or_error
+
+        try:
+            made_for = TableSpec.from_dict(doc["table"]) if isinstance(doc.get("table"), dict) else PAPER_TABLE
+            same_table_or_error(table, made_for, "this fit")
+        except ValueError as exc:
+            raise IdentifiedError(f"{path}: table: {exc}") from None
         values = dict(zip(names, beta))
         for key in ("delta_r4_mm", "delta_r5_mm"):
             if key not in values:
@@ -91,7 +106,7 @@ class TableModel:
                 raise IdentifiedError(f"{path}: extended.beta: not numbers") from None
         return cls(values["delta_r4_mm"], values["delta_r5_mm"], model, values.get("mean_delta4_mm"),
                    values.get("mean_delta5_mm"), values.get("compliance_mm_per_kg"), tuple(se[:2]),
-                   tuple(ci[:2]), L4, L5, str(path), extra)
+                   tuple(ci[:2]), L4, L5, str(path), extra, table)
 
     # -- what the model says about the table -------------------------------------------------------------
     def mean_deltas_mm(self) -> tuple[float, float]:
@@ -104,7 +119,7 @@ class TableModel:
         """The table as the twin's plant: δ1 = δ̄ − Δr/2, δ2 = δ̄ + Δr/2 per layer; the support stiffness from the
         compliance, k_c = g / (2 n c) (rigid for c ≤ 0; ``base``'s when none was identified); a noise-free, unbiased, unquantised inclinometer
         (what the model predicts the reading to be) unless ``noise_free`` is False."""
-        base = base or PlantParams()
+        base = base or self.table.plant_params()
         d4, d5 = self.mean_deltas_mm()
         kw = dict(base.__dict__)
         kw.update(delta_pitch_side1_mm=d4 - 0.5 * self.delta_r4_mm, delta_pitch_side2_mm=d4 + 0.5 * self.delta_r4_mm,
@@ -130,4 +145,4 @@ class TableModel:
                 "mean_delta4_mm": self.mean_deltas_mm()[0], "mean_delta5_mm": self.mean_deltas_mm()[1],
                 "compliance_mm_per_kg": self.compliance_mm_per_kg, "std_err_mm": list(self.std_err_mm),
                 "ci95_mm": [list(c) for c in self.ci95_mm], "L4_mm": self.L4_mm, "L5_mm": self.L5_mm,
-                "source": self.source}
+                "source": self.source, "table": self.table.name}

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.geometry import LAYERS
+from ..core.geometry import PAPER_TABLE, TableSpec
 from ..core.kinematics import forward_rad, theta_m_rad
 from ..fmu.ssp import CYLINDERS
 from ..log.replay import time_column, write_recording
@@ -31,9 +31,9 @@ ARROW_GRID_NS = 10_000_000      # cylinder arrows every 10 ms (exact on the log'
 DEFAULT_RATE_HZ = 100.0
 
 
-def _cylinder_points(layer: str, side: int, length_mm: np.ndarray):
-    """Base hinge and rod end [m] of one cylinder for each logged length."""
-    g = LAYERS[layer]
+def _cylinder_points(layer: str, side: int, length_mm: np.ndarray, table: TableSpec = PAPER_TABLE):
+    """Base hinge and rod end [m] of one cylinder of ``table`` for each logged length."""
+    g = table.layers[layer]
     x = np.asarray(forward_rad(np.clip(length_mm, g.s_min_mm - 1.0, g.s_max_mm + 1.0), g))
     th = theta_m_rad(g)
     a0 = -np.pi / 2 - th
@@ -51,18 +51,23 @@ def _cylinder_points(layer: str, side: int, length_mm: np.ndarray):
 
 
 class Scene:
-    """The table's 3-D scene and derived series, fed batch by batch by ``write_recording``."""
+    """The 3-D scene of ``table`` (the log's own: its dimensions scale the boxes with the pitch layer's centre
+    radius, 1 for the paper's table) and derived series, fed batch by batch by ``write_recording``."""
 
-    def __init__(self):
+    def __init__(self, table: TableSpec = PAPER_TABLE):
         self.payload_kg = None
+        self.table = table
+        self.scale = table.pitch.l_mm / PAPER_TABLE.pitch.l_mm
 
     def start(self, rec, metadata) -> None:
         import rerun as rr
 
-        l4 = LAYERS["pitch"].l_mm / 1e3
-        rec.log("/world/pitch_layer/box", rr.Boxes3D(centers=[[0, 0, -l4 + 0.03]], half_sizes=[[0.25, 0.22, 0.02]],
+        l4, k = self.table.pitch.l_mm / 1e3, self.scale
+        rec.log("/world/pitch_layer/box", rr.Boxes3D(centers=[[0, 0, -l4 + 0.03 * k]],
+                                                      half_sizes=[[0.25 * k, 0.22 * k, 0.02 * k]],
                                                       colors=[[90, 140, 200]], labels=["pitch layer"]), static=True)
-        rec.log("/world/table/box", rr.Boxes3D(centers=[[0, 0, -l4 + 0.08]], half_sizes=[[0.24, 0.24, 0.02]],
+        rec.log("/world/table/box", rr.Boxes3D(centers=[[0, 0, -l4 + 0.08 * k]],
+                                                half_sizes=[[0.24 * k, 0.24 * k, 0.02 * k]],
                                                 colors=[[220, 160, 60]], labels=["table (roll layer)"]), static=True)
 
     def batch(self, rec, batch) -> None:
@@ -101,7 +106,7 @@ class Scene:
                 keep[-1] = True
             if not keep.any():
                 continue
-            base, vec = _cylinder_points(layer, side, cols["length_mm"][keep])
+            base, vec = _cylinder_points(layer, side, cols["length_mm"][keep], self.table)
             rec.send_columns(f"/world/cylinders/{inst}", indexes=[time_column(t_ns[keep])],
                              columns=rr.Arrows3D.columns(origins=base, vectors=vec))
 
@@ -116,13 +121,14 @@ class Scene:
         """The payload box from each change of the payload on: drawn when > 0 kg, cleared at 0 kg."""
         import rerun as rr
 
-        l4 = LAYERS["pitch"].l_mm / 1e3
+        l4, k = self.table.pitch.l_mm / 1e3, self.scale
         prev = np.concatenate([[np.nan if self.payload_kg is None else self.payload_kg], payload_kg[:-1]])
         for k in np.flatnonzero(payload_kg != prev):
             kg = float(payload_kg[k])
             rec.set_time("sim_time", duration=np.timedelta64(int(t_ns[k]), "ns"))
             if kg > 0:
-                rec.log("/world/table/payload", rr.Boxes3D(centers=[[0, 0, -l4 + 0.2]], half_sizes=[[0.15, 0.15, 0.1]],
+                rec.log("/world/table/payload", rr.Boxes3D(centers=[[0, 0, -l4 + 0.2 * k]],
+                                                            half_sizes=[[0.15 * k, 0.15 * k, 0.1 * k]],
                                                             colors=[[160, 160, 160]], labels=[f"payload {kg:g} kg"]))
             else:
                 rec.log("/world/table/payload", rr.Clear(recursive=False))
@@ -195,11 +201,15 @@ def replay(log_path: Path, save: Path | None = None, every: int | None = None, r
     out = Path(save) if save else log_path.with_suffix(".rrd")
     with open(log_path, "rb") as fh:
         reader = make_reader(fh)
-        run_meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}.get("run", {})
+        metas = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        run_meta = metas.get("run", {})
         stats = reader.get_summary().statistics
     if every is None and rate_hz is None:
         rate_hz = DEFAULT_RATE_HZ
-    counts = write_recording(log_path, out, ENTITY_ROOT, scene=Scene(),
+    from .table_file import table_from_parameters
+
+    table = table_from_parameters(metas.get("parameters", {}))   # the log's own table
+    counts = write_recording(log_path, out, ENTITY_ROOT, scene=Scene(table),
                              blueprint=blueprint(stats.message_end_time if stats else None),
                              recording_id=run_meta.get("run_id"), every=every or 1, rate_hz=rate_hz)
     opened = False

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.geometry import END_STOP_MARGIN_MM, G_M_PER_S2, LAYERS
+from ..core.geometry import G_M_PER_S2, PAPER_TABLE, TableSpec
 from ..core.tracking import DriftTracker, fit_side_differences, pose_rows, poses_from_record, t95
 from .data import DataError
 from .identified import TableModel
@@ -80,9 +80,9 @@ class Record:
 
 
 # -- reading and checking ------------------------------------------------------------------------------------
-def check_record(rec: Record) -> None:
+def check_record(rec: Record, table: TableSpec = PAPER_TABLE) -> None:
     """DataError naming the sample for: NaN/inf, non-increasing time, a rate that is not constant or < 10 Hz,
-    a stroke beyond the cylinders' end stops, a negative payload."""
+    a stroke beyond the end stops of ``table``'s cylinders, a negative payload."""
     if rec.n < 2:
         raise DataError(f"{rec.source}: {rec.n} samples; a record needs at least 2")
     for name in RECORD_COLUMNS:
@@ -105,8 +105,8 @@ def check_record(rec: Record) -> None:
     if step > 1.0 / MIN_RATE_HZ + 1e-9:
         raise DataError(f"{rec.source}: sample rate {1.0 / step:.4g} Hz is below {MIN_RATE_HZ:g} Hz")
     for j, name in enumerate(LENGTHS):
-        g = LAYERS["pitch" if "pitch" in name else "roll"]
-        lo, hi = g.s_min_mm - END_STOP_MARGIN_MM, g.s_max_mm + END_STOP_MARGIN_MM
+        g = table.layers["pitch" if "pitch" in name else "roll"]
+        lo, hi = g.end_stop_min_mm, g.end_stop_max_mm
         v = rec.lengths_mm[:, j]
         bad = np.flatnonzero((v < lo) | (v > hi))
         if bad.size:
@@ -121,8 +121,9 @@ def _from_table(a: np.ndarray, where: list, source: str) -> Record:
     return Record(a[:, 0].copy(), a[:, 1:5].copy(), a[:, 5].copy(), a[:, 6].copy(), a[:, 7].copy(), where, source)
 
 
-def read_record(path) -> Record:
-    """A record from CSV (columns ``RECORD_COLUMNS``) or MCAP (topic /record); checked (``check_record``)."""
+def read_record(path, table: TableSpec = PAPER_TABLE) -> Record:
+    """A record from CSV (columns ``RECORD_COLUMNS``) or MCAP (topic /record); checked against ``table``
+    (``check_record``)."""
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: no such file")
@@ -134,7 +135,7 @@ def read_record(path) -> Record:
         cols, lines = read_csv_columns(path, RECORD_COLUMNS, finite=False)
         rec = _from_table(np.column_stack([cols[c] for c in RECORD_COLUMNS]), [f"{path}:{n}" for n in lines],
                           str(path))
-    check_record(rec)
+    check_record(rec, table)
     return rec
 
 
@@ -288,7 +289,7 @@ def predict(rec: Record, model: TableModel, fmu_path: Path, mcap_path: Path | No
     from ..fmu.ssp import parameter_bindings
 
     step = rec.step_s
-    params = parameter_bindings(model.plant_params())["table"]
+    params = parameter_bindings(model.plant_params(), table=model.table)["table"]
     params.update({name: float(rec.lengths_mm[0, j]) for j, name in enumerate(LENGTHS)})
     params["payload_kg"] = float(rec.payload_kg[0])
     system = SystemDescription("shadow", {"table": Component("table", Path(fmu_path), {})}, [], step)
@@ -360,7 +361,7 @@ def analyse(rec: Record, model: TableModel, pitch_pred_rad: np.ndarray, roll_pre
         window = poses[i - n_win + 1:i + 1]
         try:
             est = fit_side_differences(pose_rows(window), mean_delta, compliance, model.L4_mm, model.L5_mm,
-                                       (model.delta_r4_mm, model.delta_r5_mm))
+                                       (model.delta_r4_mm, model.delta_r5_mm), model.table.pitch, model.table.roll)
         except (ValueError, np.linalg.LinAlgError) as exc:     # a window the model cannot fit: no estimate
             skipped.append({"pose": i + 1, "reason": str(exc)})
             continue

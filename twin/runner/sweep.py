@@ -102,9 +102,11 @@ class Sweep:
     classes: list          # [(name, tolerance_mm)]
     overrides: list        # ["section.key=value", ...]
     source: str
+    table_file: str | None = None   # --table: every campaign runs on this table (None: the base scenario's)
 
 
-def load_sweep(path, samples: int | None = None) -> Sweep:
+def load_sweep(path, samples: int | None = None, table_file: str | None = None) -> Sweep:
+    """A sweep file, checked with its base scenario (on the table of ``table_file`` when given)."""
     import tomllib
 
     path = Path(path)
@@ -176,12 +178,18 @@ def load_sweep(path, samples: int | None = None) -> Sweep:
 
     if not base.is_file():
         raise ScenarioError(src, "base", _line_of(text, "", "base"), f"{base} is not a file")
-    base_scenario = load_scenario(base, overrides)  # checked now, before anything runs
+    table = None
+    if table_file is not None:
+        from .table_file import load_table
+
+        table_file = str(Path(table_file).resolve())
+        table = load_table(table_file)
+    base_scenario = load_scenario(base, overrides, table)  # checked now, before anything runs
     if base_scenario.kind != "campaign":
         raise ScenarioError(src, "base", _line_of(text, "", "base"), f"{base} is not a campaign scenario")
     d = out["draw"]
     return Sweep(out[""]["name"], base, int(n_samples), out[""]["seed"], out[""]["spec_percent"],
-                 d["distribution"], tuple(float(x) for x in d["payload_kg"]), classes, overrides, src)
+                 d["distribution"], tuple(float(x) for x in d["payload_kg"]), classes, overrides, src, table_file)
 
 
 def make_tasks(sweep: Sweep) -> list[dict]:
@@ -197,11 +205,12 @@ def make_tasks(sweep: Sweep) -> list[dict]:
             lo, hi = sweep.payload_range_kg
             payload = float(rng.uniform(lo, hi)) if hi > lo else lo
             seed = int(rng.integers(0, 2**31 - 1))
-            blob = json.dumps([sweep.name, cname, tol, k, deltas.tolist(), payload, seed, sweep.overrides]).encode()
+            key = [sweep.name, cname, tol, k, deltas.tolist(), payload, seed, sweep.overrides]
+            blob = json.dumps(key + ([sweep.table_file] if sweep.table_file else [])).encode()
             tasks.append({"task_id": f"{cname}-{k:04d}-{hashlib.sha256(blob).hexdigest()[:8]}", "class": cname,
                           "tolerance_mm": tol, "sample": k, "deltas_mm": [float(x) for x in deltas],
                           "payload_kg": payload, "seed": seed, "base": str(sweep.base),
-                          "overrides": list(sweep.overrides)})
+                          "overrides": list(sweep.overrides), "table": sweep.table_file})
     return tasks
 
 
@@ -231,7 +240,12 @@ def run_task(task: dict, out_root: str) -> dict:
     out = {"task": task, "attempt": attempt}
     tmp_root = runs / f".tmp-{task['task_id']}-{uuid.uuid4().hex[:8]}"
     try:
-        scenario = load_scenario(task["base"], sets)
+        table = None
+        if task.get("table"):
+            from .table_file import load_table
+
+            table = load_table(task["table"])
+        scenario = load_scenario(task["base"], sets, table)
         preflight(scenario)
         res = execute(scenario, tmp_root, progress=False, analysis=False)
         final = _move_into_place(res.run_dir, runs / res.run_id)

@@ -193,3 +193,37 @@ def load_table(path) -> TableSpec:
 def default_table() -> TableSpec:
     """The default table: ``twin/tables/paper.toml`` (equal to ``PAPER_TABLE``)."""
     return load_table(DEFAULT_TABLE_FILE)
+
+
+def table_from_parameters(parameters: dict) -> TableSpec:
+    """The table of a run from its log's ``parameters`` metadata (dotted keys ``table.…`` with JSON values, as
+    ``logsetup.flatten`` writes them); a log written before tables were recorded is of the paper's table.
+    ValueError when the recorded description is not a valid table."""
+    import json
+
+    prefix = "table."
+    flat = {k[len(prefix):]: v for k, v in parameters.items() if k.startswith(prefix)}
+    if not flat:
+        return PAPER_TABLE
+    nested: dict = {}
+    for key, text in flat.items():
+        *path, last = key.split(".")
+        d = nested
+        for p in path:
+            d = d.setdefault(p, {})
+        try:
+            d[last] = json.loads(text)
+        except (TypeError, ValueError):
+            raise ValueError(f"parameters metadata: table.{key} = {str(text)[:40]!r} is not JSON") from None
+    return TableSpec.from_dict(nested)
+
+
+def same_table_or_error(expected: TableSpec, found: TableSpec, what: str) -> None:
+    """ValueError naming both tables when ``found`` (the table ``what`` was made for) is not ``expected``."""
+    if found == expected:
+        return
+    if found.name == expected.name:
+        raise ValueError(f"{what} was made for a table named {found.name!r} with other dimensions or parts than the "
+                         f"table {expected.name!r} given here")
+    raise ValueError(f"{what} was made for table {found.name!r}, not for table {expected.name!r} (give --table "
+                     f"with the file of {found.name!r}, or identify again on this table)")
