@@ -38,10 +38,10 @@ def campaign(tmp_path_factory):
     real = analyze.run_analysis
     snap = out / "at_analysis.mcap"
 
-    def snapshot_then_analyse(settings, where):
+    def snapshot_then_analyse(settings, where, *table):
         logs = list(Path(where).parent.glob("*.mcap"))
         shutil.copyfile(logs[0], snap)
-        return real(dataclasses.replace(settings, mc_tables=20, stroke_step_mm=4.0), where)   # not audited: cheap
+        return real(dataclasses.replace(settings, mc_tables=20, stroke_step_mm=4.0), where, *table)   # not audited: cheap
 
     with mock.patch.object(analyze, "run_analysis", snapshot_then_analyse):
         res = execute(scenario, out, progress=False)

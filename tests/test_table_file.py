@@ -179,10 +179,84 @@ def test_a_reduced_campaign_on_the_large_table_identifies_the_plant_truth(tmp_pa
     assert report["identified"]["delta_r5_mm"] == pytest.approx(-0.9, abs=0.02)
     red = {(r["payload_kg"], r["axis"]): r for r in report["reductions"] if r["controller"] == "compensated"}
     assert all(r["mean_abs_error_reduction_percent"] > 80 for r in red.values()), red
-    # the log carries the table: audit rebuilds the fit on its geometry
+    # the log carries the table: audit rebuilds the fit on its geometry, identify of the log uses it
     log = next(Path(res["run_dir"]).glob("*.mcap"))
     audit = json.loads(run_twin("audit", log, "--json").stdout)
     assert audit["ok"], audit
+    from mcap.reader import make_reader
+    from twin.runner.table_file import table_from_parameters
+
+    with open(log, "rb") as fh:
+        meta = {m.name: dict(m.metadata) for m in make_reader(fh).iter_metadata()}
+    assert table_from_parameters(meta["parameters"]) == load_table(LARGE) and meta["run"]["table"] == "large_8t"
+    ident = run_twin("identify", log, "--json", check_code=0)
+    assert json.loads(ident.stdout)["table"]["name"] == "large_8t"
+    p = run_twin("identify", log, "--table", PAPER, check_code=2)
+    assert "'large_8t'" in p.stderr and "'paper'" in p.stderr
+
+
+def test_fmu_parameters_follow_the_table(tmp_path, capsys):
+    """HLTST.ssp's parameter set (``twin fmu build --table``) and a session's parameters come from the table."""
+    from twin.fmu.ssp import CYLINDERS, parameter_bindings, ssd_xml
+
+    table = load_table(LARGE)
+    b = parameter_bindings(table=table)
+    for layer in ("pitch", "roll"):
+        g = table.layers[layer]
+        for inst in ("table", "compensator"):
+            assert b[inst][f"{layer}_r_mm"] == g.r_mm and b[inst][f"{layer}_l_mm"] == g.l_mm
+        assert (b["compensator"][f"{layer}_end_stop_min_mm"], b["compensator"][f"{layer}_end_stop_max_mm"]) == \
+            (g.end_stop_min_mm, g.end_stop_max_mm)
+    assert (b["table"]["L4_mm"], b["table"]["L5_mm"]) == (table.pitch.L_mm, table.roll.L_mm)
+    assert b["table"]["pulleys_per_side"] == 4 and b["compensator"]["bore_mm"] == 80.0
+    for inst, (layer, _side) in CYLINDERS.items():
+        g = table.layers[layer]
+        assert (b[inst]["length_min_mm"], b[inst]["length_max_mm"], b[inst]["length_start_mm"]) == \
+            (g.end_stop_min_mm, g.end_stop_max_mm, g.s_m_mm)
+        assert b[inst]["bore_mm"] == 80.0 and b[inst]["moving_mass_kg"] == 484.0
+    xml = ssd_xml(b).decode()
+    assert '<ssv:Parameter name="pitch_end_stop_max_mm">' in xml and "329.7" in xml
+    bad = tmp_path / "bad.toml"
+    bad.write_text(BAD["no triangle"][0])
+    err = twin(capsys, "fmu", "build", "--table", bad, "--out", tmp_path / "fmu", code=2)[1]
+    assert "roll.s_max_mm" in err and not (tmp_path / "fmu").exists()
+
+
+def test_sizing_rule(tmp_path):
+    """Without a bore the paper's cylinder is kept while it holds twice the design load, else scaled in area."""
+    from twin.core.plant import cylinder_capacity_N, rated_cylinder_load_N
+
+    text = BASE.split("[cylinders]")[0]   # no [cylinders], [pulleys], [inclinometer]
+    f = tmp_path / "t.toml"
+    f.write_text(text)
+    assert load_table(f).cylinder == PAPER_TABLE.cylinder
+    f.write_text(_variant(text, "rated_payload_kg = 2500.0", "rated_payload_kg = 200000.0"))
+    big = load_table(f)
+    load = rated_cylinder_load_N(big.pitch, big.roll, 2e5, big.angle_limit_rad)
+    assert load == pytest.approx(80 * rated_cylinder_load_N(PAPER_TABLE.pitch, PAPER_TABLE.roll, 2500.0,
+                                                             PAPER_TABLE.angle_limit_rad), rel=1e-9)   # linear in M
+    c, p = big.cylinder, PAPER_TABLE.cylinder
+    assert cylinder_capacity_N(c) >= 2 * load > cylinder_capacity_N(p)
+    k = c.area_a_m2 / p.area_a_m2
+    assert c.bore_mm == float(int(c.bore_mm)) and c.rod_mm / c.bore_mm == pytest.approx(p.rod_mm / p.bore_mm)
+    for key in ("valve_rated_flow_L_min", "dead_volume_L", "moving_mass_kg", "coulomb_friction_N"):
+        assert getattr(c, key) == pytest.approx(k * getattr(p, key))
+    # a given bore that cannot hold the load is refused
+    f.write_text(_variant(BASE, "rated_payload_kg = 2500.0", "rated_payload_kg = 200000.0"))
+    from twin.runner.scenario import ScenarioError
+
+    with pytest.raises(ScenarioError, match=r"t.toml:\d+: cylinders.bore_mm: a 63 mm bore"):
+        load_table(f)
+
+
+def test_sweep_runs_on_the_given_table():
+    from twin.runner.sweep import load_sweep, make_tasks
+
+    sweep = load_sweep(ROOT / "scenarios" / "sweep_tolerance.toml", 1, str(LARGE))
+    tasks = make_tasks(sweep)
+    assert tasks and all(t["table"] == str(LARGE.resolve()) for t in tasks)
+    plain = make_tasks(load_sweep(ROOT / "scenarios" / "sweep_tolerance.toml", 1))
+    assert {t["task_id"] for t in plain}.isdisjoint(t["task_id"] for t in tasks)
 
 
 # -- bad table files ----------------------------------------------------------------------------------------
