@@ -195,6 +195,30 @@ def test_a_reduced_campaign_on_the_large_table_identifies_the_plant_truth(tmp_pa
     assert "'large_8t'" in p.stderr and "'paper'" in p.stderr
 
 
+def test_shadow_records_are_checked_against_the_table(tmp_path, capsys):
+    """A record of the large table (its strokes beyond the paper's end stops): refused on the paper's table,
+    shadowed on its own with residuals at the noise-free prediction of its geometry."""
+    from twin.core.kinematics import inverse_mm
+
+    table = load_table(LARGE)
+    rows = []
+    for k in range(40):   # 4 s at 10 Hz: level, then +3° pitch and −2° roll
+        tp, tr = (0.0, 0.0) if k < 20 else (math.radians(3.0), math.radians(-2.0))
+        s4, s5 = inverse_mm(tp, table.pitch), inverse_mm(tr, table.roll)
+        exact = table.plant_params(delta_pitch_side2_mm=0.0, delta_roll_side2_mm=0.0)   # the model: Δr = 0
+        p, r = pose_rad(s4, s4, s5, s5, exact, 0.0, table.pitch, table.roll)
+        rows.append([0.1 * k, s4, s4, s5, s5, 0.0, math.degrees(p), math.degrees(r)])
+    rec = tmp_path / "record.csv"
+    rec.write_text("time_s,len_pitch_side1_mm,len_pitch_side2_mm,len_roll_side1_mm,len_roll_side2_mm,payload_kg,"
+                   "pitch_measured_deg,roll_measured_deg\n" + "\n".join(",".join(repr(float(v)) for v in r)
+                                                                    for r in rows) + "\n")
+    err = twin(capsys, "shadow", rec, "--no-log", code=2)[1]
+    assert "len_pitch_side1_mm" in err and "outside the mechanism" in err
+    res = json.loads(twin(capsys, "shadow", rec, "--no-log", "--json", "--table", LARGE)[0])
+    assert res["table"] == "large_8t"
+    assert res["residual"]["pitch"]["max_abs_deg"] < 1e-6 and res["residual"]["roll"]["max_abs_deg"] < 1e-6, res
+
+
 def test_fmu_parameters_follow_the_table(tmp_path, capsys):
     """HLTST.ssp's parameter set (``twin fmu build --table``) and a session's parameters come from the table."""
     from twin.fmu.ssp import CYLINDERS, parameter_bindings, ssd_xml

@@ -116,14 +116,15 @@ def _load_identification(path: Path, table=None):
     if not exists:
         raise BadInput(f"{path}: no such file")
     if path.suffix == ".mcap":
-        from .runner.logdata import identification_from_mcap, load_log
-        from .runner.table_file import same_table_or_error, table_from_parameters
+        from .runner.logdata import identification_from_mcap
+        from .runner.table_file import same_table_or_error, table_of_log
 
         try:
-            logged = table_from_parameters(load_log(path).metadata.get("parameters", {}))
+            data = identification_from_mcap(path)   # says why when the file is not a readable twin log
+            logged = table_of_log(path)
             if table is not None:
                 same_table_or_error(table, logged, f"the run in {path}")
-            return identification_from_mcap(path), logged
+            return data, logged
         except ValueError as exc:
             raise BadInput(str(exc)) from None
     table = table or default_table()
@@ -555,7 +556,6 @@ def cmd_shadow(args) -> int:
 
     out = None if args.no_log else Path(args.out or Path("logs") / "shadow" / Path(args.record).stem)
     result = run_shadow(rec, model, settings, out, ensure_fmus()["SwingTable"], reference_given=bool(args.identified))
-    result.setdefault("table", model.table.name)
     if args.json:
         _print_json(result)
     else:

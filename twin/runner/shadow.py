@@ -426,6 +426,7 @@ def run_shadow(rec: Record, model: TableModel, settings: ShadowSettings, out_dir
             _manifest_of(mcap_tmp).unlink(missing_ok=True)
         raise
     result = analyse(rec, model, pitch, roll, settings, reference_given)
+    result["table"] = model.table.name
     if out_dir is not None:
         mcap = out_dir / "shadow.mcap"
         mcap_tmp.replace(mcap)

@@ -227,3 +227,17 @@ def same_table_or_error(expected: TableSpec, found: TableSpec, what: str) -> Non
                          f"table {expected.name!r} given here")
     raise ValueError(f"{what} was made for table {found.name!r}, not for table {expected.name!r} (give --table "
                      f"with the file of {found.name!r}, or identify again on this table)")
+
+
+def table_of_log(path) -> TableSpec:
+    """The table a run's MCAP log was made on (its ``parameters`` metadata, read without the messages);
+    ValueError when the log cannot be read or holds no valid table."""
+    from mcap.reader import make_reader
+
+    try:
+        with open(path, "rb") as fh:
+            metas = {m.name: dict(m.metadata) for m in make_reader(fh).iter_metadata()}
+    except Exception as exc:   # a damaged log: the reader's own error, in one sentence
+        raise ValueError(f"{path}: cannot read the log's metadata ({type(exc).__name__}: {exc}); twin verify "
+                         "says why") from None
+    return table_from_parameters(metas.get("parameters", {}))
