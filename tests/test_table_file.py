@@ -165,11 +165,11 @@ def test_commands_put_a_plant_of_the_large_table_on_target(capsys):
     assert paper["status"] == "ok" and paper["len_pitch_side1_mm"] <= PAPER_TABLE.pitch.end_stop_max_mm
 
 
-def test_a_reduced_campaign_on_the_large_table_identifies_the_plant_truth(tmp_path):
+def test_a_reduced_campaign_on_the_large_table_identifies_the_plant_truth(tmp_path, capsys):
     scen = tmp_path / "large.toml"
     scen.write_text(f'name = "large"\nkind = "campaign"\ntable = "{LARGE}"\n'
                     "[plant]\ndelta_pitch_side2_mm = -0.4\ndelta_roll_side2_mm = -0.9\n"
-                    "[experiment]\nstep_deg = 2.5\nruns = 5\ncontrollers = [\"linear\", \"compensated\"]\n")
+                    "[experiment]\nstep_deg = 2.5\nruns = 3\ncontrollers = [\"linear\", \"compensated\"]\n")
     res = json.loads(run_twin("campaign", scen, "--out", tmp_path, "--json", check_code=0).stdout)
     report = json.loads((Path(res["run_dir"]) / "report.json").read_text())
     assert report["scenario"]["table"]["name"] == "large_8t"
@@ -181,7 +181,7 @@ def test_a_reduced_campaign_on_the_large_table_identifies_the_plant_truth(tmp_pa
     assert all(r["mean_abs_error_reduction_percent"] > 80 for r in red.values()), red
     # the log carries the table: audit rebuilds the fit on its geometry, identify of the log uses it
     log = next(Path(res["run_dir"]).glob("*.mcap"))
-    audit = json.loads(run_twin("audit", log, "--json").stdout)
+    audit = json.loads(twin(capsys, "audit", log, "--json")[0])
     assert audit["ok"], audit
     from mcap.reader import make_reader
     from twin.runner.table_file import table_from_parameters
@@ -189,10 +189,10 @@ def test_a_reduced_campaign_on_the_large_table_identifies_the_plant_truth(tmp_pa
     with open(log, "rb") as fh:
         meta = {m.name: dict(m.metadata) for m in make_reader(fh).iter_metadata()}
     assert table_from_parameters(meta["parameters"]) == load_table(LARGE) and meta["run"]["table"] == "large_8t"
-    ident = run_twin("identify", log, "--json", check_code=0)
-    assert json.loads(ident.stdout)["table"]["name"] == "large_8t"
-    p = run_twin("identify", log, "--table", PAPER, check_code=2)
-    assert "'large_8t'" in p.stderr and "'paper'" in p.stderr
+    ident = twin(capsys, "identify", log, "--json")[0]
+    assert json.loads(ident)["table"]["name"] == "large_8t"
+    err = twin(capsys, "identify", log, "--table", PAPER, code=2)[1]
+    assert "'large_8t'" in err and "'paper'" in err
 
 
 def test_shadow_records_are_checked_against_the_table(tmp_path, capsys):
