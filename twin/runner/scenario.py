@@ -522,7 +522,8 @@ def _parse_checked(data, faults, text, source, overrides, table) -> Scenario:
         overridden.add(f"{section}.{key}")
     # defaults (the plant's machine parts and the campaign's rated payload from the table)
     table_defaults = {"plant": table.plant_defaults(),
-                      "experiment": {"payloads_kg": [0.0, float(table.rated_payload_kg)]}}
+                      "experiment": {"payloads_kg": [0.0, float(table.rated_payload_kg)],
+                                     "max_deg": float(table.angle_limit_deg)}}
     for section, fields_ in SCHEMA.items():
         for key, spec in fields_.items():
             if section == "experiment" and key not in EXPERIMENT_KEYS[kind]:
