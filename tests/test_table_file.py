@@ -283,6 +283,25 @@ def test_sweep_runs_on_the_given_table():
     assert {t["task_id"] for t in plain}.isdisjoint(t["task_id"] for t in tasks)
 
 
+def test_working_range_and_rated_load_follow_the_table(capsys):
+    from twin.runner.campaign import design_targets_deg
+    from twin.runner.scenario import ScenarioError, load_scenario
+
+    odd = ROOT / "tests" / "data" / "table_odd_4deg.toml"
+    table = load_table(odd)
+    sc = load_scenario(ROOT / "scenarios" / "campaign.toml", table=table)
+    assert sc.experiment["max_deg"] == 4.0 and sc.experiment["payloads_kg"] == [0.0, 1200.0]
+    assert (sc.plant["L4_mm"], sc.plant["L5_mm"]) == (100.0, 180.0)
+    pts = design_targets_deg(13, table)[0]
+    assert np.max(np.abs(pts)) <= 4.0 and np.max(np.abs(pts)) > 3.5
+    with pytest.raises(ScenarioError, match=r"experiment.max_deg: must be within \(0, 4\] deg"):
+        load_scenario(ROOT / "scenarios" / "campaign.toml", ["experiment.max_deg=5.0"], table)
+    with pytest.raises(ScenarioError, match=r"load.payload_kg: must be within \[0, 2400\] kg"):
+        load_scenario(ROOT / "scenarios" / "identification.toml", ["load.payload_kg=2500.0"], table)
+    out = json.loads(twin(capsys, "commands", "--table", odd, "--pitch", 4.5, "--roll", 0, "--json")[0])
+    assert out["targets"][0]["status"] == "refused" and "beyond ±4 deg" in out["targets"][0]["reason"]
+
+
 # -- bad table files ----------------------------------------------------------------------------------------
 def _variant(text: str, old: str, new: str) -> str:
     assert old in text
