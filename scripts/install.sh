@@ -4,7 +4,9 @@
 # - gcc when there is no C compiler (for the FMUs' native loader), likewise;
 # - Debian's xvfb, mesa-vulkan-drivers and libvulkan1 so the Rerun viewer renders headless (the replay
 #   screenshot test and scripts/replay_screenshot.py), when apt-get is usable;
-# - the package itself with its test extra (pyproject.toml pins the FMI, MCAP and Rerun versions).
+# - the package itself (editable) with its test extra, every dependency at the exact version of
+#   requirements/lock.txt (a pip constraints file; refresh it with scripts/lock.sh), so CI, a newcomer in a
+#   fresh venv and a developer get the same set.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = "0" ] && ! ldconfig -p 2>/dev/null | grep -q libtbb.so.12; then
@@ -23,6 +25,6 @@ if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = "0" ] && \
   DEBIAN_FRONTEND=noninteractive apt-get install -y -qq xvfb mesa-vulkan-drivers libvulkan1 >/dev/null 2>&1 || \
     echo "install.sh: could not install xvfb/mesa-vulkan-drivers (the headless viewer test will be skipped)" >&2
 fi
-python3 -m pip install -q --disable-pip-version-check -e ".[test]"
+python3 -m pip install -q --disable-pip-version-check -c requirements/lock.txt -e ".[test]"
 # pyenv puts console scripts behind shims; make sure `twin` has one
 if command -v pyenv >/dev/null 2>&1; then pyenv rehash >/dev/null 2>&1 || true; fi

@@ -151,9 +151,15 @@ def small_campaign(tmp_path_factory):
 
 
 def _close(a, b):
-    if a is None or b is None:
-        return a is b
-    return a == pytest.approx(b, rel=1e-9, abs=1e-12)
+    """Equal as JSON values: text, flags and None exactly, numbers within 1e-9 relative, lists and tables item
+    by item (pytest.approx takes numbers only since pytest 9.2)."""
+    if a is None or b is None or isinstance(b, (str, bool)) or isinstance(a, (str, bool)):
+        return type(a) is type(b) and a == b
+    if isinstance(b, dict):
+        return isinstance(a, dict) and a.keys() == b.keys() and all(_close(a[k], b[k]) for k in b)
+    if isinstance(b, list):
+        return isinstance(a, list) and len(a) == len(b) and all(_close(x, y) for x, y in zip(a, b))
+    return isinstance(a, (int, float)) and a == pytest.approx(b, rel=1e-9, abs=1e-12)
 
 
 def test_validate_reproduces_the_campaign_report(small_campaign, tmp_path):
