@@ -25,7 +25,9 @@ from pathlib import Path
 from .native import WIN64_NOTE, compile_loader, install_loader
 from .reproducible import repack_fmu
 
-#: The installed package (``twin/``) and the folder that holds it: the source checkout, or site-packages.
+#: The installed package (``twin/``) and the folder that holds it: the source checkout, or site-packages. What
+#: twin reads at run time is package data under PACKAGE; ROOT only goes on the build process's import path
+#: (outputs default under the current folder, never beside the package).
 PACKAGE = Path(__file__).resolve().parents[1]
 ROOT = PACKAGE.parent
 #: The FMU slave modules and their adapter, shipped as package data (``twin/fmu/slaves/``).

@@ -17,6 +17,10 @@ PACKAGES = ("hltst-twin", "numpy", "scipy", "fmpy", "pythonfmu", "mcap", "mcap-p
 
 
 def git_commit() -> str:
+    """The checkout's commit (``+dirty`` with uncommitted changes), or ``unknown`` where the package is not in a
+    git checkout (installed from a wheel: ``version.hltst-twin`` then says what ran) or git is missing."""
+    if not (ROOT / ".git").exists() or not (ROOT / "pyproject.toml").is_file():
+        return "unknown"  # site-packages (perhaps inside some other repository): not ours to ask
     try:
         head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, timeout=10)
         if head.returncode != 0:

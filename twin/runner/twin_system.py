@@ -21,14 +21,15 @@ from ..core.kinematics import (check_stroke_range, compensated_inverse_mm, inver
                                load_aware_inverse_mm)
 from ..cosim.master import Master, SettleDetector
 from ..cosim.ssp import read_ssp
-from ..fmu.build import CORE, CORE_MODULES, FMU_SRC, PACKAGE, ROOT, build_into, build_lock
+from ..fmu.build import CORE, CORE_MODULES, FMU_SRC, PACKAGE, build_into, build_lock
 from ..fmu.native import NATIVE_SOURCES
 from ..fmu.ssp import CYLINDERS
 from .faults import FaultDetected
 from .scenario import CONTROLLERS
 
 ORDER = ["compensator", *CYLINDERS, "table"]
-DEFAULT_BUILD_DIR = ROOT / "build" / "fmu"
+#: Where runs build their FMUs on demand: ``build/fmu`` under the current folder (as ``twin fmu build``).
+DEFAULT_BUILD_DIR = Path("build") / "fmu"
 
 
 def _source_hash() -> str:
@@ -45,7 +46,7 @@ def ensure_fmus(build_dir: Path = DEFAULT_BUILD_DIR) -> dict[str, Path]:
     Under the folder's build lock: of two processes starting on a fresh checkout, one builds (atomically) and
     the other waits, then finds the stamp of the same sources and reuses that build.
     """
-    build_dir = Path(build_dir)
+    build_dir = Path(build_dir).resolve()  # the default is relative: the current folder at the call
     stamp = build_dir / ".source-hash"
     want = _source_hash()
     names = ("SwingTable", "Compensator", "HydraulicCylinder", "HLTST")
