@@ -22,7 +22,7 @@ from ..core.kinematics import (check_stroke_range, compensated_inverse_mm, inver
 from ..cosim.master import Master, SettleDetector
 from ..cosim.ssp import read_ssp
 from ..fmu.build import CORE, CORE_MODULES, FMU_SRC, PACKAGE, build_into, build_lock
-from ..fmu.native import NATIVE_SOURCES
+from ..fmu.native import NATIVE_SOURCES, python_record
 from ..fmu.ssp import CYLINDERS
 from .faults import FaultDetected
 from .scenario import CONTROLLERS
@@ -33,10 +33,13 @@ DEFAULT_BUILD_DIR = Path("build") / "fmu"
 
 
 def _source_hash() -> str:
+    """What a build depends on: its sources and the interpreter it records (``python_record``), so a build made
+    by another Python (the system's, a venv's) is rebuilt rather than reused with the other's record."""
     h = hashlib.sha256()
     for f in sorted(FMU_SRC.glob("*.py")) + [CORE / m for m in CORE_MODULES] + \
             sorted((PACKAGE / "fmu").glob("*.py")) + list(NATIVE_SOURCES):
         h.update(f.name.encode() + f.read_bytes())
+    h.update(b"python\0" + python_record())
     return h.hexdigest()
 
 
