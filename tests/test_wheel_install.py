@@ -166,3 +166,60 @@ def test_wheel_installs_and_runs_from_an_empty_folder(tmp_path, fmus):
     assert bench.returncode == 2 and "source checkout" in bench.stderr and "Traceback" not in bench.stderr
     assert not (site / "build").exists() and not (site / "logs").exists()
     assert sorted(p.name for p in work.iterdir()) == ["build", "logs"]
+
+
+def _lock() -> dict[str, str]:
+    from packaging.utils import canonicalize_name
+
+    out = {}
+    for n, line in enumerate((ROOT / "requirements" / "lock.txt").read_text().splitlines(), 1):
+        line = line.split("#", 1)[0].strip()
+        if line:
+            m = re.fullmatch(r"([A-Za-z0-9._-]+)==([A-Za-z0-9.+!-]+)", line)
+            assert m, f"requirements/lock.txt:{n}: not NAME==VERSION: {line!r}"
+            out[canonicalize_name(m[1])] = m[2]
+    return out
+
+
+def test_the_lock_holds_every_dependency_at_a_version_pyproject_allows():
+    """Every requirement of pyproject.toml (runtime and test) is locked at a version its range allows, and so,
+    transitively, is every requirement of each locked package (read from its installed metadata where the
+    installed version is the locked one: all of them after scripts/install.sh, as in CI)."""
+    import tomllib
+    from importlib import metadata
+
+    from packaging.requirements import Requirement
+    from packaging.utils import canonicalize_name
+
+    lock = _lock()
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    todo = [(Requirement(r), "pyproject.toml")
+            for r in project["dependencies"] + project["optional-dependencies"]["test"]]
+    for name in ("pythonfmu3", "cryptography"):  # runtime dependencies added beside this lock
+        assert any(canonicalize_name(r.name) == name for r, _ in todo), name
+    seen, walked, other = set(), 0, set()
+    while todo:
+        req, by = todo.pop()
+        key = (canonicalize_name(req.name), frozenset(req.extras))
+        if key in seen:
+            continue
+        seen.add(key)
+        name = key[0]
+        assert name in lock, f"{req} (required by {by}) is not in requirements/lock.txt: run scripts/lock.sh"
+        assert req.specifier.contains(lock[name], prereleases=True), f"{by} wants {req}, the lock has {lock[name]}"
+        try:
+            if metadata.version(req.name) != lock[name]:
+                other.add(name)  # another version installed here: its requirements say nothing of the locked one's
+                continue
+        except metadata.PackageNotFoundError:
+            other.add(name)
+            continue
+        walked += 1
+        for text in metadata.requires(req.name) or []:
+            sub = Requirement(text)
+            if sub.marker is None or any(sub.marker.evaluate({"extra": e}) for e in ("", *req.extras)):
+                todo.append((sub, f"{req.name} {lock[name]}"))
+    assert walked > 0
+    if not other:  # the whole tree was walked: nothing in the lock may be left over
+        unused = set(lock) - {n for n, _ in seen}
+        assert not unused, f"requirements/lock.txt holds packages nothing requires: {sorted(unused)}"
