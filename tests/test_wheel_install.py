@@ -223,3 +223,29 @@ def test_the_lock_holds_every_dependency_at_a_version_pyproject_allows():
     if not other:  # the whole tree was walked: nothing in the lock may be left over
         unused = set(lock) - {n for n, _ in seen}
         assert not unused, f"requirements/lock.txt holds packages nothing requires: {sorted(unused)}"
+
+
+def test_floors_are_pyprojects_lower_bounds():
+    """requirements/floors.txt (the oldest set the tests ran with) pins each ``>=`` bound of pyproject.toml."""
+    import tomllib
+
+    from packaging.requirements import Requirement
+    from packaging.utils import canonicalize_name
+    from packaging.version import Version
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    bounds = {}
+    for text in project["dependencies"] + project["optional-dependencies"]["test"]:
+        req = Requirement(text)
+        for spec in req.specifier:
+            if spec.operator == ">=":
+                bounds[canonicalize_name(req.name)] = Version(spec.version)
+                if "distributed" in req.extras:  # dask[distributed]: distributed is released with dask
+                    bounds["distributed"] = Version(spec.version)
+    floors = {}
+    for line in (ROOT / "requirements" / "floors.txt").read_text().splitlines():
+        line = line.split("#", 1)[0].strip()
+        if line:
+            name, version = line.split("==")
+            floors[canonicalize_name(name)] = Version(version)
+    assert floors == bounds
