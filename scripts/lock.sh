@@ -11,19 +11,20 @@
 #
 # The lock is for the machines this project runs on: CPython 3.11 on linux x86_64 (wheels and environment
 # markers are resolved for that interpreter). Re-run it after changing a dependency in pyproject.toml.
-# PYTHON=... picks the interpreter (default python3). Takes about a minute with a warm pip cache.
+# PYTHON=... picks the interpreter (default python3). Takes one to three minutes with a warm pip cache.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY="${PYTHON:-python3}"
 tmp="$(mktemp -d "${TMPDIR:-/tmp}/hltst-lock.XXXXXX")"
 trap 'rm -rf "$tmp"' EXIT
-case "$("$PY" -c 'import platform, sys; print(sys.version_info[:2] == (3, 11) and sys.platform == "linux" and platform.machine() == "x86_64")')" in
+case "$("$PY" -c 'import platform, sys; print(platform.python_implementation() == "CPython" and sys.version_info[:2] == (3, 11) and sys.platform == "linux" and platform.machine() == "x86_64")')" in
   True) ;;
   *) echo "lock.sh: warning: $PY is not CPython 3.11 on linux x86_64, the machines the lock is for" >&2 ;;
 esac
 # build from a copy, so the checkout gets no build/ or egg-info of setuptools
 mkdir "$tmp/src"
 cp -r pyproject.toml twin "$tmp/src/"
+find "$tmp/src" -name __pycache__ -prune -exec rm -rf {} +
 "$PY" -m venv "$tmp/venv"
 "$tmp/venv/bin/python" -m pip install -q --disable-pip-version-check "$tmp/src[test]"
 impl="$("$tmp/venv/bin/python" -c 'import platform, sys; print(f"{platform.python_implementation()} {sys.version.split()[0]} on {sys.platform} {platform.machine()}")')"
