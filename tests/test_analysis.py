@@ -81,7 +81,7 @@ def test_plant_pose_inverts_compensated_ik():
     x4, y5 = np.radians(3.0), np.radians(-2.0)
     s4, s5 = compensated_inverse_mm(x4, y5, p.delta_r4_mm, p.delta_r5_mm, p.L4_mm, p.L5_mm)
     pitch, roll = pose_rad(s4, s4, s5, s5, p)
-    # SPEC §6: cancels up to the Δr²/4 term, about 1e-4 mm of stroke (~2e-5 deg)
+    # docs/model.md "Plant": cancels up to the Δr²/4 term, about 1e-4 mm of stroke (~2e-5 deg)
     assert abs(np.degrees(pitch - x4)) < 1e-4 and abs(np.degrees(roll - y5)) < 1e-4
     # the nominal IK does not: the coupling error stays
     pitch_n, roll_n = pose_rad(inverse_mm(x4, PITCH), inverse_mm(x4, PITCH), inverse_mm(y5, ROLL),

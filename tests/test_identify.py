@@ -45,7 +45,7 @@ def test_ci_coverage_rate():
 
 def test_paper_data_fit(paper_csv):
     res = fit(load_identification_csv(paper_csv))
-    # The published Δr4 = −0.25165, Δr5 = −0.65232 cannot be obtained from Tables 3/4 (SPEC §3 errata);
+    # The published Δr4 = −0.25165, Δr5 = −0.65232 cannot be obtained from Tables 3/4 (docs/model.md, the paper's errata);
     # check what the fit is: a converged LM solution with a small residual.
     assert res.n_rows == 42
     assert res.r2["pitch"] > 0.999 and res.r2["roll"] > 0.999

@@ -703,7 +703,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--table", metavar="FILE", help="run every campaign on this table (default: the base scenario's)")
     sw.set_defaults(func=cmd_sweep)
 
-    b = sub.add_parser("bench", help="side-by-side benchmarks (SPEC §11); prints ratios measured in this run")
+    b = sub.add_parser("bench", help="side-by-side benchmarks (docs/speed.md); prints ratios measured in this run")
     b.add_argument("--quick", action="store_true", help="smaller sizes (about a minute)")
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=cmd_bench)

@@ -1,4 +1,4 @@
-"""Numerical analysis of SPEC §4: heat maps, volatility, tolerance design, Monte Carlo yield.
+"""Numerical analysis (docs/model.md "Numerical analysis"): heat maps, volatility, tolerance design, Monte Carlo yield.
 
 Pure numpy over whole grids (no Python loops over grid points).
 """
@@ -236,11 +236,11 @@ def monte_carlo_tolerance(tolerances_mm, n_tables: int = 2000, spec_deg: float =
                           target_levels: int = 11, pitch: LayerGeometry = PITCH, roll: LayerGeometry = ROLL,
                           base: PlantParams | None = None,
                           limit_rad: float = ANGLE_LIMIT_RAD) -> list[MonteCarloClass]:
-    """Monte Carlo tolerance analysis (SPEC §4, beyond the paper).
+    """Monte Carlo tolerance analysis (docs/model.md "Numerical analysis", beyond the paper).
 
     For each tolerance class t, draw n_tables tables with δ41, δ42, δ51, δ52 ~ U(−t, t) independently,
     command the nominal inverse kinematics (M3) for a target grid over ±limit_rad, solve the plant pose with
-    coupling (SPEC §6, no load) and record each table's worst |pose − target| per axis. The yield is the
+    coupling (docs/model.md "Plant", no load) and record each table's worst |pose − target| per axis. The yield is the
     fraction of tables whose worst error on both axes is within ``spec_deg``.
     """
     base = base or PlantParams()

@@ -1,4 +1,4 @@
-"""Uniform designs U_n(n^k) by the good-lattice-point method (SPEC §8).
+"""Uniform designs U_n(n^k) by the good-lattice-point method (docs/model.md "Experiments").
 
 Level u_ij = (i · h_j) mod n, with 0 read as n, for runs i = 1..n and a generator h = (1, h_2, …, h_k)
 of distinct integers coprime to n. Among all such generators the one with the smallest centred L2

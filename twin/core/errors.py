@@ -1,4 +1,4 @@
-"""Error models of SPEC §3: the coupling error (M6) and the independent error (M9), in percent.
+"""Error models (docs/model.md "Equations"): the coupling error (M6) and the independent error (M9), in percent.
 
 Both are relative to the driving angle x and so are singular at x = 0 (stroke s_m). Callers exclude
 |x| < ``min_abs_angle_rad``; a point that close to 0 raises ValueError instead of returning inf/NaN.

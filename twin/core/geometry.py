@@ -1,7 +1,7 @@
 """Table 1 geometry and the twin's plant defaults: the one source of these numbers.
 
 Every length is in millimetres, every angle in radians unless the name says otherwise.
-The numbers come from SPEC §2 (paper Table 1) and SPEC §6 (plant defaults).
+The numbers are the paper's Table 1 and the plant defaults (docs/model.md "The mechanism" and "Plant").
 """
 from __future__ import annotations
 
@@ -27,7 +27,7 @@ G_M_PER_S2 = 9.80665
 
 @dataclass(frozen=True)
 class LayerGeometry:
-    """Geometry of one circular-groove pulley layer (paper Table 1, SPEC §2).
+    """Geometry of one circular-groove pulley layer (paper Table 1; docs/model.md "The mechanism").
 
     r_mm: groove radius r; m_mm: hinge radius m; s_m_mm: stroke at 0 rad; s_min_mm/s_max_mm: stroke
     limits; l_mm: centre radius (table centre to groove centre O); L_mm: groove spacing between the two
@@ -94,7 +94,7 @@ RATED_LOAD_KG = 2500.0
 
 @dataclass(frozen=True)
 class PlantParams:
-    """The twin's truth (SPEC §6): contour errors per side, load compliance and sensors.
+    """The twin's truth (docs/model.md "Plant"): contour errors per side, load compliance and sensors.
 
     delta_*_mm: radial contour error of side 1/2 of a layer's groove; L4_mm/L5_mm: groove spacing used by
     the coupling; contact_stiffness_N_per_mm: radial stiffness k_c of one pulley support;
@@ -109,7 +109,7 @@ class PlantParams:
     L4_mm: float = PITCH.L_mm
     L5_mm: float = ROLL.L_mm
     # Effective radial stiffness of one pulley support (contact, axle and groove flange in series).
-    # SPEC §6 suggests 1.5e5 N/mm; at that value the load changes the pose by < 0.001 deg, far below the
+    # The design suggested 1.5e5 N/mm; at that value the load changes the pose by < 0.001 deg, far below the
     # inclinometer noise, so the default is chosen so that a 2.5 t payload visibly degrades the
     # compensation identified at no load (README "Plant"); set 1.5e5 to get the stiff table.
     contact_stiffness_N_per_mm: float = 1.0e4

@@ -1,4 +1,4 @@
-"""A valve-controlled differential cylinder with its position loop (SPEC §7), and its integrator.
+"""A valve-controlled differential cylinder with its position loop (docs/model.md "Cylinder"), and its integrator.
 
 State (SI units inside, mm at the interface): piston extension x [m] from the retracted end stop, velocity
 v [m/s], chamber pressures p_a (cap side) and p_b (rod side) [Pa], spool position xv (−1..1, normalised).

@@ -1,4 +1,4 @@
-"""Identification of the side differences β = (Δr4, Δr5) (SPEC §5, paper Eq. 24–28).
+"""Identification of the side differences β = (Δr4, Δr5) (docs/model.md "Identification", paper Eq. 24–28).
 
 Model: the compensated inverse kinematics M7 as f(x4, y5; β) evaluated at the *measured* angles; the
 residual is measured stroke − model stroke [mm] of the layer that was moved. Both layers' rows are fitted
@@ -10,7 +10,7 @@ almost linear in the angle, 4.87 mm/deg), so fitting both is singular; the fit r
 the equivalent inclinometer offset o_s / (ds/dx).
 
 The load model adds the support compliance c [mm/kg] (rows need a payload): r' = r + δ̄ − c·M, from
-identification runs at two payloads (SPEC §6: the deflection the stroke sensor cannot see).
+identification runs at two payloads (docs/model.md "Plant": the deflection the stroke sensor cannot see).
 
 The mean-radius model frees each layer's mean contour error δ̄ = (δ1 + δ2)/2: M5/M7 write the effective radius
 as r + Δr/2, which is exact only when side 1 is the datum (δ1 = 0). With δ1 ≠ 0 the plain model is

@@ -1,4 +1,4 @@
-"""Kinematics of one circular-groove pulley layer: SPEC §3 models M1–M5, M7, M8.
+"""Kinematics of one circular-groove pulley layer: models M1–M5, M7, M8 (docs/model.md "Equations").
 
 Pure numpy; every function takes scalars or arrays (broadcast together) and returns floats or arrays.
 Lengths in mm, angles in rad (names ending in ``_deg`` are degrees). A value outside the mechanism

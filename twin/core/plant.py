@@ -1,4 +1,4 @@
-"""The twin's truth (SPEC §6): table pose from the four cylinder lengths, payload loads, sensors.
+"""The twin's truth (docs/model.md "Plant"): table pose from the four cylinder lengths, payload loads, sensors.
 
 Pure numpy. Used by the SwingTable FMU slave and by the Monte Carlo tolerance analysis.
 
@@ -87,7 +87,7 @@ def _largest_change(new, old) -> float:
 
 def pose_rad(len_pitch_side1_mm, len_pitch_side2_mm, len_roll_side1_mm, len_roll_side2_mm,
              params: PlantParams, payload_kg=0.0, pitch: LayerGeometry = PITCH, roll: LayerGeometry = ROLL):
-    """True (pitch, roll) [rad] of the table from the four actual cylinder lengths [mm] (SPEC §6)."""
+    """True (pitch, roll) [rad] of the table from the four actual cylinder lengths [mm] (docs/model.md "Plant")."""
     d = contact_deflection_mm(payload_kg, params)
     if (type(len_pitch_side1_mm) is float and type(len_pitch_side2_mm) is float and type(len_roll_side1_mm) is float
             and type(len_roll_side2_mm) is float and type(d) is float):

@@ -1,6 +1,6 @@
 """The MCAP logger: an observer of the co-simulation master that records every signal of every step.
 
-Layout of a log (SPEC §9):
+Layout of a log (docs/logs.md):
 - metadata ``run``, ``parameters``, ``artifacts`` (name → SHA-256) and attachments (FMUs, SSP, scenario,
   .proto files), all before the first message; metadata ``run_end`` (status, steps) when the log is closed;
 - ``/fmu/<instance>``: one protobuf message per instance and step with every Real input, output and local;

@@ -1,4 +1,4 @@
-"""`twin analyze`: the numerical analysis of SPEC §4 with its figures and ``analysis.json``."""
+"""`twin analyze`: the numerical analysis (docs/model.md "Numerical analysis") with its figures and ``analysis.json``."""
 from __future__ import annotations
 
 import json

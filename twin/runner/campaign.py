@@ -17,7 +17,7 @@ from ..cosim.master import FMI_STATUS, FMIError
 from .scenario import Scenario
 from .twin_system import Controller, SettledPose, StopFlag, TwinSession
 
-#: Percent errors are undefined for |target| below this [deg] (SPEC §8).
+#: Percent errors are undefined for |target| below this [deg] (docs/model.md "Experiments").
 PERCENT_MIN_TARGET_DEG = 0.5
 
 
@@ -105,7 +105,7 @@ def identification_rows_data(rows: list[dict]) -> IdentificationData:
 def run_identification(scenario: Scenario, ctx: RunContext, controller: Controller | None = None,
                        payload_kg: float | None = None, part: str = "identification"
                        ) -> tuple[IdentificationData, list[SettledPose]]:
-    """The identification experiment: one settled pose per protocol step; rows in the CSV format of SPEC §5
+    """The identification experiment: one settled pose per protocol step; rows in the identification CSV format (docs/model.md)
     (also collected in ``ctx.partial[part]`` as they come)."""
     exp = scenario.experiment
     targets = identification_targets_deg(exp["layers"], exp["step_deg"], exp["max_deg"])

@@ -1,4 +1,4 @@
-"""`twin identify`: fit Δr4, Δr5 from identification rows and report the statistics of SPEC §5."""
+"""`twin identify`: fit Δr4, Δr5 from identification rows and report its statistics (docs/model.md "Identification")."""
 from __future__ import annotations
 
 import json

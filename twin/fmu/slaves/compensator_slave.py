@@ -1,4 +1,4 @@
-"""Compensator.fmu: the error models as a controller (SPEC §7); a thin adapter over ``hltst_core.kinematics``.
+"""Compensator.fmu: the error models as a controller (docs/fmus.md); a thin adapter over ``hltst_core.kinematics``.
 
 Integer parameter ``mode``: 0 linear baseline (M8), 1 nominal inverse kinematics (M3), 2 compensated (M7),
 3 extended (M7 plus the identified stroke zero offsets), 4 load_aware (beyond the paper): M7's coupling with the

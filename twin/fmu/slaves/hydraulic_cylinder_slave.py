@@ -1,4 +1,4 @@
-"""HydraulicCylinder.fmu: one valve-controlled differential cylinder with its P position loop (SPEC §7);
+"""HydraulicCylinder.fmu: one valve-controlled differential cylinder with its P position loop (docs/model.md "Cylinder");
 a thin adapter over ``hltst_core.hydraulics``. Four instances drive the table."""
 import struct
 from dataclasses import fields

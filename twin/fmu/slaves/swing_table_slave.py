@@ -1,4 +1,4 @@
-"""SwingTable.fmu: the twin's plant (SPEC §6) as an FMI 2.0 co-simulation slave; a thin adapter over
+"""SwingTable.fmu: the twin's plant (docs/model.md "Plant") as an FMI 2.0 co-simulation slave; a thin adapter over
 ``hltst_core.plant``. Inputs: the four actual cylinder lengths and the payload; outputs: true and measured
 pose, the four cylinder loads."""
 import struct
