@@ -171,16 +171,24 @@ def _build_fmus_here(out_dir: Path) -> list[str]:
     return [note, WIN64_NOTE]
 
 
-def build_into(out_dir: Path, notes: list[str] | None = None) -> dict[str, Path]:
+def build_into(out_dir: Path, notes: list[str] | None = None, fmi: int = 2) -> dict[str, Path]:
     """Build the three FMUs and ``HLTST.ssp`` in a temporary folder inside ``out_dir`` and rename each into
     place (same folder: each rename is atomic). The caller holds ``build_lock(out_dir)``. An error before the
-    renames (a full disk, a failed build) leaves ``out_dir`` unchanged; the temporary folder is always removed."""
+    renames (a full disk, a failed build) leaves ``out_dir`` unchanged; the temporary folder is always removed.
+    ``fmi``: 2 (pythonfmu) or 3 (pythonfmu3, ``fmi3.py``)."""
     from .ssp import write_ssp
 
+    if fmi not in (2, 3):
+        raise ValueError(f"FMI version must be 2 or 3, got {fmi!r}")
     out_dir = Path(out_dir).resolve()
     tmp = Path(tempfile.mkdtemp(prefix=".build-", dir=out_dir))
     try:
-        paths = build_fmus(tmp, notes)
+        if fmi == 3:
+            from .fmi3 import build_fmus3
+
+            paths = build_fmus3(tmp, notes)
+        else:
+            paths = build_fmus(tmp, notes)
         with _naming(tmp / "HLTST.ssp"):
             paths["HLTST"] = write_ssp(tmp / "HLTST.ssp", paths)
         final = {}
@@ -196,8 +204,9 @@ def build_into(out_dir: Path, notes: list[str] | None = None) -> dict[str, Path]
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def build_all(out_dir: Path, notes: list[str] | None = None) -> dict[str, Path]:
+def build_all(out_dir: Path, notes: list[str] | None = None, fmi: int = 2) -> dict[str, Path]:
     """Build the three FMUs and ``HLTST.ssp`` (with the default parameter bindings) into ``out_dir``, atomically
-    and under the folder's build lock; ``notes`` (if given) receives what the build says about its binaries."""
+    and under the folder's build lock; ``notes`` (if given) receives what the build says about its binaries.
+    ``fmi``: 2 or 3 (the FMI version of the FMUs)."""
     with build_lock(out_dir):
-        return build_into(out_dir, notes)
+        return build_into(out_dir, notes, fmi)

@@ -22,7 +22,8 @@ from pathlib import Path
 NATIVE = Path(__file__).resolve().parent / "native"
 LOADER_SOURCE = NATIVE / "fmu_loader.c"
 #: every file the compiled loader depends on (part of the build's source hash)
-NATIVE_SOURCES = (LOADER_SOURCE, *sorted((NATIVE / "fmi2").glob("*.h")))
+NATIVE_SOURCES = (LOADER_SOURCE, *sorted((NATIVE / "fmi2").glob("*.h")),
+                  NATIVE / "fmu_loader3.c", *sorted((NATIVE / "fmi3").glob("*.h")))   # FMI 3.0 variant: fmi3.py
 PYTHON_RECORD = "resources/hltst_python.txt"
 WIN64_NOTE = "win64: pythonfmu's DLL kept (no native loader is built for Windows): it runs only inside a Python host"
 
@@ -33,30 +34,33 @@ def compiler() -> str | None:
     return shutil.which(cc)
 
 
-def compile_loader() -> tuple[bytes | None, str]:
+def compile_loader(source: str = "fmu_loader.c", include: str = "fmi2",
+                   label: str = "linux64") -> tuple[bytes | None, str]:
     """Compile the loader against this interpreter's Python headers; returns (shared-library bytes, note).
+    ``source`` and ``include`` (the FMI headers' folder) pick the FMI version's variant (FMI 3.0: fmi3.py);
+    ``label`` names the binaries folder in the notes.
 
     bytes is None (and the note says why) when there is no C compiler or no Python.h; the FMU then keeps
     pythonfmu's binary, which runs only inside a Python host.
     """
     cc = compiler()
     if cc is None:
-        return None, (f"linux64: no C compiler ({os.environ.get('CC') or 'cc'}) found: pythonfmu's binary kept; it "
+        return None, (f"{label}: no C compiler ({os.environ.get('CC') or 'cc'}) found: pythonfmu's binary kept; it "
                       "runs only inside a Python host")
-    include = sysconfig.get_paths()["include"]
-    if not (Path(include) / "Python.h").exists():
-        return None, (f"linux64: no Python.h in {include} (install the Python development headers): pythonfmu's "
+    include_py = sysconfig.get_paths()["include"]
+    if not (Path(include_py) / "Python.h").exists():
+        return None, (f"{label}: no Python.h in {include_py} (install the Python development headers): pythonfmu's "
                       "binary kept; it runs only inside a Python host")
     with tempfile.TemporaryDirectory(prefix="hltst_loader_") as tmpd:
         out = Path(tmpd) / "loader.so"
         cmd = [cc, "-std=gnu11", "-O2", "-Wall", "-Wno-format-truncation", "-shared", "-fPIC",
-               "-fvisibility=hidden", "-s", f"-ffile-prefix-map={NATIVE}=.", "-I", include, "-I", "fmi2",
-               "fmu_loader.c", "-o", str(out), "-ldl", "-lpthread"]
+               "-fvisibility=hidden", "-s", f"-ffile-prefix-map={NATIVE}=.", "-I", include_py, "-I", include,
+               source, "-o", str(out), "-ldl", "-lpthread"]
         env = {**os.environ, "LC_ALL": "C", "SOURCE_DATE_EPOCH": "0"}
         proc = subprocess.run(cmd, cwd=NATIVE, capture_output=True, text=True, env=env)
         if proc.returncode != 0:
             raise RuntimeError(f"compiling the FMU loader failed ({' '.join(cmd)}):\n{proc.stderr[-4000:]}")
-        return out.read_bytes(), f"linux64: native loader compiled with {Path(cc).name} for Python " \
+        return out.read_bytes(), f"{label}: native loader compiled with {Path(cc).name} for Python " \
                                  f"{sys.version_info[0]}.{sys.version_info[1]}"
 
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 ZIP_DATE = (2025, 1, 1, 0, 0, 0)
 GENERATION_DATE = "2025-01-01T00:00:00+00:00"
-_GUID_RE = re.compile(rb'guid="[^"]*"')
+_GUID_RE = re.compile(rb'(guid|instantiationToken)="[^"]*"')   # FMI 2.0 guid, FMI 3.0 instantiationToken
 _DATE_RE = re.compile(rb'generationDateAndTime="[^"]*"')
 
 
@@ -33,10 +33,10 @@ def repack_fmu(path: Path, transform=None) -> str:
     md = _DATE_RE.sub(f'generationDateAndTime="{GENERATION_DATE}"'.encode(), md)
     h = hashlib.sha256()
     for name in sorted(entries):
-        data = _GUID_RE.sub(b'guid=""', md) if name == "modelDescription.xml" else entries[name]
+        data = _GUID_RE.sub(rb'\1=""', md) if name == "modelDescription.xml" else entries[name]
         h.update(name.encode() + b"\0" + hashlib.sha256(data).digest())
     guid = "{" + str(uuid.uuid5(uuid.NAMESPACE_OID, h.hexdigest())) + "}"
-    entries["modelDescription.xml"] = _GUID_RE.sub(f'guid="{guid}"'.encode(), md, count=1)
+    entries["modelDescription.xml"] = _GUID_RE.sub(rb'\1="' + guid.encode() + b'"', md, count=1)
     with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as z:
         for name in sorted(entries):
             info = zipfile.ZipInfo(name, ZIP_DATE)

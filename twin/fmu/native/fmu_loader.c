@@ -45,12 +45,17 @@
 #include <time.h>
 #include <unistd.h>
 
+#ifdef HLTST_LOADER_FMI3 /* fmu_loader3.c: the same loader for FMI 3.0 FMUs */
+#include "fmu_loader_fmi3.h"
+#else
 #include "fmi2Functions.h"
+#endif
 
 extern char **environ;
 
 #define MSG_MAX 4096
 
+#ifndef HLTST_LOADER_FMI3
 typedef struct {
     fmi2GetTypesPlatformTYPE *GetTypesPlatform;
     fmi2GetVersionTYPE *GetVersion;
@@ -98,6 +103,7 @@ static const char *const FORWARD_NAMES[] = {
     "fmi2CancelStep", "fmi2GetStatus", "fmi2GetRealStatus", "fmi2GetIntegerStatus", "fmi2GetBooleanStatus",
     "fmi2GetStringStatus",
 };
+#endif
 
 static pthread_mutex_t g_lock = PTHREAD_MUTEX_INITIALIZER;
 static void *g_pythonfmu = NULL; /* pythonfmu's binary, once loaded */
@@ -118,7 +124,7 @@ static void appendf(char *buf, size_t cap, const char *fmt, ...) {
 /* Folder of this library and its file stem (the model identifier). */
 static int self_location(char *dir, size_t dcap, char *stem, size_t scap) {
     Dl_info info;
-    if (!dladdr((void *)&fmi2Instantiate, &info) || !info.dli_fname) return -1;
+    if (!dladdr((void *)&self_location, &info) || !info.dli_fname) return -1;
     char path[PATH_MAX];
     if (!realpath(info.dli_fname, path)) snprintf(path, sizeof path, "%s", info.dli_fname);
     char *slash = strrchr(path, '/');
@@ -438,6 +444,7 @@ static int ensure_ready(char *msg, size_t cap) {
     return 0;
 }
 
+#ifndef HLTST_LOADER_FMI3
 /* ---- the FMI 2.0 co-simulation API ----------------------------------------------------------------------------- */
 
 #define EXPORT __attribute__((visibility("default")))
@@ -561,3 +568,4 @@ EXPORT fmi2Status fmi2GetBooleanStatus(fmi2Component c, const fmi2StatusKind k, 
 EXPORT fmi2Status fmi2GetStringStatus(fmi2Component c, const fmi2StatusKind k, fmi2String *v) {
     FWD(GetStringStatus, c, k, v);
 }
+#endif /* HLTST_LOADER_FMI3 */

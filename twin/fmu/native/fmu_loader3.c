@@ -1,0 +1,358 @@
+/* The FMI 3.0 variant of the native loader: each FMI 3.0 FMU's binaries/x86_64-linux/<modelIdentifier>.so.
+ *
+ * The same loader as fmu_loader.c (included below with HLTST_LOADER_FMI3 defined: its Python lookup, checks,
+ * messages and exit handling, unchanged), forwarding every FMI 3.0 function (fmu_loader_fmi3.h) to pythonfmu3's
+ * binary, kept beside this one as <modelIdentifier>.pythonfmu.so. pythonfmu3 0.3.4 holds its interpreter in the
+ * same static std::shared_ptr as pythonfmu 0.7 and exports the same finalizePythonInterpreter(), so the atexit
+ * handler of fmu_loader.c releases it once here too (no abort at exit).
+ *
+ * What differs from FMI 2.0: the instantiate functions (three, with a message callback of four arguments instead
+ * of a printf-like logger) and fmi3GetVersion; everything else is forwarded as is.
+ */
+#define HLTST_LOADER_FMI3
+#include "fmu_loader.c"
+
+#define EXPORT __attribute__((visibility("default")))
+
+#define FWD(name, ...)                          \
+    do {                                        \
+        if (!g_fwd.name) return fmi3Error;      \
+        return g_fwd.name(__VA_ARGS__);         \
+    } while (0)
+
+EXPORT const char *fmi3GetVersion(void) { return fmi3Version; }
+
+/* Python started and pythonfmu3's binary loaded (as fmi2Instantiate does it); on failure the message goes to the
+ * host's logMessage callback (or stderr without one) and the caller returns NULL. */
+static int ready_for_instance(fmi3String instanceName, fmi3InstanceEnvironment env, fmi3LogMessageCallback log) {
+    char msg[MSG_MAX];
+    msg[0] = '\0';
+    pthread_mutex_lock(&g_lock);
+    /* several FMUs' loaders may start Python at once from different threads: see fmi2Instantiate */
+    int exe = g_pythonfmu ? -1 : open("/proc/self/exe", O_RDONLY | O_CLOEXEC);
+    if (exe >= 0)
+        while (flock(exe, LOCK_EX) != 0 && errno == EINTR) {
+        }
+    int rc = ensure_ready(msg, sizeof msg);
+    if (exe >= 0) close(exe);
+    pthread_mutex_unlock(&g_lock);
+    if (rc != 0) {
+        (void)instanceName;
+        if (log)
+            log(env, fmi3Error, "logStatusError", msg);
+        else
+            fprintf(stderr, "%s\n", msg);
+    }
+    return rc;
+}
+
+EXPORT fmi3Instance fmi3InstantiateCoSimulation(fmi3String instanceName, fmi3String instantiationToken,
+                                                fmi3String resourcePath, fmi3Boolean visible, fmi3Boolean loggingOn,
+                                                fmi3Boolean eventModeUsed, fmi3Boolean earlyReturnAllowed,
+                                                const fmi3ValueReference requiredIntermediateVariables[],
+                                                size_t nRequiredIntermediateVariables,
+                                                fmi3InstanceEnvironment instanceEnvironment,
+                                                fmi3LogMessageCallback logMessage,
+                                                fmi3IntermediateUpdateCallback intermediateUpdate) {
+    if (ready_for_instance(instanceName, instanceEnvironment, logMessage) != 0) return NULL;
+    return g_fwd.InstantiateCoSimulation(instanceName, instantiationToken, resourcePath, visible, loggingOn,
+                                         eventModeUsed, earlyReturnAllowed, requiredIntermediateVariables,
+                                         nRequiredIntermediateVariables, instanceEnvironment, logMessage,
+                                         intermediateUpdate);
+}
+
+EXPORT fmi3Instance fmi3InstantiateModelExchange(fmi3String instanceName, fmi3String instantiationToken,
+                                                 fmi3String resourcePath, fmi3Boolean visible, fmi3Boolean loggingOn,
+                                                 fmi3InstanceEnvironment instanceEnvironment,
+                                                 fmi3LogMessageCallback logMessage) {
+    if (ready_for_instance(instanceName, instanceEnvironment, logMessage) != 0) return NULL;
+    return g_fwd.InstantiateModelExchange(instanceName, instantiationToken, resourcePath, visible, loggingOn,
+                                          instanceEnvironment, logMessage);
+}
+
+EXPORT fmi3Instance fmi3InstantiateScheduledExecution(fmi3String instanceName, fmi3String instantiationToken,
+                                                      fmi3String resourcePath, fmi3Boolean visible,
+                                                      fmi3Boolean loggingOn,
+                                                      fmi3InstanceEnvironment instanceEnvironment,
+                                                      fmi3LogMessageCallback logMessage,
+                                                      fmi3ClockUpdateCallback clockUpdate,
+                                                      fmi3LockPreemptionCallback lockPreemption,
+                                                      fmi3UnlockPreemptionCallback unlockPreemption) {
+    if (ready_for_instance(instanceName, instanceEnvironment, logMessage) != 0) return NULL;
+    return g_fwd.InstantiateScheduledExecution(instanceName, instantiationToken, resourcePath, visible, loggingOn,
+                                               instanceEnvironment, logMessage, clockUpdate, lockPreemption,
+                                               unlockPreemption);
+}
+
+EXPORT void fmi3FreeInstance(fmi3Instance instance) {
+    if (instance && g_fwd.FreeInstance) g_fwd.FreeInstance(instance);
+}
+
+/* ---- every other FMI 3.0 function: forwarded (generated from fmi3FunctionTypes.h, in its order) ------------- */
+
+EXPORT fmi3Status fmi3SetDebugLogging(fmi3Instance instance, fmi3Boolean loggingOn, size_t nCategories,
+                                      const fmi3String categories[]) {
+    FWD(SetDebugLogging, instance, loggingOn, nCategories, categories);
+}
+EXPORT fmi3Status fmi3EnterInitializationMode(fmi3Instance instance, fmi3Boolean toleranceDefined,
+                                              fmi3Float64 tolerance, fmi3Float64 startTime,
+                                              fmi3Boolean stopTimeDefined, fmi3Float64 stopTime) {
+    FWD(EnterInitializationMode, instance, toleranceDefined, tolerance, startTime, stopTimeDefined, stopTime);
+}
+EXPORT fmi3Status fmi3ExitInitializationMode(fmi3Instance instance) { FWD(ExitInitializationMode, instance); }
+EXPORT fmi3Status fmi3EnterEventMode(fmi3Instance instance) { FWD(EnterEventMode, instance); }
+EXPORT fmi3Status fmi3Terminate(fmi3Instance instance) { FWD(Terminate, instance); }
+EXPORT fmi3Status fmi3Reset(fmi3Instance instance) { FWD(Reset, instance); }
+EXPORT fmi3Status fmi3GetFloat32(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                                 size_t nValueReferences, fmi3Float32 values[], size_t nValues) {
+    FWD(GetFloat32, instance, valueReferences, nValueReferences, values, nValues);
+}
+EXPORT fmi3Status fmi3GetFloat64(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                                 size_t nValueReferences, fmi3Float64 values[], size_t nValues) {
+    FWD(GetFloat64, instance, valueReferences, nValueReferences, values, nValues);
+}
+EXPORT fmi3Status fmi3GetInt8(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                              size_t nValueReferences, fmi3Int8 values[], size_t nValues) {
+    FWD(GetInt8, instance, valueReferences, nValueReferences, values, nValues);
+}
+EXPORT fmi3Status fmi3GetUInt8(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                               size_t nValueReferences, fmi3UInt8 values[], size_t nValues) {
+    FWD(GetUInt8, instance, valueReferences, nValueReferences, values, nValues);
+}
+EXPORT fmi3Status fmi3GetInt16(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                               size_t nValueReferences, fmi3Int16 values[], size_t nValues) {
+    FWD(GetInt16, instance, valueReferences, nValueReferences, values, nValues);
+}
+EXPORT fmi3Status fmi3GetUInt16(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                                size_t nValueReferences, fmi3UInt16 values[], size_t nValues) {
+    FWD(GetUInt16, instance, valueReferences, nValueReferences, values, nValues);
+}
+EXPORT fmi3Status fmi3GetInt32(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                               size_t nValueReferences, fmi3Int32 values[], size_t nValues) {
+    FWD(GetInt32, instance, valueReferences, nValueReferences, values, nValues);
+}
+EXPORT fmi3Status fmi3GetUInt32(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                                size_t nValueReferences, fmi3UInt32 values[], size_t nValues) {
+    FWD(GetUInt32, instance, valueReferences, nValueReferences, values, nValues);
+}
+EXPORT fmi3Status fmi3GetInt64(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                               size_t nValueReferences, fmi3Int64 values[], size_t nValues) {
+    FWD(GetInt64, instance, valueReferences, nValueReferences, values, nValues);
+}
+EXPORT fmi3Status fmi3GetUInt64(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                                size_t nValueReferences, fmi3UInt64 values[], size_t nValues) {
+    FWD(GetUInt64, instance, valueReferences, nValueReferences, values, nValues);
+}
+EXPORT fmi3Status fmi3GetBoolean(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                                 size_t nValueReferences, fmi3Boolean values[], size_t nValues) {
+    FWD(GetBoolean, instance, valueReferences, nValueReferences, values, nValues);
+}
+EXPORT fmi3Status fmi3GetString(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                                size_t nValueReferences, fmi3String values[], size_t nValues) {
+    FWD(GetString, instance, valueReferences, nValueReferences, values, nValues);
+}
+EXPORT fmi3Status fmi3GetBinary(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                                size_t nValueReferences, size_t valueSizes[], fmi3Binary values[], size_t nValues) {
+    FWD(GetBinary, instance, valueReferences, nValueReferences, valueSizes, values, nValues);
+}
+EXPORT fmi3Status fmi3GetClock(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                               size_t nValueReferences, fmi3Clock values[]) {
+    FWD(GetClock, instance, valueReferences, nValueReferences, values);
+}
+EXPORT fmi3Status fmi3SetFloat32(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                                 size_t nValueReferences, const fmi3Float32 values[], size_t nValues) {
+    FWD(SetFloat32, instance, valueReferences, nValueReferences, values, nValues);
+}
+EXPORT fmi3Status fmi3SetFloat64(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                                 size_t nValueReferences, const fmi3Float64 values[], size_t nValues) {
+    FWD(SetFloat64, instance, valueReferences, nValueReferences, values, nValues);
+}
+EXPORT fmi3Status fmi3SetInt8(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                              size_t nValueReferences, const fmi3Int8 values[], size_t nValues) {
+    FWD(SetInt8, instance, valueReferences, nValueReferences, values, nValues);
+}
+EXPORT fmi3Status fmi3SetUInt8(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                               size_t nValueReferences, const fmi3UInt8 values[], size_t nValues) {
+    FWD(SetUInt8, instance, valueReferences, nValueReferences, values, nValues);
+}
+EXPORT fmi3Status fmi3SetInt16(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                               size_t nValueReferences, const fmi3Int16 values[], size_t nValues) {
+    FWD(SetInt16, instance, valueReferences, nValueReferences, values, nValues);
+}
+EXPORT fmi3Status fmi3SetUInt16(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                                size_t nValueReferences, const fmi3UInt16 values[], size_t nValues) {
+    FWD(SetUInt16, instance, valueReferences, nValueReferences, values, nValues);
+}
+EXPORT fmi3Status fmi3SetInt32(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                               size_t nValueReferences, const fmi3Int32 values[], size_t nValues) {
+    FWD(SetInt32, instance, valueReferences, nValueReferences, values, nValues);
+}
+EXPORT fmi3Status fmi3SetUInt32(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                                size_t nValueReferences, const fmi3UInt32 values[], size_t nValues) {
+    FWD(SetUInt32, instance, valueReferences, nValueReferences, values, nValues);
+}
+EXPORT fmi3Status fmi3SetInt64(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                               size_t nValueReferences, const fmi3Int64 values[], size_t nValues) {
+    FWD(SetInt64, instance, valueReferences, nValueReferences, values, nValues);
+}
+EXPORT fmi3Status fmi3SetUInt64(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                                size_t nValueReferences, const fmi3UInt64 values[], size_t nValues) {
+    FWD(SetUInt64, instance, valueReferences, nValueReferences, values, nValues);
+}
+EXPORT fmi3Status fmi3SetBoolean(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                                 size_t nValueReferences, const fmi3Boolean values[], size_t nValues) {
+    FWD(SetBoolean, instance, valueReferences, nValueReferences, values, nValues);
+}
+EXPORT fmi3Status fmi3SetString(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                                size_t nValueReferences, const fmi3String values[], size_t nValues) {
+    FWD(SetString, instance, valueReferences, nValueReferences, values, nValues);
+}
+EXPORT fmi3Status fmi3SetBinary(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                                size_t nValueReferences, const size_t valueSizes[], const fmi3Binary values[],
+                                size_t nValues) {
+    FWD(SetBinary, instance, valueReferences, nValueReferences, valueSizes, values, nValues);
+}
+EXPORT fmi3Status fmi3SetClock(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                               size_t nValueReferences, const fmi3Clock values[]) {
+    FWD(SetClock, instance, valueReferences, nValueReferences, values);
+}
+EXPORT fmi3Status fmi3GetNumberOfVariableDependencies(fmi3Instance instance, fmi3ValueReference valueReference,
+                                                      size_t* nDependencies) {
+    FWD(GetNumberOfVariableDependencies, instance, valueReference, nDependencies);
+}
+EXPORT fmi3Status fmi3GetVariableDependencies(fmi3Instance instance, fmi3ValueReference dependent,
+                                              size_t elementIndicesOfDependent[], fmi3ValueReference independents[],
+                                              size_t elementIndicesOfIndependents[],
+                                              fmi3DependencyKind dependencyKinds[], size_t nDependencies) {
+    FWD(GetVariableDependencies, instance, dependent, elementIndicesOfDependent, independents,
+        elementIndicesOfIndependents, dependencyKinds, nDependencies);
+}
+EXPORT fmi3Status fmi3GetFMUState(fmi3Instance instance, fmi3FMUState* FMUState) {
+    FWD(GetFMUState, instance, FMUState);
+}
+EXPORT fmi3Status fmi3SetFMUState(fmi3Instance instance, fmi3FMUState FMUState) {
+    FWD(SetFMUState, instance, FMUState);
+}
+EXPORT fmi3Status fmi3FreeFMUState(fmi3Instance instance, fmi3FMUState* FMUState) {
+    FWD(FreeFMUState, instance, FMUState);
+}
+EXPORT fmi3Status fmi3SerializedFMUStateSize(fmi3Instance instance, fmi3FMUState FMUState, size_t* size) {
+    FWD(SerializedFMUStateSize, instance, FMUState, size);
+}
+EXPORT fmi3Status fmi3SerializeFMUState(fmi3Instance instance, fmi3FMUState FMUState, fmi3Byte serializedState[],
+                                        size_t size) {
+    FWD(SerializeFMUState, instance, FMUState, serializedState, size);
+}
+EXPORT fmi3Status fmi3DeserializeFMUState(fmi3Instance instance, const fmi3Byte serializedState[], size_t size,
+                                          fmi3FMUState* FMUState) {
+    FWD(DeserializeFMUState, instance, serializedState, size, FMUState);
+}
+EXPORT fmi3Status fmi3GetDirectionalDerivative(fmi3Instance instance, const fmi3ValueReference unknowns[],
+                                               size_t nUnknowns, const fmi3ValueReference knowns[], size_t nKnowns,
+                                               const fmi3Float64 seed[], size_t nSeed, fmi3Float64 sensitivity[],
+                                               size_t nSensitivity) {
+    FWD(GetDirectionalDerivative, instance, unknowns, nUnknowns, knowns, nKnowns, seed, nSeed, sensitivity,
+        nSensitivity);
+}
+EXPORT fmi3Status fmi3GetAdjointDerivative(fmi3Instance instance, const fmi3ValueReference unknowns[],
+                                           size_t nUnknowns, const fmi3ValueReference knowns[], size_t nKnowns,
+                                           const fmi3Float64 seed[], size_t nSeed, fmi3Float64 sensitivity[],
+                                           size_t nSensitivity) {
+    FWD(GetAdjointDerivative, instance, unknowns, nUnknowns, knowns, nKnowns, seed, nSeed, sensitivity, nSensitivity);
+}
+EXPORT fmi3Status fmi3EnterConfigurationMode(fmi3Instance instance) { FWD(EnterConfigurationMode, instance); }
+EXPORT fmi3Status fmi3ExitConfigurationMode(fmi3Instance instance) { FWD(ExitConfigurationMode, instance); }
+EXPORT fmi3Status fmi3GetIntervalDecimal(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                                         size_t nValueReferences, fmi3Float64 intervals[],
+                                         fmi3IntervalQualifier qualifiers[]) {
+    FWD(GetIntervalDecimal, instance, valueReferences, nValueReferences, intervals, qualifiers);
+}
+EXPORT fmi3Status fmi3GetIntervalFraction(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                                          size_t nValueReferences, fmi3UInt64 counters[], fmi3UInt64 resolutions[],
+                                          fmi3IntervalQualifier qualifiers[]) {
+    FWD(GetIntervalFraction, instance, valueReferences, nValueReferences, counters, resolutions, qualifiers);
+}
+EXPORT fmi3Status fmi3GetShiftDecimal(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                                      size_t nValueReferences, fmi3Float64 shifts[]) {
+    FWD(GetShiftDecimal, instance, valueReferences, nValueReferences, shifts);
+}
+EXPORT fmi3Status fmi3GetShiftFraction(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                                       size_t nValueReferences, fmi3UInt64 counters[], fmi3UInt64 resolutions[]) {
+    FWD(GetShiftFraction, instance, valueReferences, nValueReferences, counters, resolutions);
+}
+EXPORT fmi3Status fmi3SetIntervalDecimal(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                                         size_t nValueReferences, const fmi3Float64 intervals[]) {
+    FWD(SetIntervalDecimal, instance, valueReferences, nValueReferences, intervals);
+}
+EXPORT fmi3Status fmi3SetIntervalFraction(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                                          size_t nValueReferences, const fmi3UInt64 counters[],
+                                          const fmi3UInt64 resolutions[]) {
+    FWD(SetIntervalFraction, instance, valueReferences, nValueReferences, counters, resolutions);
+}
+EXPORT fmi3Status fmi3SetShiftDecimal(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                                      size_t nValueReferences, const fmi3Float64 shifts[]) {
+    FWD(SetShiftDecimal, instance, valueReferences, nValueReferences, shifts);
+}
+EXPORT fmi3Status fmi3SetShiftFraction(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                                       size_t nValueReferences, const fmi3UInt64 counters[],
+                                       const fmi3UInt64 resolutions[]) {
+    FWD(SetShiftFraction, instance, valueReferences, nValueReferences, counters, resolutions);
+}
+EXPORT fmi3Status fmi3EvaluateDiscreteStates(fmi3Instance instance) { FWD(EvaluateDiscreteStates, instance); }
+EXPORT fmi3Status fmi3UpdateDiscreteStates(fmi3Instance instance, fmi3Boolean* discreteStatesNeedUpdate,
+                                           fmi3Boolean* terminateSimulation,
+                                           fmi3Boolean* nominalsOfContinuousStatesChanged,
+                                           fmi3Boolean* valuesOfContinuousStatesChanged,
+                                           fmi3Boolean* nextEventTimeDefined, fmi3Float64* nextEventTime) {
+    FWD(UpdateDiscreteStates, instance, discreteStatesNeedUpdate, terminateSimulation,
+        nominalsOfContinuousStatesChanged, valuesOfContinuousStatesChanged, nextEventTimeDefined, nextEventTime);
+}
+EXPORT fmi3Status fmi3EnterContinuousTimeMode(fmi3Instance instance) { FWD(EnterContinuousTimeMode, instance); }
+EXPORT fmi3Status fmi3CompletedIntegratorStep(fmi3Instance instance, fmi3Boolean noSetFMUStatePriorToCurrentPoint,
+                                              fmi3Boolean* enterEventMode, fmi3Boolean* terminateSimulation) {
+    FWD(CompletedIntegratorStep, instance, noSetFMUStatePriorToCurrentPoint, enterEventMode, terminateSimulation);
+}
+EXPORT fmi3Status fmi3SetTime(fmi3Instance instance, fmi3Float64 time) { FWD(SetTime, instance, time); }
+EXPORT fmi3Status fmi3SetContinuousStates(fmi3Instance instance, const fmi3Float64 continuousStates[],
+                                          size_t nContinuousStates) {
+    FWD(SetContinuousStates, instance, continuousStates, nContinuousStates);
+}
+EXPORT fmi3Status fmi3GetContinuousStateDerivatives(fmi3Instance instance, fmi3Float64 derivatives[],
+                                                    size_t nContinuousStates) {
+    FWD(GetContinuousStateDerivatives, instance, derivatives, nContinuousStates);
+}
+EXPORT fmi3Status fmi3GetEventIndicators(fmi3Instance instance, fmi3Float64 eventIndicators[],
+                                         size_t nEventIndicators) {
+    FWD(GetEventIndicators, instance, eventIndicators, nEventIndicators);
+}
+EXPORT fmi3Status fmi3GetContinuousStates(fmi3Instance instance, fmi3Float64 continuousStates[],
+                                          size_t nContinuousStates) {
+    FWD(GetContinuousStates, instance, continuousStates, nContinuousStates);
+}
+EXPORT fmi3Status fmi3GetNominalsOfContinuousStates(fmi3Instance instance, fmi3Float64 nominals[],
+                                                    size_t nContinuousStates) {
+    FWD(GetNominalsOfContinuousStates, instance, nominals, nContinuousStates);
+}
+EXPORT fmi3Status fmi3GetNumberOfEventIndicators(fmi3Instance instance, size_t* nEventIndicators) {
+    FWD(GetNumberOfEventIndicators, instance, nEventIndicators);
+}
+EXPORT fmi3Status fmi3GetNumberOfContinuousStates(fmi3Instance instance, size_t* nContinuousStates) {
+    FWD(GetNumberOfContinuousStates, instance, nContinuousStates);
+}
+EXPORT fmi3Status fmi3EnterStepMode(fmi3Instance instance) { FWD(EnterStepMode, instance); }
+EXPORT fmi3Status fmi3GetOutputDerivatives(fmi3Instance instance, const fmi3ValueReference valueReferences[],
+                                           size_t nValueReferences, const fmi3Int32 orders[], fmi3Float64 values[],
+                                           size_t nValues) {
+    FWD(GetOutputDerivatives, instance, valueReferences, nValueReferences, orders, values, nValues);
+}
+EXPORT fmi3Status fmi3DoStep(fmi3Instance instance, fmi3Float64 currentCommunicationPoint,
+                             fmi3Float64 communicationStepSize, fmi3Boolean noSetFMUStatePriorToCurrentPoint,
+                             fmi3Boolean* eventHandlingNeeded, fmi3Boolean* terminateSimulation,
+                             fmi3Boolean* earlyReturn, fmi3Float64* lastSuccessfulTime) {
+    FWD(DoStep, instance, currentCommunicationPoint, communicationStepSize, noSetFMUStatePriorToCurrentPoint,
+        eventHandlingNeeded, terminateSimulation, earlyReturn, lastSuccessfulTime);
+}
+EXPORT fmi3Status fmi3ActivateModelPartition(fmi3Instance instance, fmi3ValueReference clockReference,
+                                             fmi3Float64 activationTime) {
+    FWD(ActivateModelPartition, instance, clockReference, activationTime);
+}

@@ -1,0 +1,150 @@
+"""FMI 3.0 adapter of the hltst-twin FMUs (bundled into every FMI 3.0 FMU's resources).
+
+The models are defined once, in the slave modules, on ``HltstSlave`` of ``hltst_fmu_base`` (the FMI 2.0 adapter
+on pythonfmu). An FMI 3.0 FMU is built from the same slave module: ``twin.fmu.fmi3`` stages it with its
+``hltst_fmu_base`` import pointed at this module, whose ``HltstSlave`` has the same interface on pythonfmu3's
+``Fmi3Slave``. What differs per FMI version lives here, and only that:
+
+- ``add`` registers Float64/Int32 variables (FMI 2.0: Real/Integer) with their units;
+- ``to_xml`` adds the UnitDefinitions block and the outputs' dependencies on the inputs (``fmpy validate``);
+- the fast ``get_float64``/``set_float64`` (every Float64 is a plain float attribute);
+- FMU state get/set (``_get_fmu_state``/``_set_fmu_state``) through ``state_of``/``restore_state``: the base's
+  registered values plus the model's hidden state, serialised by pythonfmu3 (JSON), as the FMI 2.0 FMUs do.
+
+The version-neutral behaviour (error guarding, the fault port, ``do_step``, the geometry parameters, input
+checks) is the FMI 2.0 adapter's own code, used as is. FMI 3.0 adds the independent variable ``time``.
+"""
+from xml.etree.ElementTree import Element, SubElement
+
+import hltst_fmu_base as _v2
+from hltst_fmu_base import (GEOMETRY_KEYS, INPUT, LOCAL, OUTPUT, PARAM, add_geometry,  # noqa: F401 (re-exported)
+                            check_finite, geometry_from)
+from pythonfmu3 import Fmi3Causality, Fmi3Slave, Fmi3Variability, Float64, Int32
+from pythonfmu3.enums import Fmi3Initial
+
+_CAUSALITY = {PARAM: Fmi3Causality.parameter, INPUT: Fmi3Causality.input,
+              OUTPUT: Fmi3Causality.output, LOCAL: Fmi3Causality.local}
+
+def state_of(slave, registered: dict) -> dict:
+    """The FMU state: ``registered`` (name → value of every registered variable) and the hidden state.
+    The one place to switch to a version-neutral state function of ``hltst_fmu_base`` once it has one."""
+    state = dict(registered)
+    state["__hidden__"] = slave.hidden_state()
+    return state
+
+
+def restore_state(slave, state: dict, set_registered) -> None:
+    """Inverse of ``state_of``: ``set_registered(dict)`` restores the registered values."""
+    state = dict(state)
+    hidden = state.pop("__hidden__", {})
+    set_registered(state)
+    slave.restore_hidden(hidden)
+
+
+class HltstSlave(Fmi3Slave):
+    """The FMI 3.0 twin of ``hltst_fmu_base.HltstSlave``: declare variables with ``add``, implement ``setup`` and
+    ``step``."""
+
+    author = "hltst-twin"
+    license = "MIT"
+    version = "0.1.0"
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        # Fmi3SlaveBase sets these on the instance (None): the class attributes above are the FMU's
+        self.author, self.license, self.version = type(self).author, type(self).license, type(self).version
+        self.description = getattr(type(self), "description", None)
+        self.default_experiment = getattr(type(self), "default_experiment", None)
+        self._units = {}
+        self._failed = None
+        self.fault_fail = 0.0
+        # FMI 3.0 wants exactly one independent variable: the simulation time (value reference 0)
+        self.time = 0.0
+        self.register_variable(Float64("time", causality=Fmi3Causality.independent,
+                                       variability=Fmi3Variability.continuous, description="simulation time",
+                                       unit="s"))
+        self._units["time"] = "s"
+
+    # the FMI 2.0 adapter's version-neutral methods, the same functions
+    setup = _v2.HltstSlave.setup
+    step = _v2.HltstSlave.step
+    hidden_state = _v2.HltstSlave.hidden_state
+    restore_hidden = _v2.HltstSlave.restore_hidden
+    guarded = _v2.HltstSlave.guarded
+    exit_initialization_mode = _v2.HltstSlave.exit_initialization_mode
+    add_fault_port = _v2.HltstSlave.add_fault_port
+
+    def add(self, name, start, kind, unit, description, integer=False):
+        """Register a variable: ``kind`` is one of PARAM, INPUT, OUTPUT, LOCAL (as in the FMI 2.0 adapter)."""
+        setattr(self, name, int(start) if integer else float(start))
+        causality = _CAUSALITY[kind]
+        if kind == PARAM:
+            extra = dict(variability=Fmi3Variability.fixed)
+        else:
+            extra = dict(variability=Fmi3Variability.discrete if integer else Fmi3Variability.continuous)
+            if kind == LOCAL:
+                extra["initial"] = Fmi3Initial.calculated
+        if integer:
+            var = Int32(name, causality=causality, description=description, **extra)
+        else:
+            var = Float64(name, causality=causality, description=description, unit=unit or None, **extra)
+            if unit:
+                self._units[name] = unit
+        self.register_variable(var)
+
+    # -- FMI ------------------------------------------------------------------------------------------
+    def setup_experiment(self, start_time):
+        self.time = float(start_time)
+
+    def do_step(self, current_time, step_size):
+        ok = _v2.HltstSlave.do_step(self, current_time, step_size)
+        if ok:
+            self.time = current_time + step_size
+        return ok
+
+    def _float_names(self):
+        names = getattr(self, "_float_by_vr", None)
+        if names is None:
+            names = self._float_by_vr = {vr: v.name for vr, v in self.vars.items() if isinstance(v, Float64)}
+        return names
+
+    def get_float64(self, vrs):
+        names = self._float_names()
+        d = self.__dict__
+        try:
+            return [d[names[vr]] for vr in vrs]
+        except KeyError:
+            return super().get_float64(vrs)   # pythonfmu3's TypeError for a non-Float64 reference
+
+    def set_float64(self, vrs, values):
+        names = self._float_names()
+        d = self.__dict__
+        for vr, value in zip(vrs, values):
+            name = names.get(vr)
+            if name is None:
+                super().set_float64([vr], [value])
+            else:
+                d[name] = value
+
+    def _get_fmu_state(self):
+        return state_of(self, super()._get_fmu_state())
+
+    def _set_fmu_state(self, state):
+        restore_state(self, state, super()._set_fmu_state)
+
+    def to_xml(self, model_options=dict()):
+        root = super().to_xml(model_options)
+        units = sorted(set(self._units.values()))
+        if units:
+            ud = Element("UnitDefinitions")
+            for u in units:
+                SubElement(ud, "Unit", {"name": u})
+            old = root.find("UnitDefinitions")
+            if old is not None:
+                root.remove(old)
+            root.insert(list(root).index(root.find("CoSimulation")) + 1, ud)
+        # ModelStructure: outputs depend on the inputs (their values at the start of the step)
+        inputs = " ".join(str(v.value_reference) for v in self.vars.values() if v.causality == Fmi3Causality.input)
+        for out in root.find("ModelStructure").findall("Output"):
+            out.set("dependencies", inputs)
+        return root
