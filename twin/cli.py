@@ -151,10 +151,11 @@ def cmd_fmu_build(args) -> int:
     from .fmu.build import build_all
 
     notes: list[str] = []
+    out = args.out or ("build/fmu3" if args.fmi == 3 else "build/fmu")
     try:
-        paths = build_all(Path(args.out), notes)
+        paths = build_all(Path(out), notes, args.fmi)
     except OSError as exc:
-        print(f"twin: error: {_write_error(exc, args.out)}", file=sys.stderr)
+        print(f"twin: error: {_write_error(exc, out)}", file=sys.stderr)
         return EXIT_FAIL
     for note in notes:
         print(f"twin: {note}", file=sys.stderr)
@@ -188,7 +189,7 @@ def _execute(args, scenario) -> int:
 
     try:
         result = execute(scenario, Path(args.out), progress=not args.json and sys.stderr.isatty() or args.progress,
-                         log=not args.no_log)
+                         log=not args.no_log, fmi=args.fmi)
     except OSError as exc:  # before the run folder exists (a read-only or full --out): nothing was written
         from .log.atomic import write_failure
 
@@ -624,6 +625,8 @@ def build_parser() -> argparse.ArgumentParser:
         r.add_argument("--json", action="store_true", help="print one JSON object with the results")
         r.add_argument("--progress", action="store_true", help="show the progress bar even when not on a terminal")
         r.add_argument("--no-log", action="store_true", help="do not write the MCAP log (for quick experiments)")
+        r.add_argument("--fmi", type=int, choices=(2, 3), default=2,
+                       help="run the FMI 2.0 (default, build/fmu) or the FMI 3.0 FMUs (build/fmu3)")
         r.set_defaults(func=cmd_run if name == "run" else cmd_campaign)
 
     v = sub.add_parser("verify", help="audit an MCAP log: CRCs, summary, counts, sequence, hashes, manifest")
@@ -665,7 +668,9 @@ def build_parser() -> argparse.ArgumentParser:
     f = sub.add_parser("fmu", help="FMU tools")
     fsub = f.add_subparsers(dest="fmu_command", required=True)
     fb = fsub.add_parser("build", help="build SwingTable.fmu, Compensator.fmu, HydraulicCylinder.fmu and HLTST.ssp")
-    fb.add_argument("--out", default="build/fmu", help="output folder (default build/fmu)")
+    fb.add_argument("--out", default=None, help="output folder (default build/fmu; with --fmi 3: build/fmu3)")
+    fb.add_argument("--fmi", type=int, choices=(2, 3), default=2,
+                    help="FMI version of the FMUs: 2 (pythonfmu, default) or 3 (pythonfmu3)")
     fb.add_argument("--json", action="store_true")
     fb.set_defaults(func=cmd_fmu_build)
     _add_twin_beside_table_parsers(sub)   # issue 16

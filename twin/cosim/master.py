@@ -1,10 +1,13 @@
-"""A fixed-step FMI 2.0 co-simulation master on fmpy's low-level ``FMU2Slave``.
+"""A fixed-step FMI 2.0 / FMI 3.0 co-simulation master on fmpy's low-level ``FMU2Slave`` / ``FMU3Slave``.
 
 Knows FMI, not the table. Per communication step and instance, in the Gauss–Seidel order given:
 one ``fmi2SetReal`` of the instance's Real inputs (from the latest outputs of the instances they are connected
 to, or from values set with ``set_input``), one ``fmi2DoStep``, one ``fmi2GetReal`` of every Real variable
 that is not a parameter (inputs, outputs, locals), straight into a preallocated numpy array. All value-reference
 and value buffers are allocated once; the raw FMI functions of each shared library are called through ctypes.
+
+Each FMU runs in its own FMI version (read from its model description): FMI 2.0 through fmi2SetReal,
+fmi2DoStep, fmi2GetReal; FMI 3.0 through fmi3SetFloat64, fmi3DoStep, fmi3GetFloat64 (Float64 is FMI 3.0's Real).
 
 Observers get ``on_start(master)``, ``on_step(master)`` after every step and ``on_end(master, status)``;
 ``master.values`` holds every recorded variable (see ``master.layout``).
@@ -23,10 +26,14 @@ from fmpy import extract, read_model_description
 from fmpy.fmi2 import FMU2Slave, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE, fmi2CallbackAllocateMemoryTYPE, \
     fmi2CallbackFreeMemoryTYPE
 from fmpy.fmi2 import calloc as _calloc, free as _free
+from fmpy.fmi3 import FMU3Slave, fmi3LogMessageCallback
 
 from .ssp import SystemDescription
 
 FMI_STATUS = {0: "fmi2OK", 1: "fmi2Warning", 2: "fmi2Discard", 3: "fmi2Error", 4: "fmi2Fatal", 5: "fmi2Pending"}
+FMI3_STATUS = {0: "fmi3OK", 1: "fmi3Warning", 2: "fmi3Discard", 3: "fmi3Error", 4: "fmi3Fatal"}
+#: the floating-point type's name in fmpy's model description, per FMI version
+REAL_TYPES = ("Real", "Float64")
 _c_double_p = ctypes.POINTER(ctypes.c_double)
 _c_uint_p = ctypes.POINTER(ctypes.c_uint)
 
@@ -38,7 +45,8 @@ class FMIError(RuntimeError):
         self.instance, self.function, self.status, self.time_s = instance, function, status, time_s
         self.messages = messages
         last = f": {messages[-1]}" if messages else ""
-        super().__init__(f"{instance}: {function} returned {FMI_STATUS.get(status, status)} at t={time_s:.6f} s{last}")
+        names = FMI3_STATUS if function.startswith("fmi3") else FMI_STATUS
+        super().__init__(f"{instance}: {function} returned {names.get(status, status)} at t={time_s:.6f} s{last}")
 
 
 @dataclass
@@ -55,7 +63,7 @@ class Instance:
     """One FMU instance and its preallocated buffers."""
 
     name: str
-    slave: FMU2Slave
+    slave: object                 # fmpy's FMU2Slave or FMU3Slave
     model_description: object
     vr: dict                      # variable name -> value reference
     types: dict                   # variable name -> "Real" | "Integer" | "Boolean" | "String"
@@ -70,6 +78,8 @@ class Instance:
     in_src: object = None         # indices into master._sources for each input
     rec_vrs: object = None
     rec_ptr: object = None
+    fmi: int = 2                  # FMI version of the FMU
+    fn: dict = field(default_factory=dict)   # FMI function names for messages ("set", "get", "do", ...)
 
 
 def _gather(src: list):
@@ -86,6 +96,37 @@ def _fmi_fn(dll, name, argtypes):
     f.argtypes = argtypes
     f.restype = ctypes.c_int
     return f
+
+
+_FN2 = {"instantiate": "fmi2Instantiate", "set": "fmi2SetReal", "get": "fmi2GetReal", "do": "fmi2DoStep",
+        "enter": "fmi2EnterInitializationMode", "exit": "fmi2ExitInitializationMode",
+        "get_state": "fmi2GetFMUstate", "set_state": "fmi2SetFMUstate"}
+_FN3 = {"instantiate": "fmi3InstantiateCoSimulation", "set": "fmi3SetFloat64", "get": "fmi3GetFloat64",
+        "do": "fmi3DoStep", "enter": "fmi3EnterInitializationMode", "exit": "fmi3ExitInitializationMode",
+        "get_state": "fmi3GetFMUState", "set_state": "fmi3SetFMUState"}
+
+
+def _fmi3_calls(dll):
+    """fmi3SetFloat64, fmi3GetFloat64 and fmi3DoStep with the FMI 2.0 functions' signatures (value count =
+    reference count: every variable is a scalar; DoStep's four outputs into buffers of this instance)."""
+    vp, dp, size = ctypes.c_void_p, _c_double_p, ctypes.c_size_t
+    set64 = _fmi_fn(dll, "fmi3SetFloat64", [vp, _c_uint_p, size, dp, size])
+    get64 = _fmi_fn(dll, "fmi3GetFloat64", [vp, _c_uint_p, size, dp, size])
+    bp = ctypes.POINTER(ctypes.c_bool)
+    do = _fmi_fn(dll, "fmi3DoStep", [vp, ctypes.c_double, ctypes.c_double, ctypes.c_bool, bp, bp, bp, dp])
+    event, terminate, early, last = ctypes.c_bool(), ctypes.c_bool(), ctypes.c_bool(), ctypes.c_double()
+    refs = (ctypes.byref(event), ctypes.byref(terminate), ctypes.byref(early), ctypes.byref(last))
+
+    def set_real(c, vrs, n, ptr):
+        return set64(c, vrs, n, ptr, n)
+
+    def get_real(c, vrs, n, ptr):
+        return get64(c, vrs, n, ptr, n)
+
+    def do_step(c, t, h, no_set_prior):
+        return do(c, t, h, bool(no_set_prior), *refs)
+
+    return set_real, get_real, do_step
 
 
 class Master:
@@ -143,15 +184,18 @@ class Master:
                 extract(str(comp.fmu_path), d)
                 extracted[comp.fmu_path] = (md, d)
             md, d = extracted[comp.fmu_path]
-            slave = FMU2Slave(guid=md.guid, unzipDirectory=d, modelIdentifier=md.coSimulation.modelIdentifier,
-                              instanceName=name)
+            fmi = 3 if str(md.fmiVersion).startswith("3") else 2
+            cls = FMU3Slave if fmi == 3 else FMU2Slave
+            slave = cls(guid=md.guid, unzipDirectory=d, modelIdentifier=md.coSimulation.modelIdentifier,
+                        instanceName=name)
             vr = {v.name: v.valueReference for v in md.modelVariables}
             types = {v.name: v.type for v in md.modelVariables}
             causality = {v.name: v.causality for v in md.modelVariables}
             units = {v.name: (v.unit or (v.declaredType.unit if v.declaredType else None)) for v in md.modelVariables}
             recorded = [v.name for v in md.modelVariables
-                        if v.type == "Real" and v.causality in ("input", "output", "local")]
-            self.instances[name] = Instance(name, slave, md, vr, types, causality, units, recorded)
+                        if v.type in REAL_TYPES and v.causality in ("input", "output", "local")]
+            self.instances[name] = Instance(name, slave, md, vr, types, causality, units, recorded, fmi=fmi,
+                                            fn=_FN3 if fmi == 3 else _FN2)
         # layout of the recorded values, then the external inputs
         offset = 0
         self.layout: dict[str, tuple[int, list[str]]] = {}
@@ -200,9 +244,13 @@ class Master:
             inst.rec_vrs = (ctypes.c_uint * len(inst.recorded))(*[inst.vr[n] for n in inst.recorded])
             inst.rec_ptr = ctypes.cast(base + 8 * inst.offset, _c_double_p)
             dll = inst.slave.dll
-            inst._set = _fmi_fn(dll, "fmi2SetReal", [ctypes.c_void_p, _c_uint_p, ctypes.c_size_t, _c_double_p])
-            inst._get = _fmi_fn(dll, "fmi2GetReal", [ctypes.c_void_p, _c_uint_p, ctypes.c_size_t, _c_double_p])
-            inst._do = _fmi_fn(dll, "fmi2DoStep", [ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_int])
+            if inst.fmi == 3:
+                inst._set, inst._get, inst._do = _fmi3_calls(dll)
+            else:
+                inst._set = _fmi_fn(dll, "fmi2SetReal", [ctypes.c_void_p, _c_uint_p, ctypes.c_size_t, _c_double_p])
+                inst._get = _fmi_fn(dll, "fmi2GetReal", [ctypes.c_void_p, _c_uint_p, ctypes.c_size_t, _c_double_p])
+                inst._do = _fmi_fn(dll, "fmi2DoStep", [ctypes.c_void_p, ctypes.c_double, ctypes.c_double,
+                                                       ctypes.c_int])
             inst._in_ptr = ctypes.cast(inst.in_buf, _c_double_p)
             inst.n_in, inst.n_rec = n_in, len(inst.recorded)
         self._ordered = [self.instances[n] for n in self.order]
@@ -224,13 +272,26 @@ class Master:
             status = getattr(exc, "status", 3)
             raise FMIError(inst.name, function, status, self.time_s, msgs or [str(exc)]) from None
 
+    def _log3(self, instance: str):
+        """An FMI 3.0 logMessage callback for ``instance`` (FMI 3.0 passes no instance name: each has its own)."""
+        def log(env, status, category, message):
+            self.messages.append(LogMessage(instance, int(status), (category or b"").decode(errors="replace"),
+                                            (message or b"").decode(errors="replace"), self.time_s))
+        return log
+
     def initialize(self) -> None:
         """Instantiate every FMU, apply parameters and start values, and initialise."""
         for name in self.order:
             inst = self.instances[name]
-            self._call(inst, "fmi2Instantiate", inst.slave.instantiate, False, self._callbacks, self.logging_on)
-            self._call(inst, "fmi2SetupExperiment", inst.slave.setupExperiment, None, self.time_s)
-            self._call(inst, "fmi2EnterInitializationMode", inst.slave.enterInitializationMode)
+            fn = inst.fn
+            if inst.fmi == 3:
+                self._call(inst, fn["instantiate"], inst.slave.instantiate, False, self.logging_on, False, False,
+                           self._log3(name))
+                self._call(inst, fn["enter"], inst.slave.enterInitializationMode, None, self.time_s)
+            else:
+                self._call(inst, fn["instantiate"], inst.slave.instantiate, False, self._callbacks, self.logging_on)
+                self._call(inst, "fmi2SetupExperiment", inst.slave.setupExperiment, None, self.time_s)
+                self._call(inst, fn["enter"], inst.slave.enterInitializationMode)
             for pname, value in self.parameters[name].items():
                 if pname not in inst.vr:
                     raise ValueError(f"{name}: no variable {pname!r} in {inst.model_description.modelName}")
@@ -238,13 +299,14 @@ class Master:
         # external inputs start from the values bound as parameters/start values
         for (name, var), idx in self.external.items():
             inst = self.instances[name]
-            self._sources[idx] = inst.slave.getReal([inst.vr[var]])[0]
+            get = inst.slave.getFloat64 if inst.fmi == 3 else inst.slave.getReal
+            self._sources[idx] = get([inst.vr[var]])[0]
         for name in self.order:
             inst = self.instances[name]
             self._exchange_inputs(inst)
-            self._call(inst, "fmi2ExitInitializationMode", inst.slave.exitInitializationMode)
-            self._check(inst, "fmi2GetReal", inst._get(inst.slave.component, inst.rec_vrs, len(inst.recorded),
-                                                       inst.rec_ptr))
+            self._call(inst, inst.fn["exit"], inst.slave.exitInitializationMode)
+            self._check(inst, inst.fn["get"], inst._get(inst.slave.component, inst.rec_vrs, len(inst.recorded),
+                                                        inst.rec_ptr))
         self._plan = None
         for obs in self.observers:
             obs.on_start(self)
@@ -252,7 +314,9 @@ class Master:
     def _set_any(self, inst: Instance, name: str, value) -> None:
         t = inst.types[name]
         vr = [inst.vr[name]]
-        if t == "Real":
+        if inst.fmi == 3:
+            self._set_any3(inst, t, vr, value)
+        elif t == "Real":
             self._call(inst, "fmi2SetReal", inst.slave.setReal, vr, [float(value)])
         elif t == "Integer":
             self._call(inst, "fmi2SetInteger", inst.slave.setInteger, vr, [int(value)])
@@ -261,11 +325,24 @@ class Master:
         else:
             self._call(inst, "fmi2SetString", inst.slave.setString, vr, [str(value)])
 
+    def _set_any3(self, inst: Instance, t: str, vr: list, value) -> None:
+        s = inst.slave
+        if t in ("Float64", "Float32"):
+            self._call(inst, f"fmi3Set{t}", getattr(s, f"set{t}"), vr, [float(value)])
+        elif t in ("Int8", "UInt8", "Int16", "UInt16", "Int32", "UInt32", "Int64", "UInt64"):
+            self._call(inst, f"fmi3Set{t}", getattr(s, f"set{t}"), vr, [int(value)])
+        elif t == "Boolean":
+            self._call(inst, "fmi3SetBoolean", s.setBoolean, vr, [bool(value)])
+        elif t == "String":
+            self._call(inst, "fmi3SetString", s.setString, vr, [str(value)])
+        else:
+            raise ValueError(f"{inst.name}: cannot set a {t} variable")
+
     def _exchange_inputs(self, inst: Instance) -> None:
         n = len(inst.in_names)
         if n:
             inst.in_buf[:] = inst.in_gather(self._sources_mv)
-            self._check(inst, "fmi2SetReal", inst._set(inst.slave.component, inst.in_vrs, n, inst._in_ptr))
+            self._check(inst, inst.fn["set"], inst._set(inst.slave.component, inst.in_vrs, n, inst._in_ptr))
 
     # -- running --------------------------------------------------------------------------------------
     def set_input(self, instance: str, variable: str, value: float) -> None:
@@ -309,13 +386,13 @@ class Master:
                     buf[:n_conn] = gather(mv)   # the external inputs are in place (``set_input``)
                 status = set_real(comp, in_vrs, n, in_ptr)
                 if status > 1:
-                    self._check(inst, "fmi2SetReal", status)
+                    self._check(inst, inst.fn["set"], status)
             status = do_step(comp, t, h, 1)
             if status > 1:
-                self._check(inst, "fmi2DoStep", status)
+                self._check(inst, inst.fn["do"], status)
             status = get_real(comp, rec_vrs, n_rec, rec_ptr)
             if status > 1:
-                self._check(inst, "fmi2GetReal", status)
+                self._check(inst, inst.fn["get"], status)
         self.step_index += 1
         self.time_s = self.step_index * h
         for obs in self.observers:
@@ -338,16 +415,18 @@ class Master:
         states = {}
         for name, inst in self.instances.items():
             try:
-                states[name] = inst.slave.getFMUstate()
+                states[name] = inst.slave.getFMUState() if inst.fmi == 3 else inst.slave.getFMUstate()
             except Exception as exc:
-                raise FMIError(name, "fmi2GetFMUstate", getattr(exc, "status", 3), self.time_s, [str(exc)]) from None
+                raise FMIError(name, inst.fn["get_state"], getattr(exc, "status", 3), self.time_s,
+                               [str(exc)]) from None
         return {"fmu": states, "time": self.time_s, "step": self.step_index, "sources": self._sources.copy()}
 
     def restore_state(self, snapshot: dict) -> None:
         """Roll every instance and the master back to ``snapshot``."""
         for name, st in snapshot["fmu"].items():
             inst = self.instances[name]
-            self._call(inst, "fmi2SetFMUstate", inst.slave.setFMUstate, st)
+            self._call(inst, inst.fn["set_state"], inst.slave.setFMUState if inst.fmi == 3 else inst.slave.setFMUstate,
+                       st)
         self.time_s, self.step_index = snapshot["time"], snapshot["step"]
         self._sources[:] = snapshot["sources"]
         for inst in self._ordered:   # the external inputs' slots too
@@ -357,7 +436,8 @@ class Master:
     def free_state(self, snapshot: dict) -> None:
         for name, st in snapshot["fmu"].items():
             try:
-                self.instances[name].slave.freeFMUstate(st)
+                slave = self.instances[name].slave
+                (slave.freeFMUState if self.instances[name].fmi == 3 else slave.freeFMUstate)(st)
             except Exception:
                 pass
 

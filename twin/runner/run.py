@@ -68,14 +68,14 @@ STOP_SIGNALS = tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP")
 
 
 def execute(scenario: Scenario, out_root: Path, progress: bool = True, build_dir: Path | None = None,
-            log: bool = True, analysis: bool = True, extra_observers=()) -> RunResult:
+            log: bool = True, analysis: bool = True, extra_observers=(), fmi: int = 2) -> RunResult:
     """Run ``scenario``; results and the MCAP log (``<run-id>.mcap`` + manifest) go to a new run folder.
 
     SIGINT (Ctrl-C), SIGTERM and SIGHUP stop between steps (during a campaign's analysis phase: at once); a
     stop, a fault, a refusal or a write error (full disk, read-only folder) ends the run with the log finished
     (``run_end``), the results so far (CSV rows done, ``report.json`` marked partial) and ``status.json``.
-    Every result file is written atomically."""
-    paths = ensure_fmus(build_dir) if build_dir else ensure_fmus()
+    Every result file is written atomically. ``fmi``: run the FMI 2.0 (default) or the FMI 3.0 FMUs."""
+    paths = ensure_fmus(build_dir, fmi) if build_dir else ensure_fmus(fmi=fmi)
     run_id, run_dir = new_run_dir(out_root, run_id_for(scenario))
     result = RunResult(run_id, run_dir, "ok")
     ctx = RunContext(paths["HLTST"], [], None,

@@ -29,6 +29,7 @@ from .scenario import CONTROLLERS
 
 ORDER = ["compensator", *CYLINDERS, "table"]
 DEFAULT_BUILD_DIR = ROOT / "build" / "fmu"
+DEFAULT_BUILD_DIR3 = ROOT / "build" / "fmu3"   # the FMI 3.0 FMUs (``fmi=3``)
 
 
 def _source_hash() -> str:
@@ -39,15 +40,18 @@ def _source_hash() -> str:
     return h.hexdigest()
 
 
-def ensure_fmus(build_dir: Path = DEFAULT_BUILD_DIR) -> dict[str, Path]:
+def ensure_fmus(build_dir: Path | None = None, fmi: int = 2) -> dict[str, Path]:
     """Build the FMUs and HLTST.ssp unless ``build_dir`` already holds a build of the current sources.
 
     Under the folder's build lock: of two processes starting on a fresh checkout, one builds (atomically) and
-    the other waits, then finds the stamp of the same sources and reuses that build.
+    the other waits, then finds the stamp of the same sources and reuses that build. ``fmi``: the FMUs' FMI
+    version, 2 (default folder build/fmu) or 3 (build/fmu3).
     """
-    build_dir = Path(build_dir)
+    if fmi not in (2, 3):
+        raise ValueError(f"FMI version must be 2 or 3, got {fmi!r}")
+    build_dir = Path(build_dir if build_dir is not None else DEFAULT_BUILD_DIR3 if fmi == 3 else DEFAULT_BUILD_DIR)
     stamp = build_dir / ".source-hash"
-    want = _source_hash()
+    want = _source_hash() + ("\nfmi 3" if fmi == 3 else "")
     names = ("SwingTable", "Compensator", "HydraulicCylinder", "HLTST")
     paths = {n: build_dir / (f"{n}.ssp" if n == "HLTST" else f"{n}.fmu") for n in names}
 
@@ -59,7 +63,7 @@ def ensure_fmus(build_dir: Path = DEFAULT_BUILD_DIR) -> dict[str, Path]:
     with build_lock(build_dir):
         if current():  # another process built the same sources while this one waited
             return paths
-        paths = build_into(build_dir)
+        paths = build_into(build_dir, None, fmi)
         tmp = stamp.with_name(stamp.name + ".tmp")
         tmp.write_text(want)
         os.replace(tmp, stamp)
