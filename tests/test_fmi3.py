@@ -1,0 +1,449 @@
+"""The FMI 3.0 FMUs (issue 23): built with pythonfmu3 from the same slave modules, validated by fmpy, equal to the
+FMI 2.0 FMUs bit for bit, run by our master and by our own C FMI 3.0 host (tests/native_host/fmi3_host.c) from an
+empty environment, exactly as fmpy runs them."""
+import json
+import math
+import shutil
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fmpy import extract, read_model_description
+from fmpy.fmi2 import FMU2Slave
+from fmpy.fmi3 import FMU3Slave
+from fmpy.validation import validate_fmu
+
+from conftest import ROOT, run_twin
+from twin.cosim.master import Master
+from twin.cosim.ssp import read_ssp
+from twin.fmu.fmi3 import fmi3_source
+
+HOST_SRC = ROOT / "tests" / "native_host" / "fmi3_host.c"
+FMI3_HEADERS = ROOT / "twin" / "fmu" / "native" / "fmi3"
+EMPTY_ENV = {"PATH": "/usr/bin:/bin"}
+ORDER = ["compensator", "cyl_pitch_1", "cyl_pitch_2", "cyl_roll_1", "cyl_roll_2", "table"]
+MODELS = ("SwingTable", "Compensator", "HydraulicCylinder")
+INPUTS = {
+    "SwingTable": {"len_pitch_side1_mm": 190.0, "len_pitch_side2_mm": 190.3, "len_roll_side1_mm": 140.0,
+                   "len_roll_side2_mm": 139.8, "payload_kg": 1200.0},
+    "Compensator": {"target_pitch_rad": math.radians(2.5), "target_roll_rad": math.radians(-1.5)},
+    "HydraulicCylinder": {"length_cmd_mm": 190.0, "load_N": 650.0},
+}
+needs_cc = pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler (cc): the FMUs keep pythonfmu3's "
+                                                                   "binary and the native host cannot be built")
+
+
+@pytest.fixture(scope="module")
+def fmus3(tmp_path_factory):
+    from twin.fmu.build import build_all
+
+    return build_all(tmp_path_factory.mktemp("fmu3"), fmi=3)
+
+
+def vrs(md):
+    return {v.name: v.valueReference for v in md.modelVariables}
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_fmi3_fmu_validates_with_units_time_and_state_flags(fmus3, name):
+    assert validate_fmu(str(fmus3[name])) == []
+    md = read_model_description(str(fmus3[name]))
+    assert md.fmiVersion == "3.0" and md.coSimulation.modelIdentifier == name
+    assert md.coSimulation.canGetAndSetFMUstate and md.coSimulation.canSerializeFMUstate   # fmpy's attribute names
+    assert float(md.defaultExperiment.stepSize) == pytest.approx(0.001)
+    (time,) = [v for v in md.modelVariables if v.causality == "independent"]
+    assert time.name == "time" and time.unit == "s"
+    for v in md.modelVariables:
+        assert v.description, v.name
+        if v.type == "Float64" and v.name.endswith(("_mm", "_rad", "_N", "_Pa", "_kg")):
+            assert v.unit, v.name
+    assert {u.name for u in md.unitDefinitions} >= {v.unit for v in md.modelVariables if v.unit}
+    with zipfile.ZipFile(fmus3[name]) as z:
+        names = set(z.namelist())
+    suffix = f"{name.lower()}_fmi3"   # module names of their own: FMI 2.0 and 3.0 FMUs share one interpreter
+    assert f"resources/hltst_core_{suffix}/plant.py" in names and f"resources/hltst_core_{suffix}/identify.py" \
+        not in names
+    assert not any(n.startswith("sources/") for n in names)
+
+
+def test_fmi3_build_is_reproducible_and_carries_the_loader(fmus3, tmp_path):
+    from twin.fmu.build import build_all
+
+    again = build_all(tmp_path, fmi=3)
+    for name in (*MODELS, "HLTST"):
+        assert Path(again[name]).read_bytes() == Path(fmus3[name]).read_bytes(), name
+    with zipfile.ZipFile(fmus3["SwingTable"]) as z:
+        names = set(z.namelist())
+        if "binaries/x86_64-linux/SwingTable.pythonfmu.so" not in names:
+            pytest.skip("built without the native loader (no C compiler or Python headers)")
+        loader, pythonfmu3 = z.read("binaries/x86_64-linux/SwingTable.so"), \
+            z.read("binaries/x86_64-linux/SwingTable.pythonfmu.so")
+    if shutil.which("nm") is None:
+        pytest.skip("no nm to read the binaries' symbol tables")
+    undefined = {}
+    for label, data in (("loader", loader), ("pythonfmu3", pythonfmu3)):
+        p = tmp_path / f"{label}.so"
+        p.write_bytes(data)
+        out = subprocess.run(["nm", "-D", "--undefined-only", str(p)], capture_output=True, text=True, check=True)
+        undefined[label] = [w.split()[-1] for w in out.stdout.splitlines() if w.split()[-1].startswith("Py")]
+    assert len(undefined["pythonfmu3"]) == 39      # why the loader exists: no libpython is linked
+    assert undefined["loader"] == []               # every Python function through dlsym
+
+
+def test_staging_refuses_what_it_cannot_adapt():
+    src = "from pythonfmu import (Fmi2Slave,\n    Real)\nclass A(HltstSlave):\n    pass\n"
+    with pytest.raises(ValueError, match="one-line"):
+        fmi3_source(src, "a_fmi3")
+    with pytest.raises(ValueError, match="exactly one"):
+        fmi3_source("class A(Other):\n    pass\n", "a_fmi3")
+    out = fmi3_source("from pythonfmu.enums import Fmi2Status\nfrom hltst_fmu_base import HltstSlave\n"
+                      "class A(HltstSlave):\n    pass\n", "a_fmi3")
+    assert "from pythonfmu3.enums import Fmi3Status as Fmi2Status" in out
+    assert "from hltst_fmu3_base_a_fmi3 import HltstSlave" in out and "class A(HltstSlave, Fmi3Slave):" in out
+
+
+def _slave(path, version, name, tmp):
+    md = read_model_description(str(path))
+    d = extract(str(path), str(tmp / f"{name}{version}"))
+    cls = FMU3Slave if version == 3 else FMU2Slave
+    s = cls(guid=md.guid, unzipDirectory=d, modelIdentifier=name, instanceName=f"{name}{version}")
+    s.instantiate()
+    if version == 3:
+        s.enterInitializationMode(startTime=0.0)
+    else:
+        s.setupExperiment(startTime=0.0)
+        s.enterInitializationMode()
+    s.exitInitializationMode()
+    return s, md
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_fmi3_fmu_equals_the_fmi2_fmu_bit_for_bit_and_its_state_round_trips(fmus, fmus3, tmp_path, name):
+    """The same model: 600 steps of both versions give the same outputs bit for bit; the FMI 3.0 state, taken,
+    serialised, freed and deserialised, replays the same 300 steps."""
+    s2, md2 = _slave(fmus[name], 2, name, tmp_path)
+    s3, md3 = _slave(fmus3[name], 3, name, tmp_path)
+    v2, v3 = vrs(md2), vrs(md3)
+    outs = [v.name for v in md2.modelVariables if v.causality == "output"]
+    assert outs == [v.name for v in md3.modelVariables if v.causality == "output"]
+    keys = list(INPUTS[name])
+    rows2, rows3 = [], []
+    for k in range(600):
+        values = [x * (1.0 + 0.001 * math.sin(k / 50)) for x in INPUTS[name].values()]  # inputs that move
+        s2.setReal([v2[n] for n in keys], values)
+        s3.setFloat64([v3[n] for n in keys], values)
+        s2.doStep(k * 1e-3, 1e-3)
+        s3.doStep(k * 1e-3, 1e-3)
+        rows2.append(s2.getReal([v2[n] for n in outs]))
+        rows3.append(s3.getFloat64([v3[n] for n in outs]))
+        if k == 299:
+            state = s3.getFMUState()
+            data = s3.serializeFMUState(state)
+            s3.freeFMUState(state)
+            state = s3.deserializeFMUState(data)
+    assert np.array_equal(np.array(rows2), np.array(rows3))
+    assert len(set(map(tuple, rows3))) > 10   # the outputs moved
+    assert s3.getFloat64([v3["time"]]) == [pytest.approx(0.6)]
+    s3.setFMUState(state)
+    again = []
+    for k in range(300, 600):
+        values = [x * (1.0 + 0.001 * math.sin(k / 50)) for x in INPUTS[name].values()]
+        s3.setFloat64([v3[n] for n in keys], values)
+        s3.doStep(k * 1e-3, 1e-3)
+        again.append(s3.getFloat64([v3[n] for n in outs]))
+    assert again == rows3[300:]
+    s3.freeFMUState(state)
+    for s in (s2, s3):
+        s.terminate()
+        s.freeInstance()
+
+
+def test_master_runs_the_fmi3_system_like_the_fmi2_one_and_rolls_back(fmus, fmus3):
+    runs = {}
+    for version, ssp in ((2, fmus["HLTST"]), (3, fmus3["HLTST"])):
+        m = Master(read_ssp(ssp), order=ORDER)
+        assert {i.fmi for i in m.instances.values()} == {version}
+        m.initialize()
+        m.set_input("compensator", "target_pitch_rad", math.radians(2.0))
+        m.set_input("table", "payload_kg", 900.0)
+        rows = []
+        for _ in range(400):
+            m.step()
+            rows.append(m.values.copy())
+        snap = m.save_state()
+        m.run(50)
+        ahead = m.values.copy()
+        m.restore_state(snap)
+        m.run(50)
+        assert np.array_equal(m.values, ahead)
+        m.free_state(snap)
+        runs[version] = (np.array(rows), m.layout)
+        m.terminate()
+    assert runs[2][1] == runs[3][1]
+    assert np.array_equal(runs[2][0], runs[3][0])
+
+
+def test_fmi3_fault_is_an_fmi_error_with_the_message(fmus3):
+    from twin.cosim.master import FMIError
+
+    m = Master(read_ssp(fmus3["HLTST"]), order=ORDER)
+    m.initialize()
+    m.run(3)
+    m.set_input("cyl_roll_1", "fault_fail", 1.0)
+    with pytest.raises(FMIError, match=r"cyl_roll_1: fmi3DoStep returned fmi3Discard .*injected fault"):
+        m.step()
+    m.terminate()
+
+
+def test_campaign_gives_the_same_numbers_with_fmi2_and_fmi3(tmp_path):
+    """A reduced campaign through the CLI with each FMI version: every number of the report and every CSV equal."""
+    reduced = ["--set", "experiment.step_deg=2.5", "--set", "experiment.runs=5", "--set",
+               'experiment.controllers=["linear", "compensated"]', "--no-log", "--json"]
+    out = {}
+    for v in (2, 3):
+        proc = run_twin("campaign", "--out", tmp_path / f"fmi{v}", "--fmi", v, *reduced, check_code=0)
+        out[v] = json.loads(proc.stdout)
+
+    def leaves(o, path=""):
+        if isinstance(o, dict):
+            for k, x in o.items():
+                yield from leaves(x, f"{path}/{k}")
+        elif isinstance(o, list):
+            for i, x in enumerate(o):
+                yield from leaves(x, f"{path}/{i}")
+        else:
+            yield path, o
+
+    a, b = (dict(leaves({k: x for k, x in out[v].items() if k not in ("run_id", "run_dir", "files")}))
+            for v in (2, 3))
+    assert a.keys() == b.keys() and len(a) > 50
+    for k in a:
+        if isinstance(a[k], float):
+            assert abs(a[k] - b[k]) <= 1e-12, (k, a[k], b[k])
+        else:
+            assert a[k] == b[k], k
+    for f in ("identification.csv", "validation.csv"):
+        assert (Path(out[2]["run_dir"]) / f).read_text() == (Path(out[3]["run_dir"]) / f).read_text()
+
+
+def test_fmu_build_cli_fmi3(tmp_path):
+    proc = run_twin("fmu", "build", "--fmi", "3", "--out", tmp_path, "--json", check_code=0)
+    paths = json.loads(proc.stdout)
+    assert set(paths) == {*MODELS, "HLTST"}
+    assert read_model_description(paths["Compensator"]).fmiVersion == "3.0"
+    assert "x86_64-linux" in proc.stderr and "x86_64-windows" in proc.stderr
+    proc = run_twin("fmu", "build", "--fmi", "4", "--out", tmp_path)
+    assert proc.returncode == 2 and "invalid choice" in proc.stderr
+
+
+# -- the C FMI 3.0 host, from an empty environment ---------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def host(tmp_path_factory):
+    exe = tmp_path_factory.mktemp("host3") / "fmi3_host"
+    subprocess.run(["cc", "-O1", "-Wall", "-Wno-format-truncation", "-I", str(FMI3_HEADERS), "-o", str(exe),
+                    str(HOST_SRC), "-ldl"], check=True, capture_output=True, text=True)
+    return exe
+
+
+@pytest.fixture(scope="module")
+def unzipped(fmus3, tmp_path_factory):
+    base = tmp_path_factory.mktemp("unzipped3")
+    out = {}
+    for name in MODELS:
+        d = base / name
+        extract(str(fmus3[name]), str(d))
+        if not (d / "binaries" / "x86_64-linux" / f"{name}.pythonfmu.so").exists():
+            pytest.skip("the FMUs were built without the native loader (no Python headers at build time)")
+        out[name] = (d, read_model_description(str(fmus3[name])))
+    return out
+
+
+def run_host(host, plan, tmp_path, env=None):
+    path = tmp_path / "plan.txt"
+    path.write_text("\n".join(plan) + "\n")
+    return subprocess.run([str(host), str(path)], capture_output=True, text=True, env=env or EMPTY_ENV, timeout=300)
+
+
+def run_fmpy(plan):
+    """The same plan, the same call sequence, through fmpy's FMU3Slave in this (Python) process."""
+    fmus, slaves, states, conns, outs, order, lines = {}, {}, {}, [], [], [], []
+    k = 0
+    for line in plan:
+        w = line.split()
+        cmd = w[0]
+        if cmd == "load":
+            fmus[w[1]] = (w[2], w[3])
+            lines.append(f"version {w[1]} 3.0")
+        elif cmd == "inst":
+            d, ident = fmus[w[2]]
+            s = FMU3Slave(guid=w[3], unzipDirectory=d, modelIdentifier=ident, instanceName=w[1])
+            s.instantiate(loggingOn=False)
+            slaves[w[1]] = s
+        elif cmd == "enter":
+            slaves[w[1]].enterInitializationMode(startTime=0.0)
+        elif cmd == "exit":
+            slaves[w[1]].exitInitializationMode()
+        elif cmd == "real":
+            slaves[w[1]].setFloat64([int(w[2])], [float(w[3])])
+        elif cmd == "int":
+            slaves[w[1]].setInt32([int(w[2])], [int(w[3])])
+        elif cmd == "conn":
+            conns.append((w[1], int(w[2]), w[3], int(w[4])))
+        elif cmd == "step":
+            order.append(w[1])
+        elif cmd == "out":
+            outs.append((w[1], int(w[2])))
+        elif cmd == "run":
+            n, dt = int(w[1]), float(w[2])
+            for _ in range(n):
+                t = k * dt
+                for inst in order:
+                    for src, svr, dst, dvr in conns:
+                        if dst == inst:
+                            slaves[dst].setFloat64([dvr], slaves[src].getFloat64([svr]))
+                    slaves[inst].doStep(t, dt)
+                k += 1
+                lines.append(" ".join(["S", str(k)] + ["%.17g" % slaves[i].getFloat64([vr])[0] for i, vr in outs]))
+        elif cmd == "rewind":
+            k = int(w[1])
+        elif cmd == "save":
+            if w[1] in states:
+                slaves[w[1]].freeFMUState(states.pop(w[1]))
+            states[w[1]] = slaves[w[1]].getFMUState()
+        elif cmd == "restore":
+            slaves[w[1]].setFMUState(states[w[1]])
+        elif cmd == "serialize":
+            s = slaves[w[1]]
+            data = s.serializeFMUState(states[w[1]])
+            s.freeFMUState(states.pop(w[1]))
+            states[w[1]] = s.deserializeFMUState(data)
+            lines.append(f"serialized {w[1]} {len(data)} bytes")
+        elif cmd == "free":
+            inst = w[1]
+            conns = [c for c in conns if inst not in (c[0], c[2])]
+            outs = [o for o in outs if o[0] != inst]
+            order = [o for o in order if o != inst]
+            s = slaves.pop(inst)
+            if inst in states:
+                s.freeFMUState(states.pop(inst))
+            s.terminate()
+            s.freeInstance()
+        elif cmd == "unload":
+            lines.append(f"unloaded {w[1]}")
+        else:
+            raise ValueError(cmd)
+    lines.append("done")
+    return lines
+
+
+def same_as_fmpy(proc, plan):
+    assert proc.returncode == 0, (proc.returncode, proc.stdout[-3000:], proc.stderr[-3000:])
+    got = [line for line in proc.stdout.splitlines() if not line.startswith("LOG ")]
+    assert got == run_fmpy(plan)   # bit for bit: %.17g round-trips a double
+    return got
+
+
+def init_lines(inst, params=None):
+    lines = [f"enter {inst}"]
+    for vr, value in (params or {}).items():
+        lines.append(f"int {inst} {vr} {value}" if isinstance(value, int) else f"real {inst} {vr} {value!r}")
+    return lines + [f"exit {inst}"]
+
+
+@needs_cc
+@pytest.mark.parametrize("name", MODELS)
+def test_each_fmi3_fmu_runs_in_an_empty_environment_like_fmpy(host, unzipped, tmp_path, name):
+    """1000 steps, state saved, serialised and restored, 500 steps replayed; two instances of the FMU side by side;
+    then the same plan by a host that exits without freeing or unloading."""
+    d, md = unzipped[name]
+    vr = vrs(md)
+    params = {vr["mode"]: 2, vr["delta_r4_mm"]: -0.25} if name == "Compensator" else {}
+    plan = [f"load f {d} {name}"]
+    for i, scale in (("a", 1.0), ("b", 1.001)):
+        plan += [f"inst {i} f {md.guid}", *init_lines(i, params)]
+        plan += [f"real {i} {vr[k]} {v * scale!r}" for k, v in INPUTS[name].items()]
+        plan += [f"step {i}"] + [f"out {i} {v.valueReference}" for v in md.modelVariables if v.causality == "output"]
+    plan += ["run 1000 0.001", "save a", "serialize a", "run 500 0.001", "restore a", "rewind 1000",
+             "run 500 0.001"]
+    for tail in (["free a", "free b", "unload f"], []):
+        lines = same_as_fmpy(run_host(host, plan + tail, tmp_path), plan + tail)
+        rows = [line.split() for line in lines if line.startswith("S ")]
+        n_out = len([v for v in md.modelVariables if v.causality == "output"])
+        assert len(rows) == 2000
+        assert [r[2:2 + n_out] for r in rows[1000:1500]] == [r[2:2 + n_out] for r in rows[1500:]]   # a replays
+        assert [r[2:2 + n_out] for r in rows] != [r[2 + n_out:] for r in rows]   # two instances, two inputs
+        assert lines[0] == "version f 3.0"
+
+
+@needs_cc
+def test_fmi3_hltst_ssp_six_instances_like_fmpy(host, fmus3, unzipped, tmp_path):
+    system = read_ssp(fmus3["HLTST"])
+    mds = {name: unzipped[name][1] for name in MODELS}
+    plan = [f"load {name} {unzipped[name][0]} {name}" for name in MODELS]
+    model_of = {}
+    for comp in system.components.values():
+        model = read_model_description(str(comp.fmu_path)).coSimulation.modelIdentifier
+        model_of[comp.name] = mds[model]
+        plan.append(f"inst {comp.name} {model} {mds[model].guid}")
+        plan += init_lines(comp.name, {vrs(mds[model])[k]: v for k, v in comp.parameters.items()})
+    comp = vrs(model_of["compensator"])
+    plan += [f"real compensator {comp['target_pitch_rad']} {math.radians(2.0)!r}",
+             f"real compensator {comp['target_roll_rad']} {math.radians(-1.0)!r}"]
+    for c in system.connections:
+        plan.append(f"conn {c.start_element} {vrs(model_of[c.start_element])[c.start_connector]} "
+                    f"{c.end_element} {vrs(model_of[c.end_element])[c.end_connector]}")
+    plan += [f"step {inst}" for inst in ORDER]
+    table = vrs(model_of["table"])
+    plan += [f"out table {table[k]}" for k in ("pitch_rad", "roll_rad", "pitch_measured_rad", "force_pitch_side1_N")]
+    plan += [f"out {c} {vrs(model_of[c])['length_mm']}" for c in ORDER[1:5]]
+    plan += ["run 1000 0.001"] + [f"free {inst}" for inst in ORDER] + [f"unload {name}" for name in MODELS]
+    assert len(system.connections) == 24
+    lines = same_as_fmpy(run_host(host, plan, tmp_path), plan)
+    rows = [line.split() for line in lines if line.startswith("S ")]
+    assert len(rows) == 1000
+    assert math.degrees(float(rows[-1][2])) == pytest.approx(2.0, abs=0.2)   # the table moved to the target
+
+
+@needs_cc
+def test_fmi3_unload_reload_cycles(host, unzipped, tmp_path):
+    cd, cmd = unzipped["HydraulicCylinder"]
+    td, tmd = unzipped["SwingTable"]
+    cvr, tvr = vrs(cmd), vrs(tmd)
+    plan = []
+    for cycle in range(3):   # load → instantiate → run → free → dlclose, three times
+        plan += [f"load cyl {cd} HydraulicCylinder", f"inst c{cycle} cyl {cmd.guid}", *init_lines(f"c{cycle}"),
+                 f"real c{cycle} {cvr['length_cmd_mm']} {185.0 + cycle!r}", f"step c{cycle}",
+                 f"out c{cycle} {cvr['length_mm']}", "run 50 0.001", f"free c{cycle}", "unload cyl"]
+    plan += [f"load tab {td} SwingTable", f"load cyl {cd} HydraulicCylinder", f"inst t tab {tmd.guid}",
+             f"inst a cyl {cmd.guid}", *init_lines("t"), *init_lines("a"), f"real a {cvr['length_cmd_mm']} 192.0",
+             f"conn a {cvr['length_mm']} t {tvr['len_pitch_side1_mm']}", "step a", "step t",
+             f"out t {tvr['pitch_rad']}", f"out a {cvr['length_mm']}", "run 100 0.001",
+             "free t", "unload tab", "run 100 0.001",   # the table's FMU is gone; the cylinder keeps stepping
+             "free a", "unload cyl"]
+    lines = same_as_fmpy(run_host(host, plan, tmp_path), plan)
+    assert lines.count("unloaded cyl") == 4 and lines[-1] == "done"
+
+
+@needs_cc
+def test_fmi3_missing_python_is_one_clear_message_and_a_null_instance(host, unzipped, tmp_path):
+    d, md = unzipped["HydraulicCylinder"]
+    plan = [f"load f {d} HydraulicCylinder", f"inst i f {md.guid}"]
+    proc = run_host(host, plan, tmp_path, env={**EMPTY_ENV, "HLTST_FMU_PYTHON": "/no/such/python3"})
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    out = proc.stdout.splitlines()
+    assert out[0] == "version f 3.0"   # fmi3GetVersion needs no Python
+    logs = [line for line in out if line.startswith("LOG ")]
+    assert len(logs) == 1, out
+    assert logs[0].startswith("LOG i 3 logStatusError: HydraulicCylinder: no usable Python runtime")
+    assert "HLTST_FMU_PYTHON /no/such/python3: No such file or directory" in logs[0]
+    assert "Fix: set HLTST_FMU_PYTHON=/path/to/python" in logs[0]
+    assert "NULL i" in out and out[-1] == "done"
+    # the recorded interpreter (and python3 on PATH) without the override: it runs
+    plan += [f"inst j f {md.guid}", *init_lines("j"), "step j", f"out j {vrs(md)['length_mm']}", "run 20 0.001",
+             "free j"]
+    proc = run_host(host, plan[:1] + plan[2:], tmp_path, env={"PATH": f"{Path(sys.executable).parent}:/usr/bin:/bin"})
+    same_as_fmpy(proc, plan[:1] + plan[2:])
