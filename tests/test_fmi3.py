@@ -69,12 +69,17 @@ def test_fmi3_fmu_validates_with_units_time_and_state_flags(fmus3, name):
     assert not any(n.startswith("sources/") for n in names)
 
 
-def test_fmi3_build_is_reproducible_and_carries_the_loader(fmus3, tmp_path):
-    from twin.fmu.build import build_all
-
-    again = build_all(tmp_path, fmi=3)
+def test_fmi3_build_cli_is_reproducible_and_carries_the_loader(fmus3, tmp_path):
+    """``twin fmu build --fmi 3`` builds the same bytes as the fixture's build; the binaries are the loader and
+    pythonfmu3's binary beside it."""
+    proc = run_twin("fmu", "build", "--fmi", "3", "--out", tmp_path / "cli", "--json", check_code=0)
+    again = json.loads(proc.stdout)
+    assert set(again) == {*MODELS, "HLTST"}
+    assert "x86_64-linux" in proc.stderr and "x86_64-windows" in proc.stderr   # what the build produced
     for name in (*MODELS, "HLTST"):
         assert Path(again[name]).read_bytes() == Path(fmus3[name]).read_bytes(), name
+    proc = run_twin("fmu", "build", "--fmi", "4", "--out", tmp_path / "bad")
+    assert proc.returncode == 2 and "invalid choice" in proc.stderr and not (tmp_path / "bad").exists()
     with zipfile.ZipFile(fmus3["SwingTable"]) as z:
         names = set(z.namelist())
         if "binaries/x86_64-linux/SwingTable.pythonfmu.so" not in names:
@@ -199,44 +204,51 @@ def test_fmi3_fault_is_an_fmi_error_with_the_message(fmus3):
 
 
 def test_campaign_gives_the_same_numbers_with_fmi2_and_fmi3(tmp_path):
-    """A reduced campaign through the CLI with each FMI version: every number of the report and every CSV equal."""
-    reduced = ["--set", "experiment.step_deg=2.5", "--set", "experiment.runs=5", "--set",
-               'experiment.controllers=["linear", "compensated"]', "--no-log", "--json"]
+    """A reduced campaign (identification, fit, validation at 0 and 2500 kg; the numerical analysis left out) run
+    with each FMI version: every number of the report and every CSV equal (within 1e-12; in fact bit for bit)."""
+    from twin.cli import DEFAULT_CAMPAIGN
+    from twin.runner.run import execute
+    from twin.runner.scenario import load_scenario
+
+    reduced = ["experiment.step_deg=2.5", "experiment.max_deg=2.5", "experiment.runs=5",
+               'experiment.controllers=["linear", "compensated"]']
     out = {}
     for v in (2, 3):
-        proc = run_twin("campaign", "--out", tmp_path / f"fmi{v}", "--fmi", v, *reduced, check_code=0)
-        out[v] = json.loads(proc.stdout)
+        res = execute(load_scenario(DEFAULT_CAMPAIGN, reduced), tmp_path / f"fmi{v}", progress=False, log=False,
+                      analysis=False, fmi=v)
+        assert res.status == "ok", res.error
+        out[v] = res
 
     def leaves(o, path=""):
         if isinstance(o, dict):
             for k, x in o.items():
                 yield from leaves(x, f"{path}/{k}")
-        elif isinstance(o, list):
+        elif isinstance(o, (list, tuple)):
             for i, x in enumerate(o):
                 yield from leaves(x, f"{path}/{i}")
         else:
             yield path, o
 
-    a, b = (dict(leaves({k: x for k, x in out[v].items() if k not in ("run_id", "run_dir", "files")}))
-            for v in (2, 3))
+    a, b = (dict(leaves(out[v].summary)) for v in (2, 3))
     assert a.keys() == b.keys() and len(a) > 50
     for k in a:
         if isinstance(a[k], float):
             assert abs(a[k] - b[k]) <= 1e-12, (k, a[k], b[k])
         else:
             assert a[k] == b[k], k
-    for f in ("identification.csv", "validation.csv"):
-        assert (Path(out[2]["run_dir"]) / f).read_text() == (Path(out[3]["run_dir"]) / f).read_text()
+    for f in ("identification.csv", "validation.csv", "report.json"):
+        text2 = (out[2].run_dir / f).read_text()
+        assert text2 == (out[3].run_dir / f).read_text().replace(out[3].run_id, out[2].run_id), f
 
 
-def test_fmu_build_cli_fmi3(tmp_path):
-    proc = run_twin("fmu", "build", "--fmi", "3", "--out", tmp_path, "--json", check_code=0)
-    paths = json.loads(proc.stdout)
-    assert set(paths) == {*MODELS, "HLTST"}
-    assert read_model_description(paths["Compensator"]).fmiVersion == "3.0"
-    assert "x86_64-linux" in proc.stderr and "x86_64-windows" in proc.stderr
-    proc = run_twin("fmu", "build", "--fmi", "4", "--out", tmp_path)
-    assert proc.returncode == 2 and "invalid choice" in proc.stderr
+def test_run_and_campaign_take_fmi():
+    from twin.cli import build_parser
+
+    for cmd in (["run", "x.toml"], ["campaign"]):
+        assert build_parser().parse_args(cmd).fmi == 2
+        assert build_parser().parse_args([*cmd, "--fmi", "3"]).fmi == 3
+        with pytest.raises(SystemExit):
+            build_parser().parse_args([*cmd, "--fmi", "1"])
 
 
 # -- the C FMI 3.0 host, from an empty environment ---------------------------------------------------------------
