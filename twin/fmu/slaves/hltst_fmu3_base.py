@@ -19,8 +19,13 @@ from xml.etree.ElementTree import Element, SubElement
 import hltst_fmu_base as _v2
 from hltst_fmu_base import (GEOMETRY_KEYS, INPUT, LOCAL, OUTPUT, PARAM, add_geometry,  # noqa: F401 (re-exported)
                             check_finite, geometry_from)
-from pythonfmu3 import Fmi3Causality, Fmi3Slave, Fmi3Variability, Float64, Int32
+from pythonfmu3 import Fmi3Causality, Fmi3Slave, Fmi3Status, Fmi3StepResult, Fmi3Variability, Float64, Int32
 from pythonfmu3.enums import Fmi3Initial
+
+#: what do_step returns: pythonfmu3 reads ``status`` (and ``terminateSimulation``) off the result; a result that
+#: has them spares it two failed attribute look-ups (two exceptions) per step, which a bool would cost
+_STEP_OK = Fmi3StepResult(status=Fmi3Status.ok)
+_STEP_DISCARD = Fmi3StepResult(status=Fmi3Status.discard)
 
 _CAUSALITY = {PARAM: Fmi3Causality.parameter, INPUT: Fmi3Causality.input,
               OUTPUT: Fmi3Causality.output, LOCAL: Fmi3Causality.local}
@@ -97,10 +102,10 @@ class HltstSlave(Fmi3Slave):
         self.time = float(start_time)
 
     def do_step(self, current_time, step_size):
-        ok = _v2.HltstSlave.do_step(self, current_time, step_size)
-        if ok:
+        if _v2.HltstSlave.do_step(self, current_time, step_size):
             self.time = current_time + step_size
-        return ok
+            return _STEP_OK
+        return _STEP_DISCARD
 
     def _float_names(self):
         names = getattr(self, "_float_by_vr", None)
