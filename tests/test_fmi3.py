@@ -167,10 +167,16 @@ def test_fmi3_fmu_equals_the_fmi2_fmu_bit_for_bit_and_its_state_round_trips(fmus
 
 
 def test_master_runs_the_fmi3_system_like_the_fmi2_one_and_rolls_back(fmus, fmus3):
+    """The six-instance system of FMI 2.0 FMUs, of FMI 3.0 FMUs, and mixed (the compensator and the table FMI 3.0,
+    the cylinders FMI 2.0, in one process): the same values bit for bit; save/restore replays."""
     runs = {}
-    for version, ssp in ((2, fmus["HLTST"]), (3, fmus3["HLTST"])):
-        m = Master(read_ssp(ssp), order=ORDER)
-        assert {i.fmi for i in m.instances.values()} == {version}
+    for version in (2, 3, "mixed"):
+        system = read_ssp(fmus3["HLTST"] if version == 3 else fmus["HLTST"])
+        if version == "mixed":
+            system.components["compensator"].fmu_path = fmus3["Compensator"]
+            system.components["table"].fmu_path = fmus3["SwingTable"]
+        m = Master(system, order=ORDER)
+        assert [i.fmi for i in m.instances.values()] == ([3, 2, 2, 2, 2, 3] if version == "mixed" else [version] * 6)
         m.initialize()
         m.set_input("compensator", "target_pitch_rad", math.radians(2.0))
         m.set_input("table", "payload_kg", 900.0)
@@ -187,8 +193,9 @@ def test_master_runs_the_fmi3_system_like_the_fmi2_one_and_rolls_back(fmus, fmus
         m.free_state(snap)
         runs[version] = (np.array(rows), m.layout)
         m.terminate()
-    assert runs[2][1] == runs[3][1]
-    assert np.array_equal(runs[2][0], runs[3][0])
+    for version in (3, "mixed"):
+        assert runs[2][1] == runs[version][1]
+        assert np.array_equal(runs[2][0], runs[version][0])
 
 
 def test_fmi3_fault_is_an_fmi_error_with_the_message(fmus3):

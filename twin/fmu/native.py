@@ -23,7 +23,8 @@ NATIVE = Path(__file__).resolve().parent / "native"
 LOADER_SOURCE = NATIVE / "fmu_loader.c"
 #: every file the compiled loader depends on (part of the build's source hash)
 NATIVE_SOURCES = (LOADER_SOURCE, *sorted((NATIVE / "fmi2").glob("*.h")),
-                  NATIVE / "fmu_loader3.c", *sorted((NATIVE / "fmi3").glob("*.h")))   # FMI 3.0 variant: fmi3.py
+                  NATIVE / "fmu_loader3.c", NATIVE / "fmu_loader_fmi3.h",   # the FMI 3.0 variant (fmi3.py)
+                  *sorted((NATIVE / "fmi3").glob("*.h")))
 PYTHON_RECORD = "resources/hltst_python.txt"
 WIN64_NOTE = "win64: pythonfmu's DLL kept (no native loader is built for Windows): it runs only inside a Python host"
 
