@@ -466,3 +466,18 @@ def test_fmi3_missing_python_is_one_clear_message_and_a_null_instance(host, unzi
              "free j"]
     proc = run_host(host, plan[:1] + plan[2:], tmp_path, env={"PATH": f"{Path(sys.executable).parent}:/usr/bin:/bin"})
     same_as_fmpy(proc, plan[:1] + plan[2:])
+
+
+@needs_cc
+def test_fmi3_fmus_instantiated_at_once_from_threads(unzipped, tmp_path):
+    """Three FMI 3.0 FMUs (three copies of the loader) instantiated at the same moment from three threads: Python
+    is started once, every instance runs 1000 steps, the host exits with status 0 (repeated)."""
+    exe = tmp_path / "parallel_host3"
+    subprocess.run(["cc", "-O1", "-Wall", "-I", str(FMI3_HEADERS), "-o", str(exe),
+                    str(ROOT / "tests" / "native_host" / "parallel_host3.c"), "-ldl", "-lpthread"],
+                   check=True, capture_output=True, text=True)
+    args = [str(x) for name in MODELS for x in (unzipped[name][0], name, unzipped[name][1].guid)]
+    for _ in range(3):
+        proc = subprocess.run([str(exe), *args], capture_output=True, text=True, env=EMPTY_ENV, timeout=300)
+        assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+        assert sorted(proc.stdout.split("\n")[:-1]) == sorted(f"{name} ok" for name in MODELS)
