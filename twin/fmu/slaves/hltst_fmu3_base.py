@@ -30,6 +30,7 @@ _STEP_DISCARD = Fmi3StepResult(status=Fmi3Status.discard)
 _CAUSALITY = {PARAM: Fmi3Causality.parameter, INPUT: Fmi3Causality.input,
               OUTPUT: Fmi3Causality.output, LOCAL: Fmi3Causality.local}
 
+
 def state_of(slave, registered: dict) -> dict:
     """The FMU state: ``registered`` (name → value of every registered variable) and the hidden state.
     The one place to switch to a version-neutral state function of ``hltst_fmu_base`` once it has one."""
