@@ -112,10 +112,11 @@ def _fmi3_calls(dll):
     vp, dp, size = ctypes.c_void_p, _c_double_p, ctypes.c_size_t
     set64 = _fmi_fn(dll, "fmi3SetFloat64", [vp, _c_uint_p, size, dp, size])
     get64 = _fmi_fn(dll, "fmi3GetFloat64", [vp, _c_uint_p, size, dp, size])
-    bp = ctypes.POINTER(ctypes.c_bool)
-    do = _fmi_fn(dll, "fmi3DoStep", [vp, ctypes.c_double, ctypes.c_double, ctypes.c_bool, bp, bp, bp, dp])
-    event, terminate, early, last = ctypes.c_bool(), ctypes.c_bool(), ctypes.c_bool(), ctypes.c_double()
-    refs = (ctypes.byref(event), ctypes.byref(terminate), ctypes.byref(early), ctypes.byref(last))
+    # DoStep's four outputs: buffers kept alive by do_step's defaults, passed as plain addresses (c_void_p), which
+    # ctypes converts faster than byref objects
+    do = _fmi_fn(dll, "fmi3DoStep", [vp, ctypes.c_double, ctypes.c_double, ctypes.c_bool, vp, vp, vp, vp])
+    flags, last = (ctypes.c_bool * 3)(), (ctypes.c_double * 1)()
+    at, last_at = ctypes.addressof(flags), ctypes.addressof(last)
 
     def set_real(c, vrs, n, ptr):
         return set64(c, vrs, n, ptr, n)
@@ -123,8 +124,9 @@ def _fmi3_calls(dll):
     def get_real(c, vrs, n, ptr):
         return get64(c, vrs, n, ptr, n)
 
-    def do_step(c, t, h, no_set_prior):
-        return do(c, t, h, bool(no_set_prior), *refs)
+    def do_step(c, t, h, no_set_prior, event=at, terminate=at + 1, early=at + 2, last_time=last_at,
+                _buffers=(flags, last)):
+        return do(c, t, h, no_set_prior, event, terminate, early, last_time)
 
     return set_real, get_real, do_step
 
