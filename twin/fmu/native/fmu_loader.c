@@ -82,10 +82,15 @@ typedef pthread_mutex_t lock_t;
 #define unlock(m) pthread_mutex_unlock(m)
 #endif
 
+#ifdef HLTST_LOADER_FMI3 /* fmu_loader3.c: the same loader for FMI 3.0 FMUs */
+#include "fmu_loader_fmi3.h"
+#else
 #include "fmi2Functions.h"
+#endif
 
 #define MSG_MAX 4096
 
+#ifndef HLTST_LOADER_FMI3
 typedef struct {
     fmi2GetTypesPlatformTYPE *GetTypesPlatform;
     fmi2GetVersionTYPE *GetVersion;
@@ -133,6 +138,7 @@ static const char *const FORWARD_NAMES[] = {
     "fmi2CancelStep", "fmi2GetStatus", "fmi2GetRealStatus", "fmi2GetIntegerStatus", "fmi2GetBooleanStatus",
     "fmi2GetStringStatus",
 };
+#endif
 
 static lock_t g_lock = LOCK_INIT;
 static void *g_pythonfmu = NULL; /* pythonfmu's binary, once loaded */
@@ -182,7 +188,7 @@ static int recorded_python(const char *bindir, char *out, size_t cap) {
 /* Folder of this library and its file stem (the model identifier). */
 static int self_location(char *dir, size_t dcap, char *stem, size_t scap) {
     Dl_info info;
-    if (!dladdr((void *)&fmi2Instantiate, &info) || !info.dli_fname) return -1;
+    if (!dladdr((void *)&self_location, &info) || !info.dli_fname) return -1;
     char path[PATH_MAX];
     if (!realpath(info.dli_fname, path)) snprintf(path, sizeof path, "%s", info.dli_fname);
     char *slash = strrchr(path, '/');
@@ -518,6 +524,7 @@ static int ensure_ready(char *msg, size_t cap) {
     return 0;
 }
 
+#ifndef HLTST_LOADER_FMI3
 /* ---- instances and FMU states ---------------------------------------------------------------------------------- */
 
 /* What the state functions need of an instance: its GUID (a state names the GUID it was taken with) and the host's
@@ -893,3 +900,4 @@ EXPORT fmi2Status fmi2GetBooleanStatus(fmi2Component c, const fmi2StatusKind k, 
 EXPORT fmi2Status fmi2GetStringStatus(fmi2Component c, const fmi2StatusKind k, fmi2String *v) {
     FWD(GetStringStatus, c, k, v);
 }
+#endif /* HLTST_LOADER_FMI3 */

@@ -70,7 +70,7 @@ static HMODULE load_dll(const char *path) {
 static int self_location(char *dir, size_t dcap, char *stem, size_t scap) {
     HMODULE m = NULL;
     if (!GetModuleHandleExW(GET_MODULE_HANDLE_EX_FLAG_FROM_ADDRESS | GET_MODULE_HANDLE_EX_FLAG_UNCHANGED_REFCOUNT,
-                            (LPCWSTR)(void *)&fmi2Instantiate, &m))
+                            (LPCWSTR)(void *)&self_location, &m))
         return -1;
     wchar_t w[PATH_MAX];
     DWORD n = GetModuleFileNameW(m, w, PATH_MAX);
