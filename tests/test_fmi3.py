@@ -481,3 +481,164 @@ def test_fmi3_fmus_instantiated_at_once_from_threads(unzipped, tmp_path):
         proc = subprocess.run([str(exe), *args], capture_output=True, text=True, env=EMPTY_ENV, timeout=300)
         assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
         assert sorted(proc.stdout.split("\n")[:-1]) == sorted(f"{name} ok" for name in MODELS)
+
+
+# -- portable FMI 3.0 state (issue 23): a fresh instance, in this process or a new one, resumes bit for bit ----------
+
+def state_params(name, vr):
+    """Parameters away from their defaults, so that a restore that dropped them would show (the noise too)."""
+    if name == "Compensator":
+        return {vr["mode"]: 2, vr["delta_r4_mm"]: -0.25, vr["delta_r5_mm"]: 0.4}
+    if name == "SwingTable":
+        return {vr["incl_noise_deg"]: 0.01, vr["seed"]: 7, vr["delta_pitch_side1_mm"]: 0.3}
+    return {vr["bore_mm"]: 50.0, vr["supply_pressure_Pa"]: 12e6}
+
+
+def state_io(md, name, inst="i", with_inputs=True):
+    vr = vrs(md)
+    lines = [f"real {inst} {vr[k]} {v!r}" for k, v in INPUTS[name].items()] if with_inputs else []
+    return lines + [f"step {inst}"] + [f"out {inst} {v.valueReference}" for v in md.modelVariables
+                                       if v.causality == "output"]
+
+
+def host_rows(proc):
+    assert proc.returncode == 0, (proc.returncode, proc.stdout[-3000:], proc.stderr[-3000:])
+    return [line for line in proc.stdout.splitlines() if line.startswith("S ")]
+
+
+@needs_cc
+@pytest.mark.parametrize("name", MODELS)
+def test_fmi3_state_file_resumes_in_a_new_process_bit_for_bit(host, unzipped, tmp_path, name):
+    """From an empty environment: run to 0.5 s, serialise the state to a file, end the process; a new process
+    creates a fresh instance, restores the file (no initialisation, or one with other parameters and inputs: the
+    state's replace them) and runs to 1 s: every output equals the uninterrupted run's (%.17g text)."""
+    d, md = unzipped[name]
+    vr = vrs(md)
+    head = [f"load f {d} {name}", f"inst i f {md.guid}"]
+    init = init_lines("i", state_params(name, vr))
+    full = host_rows(run_host(host, head + init + state_io(md, name) + ["run 1000 0.001"], tmp_path))
+    state = tmp_path / "state.bin"
+    saved = run_host(host, head + init + state_io(md, name) + ["run 500 0.001", f"savefile i {state}", "free i",
+                                                               "unload f"], tmp_path)
+    assert host_rows(saved) == full[:500] and f"savefile i {state.stat().st_size} bytes" in saved.stdout
+    assert state.read_bytes().startswith(f"HLTST-FMU-STATE 1 {md.guid} ".encode())
+    other = {k: (0 if isinstance(v, int) else v * 1.1) for k, v in state_params(name, vr).items()}
+    for pre in ([], init_lines("i", other) + [f"real i {vr[k]} {v * 0.9!r}" for k, v in INPUTS[name].items()]):
+        plan = head + pre + [f"loadfile i {state}"] + state_io(md, name, with_inputs=False)
+        resumed = run_host(host, plan + ["rewind 500", "run 500 0.001", "free i", "unload f"], tmp_path)
+        assert host_rows(resumed) == full[500:]
+        assert not [line for line in resumed.stdout.splitlines() if line.startswith("LOG ")]
+    if name != "Compensator":   # a static map of parameters and inputs: the non-default parameters must come along
+        assert full[500].split()[2:] != full[-1].split()[2:]   # the second half moves (not a resting model)
+
+
+@needs_cc
+def test_fmi3_state_of_another_fmu_build_or_damaged_bytes_is_refused(host, fmus, unzipped, tmp_path):
+    """fmi3DeserializeFMUState refuses another FMU's state, the FMI 2.0 FMU's state of the same model (another
+    build), damaged bytes and a foreign pointer with fmi3Error (3) and a logged message; the instance goes on as if
+    nothing had been tried."""
+    from test_fmu_state import corrupt
+
+    files = {}
+    for name in ("HydraulicCylinder", "SwingTable"):
+        d, md = unzipped[name]
+        files[name] = tmp_path / f"{name}.bin"
+        run = [f"load f {d} {name}", f"inst i f {md.guid}", *init_lines("i"), *state_io(md, name), "run 20 0.001",
+               f"savefile i {files[name]}"]
+        host_rows(run_host(host, run, tmp_path))
+    table = files.pop("SwingTable")
+    md2 = read_model_description(str(fmus["SwingTable"]))
+    s2 = FMU2Slave(guid=md2.guid, unzipDirectory=extract(str(fmus["SwingTable"]), str(tmp_path / "st2")),
+                   modelIdentifier="SwingTable", instanceName="st2")
+    s2.instantiate()
+    s2.setupExperiment(startTime=0.0)
+    s2.enterInitializationMode()
+    s2.exitInitializationMode()
+    s2.doStep(0.0, 1e-3)
+    st = s2.getFMUstate()
+    files["fmi2"] = tmp_path / "fmi2.bin"
+    files["fmi2"].write_bytes(bytes(s2.serializeFMUstate(st)))
+    s2.freeFMUstate(st)
+    s2.terminate()
+    s2.freeInstance()
+    for what in ("truncated", "flipped", "format", "guid", "garbage"):
+        files[what] = tmp_path / f"{what}.bin"
+        files[what].write_bytes(corrupt(table.read_bytes(), what))
+    d, md = unzipped["SwingTable"]
+    cd, cmd = unzipped["Compensator"]
+    base = [f"load f {d} SwingTable", f"inst i f {md.guid}", *init_lines("i"), *state_io(md, "SwingTable"),
+            "run 20 0.001"]
+    tries = [f"tryload i {path}" for path in files.values()]
+    tries += [f"load g {cd} Compensator", f"inst c g {cmd.guid}", *init_lines("c"), "save c", "tryset i c"]
+    proc = run_host(host, base + tries + ["run 30 0.001", "free i", "free c"], tmp_path)
+    out = proc.stdout
+    assert proc.returncode == 0, (proc.returncode, out[-3000:], proc.stderr[-3000:])
+    assert out.count("tryload i status 3") == len(files) and "tryset i status 3" in out
+    errors = [line for line in out.splitlines() if line.startswith("LOG i 3 logStatusError: i: ")]
+    expected = ["fmi3DeserializeFMUState: state of another FMU or build: its GUID is "
+                + unzipped["HydraulicCylinder"][1].guid,
+                f"state of another FMU or build: its GUID is {md2.guid}, this instance's is {md.guid}",
+                "the state is truncated or corrupted", "the state is truncated or corrupted",
+                "state format 99, this FMU reads format 1",
+                "state of another FMU or build: its GUID is {00000000-0000-5000-8000-000000000000}",
+                "not a state of an hltst-twin FMU", "fmi3SetFMUState: not a state of this FMU"]
+    assert len(errors) == len(expected), errors
+    for line, text in zip(errors, expected):
+        assert text in line, (line, text)
+    clean = run_host(host, base + ["run 30 0.001"], tmp_path)
+    assert host_rows(proc) == host_rows(clean)
+
+
+def fmu3_slave(path, inst, messages):
+    md = read_model_description(str(path))
+    d = extract(str(path))
+    s = FMU3Slave(guid=md.guid, unzipDirectory=d, modelIdentifier=md.coSimulation.modelIdentifier,
+                  instanceName=inst)
+    s.instantiate(logMessage=lambda env, status, cat, msg: messages.append((status, msg.decode())))
+    return s, md
+
+
+@needs_cc   # the refusal at fmi3DeserializeFMUState is the native loader's
+@pytest.mark.parametrize("name", MODELS)
+def test_fmpy_fmi3_serialised_state_resumes_in_a_fresh_instance(fmus3, name):
+    """fmpy (the host's Python runs the FMU): a state serialised by one instance, deserialised into a fresh one
+    (not initialised, default parameters and inputs), continues bit for bit; another FMU refuses it."""
+    import struct
+
+    msgs_a, msgs_b, msgs_c = [], [], []
+    a, md = fmu3_slave(fmus3[name], "a", msgs_a)
+    vr = vrs(md)
+    outs = [v.valueReference for v in md.modelVariables if v.causality == "output"]
+    a.enterInitializationMode(startTime=0.0)
+    for k, v in state_params(name, vr).items():
+        (a.setInt32 if isinstance(v, int) else a.setFloat64)([k], [v])
+    a.exitInitializationMode()
+    a.setFloat64([vr[k] for k in INPUTS[name]], list(INPUTS[name].values()))
+    for k in range(300):
+        a.doStep(k * 1e-3, 1e-3)
+    state = a.getFMUState()
+    data = a.serializeFMUState(state)
+    a.freeFMUState(state)
+    ref = []
+    for k in range(300, 600):
+        a.doStep(k * 1e-3, 1e-3)
+        ref.append(struct.pack(f"{len(outs)}d", *a.getFloat64(outs)))
+    b, _ = fmu3_slave(fmus3[name], "b", msgs_b)
+    state = b.deserializeFMUState(data)
+    b.setFMUState(state)
+    b.freeFMUState(state)
+    got = []
+    for k in range(300, 600):
+        b.doStep(k * 1e-3, 1e-3)
+        got.append(struct.pack(f"{len(outs)}d", *b.getFloat64(outs)))
+    assert got == ref and (name == "Compensator" or ref[0] != ref[-1])   # the Compensator is a static map
+    assert not [m for m in msgs_a + msgs_b if m[0] >= 3]
+    assert b.getFloat64([vr["time"]]) == a.getFloat64([vr["time"]])   # time came with the state
+    other = "Compensator" if name != "Compensator" else "SwingTable"
+    c, _ = fmu3_slave(fmus3[other], "c", msgs_c)
+    with pytest.raises(Exception, match="fmi3DeserializeFMUState"):
+        c.deserializeFMUState(data)
+    assert any(status == 3 and "another FMU or build" in text for status, text in msgs_c), msgs_c
+    for s in (a, b, c):
+        s.terminate()
+        s.freeInstance()

@@ -16,6 +16,12 @@
  *   save|restore INAME        fmi3GetFMUState / fmi3SetFMUState (one slot per instance)
  *   serialize INAME           serialise the saved state, free it, deserialise it into the slot
  *   rewind K                  set the step counter k
+ *   savefile INAME PATH       fmi3GetFMUState + fmi3SerializeFMUState, written to PATH (temporary name + rename),
+ *                             state freed; prints "savefile INAME N bytes"
+ *   loadfile INAME PATH       PATH read (at most 64 MiB), fmi3DeserializeFMUState + fmi3SetFMUState + free;
+ *                             prints "loadfile INAME N bytes"
+ *   tryload INAME PATH        as loadfile, but a refusal does not end the host: prints "tryload INAME status S"
+ *   tryset INAME SRC          fmi3SetFMUState(INAME, the state saved in SRC's slot); prints "tryset INAME status S"
  *   free INAME                fmi3Terminate + fmi3FreeInstance (drops its conns, outs and order entry)
  *   unload NAME               dlclose
  * Every FMI status other than fmi3OK ends the host with exit status 3; the FMU's log messages are printed as
@@ -228,6 +234,49 @@ static void cmd_run(long n, double dt) {
     }
 }
 
+static void cmd_savefile(const char *iname, const char *path) {
+    Inst *in = find_inst(iname);
+    fmi3FMUState st = NULL;
+    check(in->fmu->GetFMUState(in->c, &st), "fmi3GetFMUState", iname);
+    size_t size = 0;
+    check(in->fmu->SerializedFMUStateSize(in->c, st, &size), "fmi3SerializedFMUStateSize", iname);
+    fmi3Byte *bytes = malloc(size ? size : 1);
+    if (!bytes) die("out of memory");
+    check(in->fmu->SerializeFMUState(in->c, st, bytes, size), "fmi3SerializeFMUState", iname);
+    check(in->fmu->FreeFMUState(in->c, &st), "fmi3FreeFMUState", iname);
+    char tmp[4200];
+    snprintf(tmp, sizeof tmp, "%s.tmp", path);
+    FILE *f = fopen(tmp, "wb");
+    if (!f || fwrite(bytes, 1, size, f) != size || fclose(f) != 0) die("cannot write %s", tmp);
+    if (rename(tmp, path) != 0) die("cannot rename %s to %s", tmp, path);
+    free(bytes);
+    printf("savefile %s %zu bytes\n", iname, size);
+}
+
+/* Returns the status of the first call that failed (fmi3OK when all succeeded); `strict` dies on a failure. */
+static fmi3Status cmd_loadfile(const char *iname, const char *path, int strict) {
+    Inst *in = find_inst(iname);
+    FILE *f = fopen(path, "rb");
+    if (!f) die("cannot open %s", path);
+    size_t cap = 64u << 20, size = 0;
+    fmi3Byte *bytes = malloc(cap);
+    if (!bytes) die("out of memory");
+    size = fread(bytes, 1, cap, f);
+    if (!feof(f)) die("%s is larger than 64 MiB", path);
+    fclose(f);
+    fmi3FMUState st = NULL;
+    fmi3Status s = in->fmu->DeserializeFMUState(in->c, bytes, size, &st);
+    free(bytes);
+    if (strict) check(s, "fmi3DeserializeFMUState", iname);
+    if (s != fmi3OK) return s;
+    s = in->fmu->SetFMUState(in->c, st);
+    if (strict) check(s, "fmi3SetFMUState", iname);
+    fmi3Status s2 = in->fmu->FreeFMUState(in->c, &st);
+    if (strict) check(s2, "fmi3FreeFMUState", iname);
+    if (strict) printf("loadfile %s %zu bytes\n", iname, size);
+    return s != fmi3OK ? s : s2;
+}
+
 int main(int argc, char **argv) {
     if (argc != 2) {
         fprintf(stderr, "usage: %s PLAN\n", argv[0]);
@@ -287,6 +336,12 @@ int main(int argc, char **argv) {
             check(in->fmu->DeserializeFMUState(in->c, bytes, size, &in->state), "fmi3DeserializeFMUState", a);
             free(bytes);
             printf("serialized %s %zu bytes\n", a, size);
+        } else if (!strcmp(cmd, "savefile")) cmd_savefile(a, b);
+        else if (!strcmp(cmd, "loadfile")) cmd_loadfile(a, b, 1);
+        else if (!strcmp(cmd, "tryload")) printf("tryload %s status %d\n", a, (int)cmd_loadfile(a, b, 0));
+        else if (!strcmp(cmd, "tryset")) {
+            Inst *in = find_inst(a), *src = find_inst(b);
+            printf("tryset %s status %d\n", a, (int)in->fmu->SetFMUState(in->c, src->state));
         } else if (!strcmp(cmd, "free")) cmd_free(a);
         else if (!strcmp(cmd, "unload")) {
             Fmu *f = find_fmu(a);

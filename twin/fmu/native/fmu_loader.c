@@ -25,6 +25,8 @@
  * of the instance it was taken from; fmi2DeSerializeFMUstate checks the header line of the bytes (magic, format,
  * GUID, length, CRC-32; written by hltst_fmu_base.encode_state) before Python sees them. So a state of another
  * FMU or build, damaged bytes, or a pointer this binary did not hand out give fmi2Error and a logged message.
+ * The registry and the checks are shared with the FMI 3.0 variant (fmu_loader3.c: the instantiation token in place
+ * of the GUID, fmi3Error and the host's logMessage).
  *
  * Python.h is included for the PyConfig layout only: every Python function is called through dlsym, so this
  * library has no undefined Python symbol and loads in an empty environment.
@@ -524,24 +526,41 @@ static int ensure_ready(char *msg, size_t cap) {
     return 0;
 }
 
-#ifndef HLTST_LOADER_FMI3
-/* ---- instances and FMU states ---------------------------------------------------------------------------------- */
+/* ---- instances and FMU states (both FMI versions: the types below name the variant's) ------------------------- */
 
-/* What the state functions need of an instance: its GUID (a state names the GUID it was taken with) and the host's
- * logger (copied at fmi2Instantiate). */
+#ifdef HLTST_LOADER_FMI3
+typedef fmi3Instance comp_t;
+typedef fmi3FMUState fmustate_t;
+typedef fmi3Status status_t;
+typedef fmi3LogMessageCallback logger_t;
+typedef fmi3InstanceEnvironment env_t;
+#define ST_WARNING fmi3Warning
+#define ST_ERROR fmi3Error
+#else
+typedef fmi2Component comp_t;
+typedef fmi2FMUstate fmustate_t;
+typedef fmi2Status status_t;
+typedef fmi2CallbackLogger logger_t;
+typedef fmi2ComponentEnvironment env_t;
+#define ST_WARNING fmi2Warning
+#define ST_ERROR fmi2Error
+#endif
+
+/* What the state functions need of an instance: its GUID / instantiation token (a state names the one it was taken
+ * with) and the host's logger (copied at instantiation). */
 typedef struct Instance {
     struct Instance *next;
-    fmi2Component c;
+    comp_t c;
     char guid[128];
     char name[128];
-    fmi2CallbackLogger logger;
-    fmi2ComponentEnvironment env;
+    logger_t logger;
+    env_t env;
 } Instance;
 
 typedef struct State {
     struct State *next;
     char guid[128];
-    fmi2FMUstate inner; /* pythonfmu's state */
+    fmustate_t inner; /* pythonfmu's (pythonfmu3's) state */
 } State;
 
 static lock_t g_reg_lock = LOCK_INIT;
@@ -553,23 +572,23 @@ static State *g_states = NULL;
 #define STATE_MAGIC "HLTST-FMU-STATE"
 #define STATE_FORMAT 1
 
-static void remember_instance(fmi2Component c, fmi2String name, fmi2String guid, const fmi2CallbackFunctions *f) {
+static void remember_instance(comp_t c, const char *name, const char *guid, logger_t logger, env_t env) {
     Instance *in = calloc(1, sizeof *in);
-    if (!in) return; /* then its state functions return fmi2Error */
+    if (!in) return; /* then its state functions return an error */
     in->c = c;
     snprintf(in->guid, sizeof in->guid, "%s", guid ? guid : "");
     for (char *p = in->guid; *p; p++)
         if (*p == ' ' || *p == '\t' || *p == '\n' || *p == '\r') *p = '_'; /* as the Python side writes it */
     snprintf(in->name, sizeof in->name, "%s", name ? name : "");
-    in->logger = f ? f->logger : NULL;
-    in->env = f ? f->componentEnvironment : NULL;
+    in->logger = logger;
+    in->env = env;
     lock(&g_reg_lock);
     in->next = g_instances;
     g_instances = in;
     unlock(&g_reg_lock);
 }
 
-static void forget_instance(fmi2Component c) {
+static void forget_instance(comp_t c) {
     lock(&g_reg_lock);
     for (Instance **p = &g_instances; *p; p = &(*p)->next)
         if ((*p)->c == c) {
@@ -581,7 +600,7 @@ static void forget_instance(fmi2Component c) {
     unlock(&g_reg_lock);
 }
 
-static int lookup_instance(fmi2Component c, Instance *out) {
+static int lookup_instance(comp_t c, Instance *out) {
     int found = 0;
     lock(&g_reg_lock);
     for (Instance *in = g_instances; in && !found; in = in->next)
@@ -593,12 +612,19 @@ static int lookup_instance(fmi2Component c, Instance *out) {
     return found;
 }
 
-static fmi2Status refuse(const Instance *in, const char *fmt, ...) {
+static status_t refuse(const Instance *in, const char *fmt, ...) {
     char msg[MSG_MAX];
     va_list ap;
     va_start(ap, fmt);
     vsnprintf(msg, sizeof msg, fmt, ap);
     va_end(ap);
+#ifdef HLTST_LOADER_FMI3
+    /* FMI 3.0's logMessage takes the message as is (no format) and no instance name: it leads the message */
+    char full[MSG_MAX + 160];
+    snprintf(full, sizeof full, "%s: %s", in->name, msg);
+    if (in->logger) in->logger(in->env, fmi3Error, "logStatusError", full);
+    else fprintf(stderr, "%s\n", full);
+#else
     /* the message is the logger's format (hosts that print it unformatted, like fmpy's, show it as is): every
      * '%' doubled */
     char esc[2 * MSG_MAX + 256];
@@ -616,10 +642,11 @@ static fmi2Status refuse(const Instance *in, const char *fmt, ...) {
     esc[k] = '\0';
     if (in->logger) in->logger(in->env, in->name, fmi2Error, "error", esc);
     else fprintf(stderr, "%s: %s\n", in->name, msg);
-    return fmi2Error;
+#endif
+    return ST_ERROR;
 }
 
-static fmi2FMUstate wrap_state(fmi2FMUstate inner, const char *guid) {
+static fmustate_t wrap_state(fmustate_t inner, const char *guid) {
     State *w = calloc(1, sizeof *w);
     if (!w) return NULL;
     w->inner = inner;
@@ -628,24 +655,24 @@ static fmi2FMUstate wrap_state(fmi2FMUstate inner, const char *guid) {
     w->next = g_states;
     g_states = w;
     unlock(&g_reg_lock);
-    return (fmi2FMUstate)w;
+    return (fmustate_t)w;
 }
 
 /* The State behind a host's pointer, or NULL when this binary did not hand it out (never dereferenced then). */
-static State *registered_state(fmi2FMUstate s) {
+static State *registered_state(fmustate_t s) {
     State *found = NULL;
     lock(&g_reg_lock);
     for (State *w = g_states; w && !found; w = w->next)
-        if ((fmi2FMUstate)w == s) found = w;
+        if ((fmustate_t)w == s) found = w;
     unlock(&g_reg_lock);
     return found;
 }
 
-static State *unregister_state(fmi2FMUstate s) {
+static State *unregister_state(fmustate_t s) {
     State *found = NULL;
     lock(&g_reg_lock);
     for (State **p = &g_states; *p; p = &(*p)->next)
-        if ((fmi2FMUstate)*p == s) {
+        if ((fmustate_t)*p == s) {
             found = *p;
             *p = found->next;
             break;
@@ -664,7 +691,8 @@ static unsigned long crc32_of(const unsigned char *p, size_t n) {
 }
 
 /* 0 when `b` is a serialised state of this build (header, format, GUID, length and CRC-32); else -1 and why. */
-static int check_state_bytes(const char *guid, const fmi2Byte *b, size_t n, char *why, size_t cap) {
+static int check_state_bytes(const char *guid, const void *bytes, size_t n, char *why, size_t cap) {
+    const char *b = bytes;
     if (!b) {
         snprintf(why, cap, "no bytes");
         return -1;
@@ -704,6 +732,7 @@ static int check_state_bytes(const char *guid, const fmi2Byte *b, size_t n, char
     return 0;
 }
 
+#ifndef HLTST_LOADER_FMI3
 /* ---- the FMI 2.0 co-simulation API ----------------------------------------------------------------------------- */
 
 #ifdef _WIN32
@@ -738,7 +767,9 @@ EXPORT fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, 
         return NULL;
     }
     fmi2Component c = inst(instanceName, fmuType, fmuGUID, fmuResourceLocation, functions, visible, loggingOn);
-    if (c) remember_instance(c, instanceName, fmuGUID, functions);
+    if (c)
+        remember_instance(c, instanceName, fmuGUID, functions ? functions->logger : NULL,
+                          functions ? functions->componentEnvironment : NULL);
     return c;
 }
 

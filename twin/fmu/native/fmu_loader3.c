@@ -7,12 +7,17 @@
  * handler of fmu_loader.c releases it once here too (no abort at exit).
  *
  * What differs from FMI 2.0: the instantiate functions (three, with a message callback of four arguments instead
- * of a printf-like logger) and fmi3GetVersion; everything else is forwarded as is.
+ * of a printf-like logger) and fmi3GetVersion. The FMU state functions wrap and check states as the FMI 2.0 ones do
+ * (fmu_loader.c's registry, the instantiation token in place of the GUID); everything else is forwarded as is.
  */
 #define HLTST_LOADER_FMI3
 #include "fmu_loader.c"
 
+#ifdef _WIN32
+#define EXPORT __declspec(dllexport)
+#else
 #define EXPORT __attribute__((visibility("default")))
+#endif
 
 #define FWD(name, ...)                          \
     do {                                        \
@@ -53,10 +58,12 @@ EXPORT fmi3Instance fmi3InstantiateCoSimulation(fmi3String instanceName, fmi3Str
                                                 fmi3LogMessageCallback logMessage,
                                                 fmi3IntermediateUpdateCallback intermediateUpdate) {
     if (ready_for_instance(instanceName, instanceEnvironment, logMessage) != 0) return NULL;
-    return g_fwd.InstantiateCoSimulation(instanceName, instantiationToken, resourcePath, visible, loggingOn,
-                                         eventModeUsed, earlyReturnAllowed, requiredIntermediateVariables,
-                                         nRequiredIntermediateVariables, instanceEnvironment, logMessage,
-                                         intermediateUpdate);
+    fmi3Instance c = g_fwd.InstantiateCoSimulation(instanceName, instantiationToken, resourcePath, visible,
+                                                   loggingOn, eventModeUsed, earlyReturnAllowed,
+                                                   requiredIntermediateVariables, nRequiredIntermediateVariables,
+                                                   instanceEnvironment, logMessage, intermediateUpdate);
+    if (c) remember_instance(c, instanceName, instantiationToken, logMessage, instanceEnvironment);
+    return c;
 }
 
 EXPORT fmi3Instance fmi3InstantiateModelExchange(fmi3String instanceName, fmi3String instantiationToken,
@@ -64,8 +71,10 @@ EXPORT fmi3Instance fmi3InstantiateModelExchange(fmi3String instanceName, fmi3St
                                                  fmi3InstanceEnvironment instanceEnvironment,
                                                  fmi3LogMessageCallback logMessage) {
     if (ready_for_instance(instanceName, instanceEnvironment, logMessage) != 0) return NULL;
-    return g_fwd.InstantiateModelExchange(instanceName, instantiationToken, resourcePath, visible, loggingOn,
-                                          instanceEnvironment, logMessage);
+    fmi3Instance c = g_fwd.InstantiateModelExchange(instanceName, instantiationToken, resourcePath, visible,
+                                                    loggingOn, instanceEnvironment, logMessage);
+    if (c) remember_instance(c, instanceName, instantiationToken, logMessage, instanceEnvironment);
+    return c;
 }
 
 EXPORT fmi3Instance fmi3InstantiateScheduledExecution(fmi3String instanceName, fmi3String instantiationToken,
@@ -77,12 +86,15 @@ EXPORT fmi3Instance fmi3InstantiateScheduledExecution(fmi3String instanceName, f
                                                       fmi3LockPreemptionCallback lockPreemption,
                                                       fmi3UnlockPreemptionCallback unlockPreemption) {
     if (ready_for_instance(instanceName, instanceEnvironment, logMessage) != 0) return NULL;
-    return g_fwd.InstantiateScheduledExecution(instanceName, instantiationToken, resourcePath, visible, loggingOn,
-                                               instanceEnvironment, logMessage, clockUpdate, lockPreemption,
-                                               unlockPreemption);
+    fmi3Instance c = g_fwd.InstantiateScheduledExecution(instanceName, instantiationToken, resourcePath, visible,
+                                                         loggingOn, instanceEnvironment, logMessage, clockUpdate,
+                                                         lockPreemption, unlockPreemption);
+    if (c) remember_instance(c, instanceName, instantiationToken, logMessage, instanceEnvironment);
+    return c;
 }
 
 EXPORT void fmi3FreeInstance(fmi3Instance instance) {
+    forget_instance(instance);
     if (instance && g_fwd.FreeInstance) g_fwd.FreeInstance(instance);
 }
 
@@ -225,25 +237,91 @@ EXPORT fmi3Status fmi3GetVariableDependencies(fmi3Instance instance, fmi3ValueRe
     FWD(GetVariableDependencies, instance, dependent, elementIndicesOfDependent, independents,
         elementIndicesOfIndependents, dependencyKinds, nDependencies);
 }
+/* FMU states, as fmu_loader.c does it for FMI 2.0: pythonfmu3's fmi3FMUState is a Python object (and a Python
+ * exception in its state calls makes it free the instance and return fmi3Fatal); the host gets a State (registered
+ * in fmu_loader.c) that wraps it and names the instance's instantiation token. A pointer this binary did not hand
+ * out, a state of another instantiation token, or serialised bytes whose header line does not check (another FMU
+ * or build, damaged or truncated) are refused here with fmi3Error and a message; Python never sees them. */
 EXPORT fmi3Status fmi3GetFMUState(fmi3Instance instance, fmi3FMUState* FMUState) {
-    FWD(GetFMUState, instance, FMUState);
+    if (!g_fwd.GetFMUState || !g_fwd.FreeFMUState || !FMUState) return fmi3Error;
+    Instance me;
+    if (!lookup_instance(instance, &me)) return fmi3Error;
+    State *w = NULL;
+    if (*FMUState) { /* FMI 3.0: a non-NULL *FMUState is a state to overwrite */
+        w = registered_state(*FMUState);
+        if (!w) return refuse(&me, "fmi3GetFMUState: the state to overwrite was not created by this FMU");
+    }
+    fmi3FMUState inner = NULL;
+    fmi3Status st = g_fwd.GetFMUState(instance, &inner);
+    if (st > fmi3Warning || !inner) return st > fmi3Warning ? st : fmi3Error;
+    if (w) {
+        fmi3FMUState old = w->inner;
+        w->inner = inner;
+        snprintf(w->guid, sizeof w->guid, "%s", me.guid);
+        if (old) g_fwd.FreeFMUState(instance, &old);
+    } else if (!(*FMUState = wrap_state(inner, me.guid))) {
+        g_fwd.FreeFMUState(instance, &inner);
+        return refuse(&me, "fmi3GetFMUState: out of memory");
+    }
+    return st;
 }
 EXPORT fmi3Status fmi3SetFMUState(fmi3Instance instance, fmi3FMUState FMUState) {
-    FWD(SetFMUState, instance, FMUState);
+    if (!g_fwd.SetFMUState) return fmi3Error;
+    Instance me;
+    if (!lookup_instance(instance, &me)) return fmi3Error;
+    State *w = registered_state(FMUState);
+    if (!w) return refuse(&me, "fmi3SetFMUState: not a state of this FMU (it was not created by this FMU's "
+                               "fmi3GetFMUState or fmi3DeserializeFMUState)");
+    if (strcmp(w->guid, me.guid) != 0)
+        return refuse(&me, "fmi3SetFMUState: state of another build: its instantiation token is %s, this "
+                           "instance's is %s", w->guid, me.guid);
+    return g_fwd.SetFMUState(instance, w->inner);
 }
 EXPORT fmi3Status fmi3FreeFMUState(fmi3Instance instance, fmi3FMUState* FMUState) {
-    FWD(FreeFMUState, instance, FMUState);
+    if (!g_fwd.FreeFMUState) return fmi3Error;
+    if (!FMUState || !*FMUState) return fmi3OK;
+    Instance me;
+    if (!lookup_instance(instance, &me)) return fmi3Error;
+    State *w = unregister_state(*FMUState);
+    if (!w) return refuse(&me, "fmi3FreeFMUState: not a state of this FMU");
+    fmi3Status st = w->inner ? g_fwd.FreeFMUState(instance, &w->inner) : fmi3OK;
+    free(w);
+    *FMUState = NULL;
+    return st;
 }
 EXPORT fmi3Status fmi3SerializedFMUStateSize(fmi3Instance instance, fmi3FMUState FMUState, size_t* size) {
-    FWD(SerializedFMUStateSize, instance, FMUState, size);
+    if (!g_fwd.SerializedFMUStateSize) return fmi3Error;
+    Instance me;
+    if (!lookup_instance(instance, &me)) return fmi3Error;
+    State *w = registered_state(FMUState);
+    if (!w) return refuse(&me, "fmi3SerializedFMUStateSize: not a state of this FMU");
+    return g_fwd.SerializedFMUStateSize(instance, w->inner, size);
 }
 EXPORT fmi3Status fmi3SerializeFMUState(fmi3Instance instance, fmi3FMUState FMUState, fmi3Byte serializedState[],
                                         size_t size) {
-    FWD(SerializeFMUState, instance, FMUState, serializedState, size);
+    if (!g_fwd.SerializeFMUState) return fmi3Error;
+    Instance me;
+    if (!lookup_instance(instance, &me)) return fmi3Error;
+    State *w = registered_state(FMUState);
+    if (!w) return refuse(&me, "fmi3SerializeFMUState: not a state of this FMU");
+    return g_fwd.SerializeFMUState(instance, w->inner, serializedState, size);
 }
 EXPORT fmi3Status fmi3DeserializeFMUState(fmi3Instance instance, const fmi3Byte serializedState[], size_t size,
                                           fmi3FMUState* FMUState) {
-    FWD(DeserializeFMUState, instance, serializedState, size, FMUState);
+    if (!g_fwd.DeserializeFMUState || !g_fwd.FreeFMUState || !FMUState) return fmi3Error;
+    Instance me;
+    if (!lookup_instance(instance, &me)) return fmi3Error;
+    char why[512];
+    if (check_state_bytes(me.guid, serializedState, size, why, sizeof why) != 0)
+        return refuse(&me, "fmi3DeserializeFMUState: %s", why);
+    fmi3FMUState inner = NULL;
+    fmi3Status st = g_fwd.DeserializeFMUState(instance, serializedState, size, &inner);
+    if (st > fmi3Warning || !inner) return st > fmi3Warning ? st : fmi3Error;
+    if (!(*FMUState = wrap_state(inner, me.guid))) {
+        g_fwd.FreeFMUState(instance, &inner);
+        return refuse(&me, "fmi3DeserializeFMUState: out of memory");
+    }
+    return st;
 }
 EXPORT fmi3Status fmi3GetDirectionalDerivative(fmi3Instance instance, const fmi3ValueReference unknowns[],
                                                size_t nUnknowns, const fmi3ValueReference knowns[], size_t nKnowns,

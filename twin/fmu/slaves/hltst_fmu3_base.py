@@ -8,8 +8,14 @@ on pythonfmu). An FMI 3.0 FMU is built from the same slave module: ``twin.fmu.fm
 - ``add`` registers Float64/Int32 variables (FMI 2.0: Real/Integer) with their units;
 - ``to_xml`` adds the UnitDefinitions block and the outputs' dependencies on the inputs (``fmpy validate``);
 - the fast ``get_float64``/``set_float64`` (every Float64 is a plain float attribute);
-- FMU state get/set (``_get_fmu_state``/``_set_fmu_state``) through ``state_of``/``restore_state``: the base's
-  registered values plus the model's hidden state, serialised by pythonfmu3 (JSON), as the FMI 2.0 FMUs do.
+- FMU state get/set/serialise (``_get_fmu_state``/``_set_fmu_state``, ``_fmu_state_to_bytes``/
+  ``_fmu_state_from_bytes``) through ``state_of``/``restore_state``: the base's version-neutral portable state
+  (``state_dict``/``apply_state``, ``encode_state``/``decode_state``: every variable, whether initialisation ran,
+  the hidden state, under a header naming the instantiation token), so a fresh instance, in this process or another,
+  continues bit for bit. pythonfmu3 0.3.4 treats a Python exception in any of these as fatal (it frees the instance
+  and returns fmi3Fatal), so none raises: the native loader (fmu_loader3.c) refuses foreign or damaged states with
+  fmi3Error before Python sees them; a well-formed state that Python refuses is logged with fmi3Error and fails
+  the next doStep.
 
 The version-neutral behaviour (error guarding, the fault port, ``do_step``, the geometry parameters, input
 checks) is the FMI 2.0 adapter's own code, used as is. FMI 3.0 adds the independent variable ``time``.
@@ -31,20 +37,18 @@ _CAUSALITY = {PARAM: Fmi3Causality.parameter, INPUT: Fmi3Causality.input,
               OUTPUT: Fmi3Causality.output, LOCAL: Fmi3Causality.local}
 
 
-def state_of(slave, registered: dict) -> dict:
-    """The FMU state: ``registered`` (name → value of every registered variable) and the hidden state.
-    The one place to switch to a version-neutral state function of ``hltst_fmu_base`` once it has one."""
-    state = dict(registered)
-    state["__hidden__"] = slave.hidden_state()
-    return state
+def state_of(slave) -> dict:
+    """The FMU state: the base's version-neutral ``state_dict`` (JSON-able; ``encode_state`` serialises it)."""
+    return slave.state_dict()
 
 
-def restore_state(slave, state: dict, set_registered) -> None:
-    """Inverse of ``state_of``: ``set_registered(dict)`` restores the registered values."""
-    state = dict(state)
-    hidden = state.pop("__hidden__", {})
-    set_registered(state)
-    slave.restore_hidden(hidden)
+def restore_state(slave, state) -> None:
+    """Inverse of ``state_of``; never raises (pythonfmu3 would free the instance): a state the base refuses
+    (``StateError``) or that fails to apply is logged with fmi3Error and fails the next doStep (``refuse_state``)."""
+    try:
+        slave.apply_state(state)
+    except Exception as exc:
+        slave.refuse_state(exc)
 
 
 class HltstSlave(Fmi3Slave):
@@ -63,6 +67,7 @@ class HltstSlave(Fmi3Slave):
         self.default_experiment = getattr(type(self), "default_experiment", None)
         self._units = {}
         self._failed = None
+        self._initialised = False   # as in the FMI 2.0 adapter: True once setup ran or an initialised state came
         self.fault_fail = 0.0
         # FMI 3.0 wants exactly one independent variable: the simulation time (value reference 0)
         self.time = 0.0
@@ -80,6 +85,17 @@ class HltstSlave(Fmi3Slave):
     exit_initialization_mode = _v2.HltstSlave.exit_initialization_mode
     derive = _v2.HltstSlave.derive
     _parameter_key = _v2.HltstSlave._parameter_key   # exit_initialization_mode records it
+    # the portable state, version-neutral in the FMI 2.0 adapter (the instantiation token read as the GUID is)
+    build_id = _v2.HltstSlave.build_id
+    state_dict = _v2.HltstSlave.state_dict
+    state_bytes = _v2.HltstSlave.state_bytes
+    check_state = _v2.HltstSlave.check_state
+    apply_state = _v2.HltstSlave.apply_state
+    restore_state = _v2.HltstSlave.restore_state
+    refuse_state = _v2.HltstSlave.refuse_state
+    _integer_flags = _v2.HltstSlave._integer_flags
+    _fmu_state_to_bytes = _v2.HltstSlave.__dict__["_fmu_state_to_bytes"]       # staticmethods, never raising
+    _fmu_state_from_bytes = _v2.HltstSlave.__dict__["_fmu_state_from_bytes"]
     add_fault_port = _v2.HltstSlave.add_fault_port
 
     def add(self, name, start, kind, unit, description, integer=False):
@@ -135,10 +151,10 @@ class HltstSlave(Fmi3Slave):
                 d[name] = value
 
     def _get_fmu_state(self):
-        return state_of(self, super()._get_fmu_state())
+        return state_of(self)
 
     def _set_fmu_state(self, state):
-        restore_state(self, state, super()._set_fmu_state)
+        restore_state(self, state)
 
     def to_xml(self, model_options=dict()):
         root = super().to_xml(model_options)
