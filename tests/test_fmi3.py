@@ -642,3 +642,35 @@ def test_fmpy_fmi3_serialised_state_resumes_in_a_fresh_instance(fmus3, name):
     for s in (a, b, c):
         s.terminate()
         s.freeInstance()
+
+
+# -- the FMI 3.0 win64 binary: the loader's FMI 3.0 variant cross-compiled with MinGW-w64 -------------------------
+
+def fmi3_function_names():
+    """Every function of the FMI 3.0 standard, read from the vendored fmi3Functions.h (v3.0.2)."""
+    import re
+
+    text = (FMI3_HEADERS / "fmi3Functions.h").read_text()
+    return set(re.findall(r"^#define (fmi3\w+)\s+fmi3FullName\(\1\)", text, re.M))
+
+
+@pytest.mark.skipif(None in (shutil.which("x86_64-w64-mingw32-gcc"), shutil.which("x86_64-w64-mingw32-objdump")),
+                    reason="no MinGW-w64 cross toolchain (Debian: gcc-mingw-w64-x86-64): the FMI 3.0 FMUs keep "
+                           "pythonfmu3's DLL")
+@pytest.mark.parametrize("name", MODELS)
+def test_fmi3_win64_dll_is_the_loader_exporting_every_fmi3_function(fmus3, tmp_path, name):
+    from test_win64_loader import pe_tables
+
+    every = fmi3_function_names()
+    assert len(every) == 75
+    plat = "binaries/x86_64-windows"
+    with zipfile.ZipFile(fmus3[name]) as z:
+        assert {f"{plat}/{name}.dll", f"{plat}/{name}.pythonfmu.dll"} <= set(z.namelist())
+        z.extract(f"{plat}/{name}.dll", tmp_path)
+        z.extract(f"{plat}/{name}.pythonfmu.dll", tmp_path)
+    fmt, exports, imports = pe_tables(tmp_path / plat / f"{name}.dll")
+    assert fmt == "pei-x86-64"
+    assert exports == every, (sorted(every - exports), sorted(exports - every))
+    assert {d.lower() for d in imports} == {"kernel32.dll", "msvcrt.dll"}   # no Python DLL, no MinGW runtime DLL
+    fmt, exports, imports = pe_tables(tmp_path / plat / f"{name}.pythonfmu.dll")
+    assert fmt == "pei-x86-64" and every <= exports and "python3.dll" in {d.lower() for d in imports}

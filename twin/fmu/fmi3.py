@@ -11,8 +11,10 @@ Module names carry ``<model>_fmi3`` (``swing_table_slave_fmi3``, ``hltst_core_sw
 interpreter serves every FMU of a host process, so FMI 2.0 and FMI 3.0 FMUs of one model can run side by side.
 
 The linux binary (``binaries/x86_64-linux/<model>.so``) is the native loader's FMI 3.0 variant
-(``native/fmu_loader3.c``); pythonfmu3's binary moves beside it as ``<model>.pythonfmu.so``. The archives are
-repacked reproducibly (``reproducible.py``: the instantiation token is derived from the content).
+(``native/fmu_loader3.c``); pythonfmu3's binary moves beside it as ``<model>.pythonfmu.so``. The same variant,
+cross-compiled with MinGW-w64 (as for FMI 2.0), is ``binaries/x86_64-windows/<model>.dll``, pythonfmu3's DLL
+beside it as ``<model>.pythonfmu.dll`` (without the cross compiler pythonfmu3's DLL stays; the notes say so).
+The archives are repacked reproducibly (``reproducible.py``: the instantiation token is derived from the content).
 """
 from __future__ import annotations
 
@@ -26,14 +28,13 @@ import tempfile
 from pathlib import Path
 
 from .build import CORE, CORE_MODULES, FMU_SRC, FMUS, ROOT, FmuSpec, _OSERROR, _naming
-from .native import PYTHON_RECORD, compile_loader, python_record
+from .native import PYTHON_RECORD, compile_loader, compile_win64_loader, python_record
 from .reproducible import repack_fmu
 
 #: ``twin fmu build --fmi 3`` writes here by default
 DEFAULT_OUT3 = "build/fmu3"
 PLATFORM = "x86_64-linux"
-WIN64_NOTE3 = ("x86_64-windows: pythonfmu3's DLL kept (no native loader is built for Windows): it runs only "
-               "inside a Python host")
+WIN_PLATFORM = "x86_64-windows"
 _SUFFIX = "_fmi3"
 
 
@@ -96,17 +97,21 @@ def stage_fmu3_sources(tmp: Path, spec: FmuSpec) -> tuple[Path, list[Path]]:
     return script, [base3, base2, pkg, pf2]
 
 
-def install_loader3(entries: dict[str, bytes], model: str, loader: bytes | None) -> None:
-    """Put the FMI 3.0 loader in place of pythonfmu3's linux binary (moved to ``<model>.pythonfmu.so``), record
-    the building interpreter, and drop pythonfmu3's C++ ``sources/`` (no buildDescription.xml: not buildable)."""
+def install_loader3(entries: dict[str, bytes], model: str, loader: bytes | None, win64: bytes | None = None) -> None:
+    """Put the FMI 3.0 loader in place of pythonfmu3's linux binary (moved to ``<model>.pythonfmu.so``) and
+    ``win64`` in place of its Windows DLL (moved to ``<model>.pythonfmu.dll``; a None keeps that platform's
+    pythonfmu3 binary), record the building interpreter, and drop pythonfmu3's C++ ``sources/`` (no
+    buildDescription.xml: not buildable)."""
     for name in [n for n in entries if n.startswith("sources/")]:
         del entries[name]
-    if loader is None:
-        return
-    name = f"binaries/{PLATFORM}/{model}.so"
-    entries[f"binaries/{PLATFORM}/{model}.pythonfmu.so"] = entries.pop(name)
-    entries[name] = loader
-    entries[PYTHON_RECORD] = python_record()
+    for platform, binary, ext in ((PLATFORM, loader, "so"), (WIN_PLATFORM, win64, "dll")):
+        name = f"binaries/{platform}/{model}.{ext}"
+        if binary is None or name not in entries:
+            continue
+        entries[f"binaries/{platform}/{model}.pythonfmu.{ext}"] = entries.pop(name)
+        entries[name] = binary
+    if loader is not None or win64 is not None:
+        entries[PYTHON_RECORD] = python_record()
 
 
 def build_fmus3(out_dir: Path, notes: list[str] | None = None) -> dict[str, Path]:
@@ -140,7 +145,9 @@ def _build_fmus3_here(out_dir: Path) -> list[str]:
     from pythonfmu3.builder import FmuBuilder
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    loader, note = compile_loader(source="fmu_loader3.c", include="fmi3", label=PLATFORM)
+    loader, note = compile_loader(source="fmu_loader3.c", include="fmi3", label=PLATFORM, pythonfmu="pythonfmu3")
+    win64, win64_note = compile_win64_loader(source="fmu_loader3.c", include="fmi3", label=WIN_PLATFORM,
+                                             pythonfmu="pythonfmu3")
     with tempfile.TemporaryDirectory(prefix="hltst_fmu3_") as tmpd:
         tmp = Path(tmpd)
         for spec in FMUS:
@@ -155,11 +162,11 @@ def _build_fmus3_here(out_dir: Path) -> list[str]:
                                                  canHandleVariableCommunicationStepSize=True)
                     if Path(built) != target:
                         raise RuntimeError(f"pythonfmu3 built {built}, expected {target}")
-                    repack_fmu(target, lambda entries, model=spec.model: install_loader3(entries, model, loader))
+                    repack_fmu(target, lambda entries, model=spec.model: install_loader3(entries, model, loader, win64))
             finally:
                 sys.path[:] = old_path
                 for mod in list(sys.modules):   # the staged modules: the next FMU imports its own copies
                     top = mod.split(".")[0]
                     if top == script.stem or top.startswith(("hltst_core", "hltst_fmu")) or top == "pythonfmu":
                         del sys.modules[mod]
-    return [note, WIN64_NOTE3]
+    return [note, win64_note]

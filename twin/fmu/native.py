@@ -40,22 +40,22 @@ def compiler() -> str | None:
 
 
 def compile_loader(source: str = "fmu_loader.c", include: str = "fmi2",
-                   label: str = "linux64") -> tuple[bytes | None, str]:
+                   label: str = "linux64", pythonfmu: str = "pythonfmu") -> tuple[bytes | None, str]:
     """Compile the loader against this interpreter's Python headers; returns (shared-library bytes, note).
     ``source`` and ``include`` (the FMI headers' folder) pick the FMI version's variant (FMI 3.0: fmi3.py);
-    ``label`` names the binaries folder in the notes.
+    ``label`` names the binaries folder and ``pythonfmu`` the binding whose binary is kept, in the notes.
 
     bytes is None (and the note says why) when there is no C compiler or no Python.h; the FMU then keeps
     pythonfmu's binary, which runs only inside a Python host.
     """
     cc = compiler()
     if cc is None:
-        return None, (f"{label}: no C compiler ({os.environ.get('CC') or 'cc'}) found: pythonfmu's binary kept; it "
-                      "runs only inside a Python host")
+        return None, (f"{label}: no C compiler ({os.environ.get('CC') or 'cc'}) found: {pythonfmu}'s binary kept; "
+                      "it runs only inside a Python host")
     include_py = sysconfig.get_paths()["include"]
     if not (Path(include_py) / "Python.h").exists():
-        return None, (f"{label}: no Python.h in {include_py} (install the Python development headers): pythonfmu's "
-                      "binary kept; it runs only inside a Python host")
+        return None, (f"{label}: no Python.h in {include_py} (install the Python development headers): "
+                      f"{pythonfmu}'s binary kept; it runs only inside a Python host")
     with tempfile.TemporaryDirectory(prefix="hltst_loader_") as tmpd:
         out = Path(tmpd) / "loader.so"
         cmd = [cc, "-std=gnu11", "-O2", "-Wall", "-Wno-format-truncation", "-shared", "-fPIC",
@@ -67,7 +67,7 @@ def compile_loader(source: str = "fmu_loader.c", include: str = "fmi2",
             raise RuntimeError(f"compiling the FMU loader failed ({' '.join(cmd)}):\n{proc.stderr[-4000:]}")
         return out.read_bytes(), (f"{label}: binaries/{label}/<model>.so is the native loader, compiled with "
                                   f"{Path(cc).name} for Python {sys.version_info[0]}.{sys.version_info[1]}; "
-                                  "pythonfmu's binary beside it as <model>.pythonfmu.so")
+                                  f"{pythonfmu}'s binary beside it as <model>.pythonfmu.so")
 
 
 def mingw_compiler() -> str | None:
@@ -75,27 +75,30 @@ def mingw_compiler() -> str | None:
     return shutil.which(os.environ.get("HLTST_MINGW_CC") or MINGW_CC)
 
 
-def compile_win64_loader() -> tuple[bytes | None, str]:
+def compile_win64_loader(source: str = "fmu_loader.c", include: str = "fmi2", label: str = "win64",
+                         pythonfmu: str = "pythonfmu") -> tuple[bytes | None, str]:
     """Cross-compile the loader for win64; returns (DLL bytes, note), bytes None (the note says why) when there is
     no MinGW-w64 compiler: the FMU then keeps pythonfmu's DLL. Deterministic: no timestamp, fixed image base, the
     same output name (the export table names it), stripped, static libgcc (the DLL imports KERNEL32 and msvcrt
-    only)."""
+    only). ``source``/``include`` pick the FMI version's variant (FMI 3.0: fmi3.py), ``label`` names the binaries
+    folder and ``pythonfmu`` the binding whose DLL is kept beside it, in the notes."""
     cc = mingw_compiler()
     if cc is None:
-        return None, (f"win64: no MinGW-w64 cross compiler ({os.environ.get('HLTST_MINGW_CC') or MINGW_CC}; Debian: "
-                      "gcc-mingw-w64-x86-64) found: " + WIN64_NOTE[len("win64: "):])
+        return None, (f"{label}: no MinGW-w64 cross compiler ({os.environ.get('HLTST_MINGW_CC') or MINGW_CC}; "
+                      f"Debian: gcc-mingw-w64-x86-64) found: {pythonfmu}'s DLL kept (no native loader is built for "
+                      "Windows): it runs only inside a Python host")
     v = sys.version_info
     with tempfile.TemporaryDirectory(prefix="hltst_loader_w64_") as tmpd:
         out = Path(tmpd) / "loader.dll"
         cmd = [cc, "-std=gnu11", "-O2", "-Wall", "-Wno-format-truncation", "-shared", "-s", "-static-libgcc",
-               f"-DHLTST_PY_MAJOR={v[0]}", f"-DHLTST_PY_MINOR={v[1]}", f"-ffile-prefix-map={NATIVE}=.", "-I", "fmi2",
-               "fmu_loader.c", "-o", str(out), "-Wl,--no-insert-timestamp", "-Wl,--disable-auto-image-base"]
+               f"-DHLTST_PY_MAJOR={v[0]}", f"-DHLTST_PY_MINOR={v[1]}", f"-ffile-prefix-map={NATIVE}=.", "-I", include,
+               source, "-o", str(out), "-Wl,--no-insert-timestamp", "-Wl,--disable-auto-image-base"]
         env = {**os.environ, "LC_ALL": "C", "SOURCE_DATE_EPOCH": "0"}
         proc = subprocess.run(cmd, cwd=NATIVE, capture_output=True, text=True, env=env)
         if proc.returncode != 0:
             raise RuntimeError(f"cross-compiling the win64 FMU loader failed ({' '.join(cmd)}):\n{proc.stderr[-4000:]}")
-        return out.read_bytes(), (f"win64: binaries/win64/<model>.dll is the native loader, cross-compiled with "
-                                  f"{Path(cc).name} for Python {v[0]}.{v[1]} (python{v[0]}{v[1]}.dll); pythonfmu's "
+        return out.read_bytes(), (f"{label}: binaries/{label}/<model>.dll is the native loader, cross-compiled with "
+                                  f"{Path(cc).name} for Python {v[0]}.{v[1]} (python{v[0]}{v[1]}.dll); {pythonfmu}'s "
                                   "DLL beside it as <model>.pythonfmu.dll (built here, not run: no Windows)")
 
 

@@ -1,4 +1,7 @@
-/* The FMI 3.0 variant of the native loader: each FMI 3.0 FMU's binaries/x86_64-linux/<modelIdentifier>.so.
+/* The FMI 3.0 variant of the native loader: each FMI 3.0 FMU's binaries/x86_64-linux/<modelIdentifier>.so and,
+ * cross-compiled with MinGW-w64 like the FMI 2.0 one (fmu_loader_win32.c is its Windows half here too), its
+ * binaries/x86_64-windows/<modelIdentifier>.dll, forwarding to pythonfmu3's DLL (<modelIdentifier>.pythonfmu.dll,
+ * which imports the Python C API from python3.dll, as pythonfmu's does).
  *
  * The same loader as fmu_loader.c (included below with HLTST_LOADER_FMI3 defined: its Python lookup, checks,
  * messages and exit handling, unchanged), forwarding every FMI 3.0 function (fmu_loader_fmi3.h) to pythonfmu3's

@@ -16,7 +16,10 @@
  *   environment's site-packages are seen), and the GIL released.
  * - Several FMUs starting Python at once are serialised with a named mutex of this process.
  *
- * Verified here (Linux, cross toolchain): that it compiles and exports every FMI 2.0 co-simulation function.
+ * The FMI 3.0 variant (fmu_loader3.c) includes this file the same way (pythonfmu3's DLL imports python3.dll too).
+ *
+ * Verified here (Linux, cross toolchain): that it compiles and exports every FMI 2.0 co-simulation function (every
+ * FMI 3.0 function for the FMI 3.0 variant).
  * Not verified here: running it on Windows.
  */
 
