@@ -617,6 +617,7 @@ def test_fmpy_fmi3_serialised_state_resumes_in_a_fresh_instance(fmus3, name):
     for k in range(300):
         a.doStep(k * 1e-3, 1e-3)
     state = a.getFMUState()
+    saved_time = a.getFloat64([vr["time"]])
     data = a.serializeFMUState(state)
     a.freeFMUState(state)
     ref = []
@@ -627,13 +628,13 @@ def test_fmpy_fmi3_serialised_state_resumes_in_a_fresh_instance(fmus3, name):
     state = b.deserializeFMUState(data)
     b.setFMUState(state)
     b.freeFMUState(state)
+    assert b.getFloat64([vr["time"]]) == saved_time != [0.0]   # the independent variable came with the state
     got = []
     for k in range(300, 600):
         b.doStep(k * 1e-3, 1e-3)
         got.append(struct.pack(f"{len(outs)}d", *b.getFloat64(outs)))
     assert got == ref and (name == "Compensator" or ref[0] != ref[-1])   # the Compensator is a static map
     assert not [m for m in msgs_a + msgs_b if m[0] >= 3]
-    assert b.getFloat64([vr["time"]]) == a.getFloat64([vr["time"]])   # time came with the state
     other = "Compensator" if name != "Compensator" else "SwingTable"
     c, _ = fmu3_slave(fmus3[other], "c", msgs_c)
     with pytest.raises(Exception, match="fmi3DeserializeFMUState"):
