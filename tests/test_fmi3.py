@@ -675,3 +675,44 @@ def test_fmi3_win64_dll_is_the_loader_exporting_every_fmi3_function(fmus3, tmp_p
     assert {d.lower() for d in imports} == {"kernel32.dll", "msvcrt.dll"}   # no Python DLL, no MinGW runtime DLL
     fmt, exports, imports = pe_tables(tmp_path / plat / f"{name}.pythonfmu.dll")
     assert fmt == "pei-x86-64" and every <= exports and "python3.dll" in {d.lower() for d in imports}
+
+
+@needs_cc   # the state wrapper is the native loader's
+def test_fmi3_get_state_into_an_existing_state_overwrites_it_and_foreign_pointers_are_refused(fmus3):
+    """fmi3GetFMUState with a non-NULL *FMUState overwrites that state (same pointer); pointers the FMU did not hand
+    out are refused by set, size, serialise and free with fmi3Error and a message, never dereferenced."""
+    from ctypes import byref, c_size_t, c_ubyte, c_void_p
+
+    from test_fmu_state import status_of
+
+    messages = []
+    s, md = fmu3_slave(fmus3["HydraulicCylinder"], "o", messages)
+    vr = vrs(md)
+    s.enterInitializationMode(startTime=0.0)
+    s.exitInitializationMode()
+    s.setFloat64([vr["length_cmd_mm"]], [195.0])
+    state = c_void_p()
+    assert s.fmi3GetFMUState(s.component, byref(state)) == 0
+    first = state.value
+    for k in range(50):
+        s.doStep(k * 1e-3, 1e-3)
+    at_50 = s.getFloat64([vr["length_mm"], vr["velocity_mm_s"], vr["time"]])
+    assert s.fmi3GetFMUState(s.component, byref(state)) == 0 and state.value == first   # overwritten in place
+    for k in range(50, 80):
+        s.doStep(k * 1e-3, 1e-3)
+    s.setFMUState(state)
+    assert s.getFloat64([vr["length_mm"], vr["velocity_mm_s"], vr["time"]]) == at_50
+    s.freeFMUState(state)
+    foreign = c_void_p(id(messages))   # a valid address that is no state of this FMU
+    size = c_size_t()
+    buf = (c_ubyte * 16)()
+    assert status_of(s.fmi3SetFMUState, s.component, foreign) == 3
+    assert status_of(s.fmi3SerializedFMUStateSize, s.component, foreign, byref(size)) == 3
+    assert status_of(s.fmi3SerializeFMUState, s.component, foreign, buf, 16) == 3
+    assert status_of(s.fmi3FreeFMUState, s.component, byref(foreign)) == 3
+    assert status_of(s.fmi3GetFMUState, s.component, byref(foreign)) == 3   # "overwrite" a foreign pointer
+    assert sum("not a state of this FMU" in text or "not created by this FMU" in text
+               for status, text in messages if status == 3) == 5
+    s.doStep(80e-3, 1e-3)   # the instance is unharmed
+    s.terminate()
+    s.freeInstance()
