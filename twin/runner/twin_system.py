@@ -28,8 +28,10 @@ from .faults import FaultDetected
 from .scenario import CONTROLLERS
 
 ORDER = ["compensator", *CYLINDERS, "table"]
-#: Where runs build their FMUs on demand: ``build/fmu`` under the current folder (as ``twin fmu build``).
+#: Where runs build their FMUs on demand: ``build/fmu`` (FMI 3.0: ``build/fmu3``) under the current folder
+#: (as ``twin fmu build``).
 DEFAULT_BUILD_DIR = Path("build") / "fmu"
+DEFAULT_BUILD_DIR3 = Path("build") / "fmu3"
 
 
 def _source_hash() -> str:
@@ -43,15 +45,20 @@ def _source_hash() -> str:
     return h.hexdigest()
 
 
-def ensure_fmus(build_dir: Path = DEFAULT_BUILD_DIR) -> dict[str, Path]:
+def ensure_fmus(build_dir: Path | None = None, fmi: int = 2) -> dict[str, Path]:
     """Build the FMUs and HLTST.ssp unless ``build_dir`` already holds a build of the current sources.
 
     Under the folder's build lock: of two processes starting on a fresh checkout, one builds (atomically) and
-    the other waits, then finds the stamp of the same sources and reuses that build.
+    the other waits, then finds the stamp of the same sources and reuses that build. ``fmi``: the FMUs' FMI
+    version, 2 (default folder build/fmu) or 3 (build/fmu3).
     """
-    build_dir = Path(build_dir).resolve()  # the default is relative: the current folder at the call
+    if fmi not in (2, 3):
+        raise ValueError(f"FMI version must be 2 or 3, got {fmi!r}")
+    # the default is relative: the current folder at the call
+    build_dir = Path(build_dir if build_dir is not None else DEFAULT_BUILD_DIR3 if fmi == 3 else DEFAULT_BUILD_DIR)
+    build_dir = build_dir.resolve()
     stamp = build_dir / ".source-hash"
-    want = _source_hash()
+    want = _source_hash() + ("\nfmi 3" if fmi == 3 else "")
     names = ("SwingTable", "Compensator", "HydraulicCylinder", "HLTST")
     paths = {n: build_dir / (f"{n}.ssp" if n == "HLTST" else f"{n}.fmu") for n in names}
 
@@ -63,7 +70,7 @@ def ensure_fmus(build_dir: Path = DEFAULT_BUILD_DIR) -> dict[str, Path]:
     with build_lock(build_dir):
         if current():  # another process built the same sources while this one waited
             return paths
-        paths = build_into(build_dir)
+        paths = build_into(build_dir, None, fmi=fmi)
         tmp = stamp.with_name(stamp.name + ".tmp")
         tmp.write_text(want)
         os.replace(tmp, stamp)

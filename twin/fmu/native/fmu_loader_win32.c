@@ -16,7 +16,10 @@
  *   environment's site-packages are seen), and the GIL released.
  * - Several FMUs starting Python at once are serialised with a named mutex of this process.
  *
- * Verified here (Linux, cross toolchain): that it compiles and exports every FMI 2.0 co-simulation function.
+ * The FMI 3.0 variant (fmu_loader3.c) includes this file the same way (pythonfmu3's DLL imports python3.dll too).
+ *
+ * Verified here (Linux, cross toolchain): that it compiles and exports every FMI 2.0 co-simulation function (every
+ * FMI 3.0 function for the FMI 3.0 variant).
  * Not verified here: running it on Windows.
  */
 
@@ -70,7 +73,7 @@ static HMODULE load_dll(const char *path) {
 static int self_location(char *dir, size_t dcap, char *stem, size_t scap) {
     HMODULE m = NULL;
     if (!GetModuleHandleExW(GET_MODULE_HANDLE_EX_FLAG_FROM_ADDRESS | GET_MODULE_HANDLE_EX_FLAG_UNCHANGED_REFCOUNT,
-                            (LPCWSTR)(void *)&fmi2Instantiate, &m))
+                            (LPCWSTR)(void *)&self_location, &m))
         return -1;
     wchar_t w[PATH_MAX];
     DWORD n = GetModuleFileNameW(m, w, PATH_MAX);
