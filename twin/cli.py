@@ -15,7 +15,9 @@ class BadInput(Exception):
 
 
 def _print_json(obj) -> None:
-    print(json.dumps(obj, indent=2, default=_json_default))
+    from .log.safetext import texts
+
+    print(json.dumps(texts(obj), indent=2, default=_json_default))
 
 
 def _json_default(o):
@@ -295,8 +297,12 @@ def cmd_replay(args) -> int:
             raise BadInput(f"--save {args.save}: no folder {folder}")
         if not os.access(folder, os.W_OK):
             raise BadInput(f"--save {args.save}: cannot write in {folder}")
+    from .log.replay import DamagedLog, ForeignEncoding
+
     try:
         result = replay(path, Path(args.save) if args.save else None, every=args.every, rate_hz=args.rate)
+    except (DamagedLog, ForeignEncoding) as exc:  # a damaged chunk or a channel twin cannot decode: nothing kept
+        raise BadInput(str(exc) if str(exc).startswith(str(path)) else f"{path}: {exc}") from None
     except RuntimeError as exc:  # the Rerun SDK reports file errors as RuntimeError
         print(f"twin: error: the recording could not be written: {exc}", file=sys.stderr)
         return EXIT_FAIL
@@ -470,8 +476,10 @@ def cmd_validate(args) -> int:
     from .runner.data import DataError
     from .runner.validate import human_text, load_measured_csv, run_validate
 
-    if args.bootstrap < 0 or args.bootstrap > 200000:
-        raise BadInput(f"--bootstrap: {args.bootstrap} must be in [0, 200000]")
+    from .runner.scenario import LIMITS
+
+    if (msg := LIMITS["validate --bootstrap"].problem(args.bootstrap)):
+        raise BadInput(f"--bootstrap: {msg}")
     try:
         rows = load_measured_csv(Path(args.measured))
     except DataError as exc:
@@ -673,6 +681,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    from .log.safetext import install_stream_errors
+
+    install_stream_errors(sys.stdout, sys.stderr)   # a non-UTF-8 locale: escapes, never UnicodeEncodeError
     parser = build_parser()
     try:
         args = parser.parse_args(argv)

@@ -32,6 +32,7 @@ from google.protobuf import descriptor_pb2
 from mcap.writer import CompressionType, IndexType
 
 from .fastwriter import FastWriter, StepBlock
+from .safetext import text
 from .proto import (FrameTransformEncoder, double_message_layout, file_descriptor, file_descriptor_set, message_class,
                     proto_text)
 
@@ -157,8 +158,8 @@ class McapLogger:
                              zstd_level=ZSTD_LEVEL, index_types=INDEX_TYPES, use_chunking=True, use_statistics=True,
                              use_summary_offsets=True, enable_crcs=True, enable_data_crcs=True)
         self.writer.start(profile="", library="hltst-twin")
-        self.run_meta = {k: str(v) for k, v in run_meta.items()}
-        self.parameters = {k: str(v) for k, v in parameters.items()}
+        self.run_meta = {text(k): text(v) for k, v in run_meta.items()}   # paths: UTF-8 whatever the locale
+        self.parameters = {text(k): text(v) for k, v in parameters.items()}
         self.artifacts = dict(artifacts)
         self.transforms = list(transforms)
         self.descriptions = descriptions or {}

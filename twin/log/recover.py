@@ -180,13 +180,19 @@ def _accept(buf: memoryview, p: int, strict: bool):
 
 
 def _resync(buf: memoryview, p: int) -> int:
-    """The next offset after ``p`` where a record is accepted, or len(buf)."""
+    """The next offset after ``p`` where a record is accepted, or len(buf). Each opcode's next occurrence is
+    searched once and kept until passed, so the scan costs O(file) whatever the bytes (zeros: one pass)."""
     n = len(buf)
-    data = buf.obj if isinstance(buf.obj, bytes) else bytes(buf)
+    data = buf.obj
     q = p + 1
+    nearest = {}
     while q < n - 8:
         # candidates are bytes holding a known opcode; find the nearest one
-        nxt = min((i for i in (data.find(bytes([op]), q) for op in _MIN_BODY) if i >= 0), default=-1)
+        for op in _MIN_BODY:
+            at = nearest.get(op, q)
+            if 0 <= at < q or op not in nearest:
+                nearest[op] = data.find(bytes([op]), q)
+        nxt = min((i for i in nearest.values() if i >= 0), default=-1)
         if nxt < 0:
             break
         try:
@@ -197,10 +203,20 @@ def _resync(buf: memoryview, p: int) -> int:
     return n
 
 
+def _map(path: Path):
+    """The file's bytes, memory-mapped (read-only) when it is not empty."""
+    import mmap
+
+    with open(path, "rb") as fh:
+        if os.fstat(fh.fileno()).st_size == 0:
+            return b""
+        return mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
+
+
 def walk(path: Path) -> Found:
     """Read every record of ``path`` that is intact (see the module docstring)."""
-    data = Path(path).read_bytes()
-    buf = memoryview(data)
+    data = _map(Path(path))   # the file's bytes, paged in by the OS as the walk reads them (a 2 GB file is
+    buf = memoryview(data)     # not copied into memory)
     n = len(buf)
     f = Found(bytes_total=n)
     f.magic_ok = data[:8] == MAGIC

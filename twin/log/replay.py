@@ -25,15 +25,41 @@ import numpy as np
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from .fastreader import iter_chunk_batches, iter_chunk_messages
+from .fastreader import DamagedLog, iter_chunk_batches, iter_chunk_messages
 
 LOG_LEVELS = {0: "TRACE", 1: "DEBUG", 2: "INFO", 3: "WARN", 4: "ERROR", 5: "CRITICAL"}
+
+
+class ForeignEncoding(ValueError):
+    """A channel whose messages are not protobuf with a protobuf schema (or not the schema a reader needs)."""
+
+
+def check_encodings(channels: dict, schemas: dict, topics=None, expect: dict | None = None) -> None:
+    """ForeignEncoding naming the topic, its message encoding and its schema for the first channel (of
+    ``topics``, a predicate on the topic; all when None) that is not protobuf with a protobuf schema, or whose
+    schema name differs from ``expect[topic]``."""
+    for cid in sorted(channels):
+        ch = channels[cid]
+        if topics is not None and not topics(ch.topic):
+            continue
+        schema = schemas.get(ch.schema_id)
+        name = schema.name if schema is not None else ""
+        what = (f"message encoding {ch.message_encoding!r}, schema {name!r}" +
+                (f" ({schema.encoding!r})" if schema is not None else " (no schema)"))
+        if ch.message_encoding != "protobuf" or schema is None or schema.encoding != "protobuf":
+            raise ForeignEncoding(f"topic {ch.topic}: {what}; twin reads protobuf messages with a protobuf schema "
+                                  f"(the encoding twin writes)")
+        want = (expect or {}).get(ch.topic)
+        if want is not None and name != want:
+            raise ForeignEncoding(f"topic {ch.topic}: schema {name!r}, expected {want!r}")
 
 
 @dataclass
 class ChannelData:
     topic: str
     schema: str
+    message_encoding: str = "protobuf"
+    schema_encoding: str = "protobuf"
     times_ns: list = field(default_factory=list)
     messages: list = field(default_factory=list)
     columns: dict = field(default_factory=dict)     # field name -> np.ndarray (double-only messages)
@@ -57,11 +83,13 @@ class LogData:
 
 
 def read_log(path: Path) -> LogData:
-    """Decode every message of a log (it must be readable: run ``twin verify --recover`` on a damaged one).
+    """Decode every message of a log (it must be readable: run ``twin verify --recover`` on a damaged one;
+    a damaged chunk raises ``DamagedLog`` saying what is lost, never yields its messages).
 
-    /fmu/* channels whose messages are all doubles with one-byte keys and every field present (what our logger
-    writes) are decoded in one numpy pass; anything else goes through the protobuf classes built from the
-    file's own schemas."""
+    Channels that are not protobuf are kept undecoded (their ``message_encoding``/``schema_encoding`` say what
+    they are; ``check_encodings`` refuses them by topic). /fmu/* channels whose messages are all doubles with
+    one-byte keys and every field present (what our logger writes) are decoded in one numpy pass; anything else
+    goes through the protobuf classes built from the file's own schemas."""
     channels: dict[int, ChannelData] = {}
     raw: dict[int, list] = {}
     schemas = {}
@@ -73,25 +101,32 @@ def read_log(path: Path) -> LogData:
         fast = iter_chunk_messages(path, summary)
         if fast is not None:
             for cid, channel in summary.channels.items():
-                channels[cid] = ChannelData(channel.topic, summary.schemas[channel.schema_id].name
-                                            if channel.schema_id in summary.schemas else "")
+                sch = summary.schemas.get(channel.schema_id)
+                channels[cid] = ChannelData(channel.topic, sch.name if sch is not None else "",
+                                            channel.message_encoding, sch.encoding if sch is not None else "")
                 raw[cid] = []
-                schemas[cid] = summary.schemas.get(channel.schema_id)
+                schemas[cid] = sch
             for cid, log_time, data in fast:
+                if cid not in channels:
+                    raise DamagedLog(f"{path}: a message on channel {cid}, which the summary does not list")
                 channels[cid].times_ns.append(log_time)
                 raw[cid].append(data)
         else:
             for schema, channel, message in reader.iter_messages(log_time_order=False):
                 ch = channels.get(channel.id)
                 if ch is None:
-                    ch = channels[channel.id] = ChannelData(channel.topic, schema.name if schema else "")
+                    ch = channels[channel.id] = ChannelData(channel.topic, schema.name if schema else "",
+                                                            channel.message_encoding,
+                                                            schema.encoding if schema else "")
                     raw[channel.id] = []
                     schemas[channel.id] = schema
                 ch.times_ns.append(message.log_time)
                 raw[channel.id].append(message.data)
     for cid, ch in channels.items():
         schema = schemas[cid]
-        decoder = factory.decoder_for("protobuf", schema) if schema is not None else None
+        if ch.message_encoding != "protobuf" or schema is None or schema.encoding != "protobuf":
+            continue
+        decoder = factory.decoder_for("protobuf", schema)
         if decoder is None:
             continue
         if ch.topic.startswith("/fmu/") and raw[cid]:
@@ -179,15 +214,60 @@ def write_recording(path: Path, out_rrd: Path, entity_root: dict, application_id
     import rerun as rr
 
     path = Path(path)
-    rec = rr.RecordingStream(application_id, recording_id=recording_id)
-    rec.set_log_time_enabled(False)   # one timeline, sim_time: no wall clock in the recording
-    tmp = Path(out_rrd).with_name(Path(out_rrd).name + ".tmp")
-    rec.save(str(tmp), default_blueprint=blueprint)
-    factory = DecoderFactory()
     with open(path, "rb") as fh:
         reader = make_reader(fh)
         metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
         summary = reader.get_summary()
+    channels = summary.channels
+    schemas = summary.schemas
+    check_encodings(channels, schemas)   # a channel it cannot decode would be dropped without a word
+    rec = rr.RecordingStream(application_id, recording_id=recording_id)
+    rec.set_log_time_enabled(False)   # one timeline, sim_time: no wall clock in the recording
+    tmp = Path(out_rrd).with_name(Path(out_rrd).name + ".tmp")
+    release = None
+    try:
+        tmp, release = _save(rec, tmp, blueprint)
+        return _stream(rec, path, tmp, Path(out_rrd), summary, metadata, entity_root, scene, every, rate_hz,
+                       flush_rows)
+    except BaseException:
+        rec.disconnect()
+        tmp.unlink(missing_ok=True)
+        raise
+    finally:
+        if release is not None:
+            release()
+
+
+def _save(rec, tmp: Path, blueprint):
+    """``rec.save`` into a temporary file next to ``tmp``; returns (the file written, a function releasing the
+    alias). Rerun takes the path as UTF-8 text: a name that is not (a non-ASCII name under a non-UTF-8 locale)
+    is reached through an ASCII alias of its folder (/proc/self/fd/N, else a symlink), kept until the end."""
+    try:
+        str(tmp).encode("utf-8")
+        rec.save(str(tmp), default_blueprint=blueprint)
+        return tmp, lambda: None
+    except UnicodeEncodeError:
+        pass
+    import os
+    import shutil
+    import tempfile
+
+    folder = tmp.resolve().parent
+    name = f".replay-{os.getpid()}.rrd.tmp"
+    if Path("/proc/self/fd").is_dir():
+        fd = os.open(folder, os.O_RDONLY)
+        rec.save(f"/proc/self/fd/{fd}/{name}", default_blueprint=blueprint)
+        return folder / name, lambda: os.close(fd)
+    link_dir = tempfile.mkdtemp(prefix="twin-replay-")
+    os.symlink(folder, os.path.join(link_dir, "d"))
+    rec.save(os.path.join(link_dir, "d", name), default_blueprint=blueprint)
+    return folder / name, lambda: shutil.rmtree(link_dir, ignore_errors=True)
+
+
+def _stream(rec, path, tmp, out_rrd, summary, metadata, entity_root, scene, every, rate_hz, flush_rows) -> dict:
+    import rerun as rr
+
+    factory = DecoderFactory()
     channels = summary.channels
     schemas = summary.schemas
     topic = {cid: ch.topic for cid, ch in channels.items()}

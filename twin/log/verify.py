@@ -1,8 +1,10 @@
 """Audit of an MCAP log: integrity (CRCs), completeness (counts, sequences), provenance (hashes).
 
 Checks, each reported as one line:
-1. ``records``: every record reads; every chunk CRC and the data-section CRC match (a flipped byte or a
-   truncation is reported with the byte offset of the record where reading stopped);
+1. ``records``: every record reads; every chunk CRC and the data-section CRC match. Each damaged record is
+   named (``chunk 3 at byte 1707479: CRC mismatch …``) and the walk goes on after it; a record that cannot be
+   one (opcode 0, a length beyond the file) stops the walk there, and the summary and footer are then read
+   from the end of the file when their CRC matches (with the chunks the index lists after the stop);
 2. ``summary``: the summary section with its statistics and chunk index is present;
 3. ``counts``: every /fmu/* and /tf channel has one message per step (steps from ``run_end``, else from the
    largest sequence);
@@ -21,14 +23,18 @@ attachment in a new, well-formed MCAP file. Knows MCAP only.
 from __future__ import annotations
 
 import hashlib
+import io
 import json
+import struct
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mcap.records import Attachment, Channel, Chunk, Footer, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
+from mcap.records import Attachment, Channel, Footer, Message, Metadata, Schema
 
+from .fastreader import BadRecord, chunk_records, read_summary, summary_problem, summary_start, walk
 from .mcap_log import manifest_path, sha256_file
 
 PER_STEP_PREFIXES = ("/fmu/", "/tf")
@@ -52,59 +58,126 @@ class Scan:
     attachments: list = field(default_factory=list)
     metadata: dict = field(default_factory=dict)
     footer: Footer | None = None
-    error: str | None = None
+    error: str | None = None                          # why the walk stopped before the footer
+    stopped_at: int | None = None                     # byte offset where it stopped
+    damaged: list = field(default_factory=list)       # {"offset", "kind", "detail"} records skipped
     chunks_ok: int = 0
+    chunks_seen: int = 0
+    chunks_listed: int | None = None                  # chunks in the summary's index (when read after a stop)
+    data_end: bool = False
+    summary_from_end: bool = False                    # footer and summary read from the end after a stop
     bytes_total: int = 0
 
 
-class _CountingFile:
-    """A file wrapper that knows its read position (for naming the region of a failure)."""
-
-    def __init__(self, fh):
-        self._fh = fh
-
-    def read(self, n=-1):
-        return self._fh.read(n)
-
-    def tell(self):
-        return self._fh.tell()
-
-    def readable(self):
-        return True
-
-
 def scan(path: Path, validate: bool = True, on_message=None) -> Scan:
-    """Read every record in order; stop at the first unreadable one and say where."""
+    """Read every record in order (``fastreader.walk``: the walk stops at the first record that cannot be one,
+    so a file cannot make it take longer than its bytes allow). A chunk whose CRC fails (or that does not
+    decompress) is recorded in ``damaged`` and skipped; the walk goes on after it since its length is intact.
+    When the walk stops early and the footer and summary are intact (their CRC matches), the chunks the
+    summary's index lists after the stop are read from there, and the footer is taken from the file's end."""
     path = Path(path)
     out = Scan(bytes_total=path.stat().st_size)
+    size = out.bytes_total
+    crc = zlib.crc32(MAGIC)
     with open(path, "rb") as fh:
-        cf = _CountingFile(fh)
-        reader = StreamReader(cf, emit_chunks=True, validate_crcs=validate)
-        offset = 0
         try:
-            for record in reader.records:
-                if isinstance(record, Chunk):
+            for offset, op, body in walk(fh, 8, size):
+                if op == Opcode.DATA_END:
+                    stored = struct.unpack_from("<I", body, 0)[0] if len(body) >= 4 else 0
+                    if validate and stored and stored != crc:
+                        why = ("it covers the damaged chunks above" if any(
+                            d["kind"].startswith("chunk") for d in out.damaged) else
+                            "a record outside the chunks (metadata, attachment, …) changed")
+                        out.damaged.append({"offset": offset, "kind": "data section",
+                                            "detail": f"CRC mismatch (stored {stored:#010x}, computed "
+                                                      f"{crc:#010x}): {why}"})
+                    out.data_end = True
+                elif not out.data_end:
+                    crc = zlib.crc32(body, zlib.crc32(_HEAD.pack(op, len(body)), crc))
+                if op == Opcode.CHUNK:
+                    out.chunks_seen += 1
+                    _take_chunk(out, offset, body, validate, on_message)
+                elif op in _PARSE:
                     try:
-                        inner = breakup_chunk(record, validate_crc=validate)
+                        rec = _PARSE[op].read(ReadDataStream(io.BytesIO(body)))
                     except Exception as exc:
-                        raise _At(f"chunk starting at byte {offset} "
-                                          f"(messages {record.message_start_time}–{record.message_end_time} ns): "
-                                          f"{type(exc).__name__}: {exc}") from None
-                    out.chunks_ok += 1
-                    for r in inner:
-                        _take(out, r, on_message)
-                else:
-                    _take(out, record, on_message)
-                offset = cf.tell()
-        except _At as exc:
+                        raise BadRecord(offset, f"{_PARSE[op].__name__} record does not parse "
+                                                f"({type(exc).__name__})") from None
+                    if op == Opcode.ATTACHMENT and validate and len(body) >= 4 and \
+                            struct.unpack_from("<I", body, len(body) - 4)[0] and \
+                            zlib.crc32(body[:len(body) - 4]) != struct.unpack_from("<I", body, len(body) - 4)[0]:
+                        out.damaged.append({"offset": offset, "kind": f"attachment {rec.name[:80]!r}",
+                                            "detail": "CRC mismatch: its bytes changed"})
+                    _take(out, rec, on_message)
+                    if op == Opcode.FOOTER:
+                        break
+        except BadRecord as exc:
             out.error = str(exc)
-        except Exception as exc:  # CRC, zstd, struct, EOF errors: a damaged or truncated file, never a crash
-            out.error = f"at byte {offset}: {type(exc).__name__}: {exc}"
+            out.stopped_at = exc.offset
+            _after_stop(path, out, validate, on_message)
     return out
 
 
-class _At(Exception):
-    """A chunk failed to read; the message names its byte offset."""
+_HEAD = struct.Struct("<BQ")
+_MSG = struct.Struct("<HIQQ")
+_PARSE = {Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel, Opcode.ATTACHMENT: Attachment, Opcode.METADATA: Metadata,
+          Opcode.FOOTER: Footer}
+
+
+def _take_chunk(out: Scan, offset: int, body: bytes, validate: bool, on_message) -> None:
+    """A chunk's schemas, channels and messages; a damaged one goes to ``out.damaged`` whole (nothing of it is
+    taken)."""
+    try:
+        t0, t1 = struct.unpack_from("<QQ", body, 0)
+        records = chunk_records(body) if validate else None
+        if records is None:
+            from .fastreader import _decompress, chunk_fields
+
+            _a, _b, size, _c, compression, data = chunk_fields(body)
+            records = _decompress(compression, data, size)
+        inner = list(_chunk_inner(records, on_message is not None))
+    except (ValueError, struct.error) as exc:
+        t0, t1 = (struct.unpack_from("<QQ", body, 0) if len(body) >= 16 else (0, 0))
+        out.damaged.append({"offset": offset, "kind": f"chunk {out.chunks_seen}",
+                            "detail": f"{exc}; its messages (log time {t0 / 1e9:.3f}–{t1 / 1e9:.3f} s) are not "
+                                      f"counted", "start_ns": t0, "end_ns": t1})
+        return
+    out.chunks_ok += 1
+    msgs = out.messages
+    for r in inner:
+        if type(r) is tuple:   # (channel id, sequence) of a message when nobody wants the message itself
+            seqs = msgs.get(r[0])
+            if seqs is None:
+                seqs = msgs[r[0]] = []
+            seqs.append(r[1])
+        else:
+            _take(out, r, on_message)
+
+
+def _chunk_inner(records: bytes, whole: bool):
+    """Schema, Channel and Message records of a chunk, messages as (channel id, sequence) unless ``whole``
+    (ValueError at an invalid record)."""
+    p, end = 0, len(records)
+    while p < end:
+        if end - p < 9:
+            raise ValueError(f"record header at byte {p} of the chunk is cut off")
+        op, ln = _HEAD.unpack_from(records, p)
+        if op == 0 or ln > end - p - 9:
+            raise ValueError(f"invalid record at byte {p} of the chunk (opcode {op:#04x}, length {ln})")
+        p += 9
+        if op == Opcode.MESSAGE:
+            if ln < 22:
+                raise ValueError(f"message record at byte {p - 9} of the chunk is shorter than its header")
+            ch, seq, t, pub = _MSG.unpack_from(records, p)
+            yield (Message(channel_id=ch, sequence=seq, log_time=t, publish_time=pub, data=records[p + 22:p + ln])
+                   if whole else (ch, seq))
+        elif op in (Opcode.SCHEMA, Opcode.CHANNEL):
+            try:
+                yield _PARSE[op].read(ReadDataStream(io.BytesIO(records[p:p + ln])))
+            except Exception as exc:
+                raise ValueError(f"{_PARSE[op].__name__} record in the chunk does not parse "
+                                 f"({type(exc).__name__})") from None
+        p += ln
 
 
 def _take(out: Scan, r, on_message) -> None:
@@ -124,6 +197,45 @@ def _take(out: Scan, r, on_message) -> None:
         out.footer = r
 
 
+def _after_stop(path: Path, out: Scan, validate: bool, on_message) -> None:
+    """The walk stopped at ``out.stopped_at``: when the footer and summary are intact, take the footer, the
+    summary's schemas and channels, and every chunk its index lists after the stop."""
+    if summary_problem(path) is not None:
+        return
+    try:
+        summary = read_summary(path)
+    except Exception:  # a summary whose CRC matches but does not parse: nothing more to learn
+        return
+    if summary is None:
+        return
+    out.summary_from_end = True
+    start = summary_start(path)
+    with open(path, "rb") as fh:
+        fh.seek(out.bytes_total - 37)
+        out.footer = Footer.read(ReadDataStream(io.BytesIO(fh.read(29)[9:])))
+        for sid, sch in summary.schemas.items():
+            out.schemas.setdefault(sid, sch)
+        for cid, ch in summary.channels.items():
+            out.channels.setdefault(cid, ch)
+        after = sorted((ci for ci in summary.chunk_indexes if ci.chunk_start_offset > out.stopped_at),
+                       key=lambda c: c.chunk_start_offset)
+        out.chunks_listed = len(summary.chunk_indexes)
+        n_before = len(summary.chunk_indexes) - len(after)
+        out.chunks_seen = n_before
+        for ci in after:
+            if ci.chunk_start_offset + ci.chunk_length > (start or out.bytes_total):
+                continue
+            fh.seek(ci.chunk_start_offset)
+            blob = fh.read(ci.chunk_length)
+            op, length = _HEAD.unpack_from(blob, 0) if len(blob) >= 9 else (0, 0)
+            out.chunks_seen += 1
+            if op != Opcode.CHUNK or length != ci.chunk_length - 9:
+                out.damaged.append({"offset": ci.chunk_start_offset, "kind": f"chunk {out.chunks_seen}",
+                                    "detail": "no chunk record where the summary's index says"})
+                continue
+            _take_chunk(out, ci.chunk_start_offset, blob[9:], validate, on_message)
+
+
 def verify(path: Path) -> list[Check]:
     path = Path(path)
     checks: list[Check] = []
@@ -138,15 +250,27 @@ def verify(path: Path) -> list[Check]:
     with open(path, "rb") as fh:
         fh.seek(max(0, s.bytes_total - 8))
         ends_with_magic = fh.read(8) == MAGIC
+    problems = [f"{d['kind']} at byte {d['offset']}: {d['detail']}" for d in s.damaged]
     if s.error:
         kind = "damaged" if ends_with_magic else "truncated (the file does not end with the MCAP magic)"
-        checks.append(Check("records", False, f"{kind}: {s.error}; {s.chunks_ok} chunks read before it "
-                                              f"(twin verify --recover writes them out)"))
+        problems.append(f"{kind}: the walk stopped {s.error}" +
+                        ("; the footer and summary at the end are intact: the chunks its index lists after that "
+                         "were read from there" if s.summary_from_end else ""))
+    elif s.footer is None:
+        problems.append(f"truncated: the file ends at byte {s.bytes_total} without a footer (not finished)")
+    listed = f" of {s.chunks_listed}" if s.chunks_listed is not None else f" of {s.chunks_seen}"
+    if problems:
+        checks.append(Check("records", False, "; ".join(problems[:8]) + (f"; and {len(problems) - 8} more"
+                                                                           if len(problems) > 8 else "") +
+                            f"; {s.chunks_ok}{listed} chunks intact (twin verify --recover writes them out)"))
     else:
         checks.append(Check("records", True, f"{s.chunks_ok} chunks, chunk and data-section CRCs match"))
     if s.footer is not None and s.footer.summary_start:
         crc_ok, crc_text = _summary_crc(path, s.footer)
-        checks.append(Check("summary", crc_ok, f"summary at byte {s.footer.summary_start}, {crc_text}"))
+        checks.append(Check("summary", crc_ok, f"summary at byte {s.footer.summary_start}, {crc_text}" +
+                            (" (read from the end of the file)" if s.summary_from_end else "")))
+    elif s.footer is not None:
+        checks.append(Check("summary", False, "no summary section (the footer records none)"))
     else:
         checks.append(Check("summary", False, "no summary section (file not finished)"))
     end = s.metadata.get("run_end")

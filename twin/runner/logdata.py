@@ -12,29 +12,65 @@ from pathlib import Path
 import numpy as np
 
 from ..core.identify import IdentificationData
-from ..log.replay import read_log
-from ..log.fastreader import readable
+from ..log.fastreader import read_summary, readable
+from ..log.replay import DamagedLog, ForeignEncoding, check_encodings, read_log
 from .data import DataError
 from .twin_system import CYLINDERS
 
 ROW_EVENT = "identification row: layer "
+#: The twin's own topics and their schemas (what ``twin identify`` and ``--export-record`` read).
+TWIN_SCHEMAS = {"/fmu/table": "hltst.fmu.SwingTable", "/fmu/compensator": "hltst.fmu.Compensator",
+                **{f"/fmu/{c}": "hltst.fmu.HydraulicCylinder" for c in CYLINDERS},
+                "/events": "foxglove.Log", "/params": "hltst.Parameters"}
 
 
-def load_log(path: Path, what: str = "the log"):
-    """Every message of a readable MCAP file (``twin.log.replay.read_log``), or a DataError that says why not."""
+def load_log(path: Path, what: str = "the log", expect: dict | None = None, per_topic: dict | None = None):
+    """Every message of a readable MCAP file (``twin.log.replay.read_log``), or a DataError that says why not.
+
+    Bounds (LIMITS "identify / shadow: MCAP file" and "… messages"; ``per_topic``: topic → (most messages,
+    LIMITS key)) are checked before any message is read, from the file size and its statistics. ``expect``
+    maps a topic to the schema it must have: those channels must be protobuf with that schema
+    (``check_encodings``). A damaged chunk is refused with what it loses (``DamagedLog``), never read."""
+    from .scenario import LIMITS
+
     path = Path(path)
+    max_bytes = LIMITS["identify / shadow: MCAP file"].hi
+    try:
+        size = path.stat().st_size
+    except OSError as exc:
+        raise DataError(f"{path}: cannot read {what}: {exc.strerror or exc}") from None
+    if size > max_bytes:
+        raise DataError(f"{path}: {size} bytes; {what} may be at most {max_bytes} bytes ({max_bytes >> 20} MiB)")
     problem = readable(path)
     if problem:
         raise DataError(f"{path}: cannot read {what} ({problem}); twin verify says why, --recover repairs it")
     try:
+        summary = read_summary(path)
+        max_n = LIMITS["identify / shadow: MCAP messages"].hi
+        n = summary.statistics.message_count if summary.statistics is not None else 0
+        if n > max_n:
+            raise DataError(f"{path}: {n} messages; {what} may hold at most {max_n}")
+        counts = dict(summary.statistics.channel_message_counts) if summary.statistics is not None else {}
+        for cid, ch in summary.channels.items():
+            most, key = (per_topic or {}).get(ch.topic, (None, None))
+            if most is not None and counts.get(cid, 0) > most:
+                raise DataError(f"{path}: {ch.topic} holds {counts[cid]} messages; {what} may hold at most "
+                                f"{most} ({key})")
+        if expect:
+            check_encodings(summary.channels, summary.schemas, lambda t: t in expect, expect)
         return read_log(path)
+    except (DamagedLog, ForeignEncoding) as exc:
+        text = str(exc)
+        raise DataError(text if text.startswith(str(path)) else f"{path}: {what}: {text}") from None
+    except DataError:
+        raise
     except Exception as exc:
         raise DataError(f"{path}: cannot decode {what}: {type(exc).__name__}: {exc}") from None
 
 
 def identification_from_mcap(path: Path) -> IdentificationData:
     path = Path(path)
-    log = load_log(path)
+    log = load_log(path, expect=TWIN_SCHEMAS)
     table, comp = log.fmu("table"), log.fmu("compensator")
     events = log.topic("/events")
     params = log.topic("/params")

@@ -132,6 +132,16 @@ LIMITS = {
     "identify --L4": _L, "identify --L5": _L,
     "sweep --samples": Limit(1, 10000, "tables per class"),
     "sweep --workers": Limit(1, 256, "processes"),
+    "validate: measured poses file": Limit(0, 16 << 20, "bytes", "checked before the file is read"),
+    "validate: measured poses rows": Limit(1, 200_000, "rows", "counted while reading; a column at most once"),
+    "validate --bootstrap": Limit(0, 200_000, "replicates", "resampled in blocks of at most 2^20 indices: "
+                                  "memory does not grow with the file"),
+    "shadow: record file": Limit(0, 256 << 20, "bytes", "CSV or MCAP, checked before the file is read"),
+    "shadow: record samples": Limit(2, 2_000_000, "samples", "CSV rows (a column at most once) or /record "
+                                    "messages (protobuf hltst.TableRecord; counted from the statistics first)"),
+    "identify / shadow: MCAP file": Limit(0, 1 << 30, "bytes", "a run's log or a record; checked before reading"),
+    "identify / shadow: MCAP messages": Limit(0, 4_000_000, "messages", "from the file's statistics, before "
+                                              "reading (a campaign log holds ~574 000)"),
 }
 
 
