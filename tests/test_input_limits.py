@@ -387,7 +387,7 @@ def test_identify_refuses_impossible_rows(tmp_path):
 
 def test_identify_refuses_duplicated_columns_and_huge_fields(tmp_path):
     rows = [row + [row[6]] for row in _rows()]
-    _refused(tmp_path, rows, "row 1: column(s) 'stroke_mm' given more than once")
+    _refused(tmp_path, rows, "row 1: column 'stroke_mm' given more than once (columns 7 and 8)")
     rows = _rows()
     rows[2][1] = "x" * 200_000
     _refused(tmp_path, rows, "row 3: field larger than field limit")

@@ -46,6 +46,19 @@ class DataError(ValueError):
     """Bad input data; the message names file, row and column."""
 
 
+def duplicated_column(header: list[str]) -> str | None:
+    """The message for the first column name given more than once (1-based positions), else None."""
+    seen: dict[str, int] = {}
+    for i, h in enumerate(header, start=1):
+        if not h:
+            continue
+        if h in seen:
+            return (f"column {h[:60]!r} given more than once (columns {seen[h]} and {i}): which copy is meant "
+                    f"is ambiguous")
+        seen[h] = i
+    return None
+
+
 def _row_problem(layer: str, column: str, v: float) -> str | None:
     """Why a value cannot come from the mechanism (None when it can)."""
     if column == "stroke_mm":
@@ -83,9 +96,9 @@ def load_identification_csv(path) -> IdentificationData:
         raise DataError(f"{path}: empty file, expected a header with columns {', '.join(COLUMNS)}") from None
     except csv.Error as exc:
         raise DataError(f"{path}: row 1: {exc}") from None
-    dupes = sorted({h for h in header if h and header.count(h) > 1})
-    if dupes:
-        raise DataError(f"{path}: row 1: column(s) {', '.join(repr(d[:40]) for d in dupes)} given more than once")
+    dup = duplicated_column(header)
+    if dup:
+        raise DataError(f"{path}: row 1: {dup}")
     missing = [c for c in COLUMNS if c not in header]
     if missing:
         raise DataError(f"{path}: row 1: missing column(s) {', '.join(missing)}")

@@ -21,6 +21,7 @@ import numpy as np
 
 from ..core.geometry import END_STOP_MARGIN_MM, G_M_PER_S2, LAYERS
 from ..core.tracking import DriftTracker, fit_side_differences, pose_rows, poses_from_record, t95
+from ..log.safetext import texts
 from .data import DataError
 from .identified import TableModel
 
@@ -123,15 +124,22 @@ def _from_table(a: np.ndarray, where: list, source: str) -> Record:
 
 def read_record(path) -> Record:
     """A record from CSV (columns ``RECORD_COLUMNS``) or MCAP (topic /record); checked (``check_record``)."""
+    from .scenario import LIMITS
+
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: no such file")
+    max_bytes = LIMITS["shadow: record file"].hi
+    size = path.stat().st_size
+    if size > max_bytes:
+        raise DataError(f"{path}: {size} bytes; a record may be at most {max_bytes} bytes ({max_bytes >> 20} MiB)")
     if path.suffix.lower() == ".mcap":
         rec = _read_record_mcap(path)
     else:
         from .csvtable import read_csv_columns
 
-        cols, lines = read_csv_columns(path, RECORD_COLUMNS, finite=False)
+        cols, lines = read_csv_columns(path, RECORD_COLUMNS, finite=False, max_bytes=max_bytes,
+                                       max_rows=LIMITS["shadow: record samples"].hi, what="a record")
         rec = _from_table(np.column_stack([cols[c] for c in RECORD_COLUMNS]), [f"{path}:{n}" for n in lines],
                           str(path))
     check_record(rec)
@@ -141,7 +149,10 @@ def read_record(path) -> Record:
 def _read_record_mcap(path: Path) -> Record:
     from .logdata import load_log
 
-    log = load_log(path, "the record")
+    from .scenario import LIMITS
+
+    log = load_log(path, "the record", expect={RECORD_TOPIC: f"{RECORD_PACKAGE}.{RECORD_MESSAGE}"},
+                   per_topic={RECORD_TOPIC: (LIMITS["shadow: record samples"].hi, "shadow: record samples")})
     chans = log.topic(RECORD_TOPIC)
     if not chans:
         if log.fmu("table") is not None:
@@ -198,12 +209,12 @@ def record_from_log(log_path: Path, rate_hz: float | None = None) -> Record:
     """A record from a twin run's MCAP log: actual cylinder lengths (/fmu/cyl_*.length_mm), the table's payload
     input and inclinometer reading (/fmu/table), at the log's rate or decimated to ``rate_hz``."""
     from ..fmu.ssp import CYLINDERS
-    from .logdata import load_log
+    from .logdata import TWIN_SCHEMAS, load_log
 
     log_path = Path(log_path)
     if not log_path.is_file():
         raise DataError(f"{log_path}: no such file")
-    log = load_log(log_path)
+    log = load_log(log_path, expect=TWIN_SCHEMAS)
     table = log.fmu("table")
     cyl = {c: log.fmu(c) for c in CYLINDERS}
     if table is None or any(v is None for v in cyl.values()):
@@ -432,7 +443,7 @@ def run_shadow(rec: Record, model: TableModel, settings: ShadowSettings, out_dir
         if man.exists():
             doc = json.loads(man.read_text())
             doc["log"] = mcap.name
-            atomic_write_text(out_dir / "shadow.manifest.json", json.dumps(doc, indent=2))
+            atomic_write_text(out_dir / "shadow.manifest.json", json.dumps(texts(doc), indent=2))
             man.unlink()
         files += ["shadow.mcap", "shadow.manifest.json"]
         from .shadow_replay import shadow_png, shadow_recording
@@ -446,7 +457,7 @@ def run_shadow(rec: Record, model: TableModel, settings: ShadowSettings, out_dir
         files += ["shadow.rrd", "shadow.png", "shadow.json"]
         result["files"] = files
         result["out"] = str(out_dir)
-        atomic_write_text(out_dir / "shadow.json", json.dumps(result, indent=2))
+        atomic_write_text(out_dir / "shadow.json", json.dumps(texts(result), indent=2))
     return result
 
 

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..log.safetext import texts
 from .campaign import PERCENT_MIN_TARGET_DEG, reductions, validation_metrics
 from .csvtable import read_csv_columns
 from .data import DataError
@@ -32,8 +33,14 @@ CI_REDUCTIONS = ("mean_abs_error_reduction_percent", "mean_abs_error_rad_reducti
 
 
 def load_measured_csv(path) -> list[dict]:
-    """Rows in the campaign's row format (angles in rad, ``run`` = pose number within its controller/payload)."""
-    cols, lines = read_csv_columns(path, NUMERIC, ("controller",))
+    """Rows in the campaign's row format (angles in rad, ``run`` = pose number within its controller/payload).
+    Bounded before work by LIMITS "validate: measured poses file" (bytes) and "… rows"."""
+    from .scenario import LIMITS
+
+    cols, lines = read_csv_columns(path, NUMERIC, ("controller",),
+                                   max_bytes=LIMITS["validate: measured poses file"].hi,
+                                   max_rows=LIMITS["validate: measured poses rows"].hi,
+                                   what="a measured-poses file")
     for c, v in zip(cols["controller"], lines):
         if not c:
             raise DataError(f"{path}:{v}: controller: empty name")
@@ -53,20 +60,56 @@ def load_measured_csv(path) -> list[dict]:
 
 
 # -- vectorised statistics of one axis over bootstrap index draws --------------------------------------------
-def _axis_stats(target: np.ndarray, actual: np.ndarray, idx: np.ndarray) -> dict:
-    """The statistics of ``campaign.axis_metrics`` for each row of ``idx`` (B × n indices) at once."""
-    t, a = target[idx], actual[idx]
-    err = a - t
-    use = np.abs(np.degrees(t)) >= PERCENT_MIN_TARGET_DEG
-    n_use = use.sum(axis=1)
+#: Most resampled indices held at once (replicates × poses of one block) [values]: memory of the bootstrap is
+#: ~10 arrays of this many values (~80 MiB), whatever the number of poses or replicates.
+BLOCK_VALUES = 1 << 20
+
+
+class _Axis:
+    """Per-pose terms of ``campaign.axis_metrics`` for one axis, so a replicate is gathers and sums."""
+
+    def __init__(self, target: np.ndarray, actual: np.ndarray):
+        err = actual - target
+        self.use = np.abs(np.degrees(target)) >= PERCENT_MIN_TARGET_DEG
+        with np.errstate(invalid="ignore", divide="ignore"):
+            self.pct = np.where(self.use, err / np.where(self.use, target, 1.0) * 100.0, 0.0)
+        self.abs_pct = np.abs(self.pct)
+        self.abs_pct_or_inf = np.where(self.use, self.abs_pct, -np.inf)
+        self.abs_err = np.abs(err)
+        self.err2 = err**2
+
+
+def _axis_stats(ax: _Axis, idx: np.ndarray) -> dict:
+    """The statistics of ``campaign.axis_metrics`` for each row of ``idx`` (b × n indices) at once."""
+    n_use = ax.use[idx].sum(axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
-        pct = np.where(use, err / np.where(use, t, 1.0) * 100.0, 0.0)
-        mean_pct = np.where(n_use > 0, pct.sum(axis=1) / n_use, np.nan)
-        mean_abs_pct = np.where(n_use > 0, np.abs(pct).sum(axis=1) / n_use, np.nan)
-    max_abs_pct = np.where(n_use > 0, np.max(np.where(use, np.abs(pct), -np.inf), axis=1), np.nan)
+        mean_pct = np.where(n_use > 0, ax.pct[idx].sum(axis=1) / n_use, np.nan)
+        mean_abs_pct = np.where(n_use > 0, ax.abs_pct[idx].sum(axis=1) / n_use, np.nan)
+    max_abs_pct = np.where(n_use > 0, np.max(ax.abs_pct_or_inf[idx], axis=1), np.nan)
     return {"mean_error_percent": mean_pct, "mean_abs_error_percent": mean_abs_pct,
-            "max_abs_error_percent": max_abs_pct, "mean_abs_error_rad": np.mean(np.abs(err), axis=1),
-            "rmse_rad": np.sqrt(np.mean(err**2, axis=1))}
+            "max_abs_error_percent": max_abs_pct, "mean_abs_error_rad": np.mean(ax.abs_err[idx], axis=1),
+            "rmse_rad": np.sqrt(np.mean(ax.err2[idx], axis=1))}
+
+
+def _blocks(replicates: int, n: int):
+    """Replicate counts of the blocks (each at most ``BLOCK_VALUES`` indices, at least one replicate)."""
+    b = max(1, min(replicates, BLOCK_VALUES // max(n, 1)))
+    done = 0
+    while done < replicates:
+        k = min(b, replicates - done)
+        yield k
+        done += k
+
+
+def _resampled(rng, n: int, replicates: int, axes: dict) -> dict:
+    """{key: {metric: array(replicates)}} for every (key → _Axis) resampled with the same index draws, drawn
+    block by block (the same draws, in the same order, as one replicates × n draw)."""
+    parts = {key: [] for key in axes}
+    for k in _blocks(replicates, n):
+        idx = rng.integers(0, n, size=(k, n))
+        for key, ax in axes.items():
+            parts[key].append(_axis_stats(ax, idx))
+    return {key: {m: np.concatenate([p[m] for p in ps]) for m in ps[0]} for key, ps in parts.items()}
 
 
 def _ci(samples: np.ndarray) -> list | None:
@@ -96,13 +139,18 @@ def bootstrap(rows: list[dict], baseline: str | None, replicates: int, seed: int
                                               abs(x["target_roll_rad"] - y["target_roll_rad"]) < 1e-12
                                               for x, y in zip(g, ref)) for g in by_ctrl.values())
         paired[payload] = bool(same and len(by_ctrl) > 1)
-        shared = rng.integers(0, len(ref), size=(replicates, len(ref))) if same else None
-        for ctrl, g in by_ctrl.items():
-            idx = shared if same else rng.integers(0, len(g), size=(replicates, len(g)))
-            for axis in ("pitch", "roll"):
-                t = np.array([r[f"target_{axis}_rad"] for r in g])
-                a = np.array([r[f"{axis}_measured_rad"] for r in g])
-                stats[(payload, ctrl, axis)] = _axis_stats(t, a, idx)
+
+        def axes_of(ctrl, g):
+            return {(payload, ctrl, axis): _Axis(np.array([r[f"target_{axis}_rad"] for r in g]),
+                                                 np.array([r[f"{axis}_measured_rad"] for r in g]))
+                    for axis in ("pitch", "roll")}
+
+        if same:   # one index draw for every controller of this payload
+            axes = {k: v for ctrl, g in by_ctrl.items() for k, v in axes_of(ctrl, g).items()}
+            stats.update(_resampled(rng, len(ref), replicates, axes))
+        else:
+            for ctrl, g in by_ctrl.items():
+                stats.update(_resampled(rng, len(g), replicates, axes_of(ctrl, g)))
     reds = {}
     if baseline is not None:
         for (payload, ctrl, axis), s in stats.items():
@@ -186,7 +234,7 @@ def write_outputs(out: Path, rows: list[dict], metrics: list[dict], result: dict
             os.replace(tmp / name, out / name)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    atomic_write_text(out / "validation.json", json.dumps({**result, "figures": figs}, indent=2))
+    atomic_write_text(out / "validation.json", json.dumps(texts({**result, "figures": figs}), indent=2))
     return figs
 
 
