@@ -146,9 +146,9 @@ def test_a_damaged_chunk_is_never_read_by_any_reader(log, tmp_path):
     assert len(log2.fmu("table").times_ns) == len(read_log(path).fmu("table").times_ns) - lost["/fmu/table"]
 
 
-def test_a_damaged_chunk_header_or_index_is_refused(log, tmp_path):
-    """Other instances of the class: the chunk's uncompressed size lied about, the chunk index pointing past the
-    file (summary CRC not recorded, so only the reader's own checks stand)."""
+def test_other_damaged_records_are_refused_too(log, tmp_path):
+    """Other instances of the class: the chunk's uncompressed size lied about; a byte of a metadata record
+    (outside every chunk: caught by the data-section CRC); a byte of the summary (its CRC)."""
     path, data, chunks, summary = log
     ci = chunks[0]
     d = bytearray(data)
@@ -156,6 +156,18 @@ def test_a_damaged_chunk_header_or_index_is_refused(log, tmp_path):
     res = _cli("replay", _write(tmp_path, "size.mcap", d), "--save", tmp_path / "s.rrd")
     assert res.returncode == 2 and "chunk 1 of" in res.stderr and "MiB a chunk may hold" in res.stderr, res.stderr
     assert not (tmp_path / "s.rrd").exists()
+    d = bytearray(data)
+    at = d.index(b"run.read_window_s")
+    d[at + len("run.read_window_s") + 6] ^= 0x01     # inside the value that identify uses
+    meta = _write(tmp_path, "meta.mcap", d)
+    for cmd in [("identify", meta), ("replay", meta, "--save", tmp_path / "m.rrd")]:
+        res = _cli(*cmd)
+        assert res.returncode == 2 and "data section CRC mismatch" in res.stderr and \
+            "outside them (metadata" in res.stderr, (cmd, res.stderr)
+    d = bytearray(data)
+    d[len(d) - 200] ^= 0x01                            # the summary (statistics, indexes)
+    res = _cli("identify", _write(tmp_path, "summary.mcap", d))
+    assert res.returncode == 2 and "summary CRC mismatch" in res.stderr, res.stderr
 
 
 # -- d. foreign encodings ----------------------------------------------------------------------------------
@@ -250,6 +262,18 @@ def test_every_walk_stops_at_the_first_invalid_record(log, tmp_path):
         res = _cli(*cmd)
         assert res.returncode in (1, 2) and "internal error" not in res.stderr, (cmd, res.stderr)
         assert time.perf_counter() - t0 < 30, cmd
+    # a footer whose summary is 2 GiB of zeros (no summary CRC): refused at the summary's first record
+    zs = tmp_path / "zero_summary.mcap"
+    with open(zs, "wb") as fh:
+        fh.write(b"\x89MCAP0\r\n")
+        fh.seek(2 << 30)
+        fh.write(struct.pack("<BQQQI", 0x02, 20, 8, 0, 0) + b"\x89MCAP0\r\n")
+    from twin.log.fastreader import readable
+    t0 = time.perf_counter()
+    assert "opcode 0" in readable(zs)
+    assert time.perf_counter() - t0 < 0.5
+    res = _cli("replay", zs, "--save", tmp_path / "zs.rrd")
+    assert res.returncode == 2 and "summary section does not read" in res.stderr, res.stderr
     # a record whose length runs past the file's end stops the walk there, at once
     path, data, chunks, _ = log
     ci = chunks[1]
@@ -316,6 +340,8 @@ def test_paths_and_messages_survive_a_non_utf8_locale(log, tmp_path):
              (("identify", ROOT / "tests" / "data" / "identification_experiments.csv", "--out", f"{out}/id"), 0),
              (("shadow", "--export-record", "in.mcap", f"{out}/rec.csv", "--rate", 100), 0),
              (("shadow", f"{out}/rec.csv", "--out", f"{out}/sh"), 0), (("--help",), 0),
+             (("fmu", "build", "--out", f"{out}/fmu"), 0),
+             (("validate", _measured(tmp_path, 12), "--out", f"{out}/val", "--bootstrap", 20), 0),
              (("verify", f"{out}/missing-ü.mcap"), 2), (("verify", "bad.mcap"), 1)]
     for step, want in steps:
         code, so, se = _c_locale_twin(*step, cwd=tmp_path)
@@ -334,6 +360,9 @@ def test_paths_and_messages_survive_a_non_utf8_locale(log, tmp_path):
     assert any(name in v for rec in meta.values() for v in rec.values()), meta.get("run")
     assert (folder / "r.rrd").stat().st_size > 0 and (folder / "sh" / "shadow.rrd").exists()
     assert not list(folder.glob(".replay-*"))
+    assert sorted(p.name for p in (folder / "fmu").glob("*.*[pu]")) == ["Compensator.fmu", "HLTST.ssp",
+                                                                  "HydraulicCylinder.fmu", "SwingTable.fmu"]
+    assert json.loads((folder / "val" / "validation.json").read_text(encoding="utf-8"))["rows"] == 48
     assert read_log(run_log).fmu("table") is not None
 
 
@@ -390,6 +419,15 @@ def test_user_files_are_bounded_before_work_and_refuse_duplicated_columns(log, t
         assert time.perf_counter() - t0 < 2.0
         assert res.returncode == 2 and f"{LIMITS[key].hi + 1} bytes" in res.stderr and \
             f"at most {LIMITS[key].hi} bytes" in res.stderr, (cmd, res.stderr)
+    # many groups: every distinct controller or payload is a bootstrap group and a figure series
+    rows = [",".join(MEASURED_HEADER)] + [f"c{i},{i % 3},1,1,1.01,1.01" for i in range(40)]
+    (tmp_path / "ctrl.csv").write_text("\n".join(rows))
+    res = _cli("validate", tmp_path / "ctrl.csv")
+    assert res.returncode == 2 and "ctrl.csv:12: controller: 'c10' is controller number 11" in res.stderr, res.stderr
+    rows = [",".join(MEASURED_HEADER)] + [f"c{i % 3},{i},1,1,1.01,1.01" for i in range(40)]
+    (tmp_path / "pay.csv").write_text("\n".join(rows))
+    res = _cli("validate", tmp_path / "pay.csv")
+    assert res.returncode == 2 and "pay.csv:22: payload_kg: 20.0 is payload number 21" in res.stderr, res.stderr
     # row bounds: counted while reading, refused at the first row beyond (bounds made small here)
     monkeypatch.setitem(LIMITS, "validate: measured poses rows", Limit(1, 30, "rows"))
     res = _cli("validate", _measured(tmp_path, 10))          # 4 × 10 rows

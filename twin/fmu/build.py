@@ -67,9 +67,9 @@ def stage_fmu_sources(tmp: Path, spec: FmuSpec) -> tuple[Path, list[Path]]:
     d = tmp / spec.model
     d.mkdir()
     script = d / spec.script
-    script.write_text(_rename((FMU_SRC / spec.script).read_text(), suffix))
+    script.write_text(_rename((FMU_SRC / spec.script).read_text(encoding="utf-8"), suffix), encoding="utf-8")
     base = d / f"hltst_fmu_base_{suffix}.py"
-    base.write_text(_rename((FMU_SRC / "hltst_fmu_base.py").read_text(), suffix))
+    base.write_text(_rename((FMU_SRC / "hltst_fmu_base.py").read_text(encoding="utf-8"), suffix), encoding="utf-8")
     pkg = d / f"hltst_core_{suffix}"
     pkg.mkdir()
     for name in CORE_MODULES:
@@ -125,7 +125,8 @@ def build_fmus(out_dir: Path, notes: list[str] | None = None) -> dict[str, Path]
     out_dir = Path(out_dir).resolve()
     code = "import sys; from twin.fmu.build import _build_here; _build_here(sys.argv[1])"
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
-    proc = subprocess.run([sys.executable, "-c", code, str(out_dir)], capture_output=True, text=True, env=env)
+    proc = subprocess.run([sys.executable, "-c", code, str(out_dir)], capture_output=True, text=True, env=env,
+                          encoding="utf-8", errors="replace")
     lines = proc.stdout.splitlines()
     for line in lines:
         if line.startswith(_OSERROR):

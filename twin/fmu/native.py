@@ -53,7 +53,8 @@ def compile_loader() -> tuple[bytes | None, str]:
                "-fvisibility=hidden", "-s", f"-ffile-prefix-map={NATIVE}=.", "-I", include, "-I", "fmi2",
                "fmu_loader.c", "-o", str(out), "-ldl", "-lpthread"]
         env = {**os.environ, "LC_ALL": "C", "SOURCE_DATE_EPOCH": "0"}
-        proc = subprocess.run(cmd, cwd=NATIVE, capture_output=True, text=True, env=env)
+        proc = subprocess.run(cmd, cwd=NATIVE, capture_output=True, text=True, env=env, encoding="utf-8",
+                              errors="replace")
         if proc.returncode != 0:
             raise RuntimeError(f"compiling the FMU loader failed ({' '.join(cmd)}):\n{proc.stderr[-4000:]}")
         return out.read_bytes(), f"linux64: native loader compiled with {Path(cc).name} for Python " \

@@ -15,7 +15,9 @@ Every reader of a log goes through here, so every reader gets the same guarantee
 - every walk over records (``walk``, the records inside a chunk) stops at the first invalid record: opcode 0,
   or a length beyond what is left of the file or chunk. A file cannot make a walk take longer than its
   bytes allow;
-- ``summary_problem`` checks the summary's CRC (through the footer) before the summary is trusted.
+- ``summary_problem`` checks the summary's CRC (through the footer) and that its records are records before the
+  summary is trusted; ``check_data`` checks the data section's CRC (DataEnd), so a changed metadata record is
+  not read either.
 
 Files with a summary but no chunk index are walked record by record (``walk``) with the same checks.
 """
@@ -156,6 +158,28 @@ def chunk_messages(records: bytes):
         p += ln
 
 
+def _message_list(records: bytes) -> list:
+    """(channel id, log time, data) of every Message record of a chunk's records, all or nothing: ValueError at
+    a record that is not one (the fast path of ``chunk_messages``)."""
+    out = []
+    append, head, msg = out.append, _RECORD.unpack_from, _MSG.unpack_from
+    p, end = 0, len(records)
+    while p < end:
+        if end - p < 9:
+            raise ValueError(f"record header at byte {p} of the chunk is cut off")
+        op, ln = head(records, p)
+        p += 9
+        if op == 0 or ln > end - p:
+            raise ValueError(f"invalid record at byte {p - 9} of the chunk (opcode {op:#04x}, length {ln})")
+        if op == 5:   # Opcode.MESSAGE
+            if ln < 22:
+                raise ValueError(f"message record at byte {p - 9} of the chunk is shorter than its header")
+            ch, _seq, log_time, _pub = msg(records, p)
+            append((ch, log_time, records[p + 22:p + ln]))
+        p += ln
+    return out
+
+
 def read_summary(path: Path):
     with open(path, "rb") as fh:
         return make_reader(fh).get_summary()
@@ -185,7 +209,52 @@ def summary_problem(path: Path) -> str | None:
             got = zlib.crc32(fh.read(size - 37 - start + 25))   # summary + footer through summary_offset_start
             if got != crc:
                 return f"summary CRC mismatch (stored {crc:#010x}, computed {got:#010x})"
+        try:   # every summary record must be one (mcap's reader would step through zeros 9 bytes at a time)
+            for _offset, _op, _body in walk(fh, start, size - 37):
+                pass
+        except BadRecord as exc:
+            return f"the summary section does not read: {exc}"
     return None
+
+
+def data_problem(path: Path) -> str | None:
+    """Why the data section cannot be trusted (its CRC, stored in the DataEnd record just before the summary,
+    does not match), else None (also when no CRC was recorded). One pass over the data section, ~1 GB/s."""
+    path = Path(path)
+    start = summary_start(path)
+    if start is None or start < 8 + 13:
+        return None
+    with open(path, "rb") as fh:
+        fh.seek(start - 13)
+        op, length, stored = struct.unpack("<BQI", fh.read(13))
+        if op != Opcode.DATA_END or length != 4 or not stored:
+            return None
+        fh.seek(0)
+        crc, left = 0, start - 13
+        while left > 0:
+            block = fh.read(min(left, 1 << 20))
+            if not block:
+                break
+            crc = zlib.crc32(block, crc)
+            left -= len(block)
+    if crc != stored:
+        return f"data section CRC mismatch (stored {stored:#010x}, computed {crc:#010x})"
+    return None
+
+
+def check_data(path: Path, summary=None) -> None:
+    """DamagedLog when the data section's CRC fails: naming the damaged chunks when there are (``damage_text``),
+    else saying that a record outside the chunks (metadata, attachment, schema or channel) changed."""
+    problem = data_problem(path)
+    if problem is None:
+        return
+    summary = summary if summary is not None else read_summary(path)
+    bad, _have, _want = damage(path, summary) if summary is not None and summary.chunk_indexes else ([], {}, {})
+    if bad:
+        raise DamagedLog(damage_text(path, summary))
+    raise DamagedLog(f"{path}: {problem}: every chunk is intact, but a record outside them (metadata, an "
+                     f"attachment, a schema or channel) changed; twin verify LOG audits the file, twin verify "
+                     f"--recover LOG OUT.mcap writes what is intact to a new log")
 
 
 def readable(path: Path) -> str | None:
@@ -294,11 +363,10 @@ def _iterate(path: Path, chunk_indexes, summary):
     with open(path, "rb") as fh:
         for ci in chunk_indexes:
             try:
-                msgs = list(chunk_messages(_chunk_at(fh, ci, size)))
+                msgs = _message_list(_chunk_at(fh, ci, size))
             except (ValueError, struct.error):
                 raise DamagedLog(damage_text(path, summary)) from None
-            for ch, _seq, t, data in msgs:
-                yield ch, t, data
+            yield from msgs
 
 
 def _iterate_unindexed(path: Path, summary):

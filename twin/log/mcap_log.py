@@ -377,7 +377,7 @@ class McapLogger:
         }
         mpath = manifest_path(self.path)
         tmp = mpath.with_name(mpath.name + ".tmp")
-        tmp.write_text(json.dumps(manifest, indent=2))
+        tmp.write_text(json.dumps(manifest, indent=2), encoding="utf-8")
         tmp.replace(mpath)
 
 

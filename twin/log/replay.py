@@ -25,7 +25,7 @@ import numpy as np
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from .fastreader import DamagedLog, iter_chunk_batches, iter_chunk_messages
+from .fastreader import DamagedLog, check_data, iter_chunk_batches, iter_chunk_messages
 
 LOG_LEVELS = {0: "TRACE", 1: "DEBUG", 2: "INFO", 3: "WARN", 4: "ERROR", 5: "CRITICAL"}
 
@@ -96,8 +96,9 @@ def read_log(path: Path) -> LogData:
     factory = DecoderFactory()
     with open(path, "rb") as fh:
         reader = make_reader(fh)
-        metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
         summary = reader.get_summary()
+        check_data(path, summary)   # metadata outside the chunks is read only when the data-section CRC matches
+        metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
         fast = iter_chunk_messages(path, summary)
         if fast is not None:
             for cid, channel in summary.channels.items():
@@ -106,11 +107,12 @@ def read_log(path: Path) -> LogData:
                                             channel.message_encoding, sch.encoding if sch is not None else "")
                 raw[cid] = []
                 schemas[cid] = sch
-            for cid, log_time, data in fast:
-                if cid not in channels:
-                    raise DamagedLog(f"{path}: a message on channel {cid}, which the summary does not list")
-                channels[cid].times_ns.append(log_time)
-                raw[cid].append(data)
+            try:
+                for cid, log_time, data in fast:
+                    channels[cid].times_ns.append(log_time)
+                    raw[cid].append(data)
+            except KeyError as exc:
+                raise DamagedLog(f"{path}: a message on channel {exc}, which the summary does not list") from None
         else:
             for schema, channel, message in reader.iter_messages(log_time_order=False):
                 ch = channels.get(channel.id)
@@ -216,8 +218,9 @@ def write_recording(path: Path, out_rrd: Path, entity_root: dict, application_id
     path = Path(path)
     with open(path, "rb") as fh:
         reader = make_reader(fh)
-        metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
         summary = reader.get_summary()
+        check_data(path, summary)
+        metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
     channels = summary.channels
     schemas = summary.schemas
     check_encodings(channels, schemas)   # a channel it cannot decode would be dropped without a word

@@ -235,7 +235,8 @@ def screenshot(rrd: Path, png: Path, size: str = "1600x1000", timeout_s: float =
     env.pop("WAYLAND_DISPLAY", None)
     cmd = ["xvfb-run", "-a", "-s", f"-screen 0 {2 * w + 64}x{2 * h + 64}x24", "rerun", "--window-size", size,
            "--screenshot-to", str(png), str(rrd)]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, env=env)
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, env=env, encoding="utf-8",
+                          errors="replace")
     if proc.returncode != 0 or not png.is_file():
         raise RuntimeError(f"rerun --screenshot-to failed (exit {proc.returncode}): {proc.stderr[-2000:]}")
     return png

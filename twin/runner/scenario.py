@@ -134,6 +134,8 @@ LIMITS = {
     "sweep --workers": Limit(1, 256, "processes"),
     "validate: measured poses file": Limit(0, 16 << 20, "bytes", "checked before the file is read"),
     "validate: measured poses rows": Limit(1, 200_000, "rows", "counted while reading; a column at most once"),
+    "validate: controllers": Limit(1, 10, "names", "distinct controller names, each at most 64 characters"),
+    "validate: payloads": Limit(1, 20, "values", "distinct payload_kg values, each within load.payload_kg's bound"),
     "validate --bootstrap": Limit(0, 200_000, "replicates", "resampled in blocks of at most 2^20 indices: "
                                   "memory does not grow with the file"),
     "shadow: record file": Limit(0, 256 << 20, "bytes", "CSV or MCAP, checked before the file is read"),

@@ -441,7 +441,7 @@ def run_shadow(rec: Record, model: TableModel, settings: ShadowSettings, out_dir
         mcap_tmp.replace(mcap)
         man = _manifest_of(mcap_tmp)
         if man.exists():
-            doc = json.loads(man.read_text())
+            doc = json.loads(man.read_text(encoding="utf-8"))
             doc["log"] = mcap.name
             atomic_write_text(out_dir / "shadow.manifest.json", json.dumps(texts(doc), indent=2))
             man.unlink()

@@ -52,7 +52,7 @@ def ensure_fmus(build_dir: Path = DEFAULT_BUILD_DIR) -> dict[str, Path]:
     paths = {n: build_dir / (f"{n}.ssp" if n == "HLTST" else f"{n}.fmu") for n in names}
 
     def current() -> bool:  # the stamp is written last, after every file is in place
-        return stamp.exists() and stamp.read_text() == want and all(p.exists() for p in paths.values())
+        return stamp.exists() and stamp.read_text(encoding="utf-8") == want and all(p.exists() for p in paths.values())
 
     if current():  # no lock needed (and none taken: a read-only checkout with a build works)
         return paths
@@ -61,7 +61,7 @@ def ensure_fmus(build_dir: Path = DEFAULT_BUILD_DIR) -> dict[str, Path]:
             return paths
         paths = build_into(build_dir)
         tmp = stamp.with_name(stamp.name + ".tmp")
-        tmp.write_text(want)
+        tmp.write_text(want, encoding="utf-8")
         os.replace(tmp, stamp)
     return paths
 

@@ -41,12 +41,30 @@ def load_measured_csv(path) -> list[dict]:
                                    max_bytes=LIMITS["validate: measured poses file"].hi,
                                    max_rows=LIMITS["validate: measured poses rows"].hi,
                                    what="a measured-poses file")
+    names: dict[str, int] = {}
     for c, v in zip(cols["controller"], lines):
         if not c:
             raise DataError(f"{path}:{v}: controller: empty name")
+        if len(c) > 64:
+            raise DataError(f"{path}:{v}: controller: a name of {len(c)} characters; at most 64")
+        if c not in names:
+            names[c] = v
+            if len(names) > LIMITS["validate: controllers"].hi:
+                raise DataError(f"{path}:{v}: controller: {c[:40]!r} is controller number {len(names)}; a measured-"
+                                f"poses file may name at most {LIMITS['validate: controllers'].hi}")
     bad = np.flatnonzero(cols["payload_kg"] < 0)
     if bad.size:
         raise DataError(f"{path}:{lines[bad[0]]}: payload_kg: {float(cols['payload_kg'][bad[0]])!r} is negative")
+    bad = np.flatnonzero(cols["payload_kg"] > LIMITS["load.payload_kg"].hi)
+    if bad.size:
+        raise DataError(f"{path}:{lines[bad[0]]}: payload_kg: {float(cols['payload_kg'][bad[0]])!r} is beyond "
+                        f"{LIMITS['load.payload_kg'].hi:g} kg")
+    payloads, first = np.unique(cols["payload_kg"], return_index=True)
+    if len(payloads) > LIMITS["validate: payloads"].hi:
+        k = np.sort(first)[LIMITS["validate: payloads"].hi]
+        raise DataError(f"{path}:{lines[k]}: payload_kg: {float(cols['payload_kg'][k])!r} is payload number "
+                        f"{LIMITS['validate: payloads'].hi + 1}; a measured-poses file may hold at most "
+                        f"{LIMITS['validate: payloads'].hi}")
     rows, count = [], {}
     for i in range(len(lines)):
         key = (float(cols["payload_kg"][i]), cols["controller"][i])
