@@ -405,17 +405,22 @@ def test_user_files_are_bounded_before_work_and_refuse_duplicated_columns(log, t
     res = _cli("shadow", dup_rec, "--no-log")
     assert res.returncode == 2 and f"column 'payload_kg' given more than once (columns {head.index('payload_kg') + 1}" \
         f" and {len(head) + 1})" in res.stderr, res.stderr
+    (tmp_path / "dup_targets.csv").write_text("pitch_deg,roll_deg,pitch_deg\n1,1,2\n")
+    res = _cli("commands", "--targets", tmp_path / "dup_targets.csv")
+    assert res.returncode == 2 and "column 'pitch_deg' given more than once (columns 1 and 3)" in res.stderr
     # size bounds: checked on the file's size, before a byte is read (sparse files: instant)
     for cmd, key, name in [("validate", "validate: measured poses file", "big.csv"),
                            ("shadow", "shadow: record file", "big_rec.csv"),
                            ("shadow", "shadow: record file", "big_rec.mcap"),
-                           ("identify", "identify / shadow: MCAP file", "big_log.mcap")]:
+                           ("identify", "identify / shadow: MCAP file", "big_log.mcap"),
+                           ("commands", "commands: targets file", "big_targets.csv")]:
         big = tmp_path / name
         with open(big, "wb") as fh:
             fh.write(b"\x89MCAP0\r\n" if name.endswith(".mcap") else b"controller,")
             fh.truncate(LIMITS[key].hi + 1)
         t0 = time.perf_counter()
-        res = _cli(cmd, big, *(["--no-log"] if cmd == "shadow" else []))
+        res = _cli(*([cmd, "--targets", big] if cmd == "commands" else [cmd, big]),
+                   *(["--no-log"] if cmd == "shadow" else []))
         assert time.perf_counter() - t0 < 2.0
         assert res.returncode == 2 and f"{LIMITS[key].hi + 1} bytes" in res.stderr and \
             f"at most {LIMITS[key].hi} bytes" in res.stderr, (cmd, res.stderr)

@@ -67,6 +67,8 @@ def csv_cells(row: dict) -> list:
 def load_targets_csv(path) -> np.ndarray:
     """Targets (pitch_deg, roll_deg) from a CSV with those columns; DataError names file, line and column."""
     from .csvtable import read_csv_columns
+    from .scenario import LIMITS
 
-    cols, _lines = read_csv_columns(path, ("pitch_deg", "roll_deg"))
+    cols, _lines = read_csv_columns(path, ("pitch_deg", "roll_deg"), max_bytes=LIMITS["commands: targets file"].hi,
+                                    max_rows=LIMITS["commands: targets rows"].hi, what="a targets file")
     return np.column_stack([cols["pitch_deg"], cols["roll_deg"]])

@@ -16,20 +16,13 @@ import numpy as np
 
 from .data import DataError, duplicated_column
 
-#: Default bounds when a caller gives none [bytes, data rows] (a table of set points: ``twin commands``).
-DEFAULT_MAX_BYTES = 64 << 20
-DEFAULT_MAX_ROWS = 1_000_000
-
-
-def read_csv_columns(path, numeric: tuple, text: tuple = (), finite: bool = True, max_bytes: int | None = None,
-                     max_rows: int | None = None, what: str = "the table") -> tuple[dict, np.ndarray]:
+def read_csv_columns(path, numeric: tuple, text: tuple = (), finite: bool = True, *, max_bytes: int, max_rows: int,
+                     what: str = "the table") -> tuple[dict, np.ndarray]:
     """Columns ``numeric`` (float arrays) and ``text`` (lists of str) of a CSV with a header; returns them and
     the file line number of each data row. Raises DataError("FILE:LINE: column: message"); a file over
     ``max_bytes`` or with more than ``max_rows`` data rows is refused with the bound before (or while)
-    reading."""
+    reading; every caller gives its LIMITS bounds."""
     path = Path(path)
-    max_bytes = DEFAULT_MAX_BYTES if max_bytes is None else max_bytes
-    max_rows = DEFAULT_MAX_ROWS if max_rows is None else max_rows
     try:
         size = path.stat().st_size
     except FileNotFoundError:

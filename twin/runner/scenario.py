@@ -141,6 +141,8 @@ LIMITS = {
     "shadow: record file": Limit(0, 256 << 20, "bytes", "CSV or MCAP, checked before the file is read"),
     "shadow: record samples": Limit(2, 2_000_000, "samples", "CSV rows (a column at most once) or /record "
                                     "messages (protobuf hltst.TableRecord; counted from the statistics first)"),
+    "commands: targets file": Limit(0, 16 << 20, "bytes", "checked before the file is read"),
+    "commands: targets rows": Limit(1, 100_000, "rows", "counted while reading; a column at most once"),
     "identify / shadow: MCAP file": Limit(0, 1 << 30, "bytes", "a run's log or a record; checked before reading"),
     "identify / shadow: MCAP messages": Limit(0, 4_000_000, "messages", "from the file's statistics, before "
                                               "reading (a campaign log holds ~574 000)"),
