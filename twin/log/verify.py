@@ -65,6 +65,7 @@ class Scan:
     chunks_seen: int = 0
     chunks_listed: int | None = None                  # chunks in the summary's index (when read after a stop)
     data_end: bool = False
+    footer_at: int | None = None                      # byte offset of the footer the walk read
     summary_from_end: bool = False                    # footer and summary read from the end after a stop
     bytes_total: int = 0
 
@@ -110,6 +111,7 @@ def scan(path: Path, validate: bool = True, on_message=None) -> Scan:
                                             "detail": "CRC mismatch: its bytes changed"})
                     _take(out, rec, on_message)
                     if op == Opcode.FOOTER:
+                        out.footer_at = offset
                         break
         except BadRecord as exc:
             out.error = str(exc)
@@ -258,6 +260,10 @@ def verify(path: Path) -> list[Check]:
                          "were read from there" if s.summary_from_end else ""))
     elif s.footer is None:
         problems.append(f"truncated: the file ends at byte {s.bytes_total} without a footer (not finished)")
+    elif s.footer_at is not None and (s.footer_at + 29 + 8 != s.bytes_total or not ends_with_magic):
+        extra = s.bytes_total - (s.footer_at + 29)
+        problems.append(f"after the footer at byte {s.footer_at}: {extra} bytes where the closing magic (8) "
+                        f"belongs")
     listed = f" of {s.chunks_listed}" if s.chunks_listed is not None else f" of {s.chunks_seen}"
     if problems:
         checks.append(Check("records", False, "; ".join(problems[:8]) + (f"; and {len(problems) - 8} more"
