@@ -55,17 +55,29 @@ class BadRecord(Exception):
 
 
 def _decompress(compression: str, data: bytes, size: int) -> bytes:
+    """A chunk's records, never more than ``size`` bytes (the chunk header's uncompressed size): a compressed
+    frame that would grow beyond it is refused, not decompressed (ValueError)."""
     if compression == "":
         return bytes(data)
     if compression == "zstd":
         import zstandard
 
+        declared = zstandard.frame_content_size(bytes(data[:18]))   # -1: not in the frame header
+        if declared > size:
+            raise ValueError(f"the zstd frame declares {declared} bytes, the chunk header {size}")
         return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
     if compression == "lz4":
         import lz4.frame
 
-        return lz4.frame.decompress(data)
+        dec = lz4.frame.LZ4FrameDecompressor()
+        out = dec.decompress(bytes(data), max_length=size)
+        if not dec.eof:
+            raise ValueError(f"the lz4 frame holds more than the chunk header's {size} bytes (or is cut off)")
+        return out
     raise ValueError(f"unsupported chunk compression {compression!r}")
+
+
+decompress = _decompress
 
 
 def walk(fh, start: int, end: int):

@@ -29,6 +29,8 @@ from mcap.opcode import Opcode
 from mcap.records import (Attachment, AttachmentIndex, Channel, Chunk, ChunkIndex, DataEnd, Footer, Header,
                           MessageIndex, Metadata, MetadataIndex, Schema, Statistics, SummaryOffset)
 
+from .fastreader import decompress
+
 MAGIC = b"\x89MCAP0\r\n"
 PER_STEP_PREFIXES = ("/fmu/", "/tf")
 _HEAD = struct.Struct("<BQ")
@@ -106,21 +108,10 @@ def _parse(buf: memoryview, p: int) -> tuple[int, object, int]:
 def _chunk_records(chunk: Chunk) -> bytes:
     if chunk.uncompressed_size > MAX_UNCOMPRESSED_CHUNK:
         raise _Bad("implausible uncompressed size")
+    if chunk.compression not in ("", "zstd", "lz4"):
+        raise _Bad(f"unknown compression {chunk.compression!r}")
     try:
-        if chunk.compression == "zstd":
-            import zstandard
-
-            data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
-        elif chunk.compression == "lz4":
-            import lz4.frame
-
-            data = lz4.frame.decompress(chunk.data)
-        elif chunk.compression == "":
-            data = bytes(chunk.data)
-        else:
-            raise _Bad(f"unknown compression {chunk.compression!r}")
-    except _Bad:
-        raise
+        data = decompress(chunk.compression, chunk.data, chunk.uncompressed_size)   # never beyond the stated size
     except Exception as exc:
         raise _Bad(f"does not decompress ({type(exc).__name__})") from None
     if len(data) != chunk.uncompressed_size:
