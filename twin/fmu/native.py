@@ -62,7 +62,8 @@ def compile_loader(source: str = "fmu_loader.c", include: str = "fmi2",
                "-fvisibility=hidden", "-s", f"-ffile-prefix-map={NATIVE}=.", "-I", include_py, "-I", include,
                source, "-o", str(out), "-ldl", "-lpthread"]
         env = {**os.environ, "LC_ALL": "C", "SOURCE_DATE_EPOCH": "0"}
-        proc = subprocess.run(cmd, cwd=NATIVE, capture_output=True, text=True, env=env)
+        proc = subprocess.run(cmd, cwd=NATIVE, capture_output=True, text=True, env=env, encoding="utf-8",
+                              errors="replace")
         if proc.returncode != 0:
             raise RuntimeError(f"compiling the FMU loader failed ({' '.join(cmd)}):\n{proc.stderr[-4000:]}")
         return out.read_bytes(), (f"{label}: binaries/{label}/<model>.so is the native loader, compiled with "

@@ -63,7 +63,7 @@ def ensure_fmus(build_dir: Path | None = None, fmi: int = 2) -> dict[str, Path]:
     paths = {n: build_dir / (f"{n}.ssp" if n == "HLTST" else f"{n}.fmu") for n in names}
 
     def current() -> bool:  # the stamp is written last, after every file is in place
-        return stamp.exists() and stamp.read_text() == want and all(p.exists() for p in paths.values())
+        return stamp.exists() and stamp.read_text(encoding="utf-8") == want and all(p.exists() for p in paths.values())
 
     if current():  # no lock needed (and none taken: a read-only checkout with a build works)
         return paths
@@ -72,7 +72,7 @@ def ensure_fmus(build_dir: Path | None = None, fmi: int = 2) -> dict[str, Path]:
             return paths
         paths = build_into(build_dir, None, fmi=fmi)
         tmp = stamp.with_name(stamp.name + ".tmp")
-        tmp.write_text(want)
+        tmp.write_text(want, encoding="utf-8")
         os.replace(tmp, stamp)
     return paths
 
