@@ -186,9 +186,10 @@ def _load_scenario(path, overrides):
 def _execute(args, scenario) -> int:
     from .runner.run import execute, headline
 
+    observers = _live_observers(args)
     try:
         result = execute(scenario, Path(args.out), progress=not args.json and sys.stderr.isatty() or args.progress,
-                         log=not args.no_log)
+                         log=not args.no_log, extra_observers=observers)
     except OSError as exc:  # before the run folder exists (a read-only or full --out): nothing was written
         from .log.atomic import write_failure
 
@@ -196,14 +197,53 @@ def _execute(args, scenario) -> int:
         return EXIT_FAIL
     if args.json:
         _print_json({"run_id": result.run_id, "run_dir": str(result.run_dir), "status": result.status,
-                     "error": result.error, "files": result.files, **result.summary})
+                     "error": result.error, "files": result.files, **result.summary, **result.observed})
     else:
         for line in headline(result.summary):
+            print(line)
+        for line in _observed_lines(result.observed):
             print(line)
         print(f"{result.status}: {result.run_dir}")
         if result.error:
             print(f"twin: {result.error}", file=sys.stderr)
     return EXIT_OK if result.status == "ok" else EXIT_FAIL
+
+
+def _realtime_factor(text: str) -> float:
+    """``--realtime [FACTOR]``: a number within the pacer's bounds."""
+    from .cosim.pacing import MAX_FACTOR, MIN_FACTOR
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not MIN_FACTOR <= value <= MAX_FACTOR:
+        raise argparse.ArgumentTypeError(f"must be within [{MIN_FACTOR:g}, {MAX_FACTOR:g}], got {text}")
+    return value
+
+
+def _live_observers(args) -> list:
+    """The master observers asked for on the command line: the wall-clock pacer (``--realtime``) and the live
+    Rerun stream (``--live``)."""
+    observers = []
+    if getattr(args, "realtime", None) is not None:
+        from .cosim.pacing import Pacer
+
+        observers.append(Pacer(args.realtime, warn=lambda msg: print(f"twin: {msg}", file=sys.stderr, flush=True)))
+    return observers
+
+
+def _observed_lines(observed: dict) -> list[str]:
+    lines = []
+    rt = observed.get("realtime")
+    if rt and "error" not in rt:
+        ratio = f"{rt['wall_over_sim']:.4f}" if rt["wall_over_sim"] is not None else "—"
+        lines.append(f"paced at {rt['factor']:g}× real time: {rt['sim_s']:.3f} s simulated in {rt['wall_s']:.3f} s "
+                     f"(wall ÷ sim {ratio}); lateness p50 {rt['lateness_p50_ms']:.3f} ms, p99 "
+                     f"{rt['lateness_p99_ms']:.3f} ms, max {rt['lateness_max_ms']:.3f} ms; "
+                     f"{rt['missed_deadlines']} missed deadlines" + ("" if rt["kept_pace"] else
+                                                                    " (the machine could not keep the pace)"))
+    return lines
 
 
 def cmd_run(args) -> int:
@@ -624,6 +664,9 @@ def build_parser() -> argparse.ArgumentParser:
         r.add_argument("--json", action="store_true", help="print one JSON object with the results")
         r.add_argument("--progress", action="store_true", help="show the progress bar even when not on a terminal")
         r.add_argument("--no-log", action="store_true", help="do not write the MCAP log (for quick experiments)")
+        r.add_argument("--realtime", nargs="?", const=1.0, default=None, type=_realtime_factor, metavar="FACTOR",
+                       help="pace the steps to wall clock: 1.0 real time (the default FACTOR), 0.5 half speed; "
+                            "lateness in status.json")
         r.set_defaults(func=cmd_run if name == "run" else cmd_campaign)
 
     v = sub.add_parser("verify", help="audit an MCAP log: CRCs, summary, counts, sequence, hashes, manifest")

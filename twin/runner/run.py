@@ -35,6 +35,7 @@ class RunResult:
     summary: dict = field(default_factory=dict)
     error: str | None = None
     files: list = field(default_factory=list)
+    observed: dict = field(default_factory=dict)   # observers' reports (``status_key`` → ``status()``)
 
 
 def run_id_for(scenario: Scenario) -> str:
@@ -157,6 +158,14 @@ def execute(scenario: Scenario, out_root: Path, progress: bool = True, build_dir
             result.status = "failed" if result.status == "ok" else result.status
         status = {"run_id": run_id, "status": result.status, "error": result.error, "sim_time_s": ctx.time_s,
                   "signals": got}
+        for obs in observers:   # e.g. the pacer's lateness, the live stream's drops
+            key = getattr(obs, "status_key", None)
+            if key:
+                try:
+                    result.observed[key] = obs.status()
+                except Exception as exc:   # a report must not turn a finished run into a failed one
+                    result.observed[key] = {"error": f"{type(exc).__name__}: {exc}"}
+        status.update(result.observed)
         try:
             _write_status(run_dir / "status.json", json.dumps(status, indent=2))
         except OSError as exc:
