@@ -19,9 +19,18 @@ coupling term explains).
 
 Drift rule: an event when an estimate leaves [lo − drift_mm, hi + drift_mm], [lo, hi] the identified value's
 95 % interval; the parameter re-arms when an estimate is back within [lo − drift_mm/2, hi + drift_mm/2].
+
+New value of a drift (``locate_change``, ``estimate_after_change``): the window that trips the rule straddles the
+change (k of its N poses are new, so it estimates ≈ old + (k/N)·Δ). The change point is located among the poses
+of the detection window and the window before it (at most 2N poses, not across an earlier change): the split
+c that minimises SSE(poses before c) + SSE(poses from c on) of two independent fits of the window model, with at
+least ``MIN_SEGMENT_POSES`` poses on each side. The new value is the fit over the poses from c on (at most
+``MAX_AFTER_POSES``, the latest), with its standard error; it is recomputed, and c relocated, at every new pose
+until the parameter re-arms.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -126,6 +135,11 @@ class WindowEstimate:
     condition_number: float
     n_rows: int
 
+    @property
+    def sse_mm2(self) -> float:
+        """Sum of squared stroke residuals [mm²] (σ̂²·(n − 2))."""
+        return self.sigma_mm ** 2 * (self.n_rows - 2)
+
 
 def model_strokes_mm(delta_r_mm, data: IdentificationData, mean_delta_mm, compliance_mm_per_kg: float,
                      L4_mm: float, L5_mm: float) -> np.ndarray:
@@ -189,3 +203,33 @@ class DriftTracker:
         if back:
             self.drifted = False
         return None
+
+
+#: poses on each side of a located change point (two poses: four rows for two parameters, an SSE and an se)
+MIN_SEGMENT_POSES = 2
+#: the new value uses at most this many of the latest poses after the change (bounded work per pose)
+MAX_AFTER_POSES = 64
+
+
+def locate_change(poses: list, fit, first: int, last: int, latest: int | None = None) -> int | None:
+    """The change point c (an index into ``poses``, the first pose of the new state, at most ``latest``) in
+    ``poses[first:last + 1]`` minimising SSE(fit(poses[first:c])) + SSE(fit(poses[c:last + 1])), each side at least
+    ``MIN_SEGMENT_POSES`` poses; ``fit(list of poses) -> WindowEstimate``. None when the span is too short or no
+    split can be fitted."""
+    best, best_c = math.inf, None
+    top = last + 1 - MIN_SEGMENT_POSES if latest is None else min(latest, last + 1 - MIN_SEGMENT_POSES)
+    for c in range(first + MIN_SEGMENT_POSES, top + 1):
+        try:
+            sse = fit(poses[first:c]).sse_mm2 + fit(poses[c:last + 1]).sse_mm2
+        except (ValueError, np.linalg.LinAlgError):
+            continue
+        if sse < best:
+            best, best_c = sse, c
+    return best_c
+
+
+def estimate_after_change(poses: list, fit, change: int, last: int) -> tuple[WindowEstimate, int]:
+    """The fit over the poses from ``change`` to ``last`` (the latest ``MAX_AFTER_POSES`` of them); returns the
+    estimate and the index of the first pose used."""
+    start = max(change, last + 1 - MAX_AFTER_POSES)
+    return fit(poses[start:last + 1]), start

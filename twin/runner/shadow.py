@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from ..core.geometry import END_STOP_MARGIN_MM, G_M_PER_S2, LAYERS
-from ..core.tracking import DriftTracker, fit_side_differences, pose_rows, poses_from_record, t95
+from ..core.tracking import (MIN_SEGMENT_POSES, DriftTracker, estimate_after_change, fit_side_differences,
+                             locate_change, pose_rows, poses_from_record, t95)
 from .data import DataError
 from .identified import TableModel
 
@@ -356,11 +357,16 @@ def analyse(rec: Record, model: TableModel, pitch_pred_rad: np.ndarray, roll_pre
     estimates, trackers, skipped = [], None, []
     ref = {"delta_r4_mm": model.delta_r4_mm, "delta_r5_mm": model.delta_r5_mm}
     n_win = settings.window
+
+    def fit_poses(ps):
+        return fit_side_differences(pose_rows(ps), mean_delta, compliance, model.L4_mm, model.L5_mm,
+                                    (model.delta_r4_mm, model.delta_r5_mm))
+
+    new_values = NewValues(poses, fit_poses, n_win)
     for i in range(n_win - 1, len(poses)):
         window = poses[i - n_win + 1:i + 1]
         try:
-            est = fit_side_differences(pose_rows(window), mean_delta, compliance, model.L4_mm, model.L5_mm,
-                                       (model.delta_r4_mm, model.delta_r5_mm))
+            est = fit_poses(window)
         except (ValueError, np.linalg.LinAlgError) as exc:     # a window the model cannot fit: no estimate
             skipped.append({"pose": i + 1, "reason": str(exc)})
             continue
@@ -379,7 +385,12 @@ def analyse(rec: Record, model: TableModel, pitch_pred_rad: np.ndarray, roll_pre
             trackers = [DriftTracker(p, ref[p], intervals[p], settings.drift_mm) for p in ref]
         estimates.append(e)
         for tr in trackers:
-            tr.update(e["time_s"], e[tr.parameter], e["pose"])
+            ev = tr.update(e["time_s"], e[tr.parameter], e["pose"])
+            if ev is not None:
+                new_values.detected(ev, i)
+            elif not tr.drifted:
+                new_values.rearmed(tr.parameter)
+        new_values.update(i)
     events = sorted((ev for tr in (trackers or []) for ev in tr.events), key=lambda ev: (ev["time_s"], ev["parameter"]))
     return {
         "samples": rec.n,
@@ -404,6 +415,46 @@ def analyse(rec: Record, model: TableModel, pitch_pred_rad: np.ndarray, roll_pre
         "skipped_windows": skipped,
         "drift_events": events,
     }
+
+
+class NewValues:
+    """The new value of each open drift event: the estimate from the settled poses after the located change point
+    (``twin.core.tracking.locate_change``), recomputed at every pose until the parameter re-arms. An event keeps
+    ``time_s``/``pose`` of its first detection and ``window_to_mm`` (the straddling window's estimate that
+    tripped the rule); ``to_mm``/``to_se_mm`` are the latest new value, from the poses ``estimate_poses``
+    [first, last] (1-based) after the change at pose ``change_pose`` (``change_time_s``); ``detected_to_mm`` and
+    ``detected_to_se_mm`` the new value at detection."""
+
+    def __init__(self, poses: list, fit, window: int):
+        self.poses, self.fit, self.window = poses, fit, window
+        self.open = {}          # parameter -> [event, span first, detection pose index]
+        self.floor = 0          # no span reaches back across an earlier located change
+
+    def detected(self, ev: dict, i: int) -> None:
+        ev["window_to_mm"] = ev["to_mm"]
+        ev["to_se_mm"] = None
+        self.open[ev["parameter"]] = [ev, max(self.floor, i - 2 * self.window + 1), i]
+
+    def rearmed(self, parameter: str) -> None:
+        self.open.pop(parameter, None)
+
+    def update(self, i: int) -> None:
+        for parameter, (ev, first, i_det) in self.open.items():
+            last_c = min(i, i_det + self.window)      # the change is located within N poses after detection
+            c = locate_change(self.poses, self.fit, first, last_c, latest=i_det)
+            if c is None or i - c + 1 < MIN_SEGMENT_POSES:
+                continue
+            try:
+                est, start = estimate_after_change(self.poses, self.fit, c, i)
+            except (ValueError, np.linalg.LinAlgError):
+                continue
+            j = ("delta_r4_mm", "delta_r5_mm").index(parameter)
+            ev.update({"to_mm": float(est.delta_r_mm[j]), "to_se_mm": float(est.std_err_mm[j]),
+                       "change_pose": c + 1, "change_time_s": self.poses[c].t_start_s,
+                       "estimate_poses": [start + 1, i + 1], "updated_time_s": self.poses[i].t_end_s})
+            if "detected_to_mm" not in ev:
+                ev["detected_to_mm"], ev["detected_to_se_mm"] = ev["to_mm"], ev["to_se_mm"]
+            self.floor = max(self.floor, c)
 
 
 def run_shadow(rec: Record, model: TableModel, settings: ShadowSettings, out_dir: Path | None,
@@ -471,8 +522,18 @@ def human_text(result: dict) -> list[str]:
     else:
         lines.append(f"fewer than {result['settings']['window']} settled poses: no window estimate")
     for ev in result["drift_events"]:
-        lines.append(f"DRIFT at t = {ev['time_s']:.3f} s (pose {ev['pose']}): {ev['parameter']} "
-                     f"{ev['from_mm']:+.5f} -> {ev['to_mm']:+.5f} mm")
+        lines.append(drift_line(ev))
     if not result["drift_events"]:
         lines.append("no drift event: the table still matches the model")
     return lines
+
+
+def drift_line(ev: dict) -> str:
+    """One line for a drift event: when it was detected, and the new value with its standard error."""
+    line = (f"DRIFT at t = {ev['time_s']:.3f} s (pose {ev['pose']}): {ev['parameter']} {ev['from_mm']:+.5f} -> "
+            f"{ev['to_mm']:+.5f}")
+    if ev.get("to_se_mm") is not None:
+        a, b = ev["estimate_poses"]
+        return line + (f" ± {ev['to_se_mm']:.5f} mm (poses {a}–{b}, after the change at pose {ev['change_pose']}, "
+                       f"t = {ev['change_time_s']:.3f} s)")
+    return line + " mm (window estimate; the new value needs more poses after the change)"
