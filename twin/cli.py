@@ -186,7 +186,11 @@ def _load_scenario(path, overrides):
 def _execute(args, scenario) -> int:
     from .runner.run import execute, headline
 
-    observers = _live_observers(args)
+    try:
+        observers = _live_observers(args)
+    except LiveUnavailable as exc:
+        print(f"twin: error: {exc}", file=sys.stderr)
+        return EXIT_FAIL
     try:
         result = execute(scenario, Path(args.out), progress=not args.json and sys.stderr.isatty() or args.progress,
                          log=not args.no_log, extra_observers=observers)
@@ -195,6 +199,9 @@ def _execute(args, scenario) -> int:
 
         print(f"twin: error: {write_failure(exc)} (no run folder, so no status.json)", file=sys.stderr)
         return EXIT_FAIL
+    finally:
+        for obs in observers:   # a live stream's server ends with the run, whatever happened
+            getattr(obs, "close", lambda: None)()
     if args.json:
         _print_json({"run_id": result.run_id, "run_dir": str(result.run_dir), "status": result.status,
                      "error": result.error, "files": result.files, **result.summary, **result.observed})
@@ -230,11 +237,78 @@ def _live_observers(args) -> list:
         from .cosim.pacing import Pacer
 
         observers.append(Pacer(args.realtime, warn=lambda msg: print(f"twin: {msg}", file=sys.stderr, flush=True)))
+    if getattr(args, "live", False) or getattr(args, "connect", None) or getattr(args, "serve", None) is not None:
+        observers.append(_live_stream(args))
     return observers
+
+
+def _serve_address(text: str) -> str:
+    """``--serve [ADDR]``: PORT, HOST or HOST:PORT (checked here, used by the live stream)."""
+    from .log.live import parse_serve_address
+
+    if text:
+        try:
+            parse_serve_address(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc).removeprefix("--serve: ")) from None
+    return text
+
+
+def _rerun_url(text: str) -> str:
+    if not text.startswith(("rerun://", "rerun+http://", "rerun+https://")):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a Rerun gRPC URL (rerun+http://HOST:PORT/proxy)")
+    return text
+
+
+def _positive_hz(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not 0 < value <= 10000:
+        raise argparse.ArgumentTypeError(f"must be within (0, 10000] Hz, got {text}")
+    return value
+
+
+def _live_stream(args):
+    """The live Rerun stream of ``--live`` / ``--connect URL`` / ``--serve [ADDR]`` (bad address: exit 2; a
+    server that cannot start: exit 1, before the run)."""
+    from .runner.live import choose_sink, live_stream
+
+    if args.connect and args.serve is not None:
+        raise BadInput("--connect and --serve: give one (a running viewer's URL, or serve one)")
+    if not 0 <= args.serve_linger <= 3600:
+        raise BadInput(f"--serve-linger must be within [0, 3600] s, got {args.serve_linger}")
+    try:
+        sink = choose_sink(args.connect, None if args.serve in (None, "") else args.serve, args.serve is not None)
+    except ValueError as exc:
+        raise BadInput(str(exc)) from None
+    try:
+        stream = live_stream(sink, warn=lambda msg: print(f"twin: {msg}", file=sys.stderr, flush=True),
+                             rate_hz=args.live_rate, linger_s=args.serve_linger)
+    except RuntimeError as exc:
+        raise LiveUnavailable(str(exc)) from None
+    if sink.kind == "serve":
+        print(f"twin: live: serving the run at {sink.url} (view it: rerun --connect {sink.url})", file=sys.stderr,
+              flush=True)
+    elif sink.kind == "connect":
+        print(f"twin: live: streaming to {sink.url}", file=sys.stderr, flush=True)
+    else:
+        print("twin: live: streaming to a new Rerun viewer", file=sys.stderr, flush=True)
+    return stream
+
+
+class LiveUnavailable(Exception):
+    """The live view could not be set up (its server did not start): exit 1 before the run."""
 
 
 def _observed_lines(observed: dict) -> list[str]:
     lines = []
+    lv = observed.get("live")
+    if lv and "error" not in lv:
+        lines.append(f"live ({lv['sink']}{' ' + lv['url'] if lv['url'] else ''}): {lv['rows_sent']} of "
+                     f"{lv['rows_kept']} steps sent at {lv['rate_hz']:g} Hz, {lv['rows_dropped']} dropped"
+                     + (f"; {lv['problem']}" if lv["problem"] else ""))
     rt = observed.get("realtime")
     if rt and "error" not in rt:
         ratio = f"{rt['wall_over_sim']:.4f}" if rt["wall_over_sim"] is not None else "—"
@@ -664,6 +738,18 @@ def build_parser() -> argparse.ArgumentParser:
         r.add_argument("--json", action="store_true", help="print one JSON object with the results")
         r.add_argument("--progress", action="store_true", help="show the progress bar even when not on a terminal")
         r.add_argument("--no-log", action="store_true", help="do not write the MCAP log (for quick experiments)")
+        r.add_argument("--live", action="store_true",
+                       help="stream the replay recording to Rerun while the run goes on: a new viewer when a display "
+                            "exists, else a gRPC server on 127.0.0.1:9876 (its URL is printed)")
+        r.add_argument("--connect", default=None, metavar="URL", type=_rerun_url,
+                       help="with --live: stream to a running viewer or server (rerun+http://HOST:PORT/proxy)")
+        r.add_argument("--serve", nargs="?", const="", default=None, metavar="ADDR", type=_serve_address,
+                       help="with --live: serve the stream over gRPC on ADDR (PORT, HOST or HOST:PORT; default "
+                            "127.0.0.1:9876) for viewers that connect later")
+        r.add_argument("--serve-linger", type=float, default=1.0, metavar="S",
+                       help="with --serve: keep serving S seconds after the run, for viewers still receiving (1)")
+        r.add_argument("--live-rate", type=_positive_hz, default=100.0, metavar="HZ",
+                       help="per-step series of the live stream at HZ (default 100, as twin replay)")
         r.add_argument("--realtime", nargs="?", const=1.0, default=None, type=_realtime_factor, metavar="FACTOR",
                        help="pace the steps to wall clock: 1.0 real time (the default FACTOR), 0.5 half speed; "
                             "lateness in status.json")

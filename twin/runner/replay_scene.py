@@ -106,6 +106,7 @@ class Scene:
                              columns=rr.Arrows3D.columns(origins=base, vectors=vec))
 
     full_rate_instances = ("table",)
+    full_rate_fields = {"table": ("payload_kg",)}     # what ``full_rate`` reads (a live stream watches these)
 
     def full_rate(self, rec, instance, t_ns, cols) -> None:
         """Every step of the table: the payload box follows ``payload_kg`` to the step."""

@@ -1,0 +1,66 @@
+"""The live view of a run (``twin run|campaign --live``): ``twin.log.live.LiveStream`` with the table's replay
+scene, entity roots, /tf and blueprint, so that the live recording is the one ``twin replay`` makes of the log
+(the blueprint's plots follow the run instead of spanning a known end)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..log.live import LiveStream, Sink, parse_serve_address, start_server
+from .logsetup import table_quaternions
+from .replay_scene import DEFAULT_RATE_HZ, ENTITY_ROOT, Scene, blueprint, has_display
+
+
+def _logger_of(master):
+    """The run's MCAP logger among the master's observers (None with --no-log)."""
+    from ..log.mcap_log import McapLogger
+
+    return next((o for o in master.observers if isinstance(o, McapLogger)), None)
+
+
+def choose_sink(connect: str | None, serve: str | None, serve_given: bool) -> Sink:
+    """``--connect URL``; ``--serve [ADDR]``; else a spawned viewer when a display exists, else a server on
+    127.0.0.1:9876. ValueError for a bad address."""
+    if connect:
+        if not connect.startswith(("rerun://", "rerun+http://", "rerun+https://")):
+            raise ValueError(f"--connect: {connect!r} is not a Rerun gRPC URL (rerun+http://HOST:PORT/proxy)")
+        return Sink("connect", connect)
+    if serve_given or not has_display():
+        host, port = parse_serve_address(serve)
+        shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
+        return Sink("serve", f"rerun+http://{shown}:{port}/proxy", host, port)
+    return Sink("spawn")
+
+
+def live_stream(sink: Sink, warn=None, rate_hz: float = DEFAULT_RATE_HZ, linger_s: float = 1.0) -> LiveStream:
+    """The observer for a run; for a "serve" sink its gRPC server is started now (RuntimeError if it cannot)."""
+    server = start_server(sink.host, sink.port) if sink.kind == "serve" else None
+    logger_path = []
+
+    def metadata(master):
+        logger = _logger_of(master)
+        if logger is None:
+            return {}
+        logger_path.append(logger.path)
+        return {"run": {**logger.run_meta, "step_size_s": repr(master.step_s)}, "parameters": logger.parameters,
+                "artifacts": dict(getattr(logger, "artifact_hashes", {}))}
+
+    def final_metadata():
+        if not logger_path or not Path(logger_path[0]).is_file():
+            return None
+        from mcap.reader import make_reader
+
+        with open(logger_path[0], "rb") as fh:
+            return {m.name: dict(m.metadata) for m in make_reader(fh).iter_metadata()}
+
+    cache = {}
+
+    def table_tf(rows, master):
+        idx = cache.get(id(master))
+        if idx is None:
+            idx = cache[id(master)] = (master.index("table", "pitch_rad"), master.index("table", "roll_rad"))
+        return (0.0, 0.0, 0.0), table_quaternions(rows[:, idx[0]], rows[:, idx[1]])
+
+    return LiveStream(sink, ENTITY_ROOT, scene=Scene(), blueprint=blueprint(None),
+                      transforms=[("world", "table", table_tf)], metadata=metadata, final_metadata=final_metadata,
+                      rate_hz=rate_hz, warn=warn, server=server,
+                      linger_s=linger_s)
