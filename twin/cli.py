@@ -629,7 +629,10 @@ def cmd_shadow(args) -> int:
     args.delta_r4 = args.delta_r5 = None
     model = _table_model(args)
     try:
-        rec = read_record(Path(args.record))
+        if args.follow:
+            rec = _follow(args, model, settings)
+        else:
+            rec = read_record(Path(args.record))
     except DataError as exc:
         raise BadInput(str(exc)) from None
     from .runner.twin_system import ensure_fmus
@@ -643,6 +646,29 @@ def cmd_shadow(args) -> int:
         if out is not None:
             print(f"wrote {', '.join(result['files'])} to {out}")
     return EXIT_OK
+
+
+def _follow(args, model, settings):
+    """``twin shadow --follow``: read the record while it grows, print drift events as they are detected (on
+    stderr with --json); the record as read goes on to the offline analysis."""
+    from .runner.follow import follow_record
+
+    if not 0 < args.idle_s <= 86400 or not 0.001 <= args.poll_s <= 60:
+        raise BadInput(f"--idle-s must be within (0, 86400] s and --poll-s within [0.001, 60] s, got "
+                       f"{args.idle_s}, {args.poll_s}")
+    path = Path(args.record)
+    if not path.is_file():
+        raise BadInput(f"{path}: no such file")
+    out = sys.stderr if args.json else sys.stdout
+    rec, st = follow_record(path, model, settings, bool(args.identified), args.idle_s, args.poll_s,
+                            say=lambda line: print(line, file=out, flush=True))
+    why = {"idle": f"no growth for {args.idle_s:g} s", "footer": "the MCAP record was finished",
+           "interrupted": "interrupted (Ctrl-C)"}[st.ended]
+    if st.note:
+        print(f"twin: warning: {st.note}", file=sys.stderr)
+    print(f"twin: followed {path}: {rec.n} samples, {len(st.live_events)} drift event(s) printed live; ended: {why}",
+          file=sys.stderr, flush=True)
+    return rec
 
 
 def _add_twin_beside_table_parsers(sub) -> None:
@@ -684,6 +710,12 @@ def _add_twin_beside_table_parsers(sub) -> None:
     s.add_argument("--settle-tol-mm", type=float, default=0.02, help="stroke band of a settled pose [mm] (0.02)")
     s.add_argument("--dwell-s", type=float, default=0.2, help="minimum duration of a settled pose [s] (0.2)")
     s.add_argument("--block-s", type=float, default=5.0, help="residual statistics per block of this length [s]")
+    s.add_argument("--follow", action="store_true",
+                   help="RECORD is still being written: process samples as they arrive, print drift events when "
+                        "detected, end when it stops growing for --idle-s (or on Ctrl-C)")
+    s.add_argument("--idle-s", type=float, default=5.0, metavar="S", help="with --follow: end after S s without "
+                                                                          "growth (default 5)")
+    s.add_argument("--poll-s", type=float, default=0.1, metavar="S", help="with --follow: poll every S s (0.1)")
     s.add_argument("--export-record", nargs=2, metavar=("LOG.mcap", "OUT"),
                    help="export a twin run's log as a record (OUT .csv or .mcap) and exit")
     s.add_argument("--rate", type=float, default=None, metavar="HZ", help="with --export-record: decimate to HZ")

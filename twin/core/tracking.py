@@ -100,6 +100,65 @@ def settled_segments(time_s, lengths_mm, payload_kg, tol_mm: float, dwell_s: flo
     return out
 
 
+class SettledSegmenter:
+    """``settled_segments`` one sample at a time (a record that is still being written): ``feed`` returns the
+    settled runs that the new sample closes, ``finish`` the one the record's end closes. The same rule and
+    operations as ``settled_segments`` with the sample interval ``step_s`` given (there: the record's mean
+    interval); keeps only the samples of the current run."""
+
+    def __init__(self, step_s: float, tol_mm: float, dwell_s: float):
+        self.step_s, self.tol_mm, self.dwell_s = float(step_s), float(tol_mm), float(dwell_s)
+        self.n = 0                   # samples fed
+        self.start = 0
+        self.floor = 0               # first sample after the last settled run
+        self._base = 0               # global index of the first kept sample
+        self._t, self._s, self._m = [], [], []
+        self.lo = self.hi = None
+
+    def _at(self, k):
+        i = k - self._base
+        return self._t[i], self._s[i], self._m[i]
+
+    def feed(self, t: float, lengths_mm, payload_kg: float) -> list[tuple[int, int]]:
+        s = np.asarray(lengths_mm, dtype=float)
+        k = self.n
+        self.n += 1
+        self._t.append(float(t))
+        self._s.append(s)
+        self._m.append(float(payload_kg))
+        if k == 0:
+            self.lo, self.hi = s.copy(), s.copy()
+            return []
+        new_lo, new_hi = np.minimum(self.lo, s), np.maximum(self.hi, s)
+        if np.all(new_hi - new_lo <= self.tol_mm) and payload_kg == self._at(self.start)[2]:
+            self.lo, self.hi = new_lo, new_hi
+            return []
+        out = self._close(k - 1)
+        # the next run starts as early as the band allows (walking back from k, not into a settled run)
+        j = k
+        lo, hi = s.copy(), s.copy()
+        while j - 1 >= max(self.floor, self.start) and self._at(j - 1)[2] == payload_kg:
+            cand_lo, cand_hi = np.minimum(lo, self._at(j - 1)[1]), np.maximum(hi, self._at(j - 1)[1])
+            if not np.all(cand_hi - cand_lo <= self.tol_mm):
+                break
+            lo, hi, j = cand_lo, cand_hi, j - 1
+        self.start, self.lo, self.hi = j, lo, hi
+        drop = self.start - self._base
+        if drop > 0:
+            del self._t[:drop], self._s[:drop], self._m[:drop]
+            self._base = self.start
+        return out
+
+    def _close(self, last: int) -> list[tuple[int, int]]:
+        if self._at(last)[0] - self._at(self.start)[0] + self.step_s >= self.dwell_s - 1e-9:
+            self.floor = last + 1
+            return [(self.start, last)]
+        return []
+
+    def finish(self) -> list[tuple[int, int]]:
+        return self._close(self.n - 1) if self.n else []
+
+
 def poses_from_record(time_s, lengths_mm, payload_kg, pitch_measured_rad, roll_measured_rad, pitch_predicted_rad,
                       roll_predicted_rad, tol_mm: float, dwell_s: float) -> list[Pose]:
     out = []

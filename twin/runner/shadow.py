@@ -348,50 +348,12 @@ def analyse(rec: Record, model: TableModel, pitch_pred_rad: np.ndarray, roll_pre
     poses = poses_from_record(t, rec.lengths_mm, rec.payload_kg, np.radians(rec.pitch_measured_deg),
                               np.radians(rec.roll_measured_deg), pitch_pred_rad, roll_pred_rad,
                               settings.settle_tol_mm, settings.dwell_s)
-    mean_delta = None if model.mean_delta4_mm is None else model.mean_deltas_mm()
-    plant = model.plant_params()
-    compliance = max(model.compliance_mm_per_kg, 0.0) if model.compliance_mm_per_kg is not None else \
-        G_M_PER_S2 / (2.0 * plant.pulleys_per_side * plant.contact_stiffness_N_per_mm)
-    fit_model = {"mean_delta_mm": "tied to delta_r/2" if mean_delta is None else list(mean_delta),
-                 "compliance_mm_per_kg": compliance}
-    estimates, trackers, skipped = [], None, []
-    ref = {"delta_r4_mm": model.delta_r4_mm, "delta_r5_mm": model.delta_r5_mm}
-    n_win = settings.window
-
-    def fit_poses(ps):
-        return fit_side_differences(pose_rows(ps), mean_delta, compliance, model.L4_mm, model.L5_mm,
-                                    (model.delta_r4_mm, model.delta_r5_mm))
-
-    new_values = NewValues(poses, fit_poses, n_win)
-    for i in range(n_win - 1, len(poses)):
-        window = poses[i - n_win + 1:i + 1]
-        try:
-            est = fit_poses(window)
-        except (ValueError, np.linalg.LinAlgError) as exc:     # a window the model cannot fit: no estimate
-            skipped.append({"pose": i + 1, "reason": str(exc)})
-            continue
-        e = {"time_s": window[-1].t_end_s, "pose": i + 1, "first_pose": i - n_win + 2, "n_poses": n_win,
-             "delta_r4_mm": float(est.delta_r_mm[0]), "delta_r4_se_mm": float(est.std_err_mm[0]),
-             "delta_r5_mm": float(est.delta_r_mm[1]), "delta_r5_se_mm": float(est.std_err_mm[1]),
-             "sigma_mm": est.sigma_mm, "condition_number": est.condition_number}
-        if trackers is None:
-            if reference_given:
-                intervals = {p: tuple(model.ci95_mm[j]) for j, p in enumerate(ref)}
-            else:   # no identification given: the table as first recorded (the first window) is the reference
-                tq = t95(est.n_rows - 2)
-                ref = {p: e[p] for p in ref}
-                intervals = {p: (e[p] - tq * e[p.replace("_mm", "_se_mm")], e[p] + tq * e[p.replace("_mm", "_se_mm")])
-                             for p in ref}
-            trackers = [DriftTracker(p, ref[p], intervals[p], settings.drift_mm) for p in ref]
-        estimates.append(e)
-        for tr in trackers:
-            ev = tr.update(e["time_s"], e[tr.parameter], e["pose"])
-            if ev is not None:
-                new_values.detected(ev, i)
-            elif not tr.drifted:
-                new_values.rearmed(tr.parameter)
-        new_values.update(i)
-    events = sorted((ev for tr in (trackers or []) for ev in tr.events), key=lambda ev: (ev["time_s"], ev["parameter"]))
+    tracker = PoseTracker(model, settings, reference_given)
+    for p in poses:
+        tracker.add(p)
+    estimates, skipped, trackers, ref = tracker.estimates, tracker.skipped, tracker.trackers, tracker.ref
+    fit_model = tracker.fit_model
+    events = tracker.events()
     return {
         "samples": rec.n,
         "sample_rate_hz": 1.0 / rec.step_s,
@@ -415,6 +377,71 @@ def analyse(rec: Record, model: TableModel, pitch_pred_rad: np.ndarray, roll_pre
         "skipped_windows": skipped,
         "drift_events": events,
     }
+
+
+class PoseTracker:
+    """Settled poses in, window estimates and drift events out, one pose at a time (``add``): what ``analyse``
+    does over a finished record and ``twin shadow --follow`` over a growing one."""
+
+    def __init__(self, model: TableModel, settings: ShadowSettings, reference_given: bool):
+        self.model, self.settings, self.reference_given = model, settings, reference_given
+        self.mean_delta = None if model.mean_delta4_mm is None else model.mean_deltas_mm()
+        plant = model.plant_params()
+        self.compliance = max(model.compliance_mm_per_kg, 0.0) if model.compliance_mm_per_kg is not None else \
+            G_M_PER_S2 / (2.0 * plant.pulleys_per_side * plant.contact_stiffness_N_per_mm)
+        self.fit_model = {"mean_delta_mm": "tied to delta_r/2" if self.mean_delta is None else list(self.mean_delta),
+                          "compliance_mm_per_kg": self.compliance}
+        self.poses, self.estimates, self.skipped, self.trackers = [], [], [], None
+        self.ref = {"delta_r4_mm": model.delta_r4_mm, "delta_r5_mm": model.delta_r5_mm}
+        self.new_values = NewValues(self.poses, self.fit_poses, settings.window)
+
+    def fit_poses(self, ps):
+        m = self.model
+        return fit_side_differences(pose_rows(ps), self.mean_delta, self.compliance, m.L4_mm, m.L5_mm,
+                                    (m.delta_r4_mm, m.delta_r5_mm))
+
+    def add(self, pose) -> list[dict]:
+        """Take the next settled pose; returns the drift events it detects (their dicts are updated in place
+        with the new value as later poses arrive)."""
+        self.poses.append(pose)
+        i, n_win = len(self.poses) - 1, self.settings.window
+        if i < n_win - 1:
+            return []
+        window = self.poses[i - n_win + 1:i + 1]
+        try:
+            est = self.fit_poses(window)
+        except (ValueError, np.linalg.LinAlgError) as exc:     # a window the model cannot fit: no estimate
+            self.skipped.append({"pose": i + 1, "reason": str(exc)})
+            return []
+        e = {"time_s": window[-1].t_end_s, "pose": i + 1, "first_pose": i - n_win + 2, "n_poses": n_win,
+             "delta_r4_mm": float(est.delta_r_mm[0]), "delta_r4_se_mm": float(est.std_err_mm[0]),
+             "delta_r5_mm": float(est.delta_r_mm[1]), "delta_r5_se_mm": float(est.std_err_mm[1]),
+             "sigma_mm": est.sigma_mm, "condition_number": est.condition_number}
+        ref = self.ref
+        if self.trackers is None:
+            if self.reference_given:
+                intervals = {p: tuple(self.model.ci95_mm[j]) for j, p in enumerate(ref)}
+            else:   # no identification given: the table as first recorded (the first window) is the reference
+                tq = t95(est.n_rows - 2)
+                ref = self.ref = {p: e[p] for p in ref}
+                intervals = {p: (e[p] - tq * e[p.replace("_mm", "_se_mm")], e[p] + tq * e[p.replace("_mm", "_se_mm")])
+                             for p in ref}
+            self.trackers = [DriftTracker(p, ref[p], intervals[p], self.settings.drift_mm) for p in ref]
+        self.estimates.append(e)
+        found = []
+        for tr in self.trackers:
+            ev = tr.update(e["time_s"], e[tr.parameter], e["pose"])
+            if ev is not None:
+                self.new_values.detected(ev, i)
+                found.append(ev)
+            elif not tr.drifted:
+                self.new_values.rearmed(tr.parameter)
+        self.new_values.update(i)
+        return found
+
+    def events(self) -> list[dict]:
+        return sorted((ev for tr in (self.trackers or []) for ev in tr.events),
+                      key=lambda ev: (ev["time_s"], ev["parameter"]))
 
 
 class NewValues:

@@ -1,0 +1,322 @@
+"""`twin shadow --follow RECORD`: the twin beside a record that another process is still writing.
+
+The record (CSV or MCAP, the formats of ``twin.runner.shadow``) is polled every ``poll_s``; each poll reads at
+most ``MAX_READ_BYTES`` of what was appended. CSV: complete lines only (a partial last line is kept until its
+newline arrives). MCAP: complete records only (a chunk still being written is waited for); schemas, channels and
+/record messages are taken from chunks and from top-level records alike, and a Footer ends the record. Every new
+sample is checked (as ``check_record`` checks a whole record: finite, time increasing at the record's constant
+interval, strokes inside the mechanism, payload ≥ 0) and fed to the settled-pose detector
+(``twin.core.tracking.SettledSegmenter``); every settled pose goes to the same ``PoseTracker`` the offline
+analysis uses, so a drift event is printed as soon as the pose that trips it has ended (the sample after it,
+and at most one poll later), with its new value.
+
+The follow ends when the record has not grown for ``idle_s``, at an MCAP Footer, or on Ctrl-C; the results are
+then those of an offline ``twin shadow`` of the record as read (``run_shadow``: prediction by the SwingTable
+FMU, residuals, estimates, events, files). Outcomes of a record that misbehaves: a last CSV line without its
+newline that does not parse is reported and left out; a record that shrinks or whose beginning changes
+(truncated, rewritten) ends the follow with exit 2 and the message, nothing written.
+
+Memory: the samples read (as an offline shadow holds its record), the current settled run, one read buffer of at
+most ``MAX_READ_BYTES`` plus one partial line or record.
+"""
+from __future__ import annotations
+
+import csv
+import io
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..core.tracking import Pose, SettledSegmenter
+from .data import DataError
+from .shadow import (LENGTHS, RECORD_COLUMNS, RECORD_TOPIC, PoseTracker, Record, ShadowSettings, _from_table,
+                     check_record)
+
+MAX_READ_BYTES = 4 * 1024 * 1024
+#: the longest CSV line or MCAP record waited for [bytes]; beyond it the record is refused
+MAX_PENDING_BYTES = 64 * 1024 * 1024
+PREFIX_BYTES = 256
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+class Rewritten(DataError):
+    """The followed record shrank or its beginning changed."""
+
+
+class _Tail:
+    """Bytes appended to a file since the last poll; detects a truncation or a rewrite of its beginning."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.offset = 0
+        self.prefix = b""
+
+    def read(self) -> bytes:
+        try:
+            size = os.stat(self.path).st_size
+        except FileNotFoundError:
+            raise Rewritten(f"{self.path}: the record was removed while followed") from None
+        if size < self.offset:
+            raise Rewritten(f"{self.path}: the record was truncated while followed ({self.offset} bytes read, "
+                            f"{size} now): its writer started it again? Follow it again")
+        with open(self.path, "rb") as fh:
+            if self.prefix:
+                if fh.read(len(self.prefix)) != self.prefix:
+                    raise Rewritten(f"{self.path}: the record was rewritten while followed (its first "
+                                    f"{len(self.prefix)} bytes changed): follow it again")
+            if size == self.offset:
+                return b""
+            fh.seek(self.offset)
+            data = fh.read(min(size - self.offset, MAX_READ_BYTES))
+        if len(self.prefix) < PREFIX_BYTES:
+            self.prefix = (self.prefix + data)[:PREFIX_BYTES]
+        self.offset += len(data)
+        return data
+
+
+class CsvFollower:
+    """Complete rows of a growing CSV record: ``poll()`` → list of (where, row of RECORD_COLUMNS floats)."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.tail = _Tail(path)
+        self.pending = b""
+        self.lineno = 0
+        self.idx = None
+        self.width = None
+        self.ended = False
+
+    def poll(self) -> list:
+        data = self.tail.read()
+        if not data:
+            return []
+        buf = self.pending + data
+        lines = buf.split(b"\n")
+        self.pending = lines.pop()
+        if len(self.pending) > MAX_PENDING_BYTES:
+            raise DataError(f"{self.path}:{self.lineno + 1}: a line longer than {MAX_PENDING_BYTES} bytes")
+        return [r for r in (self._line(raw) for raw in lines) if r is not None]
+
+    def _line(self, raw: bytes):
+        self.lineno += 1
+        where = f"{self.path}:{self.lineno}"
+        try:
+            text = raw.decode("utf-8-sig" if self.lineno == 1 else "utf-8").rstrip("\r")
+        except UnicodeDecodeError as exc:
+            raise DataError(f"{where}: not UTF-8 text ({exc.reason})") from None
+        if "\x00" in text:
+            raise DataError(f"{where}: not a CSV text line (contains NUL bytes)")
+        if not text.strip():
+            return None
+        cells = next(csv.reader([text]))
+        if self.idx is None:
+            header = [h.strip() for h in cells]
+            missing = [c for c in RECORD_COLUMNS if c not in header]
+            if missing:
+                raise DataError(f"{where}: missing column(s) {', '.join(missing)} (header: {', '.join(header)})")
+            self.idx = [header.index(c) for c in RECORD_COLUMNS]
+            self.width = len(header)
+            return None
+        if len(cells) != self.width:
+            raise DataError(f"{where}: {len(cells)} cells, the header has {self.width}")
+        row = []
+        for c, j in zip(RECORD_COLUMNS, self.idx):
+            cell = cells[j].strip()
+            try:
+                row.append(float(cell))
+            except ValueError:
+                raise DataError(f"{where}: {c}: {cell!r} is not a number") from None
+        return where, row
+
+    def finish(self) -> tuple[list, str | None]:
+        """At the end: the last line if it has no newline but is a complete row (an offline reader takes it),
+        else a note saying it was left out."""
+        if not self.pending.strip():
+            return [], None
+        raw, self.pending = self.pending, b""
+        try:
+            got = self._line(raw)
+        except DataError as exc:
+            return [], (f"{self.path}:{self.lineno}: the last line is incomplete (the writer stopped mid-line: "
+                        f"{str(exc).split(': ', 1)[-1]}); left out")
+        return ([got] if got else []), None
+
+
+class McapFollower:
+    """/record samples of a growing MCAP record, complete records only."""
+
+    def __init__(self, path: Path):
+        from mcap_protobuf.decoder import DecoderFactory
+
+        self.path = path
+        self.tail = _Tail(path)
+        self.pending = b""
+        self.magic = False
+        self.schemas, self.channels, self.decoders = {}, {}, {}
+        self.factory = DecoderFactory()
+        self.count = 0
+        self.ended = False
+
+    def poll(self) -> list:
+        data = self.tail.read()
+        if not data:
+            return []
+        buf = self.pending + data
+        pos = 0
+        if not self.magic:
+            if len(buf) < len(MCAP_MAGIC):
+                self.pending = buf
+                return []
+            if buf[:len(MCAP_MAGIC)] != MCAP_MAGIC:
+                raise DataError(f"{self.path}: not an MCAP file (bad magic)")
+            self.magic, pos = True, len(MCAP_MAGIC)
+        end = pos
+        while end + 9 <= len(buf) and not self.ended:      # opcode (1) + length (8) + content
+            length = int.from_bytes(buf[end + 1:end + 9], "little")
+            if length > MAX_PENDING_BYTES:
+                raise DataError(f"{self.path}: a record of {length} bytes at byte {self.tail.offset - len(buf) + end} "
+                                f"(at most {MAX_PENDING_BYTES})")
+            if end + 9 + length > len(buf):
+                break
+            if buf[end] == 0x02:       # Footer: the writer finished
+                self.ended = True
+            end += 9 + length
+        self.pending = buf[end:]
+        return self._records(buf[pos:end]) if end > pos else []
+
+    def _records(self, data: bytes) -> list:
+        from mcap.exceptions import McapError
+        from mcap.records import Channel, Message, Schema
+        from mcap.stream_reader import StreamReader
+
+        out = []
+        try:
+            for r in StreamReader(io.BytesIO(data), skip_magic=True).records:
+                if isinstance(r, Schema):
+                    self.schemas[r.id] = r
+                elif isinstance(r, Channel):
+                    self.channels[r.id] = r
+                elif isinstance(r, Message):
+                    ch = self.channels.get(r.channel_id)
+                    if ch is None or ch.topic != RECORD_TOPIC:
+                        continue
+                    dec = self.decoders.get(ch.id)
+                    if dec is None:
+                        dec = self.decoders[ch.id] = self.factory.decoder_for(ch.message_encoding,
+                                                                              self.schemas.get(ch.schema_id))
+                        if dec is None:
+                            raise DataError(f"{self.path}: {RECORD_TOPIC}: cannot decode {ch.message_encoding!r}")
+                    m = dec(r.data)
+                    self.count += 1
+                    try:
+                        row = [float(getattr(m, c)) for c in RECORD_COLUMNS]
+                    except AttributeError as exc:
+                        raise DataError(f"{self.path}: {RECORD_TOPIC}: message lacks field {exc.name}") from None
+                    out.append((f"{self.path}: {RECORD_TOPIC} message {self.count}", row))
+        except McapError as exc:
+            raise DataError(f"{self.path}: damaged MCAP record: {exc}") from None
+        except EOFError:
+            pass
+        return out
+
+    def finish(self) -> tuple[list, str | None]:
+        if self.pending and not self.ended:
+            return [], (f"{self.path}: the last {len(self.pending)} bytes are an unfinished MCAP record (the "
+                        f"writer stopped mid-record); left out")
+        return [], None
+
+
+@dataclass
+class FollowState:
+    rows: list = field(default_factory=list)
+    where: list = field(default_factory=list)
+    live_events: list = field(default_factory=list)     # (event, samples read when it was printed)
+    ended: str = "idle"
+    note: str | None = None
+
+
+def follow_record(path: Path, model, settings: ShadowSettings, reference_given: bool, idle_s: float, poll_s: float,
+                  say=print, clock=time.monotonic) -> tuple[Record, FollowState]:
+    """Follow ``path`` until it stops growing for ``idle_s`` (or a Footer, or Ctrl-C); print each drift event
+    through ``say`` when it is detected. Returns the record as read and what happened."""
+    from .shadow import drift_line
+
+    follower = McapFollower(path) if path.suffix.lower() == ".mcap" else CsvFollower(path)
+    st = FollowState()
+    tracker = PoseTracker(model, settings, reference_given)
+    seg = None
+    grown = clock()
+
+    def take(new):
+        nonlocal seg
+        for where, row in new:
+            prev = (st.rows[-1:], st.where[-1:])
+            check_record(_from_table(np.array(prev[0] + [row]), prev[1] + [where], str(path))) if st.rows else \
+                _check_first(row, where, path)
+            st.rows.append(row)
+            st.where.append(where)
+            if len(st.rows) >= 3:     # the record's interval is its first one: every later one must match it
+                step, dt = st.rows[1][0] - st.rows[0][0], st.rows[-1][0] - st.rows[-2][0]
+                if abs(dt - step) > 1e-3 * step + 1e-9:
+                    raise DataError(f"{where}: time_s: interval {dt:.6g} s differs from the record's {step:.6g} s; "
+                                    f"the record must have a constant sample rate")
+            if seg is None and len(st.rows) >= 2:
+                seg = SettledSegmenter(st.rows[1][0] - st.rows[0][0], settings.settle_tol_mm, settings.dwell_s)
+                for r in st.rows[:-1]:
+                    closed(seg.feed(r[0], r[1:5], r[5]))
+            if seg is not None:
+                closed(seg.feed(row[0], row[1:5], row[5]))
+
+    def closed(segments):
+        for a, b in segments:
+            pose = _pose(st.rows, a, b)
+            for ev in tracker.add(pose):
+                st.live_events.append((ev, len(st.rows)))
+                say(f"{drift_line(ev)} [live: {len(st.rows)} samples read]")
+
+    try:
+        while True:
+            new = follower.poll()
+            if new:
+                take(new)
+                grown = clock()
+            elif follower.ended:
+                st.ended = "footer"
+                break
+            elif clock() - grown >= idle_s:
+                st.ended = "idle"
+                break
+            else:
+                time.sleep(poll_s)
+    except KeyboardInterrupt:
+        st.ended = "interrupted"
+    last, st.note = follower.finish()
+    if last:
+        take(last)
+    if len(st.rows) < 2:
+        raise DataError(f"{path}: {len(st.rows)} samples read before the record stopped growing; a record needs "
+                        f"at least 2")
+    rec = _from_table(np.array(st.rows, dtype=float), st.where, str(path))
+    check_record(rec)
+    return rec, st
+
+
+def _check_first(row, where, path) -> None:
+    for c, v in zip(RECORD_COLUMNS, row):
+        if not math.isfinite(v):
+            raise DataError(f"{where}: {c}: {v!r} is not a finite number")
+
+
+def _pose(rows: list, a: int, b: int) -> Pose:
+    """A settled pose's means over samples a…b (predicted angles unknown while following: NaN)."""
+    seg = np.array(rows[a:b + 1], dtype=float)
+    return Pose(a, b, float(seg[0, 0]), float(seg[-1, 0]), tuple(float(v) for v in seg[:, 1:5].mean(axis=0)),
+                float(seg[:, 5].mean()), float(np.radians(seg[:, 6]).mean()), float(np.radians(seg[:, 7]).mean()),
+                math.nan, math.nan)
+
+
+__all__ = ["CsvFollower", "McapFollower", "follow_record", "Rewritten", "LENGTHS"]
