@@ -232,3 +232,191 @@ def test_live_bad_options_are_refused(short_scenario, tmp_path):
     assert parse_serve_address(None) == ("127.0.0.1", 9876) and parse_serve_address("9000") == ("127.0.0.1", 9000)
     assert parse_serve_address("0.0.0.0:9001") == ("0.0.0.0", 9001)
     assert parse_serve_address("localhost") == ("localhost", 9876)
+
+
+# -- drift events and twin shadow --follow ----------------------------------------------------------------------
+TRUTH_DR4_AFTER = -0.20        # δ42 −0.25 → −0.20 mm: Δr4 +0.05 mm
+SAMPLE_HZ = 100.0
+#: a drift event is printed by the sample after the pose that trips it ends, and at most one poll (0.1 s at
+#: 100 Hz: 10 samples) later; the bound adds the writer's and the follower's scheduling on a loaded machine
+STATED_LIVE_SAMPLES = 25
+
+WRITE_CSV = r"""
+import sys, time
+src, dst, rate, stop_at = sys.argv[1], sys.argv[2], float(sys.argv[3]), int(sys.argv[4])
+lines = open(src).read().splitlines(keepends=True)
+t0 = time.monotonic()
+with open(dst, "w") as fh:
+    fh.write(lines[0]); fh.flush()
+    for i, line in enumerate(lines[1:]):
+        if i == stop_at:                       # a pause, then the record truncated and written again
+            time.sleep(4.0)
+            fh.seek(0); fh.truncate(); fh.write(lines[0]); fh.flush()
+            t0 = time.monotonic() - i / rate
+        while time.monotonic() < t0 + i / rate:
+            time.sleep(0.0005)
+        h = len(line) // 2
+        fh.write(line[:h]); fh.flush()         # half a line: the follower waits for the rest
+        fh.write(line[h:]); fh.flush()
+print(time.monotonic(), flush=True)
+"""
+
+WRITE_MCAP = r"""
+import sys, time
+import numpy as np
+from mcap.writer import CompressionType, Writer
+from twin.log.proto import RecordEncoder, file_descriptor, file_descriptor_set
+from twin.runner.shadow import RECORD_COLUMNS, read_record
+src, dst, rate = sys.argv[1], sys.argv[2], float(sys.argv[3])
+table = read_record(src).table()
+enc = RecordEncoder(len(RECORD_COLUMNS))
+t0 = time.monotonic()
+with open(dst, "wb") as fh:
+    w = Writer(fh, chunk_size=2048, compression=CompressionType.ZSTD)
+    w.start(profile="", library="test")
+    sid = w.register_schema("hltst.TableRecord", "protobuf",
+                            file_descriptor_set(file_descriptor("TableRecord", list(RECORD_COLUMNS), package="hltst")))
+    cid = w.register_channel("/record", "protobuf", sid)
+    for i, row in enumerate(table):
+        while time.monotonic() < t0 + i / rate:
+            time.sleep(0.0005)
+        t_ns = int(round(row[0] * 1e9))
+        w.add_message(cid, log_time=t_ns, data=enc.encode(row), publish_time=t_ns, sequence=i)
+        fh.flush()
+    w.finish()
+print(time.monotonic(), flush=True)
+"""
+
+
+@pytest.fixture(scope="module")
+def drift_record(tmp_path_factory):
+    """Two identification runs of the twin (2.5° steps, 17 settled poses each) exported at 100 Hz, the second
+    with Δr4 0.05 mm larger and another noise seed, concatenated in time; the first run's identification."""
+    from twin.runner.run import execute
+    from twin.runner.scenario import load_scenario
+    from twin.runner.shadow import record_from_log, write_record
+
+    d = tmp_path_factory.mktemp("drift")
+    tables = []
+    for name, extra in (("a", []), ("b", ["plant.delta_pitch_side2_mm=-0.20", "plant.seed=1"])):
+        sc = load_scenario(ROOT / "scenarios" / "identification.toml", ["experiment.step_deg=2.5", *extra])
+        res = execute(sc, d / name, progress=False)
+        assert res.status == "ok", res.error
+        log = res.run_dir / f"{res.run_id}.mcap"
+        if name == "a":
+            run_twin("identify", log, "--out", d / "ident", check_code=0)
+        rec = record_from_log(log, SAMPLE_HZ)
+        tables.append(rec)
+    a, b = tables
+    b.time_s = b.time_s + a.time_s[-1] + 1.0 / SAMPLE_HZ
+    from twin.runner.shadow import Record
+
+    ab = Record(np.concatenate([a.time_s, b.time_s]), np.vstack([a.lengths_mm, b.lengths_mm]),
+                np.concatenate([a.payload_kg, b.payload_kg]),
+                np.concatenate([a.pitch_measured_deg, b.pitch_measured_deg]),
+                np.concatenate([a.roll_measured_deg, b.roll_measured_deg]), source="ab")
+    write_record(d / "ab.csv", ab)
+    return {"csv": d / "ab.csv", "ident": d / "ident" / "identification.json", "n_a": a.n, "dir": d}
+
+
+def _offline(record, ident, *extra):
+    return json.loads(run_twin("shadow", record, "--identified", ident, "--json", "--no-log", *extra,
+                               check_code=0).stdout)
+
+
+def test_a_drift_event_states_the_new_value_within_3_standard_errors(drift_record):
+    r = _offline(drift_record["csv"], drift_record["ident"])
+    t_change = drift_record["n_a"] / SAMPLE_HZ
+    first_new = next(p["pose"] for p in r["pose_list"] if p["t_start_s"] >= t_change - 1e-9)
+    (ev,) = r["drift_events"]
+    assert ev["parameter"] == "delta_r4_mm" and ev["change_pose"] == first_new       # located, not assumed
+    assert abs(ev["change_time_s"] - t_change) < 0.5
+    # the latest new value (all poses after the change) and the one at detection, each within 3 se of the truth
+    assert abs(ev["to_mm"] - TRUTH_DR4_AFTER) < 3 * ev["to_se_mm"], ev
+    assert abs(ev["detected_to_mm"] - TRUTH_DR4_AFTER) < 3 * ev["detected_to_se_mm"], ev
+    assert ev["estimate_poses"] == [first_new, r["poses"]] and ev["to_se_mm"] < ev["detected_to_se_mm"]
+    # the window that tripped the rule straddles the change: its value is far from the truth (the old report)
+    assert abs(ev["window_to_mm"] - TRUTH_DR4_AFTER) > 10 * ev["to_se_mm"]
+    assert ev["time_s"] == next(e["time_s"] for e in r["estimates"] if e["pose"] == ev["pose"])   # first detection
+
+
+def _read_lines(stream, into):
+    for line in iter(stream.readline, ""):
+        into.append((time.monotonic(), line))
+
+
+def test_follow_a_csv_record_written_at_its_sample_rate(drift_record, tmp_path):
+    import threading
+
+    live = tmp_path / "live.csv"
+    writer = subprocess.Popen([sys.executable, "-c", WRITE_CSV, str(drift_record["csv"]), str(live), str(SAMPLE_HZ),
+                               "-1"], stdout=subprocess.PIPE, text=True)
+    while not live.exists():
+        time.sleep(0.01)
+    proc = _twin("shadow", "--follow", live, "--identified", drift_record["ident"], "--json", "--no-log",
+                 "--idle-s", "1.0")
+    err = []
+    reader = threading.Thread(target=_read_lines, args=(proc.stderr, err), daemon=True)
+    reader.start()
+    out = proc.stdout.read()
+    proc.wait(120)
+    reader.join(10)
+    writer_done = float(writer.communicate(timeout=60)[0])
+    assert proc.returncode == 0, "".join(l for _, l in err)[-3000:]
+    drift = [(t, l) for t, l in err if l.startswith("DRIFT")]
+    assert len(drift) == 1 and drift[0][0] < writer_done           # printed while the record was being written
+    offline = _offline(live, drift_record["ident"])
+    assert json.loads(out) == offline                                # the final JSON is the offline one
+    ev = offline["drift_events"][0]
+    pose = offline["pose_list"][ev["pose"] - 1]
+    last_sample = round((pose["t_end_s"] - 0.0) * SAMPLE_HZ) + 1      # samples up to the tripping pose's end
+    import re
+
+    read = int(re.search(r"\[live: (\d+) samples read\]", drift[0][1]).group(1))
+    assert 1 <= read - last_sample <= STATED_LIVE_SAMPLES, (read, last_sample)
+    assert f"{ev['parameter']} {ev['from_mm']:+.5f}" in drift[0][1]
+    assert any("ended: no growth for 1 s" in l for _, l in err)
+
+
+def test_follow_an_mcap_record_being_written(drift_record, tmp_path):
+    live = tmp_path / "live.mcap"
+    writer = subprocess.Popen([sys.executable, "-c", WRITE_MCAP, str(drift_record["csv"]), str(live),
+                               str(4 * SAMPLE_HZ)], stdout=subprocess.PIPE, text=True, cwd=ROOT,
+                              env={**os.environ, "PYTHONPATH": str(ROOT)})
+    deadline = time.monotonic() + 60
+    while not live.exists() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    p = _twin("shadow", "--follow", live, "--identified", drift_record["ident"], "--json", "--no-log",
+              "--idle-s", "20")
+    out, err = p.communicate(timeout=120)
+    writer.communicate(timeout=60)
+    assert p.returncode == 0, err[-3000:]
+    assert "ended: the MCAP record was finished" in err and err.count("DRIFT") == 1   # the footer ends it
+    assert json.loads(out) == _offline(live, drift_record["ident"])
+
+
+def test_follow_a_record_that_stops_mid_line(drift_record, tmp_path):
+    lines = drift_record["csv"].read_text().splitlines(keepends=True)
+    whole = tmp_path / "whole.csv"
+    whole.write_text("".join(lines[:301]))
+    cut = tmp_path / "cut.csv"
+    cut.write_text("".join(lines[:301]) + lines[301][:17])        # the writer stopped in the middle of a line
+    p = run_twin("shadow", "--follow", cut, "--json", "--no-log", "--idle-s", "0.3", check_code=0)
+    assert f"{cut}:302: the last line is incomplete" in p.stderr and "left out" in p.stderr
+    assert json.loads(p.stdout) == json.loads(run_twin("shadow", whole, "--json", "--no-log", check_code=0).stdout)
+    # offline, the same file is refused at that line
+    assert f"{cut}:302:" in run_twin("shadow", cut, "--no-log", check_code=2).stderr
+
+
+def test_follow_a_record_truncated_and_rewritten(drift_record, tmp_path):
+    live = tmp_path / "live.csv"
+    writer = subprocess.Popen([sys.executable, "-c", WRITE_CSV, str(drift_record["csv"]), str(live),
+                               str(4 * SAMPLE_HZ), "300"], stdout=subprocess.PIPE, text=True)
+    while not live.exists():
+        time.sleep(0.01)
+    p = _twin("shadow", "--follow", live, "--no-log", "--idle-s", "10")
+    out, err = p.communicate(timeout=120)
+    writer.kill()
+    writer.wait()
+    assert p.returncode == 2 and "Traceback" not in err, err
+    assert f"{live}: the record was truncated while followed" in err or "rewritten while followed" in err

@@ -189,7 +189,7 @@ class McapFollower:
         return self._records(buf[pos:end]) if end > pos else []
 
     def _records(self, data: bytes) -> list:
-        from mcap.exceptions import McapError
+        from mcap.exceptions import EndOfFile, McapError
         from mcap.records import Channel, Message, Schema
         from mcap.stream_reader import StreamReader
 
@@ -217,10 +217,10 @@ class McapFollower:
                     except AttributeError as exc:
                         raise DataError(f"{self.path}: {RECORD_TOPIC}: message lacks field {exc.name}") from None
                     out.append((f"{self.path}: {RECORD_TOPIC} message {self.count}", row))
-        except McapError as exc:
-            raise DataError(f"{self.path}: damaged MCAP record: {exc}") from None
-        except EOFError:
+        except EndOfFile:       # after the last complete record handed over
             pass
+        except McapError as exc:
+            raise DataError(f"{self.path}: damaged MCAP record: {type(exc).__name__} {exc}") from None
         return out
 
     def finish(self) -> tuple[list, str | None]:
