@@ -140,21 +140,18 @@ def _entities(rrd):
     return out
 
 
-def test_a_campaign_served_live_is_its_replay(tmp_path):
-    """--serve on 127.0.0.1: a viewer-side recorder (the rerun CLI saving what it receives) gets the same entities
-    and values as `twin replay` of the run's log."""
+def _served(args, live_rrd):
+    """Run twin with ``--serve`` on a free 127.0.0.1 port and record what a viewer connecting to it receives (the
+    rerun CLI saving the stream to ``live_rrd``); returns (URL, stdout, returncode, stderr)."""
     port, reader_port = _free_port(), _free_port()
     url = f"rerun+http://127.0.0.1:{port}/proxy"
-    proc = _twin(*SMALL_CAMPAIGN, "--out", tmp_path / "runs", "--json", "--serve", f"127.0.0.1:{port}",
-                 "--serve-linger", "3")
+    proc = _twin(*args, "--serve", f"127.0.0.1:{port}", "--serve-linger", "3")
     line = proc.stderr.readline()
-    assert f"serving the run at {url}" in line, line
-    live_rrd = tmp_path / "live.rrd"
+    assert f"at {url}" in line, line
     reader = subprocess.Popen(["rerun", url, "--save", str(live_rrd), "--bind", "127.0.0.1", "--port",
                                str(reader_port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         out, err = proc.communicate(timeout=180)
-        assert proc.returncode == 0, err[-3000:]
         time.sleep(1.0)
     finally:
         reader.send_signal(signal.SIGINT)
@@ -162,6 +159,15 @@ def test_a_campaign_served_live_is_its_replay(tmp_path):
             reader.wait(20)
         except subprocess.TimeoutExpired:
             reader.kill()
+    return url, out, proc.returncode, err
+
+
+def test_a_campaign_served_live_is_its_replay(tmp_path):
+    """--serve on 127.0.0.1: a viewer-side recorder (the rerun CLI saving what it receives) gets the same entities
+    and values as `twin replay` of the run's log."""
+    live_rrd = tmp_path / "live.rrd"
+    url, out, code, err = _served([*SMALL_CAMPAIGN, "--out", tmp_path / "runs", "--json"], live_rrd)
+    assert code == 0, err[-3000:]
     res = json.loads(out)
     live = res["live"]
     assert live["sink"] == "serve" and live["url"] == url and live["rows_dropped"] == 0 and live["problem"] is None
@@ -420,3 +426,14 @@ def test_follow_a_record_truncated_and_rewritten(drift_record, tmp_path):
     writer.wait()
     assert p.returncode == 2 and "Traceback" not in err, err
     assert f"{live}: the record was truncated while followed" in err or "rewritten while followed" in err
+
+
+def test_a_shadow_served_live_is_its_recording(drift_record, tmp_path):
+    live_rrd = tmp_path / "live.rrd"
+    url, out, code, err = _served(["shadow", drift_record["csv"], "--identified", drift_record["ident"], "--out",
+                                   tmp_path / "out", "--json"], live_rrd)
+    assert code == 0, err[-3000:]
+    got, want = _entities(live_rrd), _entities(tmp_path / "out" / "shadow.rrd")
+    assert sorted(got) == sorted(want) and "/shadow/pitch/residual_deg" in want
+    for path in want:
+        assert got[path] == want[path], path

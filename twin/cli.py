@@ -638,7 +638,9 @@ def cmd_shadow(args) -> int:
     from .runner.twin_system import ensure_fmus
 
     out = None if args.no_log else Path(args.out or Path("logs") / "shadow" / Path(args.record).stem)
-    result = run_shadow(rec, model, settings, out, ensure_fmus()["SwingTable"], reference_given=bool(args.identified))
+    live = _shadow_live(args) if args.live or args.connect or args.serve is not None else None
+    result = run_shadow(rec, model, settings, out, ensure_fmus()["SwingTable"], reference_given=bool(args.identified),
+                        live=live)
     if args.json:
         _print_json(result)
     else:
@@ -646,6 +648,24 @@ def cmd_shadow(args) -> int:
         if out is not None:
             print(f"wrote {', '.join(result['files'])} to {out}")
     return EXIT_OK
+
+
+def _shadow_live(args):
+    """``twin shadow --live``: the shadow recording streamed while the twin runs beside the record."""
+    from .runner.live import choose_sink, shadow_live_stream
+
+    if args.connect and args.serve is not None:
+        raise BadInput("--connect and --serve: give one (a running viewer's URL, or serve one)")
+    sink = choose_sink(args.connect, args.serve or None, args.serve is not None)
+    try:
+        make = shadow_live_stream(sink, warn=lambda msg: print(f"twin: {msg}", file=sys.stderr, flush=True),
+                                  linger_s=args.serve_linger)
+    except RuntimeError as exc:
+        raise BadInput(str(exc)) from None
+    if sink.kind == "serve":
+        print(f"twin: live: serving the shadow at {sink.url} (view it: rerun --connect {sink.url})", file=sys.stderr,
+              flush=True)
+    return make
 
 
 def _follow(args, model, settings):
@@ -710,6 +730,14 @@ def _add_twin_beside_table_parsers(sub) -> None:
     s.add_argument("--settle-tol-mm", type=float, default=0.02, help="stroke band of a settled pose [mm] (0.02)")
     s.add_argument("--dwell-s", type=float, default=0.2, help="minimum duration of a settled pose [s] (0.2)")
     s.add_argument("--block-s", type=float, default=5.0, help="residual statistics per block of this length [s]")
+    s.add_argument("--live", action="store_true",
+                   help="stream the shadow recording to Rerun while the twin runs (a new viewer when a display "
+                        "exists, else a gRPC server on 127.0.0.1:9876)")
+    s.add_argument("--connect", default=None, metavar="URL", type=_rerun_url, help="with --live: a running viewer")
+    s.add_argument("--serve", nargs="?", const="", default=None, metavar="ADDR", type=_serve_address,
+                   help="with --live: serve over gRPC on ADDR (default 127.0.0.1:9876)")
+    s.add_argument("--serve-linger", type=float, default=1.0, metavar="S",
+                   help="with --serve: keep serving S seconds after the run (1)")
     s.add_argument("--follow", action="store_true",
                    help="RECORD is still being written: process samples as they arrive, print drift events when "
                         "detected, end when it stops growing for --idle-s (or on Ctrl-C)")

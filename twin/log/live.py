@@ -128,16 +128,17 @@ class LiveStream:
 
     def __init__(self, sink: Sink, entity_root: dict, scene=None, blueprint=None, transforms=(), metadata=None,
                  final_metadata=None, application_id: str = "hltst-twin", recording_id: str | None = None,
-                 rate_hz: float = 100.0, warn=None, server: subprocess.Popen | None = None,
-                 linger_s: float = 0.0):
-        if not (rate_hz > 0 and np.isfinite(rate_hz)):
+                 rate_hz: float | None = 100.0, warn=None, server: subprocess.Popen | None = None,
+                 linger_s: float = 0.0, extra_instances: dict | None = None):
+        if rate_hz is not None and not (rate_hz > 0 and np.isfinite(rate_hz)):
             raise ValueError("the live rate must be a positive number of Hz")
         self.sink, self.entity_root, self.scene, self.blueprint = sink, dict(entity_root), scene, blueprint
         self.transforms = list(transforms)
         self.metadata, self.final_metadata = metadata, final_metadata
         self.application_id, self.recording_id = application_id, recording_id
-        self.period_ns = int(round(1e9 / rate_hz))
-        self.rate_hz = float(rate_hz)
+        self.period_ns = int(round(1e9 / rate_hz)) if rate_hz is not None else None   # None: every step
+        self.rate_hz = float(rate_hz) if rate_hz is not None else None
+        self.extra = dict(extra_instances or {})   # instance -> (fields, fn(master) -> values): not in the master
         self.warn = warn
         self.server = server
         self.linger_s = float(linger_s)     # a served stream stays up this long after the run (late viewers)
@@ -170,7 +171,12 @@ class LiveStream:
         first = self._master is None
         if first:
             self._layout = {name: (off, list(fields)) for name, (off, fields) in master.layout.items()}
-            self._rows = np.zeros((BATCH_ROWS, master.n_recorded))
+            width = master.n_recorded
+            for name, (fields, _) in self.extra.items():
+                self._layout[name] = (width, list(fields))
+                width += len(fields)
+            self._rows = np.zeros((BATCH_ROWS, width))
+            self._n_master = master.n_recorded
             watched = getattr(self.scene, "full_rate_fields", {})
             self._watch = [[inst, f, master.index(inst, f), None] for inst, fs in watched.items()
                            if inst in master.layout for f in fs]
@@ -199,15 +205,20 @@ class LiveStream:
             if v != w[3]:
                 w[3] = float(v)
                 self._put(("full_rate", w[0], w[1], t_ns, w[3]))
-        bucket = t_ns // self.period_ns
-        if bucket == self._last_bucket:
-            return
-        self._last_bucket = bucket
+        if self.period_ns is not None:
+            bucket = t_ns // self.period_ns
+            if bucket == self._last_bucket:
+                return
+            self._last_bucket = bucket
         self._keep(t_ns, values)
 
     def _keep(self, t_ns: int, values) -> None:
         k = len(self._times)
-        self._rows[k] = values
+        row = self._rows[k]
+        row[:self._n_master] = values
+        for name, (fields, fn) in self.extra.items():
+            off = self._layout[name][0]
+            row[off:off + len(fields)] = fn(self._master)
         self._times.append(t_ns)
         self._last_kept_ns = t_ns
         self.counts["rows_kept"] += 1

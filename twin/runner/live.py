@@ -34,23 +34,8 @@ def choose_sink(connect: str | None, serve: str | None, serve_given: bool) -> Si
 def live_stream(sink: Sink, warn=None, rate_hz: float = DEFAULT_RATE_HZ, linger_s: float = 1.0) -> LiveStream:
     """The observer for a run; for a "serve" sink its gRPC server is started now (RuntimeError if it cannot)."""
     server = start_server(sink.host, sink.port) if sink.kind == "serve" else None
-    logger_path = []
-
-    def metadata(master):
-        logger = _logger_of(master)
-        if logger is None:
-            return {}
-        logger_path.append(logger.path)
-        return {"run": {**logger.run_meta, "step_size_s": repr(master.step_s)}, "parameters": logger.parameters,
-                "artifacts": dict(getattr(logger, "artifact_hashes", {}))}
-
-    def final_metadata():
-        if not logger_path or not Path(logger_path[0]).is_file():
-            return None
-        from mcap.reader import make_reader
-
-        with open(logger_path[0], "rb") as fh:
-            return {m.name: dict(m.metadata) for m in make_reader(fh).iter_metadata()}
+    paths: list = []
+    metadata, final_metadata = _logger_metadata(paths), _final_metadata(paths)
 
     cache = {}
 
@@ -64,3 +49,45 @@ def live_stream(sink: Sink, warn=None, rate_hz: float = DEFAULT_RATE_HZ, linger_
                       transforms=[("world", "table", table_tf)], metadata=metadata, final_metadata=final_metadata,
                       rate_hz=rate_hz, warn=warn, server=server,
                       linger_s=linger_s)
+
+
+def shadow_live_stream(sink: Sink, warn=None, linger_s: float = 1.0):
+    """For ``twin shadow --live``: a factory ``(record, predicted indices) -> LiveStream`` of the shadow recording
+    (``shadow_replay``: /shadow/<axis>/{measured,predicted,residual}_deg, the FMU under /twin/table, every sample)."""
+    from .shadow import SHADOW_FIELDS, shadow_values
+    from .shadow_replay import _ShadowScene, _blueprint
+
+    server = start_server(sink.host, sink.port) if sink.kind == "serve" else None
+
+    def make(rec, pred):
+        paths: list = []
+        return LiveStream(sink, {"table": "/twin/table", "shadow": None}, scene=_ShadowScene(),
+                          blueprint=_blueprint(), metadata=_logger_metadata(paths),
+                          final_metadata=_final_metadata(paths), rate_hz=None, warn=warn,
+                          server=server, linger_s=linger_s,
+                          extra_instances={"shadow": (SHADOW_FIELDS, lambda m: shadow_values(rec, pred, m))})
+    return make
+
+
+def _logger_metadata(paths: list | None):
+    def metadata(master):
+        logger = _logger_of(master)
+        if logger is None:
+            return {}
+        if paths is not None:
+            paths.append(logger.path)
+        return {"run": {**logger.run_meta, "step_size_s": repr(master.step_s)}, "parameters": logger.parameters,
+                "artifacts": dict(getattr(logger, "artifact_hashes", {}))}
+    return metadata
+
+
+def _final_metadata(paths: list):
+    """The metadata of the log at ``paths[0]`` once it is finished (``run_end`` included), as a replay reads it."""
+    def final_metadata():
+        if not paths or not Path(paths[0]).is_file():
+            return None
+        from mcap.reader import make_reader
+
+        with open(paths[0], "rb") as fh:
+            return {m.name: dict(m.metadata) for m in make_reader(fh).iter_metadata()}
+    return final_metadata

@@ -269,21 +269,28 @@ class _ShadowChannel:
 
     def _write(self, master):
         k = master.step_index
-        p = math.degrees(master.values[self.pred["pitch"]])
-        r = math.degrees(master.values[self.pred["roll"]])
-        mp, mr = float(self.rec.pitch_measured_deg[k]), float(self.rec.roll_measured_deg[k])
         t_ns = int(round((master.time_offset_s + master.time_s) * 1e9))
         self.logger.writer.add_message(self.cid, log_time=t_ns, publish_time=t_ns, sequence=k,
-                                       data=self.enc.encode([mp, p, mp - p, mr, r, mr - r]))
+                                       data=self.enc.encode(shadow_values(self.rec, self.pred, master)))
+
+
+def shadow_values(rec: Record, pred: dict, master) -> list:
+    """The /fmu/shadow values of the master's current step (``SHADOW_FIELDS`` order) [deg]."""
+    k = master.step_index
+    p = math.degrees(master.values[pred["pitch"]])
+    r = math.degrees(master.values[pred["roll"]])
+    mp, mr = float(rec.pitch_measured_deg[k]), float(rec.roll_measured_deg[k])
+    return [mp, p, mp - p, mr, r, mr - r]
 
     def on_end(self, master, status):
         pass
 
 
 def predict(rec: Record, model: TableModel, fmu_path: Path, mcap_path: Path | None = None,
-            meta: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
+            meta: dict | None = None, live=None) -> tuple[np.ndarray, np.ndarray]:
     """Drive the SwingTable FMU with the record (one step per sample at the record's rate); returns its
-    inclinometer output [rad] per sample (noise-free: the twin's prediction). Logs to ``mcap_path`` if given."""
+    inclinometer output [rad] per sample (noise-free: the twin's prediction). Logs to ``mcap_path`` if given;
+    ``live(rec, predicted indices)`` gives an observer streaming the shadow recording while it runs."""
     from ..cosim.master import Master
     from ..cosim.ssp import Component, SystemDescription
     from ..fmu.ssp import parameter_bindings
@@ -305,6 +312,9 @@ def predict(rec: Record, model: TableModel, fmu_path: Path, mcap_path: Path | No
         logger = McapLogger(mcap_path, {"kind": "shadow", **(meta or {})},
                             {f"model.{k}": v for k, v in model.as_dict().items()}, artifacts)
         master.observers = [logger, _ShadowChannel(logger, rec, {"pitch": ip, "roll": ir})]
+    live_obs = live(rec, {"pitch": ip, "roll": ir}) if live is not None else None
+    if live_obs is not None:
+        master.observers.append(live_obs)
     pitch = np.empty(rec.n)
     roll = np.empty(rec.n)
     status = "error"
@@ -324,6 +334,8 @@ def predict(rec: Record, model: TableModel, fmu_path: Path, mcap_path: Path | No
         master.terminate(status)
         if logger is not None:
             logger.close(status)
+        if live_obs is not None:
+            live_obs.close(status)
     return pitch, roll
 
 
@@ -485,7 +497,7 @@ class NewValues:
 
 
 def run_shadow(rec: Record, model: TableModel, settings: ShadowSettings, out_dir: Path | None,
-               fmu_path: Path, reference_given: bool) -> dict:
+               fmu_path: Path, reference_given: bool, live=None) -> dict:
     """Predict, analyse, and with ``out_dir`` write shadow.json, shadow.mcap (+ manifest), shadow.rrd, shadow.png."""
     from .outfiles import atomic_write_text, temp_path_for
 
@@ -496,7 +508,7 @@ def run_shadow(rec: Record, model: TableModel, settings: ShadowSettings, out_dir
         out_dir.mkdir(parents=True, exist_ok=True)
         mcap_tmp = temp_path_for(out_dir / "shadow.mcap")
     try:
-        pitch, roll = predict(rec, model, fmu_path, mcap_tmp, {"record": rec.source})
+        pitch, roll = predict(rec, model, fmu_path, mcap_tmp, {"record": rec.source}, live=live)
     except BaseException:
         if mcap_tmp is not None:
             mcap_tmp.unlink(missing_ok=True)
