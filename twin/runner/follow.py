@@ -33,8 +33,7 @@ import numpy as np
 
 from ..core.tracking import Pose, SettledSegmenter
 from .data import DataError
-from .shadow import (LENGTHS, RECORD_COLUMNS, RECORD_TOPIC, PoseTracker, Record, ShadowSettings, _from_table,
-                     check_record)
+from .shadow import RECORD_COLUMNS, RECORD_TOPIC, PoseTracker, Record, ShadowSettings, _from_table, check_record
 
 MAX_READ_BYTES = 4 * 1024 * 1024
 #: the longest CSV line or MCAP record waited for [bytes]; beyond it the record is refused
@@ -317,6 +316,3 @@ def _pose(rows: list, a: int, b: int) -> Pose:
     return Pose(a, b, float(seg[0, 0]), float(seg[-1, 0]), tuple(float(v) for v in seg[:, 1:5].mean(axis=0)),
                 float(seg[:, 5].mean()), float(np.radians(seg[:, 6]).mean()), float(np.radians(seg[:, 7]).mean()),
                 math.nan, math.nan)
-
-
-__all__ = ["CsvFollower", "McapFollower", "follow_record", "Rewritten", "LENGTHS"]
