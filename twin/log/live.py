@@ -32,8 +32,10 @@ from .replay import LOG_LEVELS, Batch, _metadata_text, time_column
 
 #: items (row batches, events, session starts) the queue holds before it drops
 QUEUE_ITEMS = 256
-#: kept steps per row batch (at the default 100 Hz: 0.2 s of simulated time)
-BATCH_ROWS = 20
+#: a row batch is handed over when it holds this many kept steps or is this old [s] (wall clock), whichever comes
+#: first: few large Rerun calls (a call per entity and batch) and at most ~0.25 s of delay in the viewer
+BATCH_ROWS = 200
+BATCH_AGE_S = 0.25
 #: how long ``close`` waits for the sender to hand the end of the stream to the sink [s]
 CLOSE_TIMEOUT_S = 10.0
 #: how long the end of the stream may take to reach the sink, and a TCP probe of a viewer's address [s]
@@ -150,6 +152,7 @@ class LiveStream:
         self._times: list = []
         self._last_bucket = None
         self._last_kept_ns = None
+        self._batch_t0 = time.perf_counter()
         self._watch = []             # (instance, field, index, last value)
         self.counts = {"rows_kept": 0, "rows_sent": 0, "rows_dropped": 0, "items_dropped": 0, "events": 0}
         self.error = None
@@ -222,7 +225,7 @@ class LiveStream:
         self._times.append(t_ns)
         self._last_kept_ns = t_ns
         self.counts["rows_kept"] += 1
-        if k + 1 >= BATCH_ROWS:
+        if k + 1 >= BATCH_ROWS or time.perf_counter() - self._batch_t0 >= BATCH_AGE_S:
             self._flush_rows(False)
 
     def _flush_rows(self, last: bool) -> None:
@@ -231,6 +234,7 @@ class LiveStream:
             return
         item = ("rows", np.array(self._times, dtype=np.int64), self._rows[:k].copy(), last, self._master)
         self._times = []
+        self._batch_t0 = time.perf_counter()
         self._put(item, k)
 
     def on_event(self, master, level: str, message: str, source: str = "master") -> None:
