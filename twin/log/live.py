@@ -215,7 +215,7 @@ class LiveStream:
             self._last_bucket = bucket
         self._keep(t_ns, values)
 
-    def _keep(self, t_ns: int, values) -> None:
+    def _keep(self, t_ns: int, values, hand_over: bool = True) -> None:
         k = len(self._times)
         row = self._rows[k]
         row[:self._n_master] = values
@@ -225,7 +225,7 @@ class LiveStream:
         self._times.append(t_ns)
         self._last_kept_ns = t_ns
         self.counts["rows_kept"] += 1
-        if k + 1 >= BATCH_ROWS or time.perf_counter() - self._batch_t0 >= BATCH_AGE_S:
+        if hand_over and (k + 1 >= BATCH_ROWS or time.perf_counter() - self._batch_t0 >= BATCH_AGE_S):
             self._flush_rows(False)
 
     def _flush_rows(self, last: bool) -> None:
@@ -260,11 +260,16 @@ class LiveStream:
     def _finish(self) -> None:
         m = self._master
         t_ns = self._t_ns(m)
-        if t_ns != self._last_kept_ns:
-            k = len(self._times)
-            if k >= BATCH_ROWS:
+        if t_ns != self._last_kept_ns:     # the run's last step, in the batch marked last (the scene draws it)
+            if len(self._times) >= BATCH_ROWS:
                 self._flush_rows(False)
-            self._keep(t_ns, m.values)
+            self._keep(t_ns, m.values, hand_over=False)
+        elif not self._times:              # kept and handed over already: the scene gets it once more, as last
+            self._keep(t_ns, m.values, hand_over=False)
+            self.counts["rows_kept"] -= 1
+            item = ("scene_last", np.array(self._times, dtype=np.int64), self._rows[:1].copy(), True, m)
+            self._times = []
+            self._put(item)
         self._flush_rows(True)
         meta = None
         if self.final_metadata is not None:
@@ -367,18 +372,18 @@ class LiveStream:
         elif kind == "full_rate":
             _, inst, field_name, t_ns, value = item
             self.scene.full_rate(rec, inst, np.array([t_ns], dtype=np.int64), {field_name: np.array([value])})
-        elif kind == "rows":
+        elif kind in ("rows", "scene_last"):
             _, times, rows, last, master = item
             tc = time_column(times)
             batch = Batch({}, last)
             for inst, (off, names) in self._layout.items():
                 cols = {n: rows[:, off + j] for j, n in enumerate(names)}
                 root = self.entity_root.get(inst, f"/fmu/{inst}")
-                if root is not None:
+                if root is not None and kind == "rows":
                     for name, values in cols.items():
                         rec.send_columns(f"{root}/{name}", indexes=[tc], columns=rr.Scalars.columns(scalars=values))
                 batch.fmu[inst] = (times, cols)
-            for parent, child, fn in self.transforms:
+            for parent, child, fn in self.transforms if kind == "rows" else ():
                 translation, rotation = fn(rows, master)
                 k = len(times)
                 rec.send_columns(f"/{parent}/{child}", indexes=[tc], columns=rr.Transform3D.columns(
@@ -386,4 +391,5 @@ class LiveStream:
                     quaternion=np.broadcast_to(np.asarray(rotation, dtype=float), (k, 4))))
             if self.scene is not None:
                 self.scene.batch(rec, batch)
-            self.counts["rows_sent"] += len(times)
+            if kind == "rows":
+                self.counts["rows_sent"] += len(times)
