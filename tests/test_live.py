@@ -437,3 +437,66 @@ def test_a_shadow_served_live_is_its_recording(drift_record, tmp_path):
     assert sorted(got) == sorted(want) and "/shadow/pitch/residual_deg" in want
     for path in want:
         assert got[path] == want[path], path
+
+
+def test_follow_ends_on_ctrl_c_with_the_offline_results(drift_record, tmp_path):
+    p = _twin("shadow", "--follow", drift_record["csv"], "--identified", drift_record["ident"], "--json", "--no-log",
+              "--idle-s", "600")
+    time.sleep(4.0)                   # it has read the whole file and waits for more
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == 0 and "ended: interrupted (Ctrl-C)" in err, err[-2000:]
+    assert json.loads(out) == _offline(drift_record["csv"], drift_record["ident"])
+
+
+def test_the_incremental_settled_poses_are_the_offline_ones(drift_record):
+    from twin.core.tracking import SettledSegmenter, settled_segments
+    from twin.runner.shadow import read_record
+
+    rec = read_record(drift_record["csv"])
+    want = settled_segments(rec.time_s, rec.lengths_mm, rec.payload_kg, 0.02, 0.2)
+    for tol, dwell in ((0.02, 0.2), (0.005, 0.05), (0.5, 1.0)):
+        seg = SettledSegmenter(rec.step_s, tol, dwell)
+        got = [s for k in range(rec.n) for s in seg.feed(rec.time_s[k], rec.lengths_mm[k], rec.payload_kg[k])]
+        got += seg.finish()
+        assert got == settled_segments(rec.time_s, rec.lengths_mm, rec.payload_kg, tol, dwell)
+        assert len(seg._t) <= rec.n - got[-1][0] if got else True        # only the current run is kept
+    assert len(want) == 34
+
+
+def test_the_pacer_reports_lateness_and_warns_when_it_cannot_keep_up():
+    from twin.cosim.pacing import Pacer
+
+    class Clock:                       # a fake wall clock: each step costs ``cost`` seconds of "work"
+        def __init__(self):
+            self.now, self.slept = 100.0, 0.0
+
+        def __call__(self):
+            return self.now
+
+        def sleep(self, s):
+            self.slept += s
+            self.now += s + 50e-6      # every sleep overshoots by 50 µs
+
+    class Master:
+        step_s, time_offset_s, time_s = 0.001, 0.0, 0.0
+
+    clock, warnings, m = Clock(), [], Master()
+    pacer = Pacer(1.0, warn=warnings.append, clock=clock, sleep=clock.sleep)
+    pacer.on_start(m)
+    for k in range(1, 1001):           # 0.2 ms of work per 1 ms step: keeps the pace
+        clock.now += 0.0002
+        m.time_s = k * 0.001
+        pacer.on_step(m)
+    st = pacer.status()
+    assert st["steps"] == 1000 and st["missed_deadlines"] == 0 and st["kept_pace"] and not warnings
+    assert abs(st["wall_s"] - 1.0) < 1e-3 and 0.050 <= st["lateness_p50_ms"] <= 0.053     # the 50 µs overshoot
+    for k in range(1001, 1401):        # then 1.5 ms of work per step: falls behind, 0.5 ms more per step
+        clock.now += 0.0015
+        m.time_s = k * 0.001
+        pacer.on_step(m)
+    st = pacer.status()
+    assert not st["kept_pace"] and len(warnings) == 1 and "cannot keep the pace of 1×" in warnings[0]
+    assert 0.19 < st["lateness_max_ms"] / 1e3 < 0.21                 # 400 steps × 0.5 ms behind
+    assert st["missed_deadlines"] == 400 - 1                          # all but the first (0.55 ms) are > 1 ms late
+    assert st["lateness_p99_ms"] <= st["lateness_max_ms"]
