@@ -500,3 +500,53 @@ def test_the_pacer_reports_lateness_and_warns_when_it_cannot_keep_up():
     assert 0.19 < st["lateness_max_ms"] / 1e3 < 0.21                 # 400 steps × 0.5 ms behind
     assert st["missed_deadlines"] == 400 - 1                          # all but the first (0.55 ms) are > 1 ms late
     assert st["lateness_p99_ms"] <= st["lateness_max_ms"]
+
+
+def test_a_viewer_that_does_not_keep_up_costs_drops_not_time():
+    """The run loop hands over without waiting: with a sink that takes 50 ms per item, a 100 000-step run still
+    steps at full speed, the bounded queue drops what does not fit, and kept = sent + dropped."""
+    import threading
+
+    from twin.log import live as live_mod
+
+    class FakeMaster:
+        step_s, time_offset_s, time_s, step_index = 0.001, 0.0, 0.0, 0
+        order = ["a"]
+        layout = {"a": (0, ["x", "y"])}
+        n_recorded = 2
+        parameters = {"a": {"p": 1.0}}
+        values = np.zeros(2)
+        observers = []
+
+        def index(self, inst, name):
+            return ["x", "y"].index(name)
+
+    release = threading.Event()
+
+    class SlowStream(live_mod.LiveStream):
+        def _open(self):
+            return object()
+
+        def _send(self, rec, item):
+            release.wait(0.05)
+            if item[0] == "rows":
+                self.counts["rows_sent"] += len(item[1])
+
+    stream = SlowStream(live_mod.Sink("connect", "rerun+http://127.0.0.1:1/proxy"), {}, rate_hz=1000.0)
+    m = FakeMaster()
+    stream.on_start(m)
+    t0 = time.perf_counter()
+    worst = 0.0
+    for k in range(1, 100001):
+        m.time_s = k * 0.001
+        m.values[:] = (k, -k)
+        a = time.perf_counter()
+        stream.on_step(m)
+        worst = max(worst, time.perf_counter() - a)
+    loop_s = time.perf_counter() - t0
+    release.set()
+    stream.close("ok")
+    st = stream.status()
+    assert loop_s < 5.0 and worst < 0.05, (loop_s, worst)           # never waited for the sink
+    assert st["items_dropped"] > 0 and st["rows_dropped"] > 0
+    assert st["rows_kept"] == 100001 and st["rows_sent"] + st["rows_dropped"] == st["rows_kept"]

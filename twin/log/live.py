@@ -157,12 +157,16 @@ class LiveStream:
         self.counts = {"rows_kept": 0, "rows_sent": 0, "rows_dropped": 0, "items_dropped": 0, "events": 0}
         self.error = None
         self._closed = False
-        self._ended = False
+        self._closing = False
+        self._close_deadline = 0.0
 
     # -- run loop side: copy and hand over, never wait ---------------------------------------------------
     def _put(self, item, rows: int = 0) -> None:
         try:
-            self._queue.put_nowait(item)
+            if self._closing:     # the end of the stream waits (bounded) for room: the run is over
+                self._queue.put(item, timeout=max(0.0, self._close_deadline - time.monotonic()))
+            else:
+                self._queue.put_nowait(item)
         except queue.Full:
             self.counts["items_dropped"] += 1
             self.counts["rows_dropped"] += rows
@@ -258,6 +262,7 @@ class LiveStream:
             self._stop_server()
 
     def _finish(self) -> None:
+        self._closing, self._close_deadline = True, time.monotonic() + CLOSE_TIMEOUT_S
         m = self._master
         t_ns = self._t_ns(m)
         if t_ns != self._last_kept_ns:     # the run's last step, in the batch marked last (the scene draws it)
@@ -278,7 +283,7 @@ class LiveStream:
             except Exception as exc:   # the log could not be read back: keep the start's metadata
                 self._note(f"the final metadata could not be read ({type(exc).__name__}: {exc})")
         self._put(("end", meta))
-        self._thread.join(CLOSE_TIMEOUT_S)
+        self._thread.join(max(0.1, self._close_deadline - time.monotonic()))
         if self._thread.is_alive():
             self._note(f"the viewer did not take the end of the stream within {CLOSE_TIMEOUT_S:g} s")
 
