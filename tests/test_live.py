@@ -550,3 +550,23 @@ def test_a_viewer_that_does_not_keep_up_costs_drops_not_time():
     assert loop_s < 5.0 and worst < 0.05, (loop_s, worst)           # never waited for the sink
     assert st["items_dropped"] > 0 and st["rows_dropped"] > 0
     assert st["rows_kept"] == 100001 and st["rows_sent"] + st["rows_dropped"] == st["rows_kept"]
+
+
+def test_follow_with_live_streams_the_twin_beside_the_growing_record(drift_record, tmp_path):
+    """--follow --serve: the FMU steps sample by sample as the record grows; a viewer gets the entities and values
+    of the shadow.rrd written when the follow ends (the /run metadata aside: no log is written while following)."""
+    live = tmp_path / "live.csv"
+    writer = subprocess.Popen([sys.executable, "-c", WRITE_CSV, str(drift_record["csv"]), str(live),
+                               str(4 * SAMPLE_HZ), "-1"], stdout=subprocess.PIPE, text=True)
+    while not live.exists():
+        time.sleep(0.01)
+    live_rrd = tmp_path / "live.rrd"
+    url, out, code, err = _served(["shadow", "--follow", live, "--idle-s", "1", "--out", tmp_path / "out"], live_rrd)
+    writer.communicate(timeout=60)
+    assert code == 0, err[-3000:]
+    got, want = _entities(live_rrd), _entities(tmp_path / "out" / "shadow.rrd")
+    assert sorted(got) == sorted(want)
+    for path in want:
+        if path != "/run":
+            assert got[path] == want[path], path
+    assert len(got["/shadow/roll/residual_deg"]) == 1156

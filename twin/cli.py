@@ -628,19 +628,24 @@ def cmd_shadow(args) -> int:
         raise BadInput(str(exc)) from None
     args.delta_r4 = args.delta_r5 = None
     model = _table_model(args)
+    live = factory = _shadow_live(args) if args.live or args.connect or args.serve is not None else None
     try:
-        if args.follow:
-            rec = _follow(args, model, settings)
-        else:
-            rec = read_record(Path(args.record))
-    except DataError as exc:
-        raise BadInput(str(exc)) from None
-    from .runner.twin_system import ensure_fmus
+        try:
+            if args.follow:
+                rec = _follow(args, model, settings, live)
+                live = None       # the live view went along with the follow
+            else:
+                rec = read_record(Path(args.record))
+        except DataError as exc:
+            raise BadInput(str(exc)) from None
+        from .runner.twin_system import ensure_fmus
 
-    out = None if args.no_log else Path(args.out or Path("logs") / "shadow" / Path(args.record).stem)
-    live = _shadow_live(args) if args.live or args.connect or args.serve is not None else None
-    result = run_shadow(rec, model, settings, out, ensure_fmus()["SwingTable"], reference_given=bool(args.identified),
-                        live=live)
+        out = None if args.no_log else Path(args.out or Path("logs") / "shadow" / Path(args.record).stem)
+        result = run_shadow(rec, model, settings, out, ensure_fmus()["SwingTable"],
+                            reference_given=bool(args.identified), live=live)
+    finally:
+        if factory is not None:     # a served stream's server ends with the command, whatever happened
+            factory.stop()
     if args.json:
         _print_json(result)
     else:
@@ -668,7 +673,7 @@ def _shadow_live(args):
     return make
 
 
-def _follow(args, model, settings):
+def _follow(args, model, settings, live=None):
     """``twin shadow --follow``: read the record while it grows, print drift events as they are detected (on
     stderr with --json); the record as read goes on to the offline analysis."""
     from .runner.follow import follow_record
@@ -680,8 +685,13 @@ def _follow(args, model, settings):
     if not path.is_file():
         raise BadInput(f"{path}: no such file")
     out = sys.stderr if args.json else sys.stdout
+    fmu = None
+    if live is not None:
+        from .runner.twin_system import ensure_fmus
+
+        fmu = ensure_fmus()["SwingTable"]
     rec, st = follow_record(path, model, settings, bool(args.identified), args.idle_s, args.poll_s,
-                            say=lambda line: print(line, file=out, flush=True))
+                            say=lambda line: print(line, file=out, flush=True), live=live, fmu_path=fmu)
     why = {"idle": f"no growth for {args.idle_s:g} s", "footer": "the MCAP record was finished",
            "interrupted": "interrupted (Ctrl-C)"}[st.ended]
     if st.note:

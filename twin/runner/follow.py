@@ -33,7 +33,8 @@ import numpy as np
 
 from ..core.tracking import Pose, SettledSegmenter
 from .data import DataError
-from .shadow import RECORD_COLUMNS, RECORD_TOPIC, PoseTracker, Record, ShadowSettings, _from_table, check_record
+from .shadow import (LENGTHS, RECORD_COLUMNS, RECORD_TOPIC, PoseTracker, Record, ShadowSettings, _from_table,
+                     check_record)
 
 MAX_READ_BYTES = 4 * 1024 * 1024
 #: the longest CSV line or MCAP record waited for [bytes]; beyond it the record is refused
@@ -229,6 +230,70 @@ class McapFollower:
         return [], None
 
 
+class _Growing:
+    """The measured angles read so far, indexable by sample as ``shadow_values`` indexes a Record."""
+
+    def __init__(self, rows: list):
+        self.rows = rows
+        self.pitch_measured_deg = _Column(rows, 6)
+        self.roll_measured_deg = _Column(rows, 7)
+
+
+class _Column:
+    def __init__(self, rows, j):
+        self.rows, self.j = rows, j
+
+    def __getitem__(self, k):
+        return self.rows[k][self.j]
+
+
+class LivePredictor:
+    """The SwingTable FMU stepped sample by sample while the record grows (as ``shadow.predict`` steps it over a
+    finished record, at the record's first interval), with a live stream as its observer: ``twin shadow --follow
+    --live`` shows measured, predicted and residual angles as they arrive. The final results come from the
+    offline prediction when the follow ends."""
+
+    def __init__(self, model, fmu_path: Path, live):
+        self.model, self.fmu_path, self.live = model, Path(fmu_path), live
+        self.master = self.stream = None
+        self.done = 0                     # samples stepped (the first is the initial state)
+
+    def feed(self, rows: list) -> None:
+        from ..cosim.master import Master
+        from ..cosim.ssp import Component, SystemDescription
+        from ..fmu.ssp import parameter_bindings
+
+        if self.master is None:
+            if len(rows) < 2:
+                return
+            step = rows[1][0] - rows[0][0]
+            params = parameter_bindings(self.model.plant_params())["table"]
+            params.update({name: float(rows[0][1 + j]) for j, name in enumerate(LENGTHS)})
+            params["payload_kg"] = float(rows[0][5])
+            system = SystemDescription("shadow", {"table": Component("table", self.fmu_path, {})}, [], step)
+            m = self.master = Master(system, step_s=step, order=["table"], parameters={"table": params})
+            m.time_offset_s = float(rows[0][0])
+            pred = {"pitch": m.index("table", "pitch_measured_rad"), "roll": m.index("table", "roll_measured_rad")}
+            self.stream = self.live(_Growing(rows), pred)
+            m.observers = [self.stream]
+            m.initialize()
+            self.done = 1
+        m = self.master
+        while self.done < len(rows):
+            row = rows[self.done]
+            for j, name in enumerate(LENGTHS):
+                m.set_input("table", name, float(row[1 + j]))
+            m.set_input("table", "payload_kg", float(row[5]))
+            m.step()
+            self.done += 1
+
+    def close(self, status: str = "ok") -> None:
+        if self.master is not None:
+            self.master.terminate(status)
+        if self.stream is not None:
+            self.stream.close(status)
+
+
 @dataclass
 class FollowState:
     rows: list = field(default_factory=list)
@@ -239,9 +304,10 @@ class FollowState:
 
 
 def follow_record(path: Path, model, settings: ShadowSettings, reference_given: bool, idle_s: float, poll_s: float,
-                  say=print, clock=time.monotonic) -> tuple[Record, FollowState]:
+                  say=print, clock=time.monotonic, live=None, fmu_path: Path | None = None) -> tuple[Record, FollowState]:
     """Follow ``path`` until it stops growing for ``idle_s`` (or a Footer, or Ctrl-C); print each drift event
-    through ``say`` when it is detected. Returns the record as read and what happened."""
+    through ``say`` when it is detected; with ``live`` (a shadow stream factory) and ``fmu_path``, stream the
+    twin beside the samples as they arrive (``LivePredictor``). Returns the record as read and what happened."""
     from .shadow import drift_line
 
     follower = McapFollower(path) if path.suffix.lower() == ".mcap" else CsvFollower(path)
@@ -277,11 +343,14 @@ def follow_record(path: Path, model, settings: ShadowSettings, reference_given: 
                 st.live_events.append((ev, len(st.rows)))
                 say(f"{drift_line(ev)} [live: {len(st.rows)} samples read]")
 
+    predictor = LivePredictor(model, fmu_path, live) if live is not None else None
     try:
         while True:
             new = follower.poll()
             if new:
                 take(new)
+                if predictor is not None:
+                    predictor.feed(st.rows)
                 grown = clock()
             elif follower.ended:
                 st.ended = "footer"
@@ -293,9 +362,20 @@ def follow_record(path: Path, model, settings: ShadowSettings, reference_given: 
                 time.sleep(poll_s)
     except KeyboardInterrupt:
         st.ended = "interrupted"
-    last, st.note = follower.finish()
-    if last:
-        take(last)
+    finally:
+        if predictor is not None:
+            last_rows = None
+            try:
+                last_rows, st.note = follower.finish()
+                if last_rows:
+                    take(last_rows)
+                    predictor.feed(st.rows)
+            finally:
+                predictor.close("ok")
+    if predictor is None:
+        last, st.note = follower.finish()
+        if last:
+            take(last)
     if len(st.rows) < 2:
         raise DataError(f"{path}: {len(st.rows)} samples read before the record stopped growing; a record needs "
                         f"at least 2")

@@ -59,6 +59,12 @@ def shadow_live_stream(sink: Sink, warn=None, linger_s: float = 1.0):
 
     server = start_server(sink.host, sink.port) if sink.kind == "serve" else None
 
+    def stop() -> None:
+        """End the server if no stream took it (the command failed before the twin ran)."""
+        if server is not None and server.poll() is None:
+            server.terminate()
+            server.wait(10)
+
     def make(rec, pred):
         paths: list = []
         return LiveStream(sink, {"table": "/twin/table", "shadow": None}, scene=_ShadowScene(),
@@ -66,6 +72,7 @@ def shadow_live_stream(sink: Sink, warn=None, linger_s: float = 1.0):
                           final_metadata=_final_metadata(paths), rate_hz=None, warn=warn,
                           server=server, linger_s=linger_s,
                           extra_instances={"shadow": (SHADOW_FIELDS, lambda m: shadow_values(rec, pred, m))})
+    make.stop = stop
     return make
 
 
