@@ -445,7 +445,7 @@ def test_follow_ends_on_ctrl_c_with_the_offline_results(drift_record, tmp_path):
     time.sleep(4.0)                   # it has read the whole file and waits for more
     p.send_signal(signal.SIGINT)
     out, err = p.communicate(timeout=120)
-    assert p.returncode == 0 and "ended: interrupted (Ctrl-C)" in err, err[-2000:]
+    assert p.returncode == 0 and "ended: interrupted (Ctrl-C or SIGTERM)" in err, err[-2000:]
     assert json.loads(out) == _offline(drift_record["csv"], drift_record["ident"])
 
 

@@ -693,7 +693,7 @@ def _follow(args, model, settings, live=None):
     rec, st = follow_record(path, model, settings, bool(args.identified), args.idle_s, args.poll_s,
                             say=lambda line: print(line, file=out, flush=True), live=live, fmu_path=fmu)
     why = {"idle": f"no growth for {args.idle_s:g} s", "footer": "the MCAP record was finished",
-           "interrupted": "interrupted (Ctrl-C)"}[st.ended]
+           "interrupted": "interrupted (Ctrl-C or SIGTERM)"}[st.ended]
     if st.note:
         print(f"twin: warning: {st.note}", file=sys.stderr)
     print(f"twin: followed {path}: {rec.n} samples, {len(st.live_events)} drift event(s) printed live; ended: {why}",

@@ -316,6 +316,8 @@ def follow_record(path: Path, model, settings: ShadowSettings, reference_given: 
     seg = None
     grown = clock()
 
+    stopped = []                # signals received: the follow ends between samples, nothing is lost
+
     def take(new):
         nonlocal seg
         for where, row in new:
@@ -329,6 +331,8 @@ def follow_record(path: Path, model, settings: ShadowSettings, reference_given: 
                 if abs(dt - step) > 1e-3 * step + 1e-9:
                     raise DataError(f"{where}: time_s: interval {dt:.6g} s differs from the record's {step:.6g} s; "
                                     f"the record must have a constant sample rate")
+            if stopped:               # stopping: the rest is only read (the results come from the offline analysis)
+                continue
             if seg is None and len(st.rows) >= 2:
                 seg = SettledSegmenter(st.rows[1][0] - st.rows[0][0], settings.settle_tol_mm, settings.dwell_s)
                 for r in st.rows[:-1]:
@@ -343,13 +347,28 @@ def follow_record(path: Path, model, settings: ShadowSettings, reference_given: 
                 st.live_events.append((ev, len(st.rows)))
                 say(f"{drift_line(ev)} [live: {len(st.rows)} samples read]")
 
+    import signal
+    import threading
+
+    previous = {}
+    if threading.current_thread() is threading.main_thread():   # a flag, not KeyboardInterrupt: C code (the
+        for sig in (signal.SIGINT, signal.SIGTERM):              # least-squares fits) cannot swallow it
+            previous[sig] = signal.signal(sig, lambda signum, frame: stopped.append(signum))
     predictor = LivePredictor(model, fmu_path, live) if live is not None else None
     try:
         while True:
+            if stopped:
+                st.ended = "interrupted"
+                while True:           # what is already written is read to its last complete line or record
+                    rest = follower.poll()
+                    if not rest:
+                        break
+                    take(rest)
+                break
             new = follower.poll()
             if new:
                 take(new)
-                if predictor is not None:
+                if predictor is not None and not stopped:
                     predictor.feed(st.rows)
                 grown = clock()
             elif follower.ended:
@@ -360,22 +379,16 @@ def follow_record(path: Path, model, settings: ShadowSettings, reference_given: 
                 break
             else:
                 time.sleep(poll_s)
-    except KeyboardInterrupt:
-        st.ended = "interrupted"
-    finally:
-        if predictor is not None:
-            last_rows = None
-            try:
-                last_rows, st.note = follower.finish()
-                if last_rows:
-                    take(last_rows)
-                    predictor.feed(st.rows)
-            finally:
-                predictor.close("ok")
-    if predictor is None:
         last, st.note = follower.finish()
         if last:
             take(last)
+            if predictor is not None and not stopped:
+                predictor.feed(st.rows)
+    finally:
+        if predictor is not None:
+            predictor.close("ok")
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     if len(st.rows) < 2:
         raise DataError(f"{path}: {len(st.rows)} samples read before the record stopped growing; a record needs "
                         f"at least 2")
