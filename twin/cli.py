@@ -223,23 +223,137 @@ def _execute(args, scenario) -> int:
     from .runner.run import execute, headline
 
     try:
+        observers = _live_observers(args, scenario.table)
+    except LiveUnavailable as exc:
+        print(f"twin: error: {exc}", file=sys.stderr)
+        return EXIT_FAIL
+    try:
         result = execute(scenario, Path(args.out), progress=not args.json and sys.stderr.isatty() or args.progress,
-                         log=not args.no_log, fmi=args.fmi)
+                         log=not args.no_log, fmi=args.fmi, extra_observers=observers)
     except OSError as exc:  # before the run folder exists (a read-only or full --out): nothing was written
         from .log.atomic import write_failure
 
         print(f"twin: error: {write_failure(exc)} (no run folder, so no status.json)", file=sys.stderr)
         return EXIT_FAIL
+    finally:
+        for obs in observers:   # a live stream's server ends with the run, whatever happened
+            getattr(obs, "close", lambda: None)()
     if args.json:
         _print_json({"run_id": result.run_id, "run_dir": str(result.run_dir), "status": result.status,
-                     "error": result.error, "files": result.files, **result.summary})
+                     "error": result.error, "files": result.files, **result.summary, **result.observed})
     else:
         for line in headline(result.summary):
+            print(line)
+        for line in _observed_lines(result.observed):
             print(line)
         print(f"{result.status}: {result.run_dir}")
         if result.error:
             print(f"twin: {result.error}", file=sys.stderr)
     return EXIT_OK if result.status == "ok" else EXIT_FAIL
+
+
+def _realtime_factor(text: str) -> float:
+    """``--realtime [FACTOR]``: a number within the pacer's bounds."""
+    from .cosim.pacing import MAX_FACTOR, MIN_FACTOR
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not MIN_FACTOR <= value <= MAX_FACTOR:
+        raise argparse.ArgumentTypeError(f"must be within [{MIN_FACTOR:g}, {MAX_FACTOR:g}], got {text}")
+    return value
+
+
+def _live_observers(args, table=None) -> list:
+    """The master observers asked for on the command line: the wall-clock pacer (``--realtime``) and the live
+    Rerun stream (``--live``)."""
+    observers = []
+    if getattr(args, "realtime", None) is not None:
+        from .cosim.pacing import Pacer
+
+        observers.append(Pacer(args.realtime, warn=lambda msg: print(f"twin: {msg}", file=sys.stderr, flush=True)))
+    if getattr(args, "live", False) or getattr(args, "connect", None) or getattr(args, "serve", None) is not None:
+        observers.append(_live_stream(args, table))
+    return observers
+
+
+def _serve_address(text: str) -> str:
+    """``--serve [ADDR]``: PORT, HOST or HOST:PORT (checked here, used by the live stream)."""
+    from .log.live import parse_serve_address
+
+    if text:
+        try:
+            parse_serve_address(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc).removeprefix("--serve: ")) from None
+    return text
+
+
+def _rerun_url(text: str) -> str:
+    if not text.startswith(("rerun://", "rerun+http://", "rerun+https://")):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a Rerun gRPC URL (rerun+http://HOST:PORT/proxy)")
+    return text
+
+
+def _positive_hz(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not 0 < value <= 10000:
+        raise argparse.ArgumentTypeError(f"must be within (0, 10000] Hz, got {text}")
+    return value
+
+
+def _live_stream(args, table=None):
+    """The live Rerun stream of ``--live`` / ``--connect URL`` / ``--serve [ADDR]`` (bad address: exit 2; a
+    server that cannot start: exit 1, before the run)."""
+    from .runner.live import choose_sink, live_stream
+
+    if args.connect and args.serve is not None:
+        raise BadInput("--connect and --serve: give one (a running viewer's URL, or serve one)")
+    if not 0 <= args.serve_linger <= 3600:
+        raise BadInput(f"--serve-linger must be within [0, 3600] s, got {args.serve_linger}")
+    try:
+        sink = choose_sink(args.connect, None if args.serve in (None, "") else args.serve, args.serve is not None)
+    except ValueError as exc:
+        raise BadInput(str(exc)) from None
+    try:
+        stream = live_stream(sink, warn=lambda msg: print(f"twin: {msg}", file=sys.stderr, flush=True),
+                             rate_hz=args.live_rate, linger_s=args.serve_linger, table=table)
+    except RuntimeError as exc:
+        raise LiveUnavailable(str(exc)) from None
+    if sink.kind == "serve":
+        print(f"twin: live: serving the run at {sink.url} (view it: rerun --connect {sink.url})", file=sys.stderr,
+              flush=True)
+    elif sink.kind == "connect":
+        print(f"twin: live: streaming to {sink.url}", file=sys.stderr, flush=True)
+    else:
+        print("twin: live: streaming to a new Rerun viewer", file=sys.stderr, flush=True)
+    return stream
+
+
+class LiveUnavailable(Exception):
+    """The live view could not be set up (its server did not start): exit 1 before the run."""
+
+
+def _observed_lines(observed: dict) -> list[str]:
+    lines = []
+    lv = observed.get("live")
+    if lv and "error" not in lv:
+        lines.append(f"live ({lv['sink']}{' ' + lv['url'] if lv['url'] else ''}): {lv['rows_sent']} of "
+                     f"{lv['rows_kept']} steps sent at {lv['rate_hz']:g} Hz, {lv['rows_dropped']} dropped"
+                     + (f"; {lv['problem']}" if lv["problem"] else ""))
+    rt = observed.get("realtime")
+    if rt and "error" not in rt:
+        ratio = f"{rt['wall_over_sim']:.4f}" if rt["wall_over_sim"] is not None else "—"
+        lines.append(f"paced at {rt['factor']:g}× real time: {rt['sim_s']:.3f} s simulated in {rt['wall_s']:.3f} s "
+                     f"(wall ÷ sim {ratio}); lateness p50 {rt['lateness_p50_ms']:.3f} ms, p99 "
+                     f"{rt['lateness_p99_ms']:.3f} ms, max {rt['lateness_max_ms']:.3f} ms; "
+                     f"{rt['missed_deadlines']} missed deadlines" + ("" if rt["kept_pace"] else
+                                                                    " (the machine could not keep the pace)"))
+    return lines
 
 
 def cmd_run(args) -> int:
@@ -557,14 +671,24 @@ def cmd_shadow(args) -> int:
         raise BadInput(str(exc)) from None
     args.delta_r4 = args.delta_r5 = None
     model = _table_model(args)
+    live = factory = _shadow_live(args) if args.live or args.connect or args.serve is not None else None
     try:
-        rec = read_record(Path(args.record), model.table)
-    except DataError as exc:
-        raise BadInput(str(exc)) from None
-    from .runner.twin_system import ensure_fmus
+        try:
+            if args.follow:
+                rec = _follow(args, model, settings, live)
+                live = None       # the live view went along with the follow
+            else:
+                rec = read_record(Path(args.record), model.table)
+        except DataError as exc:
+            raise BadInput(str(exc)) from None
+        from .runner.twin_system import ensure_fmus
 
-    out = None if args.no_log else Path(args.out or Path("logs") / "shadow" / Path(args.record).stem)
-    result = run_shadow(rec, model, settings, out, ensure_fmus()["SwingTable"], reference_given=bool(args.identified))
+        out = None if args.no_log else Path(args.out or Path("logs") / "shadow" / Path(args.record).stem)
+        result = run_shadow(rec, model, settings, out, ensure_fmus()["SwingTable"],
+                            reference_given=bool(args.identified), live=live)
+    finally:
+        if factory is not None:     # a served stream's server ends with the command, whatever happened
+            factory.stop()
     if args.json:
         _print_json(result)
     else:
@@ -572,6 +696,52 @@ def cmd_shadow(args) -> int:
         if out is not None:
             print(f"wrote {', '.join(result['files'])} to {out}")
     return EXIT_OK
+
+
+def _shadow_live(args):
+    """``twin shadow --live``: the shadow recording streamed while the twin runs beside the record."""
+    from .runner.live import choose_sink, shadow_live_stream
+
+    if args.connect and args.serve is not None:
+        raise BadInput("--connect and --serve: give one (a running viewer's URL, or serve one)")
+    sink = choose_sink(args.connect, args.serve or None, args.serve is not None)
+    try:
+        make = shadow_live_stream(sink, warn=lambda msg: print(f"twin: {msg}", file=sys.stderr, flush=True),
+                                  linger_s=args.serve_linger)
+    except RuntimeError as exc:
+        raise BadInput(str(exc)) from None
+    if sink.kind == "serve":
+        print(f"twin: live: serving the shadow at {sink.url} (view it: rerun --connect {sink.url})", file=sys.stderr,
+              flush=True)
+    return make
+
+
+def _follow(args, model, settings, live=None):
+    """``twin shadow --follow``: read the record while it grows, print drift events as they are detected (on
+    stderr with --json); the record as read goes on to the offline analysis."""
+    from .runner.follow import follow_record
+
+    if not 0 < args.idle_s <= 86400 or not 0.001 <= args.poll_s <= 60:
+        raise BadInput(f"--idle-s must be within (0, 86400] s and --poll-s within [0.001, 60] s, got "
+                       f"{args.idle_s}, {args.poll_s}")
+    path = Path(args.record)
+    if not path.is_file():
+        raise BadInput(f"{path}: no such file")
+    out = sys.stderr if args.json else sys.stdout
+    fmu = None
+    if live is not None:
+        from .runner.twin_system import ensure_fmus
+
+        fmu = ensure_fmus()["SwingTable"]
+    rec, st = follow_record(path, model, settings, bool(args.identified), args.idle_s, args.poll_s,
+                            say=lambda line: print(line, file=out, flush=True), live=live, fmu_path=fmu)
+    why = {"idle": f"no growth for {args.idle_s:g} s", "footer": "the MCAP record was finished",
+           "interrupted": "interrupted (Ctrl-C or SIGTERM)"}[st.ended]
+    if st.note:
+        print(f"twin: warning: {st.note}", file=sys.stderr)
+    print(f"twin: followed {path}: {rec.n} samples, {len(st.live_events)} drift event(s) printed live; ended: {why}",
+          file=sys.stderr, flush=True)
+    return rec
 
 
 def _add_twin_beside_table_parsers(sub) -> None:
@@ -614,6 +784,20 @@ def _add_twin_beside_table_parsers(sub) -> None:
     s.add_argument("--settle-tol-mm", type=float, default=0.02, help="stroke band of a settled pose [mm] (0.02)")
     s.add_argument("--dwell-s", type=float, default=0.2, help="minimum duration of a settled pose [s] (0.2)")
     s.add_argument("--block-s", type=float, default=5.0, help="residual statistics per block of this length [s]")
+    s.add_argument("--live", action="store_true",
+                   help="stream the shadow recording to Rerun while the twin runs (a new viewer when a display "
+                        "exists, else a gRPC server on 127.0.0.1:9876)")
+    s.add_argument("--connect", default=None, metavar="URL", type=_rerun_url, help="with --live: a running viewer")
+    s.add_argument("--serve", nargs="?", const="", default=None, metavar="ADDR", type=_serve_address,
+                   help="with --live: serve over gRPC on ADDR (default 127.0.0.1:9876)")
+    s.add_argument("--serve-linger", type=float, default=1.0, metavar="S",
+                   help="with --serve: keep serving S seconds after the run (1)")
+    s.add_argument("--follow", action="store_true",
+                   help="RECORD is still being written: process samples as they arrive, print drift events when "
+                        "detected, end when it stops growing for --idle-s (or on Ctrl-C)")
+    s.add_argument("--idle-s", type=float, default=5.0, metavar="S", help="with --follow: end after S s without "
+                                                                          "growth (default 5)")
+    s.add_argument("--poll-s", type=float, default=0.1, metavar="S", help="with --follow: poll every S s (0.1)")
     s.add_argument("--export-record", nargs=2, metavar=("LOG.mcap", "OUT"),
                    help="export a twin run's log as a record (OUT .csv or .mcap) and exit")
     s.add_argument("--rate", type=float, default=None, metavar="HZ", help="with --export-record: decimate to HZ")
@@ -680,6 +864,21 @@ def build_parser() -> argparse.ArgumentParser:
                        help="table description file (default: the scenario's table = \"FILE\", else tables/paper.toml)")
         r.add_argument("--fmi", type=int, choices=(2, 3), default=2,
                        help="run the FMI 2.0 (default, build/fmu) or the FMI 3.0 FMUs (build/fmu3)")
+        r.add_argument("--live", action="store_true",
+                       help="stream the replay recording to Rerun while the run goes on: a new viewer when a display "
+                            "exists, else a gRPC server on 127.0.0.1:9876 (its URL is printed)")
+        r.add_argument("--connect", default=None, metavar="URL", type=_rerun_url,
+                       help="with --live: stream to a running viewer or server (rerun+http://HOST:PORT/proxy)")
+        r.add_argument("--serve", nargs="?", const="", default=None, metavar="ADDR", type=_serve_address,
+                       help="with --live: serve the stream over gRPC on ADDR (PORT, HOST or HOST:PORT; default "
+                            "127.0.0.1:9876) for viewers that connect later")
+        r.add_argument("--serve-linger", type=float, default=1.0, metavar="S",
+                       help="with --serve: keep serving S seconds after the run, for viewers still receiving (1)")
+        r.add_argument("--live-rate", type=_positive_hz, default=100.0, metavar="HZ",
+                       help="per-step series of the live stream at HZ (default 100, as twin replay)")
+        r.add_argument("--realtime", nargs="?", const=1.0, default=None, type=_realtime_factor, metavar="FACTOR",
+                       help="pace the steps to wall clock: 1.0 real time (the default FACTOR), 0.5 half speed; "
+                            "lateness in status.json")
         r.set_defaults(func=cmd_run if name == "run" else cmd_campaign)
 
     v = sub.add_parser("verify", help="audit an MCAP log: CRCs, summary, counts, sequence, hashes, manifest")

@@ -19,9 +19,18 @@ coupling term explains).
 
 Drift rule: an event when an estimate leaves [lo − drift_mm, hi + drift_mm], [lo, hi] the identified value's
 95 % interval; the parameter re-arms when an estimate is back within [lo − drift_mm/2, hi + drift_mm/2].
+
+New value of a drift (``locate_change``, ``estimate_after_change``): the window that trips the rule straddles the
+change (k of its N poses are new, so it estimates ≈ old + (k/N)·Δ). The change point is located among the poses
+of the detection window and the window before it (at most 2N poses, not across an earlier change): the split
+c that minimises SSE(poses before c) + SSE(poses from c on) of two independent fits of the window model, with at
+least ``MIN_SEGMENT_POSES`` poses on each side. The new value is the fit over the poses from c on (at most
+``MAX_AFTER_POSES``, the latest), with its standard error; it is recomputed, and c relocated, at every new pose
+until the parameter re-arms.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -91,6 +100,65 @@ def settled_segments(time_s, lengths_mm, payload_kg, tol_mm: float, dwell_s: flo
     return out
 
 
+class SettledSegmenter:
+    """``settled_segments`` one sample at a time (a record that is still being written): ``feed`` returns the
+    settled runs that the new sample closes, ``finish`` the one the record's end closes. The same rule and
+    operations as ``settled_segments`` with the sample interval ``step_s`` given (there: the record's mean
+    interval); keeps only the samples of the current run."""
+
+    def __init__(self, step_s: float, tol_mm: float, dwell_s: float):
+        self.step_s, self.tol_mm, self.dwell_s = float(step_s), float(tol_mm), float(dwell_s)
+        self.n = 0                   # samples fed
+        self.start = 0
+        self.floor = 0               # first sample after the last settled run
+        self._base = 0               # global index of the first kept sample
+        self._t, self._s, self._m = [], [], []
+        self.lo = self.hi = None
+
+    def _at(self, k):
+        i = k - self._base
+        return self._t[i], self._s[i], self._m[i]
+
+    def feed(self, t: float, lengths_mm, payload_kg: float) -> list[tuple[int, int]]:
+        s = np.asarray(lengths_mm, dtype=float)
+        k = self.n
+        self.n += 1
+        self._t.append(float(t))
+        self._s.append(s)
+        self._m.append(float(payload_kg))
+        if k == 0:
+            self.lo, self.hi = s.copy(), s.copy()
+            return []
+        new_lo, new_hi = np.minimum(self.lo, s), np.maximum(self.hi, s)
+        if np.all(new_hi - new_lo <= self.tol_mm) and payload_kg == self._at(self.start)[2]:
+            self.lo, self.hi = new_lo, new_hi
+            return []
+        out = self._close(k - 1)
+        # the next run starts as early as the band allows (walking back from k, not into a settled run)
+        j = k
+        lo, hi = s.copy(), s.copy()
+        while j - 1 >= max(self.floor, self.start) and self._at(j - 1)[2] == payload_kg:
+            cand_lo, cand_hi = np.minimum(lo, self._at(j - 1)[1]), np.maximum(hi, self._at(j - 1)[1])
+            if not np.all(cand_hi - cand_lo <= self.tol_mm):
+                break
+            lo, hi, j = cand_lo, cand_hi, j - 1
+        self.start, self.lo, self.hi = j, lo, hi
+        drop = self.start - self._base
+        if drop > 0:
+            del self._t[:drop], self._s[:drop], self._m[:drop]
+            self._base = self.start
+        return out
+
+    def _close(self, last: int) -> list[tuple[int, int]]:
+        if self._at(last)[0] - self._at(self.start)[0] + self.step_s >= self.dwell_s - 1e-9:
+            self.floor = last + 1
+            return [(self.start, last)]
+        return []
+
+    def finish(self) -> list[tuple[int, int]]:
+        return self._close(self.n - 1) if self.n else []
+
+
 def poses_from_record(time_s, lengths_mm, payload_kg, pitch_measured_rad, roll_measured_rad, pitch_predicted_rad,
                       roll_predicted_rad, tol_mm: float, dwell_s: float) -> list[Pose]:
     out = []
@@ -125,6 +193,11 @@ class WindowEstimate:
     sigma_mm: float
     condition_number: float
     n_rows: int
+
+    @property
+    def sse_mm2(self) -> float:
+        """Sum of squared stroke residuals [mm²] (σ̂²·(n − 2))."""
+        return self.sigma_mm ** 2 * (self.n_rows - 2)
 
 
 def model_strokes_mm(delta_r_mm, data: IdentificationData, mean_delta_mm, compliance_mm_per_kg: float,
@@ -192,3 +265,33 @@ class DriftTracker:
         if back:
             self.drifted = False
         return None
+
+
+#: poses on each side of a located change point (two poses: four rows for two parameters, an SSE and an se)
+MIN_SEGMENT_POSES = 2
+#: the new value uses at most this many of the latest poses after the change (bounded work per pose)
+MAX_AFTER_POSES = 64
+
+
+def locate_change(poses: list, fit, first: int, last: int, latest: int | None = None) -> int | None:
+    """The change point c (an index into ``poses``, the first pose of the new state, at most ``latest``) in
+    ``poses[first:last + 1]`` minimising SSE(fit(poses[first:c])) + SSE(fit(poses[c:last + 1])), each side at least
+    ``MIN_SEGMENT_POSES`` poses; ``fit(list of poses) -> WindowEstimate``. None when the span is too short or no
+    split can be fitted."""
+    best, best_c = math.inf, None
+    top = last + 1 - MIN_SEGMENT_POSES if latest is None else min(latest, last + 1 - MIN_SEGMENT_POSES)
+    for c in range(first + MIN_SEGMENT_POSES, top + 1):
+        try:
+            sse = fit(poses[first:c]).sse_mm2 + fit(poses[c:last + 1]).sse_mm2
+        except (ValueError, np.linalg.LinAlgError):
+            continue
+        if sse < best:
+            best, best_c = sse, c
+    return best_c
+
+
+def estimate_after_change(poses: list, fit, change: int, last: int) -> tuple[WindowEstimate, int]:
+    """The fit over the poses from ``change`` to ``last`` (the latest ``MAX_AFTER_POSES`` of them); returns the
+    estimate and the index of the first pose used."""
+    start = max(change, last + 1 - MAX_AFTER_POSES)
+    return fit(poses[start:last + 1]), start

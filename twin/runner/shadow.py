@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from ..core.geometry import G_M_PER_S2, PAPER_TABLE, TableSpec
-from ..core.tracking import DriftTracker, fit_side_differences, pose_rows, poses_from_record, t95
+from ..core.tracking import (MIN_SEGMENT_POSES, DriftTracker, estimate_after_change, fit_side_differences,
+                             locate_change, pose_rows, poses_from_record, t95)
 from ..log.safetext import texts
 from .data import DataError
 from .identified import TableModel
@@ -280,21 +281,28 @@ class _ShadowChannel:
 
     def _write(self, master):
         k = master.step_index
-        p = math.degrees(master.values[self.pred["pitch"]])
-        r = math.degrees(master.values[self.pred["roll"]])
-        mp, mr = float(self.rec.pitch_measured_deg[k]), float(self.rec.roll_measured_deg[k])
         t_ns = int(round((master.time_offset_s + master.time_s) * 1e9))
         self.logger.writer.add_message(self.cid, log_time=t_ns, publish_time=t_ns, sequence=k,
-                                       data=self.enc.encode([mp, p, mp - p, mr, r, mr - r]))
+                                       data=self.enc.encode(shadow_values(self.rec, self.pred, master)))
+
+
+def shadow_values(rec: Record, pred: dict, master) -> list:
+    """The /fmu/shadow values of the master's current step (``SHADOW_FIELDS`` order) [deg]."""
+    k = master.step_index
+    p = math.degrees(master.values[pred["pitch"]])
+    r = math.degrees(master.values[pred["roll"]])
+    mp, mr = float(rec.pitch_measured_deg[k]), float(rec.roll_measured_deg[k])
+    return [mp, p, mp - p, mr, r, mr - r]
 
     def on_end(self, master, status):
         pass
 
 
 def predict(rec: Record, model: TableModel, fmu_path: Path, mcap_path: Path | None = None,
-            meta: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
+            meta: dict | None = None, live=None) -> tuple[np.ndarray, np.ndarray]:
     """Drive the SwingTable FMU with the record (one step per sample at the record's rate); returns its
-    inclinometer output [rad] per sample (noise-free: the twin's prediction). Logs to ``mcap_path`` if given."""
+    inclinometer output [rad] per sample (noise-free: the twin's prediction). Logs to ``mcap_path`` if given;
+    ``live(rec, predicted indices)`` gives an observer streaming the shadow recording while it runs."""
     from ..cosim.master import Master
     from ..cosim.ssp import Component, SystemDescription
     from ..fmu.ssp import parameter_bindings
@@ -316,6 +324,9 @@ def predict(rec: Record, model: TableModel, fmu_path: Path, mcap_path: Path | No
         logger = McapLogger(mcap_path, {"kind": "shadow", **(meta or {})},
                             {f"model.{k}": v for k, v in model.as_dict().items()}, artifacts)
         master.observers = [logger, _ShadowChannel(logger, rec, {"pitch": ip, "roll": ir})]
+    live_obs = live(rec, {"pitch": ip, "roll": ir}) if live is not None else None
+    if live_obs is not None:
+        master.observers.append(live_obs)
     pitch = np.empty(rec.n)
     roll = np.empty(rec.n)
     status = "error"
@@ -335,6 +346,8 @@ def predict(rec: Record, model: TableModel, fmu_path: Path, mcap_path: Path | No
         master.terminate(status)
         if logger is not None:
             logger.close(status)
+        if live_obs is not None:
+            live_obs.close(status)
     return pitch, roll
 
 
@@ -359,40 +372,12 @@ def analyse(rec: Record, model: TableModel, pitch_pred_rad: np.ndarray, roll_pre
     poses = poses_from_record(t, rec.lengths_mm, rec.payload_kg, np.radians(rec.pitch_measured_deg),
                               np.radians(rec.roll_measured_deg), pitch_pred_rad, roll_pred_rad,
                               settings.settle_tol_mm, settings.dwell_s)
-    mean_delta = None if model.mean_delta4_mm is None else model.mean_deltas_mm()
-    plant = model.plant_params()
-    compliance = max(model.compliance_mm_per_kg, 0.0) if model.compliance_mm_per_kg is not None else \
-        G_M_PER_S2 / (2.0 * plant.pulleys_per_side * plant.contact_stiffness_N_per_mm)
-    fit_model = {"mean_delta_mm": "tied to delta_r/2" if mean_delta is None else list(mean_delta),
-                 "compliance_mm_per_kg": compliance}
-    estimates, trackers, skipped = [], None, []
-    ref = {"delta_r4_mm": model.delta_r4_mm, "delta_r5_mm": model.delta_r5_mm}
-    n_win = settings.window
-    for i in range(n_win - 1, len(poses)):
-        window = poses[i - n_win + 1:i + 1]
-        try:
-            est = fit_side_differences(pose_rows(window), mean_delta, compliance, model.L4_mm, model.L5_mm,
-                                       (model.delta_r4_mm, model.delta_r5_mm), model.table.pitch, model.table.roll)
-        except (ValueError, np.linalg.LinAlgError) as exc:     # a window the model cannot fit: no estimate
-            skipped.append({"pose": i + 1, "reason": str(exc)})
-            continue
-        e = {"time_s": window[-1].t_end_s, "pose": i + 1, "first_pose": i - n_win + 2, "n_poses": n_win,
-             "delta_r4_mm": float(est.delta_r_mm[0]), "delta_r4_se_mm": float(est.std_err_mm[0]),
-             "delta_r5_mm": float(est.delta_r_mm[1]), "delta_r5_se_mm": float(est.std_err_mm[1]),
-             "sigma_mm": est.sigma_mm, "condition_number": est.condition_number}
-        if trackers is None:
-            if reference_given:
-                intervals = {p: tuple(model.ci95_mm[j]) for j, p in enumerate(ref)}
-            else:   # no identification given: the table as first recorded (the first window) is the reference
-                tq = t95(est.n_rows - 2)
-                ref = {p: e[p] for p in ref}
-                intervals = {p: (e[p] - tq * e[p.replace("_mm", "_se_mm")], e[p] + tq * e[p.replace("_mm", "_se_mm")])
-                             for p in ref}
-            trackers = [DriftTracker(p, ref[p], intervals[p], settings.drift_mm) for p in ref]
-        estimates.append(e)
-        for tr in trackers:
-            tr.update(e["time_s"], e[tr.parameter], e["pose"])
-    events = sorted((ev for tr in (trackers or []) for ev in tr.events), key=lambda ev: (ev["time_s"], ev["parameter"]))
+    tracker = PoseTracker(model, settings, reference_given)
+    for p in poses:
+        tracker.add(p)
+    estimates, skipped, trackers, ref = tracker.estimates, tracker.skipped, tracker.trackers, tracker.ref
+    fit_model = tracker.fit_model
+    events = tracker.events()
     return {
         "samples": rec.n,
         "sample_rate_hz": 1.0 / rec.step_s,
@@ -418,8 +403,113 @@ def analyse(rec: Record, model: TableModel, pitch_pred_rad: np.ndarray, roll_pre
     }
 
 
+class PoseTracker:
+    """Settled poses in, window estimates and drift events out, one pose at a time (``add``): what ``analyse``
+    does over a finished record and ``twin shadow --follow`` over a growing one."""
+
+    def __init__(self, model: TableModel, settings: ShadowSettings, reference_given: bool):
+        self.model, self.settings, self.reference_given = model, settings, reference_given
+        self.mean_delta = None if model.mean_delta4_mm is None else model.mean_deltas_mm()
+        plant = model.plant_params()
+        self.compliance = max(model.compliance_mm_per_kg, 0.0) if model.compliance_mm_per_kg is not None else \
+            G_M_PER_S2 / (2.0 * plant.pulleys_per_side * plant.contact_stiffness_N_per_mm)
+        self.fit_model = {"mean_delta_mm": "tied to delta_r/2" if self.mean_delta is None else list(self.mean_delta),
+                          "compliance_mm_per_kg": self.compliance}
+        self.poses, self.estimates, self.skipped, self.trackers = [], [], [], None
+        self.ref = {"delta_r4_mm": model.delta_r4_mm, "delta_r5_mm": model.delta_r5_mm}
+        self.new_values = NewValues(self.poses, self.fit_poses, settings.window)
+
+    def fit_poses(self, ps):
+        m = self.model
+        return fit_side_differences(pose_rows(ps), self.mean_delta, self.compliance, m.L4_mm, m.L5_mm,
+                                    (m.delta_r4_mm, m.delta_r5_mm), m.table.pitch, m.table.roll)
+
+    def add(self, pose) -> list[dict]:
+        """Take the next settled pose; returns the drift events it detects (their dicts are updated in place
+        with the new value as later poses arrive)."""
+        self.poses.append(pose)
+        i, n_win = len(self.poses) - 1, self.settings.window
+        if i < n_win - 1:
+            return []
+        window = self.poses[i - n_win + 1:i + 1]
+        try:
+            est = self.fit_poses(window)
+        except (ValueError, np.linalg.LinAlgError) as exc:     # a window the model cannot fit: no estimate
+            self.skipped.append({"pose": i + 1, "reason": str(exc)})
+            return []
+        e = {"time_s": window[-1].t_end_s, "pose": i + 1, "first_pose": i - n_win + 2, "n_poses": n_win,
+             "delta_r4_mm": float(est.delta_r_mm[0]), "delta_r4_se_mm": float(est.std_err_mm[0]),
+             "delta_r5_mm": float(est.delta_r_mm[1]), "delta_r5_se_mm": float(est.std_err_mm[1]),
+             "sigma_mm": est.sigma_mm, "condition_number": est.condition_number}
+        ref = self.ref
+        if self.trackers is None:
+            if self.reference_given:
+                intervals = {p: tuple(self.model.ci95_mm[j]) for j, p in enumerate(ref)}
+            else:   # no identification given: the table as first recorded (the first window) is the reference
+                tq = t95(est.n_rows - 2)
+                ref = self.ref = {p: e[p] for p in ref}
+                intervals = {p: (e[p] - tq * e[p.replace("_mm", "_se_mm")], e[p] + tq * e[p.replace("_mm", "_se_mm")])
+                             for p in ref}
+            self.trackers = [DriftTracker(p, ref[p], intervals[p], self.settings.drift_mm) for p in ref]
+        self.estimates.append(e)
+        found = []
+        for tr in self.trackers:
+            ev = tr.update(e["time_s"], e[tr.parameter], e["pose"])
+            if ev is not None:
+                self.new_values.detected(ev, i)
+                found.append(ev)
+            elif not tr.drifted:
+                self.new_values.rearmed(tr.parameter)
+        self.new_values.update(i)
+        return found
+
+    def events(self) -> list[dict]:
+        return sorted((ev for tr in (self.trackers or []) for ev in tr.events),
+                      key=lambda ev: (ev["time_s"], ev["parameter"]))
+
+
+class NewValues:
+    """The new value of each open drift event: the estimate from the settled poses after the located change point
+    (``twin.core.tracking.locate_change``), recomputed at every pose until the parameter re-arms. An event keeps
+    ``time_s``/``pose`` of its first detection and ``window_to_mm`` (the straddling window's estimate that
+    tripped the rule); ``to_mm``/``to_se_mm`` are the latest new value, from the poses ``estimate_poses``
+    [first, last] (1-based) after the change at pose ``change_pose`` (``change_time_s``); ``detected_to_mm`` and
+    ``detected_to_se_mm`` the new value at detection."""
+
+    def __init__(self, poses: list, fit, window: int):
+        self.poses, self.fit, self.window = poses, fit, window
+        self.open = {}          # parameter -> [event, span first, detection pose index]
+        self.floor = 0          # no span reaches back across an earlier located change
+
+    def detected(self, ev: dict, i: int) -> None:
+        ev["window_to_mm"] = ev["to_mm"]
+        ev["to_se_mm"] = None
+        self.open[ev["parameter"]] = [ev, max(self.floor, i - 2 * self.window + 1), i]
+
+    def rearmed(self, parameter: str) -> None:
+        self.open.pop(parameter, None)
+
+    def update(self, i: int) -> None:
+        for parameter, (ev, first, i_det) in self.open.items():
+            last_c = min(i, i_det + self.window)      # the change is located within N poses after detection
+            c = locate_change(self.poses, self.fit, first, last_c, latest=i_det)
+            if c is None or i - c + 1 < MIN_SEGMENT_POSES:
+                continue
+            try:
+                est, start = estimate_after_change(self.poses, self.fit, c, i)
+            except (ValueError, np.linalg.LinAlgError):
+                continue
+            j = ("delta_r4_mm", "delta_r5_mm").index(parameter)
+            ev.update({"to_mm": float(est.delta_r_mm[j]), "to_se_mm": float(est.std_err_mm[j]),
+                       "change_pose": c + 1, "change_time_s": self.poses[c].t_start_s,
+                       "estimate_poses": [start + 1, i + 1], "updated_time_s": self.poses[i].t_end_s})
+            if "detected_to_mm" not in ev:
+                ev["detected_to_mm"], ev["detected_to_se_mm"] = ev["to_mm"], ev["to_se_mm"]
+            self.floor = max(self.floor, c)
+
+
 def run_shadow(rec: Record, model: TableModel, settings: ShadowSettings, out_dir: Path | None,
-               fmu_path: Path, reference_given: bool) -> dict:
+               fmu_path: Path, reference_given: bool, live=None) -> dict:
     """Predict, analyse, and with ``out_dir`` write shadow.json, shadow.mcap (+ manifest), shadow.rrd, shadow.png."""
     from .outfiles import atomic_write_text, temp_path_for
 
@@ -430,7 +520,7 @@ def run_shadow(rec: Record, model: TableModel, settings: ShadowSettings, out_dir
         out_dir.mkdir(parents=True, exist_ok=True)
         mcap_tmp = temp_path_for(out_dir / "shadow.mcap")
     try:
-        pitch, roll = predict(rec, model, fmu_path, mcap_tmp, {"record": rec.source})
+        pitch, roll = predict(rec, model, fmu_path, mcap_tmp, {"record": rec.source}, live=live)
     except BaseException:
         if mcap_tmp is not None:
             mcap_tmp.unlink(missing_ok=True)
@@ -484,8 +574,18 @@ def human_text(result: dict) -> list[str]:
     else:
         lines.append(f"fewer than {result['settings']['window']} settled poses: no window estimate")
     for ev in result["drift_events"]:
-        lines.append(f"DRIFT at t = {ev['time_s']:.3f} s (pose {ev['pose']}): {ev['parameter']} "
-                     f"{ev['from_mm']:+.5f} -> {ev['to_mm']:+.5f} mm")
+        lines.append(drift_line(ev))
     if not result["drift_events"]:
         lines.append("no drift event: the table still matches the model")
     return lines
+
+
+def drift_line(ev: dict) -> str:
+    """One line for a drift event: when it was detected, and the new value with its standard error."""
+    line = (f"DRIFT at t = {ev['time_s']:.3f} s (pose {ev['pose']}): {ev['parameter']} {ev['from_mm']:+.5f} -> "
+            f"{ev['to_mm']:+.5f}")
+    if ev.get("to_se_mm") is not None:
+        a, b = ev["estimate_poses"]
+        return line + (f" ± {ev['to_se_mm']:.5f} mm (poses {a}–{b}, after the change at pose {ev['change_pose']}, "
+                       f"t = {ev['change_time_s']:.3f} s)")
+    return line + " mm (window estimate; the new value needs more poses after the change)"
