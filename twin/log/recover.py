@@ -451,12 +451,16 @@ def recover(path: Path, out_path: Path) -> dict:
                 if name != "recovered":
                     w.add_metadata(name, meta)
             by_topic: dict[str, int] = _earlier_losses(f.metadata.get("recovered"))  # a recovered log again
+            spans = _earlier_ranges(f.metadata.get("recovered"), by_topic)
             for key, e in lost.items():
                 topic = key.rsplit("[", 1)[0] if key.endswith("]") else key
                 by_topic[topic] = by_topic.get(topic, 0) + e["messages"]
+                if spans is not None:
+                    spans.setdefault(topic, []).extend(e["time_ranges_ns"])
             w.add_metadata("recovered", {"source": path.name, "source_sha256": sha256_file(path),
                                          "lost_messages": str(sum(by_topic.values())),
                                          "lost_by_topic": json.dumps(by_topic),
+                                         **({} if spans is None else {"lost_time_ranges_ns": json.dumps(spans)}),
                                          "damaged_regions": json.dumps(f.damaged),
                                          "attachments_lost": json.dumps(missing_att),
                                          "truncated": "true" if f.truncated else "false",
@@ -501,6 +505,18 @@ def _earlier_losses(meta) -> dict:
         return {k: v for k, v in d.items() if isinstance(k, str) and isinstance(v, int) and v > 0}
     except (ValueError, AttributeError):
         return {}
+
+
+def _earlier_ranges(meta, earlier_losses: dict) -> dict | None:
+    """The lost time ranges an earlier recovery declared ({} when it lost nothing; None when it lost messages
+    but does not say where: the new record then gives no ranges either)."""
+    if not earlier_losses:
+        return {}
+    try:
+        d = json.loads((meta or {}).get("lost_time_ranges_ns", "null"))
+        return {str(k): list(v) for k, v in d.items()} if isinstance(d, dict) else None
+    except (ValueError, AttributeError, TypeError):
+        return None
 
 
 def _drop(p: Path) -> None:

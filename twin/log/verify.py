@@ -11,7 +11,12 @@ Checks, each reported as one line:
    attached at the end: ``run_end``'s ``report_sha256``), and every artifact is attached;
 6. ``manifest``: the SHA-256 of the file equals ``<stem>.manifest.json`` (the external hash catches
    tampering that rewrites CRCs);
-7. ``recovered`` (only in a file written by ``--recover``): the source and how many messages were lost per
+7. ``steps`` (``check_step_times``): sequences tied to time: on every per-step channel each message's
+   ``log_time`` is its ``sequence`` × the step (``run.step_size_s``, within 1 ns of rounding) and every step
+   0 … ``run_end.steps`` − 1 is present exactly once (less the declared losses of a recovered file); /events,
+   /moves, /params and every other channel reference an existing step at its time. A deleted step with later
+   sequences renumbered and log times kept fails here;
+8. ``recovered`` (only in a file written by ``--recover``): the source and how many messages were lost per
    topic. Counts and sequences of such a file are checked against steps minus the declared losses, so a
    recovered file verifies OK when it is intact and says what it lacks; it never claims counts = steps.
 Hostile metadata (a non-numeric ``steps``, missing keys, a manifest that is a folder) fails a check with the
@@ -134,7 +139,8 @@ def verify(path: Path) -> list[Check]:
         return [Check("records", False, f"cannot read {path}: {exc}")]
     if head != MAGIC:
         return [Check("records", False, f"{path} is not an MCAP file (bad magic)")]
-    s = scan(path)
+    times = _StepTimes()
+    s = scan(path, on_message=times.take)
     with open(path, "rb") as fh:
         fh.seek(max(0, s.bytes_total - 8))
         ends_with_magic = fh.read(8) == MAGIC
@@ -163,6 +169,9 @@ def verify(path: Path) -> list[Check]:
             steps, steps_problem = largest, f"run_end steps {str(raw)[:40]!r} is not a step count"
     recovered, lost_by_topic = _recovered(s.metadata.get("recovered"))
     if recovered is not None and not recovered.ok:
+        lost_by_topic = {}
+    origin = check_recovery_source(path, s.metadata.get("recovered"))
+    if origin is not None and not origin.ok:   # losses are trusted only from a record that names its source
         lost_by_topic = {}
     checks_counts_bad = []
     for cid, ch in per_step.items():
@@ -195,8 +204,11 @@ def verify(path: Path) -> list[Check]:
     checks.append(Check("sequence", not gaps, ("no gaps" if not n_declared else
                                                 f"gaps only where the recovery declares losses ({n_declared})")
                         if not gaps else "; ".join(gaps)))
+    checks.append(check_step_times(s, times, steps, lost_by_topic))
     if recovered is not None:
         checks.append(recovered)
+    if origin is not None:
+        checks.append(origin)
     artifacts = s.metadata.get("artifacts")
     if artifacts is None:
         checks.append(Check("attachments", False, "no artifacts metadata record"))
@@ -237,6 +249,143 @@ def verify(path: Path) -> list[Check]:
             checks.append(Check("manifest", got == want, "file SHA-256 matches the manifest" if got == want
                                 else f"file SHA-256 {got[:16]}… differs from the manifest's {want[:16]}…"))
     return checks
+
+
+class _StepTimes:
+    """Per channel id, the log time of every message in file order (beside ``Scan.messages``' sequences)."""
+
+    def __init__(self):
+        from array import array
+
+        self._array = array
+        self.times: dict = {}
+
+    def take(self, r) -> None:
+        a = self.times.get(r.channel_id)
+        if a is None:
+            a = self.times[r.channel_id] = self._array("q")
+        a.append(r.log_time)
+
+
+#: |log_time − sequence × step| allowed [ns]: the logger rounds (offset + k·h)·1e9 of float times
+STEP_TIME_TOL_NS = 1
+
+
+def check_step_times(s: Scan, times: _StepTimes, steps: int, lost_by_topic: dict) -> Check:
+    """``steps``: log_time = sequence × step on every channel; every step 0 … steps − 1 once on each per-step
+    channel (a recovered file: missing only as many as declared lost, inside the declared time ranges)."""
+    import numpy as np
+
+    raw = (s.metadata.get("run") or {}).get("step_size_s")
+    try:
+        step_s = float(str(raw).strip())
+        if not (step_s > 0 and np.isfinite(step_s)):
+            raise ValueError
+    except (TypeError, ValueError):
+        return Check("steps", False, f"run metadata step_size_s {str(raw)[:40]!r} is not a step size: log times "
+                                     f"cannot be tied to steps")
+    problems = []
+    ranges = _declared_ranges(s.metadata.get("recovered"))
+    per_step = 0
+    for cid, ch in sorted(s.channels.items()):
+        seqs = np.asarray(s.messages.get(cid, []), dtype=np.int64)
+        t = np.frombuffer(times.times.get(cid, b""), dtype=np.int64) if cid in times.times else np.zeros(0, np.int64)
+        name = f"{ch.topic}[{cid}]"
+        if len(t) != len(seqs):
+            problems.append(f"{name}: {len(seqs)} sequences, {len(t)} log times")
+            continue
+        if len(seqs) == 0:
+            continue
+        bad = np.flatnonzero((seqs < 0) | (seqs >= steps))
+        if len(bad):
+            i = int(bad[0])
+            problems.append(f"{name}: message {i} references step {int(seqs[i])}, the log has steps 0 … {steps - 1}")
+            continue
+        off = np.abs(t - np.rint(seqs * (step_s * 1e9)).astype(np.int64))
+        bad = np.flatnonzero(off > STEP_TIME_TOL_NS)
+        if len(bad):
+            i = int(bad[0])
+            problems.append(f"{name}: message {i} (sequence {int(seqs[i])}) has log_time {int(t[i])} ns, step "
+                            f"{int(seqs[i])} is at {round(int(seqs[i]) * step_s * 1e9)} ns")
+            continue
+        if not ch.topic.startswith(PER_STEP_PREFIXES):
+            continue
+        per_step += 1
+        counts = np.bincount(seqs, minlength=steps)
+        twice = np.flatnonzero(counts > 1)
+        if len(twice):
+            problems.append(f"{name}: step {int(twice[0])} appears {int(counts[twice[0]])} times")
+            continue
+        missing = np.flatnonzero(counts == 0)
+        declared = lost_by_topic.get(ch.topic, 0)
+        if len(missing) != declared:
+            if not len(missing):
+                problems.append(f"{name}: {declared} declared lost, none missing")
+            elif declared:
+                problems.append(f"{name}: {len(missing)} steps missing (the first {int(missing[0])}), {declared} "
+                                f"declared lost")
+            else:
+                problems.append(f"{name}: step {int(missing[0])} missing")
+            continue
+        if len(missing) and ranges is not None:
+            spans = ranges.get(ch.topic, [])
+            at = np.rint(missing * (step_s * 1e9))
+            inside = np.zeros(len(missing), dtype=bool)
+            for a, b in spans:
+                inside |= ((a is None) | (at >= (a if a is not None else 0))) & \
+                          ((b is None) | (at <= (b if b is not None else 0)))
+            if not inside.all():
+                i = int(np.flatnonzero(~inside)[0])
+                problems.append(f"{name}: step {int(missing[i])} is missing outside the time ranges the recovery "
+                                f"declares lost")
+    if problems:
+        return Check("steps", False, "; ".join(problems[:6]) + (f"; {len(problems) - 6} more" if len(problems) > 6
+                                                                else ""))
+    return Check("steps", True, f"log_time = sequence × {step_s:g} s on every channel; steps 0 … {steps - 1} once "
+                                f"on each of {per_step} per-step channels" +
+                 (" (less the declared losses)" if any(lost_by_topic.values()) else ""))
+
+
+def check_recovery_source(path: Path, meta) -> Check | None:
+    """``recovery source`` (a recovered file only): the ``recovered`` record must name the SHA-256 of the file it
+    was recovered from, and where that file is still next to this one, it must be that file. A record that does
+    not is not trusted: its declared losses are then not subtracted from the counts."""
+    if meta is None:
+        return None
+    digest = str(meta.get("source_sha256", ""))
+    if len(digest) != 64 or any(c not in "0123456789abcdef" for c in digest):
+        return Check("recovery source", False, f"the recovered record names no source SHA-256 "
+                                               f"({digest[:20]!r}): its declared losses are not trusted")
+    try:
+        lost = int(meta.get("lost_messages", "0"))
+    except (ValueError, TypeError):
+        lost = 0
+    if lost > 0 and _declared_ranges(meta) in (None, {}):
+        return Check("recovery source", False, f"the recovered record declares {lost} lost messages but not "
+                                               f"their time ranges: its declared losses are not trusted")
+    name = Path(str(meta.get("source", ""))).name
+    src = Path(path).with_name(name) if name else None
+    if src is not None and src.is_file() and src.resolve() != Path(path).resolve():
+        got = sha256_file(src)
+        if got != digest:
+            return Check("recovery source", False, f"{name} next to the log has SHA-256 {got[:16]}…, the recovered "
+                                                   f"record names {digest[:16]}…: its declared losses are not trusted")
+        return Check("recovery source", True, f"{name} next to the log has the SHA-256 the record names")
+    return Check("recovery source", True, f"the record names source {name or '?'} with SHA-256 {digest[:16]}… "
+                                          f"(the source is not next to the log: not compared)")
+
+
+def _declared_ranges(meta) -> dict | None:
+    """Per topic, the [start, end] log-time ranges [ns] a recovery declares lost (None ends: open), or None when
+    the record does not give them."""
+    if not meta or "lost_time_ranges_ns" not in meta:
+        return None
+    try:
+        d = json.loads(meta["lost_time_ranges_ns"])
+        return {str(k): [(None if a is None else int(a), None if b is None else int(b)) for a, b in v]
+                for k, v in d.items()}
+    except (ValueError, TypeError, AttributeError):
+        return {}
 
 
 def _recovered(meta) -> tuple[Check | None, dict]:
