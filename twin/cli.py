@@ -313,7 +313,7 @@ def cmd_audit(args) -> int:
     path = Path(args.log)
     if not path.is_file():
         raise BadInput(f"{path}: no such file")
-    result = audit(path)
+    result = audit(path, resimulate=not args.no_resimulate)
     if args.json:
         _print_json(result)
     else:
@@ -636,6 +636,11 @@ def build_parser() -> argparse.ArgumentParser:
                                       "with its attached report (exit 1 on a mismatch)")
     au.add_argument("log")
     au.add_argument("--json", action="store_true")
+    again = au.add_mutually_exclusive_group()
+    again.add_argument("--resimulate", action="store_true",
+                       help="re-execute the attached FMUs with the logged parameters and inputs and compare every "
+                            "/fmu/* value bit for bit (the default)")
+    again.add_argument("--no-resimulate", action="store_true", help="skip the re-execution")
     au.set_defaults(func=cmd_audit)
 
     rp = sub.add_parser("replay", help="MCAP log -> Rerun recording (viewer when a display exists)")

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core.design import uniform_design
-from ..core.identify import IdentificationData, fit
+from ..core.identify import IdentificationData, compensated_model_text, fit
 from ..log.replay import read_log
 from ..log.verify import verify
 from .campaign import (controller_from_fit, design_targets_deg, identification_targets_deg, reductions,
@@ -49,17 +49,20 @@ class AuditError(ValueError):
 
 
 def _unflatten(params: dict) -> dict:
+    """The ``parameters`` metadata (dotted keys, JSON values) back into the scenario's nested tables."""
     out: dict = {}
     for key, text in params.items():
         try:
             value = json.loads(text)
         except ValueError:
             raise AuditError(f"parameters metadata: {key} = {text!r} is not JSON") from None
-        section, _, name = key.partition(".")
-        if name:
-            out.setdefault(section, {})[name] = value
-        else:
-            out[section] = value
+        *path, name = key.split(".")
+        node = out
+        for part in path:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise AuditError(f"parameters metadata: {key} is both a value and a table")
+        node[name] = value
     return out
 
 
@@ -223,7 +226,8 @@ def recompute(log, scenario: dict) -> tuple[dict, dict]:
         paper = fit(data, L4, L5, model="plain")
         tables["identified"] = {"delta_r4_mm": float(plain.beta[0]), "delta_r5_mm": float(plain.beta[1]),
                                 "std_err_mm": plain.std_err.tolist(), "ci95_mm": plain.ci95().tolist(),
-                                "fit": fit_summary(plain)}
+                                "fit": {**fit_summary(plain),
+                                        "compensated_model": compensated_model_text(plain.beta, L4, L5)}}
         tables["identified_paper_model"] = fit_summary(paper)
         extended = fit(data, L4, L5, model="extended") if "extended" in exp["controllers"] else None
         if extended is not None:
@@ -335,6 +339,8 @@ def _plain(o):
     raise TypeError(type(o).__name__)
 
 
+
+
 def _report_of(path: Path):
     from mcap.reader import make_reader
 
@@ -345,13 +351,160 @@ def _report_of(path: Path):
     return None
 
 
-def audit(path: Path) -> dict:
-    """Verify the log, rebuild its tables from the raw signals, compare with the attached report."""
+def _attachments(path: Path) -> dict:
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as fh:
+        return {a.name: a.data for a in make_reader(fh).iter_attachments()}
+
+
+def _plant_of(sessions: list[dict]) -> dict:
+    """The plant (``PlantParams`` fields) the table FMU of the first session ran with (/params)."""
+    from dataclasses import fields
+
+    from ..core.geometry import PlantParams
+
+    table = sessions[0]["params"].get("table")
+    if table is None:
+        raise AuditError("/params has no table record")
+    out = {}
+    for f in fields(PlantParams):
+        if f.name not in table:
+            raise AuditError(f"/params: the table has no parameter {f.name}")
+        v = table[f.name]
+        out[f.name] = int(v) if f.type in (int, "int") else float(v)
+    return out
+
+
+def _truth_flags(ci95, truth: dict) -> list[bool]:
+    return [bool(lo <= t <= hi) for (lo, hi), t in zip(ci95, (truth["delta_r4_mm"], truth["delta_r5_mm"]))]
+
+
+def _analysis_settings(stated: dict, seed: int):
+    """The settings a report's ``analysis`` states, bounded like ``twin analyze``'s options before any work."""
+    from .analyze import AnalysisSettings
+    from .scenario import LIMITS
+
+    p, classes = stated["pitch"], stated["monte_carlo"]["classes"]
+    settings = AnalysisSettings(
+        stroke_step_mm=float(p["grid"]["stroke_step_mm"]),
+        delta_min_mm=float(p["independent_error"]["delta_range_mm"][0]),
+        delta_max_mm=float(p["independent_error"]["delta_range_mm"][1]),
+        delta_points=int(p["grid"]["n_params"]),
+        delta_r_min_mm=float(p["coupling_error"]["delta_r_range_mm"][0]),
+        delta_r_max_mm=float(p["coupling_error"]["delta_r_range_mm"][1]),
+        bound_percent=float(p["bound_percent"]), mc_tolerances_mm=tuple(float(c["tolerance_mm"]) for c in classes),
+        mc_tables=int(classes[0]["n_tables"]), mc_spec_deg=float(classes[0]["spec_deg"]), seed=int(seed))
+    for option, value in (("analyze --stroke-step", settings.stroke_step_mm), ("analyze --bound",
+                          settings.bound_percent), ("analyze --mc-tables", settings.mc_tables)):
+        if (msg := LIMITS[option].problem(value)):
+            raise AuditError(f"analysis settings: {option[10:]} {msg}")
+    if not (2 <= settings.delta_points <= 1001 and 1 <= len(classes) <= 10 and all(
+            abs(x) <= 5.0 for x in (settings.delta_min_mm, settings.delta_max_mm, settings.delta_r_min_mm,
+                                    settings.delta_r_max_mm, *settings.mc_tolerances_mm))):
+        raise AuditError("analysis settings beyond the limits of twin analyze (≤ 1001 error points, ≤ 10 "
+                         "tolerance classes, errors within ±5 mm)")
+    return settings
+
+
+def _expected_claims(kind: str, scenario: dict, report: dict, tables: dict, plant: dict | None,
+                     attachments: dict, step_s: float) -> tuple[dict, dict]:
+    """The values the audit recomputes for the report's keys that are not signal tables, and for each one the
+    reason it could not be recomputed (those fail)."""
+    from .claims import audit_scope
+    from .report import PERCENT_ERROR_NOTE, design_table, figure_names
+    from .run import plant_truth
+    from .scenario import ScenarioError, parse_scenario
+
+    want, cannot = {"kind": kind}, {}
+    partial = bool(report.get("partial"))
+    want["audit_scope"] = audit_scope(report, partial=partial)
+    # the scenario: the attached file parsed again with the logged overrides = the parameters metadata
+    try:
+        text = attachments["scenario.toml"].decode()
+        again = json.loads(json.dumps(parse_scenario(text, "scenario.toml", scenario.get("overrides")).as_dict()))
+        if again != scenario:
+            d, where, _ = compare(again, scenario, "scenario")
+            cannot["scenario"] = f"the parameters metadata differs from the attached scenario.toml at {where}"
+        elif plant is not None and any(scenario["plant"].get(k) != v for k, v in plant.items()):
+            k = next(k for k, v in plant.items() if scenario["plant"].get(k) != v)
+            cannot["scenario"] = (f"plant.{k} = {scenario['plant'].get(k)!r} in the scenario, the table ran with "
+                                  f"{plant[k]!r} (/params)")
+        elif float(scenario["run"]["step_s"]) != step_s:
+            cannot["scenario"] = f"run.step_s {scenario['run']['step_s']!r} is not the run's step {step_s!r}"
+        else:
+            want["scenario"] = again
+    except (KeyError, UnicodeDecodeError, ScenarioError, ValueError, TypeError) as exc:
+        cannot["scenario"] = f"the attached scenario.toml does not give the scenario: {str(exc)[:200]}"
+    if plant is not None:
+        from ..core.geometry import PlantParams
+
+        truth = plant_truth(PlantParams(**plant))
+        if "truth" in report:
+            want["truth"] = truth
+        ci = tables.get("identified", {}).get("ci95_mm")
+        if kind == "campaign" and ci is not None:
+            want["truth_within_ci95"] = _truth_flags(ci, truth)
+            paper = tables.get("identified_paper_model")
+            if paper is not None:
+                paper["truth_within_ci95"] = _truth_flags(paper["ci95_mm"], truth)
+    exp = scenario.get("experiment", {})
+    if "design" in report and "design" not in tables and "runs" in exp:
+        want["design"] = design_table(uniform_design(int(exp["runs"]), 2))
+    if "percent_error_note" in report:
+        want["percent_error_note"] = PERCENT_ERROR_NOTE
+    if "figures" in report and "payloads_kg" in exp:
+        want["figures"] = figure_names(exp["payloads_kg"])
+    if "analysis" in report:
+        try:
+            from .analyze import run_analysis
+
+            settings = _analysis_settings(report["analysis"], scenario["run"]["seed"])
+            an = run_analysis(settings)
+            want["analysis"] = json.loads(json.dumps({k: an[k] for k in ("pitch", "roll", "monte_carlo")},
+                                                     default=_plain))
+        except (AuditError, KeyError, IndexError, TypeError, ValueError) as exc:
+            cannot["analysis"] = f"the analysis cannot be redone from the settings it states: {str(exc)[:200]}"
+    return want, cannot
+
+
+def _lost_steps(log, run_end_steps: int, step_s: float) -> np.ndarray:
+    """Steps of 0 … steps − 1 missing from /fmu/table (a recovered log)."""
+    table = log.fmu("table")
+    have = np.zeros(max(run_end_steps, 0), dtype=bool)
+    if table is not None:
+        k = np.rint(np.asarray(table.times_ns, dtype=np.int64) / (step_s * 1e9)).astype(np.int64)
+        have[k[(k >= 0) & (k < len(have))]] = True
+    return np.flatnonzero(~have)
+
+
+def _spans(steps: np.ndarray) -> list[tuple[int, int]]:
+    if not len(steps):
+        return []
+    cut = np.flatnonzero(np.diff(steps) != 1)
+    starts = np.r_[steps[0], steps[cut + 1]]
+    ends = np.r_[steps[cut], steps[-1]]
+    return [(int(a), int(b)) for a, b in zip(starts, ends)]
+
+
+#: report keys rebuilt from the raw /fmu/* signals (a recovered log with lost steps cannot rebuild them)
+SIGNAL_KEYS = ("identified", "identified_paper_model", "identified_extended", "identified_load_model",
+               "truth_within_ci95", "validation", "validation_true_pose", "reductions", "load_sensitivity", "points")
+
+
+def audit(path: Path, resimulate: bool = True) -> dict:
+    """Verify the log; rebuild every claim of its attached report from the raw signals, /params, the attached
+    scenario and the code; compare; re-execute the attached FMUs (``resimulate``). Returns the verdict
+    (``ok``), ``tables`` (the signal tables), ``claims`` (every report key: pass / fail / not audited / lost,
+    with how or why), ``checks`` (consistency), ``resimulation``, ``recovered`` and ``verdict`` text."""
+    from .claims import claim_rule
+
     path = Path(path)
     checks = verify(path)
     failed = [f"{c.name}: {c.detail}" for c in checks if not c.ok]
     out = {"log": str(path), "verified": not failed, "verify_failures": failed, "rel_tol": REL_TOL,
-           "abs_tol": ABS_TOL, "tables": {}, "checks": {}, "ok": False}
+           "abs_tol": ABS_TOL, "tables": {}, "claims": {}, "checks": {}, "resimulation": None, "recovered": None,
+           "ok": False, "verdict": "MISMATCH"}
     if failed:
         out["error"] = "the log fails twin verify"
         return out
@@ -360,32 +513,117 @@ def audit(path: Path) -> dict:
     except ValueError as exc:
         out["error"] = f"the attached report.json is not JSON: {exc}"
         return out
-    if report is None:
-        out["error"] = "no report.json attached to the log (the run did not finish its report)"
+    if not isinstance(report, dict):
+        out["error"] = ("no report.json attached to the log (the run did not finish its report)" if report is None
+                        else "the attached report.json is not a JSON object")
         return out
     log = read_log(path)
+    attachments = _attachments(path)
     try:
         scenario = _unflatten(log.metadata.get("parameters", {}))
-        tables, consistency = recompute(log, scenario)
-    except (AuditError, KeyError, IndexError, TypeError, ValueError) as exc:   # a log of another shape
-        out["error"] = f"cannot rebuild the run from the log: {exc}"
+        kind = str(log.metadata.get("run", {}).get("kind", scenario.get("kind")))
+        step_s = float(log.metadata["run"]["step_size_s"])
+        steps = int(log.metadata.get("run_end", {}).get("steps", "0"))
+        sessions = _sessions(log)
+    except (AuditError, KeyError, TypeError, ValueError) as exc:
+        out["error"] = f"cannot read the run from the log: {exc}"
         return out
+    partial = bool(report.get("partial"))
+    lost = _lost_steps(log, steps, step_s) if "recovered" in log.metadata else np.zeros(0, dtype=np.int64)
+    lost_note = None
+    if "recovered" in log.metadata:
+        rec = log.metadata["recovered"]
+        session_steps = [int(round(s["t_ns"] / (step_s * 1e9))) for s in sessions]
+        in_sessions = sorted({int(np.searchsorted(session_steps, k, side="left")) - 1 if k > 0 else 0
+                              for k in lost.tolist()})
+        spans = _spans(lost)
+        out["recovered"] = {"source": rec.get("source"), "source_sha256": rec.get("source_sha256"),
+                            "lost_messages": rec.get("lost_messages"), "lost_steps": int(len(lost)),
+                            "lost_step_ranges": spans[:20], "sessions": [max(0, i) for i in in_sessions]}
+        if len(lost):
+            shown = ", ".join(f"{a}–{b} (t = {a * step_s:.3f}–{b * step_s:.3f} s)" for a, b in spans[:4])
+            lost_note = (f"depends on lost messages: steps {shown} of session(s) "
+                         f"{', '.join(str(max(0, i)) for i in in_sessions)} are not in this recovered log")
+    plant, tables, consistency, error = None, {}, {}, None
+    try:
+        plant = _plant_of(sessions)
+    except AuditError as exc:
+        error = str(exc)
+    if not len(lost) and not partial and error is None:
+        try:
+            scen = dict(scenario)
+            scen["plant"] = {**scenario.get("plant", {}), "L4_mm": plant["L4_mm"], "L5_mm": plant["L5_mm"]}
+            tables, consistency = recompute(log, scen)
+        except (AuditError, KeyError, IndexError, TypeError, ValueError) as exc:   # a log of another shape
+            error = f"cannot rebuild the run from the log: {exc}"
     tables = json.loads(json.dumps(tables, default=_plain))   # the report's JSON types
-    ok = True
+    want, cannot = _expected_claims(kind, scenario, report, tables, plant, attachments, step_s)
+    ok = error is None and not len(lost) and not partial
     for name, table in tables.items():
         if name not in report:
             out["tables"][name] = {"ok": False, "max_rel_diff": None, "where": "missing in the report", "numbers": 0}
             ok = False
             continue
         d, where, n = compare(table, report[name], name)
-        good = _ok(table, report[name])
+        d2, where2, _ = compare(report[name], table, name)   # and nothing in the report that is not recomputed
+        good = _ok(table, report[name]) and _ok(report[name], table)
+        if d2 > d:
+            d, where = d2, where2.replace("missing in the report", "in the report, not recomputed")
         ok &= good
         out["tables"][name] = {"ok": good, "max_rel_diff": d, "where": where, "numbers": n}
+    for key in report:
+        rule = claim_rule(key, partial)
+        if rule is None:
+            out["claims"][key] = {"status": "fail", "why": "a claim the audit does not know (neither recomputed "
+                                                           "nor declared not audited)"}
+            ok = False
+        elif rule[0] == "not audited":
+            out["claims"][key] = {"status": "not audited", "why": rule[1]}
+        elif lost_note is not None and key in SIGNAL_KEYS:
+            out["claims"][key] = {"status": "lost", "why": lost_note}
+        elif key in tables:
+            t = out["tables"][key]
+            out["claims"][key] = {"status": "pass" if t["ok"] else "fail", "how": rule[1],
+                                  **({} if t["ok"] else {"where": t["where"]})}
+        elif key in want:
+            d, where, _ = compare(want[key], report[key], key)
+            d2, where2, _ = compare(report[key], want[key], key)
+            good = _ok(want[key], report[key]) and _ok(report[key], want[key])
+            ok &= good
+            out["claims"][key] = {"status": "pass" if good else "fail", "how": rule[1],
+                                  **({} if good else {"where": where if d >= d2 else where2})}
+        else:
+            why = cannot.get(key) or error or "not recomputed for this log"
+            out["claims"][key] = {"status": "fail", "how": rule[1], "why": why}
+            ok = False
+    for key in tables:   # a recomputed table the report lacks
+        if key not in report:
+            out["claims"][key] = {"status": "fail", "why": "recomputed from the log, missing in the report"}
     for name, dev in consistency.items():
         good = dev <= ABS_TOL + 1e-12
         ok &= good
         out["checks"][name] = {"ok": good, "max_abs_diff": dev}
-    out["ok"] = ok
+    if error is not None:
+        out["error"] = error
+    if resimulate and not len(lost):
+        from .resimulate import ResimulationError, resimulate as run_again
+
+        try:
+            r = run_again(path, log)
+        except ResimulationError as exc:
+            r = {"ok": False, "error": str(exc)}
+        out["resimulation"] = r
+        ok &= bool(r["ok"])
+    elif resimulate:
+        out["resimulation"] = {"ok": False, "skipped": "steps are missing (a recovered log): the FMUs' state after "
+                                                      "a lost step is unknown"}
+    else:
+        out["resimulation"] = {"ok": None, "skipped": "--no-resimulate"}
+    out["ok"] = bool(ok)
+    if ok:
+        out["verdict"] = "OK"
+    elif len(lost) or partial:
+        out["verdict"] = "NOT CERTIFIED"
     return out
 
 
@@ -399,8 +637,32 @@ def human_text(result: dict) -> str:
                      f"difference {'—' if d is None else format(d, '.3g')}" + ("" if t["ok"] else f" at {t['where']}"))
     for name, c in result["checks"].items():
         lines.append(f"{'PASS' if c['ok'] else 'FAIL'} {name:<24s} largest deviation {c['max_abs_diff']:.3g}")
+    label = {"pass": "PASS", "fail": "FAIL", "not audited": "NOT AUDITED", "lost": "LOST"}
+    for name, c in result.get("claims", {}).items():
+        if name in result["tables"] and c["status"] in ("pass", "fail"):
+            continue
+        detail = c.get("where") or c.get("why") or c.get("how", "")
+        lines.append(f"{label[c['status']]} {name:<24s} {detail}")
+    r = result.get("resimulation")
+    if r is not None:
+        if r.get("skipped"):
+            lines.append(f"SKIP resimulation           {r['skipped']}")
+        elif r.get("error"):
+            lines.append(f"FAIL resimulation           {r['error']}")
+        elif r["ok"]:
+            lines.append(f"PASS resimulation           {r['steps']} steps of {r['sessions']} sessions, {r['values']} "
+                         f"values bit for bit ({r['wall_clock_s']:.1f} s)")
+        else:
+            d = r["first_difference"]
+            lines.append(f"FAIL resimulation           first difference at step {d['step']} (t = {d['time_s']:.3f} s, "
+                         f"session {d['session']}): {d['channel']} {d['field']} logged {d['logged_bits']}, "
+                         f"resimulated {d['resimulated_bits']}")
+    rec = result.get("recovered")
+    if rec is not None:
+        lines.append(f"NOTE recovered              from {rec['source']} (SHA-256 {str(rec['source_sha256'])[:16]}…): "
+                     f"{rec['lost_steps']} steps lost; results that depend on them are not certified")
     if result.get("error"):
         lines.append(f"error: {result['error']}")
-    lines.append(f"verdict: {'OK' if result['ok'] else 'MISMATCH'} ({result['log']}; tolerance {result['rel_tol']:g} "
-                 f"relative)")
+    lines.append(f"verdict: {result.get('verdict', 'OK' if result['ok'] else 'MISMATCH')} ({result['log']}; "
+                 f"tolerance {result['rel_tol']:g} relative)")
     return "\n".join(lines)

@@ -12,8 +12,20 @@ import numpy as np
 from ..core.identify import compensated_model_text
 from ..log.atomic import write_atomic
 from .campaign import PERCENT_MIN_TARGET_DEG, reductions, validation_metrics
+from .claims import audit_scope
 from .figures import bars_png, residual_png, scatter_design_png
 from .identification import fit_summary
+
+
+PERCENT_ERROR_NOTE = (f"percent errors are (actual − target)/target × 100 per axis, over targets with "
+                      f"|angle| ≥ {PERCENT_MIN_TARGET_DEG}°; smaller targets count in RMSE and absolute errors only")
+
+
+def figure_names(payloads_kg) -> list[str]:
+    """The figures a campaign writes (``validation_figures``, then the residuals and the design), in order."""
+    return ([f"errors_{axis}_{int(p)}kg.png" for p in sorted(set(payloads_kg)) for axis in ("pitch", "roll")]
+            + [f"summary_{key}.png" for key in ("mean_abs_error_percent", "rmse_rad")]
+            + ["identification_residuals.png", "design.png"])
 
 
 def _fmt(v, spec=".3f"):
@@ -93,9 +105,7 @@ def campaign_report(out: Path, scenario, result: dict, truth: dict, analysis: di
         "validation_true_pose": metrics_true,
         "reductions": reds,
         "design": design_table(result["design"]),
-        "percent_error_note": (f"percent errors are (actual − target)/target × 100 per axis, over targets with "
-                               f"|angle| ≥ {PERCENT_MIN_TARGET_DEG}°; smaller targets count in RMSE and absolute "
-                               f"errors only"),
+        "percent_error_note": PERCENT_ERROR_NOTE,
     }
     paper = result.get("fit_paper")
     if paper is not None:
@@ -116,6 +126,7 @@ def campaign_report(out: Path, scenario, result: dict, truth: dict, analysis: di
                        f"U{result['design'].runs}({result['design'].runs}²), CD2 = {result['design'].cd2:.5f}")
     figs += ["identification_residuals.png", "design.png"]
     report["figures"] = figs
+    report["audit_scope"] = audit_scope(report, partial=bool(partial))
     write_rows_csv(out / "validation.csv", rows)
     write_atomic(out / "report.json", json.dumps(report, indent=2, default=_json_default))
     write_atomic(out / "report.md", campaign_markdown(report))

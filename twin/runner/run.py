@@ -21,6 +21,7 @@ from ..log.atomic import write_atomic, write_failure
 from .campaign import (RunContext, identification_rows_data, progress_total, run_campaign, run_identification,
                        run_trajectory, run_uniform, validation_metrics, reductions)
 from .data import write_identification_csv
+from .claims import audit_scope
 from .faults import Fault, FaultDetected
 from .report import campaign_report, design_table, write_rows_csv
 from .scenario import Scenario
@@ -57,7 +58,8 @@ def new_run_dir(out_root: Path, run_id: str) -> tuple[str, Path]:
             rid = f"{run_id}-r{k}"
 
 
-def _truth(plant: PlantParams) -> dict:
+def plant_truth(plant: PlantParams) -> dict:
+    """The plant's contour errors and side differences (a report's ``truth``) [mm]."""
     return {"delta_r4_mm": plant.delta_r4_mm, "delta_r5_mm": plant.delta_r5_mm,
             "delta_pitch_side1_mm": plant.delta_pitch_side1_mm, "delta_pitch_side2_mm": plant.delta_pitch_side2_mm,
             "delta_roll_side1_mm": plant.delta_roll_side1_mm, "delta_roll_side2_mm": plant.delta_roll_side2_mm}
@@ -203,6 +205,7 @@ def _write_partial(run_dir: Path, scenario: Scenario, ctx: RunContext, result: R
                   "files_written_partial": written}
         if scenario.kind == "trajectory":
             report["points"] = ctx.partial.get("trajectory", [])
+        report["audit_scope"] = audit_scope(report, partial=True)
         write_atomic(run_dir / "report.json", json.dumps(report, indent=2, default=str))
 
 
@@ -220,7 +223,8 @@ def _dispatch(scenario: Scenario, ctx: RunContext, run_dir: Path, analysis: bool
         res = fit(data, plant.L4_mm, plant.L5_mm, model="radius")
         paper = fit(data, plant.L4_mm, plant.L5_mm, model="plain")
         summary = {"kind": kind, "identified": fit_summary(res), "identified_paper_model": fit_summary(paper),
-                   "truth": _truth(plant)}
+                   "truth": plant_truth(plant)}
+        summary["audit_scope"] = audit_scope(summary)
         write_atomic(run_dir / "report.json", json.dumps(summary, indent=2))
         return summary
     if kind == "uniform_design":
@@ -231,12 +235,14 @@ def _dispatch(scenario: Scenario, ctx: RunContext, run_dir: Path, analysis: bool
         metrics = validation_metrics(rows)
         summary = {"kind": kind, "validation": metrics, "reductions": reductions(metrics),
                    "design": design_table(design), "scenario": scenario.as_dict()}
+        summary["audit_scope"] = audit_scope(summary)
         write_atomic(run_dir / "report.json", json.dumps(summary, indent=2))
         return summary
     if kind == "trajectory":
         rows = run_trajectory(scenario, ctx)
         write_rows_csv(run_dir / "trajectory.csv", rows)
         summary = {"kind": kind, "points": rows}
+        summary["audit_scope"] = audit_scope(summary)
         write_atomic(run_dir / "report.json", json.dumps(summary, indent=2))
         return summary
     # campaign
@@ -259,12 +265,12 @@ def _dispatch(scenario: Scenario, ctx: RunContext, run_dir: Path, analysis: bool
             if not isinstance(exc, KeyboardInterrupt) and not ctx.stop.requested:
                 raise
             ctx.phase = "stopping"
-            campaign_report(run_dir, scenario, result, _truth(plant), None,
+            campaign_report(run_dir, scenario, result, plant_truth(plant), None,
                             partial="interrupted during the analysis phase: the simulation results are complete, "
                                     "the numerical analysis is missing")
             raise KeyboardInterrupt from exc
         ctx.phase = "writing"
-    report = campaign_report(run_dir, scenario, result, _truth(plant), an)
+    report = campaign_report(run_dir, scenario, result, plant_truth(plant), an)
     return {"kind": kind, **{k: report[k] for k in ("identified", "truth", "truth_within_ci95", "validation",
                                                     "reductions")}}
 
