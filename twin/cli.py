@@ -183,12 +183,28 @@ def _load_scenario(path, overrides):
     return scenario
 
 
+def _sign_key(args):
+    """The private key of ``--sign-key`` (checked before any work: exit 2 when unusable), or None."""
+    if not getattr(args, "sign_key", None):
+        return None
+    if getattr(args, "no_log", False):
+        raise BadInput("--sign-key signs the log; it cannot go with --no-log")
+    from .log.signing import SigningError, load_private_key
+
+    try:
+        load_private_key(Path(args.sign_key))
+    except SigningError as exc:
+        raise BadInput(f"--sign-key {exc}") from None
+    return Path(args.sign_key)
+
+
 def _execute(args, scenario) -> int:
     from .runner.run import execute, headline
 
+    key = _sign_key(args)
     try:
         result = execute(scenario, Path(args.out), progress=not args.json and sys.stderr.isatty() or args.progress,
-                         log=not args.no_log)
+                         log=not args.no_log, sign_key=key)
     except OSError as exc:  # before the run folder exists (a read-only or full --out): nothing was written
         from .log.atomic import write_failure
 
@@ -230,7 +246,15 @@ def cmd_verify(args) -> int:
             check_target(path, Path(args.recover))  # before any work: never overwrite, folder must exist
         except RecoverError as exc:
             raise BadInput(str(exc)) from None
-    checks = verify(path)
+    public_key = None
+    if args.key:
+        from .log.signing import SigningError, load_public_key
+
+        try:
+            public_key = load_public_key(Path(args.key))
+        except SigningError as exc:
+            raise BadInput(f"--key {exc}") from None
+    checks = verify(path, public_key)
     ok = all(c.ok for c in checks)
     out = {"log": str(path), "ok": ok, "checks": [c.__dict__ for c in checks]}
     if args.recover:
@@ -339,7 +363,7 @@ def cmd_sweep(args) -> int:
     except ScenarioError as exc:
         raise BadInput(str(exc)) from None
     summary = run_sweep(sweep, Path(args.out), args.workers, args.scheduler,
-                        progress=not args.json and sys.stderr.isatty())
+                        progress=not args.json and sys.stderr.isatty(), sign_key=_sign_key(args))
     if args.json:
         _print_json(summary)
     else:
@@ -354,6 +378,21 @@ def cmd_sweep(args) -> int:
             print(f"worst: {w['max_abs_error_percent']:.3f} % ({w['class']}, run {w['run_id']})")
         print(f"results: {summary['out']}/sweep.json")
     return EXIT_OK if summary["failed"] == 0 else EXIT_FAIL
+
+
+def cmd_keygen(args) -> int:
+    from .log.signing import SigningError, keygen
+
+    try:
+        private, public = keygen(Path(args.folder))
+    except SigningError as exc:
+        raise BadInput(str(exc)) from None
+    if args.json:
+        _print_json({"private_key": str(private), "public_key": str(public)})
+    else:
+        print(f"private key: {private} (mode 0600; keep it secret, sign with --sign-key {private})")
+        print(f"public key:  {public} (give it to whoever verifies: twin verify LOG --key {public})")
+    return EXIT_OK
 
 
 def cmd_bench(args) -> int:
@@ -624,11 +663,15 @@ def build_parser() -> argparse.ArgumentParser:
         r.add_argument("--json", action="store_true", help="print one JSON object with the results")
         r.add_argument("--progress", action="store_true", help="show the progress bar even when not on a terminal")
         r.add_argument("--no-log", action="store_true", help="do not write the MCAP log (for quick experiments)")
+        r.add_argument("--sign-key", metavar="PRIVATE", help="sign the finished log with this Ed25519 private key "
+                                                             "(twin keygen): <run-id>.sig.json")
         r.set_defaults(func=cmd_run if name == "run" else cmd_campaign)
 
     v = sub.add_parser("verify", help="audit an MCAP log: CRCs, summary, counts, sequence, hashes, manifest")
     v.add_argument("log")
     v.add_argument("--recover", metavar="OUT.mcap", help="write every readable message into a new file")
+    v.add_argument("--key", metavar="PUBLIC", help="also require a valid Ed25519 signature by this public key "
+                                                   "(twin keygen; the log's <stem>.sig.json)")
     v.add_argument("--json", action="store_true")
     v.set_defaults(func=cmd_verify)
 
@@ -660,7 +703,15 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--scheduler", default=None, help="address of an existing Dask scheduler (tcp://host:8786)")
     sw.add_argument("--out", default="logs", help="output root (default logs)")
     sw.add_argument("--json", action="store_true")
+    sw.add_argument("--sign-key", metavar="PRIVATE", help="sign every table's log with this Ed25519 private key "
+                                                          "(the path must be readable by the workers)")
     sw.set_defaults(func=cmd_sweep)
+
+    kg = sub.add_parser("keygen", help="write an Ed25519 key pair for signing logs (private key mode 0600)")
+    kg.add_argument("folder", metavar="DIR", help="folder for twin-signing.key and twin-signing.pub (created if "
+                                                  "missing; existing keys are never overwritten)")
+    kg.add_argument("--json", action="store_true")
+    kg.set_defaults(func=cmd_keygen)
 
     b = sub.add_parser("bench", help="side-by-side benchmarks (SPEC §11); prints ratios measured in this run")
     b.add_argument("--quick", action="store_true", help="smaller sizes (about a minute)")

@@ -16,7 +16,8 @@ Checks, each reported as one line:
    0 … ``run_end.steps`` − 1 is present exactly once (less the declared losses of a recovered file); /events,
    /moves, /params and every other channel reference an existing step at its time. A deleted step with later
    sequences renumbered and log times kept fails here;
-8. ``recovered`` (only in a file written by ``--recover``): the source and how many messages were lost per
+8. ``signature`` (only with a public key, ``twin verify --key``): ``twin.log.signing``;
+9. ``recovered`` (only in a file written by ``--recover``): the source and how many messages were lost per
    topic. Counts and sequences of such a file are checked against steps minus the declared losses, so a
    recovered file verifies OK when it is intact and says what it lacks; it never claims counts = steps.
 Hostile metadata (a non-numeric ``steps``, missing keys, a manifest that is a folder) fails a check with the
@@ -129,7 +130,10 @@ def _take(out: Scan, r, on_message) -> None:
         out.footer = r
 
 
-def verify(path: Path) -> list[Check]:
+def verify(path: Path, public_key=None) -> list[Check]:
+    """Every check of the module docstring; with ``public_key`` (an Ed25519 public key or its PEM file) also
+    ``signature`` (``twin.log.signing.check_signature``): an unsigned log, another key's signature or a change
+    after signing fails."""
     path = Path(path)
     checks: list[Check] = []
     try:
@@ -248,6 +252,10 @@ def verify(path: Path) -> list[Check]:
             got = sha256_file(path)
             checks.append(Check("manifest", got == want, "file SHA-256 matches the manifest" if got == want
                                 else f"file SHA-256 {got[:16]}… differs from the manifest's {want[:16]}…"))
+    if public_key is not None:
+        from .signing import check_signature
+
+        checks.append(Check("signature", *check_signature(path, public_key)))
     return checks
 
 

@@ -70,13 +70,14 @@ STOP_SIGNALS = tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP")
 
 
 def execute(scenario: Scenario, out_root: Path, progress: bool = True, build_dir: Path | None = None,
-            log: bool = True, analysis: bool = True, extra_observers=()) -> RunResult:
+            log: bool = True, analysis: bool = True, extra_observers=(), sign_key=None) -> RunResult:
     """Run ``scenario``; results and the MCAP log (``<run-id>.mcap`` + manifest) go to a new run folder.
 
     SIGINT (Ctrl-C), SIGTERM and SIGHUP stop between steps (during a campaign's analysis phase: at once); a
     stop, a fault, a refusal or a write error (full disk, read-only folder) ends the run with the log finished
     (``run_end``), the results so far (CSV rows done, ``report.json`` marked partial) and ``status.json``.
-    Every result file is written atomically."""
+    Every result file is written atomically. ``sign_key`` (an Ed25519 private key or its file): the finished log
+    is signed (``twin.log.signing``: ``<run-id>.sig.json``), whatever the run's status."""
     paths = ensure_fmus(build_dir) if build_dir else ensure_fmus()
     run_id, run_dir = new_run_dir(out_root, run_id_for(scenario))
     result = RunResult(run_id, run_dir, "ok")
@@ -154,6 +155,14 @@ def execute(scenario: Scenario, out_root: Path, progress: bool = True, build_dir
                     why = write_failure(exc)
                     problems.append("the log could not be finished" + ("" if why == result.error else f" ({why})")
                                     + "; twin verify --recover reads what it holds")
+        log_path = run_dir / f"{run_id}.mcap"
+        if sign_key is not None and log and log_path.is_file():
+            from ..log.signing import SigningError, sign_log
+
+            try:
+                sign_log(log_path, sign_key)
+            except (OSError, SigningError) as exc:
+                problems.append(f"the log could not be signed ({write_failure(exc) if isinstance(exc, OSError) else exc})")
         if problems:
             result.error = "; ".join([result.error or "failed"] + problems)
             result.status = "failed" if result.status == "ok" else result.status

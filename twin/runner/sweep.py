@@ -205,7 +205,7 @@ def make_tasks(sweep: Sweep) -> list[dict]:
     return tasks
 
 
-def run_task(task: dict, out_root: str) -> dict:
+def run_task(task: dict, out_root: str, sign_key: str | None = None) -> dict:
     """One table: a full campaign in this (worker) process. Never raises: errors are part of the result.
 
     The run is written under ``runs/.tmp-<task-id>-<attempt>/`` and its folder renamed to ``runs/<run-id>`` when
@@ -233,7 +233,8 @@ def run_task(task: dict, out_root: str) -> dict:
     try:
         scenario = load_scenario(task["base"], sets)
         preflight(scenario)
-        res = execute(scenario, tmp_root, progress=False, analysis=False)
+        res = execute(scenario, tmp_root, progress=False, analysis=False,
+                      sign_key=Path(sign_key) if sign_key else None)
         final = _move_into_place(res.run_dir, runs / res.run_id)
         out.update(run_id=res.run_id, run_dir=str(final), status=res.status, error=res.error,
                    summary=res.summary)
@@ -326,8 +327,9 @@ def aggregate(results: list[dict], spec_percent: float) -> dict:
 
 
 def run_sweep(sweep: Sweep, out: Path, workers: int | None = None, scheduler: str | None = None,
-              progress: bool = True) -> dict:
-    """Run every task not done yet on Dask (a LocalCluster of ``workers`` processes, or ``scheduler``)."""
+              progress: bool = True, sign_key: Path | None = None) -> dict:
+    """Run every task not done yet on Dask (a LocalCluster of ``workers`` processes, or ``scheduler``);
+    ``sign_key``: every table's log is signed with this private key file (a path the workers can read)."""
     from dask.distributed import Client, LocalCluster, as_completed
 
     from ..log.atomic import write_atomic
@@ -364,7 +366,8 @@ def run_sweep(sweep: Sweep, out: Path, workers: int | None = None, scheduler: st
         address = "dask-local"
     results = list(done)
     try:
-        futures = client.map(run_task, todo, out_root=str(sweep_dir), pure=False) if todo else []
+        futures = client.map(run_task, todo, out_root=str(sweep_dir), pure=False,
+                             sign_key=str(sign_key) if sign_key else None) if todo else []
         bar = None
         if progress and futures:
             from tqdm import tqdm
