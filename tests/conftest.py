@@ -53,3 +53,34 @@ def load_slave(fmu_path, name, logging_on=True):
     s._keep_cb = cb
     vr = {v.name: v.valueReference for v in md.modelVariables}
     return s, vr, messages
+
+
+#: a short campaign with rules other than the defaults (the audit must take them from the log)
+SHORT_CAMPAIGN = ["experiment.runs=3", "experiment.max_deg=2", "run.settle_dwell_s=0.12", "run.read_window_s=0.05"]
+
+
+@pytest.fixture(scope="session")
+def signed_campaign(tmp_path_factory):
+    """One short real campaign per test session, signed with a fresh key: (log path, private key, public key).
+    The analysis is a cheap one (20 Monte Carlo tables, 4 mm grid): the audit redoes it with the settings the
+    report states. Tests copy the log before changing anything."""
+    import dataclasses
+    from unittest import mock
+
+    import twin.runner.analyze as analyze
+    from twin.log.signing import keygen
+    from twin.runner.run import execute
+    from twin.runner.scenario import load_scenario
+
+    root = tmp_path_factory.mktemp("signed_campaign")
+    private, public = keygen(root / "keys")
+    scenario = load_scenario(ROOT / "scenarios" / "campaign.toml", SHORT_CAMPAIGN)
+    real = analyze.run_analysis
+
+    def cheap(settings, where):
+        return real(dataclasses.replace(settings, mc_tables=20, stroke_step_mm=4.0), where)
+
+    with mock.patch.object(analyze, "run_analysis", cheap):
+        res = execute(scenario, root / "runs", progress=False, sign_key=private)
+    assert res.status == "ok", res.error
+    return res.run_dir / f"{res.run_id}.mcap", private, public
