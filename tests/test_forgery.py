@@ -178,7 +178,7 @@ def test_a_removed_step_with_sequences_renumbered_is_refused_by_verify(signed_ca
 
 def _delete_one(log, tmp_path, name, record):
     """/fmu/table's message of a mid-run step deleted and declared lost in a hand-made ``recovered`` record."""
-    step = 5000
+    step = 1000       # inside session 0 (the identification)
 
     def drop(topic, seq, t, data):
         return None if topic == "/fmu/table" and seq == step else (seq, t, data)
@@ -289,3 +289,12 @@ def test_a_trajectory_with_faults_is_re_executed_bit_for_bit(tmp_path):
     out = audit(log)
     assert out["verdict"] == "NOT CERTIFIED" and out["resimulation"]["ok"]
     assert out["claims"]["points"]["status"] == "not audited"
+
+
+def test_docs_list_every_claim_rule():
+    from conftest import ROOT
+    from twin.runner.claims import NOT_AUDITED, RECOMPUTED
+
+    text = (ROOT / "docs" / "audit.md").read_text()
+    for key in [*RECOMPUTED, *NOT_AUDITED]:
+        assert f"`{key}`" in text, key

@@ -492,6 +492,20 @@ SIGNAL_KEYS = ("identified", "identified_paper_model", "identified_extended", "i
                "truth_within_ci95", "validation", "validation_true_pose", "reductions", "load_sensitivity", "points")
 
 
+def _depends_on(kind: str, key: str, scenario: dict, n_sessions: int) -> set[int]:
+    """The sessions a signal claim is rebuilt from (a campaign's validation uses the controllers fitted in the
+    identification sessions, so it depends on every session)."""
+    every = set(range(n_sessions))
+    if kind in ("identification", "trajectory"):
+        return {0}
+    if kind == "campaign" and key in ("identified", "identified_paper_model", "identified_extended",
+                                      "truth_within_ci95"):
+        return {0}
+    if kind == "campaign" and key == "identified_load_model":
+        return {0, 1}
+    return every
+
+
 def audit(path: Path, resimulate: bool = True) -> dict:
     """Verify the log; rebuild every claim of its attached report from the raw signals, /params, the attached
     scenario and the code; compare; re-execute the attached FMUs (``resimulate``). Returns the verdict
@@ -580,7 +594,14 @@ def audit(path: Path, resimulate: bool = True) -> dict:
         elif rule[0] == "not audited":
             out["claims"][key] = {"status": "not audited", "why": rule[1]}
         elif lost_note is not None and key in SIGNAL_KEYS:
-            out["claims"][key] = {"status": "lost", "why": lost_note}
+            needs = _depends_on(kind, key, scenario, len(sessions))
+            hit = sorted(needs & set(out["recovered"]["sessions"]))
+            if hit:
+                out["claims"][key] = {"status": "lost", "why": lost_note, "sessions": hit}
+            else:
+                out["claims"][key] = {"status": "not audited", "why": (
+                    f"depends only on session(s) {', '.join(map(str, sorted(needs)))}, which lost nothing, but the "
+                    f"audit rebuilds results only from a log with every step")}
         elif key in tables:
             t = out["tables"][key]
             out["claims"][key] = {"status": "pass" if t["ok"] else "fail", "how": rule[1],
