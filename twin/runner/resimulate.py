@@ -124,7 +124,7 @@ def resimulate(path: Path, log=None) -> dict:
                 raise ResimulationError(f"session {si}: /params steps out of order")
             try:
                 master = Master(system, step_s=step_s, order=order, parameters=s["params"])
-            except ValueError as exc:
+            except (ValueError, OSError) as exc:
                 raise ResimulationError(f"session {si}: {exc}") from None
             try:
                 if logged is None:
@@ -132,10 +132,13 @@ def resimulate(path: Path, log=None) -> dict:
                     result["external_inputs"] = [f"{i}.{v}" for i, v in master.external]
                 try:
                     master.initialize()
-                except (FMIError, ValueError) as exc:
+                except (FMIError, ValueError, OverflowError, TypeError) as exc:
                     raise ResimulationError(f"session {si}: the FMUs do not initialise with the logged "
                                             f"parameters: {exc}") from None
-                diff = _run_session(master, logged, first, last, si == 0)
+                try:
+                    diff = _run_session(master, logged, first, last, si == 0)
+                except FMIError as exc:
+                    raise ResimulationError(f"session {si}: an FMU fails where the log goes on: {exc}") from None
                 result["steps"] += max(0, last - first + 1)
                 if diff is not None:
                     k, j, got = diff
