@@ -298,3 +298,30 @@ def test_docs_list_every_claim_rule():
     text = (ROOT / "docs" / "audit.md").read_text()
     for key in [*RECOMPUTED, *NOT_AUDITED]:
         assert f"`{key}`" in text, key
+
+
+def test_forged_moves_and_tf_records_are_refused(signed_campaign, tmp_path):
+    """/moves and /tf are not used by the audit but checked against what the raw signals give."""
+    log, _, _ = signed_campaign
+    move_cls, tf_cls = message_class(log, "/moves"), message_class(log, "/tf")
+    done = {"move": 0, "tf": 0}
+
+    def forge(topic, seq, t, data):
+        if topic == "/moves" and not done["move"]:
+            m = move_cls.FromString(data)
+            if m.kind == "move" and m.experiment == "uniform_design":
+                m.pitch_measured_rad += 1e-6
+                data, done["move"] = m.SerializeToString(), seq
+        elif topic == "/tf" and seq == 4321:
+            m = tf_cls.FromString(data)
+            m.rotation.w -= 1e-9
+            data, done["tf"] = m.SerializeToString(), seq
+        return seq, t, data
+
+    forged = rewrite(log, tmp_path / "moves.mcap", message=forge)
+    assert done["move"] and done["tf"] and _failed(forged) == {}
+    out = audit(forged, resimulate=False)
+    assert not out["ok"]
+    assert not out["checks"]["moves_channel"]["ok"] and out["checks"]["moves_channel"]["max_abs_diff"] >= 1e-6
+    assert not out["checks"]["tf_channel"]["ok"]
+    assert out["tables"]["validation"]["ok"]          # the report still agrees with the raw signals

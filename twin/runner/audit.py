@@ -257,7 +257,55 @@ def recompute(log, scenario: dict) -> tuple[dict, dict]:
         tables["points"] = _trajectory_points(log, sessions[0], exp, run, scenario)
     else:
         raise AuditError(f"kind {kind!r} cannot be audited")
+    if kind != "trajectory":
+        checks["moves_channel"] = [_moves_deviation(log, sessions, float(run["step_s"]))]
+    checks["tf_channel"] = [_tf_deviation(log)]
     return tables, {k: float(max(v)) if v else 0.0 for k, v in checks.items()}
+
+
+#: /moves fields rebuilt from the raw signals (times from the move's steps)
+_MOVE_VALUES = ("target_pitch_rad", "target_roll_rad", "pitch_rad", "roll_rad", "pitch_measured_rad",
+                "roll_measured_rad", "stroke_pitch_mm", "stroke_roll_mm", "payload_kg")
+
+
+def _moves_deviation(log, sessions: list[dict], step_s: float) -> float:
+    """Largest deviation of the /moves "move" records from the moves rebuilt from the raw signals (inf when
+    their number, session, settled flag or step times differ): the channel is checked, never used."""
+    ch = log.topic("/moves")
+    logged = [m for m in (ch[0].messages if ch else []) if m.kind == "move"]
+    rebuilt = [(si, m) for si, s in enumerate(sessions) for m in s["moves"]]
+    if len(logged) != len(rebuilt):
+        return math.inf
+    worst = 0.0
+    step_ns = step_s * 1e9
+    for rec, (si, m) in zip(logged, rebuilt):
+        w = int(round((rec.window_end_ns - rec.window_start_ns) / step_ns)) + 1
+        if (rec.session != si or bool(rec.settled) != m["settled"]
+                or abs(rec.move_start_ns - (m["start_step"] - 1) * step_ns) > 1
+                or abs(rec.window_end_ns - m["end_step"] * step_ns) > 1 or w < 1):
+            return math.inf
+        for k in _MOVE_VALUES:
+            a, b = float(getattr(rec, k)), float(m[k])
+            if not (a == b or (math.isnan(a) and math.isnan(b))):
+                worst = max(worst, abs(a - b))
+    return worst
+
+
+def _tf_deviation(log) -> float:
+    """Largest deviation of /tf's rotations from the table's logged true pitch and roll (quaternion of pitch
+    about y, then roll about the pitched x): inf when the count differs."""
+    from .logsetup import table_quaternions
+
+    tf, table = log.topic("/tf"), log.fmu("table")
+    if not tf or table is None:
+        return math.inf if tf else 0.0
+    msgs = tf[0].messages
+    if len(msgs) != len(table.times_ns):
+        return math.inf
+    q = np.array([(m.rotation.x, m.rotation.y, m.rotation.z, m.rotation.w) for m in msgs], dtype=float)
+    want = table_quaternions(np.asarray(table.columns["pitch_rad"]), np.asarray(table.columns["roll_rad"]))
+    d = np.abs(q - want)
+    return float(np.max(d)) if d.size else 0.0
 
 
 def _trajectory_points(log, session, exp, run, scenario) -> list[dict]:
