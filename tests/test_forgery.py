@@ -325,3 +325,29 @@ def test_forged_moves_and_tf_records_are_refused(signed_campaign, tmp_path):
     assert not out["checks"]["moves_channel"]["ok"] and out["checks"]["moves_channel"]["max_abs_diff"] >= 1e-6
     assert not out["checks"]["tf_channel"]["ok"]
     assert out["tables"]["validation"]["ok"]          # the report still agrees with the raw signals
+
+
+def test_attached_fmus_that_are_not_the_projects_are_refused(signed_campaign, tmp_path):
+    """The SSP re-packed with one more entry: it runs the same FMUs (the re-execution would reproduce every
+    signal), but it is not what this twin builds from its sources."""
+    import io
+    import zipfile
+
+    log, _, _ = signed_campaign
+
+    def repack(name, data):
+        if name != "HLTST.ssp":
+            return data
+        out = io.BytesIO()
+        with zipfile.ZipFile(io.BytesIO(data)) as src, zipfile.ZipFile(out, "w") as dst:
+            for item in src.infolist():
+                dst.writestr(item, src.read(item))
+            dst.writestr("resources/approved.txt", "approved")
+        return out.getvalue()
+
+    forged = rewrite(log, tmp_path / "ssp.mcap", attachment=repack)
+    assert _failed(forged) == {}
+    out = audit(forged, resimulate=False)
+    assert not out["ok"] and out["provenance"]["ok"] is False and out["provenance"]["differ"] == ["HLTST.ssp"]
+    assert all(c["status"] == "pass" for c in out["claims"].values())
+    assert "FAIL fmu_provenance" in human_text(out)

@@ -540,6 +540,27 @@ SIGNAL_KEYS = ("identified", "identified_paper_model", "identified_extended", "i
                "truth_within_ci95", "validation", "validation_true_pose", "reductions", "load_sensitivity", "points")
 
 
+def _provenance(attachments: dict, commit: str) -> dict:
+    """Are the attached FMUs and SSP byte for byte the ones this twin builds from its sources? (The builds are
+    reproducible, ``twin.fmu.reproducible``.) The re-execution shows that the attached FMUs give the logged
+    signals; this shows that they are the project's FMUs, not ones made to give those signals."""
+    from .twin_system import ensure_fmus
+
+    try:
+        paths = ensure_fmus()
+        built = {p.name: p.read_bytes() for p in paths.values()}
+    except Exception as exc:   # no compiler, a read-only checkout without a build, …
+        return {"ok": None, "detail": f"not checked: this twin cannot build its FMUs here ({type(exc).__name__}: "
+                                      f"{str(exc)[:160]})"}
+    differ = sorted(name for name, data in built.items() if attachments.get(name) != data)
+    if differ:
+        return {"ok": False, "differ": differ,
+                "detail": f"the attached {', '.join(differ)} differ from what this twin builds from its sources "
+                          f"(the run names git commit {commit}): the FMUs that ran are not this project's"}
+    return {"ok": True, "detail": f"the attached {', '.join(sorted(built))} are byte for byte what this twin builds "
+                                  f"from its sources"}
+
+
 def _depends_on(kind: str, key: str, scenario: dict, n_sessions: int) -> set[int]:
     """The sessions a signal claim is rebuilt from (a campaign's validation uses the controllers fitted in the
     identification sessions, so it depends on every session)."""
@@ -566,7 +587,7 @@ def audit(path: Path, resimulate: bool = True) -> dict:
     failed = [f"{c.name}: {c.detail}" for c in checks if not c.ok]
     out = {"log": str(path), "verified": not failed, "verify_failures": failed, "rel_tol": REL_TOL,
            "abs_tol": ABS_TOL, "tables": {}, "claims": {}, "checks": {}, "resimulation": None, "recovered": None,
-           "ok": False, "verdict": "MISMATCH"}
+           "provenance": None, "ok": False, "verdict": "MISMATCH"}
     if failed:
         out["error"] = "the log fails twin verify"
         return out
@@ -674,6 +695,8 @@ def audit(path: Path, resimulate: bool = True) -> dict:
         out["checks"][name] = {"ok": good, "max_abs_diff": dev}
     if error is not None:
         out["error"] = error
+    out["provenance"] = _provenance(attachments, log.metadata.get("run", {}).get("git_commit", "?"))
+    ok &= out["provenance"]["ok"] is not False
     if resimulate and not len(lost):
         from .resimulate import ResimulationError, resimulate as run_again
 
@@ -726,6 +749,10 @@ def human_text(result: dict) -> str:
             lines.append(f"FAIL resimulation           first difference at step {d['step']} (t = {d['time_s']:.3f} s, "
                          f"session {d['session']}): {d['channel']} {d['field']} logged {d['logged_bits']}, "
                          f"resimulated {d['resimulated_bits']}")
+    prov = result.get("provenance")
+    if prov is not None:
+        lines.append(f"{({True: 'PASS', False: 'FAIL', None: 'NOTE'})[prov['ok']]} fmu_provenance          "
+                     f"{prov['detail']}")
     rec = result.get("recovered")
     if rec is not None:
         lines.append(f"NOTE recovered              from {rec['source']} (SHA-256 {str(rec['source_sha256'])[:16]}…): "
