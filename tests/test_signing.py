@@ -99,3 +99,20 @@ def test_a_rewrite_with_every_hash_updated_is_refused(signed_campaign, tmp_path)
     sign_log(forged, forger)
     proc = run_twin("verify", forged, "--key", public, check_code=1)
     assert "another key" in proc.stdout
+
+
+def test_a_sweep_task_signs_its_tables_log(tmp_path):
+    """What `twin sweep --sign-key` hands every worker: run_task signs the table's log where it lands."""
+    from conftest import ROOT, SHORT_CAMPAIGN
+    from twin.runner.sweep import run_task
+
+    private, public = keygen(tmp_path / "k")
+    task = {"task_id": "t-0000-test", "class": "t", "tolerance_mm": 0.01, "sample": 0,
+            "deltas_mm": [0.0, -0.25, 0.01, -0.64], "payload_kg": 2500.0, "seed": 3,
+            "base": str(ROOT / "scenarios" / "campaign.toml"),
+            "overrides": SHORT_CAMPAIGN + ["experiment.controllers=[\"linear\", \"compensated\"]"]}
+    out = run_task(task, str(tmp_path / "sweep"), sign_key=str(private))
+    assert out["status"] == "ok", out
+    log = next((tmp_path / "sweep" / "runs").glob("*/*.mcap"))
+    ok, why = check_signature(log, public)
+    assert ok, why
