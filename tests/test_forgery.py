@@ -351,3 +351,30 @@ def test_attached_fmus_that_are_not_the_projects_are_refused(signed_campaign, tm
     assert not out["ok"] and out["provenance"]["ok"] is False and out["provenance"]["differ"] == ["HLTST.ssp"]
     assert all(c["status"] == "pass" for c in out["claims"].values())
     assert "FAIL fmu_provenance" in human_text(out)
+
+
+def test_a_huge_declared_step_count_is_bounded_work(signed_campaign, tmp_path):
+    """run_end.steps = 10^12 with every missing step 'declared lost' over an open range: verify and audit
+    answer quickly (no allocation by the step count) and never certify it."""
+    import hashlib
+    import time
+
+    log, _, _ = signed_campaign
+    data = read_log(log)
+    steps = int(data.metadata["run_end"]["steps"])
+    huge = 10**12
+    per_step = {ch.topic for ch in data.channels.values() if ch.topic.startswith(("/fmu/", "/tf"))}
+    record = {"source": log.name, "source_sha256": hashlib.sha256(log.read_bytes()).hexdigest(),
+              "lost_messages": str(len(per_step) * (huge - steps)),
+              "lost_by_topic": json.dumps({t: huge - steps for t in per_step}),
+              "lost_time_ranges_ns": json.dumps({t: [[steps * 10**6, None]] for t in per_step})}
+
+    def end(name, meta):
+        return {**meta, "steps": str(huge)} if name == "run_end" else meta
+
+    forged = rewrite(log, tmp_path / "huge.mcap", metadata=end, extra_metadata=[("recovered", record)])
+    t0 = time.monotonic()
+    verify(forged)
+    out = audit(forged, resimulate=True)
+    assert time.monotonic() - t0 < 120
+    assert not out["ok"] and out["verdict"] != "OK"

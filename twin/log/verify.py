@@ -319,32 +319,29 @@ def check_step_times(s: Scan, times: _StepTimes, steps: int, lost_by_topic: dict
         if not ch.topic.startswith(PER_STEP_PREFIXES):
             continue
         per_step += 1
-        counts = np.bincount(seqs, minlength=steps)
-        twice = np.flatnonzero(counts > 1)
-        if len(twice):
-            problems.append(f"{name}: step {int(twice[0])} appears {int(counts[twice[0]])} times")
+        u, c = np.unique(seqs, return_counts=True)     # no allocation by the (untrusted) step count
+        if np.any(c > 1):
+            k = int(np.flatnonzero(c > 1)[0])
+            problems.append(f"{name}: step {int(u[k])} appears {int(c[k])} times")
             continue
-        missing = np.flatnonzero(counts == 0)
+        n_missing = steps - len(u)
         declared = lost_by_topic.get(ch.topic, 0)
-        if len(missing) != declared:
-            if not len(missing):
+        starts, ends = np.r_[0, u + 1], np.r_[u - 1, steps - 1]      # the gaps [start, end] between present steps
+        gaps = [(int(x), int(y)) for x, y in zip(starts, ends) if x <= y]
+        if n_missing != declared:
+            if not n_missing:
                 problems.append(f"{name}: {declared} declared lost, none missing")
             elif declared:
-                problems.append(f"{name}: {len(missing)} steps missing (the first {int(missing[0])}), {declared} "
-                                f"declared lost")
+                problems.append(f"{name}: {n_missing} steps missing (the first {gaps[0][0]}), {declared} declared "
+                                f"lost")
             else:
-                problems.append(f"{name}: step {int(missing[0])} missing")
+                problems.append(f"{name}: step {gaps[0][0]} missing")
             continue
-        if len(missing) and ranges is not None:
-            spans = ranges.get(ch.topic, [])
-            at = np.rint(missing * (step_s * 1e9))
-            inside = np.zeros(len(missing), dtype=bool)
-            for a, b in spans:
-                inside |= ((a is None) | (at >= (a if a is not None else 0))) & \
-                          ((b is None) | (at <= (b if b is not None else 0)))
-            if not inside.all():
-                i = int(np.flatnonzero(~inside)[0])
-                problems.append(f"{name}: step {int(missing[i])} is missing outside the time ranges the recovery "
+        if gaps and ranges is not None:
+            spans = _step_spans(ranges.get(ch.topic, []), step_s, steps)
+            outside = next((g for g in gaps if not any(a <= g[0] and g[1] <= b for a, b in spans)), None)
+            if outside is not None:
+                problems.append(f"{name}: step {outside[0]} is missing outside the time ranges the recovery "
                                 f"declares lost")
     if problems:
         return Check("steps", False, "; ".join(problems[:6]) + (f"; {len(problems) - 6} more" if len(problems) > 6
@@ -381,6 +378,25 @@ def check_recovery_source(path: Path, meta) -> Check | None:
         return Check("recovery source", True, f"{name} next to the log has the SHA-256 the record names")
     return Check("recovery source", True, f"the record names source {name or '?'} with SHA-256 {digest[:16]}… "
                                           f"(the source is not next to the log: not compared)")
+
+
+def _step_spans(ranges: list, step_s: float, steps: int) -> list[tuple[int, int]]:
+    """Declared [start, end] log-time ranges [ns] (None: open) as step intervals, merged when they touch."""
+    import math
+
+    out = []
+    for a, b in ranges:
+        lo = 0 if a is None else math.ceil(a / (step_s * 1e9) - 1e-9)
+        hi = steps - 1 if b is None else math.floor(b / (step_s * 1e9) + 1e-9)
+        if lo <= hi:
+            out.append((lo, hi))
+    merged: list[tuple[int, int]] = []
+    for lo, hi in sorted(out):
+        if merged and lo <= merged[-1][1] + 1:
+            merged[-1] = (merged[-1][0], max(merged[-1][1], hi))
+        else:
+            merged.append((lo, hi))
+    return merged
 
 
 def _declared_ranges(meta) -> dict | None:

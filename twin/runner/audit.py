@@ -516,23 +516,15 @@ def _expected_claims(kind: str, scenario: dict, report: dict, tables: dict, plan
     return want, cannot
 
 
-def _lost_steps(log, run_end_steps: int, step_s: float) -> np.ndarray:
-    """Steps of 0 … steps − 1 missing from /fmu/table (a recovered log)."""
+def _lost_spans(log, run_end_steps: int, step_s: float) -> list[tuple[int, int]]:
+    """The [first, last] step ranges of 0 … steps − 1 missing from /fmu/table (a recovered log); no allocation
+    by the step count."""
     table = log.fmu("table")
-    have = np.zeros(max(run_end_steps, 0), dtype=bool)
-    if table is not None:
-        k = np.rint(np.asarray(table.times_ns, dtype=np.int64) / (step_s * 1e9)).astype(np.int64)
-        have[k[(k >= 0) & (k < len(have))]] = True
-    return np.flatnonzero(~have)
-
-
-def _spans(steps: np.ndarray) -> list[tuple[int, int]]:
-    if not len(steps):
-        return []
-    cut = np.flatnonzero(np.diff(steps) != 1)
-    starts = np.r_[steps[0], steps[cut + 1]]
-    ends = np.r_[steps[cut], steps[-1]]
-    return [(int(a), int(b)) for a, b in zip(starts, ends)]
+    k = np.zeros(0, dtype=np.int64) if table is None else \
+        np.rint(np.asarray(table.times_ns, dtype=np.int64) / (step_s * 1e9)).astype(np.int64)
+    u = np.unique(k[(k >= 0) & (k < run_end_steps)])
+    starts, ends = np.r_[0, u + 1], np.r_[u - 1, run_end_steps - 1]
+    return [(int(a), int(b)) for a, b in zip(starts, ends) if a <= b]
 
 
 #: report keys rebuilt from the raw /fmu/* signals (a recovered log with lost steps cannot rebuild them)
@@ -612,27 +604,29 @@ def audit(path: Path, resimulate: bool = True) -> dict:
         out["error"] = f"cannot read the run from the log: {exc}"
         return out
     partial = bool(report.get("partial"))
-    lost = _lost_steps(log, steps, step_s) if "recovered" in log.metadata else np.zeros(0, dtype=np.int64)
+    spans = _lost_spans(log, steps, step_s) if "recovered" in log.metadata else []
+    n_lost = sum(b - a + 1 for a, b in spans)
     lost_note = None
     if "recovered" in log.metadata:
         rec = log.metadata["recovered"]
-        session_steps = [int(round(s["t_ns"] / (step_s * 1e9))) for s in sessions]
-        in_sessions = sorted({int(np.searchsorted(session_steps, k, side="left")) - 1 if k > 0 else 0
-                              for k in lost.tolist()})
-        spans = _spans(lost)
+        session_steps = np.array([int(round(s["t_ns"] / (step_s * 1e9))) for s in sessions])
+        # a step k > 0 belongs to the last session whose /params step is before it
+        in_sessions = sorted({max(0, int(np.searchsorted(session_steps, k, side="left")) - 1)
+                              for a, b in spans for k in (a, b)} |
+                             {i for a, b in spans for i, st in enumerate(session_steps) if a <= st < b})
         out["recovered"] = {"source": rec.get("source"), "source_sha256": rec.get("source_sha256"),
-                            "lost_messages": rec.get("lost_messages"), "lost_steps": int(len(lost)),
-                            "lost_step_ranges": spans[:20], "sessions": [max(0, i) for i in in_sessions]}
-        if len(lost):
+                            "lost_messages": rec.get("lost_messages"), "lost_steps": int(n_lost),
+                            "lost_step_ranges": spans[:20], "sessions": in_sessions}
+        if n_lost:
             shown = ", ".join(f"{a}–{b} (t = {a * step_s:.3f}–{b * step_s:.3f} s)" for a, b in spans[:4])
             lost_note = (f"depends on lost messages: steps {shown} of session(s) "
-                         f"{', '.join(str(max(0, i)) for i in in_sessions)} are not in this recovered log")
+                         f"{', '.join(map(str, in_sessions))} are not in this recovered log")
     plant, tables, consistency, error = None, {}, {}, None
     try:
         plant = _plant_of(sessions)
     except AuditError as exc:
         error = str(exc)
-    if not len(lost) and not partial and error is None:
+    if not n_lost and not partial and error is None:
         try:
             scen = dict(scenario)
             scen["plant"] = {**scenario.get("plant", {}), "L4_mm": plant["L4_mm"], "L5_mm": plant["L5_mm"]}
@@ -641,7 +635,7 @@ def audit(path: Path, resimulate: bool = True) -> dict:
             error = f"cannot rebuild the run from the log: {exc}"
     tables = json.loads(json.dumps(tables, default=_plain))   # the report's JSON types
     want, cannot = _expected_claims(kind, scenario, report, tables, plant, attachments, step_s)
-    ok = error is None and not len(lost) and not partial
+    ok = error is None and not n_lost and not partial
     for name, table in tables.items():
         if name not in report:
             out["tables"][name] = {"ok": False, "max_rel_diff": None, "where": "missing in the report", "numbers": 0}
@@ -697,7 +691,7 @@ def audit(path: Path, resimulate: bool = True) -> dict:
         out["error"] = error
     out["provenance"] = _provenance(attachments, log.metadata.get("run", {}).get("git_commit", "?"))
     ok &= out["provenance"]["ok"] is not False
-    if resimulate and not len(lost):
+    if resimulate and not n_lost:
         from .resimulate import ResimulationError, resimulate as run_again
 
         try:
@@ -714,7 +708,7 @@ def audit(path: Path, resimulate: bool = True) -> dict:
     out["ok"] = bool(ok)
     if ok:
         out["verdict"] = "OK"
-    elif len(lost) or partial:
+    elif n_lost or partial:
         out["verdict"] = "NOT CERTIFIED"
     return out
 
