@@ -174,6 +174,16 @@ def test_a_removed_step_with_sequences_renumbered_is_refused_by_verify(signed_ca
     assert f"sequence {k}" in failed["steps"] and "log_time" in failed["steps"]
     proc = run_twin("verify", forged, check_code=1)
     assert "FAIL steps" in proc.stdout
+    # the same with the later log times moved back one step too: verify cannot see it, the FMUs can
+    def drop_and_retime(topic, seq, t, data):
+        if topic.startswith(("/fmu/", "/tf")) and seq == k:
+            return None
+        return (seq - 1, t - step_ns, data) if seq > k else (seq, t, data)
+
+    forged = rewrite(log, tmp_path / "retimed.mcap", message=drop_and_retime, metadata=end)
+    assert _failed(forged) == {}
+    d = resimulate(forged)["first_difference"]
+    assert d is not None and d["step"] == k
 
 
 def _delete_one(log, tmp_path, name, record):
