@@ -236,9 +236,11 @@ def test_a_recovered_log_is_labelled_not_certified(signed_campaign, tmp_path):
     for key in ("identified", "validation", "truth_within_ci95", "reductions"):
         assert out["claims"][key]["status"] == "lost" and f"steps {step}–{step}" in out["claims"][key]["why"]
     assert out["claims"]["design"]["status"] == "pass"        # what does not depend on the signals still checks
-    assert out["resimulation"]["ok"] is False and "skipped" in out["resimulation"]
+    r = out["resimulation"]     # re-executed up to the lost step, bit for bit, and not ok
+    assert r["ok"] is False and r["lost_from_step"] == step and r["first_difference"] is None and r["steps"] == step
     text = human_text(out)
     assert "LOST identified" in text and "verdict: NOT CERTIFIED" in text and "verdict: OK" not in text
+    assert f"steps 0 … {step - 1} reproduced bit for bit" in text
 
 
 def test_one_changed_output_value_is_found_at_its_step(signed_campaign, tmp_path):

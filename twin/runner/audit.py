@@ -691,7 +691,7 @@ def audit(path: Path, resimulate: bool = True) -> dict:
         out["error"] = error
     out["provenance"] = _provenance(attachments, log.metadata.get("run", {}).get("git_commit", "?"))
     ok &= out["provenance"]["ok"] is not False
-    if resimulate and not n_lost:
+    if resimulate:
         from .resimulate import ResimulationError, resimulate as run_again
 
         try:
@@ -700,9 +700,6 @@ def audit(path: Path, resimulate: bool = True) -> dict:
             r = {"ok": False, "error": str(exc)}
         out["resimulation"] = r
         ok &= bool(r["ok"])
-    elif resimulate:
-        out["resimulation"] = {"ok": False, "skipped": "steps are missing (a recovered log): the FMUs' state after "
-                                                      "a lost step is unknown"}
     else:
         out["resimulation"] = {"ok": None, "skipped": "--no-resimulate"}
     out["ok"] = bool(ok)
@@ -735,6 +732,10 @@ def human_text(result: dict) -> str:
             lines.append(f"SKIP resimulation           {r['skipped']}")
         elif r.get("error"):
             lines.append(f"FAIL resimulation           {r['error']}")
+        elif r.get("lost_from_step") is not None and r["first_difference"] is None:
+            lines.append(f"LOST resimulation           steps 0 … {r['lost_from_step'] - 1} reproduced bit for bit; step "
+                         f"{r['lost_from_step']} is the first one this recovered log lacks (the FMUs' state after "
+                         f"it is unknown)")
         elif r["ok"]:
             lines.append(f"PASS resimulation           {r['steps']} steps of {r['sessions']} sessions, {r['values']} "
                          f"values bit for bit ({r['wall_clock_s']:.1f} s)")

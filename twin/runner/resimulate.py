@@ -65,7 +65,8 @@ def resimulate(path: Path, log=None) -> dict:
     """Re-execute the run of the log at ``path`` (``log``: its ``read_log``, if already read). Returns
     ``ok`` (every logged /fmu/* value reproduced bit for bit), ``steps`` compared, ``sessions``, ``values``
     compared, ``first_difference`` (None, or channel, field, step, time_s, logged, resimulated), ``fmus``
-    (attached FMU = the SSP's), ``wall_clock_s``; raises ``ResimulationError`` when the log cannot be run."""
+    (attached FMU = the SSP's), ``lost_from_step`` (a recovered log: the first step it lacks; the re-execution
+    stops there and is not ok), ``wall_clock_s``; raises ``ResimulationError`` when the log cannot be run."""
     from ..log.replay import read_log
 
     path = Path(path)
@@ -85,21 +86,32 @@ def resimulate(path: Path, log=None) -> dict:
     order = [ch.topic[len("/fmu/"):] for _, ch in fmu_channels]
     if not order:
         raise ResimulationError("no /fmu/* channels")
-    n = len(fmu_channels[0][1].times_ns)
-    for _, ch in fmu_channels:
-        if len(ch.times_ns) != n:
-            raise ResimulationError(f"{ch.topic} has {len(ch.times_ns)} messages, {fmu_channels[0][1].topic} {n}")
-    want_t = np.rint(np.arange(n) * step_ns).astype(np.int64)
+    # the steps every /fmu/* channel holds: a recovered log may lack some; the run is re-executed up to the
+    # first missing one (the FMUs' state after it is unknown)
+    ks = []
     for _, ch in fmu_channels:
         t = np.asarray(ch.times_ns, dtype=np.int64)
-        bad = np.flatnonzero(np.abs(t - want_t) > 1)
+        k = np.rint(t / step_ns).astype(np.int64)
+        bad = np.flatnonzero(np.abs(t - np.rint(k * step_ns).astype(np.int64)) > 1)
         if len(bad):
-            raise ResimulationError(f"{ch.topic}: message {int(bad[0])} is not at step {int(bad[0])}'s time")
+            raise ResimulationError(f"{ch.topic}: message {int(bad[0])} is not at a step's time")
+        ks.append(k)
+    # steps 0 … n − 1 are in every channel
+    n = min(int(np.argmax(k != np.arange(len(k)))) if np.any(k != np.arange(len(k))) else len(k) for k in ks)
+    try:
+        total = int(log.metadata.get("run_end", {}).get("steps", n))
+    except (TypeError, ValueError):
+        total = n
+    total = max(total, max(len(k) for k in ks))
+    lost_from = n if total > n else None
+    want_t = np.rint(np.arange(n) * step_ns).astype(np.int64)
     sessions = _sessions(log, step_ns)
     if sessions[0]["step"] != 0:
         raise ResimulationError("the first /params records are not at step 0")
     result = {"ok": False, "steps": 0, "sessions": len(sessions), "values": 0, "first_difference": None,
-              "fmus": {}, "external_inputs": [], "wall_clock_s": 0.0}
+              "fmus": {}, "external_inputs": [], "lost_from_step": lost_from, "wall_clock_s": 0.0}
+    if n == 0:
+        raise ResimulationError("no step of the run is in the log")
     with tempfile.TemporaryDirectory(prefix="twin-resim-") as tmp:
         ssp = Path(tmp) / "HLTST.ssp"
         ssp.write_bytes(atts["HLTST.ssp"])
@@ -120,15 +132,18 @@ def resimulate(path: Path, log=None) -> dict:
         for si, s in enumerate(sessions):
             first = s["step"] + (0 if si == 0 else 1)
             last = sessions[si + 1]["step"] if si + 1 < len(sessions) else n - 1
-            if last < first - 1 or last >= n:
+            if last < first - 1:
                 raise ResimulationError(f"session {si}: /params steps out of order")
+            if first > n - 1:        # the log lost the steps from here on
+                break
+            last = min(last, n - 1)
             try:
                 master = Master(system, step_s=step_s, order=order, parameters=s["params"])
             except (ValueError, OSError) as exc:
                 raise ResimulationError(f"session {si}: {exc}") from None
             try:
                 if logged is None:
-                    logged, cols = _logged_matrix(master, fmu_channels)
+                    logged, cols = _logged_matrix(master, fmu_channels, n)
                     result["external_inputs"] = [f"{i}.{v}" for i, v in master.external]
                 try:
                     master.initialize()
@@ -153,14 +168,14 @@ def resimulate(path: Path, log=None) -> dict:
             finally:
                 master.terminate()
         else:
-            result["ok"] = True
+            result["ok"] = lost_from is None
     result["wall_clock_s"] = round(time.monotonic() - t0, 3)
     return result
 
 
-def _logged_matrix(master: Master, fmu_channels) -> tuple[np.ndarray, list]:
-    """The log's /fmu/* values laid out as ``master.values`` (row = step); the field names must be the FMUs'
-    recorded variables."""
+def _logged_matrix(master: Master, fmu_channels, n: int) -> tuple[np.ndarray, list]:
+    """The log's /fmu/* values of steps 0 … n − 1 laid out as ``master.values`` (row = step); the field names
+    must be the FMUs' recorded variables."""
     blocks, cols = [], []
     for _, ch in fmu_channels:
         inst = ch.topic[len("/fmu/"):]
@@ -169,7 +184,7 @@ def _logged_matrix(master: Master, fmu_channels) -> tuple[np.ndarray, list]:
             extra = [f for f in ch.columns if f not in names] or [f for f in names if f not in ch.columns]
             raise ResimulationError(f"{ch.topic}: the logged fields are not the FMU's recorded variables "
                                     f"(e.g. {extra[:1] or 'their order'})")
-        blocks.append(np.column_stack([np.asarray(ch.columns[f], dtype=np.float64) for f in names]))
+        blocks.append(np.column_stack([np.asarray(ch.columns[f][:n], dtype=np.float64) for f in names]))
         cols += [(inst, f) for f in names]
     return np.ascontiguousarray(np.hstack(blocks)), cols
 
