@@ -478,6 +478,8 @@ def _expected_claims(kind: str, scenario: dict, report: dict, tables: dict, plan
             k = next(k for k, v in plant.items() if scenario["plant"].get(k) != v)
             cannot["scenario"] = (f"plant.{k} = {scenario['plant'].get(k)!r} in the scenario, the table ran with "
                                   f"{plant[k]!r} (/params)")
+        elif scenario.get("kind") != kind:
+            cannot["scenario"] = f"the scenario's kind {scenario.get('kind')!r} is not the run's kind {kind!r}"
         elif float(scenario["run"]["step_s"]) != step_s:
             cannot["scenario"] = f"run.step_s {scenario['run']['step_s']!r} is not the run's step {step_s!r}"
         else:
