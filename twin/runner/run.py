@@ -21,6 +21,7 @@ from ..log.atomic import write_atomic, write_failure
 from .campaign import (RunContext, identification_rows_data, progress_total, run_campaign, run_identification,
                        run_trajectory, run_uniform, validation_metrics, reductions)
 from .data import write_identification_csv
+from .claims import audit_scope
 from .faults import Fault, FaultDetected
 from .report import campaign_report, design_table, write_rows_csv
 from .scenario import Scenario
@@ -58,7 +59,8 @@ def new_run_dir(out_root: Path, run_id: str) -> tuple[str, Path]:
             rid = f"{run_id}-r{k}"
 
 
-def _truth(plant: PlantParams) -> dict:
+def plant_truth(plant: PlantParams) -> dict:
+    """The plant's contour errors and side differences (a report's ``truth``) [mm]."""
     return {"delta_r4_mm": plant.delta_r4_mm, "delta_r5_mm": plant.delta_r5_mm,
             "delta_pitch_side1_mm": plant.delta_pitch_side1_mm, "delta_pitch_side2_mm": plant.delta_pitch_side2_mm,
             "delta_roll_side1_mm": plant.delta_roll_side1_mm, "delta_roll_side2_mm": plant.delta_roll_side2_mm}
@@ -69,13 +71,15 @@ STOP_SIGNALS = tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP")
 
 
 def execute(scenario: Scenario, out_root: Path, progress: bool = True, build_dir: Path | None = None,
-            log: bool = True, analysis: bool = True, extra_observers=(), fmi: int = 2) -> RunResult:
+            log: bool = True, analysis: bool = True, extra_observers=(), fmi: int = 2, sign_key=None) -> RunResult:
     """Run ``scenario``; results and the MCAP log (``<run-id>.mcap`` + manifest) go to a new run folder.
 
     SIGINT (Ctrl-C), SIGTERM and SIGHUP stop between steps (during a campaign's analysis phase: at once); a
     stop, a fault, a refusal or a write error (full disk, read-only folder) ends the run with the log finished
     (``run_end``), the results so far (CSV rows done, ``report.json`` marked partial) and ``status.json``.
-    Every result file is written atomically. ``fmi``: run the FMI 2.0 (default) or the FMI 3.0 FMUs."""
+    Every result file is written atomically. ``fmi``: run the FMI 2.0 (default) or the FMI 3.0 FMUs.
+    ``sign_key`` (an Ed25519 private key or its file): the finished log is signed (``twin.log.signing``:
+    ``<run-id>.sig.json``), whatever the run's status."""
     paths = ensure_fmus(build_dir, fmi) if build_dir else ensure_fmus(fmi=fmi)
     run_id, run_dir = new_run_dir(out_root, run_id_for(scenario))
     result = RunResult(run_id, run_dir, "ok")
@@ -153,6 +157,14 @@ def execute(scenario: Scenario, out_root: Path, progress: bool = True, build_dir
                     why = write_failure(exc)
                     problems.append("the log could not be finished" + ("" if why == result.error else f" ({why})")
                                     + "; twin verify --recover reads what it holds")
+        log_path = run_dir / f"{run_id}.mcap"
+        if sign_key is not None and log and log_path.is_file():
+            from ..log.signing import SigningError, sign_log
+
+            try:
+                sign_log(log_path, sign_key)
+            except (OSError, SigningError) as exc:
+                problems.append(f"the log could not be signed ({write_failure(exc) if isinstance(exc, OSError) else exc})")
         if problems:
             result.error = "; ".join([result.error or "failed"] + problems)
             result.status = "failed" if result.status == "ok" else result.status
@@ -212,6 +224,7 @@ def _write_partial(run_dir: Path, scenario: Scenario, ctx: RunContext, result: R
                   "files_written_partial": written}
         if scenario.kind == "trajectory":
             report["points"] = ctx.partial.get("trajectory", [])
+        report["audit_scope"] = audit_scope(report, partial=True)
         write_atomic(run_dir / "report.json", json.dumps(report, indent=2, default=str))
 
 
@@ -230,7 +243,8 @@ def _dispatch(scenario: Scenario, ctx: RunContext, run_dir: Path, analysis: bool
         res = fit(data, plant.L4_mm, plant.L5_mm, model="radius", **geoms)
         paper = fit(data, plant.L4_mm, plant.L5_mm, model="plain", **geoms)
         summary = {"kind": kind, "identified": fit_summary(res), "identified_paper_model": fit_summary(paper),
-                   "truth": _truth(plant)}
+                   "truth": plant_truth(plant)}
+        summary["audit_scope"] = audit_scope(summary)
         write_atomic(run_dir / "report.json", json.dumps(summary, indent=2))
         return summary
     if kind == "uniform_design":
@@ -241,12 +255,14 @@ def _dispatch(scenario: Scenario, ctx: RunContext, run_dir: Path, analysis: bool
         metrics = validation_metrics(rows)
         summary = {"kind": kind, "validation": metrics, "reductions": reductions(metrics),
                    "design": design_table(design), "scenario": scenario.as_dict()}
+        summary["audit_scope"] = audit_scope(summary)
         write_atomic(run_dir / "report.json", json.dumps(summary, indent=2))
         return summary
     if kind == "trajectory":
         rows = run_trajectory(scenario, ctx)
         write_rows_csv(run_dir / "trajectory.csv", rows)
         summary = {"kind": kind, "points": rows}
+        summary["audit_scope"] = audit_scope(summary)
         write_atomic(run_dir / "report.json", json.dumps(summary, indent=2))
         return summary
     # campaign
@@ -270,12 +286,12 @@ def _dispatch(scenario: Scenario, ctx: RunContext, run_dir: Path, analysis: bool
             if not isinstance(exc, KeyboardInterrupt) and not ctx.stop.requested:
                 raise
             ctx.phase = "stopping"
-            campaign_report(run_dir, scenario, result, _truth(plant), None,
+            campaign_report(run_dir, scenario, result, plant_truth(plant), None,
                             partial="interrupted during the analysis phase: the simulation results are complete, "
                                     "the numerical analysis is missing")
             raise KeyboardInterrupt from exc
         ctx.phase = "writing"
-    report = campaign_report(run_dir, scenario, result, _truth(plant), an)
+    report = campaign_report(run_dir, scenario, result, plant_truth(plant), an)
     return {"kind": kind, **{k: report[k] for k in ("identified", "truth", "truth_within_ci95", "validation",
                                                     "reductions")}}
 
