@@ -77,8 +77,8 @@ def signed_campaign(tmp_path_factory):
     scenario = load_scenario(ROOT / "scenarios" / "campaign.toml", SHORT_CAMPAIGN)
     real = analyze.run_analysis
 
-    def cheap(settings, where):
-        return real(dataclasses.replace(settings, mc_tables=20, stroke_step_mm=4.0), where)
+    def cheap(settings, where, *table):
+        return real(dataclasses.replace(settings, mc_tables=20, stroke_step_mm=4.0), where, *table)
 
     with mock.patch.object(analyze, "run_analysis", cheap):
         res = execute(scenario, root / "runs", progress=False, sign_key=private)

@@ -716,3 +716,14 @@ def test_fmi3_get_state_into_an_existing_state_overwrites_it_and_foreign_pointer
     s.doStep(80e-3, 1e-3)   # the instance is unharmed
     s.terminate()
     s.freeInstance()
+
+
+def test_a_log_of_the_fmi3_fmus_is_audited_against_the_fmi3_build(tmp_path):
+    """The audit re-executes the attached FMI 3.0 FMUs and checks they are what this twin builds with --fmi 3
+    (not the FMI 2.0 build, which would differ in every byte)."""
+    proc = run_twin("run", ROOT / "scenarios" / "trajectory_demo.toml", "--fmi", "3", "--out", tmp_path, "--json",
+                    "--set", "experiment.points=[[0.0, 1.0, -1.0], [0.6, -0.5, 0.5]]", check_code=0)
+    log = next(tmp_path.glob("*/*.mcap"))
+    audit = json.loads(run_twin("audit", log, "--json", check_code=0).stdout)
+    assert audit["ok"] and audit["provenance"]["ok"] is True, audit["provenance"]
+    assert json.loads(proc.stdout)["status"] == "ok"

@@ -48,6 +48,14 @@ class AuditError(ValueError):
     """The log cannot be audited (not a finished hltst-twin run log, no report, inconsistent moves)."""
 
 
+
+def log_table(scenario: dict):
+    """The ``TableSpec`` a run used, from its ``parameters`` metadata (``scenario["table"]``; older logs: the
+    paper's table)."""
+    from .table_file import table_from_parameters
+
+    return table_from_parameters({f"table.{k}": json.dumps(v) for k, v in (scenario.get("table") or {}).items()})
+
 def _unflatten(params: dict) -> dict:
     """The ``parameters`` metadata (dotted keys, JSON values) back into the scenario's nested tables."""
     out: dict = {}
@@ -201,9 +209,7 @@ def recompute(log, scenario: dict) -> tuple[dict, dict]:
     """Tables rebuilt from the raw signals (keys as in report.json) and consistency checks (max deviations)."""
     kind, exp, run = scenario["kind"], scenario["experiment"], scenario["run"]
     L4, L5 = float(scenario["plant"]["L4_mm"]), float(scenario["plant"]["L5_mm"])
-    from .table_file import table_from_parameters
-
-    table = table_from_parameters({f"table.{k}": json.dumps(v) for k, v in (scenario.get("table") or {}).items()})
+    table = log_table(scenario)
     geoms = {"pitch": table.pitch, "roll": table.roll}   # the log's own table (older logs: the paper's)
     sessions = segment_moves(log, run, moves=kind != "trajectory")
     checks: dict = {}
@@ -474,7 +480,11 @@ def _expected_claims(kind: str, scenario: dict, report: dict, tables: dict, plan
     # the scenario: the attached file parsed again with the logged overrides = the parameters metadata
     try:
         text = attachments["scenario.toml"].decode()
-        again = json.loads(json.dumps(parse_scenario(text, "scenario.toml", scenario.get("overrides")).as_dict()))
+        # the table the run used (--table, or the file's own table = "FILE", which only the run could resolve) is
+        # the logged one; /params and the re-execution tie it to the signals
+        ran_on = log_table(scenario)
+        again = json.loads(json.dumps(parse_scenario(text, "scenario.toml", scenario.get("overrides"),
+                                                     table=ran_on).as_dict()))
         if again != scenario:
             d, where, _ = compare(again, scenario, "scenario")
             cannot["scenario"] = f"the parameters metadata differs from the attached scenario.toml at {where}"
@@ -514,7 +524,8 @@ def _expected_claims(kind: str, scenario: dict, report: dict, tables: dict, plan
             from .analyze import run_analysis
 
             settings = _analysis_settings(report["analysis"], scenario["run"]["seed"])
-            an = run_analysis(settings)
+            table = log_table(scenario)
+            an = run_analysis(settings, None, table)   # the log's own table
             want["analysis"] = json.loads(json.dumps({k: an[k] for k in ("pitch", "roll", "monte_carlo")},
                                                      default=_plain))
         except (AuditError, KeyError, IndexError, TypeError, ValueError) as exc:
@@ -538,6 +549,21 @@ SIGNAL_KEYS = ("identified", "identified_paper_model", "identified_extended", "i
                "truth_within_ci95", "validation", "validation_true_pose", "reductions", "load_sensitivity", "points")
 
 
+def _fmi_version(fmu: bytes | None) -> int:
+    """2 or 3: the FMI version of an attached FMU (its modelDescription's ``fmiVersion``; 2 when unreadable)."""
+    import io
+    import re
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(io.BytesIO(fmu or b"")) as z:
+            head = z.read("modelDescription.xml")[:4096].decode("utf-8", "replace")
+    except (zipfile.BadZipFile, KeyError, OSError):
+        return 2
+    m = re.search(r'fmiVersion="(\d)', head)
+    return 3 if m and m.group(1) == "3" else 2
+
+
 def _provenance(attachments: dict, commit: str) -> dict:
     """Are the attached FMUs and SSP byte for byte the ones this twin builds from its sources? (The builds are
     reproducible, ``twin.fmu.reproducible``.) The re-execution shows that the attached FMUs give the logged
@@ -545,7 +571,7 @@ def _provenance(attachments: dict, commit: str) -> dict:
     from .twin_system import ensure_fmus
 
     try:
-        paths = ensure_fmus()
+        paths = ensure_fmus(fmi=_fmi_version(attachments.get("SwingTable.fmu")))
         built = {p.name: p.read_bytes() for p in paths.values()}
     except Exception as exc:   # no compiler, a read-only checkout without a build, …
         return {"ok": None, "detail": f"not checked: this twin cannot build its FMUs here ({type(exc).__name__}: "
