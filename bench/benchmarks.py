@@ -30,9 +30,9 @@ from twin.core.geometry import PITCH
 from twin.cosim.master import Master
 from twin.cosim.ssp import read_ssp
 from twin.fmu.build import ROOT
-from twin.runner.logsetup import make_logger
-from twin.runner.scenario import load_scenario
-from twin.runner.twin_system import ORDER, ensure_fmus
+from twin.runner.experiment.logsetup import make_logger
+from twin.runner.experiment.scenario import load_scenario
+from twin.runner.experiment.twin_system import ORDER, ensure_fmus
 
 TARGET = (math.radians(2.0), math.radians(-1.5))
 #: the moving workload of ``bench_steps``: the target alternates between these every MOVE_EVERY steps (0.25 s),
@@ -347,7 +347,7 @@ def bench_campaign(quick: bool) -> dict:
 
 def bench_sweep(tasks: int) -> dict:
     """Dask sweep wall time with 1 and with 2 local worker processes, same tasks (speed-up = t1 / t2)."""
-    from twin.runner.sweep import Sweep, run_sweep
+    from twin.runner.sweep.sweep import Sweep, run_sweep
 
     base = ROOT / "scenarios" / "campaign.toml"
     sweep = Sweep("bench", base, tasks, 0, 1.0, "uniform", (2500.0, 2500.0), [("pm0.03", 0.03)],

@@ -25,7 +25,7 @@ def main() -> int:
     p.add_argument("--width", type=int, default=1400, help="width of the saved PNG in pixels (default 1400)")
     args = p.parse_args()
 
-    from twin.runner.replay_scene import replay, screenshot, viewer_unavailable
+    from twin.runner.logtools.replay_scene import replay, screenshot, viewer_unavailable
 
     reason = viewer_unavailable()
     if reason:

@@ -67,10 +67,10 @@ def signed_campaign(tmp_path_factory):
     import dataclasses
     from unittest import mock
 
-    import twin.runner.analyze as analyze
+    import twin.runner.experiment.analyze as analyze
     from twin.log.signing import keygen
-    from twin.runner.run import execute
-    from twin.runner.scenario import load_scenario
+    from twin.runner.experiment.run import execute
+    from twin.runner.experiment.scenario import load_scenario
 
     root = tmp_path_factory.mktemp("signed_campaign")
     private, public = keygen(root / "keys")

@@ -23,8 +23,8 @@ from mcap.writer import Writer
 
 from twin.log.fastreader import iter_chunk_messages, read_summary
 from twin.log.replay import read_log
-from twin.runner.run import execute
-from twin.runner.scenario import parse_scenario
+from twin.runner.experiment.run import execute
+from twin.runner.experiment.scenario import parse_scenario
 
 from twin.cli import main
 
@@ -389,7 +389,7 @@ def _measured(tmp_path, n, name="m.csv", header=MEASURED_HEADER, seed=0):
 
 
 def test_user_files_are_bounded_before_work_and_refuse_duplicated_columns(log, tmp_path, monkeypatch):
-    from twin.runner.scenario import LIMITS, Limit
+    from twin.runner.experiment.scenario import LIMITS, Limit
 
     # a duplicated column: named, with both positions, in every file a user hands over
     dup = _measured(tmp_path, 5, "dup.csv", MEASURED_HEADER + ["measured_pitch_deg"])
@@ -457,7 +457,7 @@ def test_the_bootstrap_memory_does_not_grow_with_the_file(tmp_path, monkeypatch)
 
     import numpy as np
 
-    import twin.runner.validate as validate
+    import twin.runner.field.validate as validate
 
     rows = validate.load_measured_csv(_measured(tmp_path, 20_000))     # 80 000 poses, 4 groups
     tracemalloc.start()

@@ -272,7 +272,7 @@ import sys, time
 import numpy as np
 from mcap.writer import CompressionType, Writer
 from twin.log.proto import RecordEncoder, file_descriptor, file_descriptor_set
-from twin.runner.shadow import RECORD_COLUMNS, read_record
+from twin.runner.field.shadow import RECORD_COLUMNS, read_record
 src, dst, rate = sys.argv[1], sys.argv[2], float(sys.argv[3])
 table = read_record(src).table()
 enc = RecordEncoder(len(RECORD_COLUMNS))
@@ -298,9 +298,9 @@ print(time.monotonic(), flush=True)
 def drift_record(tmp_path_factory):
     """Two identification runs of the twin (2.5° steps, 17 settled poses each) exported at 100 Hz, the second
     with Δr4 0.05 mm larger and another noise seed, concatenated in time; the first run's identification."""
-    from twin.runner.run import execute
-    from twin.runner.scenario import load_scenario
-    from twin.runner.shadow import record_from_log, write_record
+    from twin.runner.experiment.run import execute
+    from twin.runner.experiment.scenario import load_scenario
+    from twin.runner.field.shadow import record_from_log, write_record
 
     d = tmp_path_factory.mktemp("drift")
     tables = []
@@ -315,7 +315,7 @@ def drift_record(tmp_path_factory):
         tables.append(rec)
     a, b = tables
     b.time_s = b.time_s + a.time_s[-1] + 1.0 / SAMPLE_HZ
-    from twin.runner.shadow import Record
+    from twin.runner.field.shadow import Record
 
     ab = Record(np.concatenate([a.time_s, b.time_s]), np.vstack([a.lengths_mm, b.lengths_mm]),
                 np.concatenate([a.payload_kg, b.payload_kg]),
@@ -451,7 +451,7 @@ def test_follow_ends_on_ctrl_c_with_the_offline_results(drift_record, tmp_path):
 
 def test_the_incremental_settled_poses_are_the_offline_ones(drift_record):
     from twin.core.tracking import SettledSegmenter, settled_segments
-    from twin.runner.shadow import read_record
+    from twin.runner.field.shadow import read_record
 
     rec = read_record(drift_record["csv"])
     want = settled_segments(rec.time_s, rec.lengths_mm, rec.payload_kg, 0.02, 0.2)

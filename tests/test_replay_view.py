@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from twin.runner.replay_scene import query_matches, screenshot, view_specs, viewer_unavailable
-from twin.runner.run import execute
-from twin.runner.scenario import parse_scenario
+from twin.runner.logtools.replay_scene import query_matches, screenshot, view_specs, viewer_unavailable
+from twin.runner.experiment.run import execute
+from twin.runner.experiment.scenario import parse_scenario
 
 from conftest import run_twin
 

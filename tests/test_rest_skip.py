@@ -9,8 +9,8 @@ import math
 import numpy as np
 
 from twin.core.geometry import PlantParams
-from twin.runner.scenario import SCHEMA
-from twin.runner.twin_system import Controller, TwinSession, ensure_fmus
+from twin.runner.experiment.scenario import SCHEMA
+from twin.runner.experiment.twin_system import Controller, TwinSession, ensure_fmus
 
 
 def _session():

@@ -104,7 +104,7 @@ def test_a_rewrite_with_every_hash_updated_is_refused(signed_campaign, tmp_path)
 def test_a_sweep_task_signs_its_tables_log(tmp_path):
     """What `twin sweep --sign-key` hands every worker: run_task signs the table's log where it lands."""
     from conftest import ROOT, SHORT_CAMPAIGN
-    from twin.runner.sweep import run_task
+    from twin.runner.sweep.sweep import run_task
 
     private, public = keygen(tmp_path / "k")
     task = {"task_id": "t-0000-test", "class": "t", "tolerance_mm": 0.01, "sample": 0,

@@ -66,7 +66,7 @@ def test_sweep_bad_file(tmp_path):
 
 
 def test_shipped_sweep_file_is_valid():
-    from twin.runner.sweep import load_sweep, make_tasks
+    from twin.runner.sweep.sweep import load_sweep, make_tasks
 
     s = load_sweep(ROOT / "scenarios" / "sweep_tolerance.toml")
     assert [c[1] for c in s.classes] == [0.01, 0.03, 0.1]
@@ -80,8 +80,8 @@ def test_shipped_sweep_file_is_valid():
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from twin.runner.scenario import ScenarioError
-from twin.runner.sweep import MAX_SEED, SAFE_NAME, load_sweep
+from twin.runner.experiment.scenario import ScenarioError
+from twin.runner.sweep.sweep import MAX_SEED, SAFE_NAME, load_sweep
 
 BASE = ROOT / "scenarios" / "campaign.toml"
 

@@ -35,8 +35,8 @@ def _table(args):
     path = getattr(args, "table", None)
     if path is None:
         return None
-    from .runner.scenario import ScenarioError
-    from .runner.table_file import load_table
+    from .runner.experiment.scenario import ScenarioError
+    from .runner.experiment.table_file import load_table
 
     try:
         return load_table(Path(path))
@@ -45,13 +45,13 @@ def _table(args):
 
 
 def _table_or_default(args):
-    from .runner.table_file import default_table
+    from .runner.experiment.table_file import default_table
 
     return _table(args) or default_table()
 
 
 def cmd_analyze(args) -> int:
-    from .runner.analyze import AnalysisSettings, run_analysis
+    from .runner.experiment.analyze import AnalysisSettings, run_analysis
 
     try:
         settings = AnalysisSettings(stroke_step_mm=args.stroke_step, bound_percent=args.bound,
@@ -85,7 +85,7 @@ def cmd_analyze(args) -> int:
 
 
 def cmd_identify(args) -> int:
-    from .runner.identification import human_text, run_identify
+    from .runner.experiment.identification import human_text, run_identify
 
     table = _table(args)
     data, table = _load_identification(Path(args.data), table)
@@ -108,8 +108,8 @@ def cmd_identify(args) -> int:
 def _load_identification(path: Path, table=None):
     """(rows, table): a CSV's rows checked against ``table`` (default: the default table), or a run's log's rows
     with the log's own table (``table``, when given, must be the same)."""
-    from .runner.data import DataError, load_identification_csv
-    from .runner.table_file import default_table
+    from .runner.files.data import DataError, load_identification_csv
+    from .runner.experiment.table_file import default_table
 
     try:
         exists = path.exists()
@@ -118,8 +118,8 @@ def _load_identification(path: Path, table=None):
     if not exists:
         raise BadInput(f"{path}: no such file")
     if path.suffix == ".mcap":
-        from .runner.logdata import identification_from_mcap
-        from .runner.table_file import same_table_or_error, table_of_log
+        from .runner.logtools.logdata import identification_from_mcap
+        from .runner.experiment.table_file import same_table_or_error, table_of_log
 
         try:
             data = identification_from_mcap(path)   # says why when the file is not a readable twin log
@@ -144,7 +144,7 @@ def cmd_design(args) -> int:
     import numpy as np
 
     from .core.design import search_work
-    from .runner.scenario import MAX_DESIGN_WORK
+    from .runner.experiment.scenario import MAX_DESIGN_WORK
 
     work = search_work(args.runs, args.factors)
     if work > MAX_DESIGN_WORK:
@@ -206,8 +206,8 @@ DEFAULT_CAMPAIGN = Path(__file__).resolve().parent / "scenarios" / "campaign.tom
 
 
 def _load_scenario(path, overrides, table=None):
-    from .runner.campaign import preflight
-    from .runner.scenario import ScenarioError, load_scenario
+    from .runner.experiment.campaign import preflight
+    from .runner.experiment.scenario import ScenarioError, load_scenario
 
     try:
         scenario = load_scenario(path, overrides, table)
@@ -235,7 +235,7 @@ def _sign_key(args):
 
 
 def _execute(args, scenario) -> int:
-    from .runner.run import execute, headline
+    from .runner.experiment.run import execute, headline
 
     key = _sign_key(args)
     try:
@@ -325,7 +325,7 @@ def _positive_hz(text: str) -> float:
 def _live_stream(args, table=None):
     """The live Rerun stream of ``--live`` / ``--connect URL`` / ``--serve [ADDR]`` (bad address: exit 2; a
     server that cannot start: exit 1, before the run)."""
-    from .runner.live import choose_sink, live_stream
+    from .runner.live.live import choose_sink, live_stream
 
     if args.connect and args.serve is not None:
         raise BadInput("--connect and --serve: give one (a running viewer's URL, or serve one)")
@@ -449,7 +449,7 @@ def _ns_range(a, b) -> str:
 
 def cmd_replay(args) -> int:
     from .log.fastreader import readable
-    from .runner.replay_scene import replay
+    from .runner.logtools.replay_scene import replay
 
     path = Path(args.log)
     if not path.is_file():
@@ -486,7 +486,7 @@ def cmd_replay(args) -> int:
 
 
 def cmd_audit(args) -> int:
-    from .runner.audit import audit, human_text
+    from .runner.logtools.audit import audit, human_text
 
     path = Path(args.log)
     if not path.is_file():
@@ -503,8 +503,8 @@ DEFAULT_SWEEP = Path(__file__).resolve().parent / "scenarios" / "sweep_tolerance
 
 
 def cmd_sweep(args) -> int:
-    from .runner.scenario import ScenarioError
-    from .runner.sweep import load_sweep, run_sweep
+    from .runner.experiment.scenario import ScenarioError
+    from .runner.sweep.sweep import load_sweep, run_sweep
 
     if args.workers is not None and args.scheduler:
         raise BadInput("give --workers or --scheduler, not both")
@@ -567,7 +567,7 @@ def cmd_bench(args) -> int:
 def _bounded(option: str, kind=float):
     """argparse type: a number within ``LIMITS[option]`` (finite; bounds in README "Limits"), else exit 2 naming
     the option."""
-    from .runner.scenario import LIMITS
+    from .runner.experiment.scenario import LIMITS
 
     def parse(text: str):
         try:
@@ -584,7 +584,7 @@ def _bounded(option: str, kind=float):
 
 # -- issue 16: the twin beside a real table (twin commands, twin validate, twin shadow) -------------------------
 def _table_model(args):
-    from .runner.identified import IdentifiedError, TableModel
+    from .runner.field.identified import IdentifiedError, TableModel
 
     if args.identified and (args.delta_r4 is not None or args.delta_r5 is not None):
         raise BadInput("give --identified or --delta-r4/--delta-r5, not both")
@@ -610,8 +610,8 @@ def cmd_commands(args) -> int:
 
     import numpy as np
 
-    from .runner.commands import COLUMNS, command_rows, csv_cells, load_targets_csv
-    from .runner.data import DataError
+    from .runner.field.commands import COLUMNS, command_rows, csv_cells, load_targets_csv
+    from .runner.files.data import DataError
 
     given = [args.targets is not None, args.design is not None, args.pitch is not None or args.roll is not None]
     if sum(given) != 1:
@@ -627,7 +627,7 @@ def cmd_commands(args) -> int:
         except DataError as exc:
             raise BadInput(str(exc)) from None
     elif args.design is not None:
-        from .runner.campaign import design_targets_deg
+        from .runner.experiment.campaign import design_targets_deg
 
         try:
             targets = design_targets_deg(args.design, model.table)[0]
@@ -645,7 +645,7 @@ def cmd_commands(args) -> int:
         _print_json({"mode": args.mode, "payload_kg": args.payload, "model": model.as_dict(), "targets": rows,
                      "refused": refused})
     elif args.csv:
-        from .runner.outfiles import atomic_write_csv
+        from .runner.files.outfiles import atomic_write_csv
 
         atomic_write_csv(Path(args.csv), list(COLUMNS), [csv_cells(r) for r in rows])
         print(f"wrote {len(rows)} targets ({refused} refused) to {args.csv}")
@@ -661,10 +661,10 @@ def cmd_commands(args) -> int:
 
 
 def cmd_validate(args) -> int:
-    from .runner.data import DataError
-    from .runner.validate import human_text, load_measured_csv, run_validate
+    from .runner.files.data import DataError
+    from .runner.field.validate import human_text, load_measured_csv, run_validate
 
-    from .runner.scenario import LIMITS
+    from .runner.experiment.scenario import LIMITS
 
     if (msg := LIMITS["validate --bootstrap"].problem(args.bootstrap)):
         raise BadInput(f"--bootstrap: {msg}")
@@ -683,8 +683,8 @@ def cmd_validate(args) -> int:
 
 
 def cmd_shadow(args) -> int:
-    from .runner.data import DataError
-    from .runner.shadow import ShadowSettings, human_text, read_record, record_from_log, run_shadow, write_record
+    from .runner.files.data import DataError
+    from .runner.field.shadow import ShadowSettings, human_text, read_record, record_from_log, run_shadow, write_record
 
     if args.export_record:
         if args.record or args.identified:
@@ -720,7 +720,7 @@ def cmd_shadow(args) -> int:
                 rec = read_record(Path(args.record), model.table)
         except DataError as exc:
             raise BadInput(str(exc)) from None
-        from .runner.twin_system import ensure_fmus
+        from .runner.experiment.twin_system import ensure_fmus
 
         out = None if args.no_log else Path(args.out or Path("logs") / "shadow" / Path(args.record).stem)
         result = run_shadow(rec, model, settings, out, ensure_fmus()["SwingTable"],
@@ -739,7 +739,7 @@ def cmd_shadow(args) -> int:
 
 def _shadow_live(args):
     """``twin shadow --live``: the shadow recording streamed while the twin runs beside the record."""
-    from .runner.live import choose_sink, shadow_live_stream
+    from .runner.live.live import choose_sink, shadow_live_stream
 
     if args.connect and args.serve is not None:
         raise BadInput("--connect and --serve: give one (a running viewer's URL, or serve one)")
@@ -758,7 +758,7 @@ def _shadow_live(args):
 def _follow(args, model, settings, live=None):
     """``twin shadow --follow``: read the record while it grows, print drift events as they are detected (on
     stderr with --json); the record as read goes on to the offline analysis."""
-    from .runner.follow import follow_record
+    from .runner.field.follow import follow_record
 
     if not 0 < args.idle_s <= 86400 or not 0.001 <= args.poll_s <= 60:
         raise BadInput(f"--idle-s must be within (0, 86400] s and --poll-s within [0.001, 60] s, got "
@@ -769,7 +769,7 @@ def _follow(args, model, settings, live=None):
     out = sys.stderr if args.json else sys.stdout
     fmu = None
     if live is not None:
-        from .runner.twin_system import ensure_fmus
+        from .runner.experiment.twin_system import ensure_fmus
 
         fmu = ensure_fmus()["SwingTable"]
     rec, st = follow_record(path, model, settings, bool(args.identified), args.idle_s, args.poll_s,
@@ -784,7 +784,7 @@ def _follow(args, model, settings, live=None):
 
 
 def _add_twin_beside_table_parsers(sub) -> None:
-    from .runner.scenario import CONTROLLERS
+    from .runner.experiment.scenario import CONTROLLERS
 
     c = sub.add_parser("commands", help="cylinder set points for a real table's controller, per target pose")
     c.add_argument("--targets", metavar="FILE", help="CSV with columns pitch_deg,roll_deg")

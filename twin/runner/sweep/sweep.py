@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .scenario import NUM, Field, ScenarioError, _check_value, _line_of, array_table_line
+from ..experiment.scenario import NUM, Field, ScenarioError, _check_value, _line_of, array_table_line
 
 #: Names become folder and file names (the sweep folder, task ids): the rule of run names, never a path.
 SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}")
@@ -174,13 +174,13 @@ def load_sweep(path, samples: int | None = None, table_file: str | None = None) 
         raise ScenarioError(src, "set", None, "must be a table of \"section.key\" = value")
     overrides = [f"{k}={json.dumps(v)}" for k, v in sets.items()]
     base = (path.parent / out[""]["base"]).resolve()
-    from .scenario import load_scenario
+    from ..experiment.scenario import load_scenario
 
     if not base.is_file():
         raise ScenarioError(src, "base", _line_of(text, "", "base"), f"{base} is not a file")
     table = None
     if table_file is not None:
-        from .table_file import load_table
+        from ..experiment.table_file import load_table
 
         table_file = str(Path(table_file).resolve())
         table = load_table(table_file)
@@ -221,10 +221,10 @@ def run_task(task: dict, out_root: str, sign_key: str | None = None) -> dict:
     the run has ended; a folder of that name from an earlier, unrecorded attempt (a killed task, a worker that
     died after the rename) is replaced, never suffixed ``-r2``. Every attempt appends a line to
     ``tasks/<task-id>.attempts``, so a silent reschedule by Dask is counted."""
-    from ..log.atomic import write_atomic
-    from .campaign import preflight
-    from .run import execute
-    from .scenario import load_scenario
+    from ...log.atomic import write_atomic
+    from ..experiment.campaign import preflight
+    from ..experiment.run import execute
+    from ..experiment.scenario import load_scenario
 
     root = Path(out_root)
     tasks_dir, runs = root / "tasks", root / "runs"
@@ -242,7 +242,7 @@ def run_task(task: dict, out_root: str, sign_key: str | None = None) -> dict:
     try:
         table = None
         if task.get("table"):
-            from .table_file import load_table
+            from ..experiment.table_file import load_table
 
             table = load_table(task["table"])
         scenario = load_scenario(task["base"], sets, table)
@@ -346,8 +346,8 @@ def run_sweep(sweep: Sweep, out: Path, workers: int | None = None, scheduler: st
     ``sign_key``: every table's log is signed with this private key file (a path the workers can read)."""
     from dask.distributed import Client, LocalCluster, as_completed
 
-    from ..log.atomic import write_atomic
-    from .twin_system import ensure_fmus
+    from ...log.atomic import write_atomic
+    from ..experiment.twin_system import ensure_fmus
 
     ensure_fmus()  # build once, here, before workers start using the build
     sweep_dir = Path(out) / sweep.name

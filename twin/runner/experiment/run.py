@@ -14,13 +14,13 @@ import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..core.geometry import PlantParams
-from ..core.identify import fit
-from ..cosim.master import FMIError
-from ..log.atomic import write_atomic, write_failure
+from ...core.geometry import PlantParams
+from ...core.identify import fit
+from ...cosim.master import FMIError
+from ...log.atomic import write_atomic, write_failure
 from .campaign import (RunContext, identification_rows_data, progress_total, run_campaign, run_identification,
                        run_trajectory, run_uniform, validation_metrics, reductions)
-from .data import write_identification_csv
+from ..files.data import write_identification_csv
 from .claims import audit_scope
 from .faults import Fault, FaultDetected
 from .report import campaign_report, design_table, write_rows_csv
@@ -159,7 +159,7 @@ def execute(scenario: Scenario, out_root: Path, progress: bool = True, build_dir
                                     + "; twin verify --recover reads what it holds")
         log_path = run_dir / f"{run_id}.mcap"
         if sign_key is not None and log and log_path.is_file():
-            from ..log.signing import SigningError, sign_log
+            from ...log.signing import SigningError, sign_log
 
             try:
                 sign_log(log_path, sign_key)

@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.identify import compensated_model_text
-from ..log.atomic import write_atomic
+from ...core.identify import compensated_model_text
+from ...log.atomic import write_atomic
 from .campaign import PERCENT_MIN_TARGET_DEG, reductions, validation_metrics
 from .claims import audit_scope
 from .figures import bars_png, residual_png, scatter_design_png

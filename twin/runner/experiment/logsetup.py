@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..fmu.build import ROOT
-from ..log.mcap_log import McapLogger, TransformSpec
+from ...fmu.build import ROOT
+from ...log.mcap_log import McapLogger, TransformSpec
 
 PACKAGES = ("hltst-twin", "numpy", "scipy", "fmpy", "pythonfmu", "mcap", "mcap-protobuf-support", "protobuf",
             "foxglove-schemas-protobuf", "rerun-sdk")

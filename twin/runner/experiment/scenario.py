@@ -16,7 +16,7 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..core.geometry import ANGLE_LIMIT_RAD, G_M_PER_S2, PAPER_TABLE, PlantParams, TableSpec
+from ...core.geometry import ANGLE_LIMIT_RAD, G_M_PER_S2, PAPER_TABLE, PlantParams, TableSpec
 
 KINDS = ("identification", "uniform_design", "trajectory", "campaign")
 CONTROLLERS = {"linear": 0, "nominal": 1, "compensated": 2, "extended": 3, "load_aware": 4}
@@ -155,7 +155,7 @@ LIMITS = {
 
 def limits_markdown() -> str:
     """The README "Limits" table (generated from ``LIMITS`` and the identification row bounds)."""
-    from .data import row_limits_text
+    from ..files.data import row_limits_text
 
     rows = ["| value | allowed | note |", "|---|---|---|"]
     rows += [f"| `{k}` | {v.text()} | {v.why} |" for k, v in LIMITS.items()]
@@ -307,7 +307,7 @@ SCHEMA = {
 FAULT_FIELDS = {
     "time_s": Field(NUM, None, _non_negative, "run time at which the fault starts"),
     "instance": Field((str,), None, None, "FMU instance"),
-    "kind": Field((str,), None, None, "fault kind (twin.runner.faults.KINDS)"),
+    "kind": Field((str,), None, None, "fault kind (twin.runner.experiment.faults.KINDS)"),
     "value": Field(NUM, None, None, "magnitude, kind-specific (optional)"),
 }
 

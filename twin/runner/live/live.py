@@ -5,14 +5,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..log.live import LiveStream, Sink, parse_serve_address, start_server
-from .logsetup import table_quaternions
-from .replay_scene import DEFAULT_RATE_HZ, ENTITY_ROOT, Scene, blueprint, has_display
+from ...log.live import LiveStream, Sink, parse_serve_address, start_server
+from ..experiment.logsetup import table_quaternions
+from ..logtools.replay_scene import DEFAULT_RATE_HZ, ENTITY_ROOT, Scene, blueprint, has_display
 
 
 def _logger_of(master):
     """The run's MCAP logger among the master's observers (None with --no-log)."""
-    from ..log.mcap_log import McapLogger
+    from ...log.mcap_log import McapLogger
 
     return next((o for o in master.observers if isinstance(o, McapLogger)), None)
 
@@ -56,8 +56,8 @@ def live_stream(sink: Sink, warn=None, rate_hz: float = DEFAULT_RATE_HZ, linger_
 def shadow_live_stream(sink: Sink, warn=None, linger_s: float = 1.0):
     """For ``twin shadow --live``: a factory ``(record, predicted indices) -> LiveStream`` of the shadow recording
     (``shadow_replay``: /shadow/<axis>/{measured,predicted,residual}_deg, the FMU under /twin/table, every sample)."""
-    from .shadow import SHADOW_FIELDS, shadow_values
-    from .shadow_replay import _ShadowScene, _blueprint
+    from ..field.shadow import SHADOW_FIELDS, shadow_values
+    from ..field.shadow_replay import _ShadowScene, _blueprint
 
     server = start_server(sink.host, sink.port) if sink.kind == "serve" else None
 

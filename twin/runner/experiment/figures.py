@@ -81,7 +81,7 @@ def _save(fig, path: Path) -> None:
     """PNG bytes rendered in memory, then written atomically (a full disk never leaves half a figure)."""
     import io
 
-    from ..log.atomic import write_atomic
+    from ...log.atomic import write_atomic
 
     buf = io.BytesIO()
     fig.savefig(buf, format="png")

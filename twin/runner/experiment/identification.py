@@ -6,9 +6,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..log.atomic import write_atomic
-from ..core.geometry import PAPER_TABLE, TableSpec
-from ..core.identify import FitResult, IdentificationData, compensated_model_text, fit
+from ...log.atomic import write_atomic
+from ...core.geometry import PAPER_TABLE, TableSpec
+from ...core.identify import FitResult, IdentificationData, compensated_model_text, fit
 from .figures import residual_png
 
 

@@ -21,10 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.geometry import PAPER_TABLE, TableSpec
-from ..core.kinematics import forward_rad, theta_m_rad
-from ..fmu.ssp import CYLINDERS
-from ..log.replay import time_column, write_recording
+from ...core.geometry import PAPER_TABLE, TableSpec
+from ...core.kinematics import forward_rad, theta_m_rad
+from ...fmu.ssp import CYLINDERS
+from ...log.replay import time_column, write_recording
 
 ENTITY_ROOT = {"table": "/table", "compensator": "/compensator", **{c: f"/cylinders/{c}" for c in CYLINDERS}}
 ARROW_GRID_NS = 10_000_000      # cylinder arrows every 10 ms (exact on the log's integer-ns times)
@@ -207,7 +207,7 @@ def replay(log_path: Path, save: Path | None = None, every: int | None = None, r
         stats = reader.get_summary().statistics
     if every is None and rate_hz is None:
         rate_hz = DEFAULT_RATE_HZ
-    from .table_file import table_from_parameters
+    from ..experiment.table_file import table_from_parameters
 
     table = table_from_parameters(metas.get("parameters", {}))   # the log's own table
     counts = write_recording(log_path, out, ENTITY_ROOT, scene=Scene(table),

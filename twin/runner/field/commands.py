@@ -12,8 +12,8 @@ import math
 
 import numpy as np
 
-from ..core.kinematics import check_stroke_range
-from ..core.plant import pose_rad
+from ...core.kinematics import check_stroke_range
+from ...core.plant import pose_rad
 from .identified import TableModel
 
 SETPOINT_COLUMNS = ("len_pitch_side1_mm", "len_pitch_side2_mm", "len_roll_side1_mm", "len_roll_side2_mm")
@@ -67,8 +67,8 @@ def csv_cells(row: dict) -> list:
 
 def load_targets_csv(path) -> np.ndarray:
     """Targets (pitch_deg, roll_deg) from a CSV with those columns; DataError names file, line and column."""
-    from .csvtable import read_csv_columns
-    from .scenario import LIMITS
+    from ..files.csvtable import read_csv_columns
+    from ..experiment.scenario import LIMITS
 
     cols, _lines = read_csv_columns(path, ("pitch_deg", "roll_deg"), max_bytes=LIMITS["commands: targets file"].hi,
                                     max_rows=LIMITS["commands: targets rows"].hi, what="a targets file")

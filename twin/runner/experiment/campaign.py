@@ -10,10 +10,10 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from ..core.design import uniform_design
-from ..core.geometry import PAPER_TABLE, TableSpec
-from ..core.identify import IdentificationData, fit
-from ..cosim.master import FMI_STATUS, FMIError
+from ...core.design import uniform_design
+from ...core.geometry import PAPER_TABLE, TableSpec
+from ...core.identify import IdentificationData, fit
+from ...cosim.master import FMI_STATUS, FMIError
 from .scenario import Scenario
 from .twin_system import Controller, SettledPose, StopFlag, TwinSession
 
@@ -51,7 +51,7 @@ class RunContext:
     stop: StopFlag = field(default_factory=StopFlag)
     faults: list = field(default_factory=list)     # pending faults of the run, sorted by time
     #: results so far, by file stem ("identification", "identification_rated_load", "validation", "trajectory"):
-    #: rows appended as each move ends, so a fault or a stop still writes them (``twin.runner.run``)
+    #: rows appended as each move ends, so a fault or a stop still writes them (``twin.runner.experiment.run``)
     partial: dict = field(default_factory=dict)
     phase: str = "simulation"        # "simulation", then "analysis" (a stop signal then interrupts at once)
     sessions: int = 0                # sessions started so far

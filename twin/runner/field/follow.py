@@ -1,6 +1,6 @@
 """`twin shadow --follow RECORD`: the twin beside a record that another process is still writing.
 
-The record (CSV or MCAP, the formats of ``twin.runner.shadow``) is polled every ``poll_s``; each poll reads at
+The record (CSV or MCAP, the formats of ``twin.runner.field.shadow``) is polled every ``poll_s``; each poll reads at
 most ``MAX_READ_BYTES`` of what was appended. CSV: complete lines only (a partial last line is kept until its
 newline arrives). MCAP: complete records only (a chunk still being written is waited for); schemas, channels and
 /record messages are taken from chunks and from top-level records alike, and a Footer ends the record. Every new
@@ -31,8 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.tracking import Pose, SettledSegmenter
-from .data import DataError
+from ...core.tracking import Pose, SettledSegmenter
+from ..files.data import DataError
 from .shadow import (LENGTHS, RECORD_COLUMNS, RECORD_TOPIC, PoseTracker, Record, ShadowSettings, _from_table,
                      check_record)
 
@@ -259,9 +259,9 @@ class LivePredictor:
         self.done = 0                     # samples stepped (the first is the initial state)
 
     def feed(self, rows: list) -> None:
-        from ..cosim.master import Master
-        from ..cosim.ssp import Component, SystemDescription
-        from ..fmu.ssp import parameter_bindings
+        from ...cosim.master import Master
+        from ...cosim.ssp import Component, SystemDescription
+        from ...fmu.ssp import parameter_bindings
 
         if self.master is None:
             if len(rows) < 2:

@@ -16,14 +16,14 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.geometry import PAPER_TABLE, PlantParams, TableSpec
-from ..core.kinematics import (check_stroke_range, compensated_inverse_mm, inverse_mm, linear_fit, linear_inverse_mm,
+from ...core.geometry import PAPER_TABLE, PlantParams, TableSpec
+from ...core.kinematics import (check_stroke_range, compensated_inverse_mm, inverse_mm, linear_fit, linear_inverse_mm,
                                load_aware_inverse_mm)
-from ..cosim.master import Master, SettleDetector
-from ..cosim.ssp import read_ssp
-from ..fmu.build import CORE, CORE_MODULES, FMU_SRC, PACKAGE, build_into, build_lock
-from ..fmu.native import NATIVE_SOURCES, python_record
-from ..fmu.ssp import CYLINDERS, parameter_bindings
+from ...cosim.master import Master, SettleDetector
+from ...cosim.ssp import read_ssp
+from ...fmu.build import CORE, CORE_MODULES, FMU_SRC, PACKAGE, build_into, build_lock
+from ...fmu.native import NATIVE_SOURCES, python_record
+from ...fmu.ssp import CYLINDERS, parameter_bindings
 from .faults import FaultDetected
 from .scenario import CONTROLLERS
 

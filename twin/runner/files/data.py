@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.geometry import ANGLE_LIMIT_RAD, END_STOP_MARGIN_MM, LAYERS, PAPER_TABLE, TableSpec
-from ..core.identify import LAYER_CODES, IdentificationData
+from ...core.geometry import ANGLE_LIMIT_RAD, END_STOP_MARGIN_MM, LAYERS, PAPER_TABLE, TableSpec
+from ...core.identify import LAYER_CODES, IdentificationData
 
 COLUMNS = ("layer", "step", "target_pitch_rad", "target_roll_rad", "actual_pitch_rad", "actual_roll_rad",
            "stroke_mm")
@@ -161,7 +161,7 @@ def write_identification_csv(path, data: IdentificationData) -> None:
     """Write rows in the same format (used by the twin's identification runs), atomically."""
     import io
 
-    from ..log.atomic import write_atomic
+    from ...log.atomic import write_atomic
 
     fh = io.StringIO(newline="")
     w = csv.writer(fh)

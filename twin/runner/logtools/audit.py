@@ -17,7 +17,7 @@ Sessions: identification (protocol targets, linear controller), the rated-load i
 is validated, then validation sessions (payload × controller) whose odd moves are the design runs.
 
 The identification fits use ``twin.core.identify.fit`` and the tables the metric functions of
-``twin.runner.campaign``; every number is compared with the attached report: a mismatch is
+``twin.runner.experiment.campaign``; every number is compared with the attached report: a mismatch is
 |a − b| > ``REL_TOL`` · max(|a|, |b|) + ``ABS_TOL``, or differing text, booleans, None or list lengths.
 """
 from __future__ import annotations
@@ -29,15 +29,15 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.design import uniform_design
-from ..core.identify import IdentificationData, compensated_model_text, fit
-from ..log.replay import read_log
-from ..log.verify import verify
-from .campaign import (controller_from_fit, design_targets_deg, identification_targets_deg, reductions,
+from ...core.design import uniform_design
+from ...core.identify import IdentificationData, compensated_model_text, fit
+from ...log.replay import read_log
+from ...log.verify import verify
+from ..experiment.campaign import (controller_from_fit, design_targets_deg, identification_targets_deg, reductions,
                        validation_metrics)
-from .identification import fit_summary
-from .scenario import CONTROLLERS
-from .twin_system import CYLINDERS, Controller
+from ..experiment.identification import fit_summary
+from ..experiment.scenario import CONTROLLERS
+from ..experiment.twin_system import CYLINDERS, Controller
 
 REL_TOL = 1e-9
 ABS_TOL = 1e-15
@@ -52,7 +52,7 @@ class AuditError(ValueError):
 def log_table(scenario: dict):
     """The ``TableSpec`` a run used, from its ``parameters`` metadata (``scenario["table"]``; older logs: the
     paper's table)."""
-    from .table_file import table_from_parameters
+    from ..experiment.table_file import table_from_parameters
 
     return table_from_parameters({f"table.{k}": json.dumps(v) for k, v in (scenario.get("table") or {}).items()})
 
@@ -229,7 +229,7 @@ def recompute(log, scenario: dict) -> tuple[dict, dict]:
             logged = s["params"]["compensator"]
             checks.setdefault("controller_parameters", []).append(max(abs(v - float(logged[k])) for k, v in c.items()))
     elif kind == "campaign":
-        from .report import design_table, load_sensitivity
+        from ..experiment.report import design_table, load_sensitivity
 
         data = _identification(sessions[0], exp, "identification", checks)
         plain = fit(data, L4, L5, model="radius", **geoms)
@@ -304,7 +304,7 @@ def _moves_deviation(log, sessions: list[dict], step_s: float) -> float:
 def _tf_deviation(log) -> float:
     """Largest deviation of /tf's rotations from the table's logged true pitch and roll (quaternion of pitch
     about y, then roll about the pitched x): inf when the count differs."""
-    from .logsetup import table_quaternions
+    from ..experiment.logsetup import table_quaternions
 
     tf, table = log.topic("/tf"), log.fmu("table")
     if not tf or table is None:
@@ -420,7 +420,7 @@ def _plant_of(sessions: list[dict]) -> dict:
     """The plant (``PlantParams`` fields) the table FMU of the first session ran with (/params)."""
     from dataclasses import fields
 
-    from ..core.geometry import PlantParams
+    from ...core.geometry import PlantParams
 
     table = sessions[0]["params"].get("table")
     if table is None:
@@ -440,8 +440,8 @@ def _truth_flags(ci95, truth: dict) -> list[bool]:
 
 def _analysis_settings(stated: dict, seed: int):
     """The settings a report's ``analysis`` states, bounded like ``twin analyze``'s options before any work."""
-    from .analyze import AnalysisSettings
-    from .scenario import LIMITS
+    from ..experiment.analyze import AnalysisSettings
+    from ..experiment.scenario import LIMITS
 
     p, classes = stated["pitch"], stated["monte_carlo"]["classes"]
     settings = AnalysisSettings(
@@ -469,10 +469,10 @@ def _expected_claims(kind: str, scenario: dict, report: dict, tables: dict, plan
                      attachments: dict, step_s: float) -> tuple[dict, dict]:
     """The values the audit recomputes for the report's keys that are not signal tables, and for each one the
     reason it could not be recomputed (those fail)."""
-    from .claims import audit_scope
-    from .report import PERCENT_ERROR_NOTE, design_table, figure_names
-    from .run import plant_truth
-    from .scenario import ScenarioError, parse_scenario
+    from ..experiment.claims import audit_scope
+    from ..experiment.report import PERCENT_ERROR_NOTE, design_table, figure_names
+    from ..experiment.run import plant_truth
+    from ..experiment.scenario import ScenarioError, parse_scenario
 
     want, cannot = {"kind": kind}, {}
     partial = bool(report.get("partial"))
@@ -501,7 +501,7 @@ def _expected_claims(kind: str, scenario: dict, report: dict, tables: dict, plan
     except (KeyError, UnicodeDecodeError, ScenarioError, ValueError, TypeError) as exc:
         cannot["scenario"] = f"the attached scenario.toml does not give the scenario: {str(exc)[:200]}"
     if plant is not None:
-        from ..core.geometry import PlantParams
+        from ...core.geometry import PlantParams
 
         truth = plant_truth(PlantParams(**plant))
         if "truth" in report:
@@ -521,7 +521,7 @@ def _expected_claims(kind: str, scenario: dict, report: dict, tables: dict, plan
         want["figures"] = figure_names(exp["payloads_kg"])
     if "analysis" in report:
         try:
-            from .analyze import run_analysis
+            from ..experiment.analyze import run_analysis
 
             settings = _analysis_settings(report["analysis"], scenario["run"]["seed"])
             table = log_table(scenario)
@@ -568,7 +568,7 @@ def _provenance(attachments: dict, commit: str) -> dict:
     """Are the attached FMUs and SSP byte for byte the ones this twin builds from its sources? (The builds are
     reproducible, ``twin.fmu.reproducible``.) The re-execution shows that the attached FMUs give the logged
     signals; this shows that they are the project's FMUs, not ones made to give those signals."""
-    from .twin_system import ensure_fmus
+    from ..experiment.twin_system import ensure_fmus
 
     try:
         paths = ensure_fmus(fmi=_fmi_version(attachments.get("SwingTable.fmu")))
@@ -604,7 +604,7 @@ def audit(path: Path, resimulate: bool = True) -> dict:
     scenario and the code; compare; re-execute the attached FMUs (``resimulate``). Returns the verdict
     (``ok``), ``tables`` (the signal tables), ``claims`` (every report key: pass / fail / not audited / lost,
     with how or why), ``checks`` (consistency), ``resimulation``, ``recovered`` and ``verdict`` text."""
-    from .claims import claim_rule
+    from ..experiment.claims import claim_rule
 
     path = Path(path)
     checks = verify(path)

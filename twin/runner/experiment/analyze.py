@@ -7,10 +7,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..log.atomic import write_atomic
-from ..core import analysis
-from ..core.geometry import PAPER_TABLE, TableSpec
-from ..core.kinematics import linear_fit, theta_m_rad
+from ...log.atomic import write_atomic
+from ...core import analysis
+from ...core.geometry import PAPER_TABLE, TableSpec
+from ...core.kinematics import linear_fit, theta_m_rad
 from .figures import heat_map_png
 
 VOLATILITY_DELTAS_MM = (-0.03, -0.02, -0.01, 0.01, 0.02, 0.03)

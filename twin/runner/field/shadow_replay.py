@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..log.replay import time_column, write_recording
+from ...log.replay import time_column, write_recording
 
 
 class _ShadowScene:

@@ -21,10 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..log.safetext import texts
-from .campaign import PERCENT_MIN_TARGET_DEG, reductions, validation_metrics
-from .csvtable import read_csv_columns
-from .data import DataError
+from ...log.safetext import texts
+from ..experiment.campaign import PERCENT_MIN_TARGET_DEG, reductions, validation_metrics
+from ..files.csvtable import read_csv_columns
+from ..files.data import DataError
 
 NUMERIC = ("payload_kg", "target_pitch_deg", "target_roll_deg", "measured_pitch_deg", "measured_roll_deg")
 CI_METRICS = ("mean_error_percent", "mean_abs_error_percent", "max_abs_error_percent", "mean_abs_error_rad",
@@ -35,7 +35,7 @@ CI_REDUCTIONS = ("mean_abs_error_reduction_percent", "mean_abs_error_rad_reducti
 def load_measured_csv(path) -> list[dict]:
     """Rows in the campaign's row format (angles in rad, ``run`` = pose number within its controller/payload).
     Bounded before work by LIMITS "validate: measured poses file" (bytes) and "… rows"."""
-    from .scenario import LIMITS
+    from ..experiment.scenario import LIMITS
 
     cols, lines = read_csv_columns(path, NUMERIC, ("controller",),
                                    max_bytes=LIMITS["validate: measured poses file"].hi,
@@ -185,7 +185,7 @@ def bootstrap(rows: list[dict], baseline: str | None, replicates: int, seed: int
 def run_validate(rows: list[dict], baseline: str = "linear", replicates: int = 2000, seed: int = 0,
                  out_dir: Path | None = None) -> dict:
     """The validation report of measured rows; with ``out_dir`` also validation.json and the PNG figures."""
-    from .report import load_sensitivity
+    from ..experiment.report import load_sensitivity
 
     controllers = list(dict.fromkeys(r["controller"] for r in rows))
     payloads = sorted({r["payload_kg"] for r in rows})
@@ -241,8 +241,8 @@ def write_outputs(out: Path, rows: list[dict], metrics: list[dict], result: dict
     """validation.json and the Fig. 11/12-style PNGs, each written under a temporary name and renamed."""
     import json
 
-    from .outfiles import atomic_write_text
-    from .report import validation_figures
+    from ..files.outfiles import atomic_write_text
+    from ..experiment.report import validation_figures
 
     out.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".validate-", dir=out))

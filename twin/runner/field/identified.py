@@ -12,8 +12,8 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..core.geometry import G_M_PER_S2, PAPER_TABLE, PITCH, ROLL, PlantParams, TableSpec
-from .twin_system import Controller
+from ...core.geometry import G_M_PER_S2, PAPER_TABLE, PITCH, ROLL, PlantParams, TableSpec
+from ..experiment.twin_system import Controller
 
 
 #: Support stiffness used when the identified compliance is not positive [N/mm].
@@ -81,7 +81,7 @@ class TableModel:
         except (KeyError, TypeError, ValueError) as exc:
             raise IdentifiedError(f"{path}: key {exc}: missing or not a number (expected identification.json of "
                                   f"twin identify --out)") from None
-        from .table_file import same_table_or_error
+        from ..experiment.table_file import same_table_or_error
 
         try:
             made_for = TableSpec.from_dict(doc["table"]) if isinstance(doc.get("table"), dict) else PAPER_TABLE

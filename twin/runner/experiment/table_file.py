@@ -12,13 +12,13 @@ import tomllib
 from dataclasses import replace
 from pathlib import Path
 
-from ..core.geometry import CYLINDER_KEYS, LAYER_KEYS, PAPER_TABLE, LayerGeometry, TableSpec
-from ..core.hydraulics import CylinderParams
-from ..core.plant import cylinder_capacity_N, rated_cylinder_load_N, sized_cylinder
+from ...core.geometry import CYLINDER_KEYS, LAYER_KEYS, PAPER_TABLE, LayerGeometry, TableSpec
+from ...core.hydraulics import CylinderParams
+from ...core.plant import cylinder_capacity_N, rated_cylinder_load_N, sized_cylinder
 from .scenario import MAX_FILE_BYTES, Limit, ScenarioError, _line_of, show
 
 #: The shipped tables (package data): ``paper.toml`` is the default of every command.
-TABLES_DIR = Path(__file__).resolve().parents[1] / "tables"
+TABLES_DIR = Path(__file__).resolve().parents[2] / "tables"
 DEFAULT_TABLE_FILE = TABLES_DIR / "paper.toml"
 
 #: Bounds of every number of a table file.
@@ -162,7 +162,7 @@ def _layer(source, text, layer, kw, limit_rad) -> LayerGeometry:
         fail("end_stop_max_mm" if "end_stop_max_mm" in kw else "s_max_mm",
              f"the extended end stop {hi:g} mm is not reachable by a triangle with sides r, m (< {r + m:g} mm)")
     geom = LayerGeometry(layer, **kw)
-    from ..core.kinematics import inverse_mm
+    from ...core.kinematics import inverse_mm
 
     for sign in (-1.0, 1.0):   # the working range must be a pose of the table: ±angle_limit inside the end stops
         try:

@@ -19,11 +19,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.geometry import G_M_PER_S2, PAPER_TABLE, TableSpec
-from ..core.tracking import (MIN_SEGMENT_POSES, DriftTracker, estimate_after_change, fit_side_differences,
+from ...core.geometry import G_M_PER_S2, PAPER_TABLE, TableSpec
+from ...core.tracking import (MIN_SEGMENT_POSES, DriftTracker, estimate_after_change, fit_side_differences,
                              locate_change, pose_rows, poses_from_record, t95)
-from ..log.safetext import texts
-from .data import DataError
+from ...log.safetext import texts
+from ..files.data import DataError
 from .identified import TableModel
 
 LENGTHS = ("len_pitch_side1_mm", "len_pitch_side2_mm", "len_roll_side1_mm", "len_roll_side2_mm")
@@ -126,7 +126,7 @@ def _from_table(a: np.ndarray, where: list, source: str) -> Record:
 def read_record(path, table: TableSpec = PAPER_TABLE) -> Record:
     """A record from CSV (columns ``RECORD_COLUMNS``) or MCAP (topic /record); checked against ``table``
     (``check_record``)."""
-    from .scenario import LIMITS
+    from ..experiment.scenario import LIMITS
 
     path = Path(path)
     if not path.is_file():
@@ -138,7 +138,7 @@ def read_record(path, table: TableSpec = PAPER_TABLE) -> Record:
     if path.suffix.lower() == ".mcap":
         rec = _read_record_mcap(path)
     else:
-        from .csvtable import read_csv_columns
+        from ..files.csvtable import read_csv_columns
 
         cols, lines = read_csv_columns(path, RECORD_COLUMNS, finite=False, max_bytes=max_bytes,
                                        max_rows=LIMITS["shadow: record samples"].hi, what="a record")
@@ -149,9 +149,9 @@ def read_record(path, table: TableSpec = PAPER_TABLE) -> Record:
 
 
 def _read_record_mcap(path: Path) -> Record:
-    from .logdata import load_log
+    from ..logtools.logdata import load_log
 
-    from .scenario import LIMITS
+    from ..experiment.scenario import LIMITS
 
     log = load_log(path, "the record", expect={RECORD_TOPIC: f"{RECORD_PACKAGE}.{RECORD_MESSAGE}"},
                    per_topic={RECORD_TOPIC: (LIMITS["shadow: record samples"].hi, "shadow: record samples")})
@@ -174,7 +174,7 @@ def _read_record_mcap(path: Path) -> Record:
 
 def write_record(path: Path, rec: Record) -> Path:
     """Write a record as CSV or (suffix .mcap) MCAP, atomically."""
-    from .outfiles import atomic_write_csv, temp_path_for
+    from ..files.outfiles import atomic_write_csv, temp_path_for
 
     path = Path(path)
     if path.suffix.lower() != ".mcap":
@@ -182,7 +182,7 @@ def write_record(path: Path, rec: Record) -> Path:
         return atomic_write_csv(path, list(RECORD_COLUMNS), rows)
     from mcap.writer import CompressionType, Writer
 
-    from ..log.proto import RecordEncoder, file_descriptor, file_descriptor_set
+    from ...log.proto import RecordEncoder, file_descriptor, file_descriptor_set
 
     tmp = temp_path_for(path)
     enc = RecordEncoder(len(RECORD_COLUMNS))
@@ -210,8 +210,8 @@ def write_record(path: Path, rec: Record) -> Path:
 def record_from_log(log_path: Path, rate_hz: float | None = None) -> Record:
     """A record from a twin run's MCAP log: actual cylinder lengths (/fmu/cyl_*.length_mm), the table's payload
     input and inclinometer reading (/fmu/table), at the log's rate or decimated to ``rate_hz``."""
-    from ..fmu.ssp import CYLINDERS
-    from .logdata import TWIN_SCHEMAS, load_log
+    from ...fmu.ssp import CYLINDERS
+    from ..logtools.logdata import TWIN_SCHEMAS, load_log
 
     log_path = Path(log_path)
     if not log_path.is_file():
@@ -267,7 +267,7 @@ class _ShadowChannel:
         self.logger, self.rec, self.pred = logger, rec, predicted
 
     def on_start(self, master):
-        from ..log.proto import RecordEncoder, file_descriptor, file_descriptor_set
+        from ...log.proto import RecordEncoder, file_descriptor, file_descriptor_set
 
         w = self.logger.writer
         sid = w.register_schema("hltst.fmu.Shadow", "protobuf",
@@ -303,9 +303,9 @@ def predict(rec: Record, model: TableModel, fmu_path: Path, mcap_path: Path | No
     """Drive the SwingTable FMU with the record (one step per sample at the record's rate); returns its
     inclinometer output [rad] per sample (noise-free: the twin's prediction). Logs to ``mcap_path`` if given;
     ``live(rec, predicted indices)`` gives an observer streaming the shadow recording while it runs."""
-    from ..cosim.master import Master
-    from ..cosim.ssp import Component, SystemDescription
-    from ..fmu.ssp import parameter_bindings
+    from ...cosim.master import Master
+    from ...cosim.ssp import Component, SystemDescription
+    from ...fmu.ssp import parameter_bindings
 
     step = rec.step_s
     params = parameter_bindings(model.plant_params(), table=model.table)["table"]
@@ -317,7 +317,7 @@ def predict(rec: Record, model: TableModel, fmu_path: Path, mcap_path: Path | No
     ip, ir = master.index("table", "pitch_measured_rad"), master.index("table", "roll_measured_rad")
     logger = None
     if mcap_path is not None:
-        from ..log.mcap_log import McapLogger
+        from ...log.mcap_log import McapLogger
 
         artifacts = {"SwingTable.fmu": (Path(fmu_path).read_bytes(), "application/zip"),
                      "proto/hltst/TableRecord.proto": (RECORD_PROTO.encode(), "text/x-protobuf")}
@@ -511,7 +511,7 @@ class NewValues:
 def run_shadow(rec: Record, model: TableModel, settings: ShadowSettings, out_dir: Path | None,
                fmu_path: Path, reference_given: bool, live=None) -> dict:
     """Predict, analyse, and with ``out_dir`` write shadow.json, shadow.mcap (+ manifest), shadow.rrd, shadow.png."""
-    from .outfiles import atomic_write_text, temp_path_for
+    from ..files.outfiles import atomic_write_text, temp_path_for
 
     files = []
     mcap_tmp = None
@@ -554,7 +554,7 @@ def run_shadow(rec: Record, model: TableModel, settings: ShadowSettings, out_dir
 
 
 def _manifest_of(mcap_path: Path) -> Path:
-    from ..log.mcap_log import manifest_path
+    from ...log.mcap_log import manifest_path
 
     return manifest_path(mcap_path)
 

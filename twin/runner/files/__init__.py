@@ -1,0 +1,2 @@
+"""User files in and out: identification data (CSV/MCAP rows and their range checks), CSV tables with bounds,
+atomically written output files. Imports nothing of the other runner subpackages."""

@@ -1,0 +1,2 @@
+"""Reading a run back from its log: log data access, the audit (every claim recomputed) and the re-execution
+of the attached FMUs, the Rerun replay scene. May import ``runner.experiment`` and ``runner.files``."""
