@@ -77,3 +77,36 @@ def test_fmu_slaves_import_only_the_core_copy_and_their_base():
                 if name.split(".")[0] in ("twin",):
                     bad.append(f"{path.relative_to(ROOT)}:{node.lineno}: imports {name} (an FMU carries hltst_core)")
     assert not bad, "\n".join(bad)
+
+
+#: inside twin/runner/: what each subpackage may import of the others (runner/__init__.py says why)
+RUNNER_ALLOWED = {
+    "files": set(),
+    "experiment": {"files"},
+    "logtools": {"experiment", "files"},
+    "field": {"logtools", "experiment", "files"},
+    "live": {"field", "logtools", "experiment", "files"},
+    "sweep": {"experiment", "files"},
+}
+
+
+def test_runner_subpackages_import_one_way():
+    runner = PKG / "runner"
+    found = {p.name for p in runner.iterdir() if p.is_dir() and (p / "__init__.py").exists()}
+    assert found == set(RUNNER_ALLOWED), f"runner/ subpackages changed: {sorted(found)}; update RUNNER_ALLOWED"
+    assert not [p.name for p in runner.glob("*.py") if p.name != "__init__.py"], "a module outside the subpackages"
+    bad = []
+    for path in sorted(runner.rglob("*.py")):
+        sub = path.relative_to(runner).parts[0]
+        if sub == "__init__.py":
+            continue
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.ImportFrom) and node.level == 2 and node.module:
+                target = node.module.split(".")[0]
+            elif isinstance(node, ast.ImportFrom) and not node.level and (node.module or "").startswith("twin.runner."):
+                target = node.module.split(".")[2]
+            else:
+                continue
+            if target != sub and target not in RUNNER_ALLOWED[sub]:
+                bad.append(f"{path.relative_to(ROOT)}:{node.lineno}: runner.{sub} imports runner.{target}")
+    assert not bad, "\n".join(bad)
