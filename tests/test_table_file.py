@@ -376,3 +376,18 @@ def test_rows_beyond_table_1_inside_the_stated_end_stops(tmp_path, paper_csv, ca
     assert f"row {i + 1}, column stroke_mm: 180.03 mm is outside the roll cylinder's range [130.3, 179.9] mm" in err
     res = json.loads(twin(capsys, "identify", data, "--table", table, "--json")[0])
     assert res["table"]["name"] == "mine" and res["table"]["roll"]["end_stop_max_mm"] == 181.0
+
+
+def test_a_sweep_draws_the_tables_rated_payload_unless_it_states_one(tmp_path):
+    from twin.runner.experiment.scenario import ScenarioError
+    from twin.runner.sweep.sweep import load_sweep, make_tasks
+
+    base = (ROOT / "scenarios" / "campaign.toml").resolve()
+    f = tmp_path / "s.toml"
+    f.write_text(f'name = "s"\nbase = "{base}"\nsamples = 2\n[[classes]]\nname = "a"\ntolerance_mm = 0.01\n')
+    rated = load_table(LARGE).rated_payload_kg
+    assert {t["payload_kg"] for t in make_tasks(load_sweep(f, None, str(LARGE)))} == {rated}
+    assert {t["payload_kg"] for t in make_tasks(load_sweep(f, None))} == {2500.0}
+    f.write_text(f.read_text() + f"[draw]\npayload_kg = [1000.0, {2 * rated + 1}]\n")
+    with pytest.raises(ScenarioError, match=r"draw.payload_kg: must be at most 2x the rated"):
+        load_sweep(f, None, str(LARGE))

@@ -10,7 +10,7 @@ seed = 0
 spec_percent = 1.0              # a table is within spec when its max |error| ≤ this on both axes
 [draw]
 distribution = "uniform"        # δ ~ U(−t, t); "normal": δ ~ N(0, (t/3)²)
-payload_kg = [2500.0, 2500.0]   # rated payload drawn uniformly from this range
+payload_kg = [2500.0, 2500.0]   # rated payload drawn uniformly from this range (default: the table's rated one)
 [[classes]]
 name = "pm0.03"
 tolerance_mm = 0.03
@@ -188,8 +188,17 @@ def load_sweep(path, samples: int | None = None, table_file: str | None = None) 
     if base_scenario.kind != "campaign":
         raise ScenarioError(src, "base", _line_of(text, "", "base"), f"{base} is not a campaign scenario")
     d = out["draw"]
+    rated = base_scenario.table.rated_payload_kg
+    if "payload_kg" in (data.get("draw") or {}):   # stated: within what the scenario accepts for this table
+        payload = tuple(float(x) for x in d["payload_kg"])
+        if payload[1] > 2.0 * rated:
+            raise ScenarioError(src, "draw.payload_kg", _line_of(text, "draw", "payload_kg"),
+                                f"must be at most 2x the rated {rated:g} kg of table {base_scenario.table.name!r}, "
+                                f"got {payload[1]:g}")
+    else:   # not stated: the table's own rated payload
+        payload = (rated, rated)
     return Sweep(out[""]["name"], base, int(n_samples), out[""]["seed"], out[""]["spec_percent"],
-                 d["distribution"], tuple(float(x) for x in d["payload_kg"]), classes, overrides, src, table_file)
+                 d["distribution"], payload, classes, overrides, src, table_file)
 
 
 def make_tasks(sweep: Sweep) -> list[dict]:
