@@ -698,17 +698,22 @@ def _parse_override(item: str):
     return parts[0], parts[1], value
 
 
-def load_scenario(path, overrides: list[str] | None = None, table: TableSpec | None = None) -> Scenario:
-    path = Path(path)
+def read_input_text(path: Path, what: str) -> str:
+    """The UTF-8 text of a TOML input file (``what``: "a scenario", "a table file"), at most MAX_FILE_BYTES;
+    ScenarioError naming the file otherwise."""
     try:
         if path.is_file() and path.stat().st_size > MAX_FILE_BYTES:
-            raise ScenarioError(str(path), "", None, f"{path.stat().st_size} bytes; a scenario is at most "
+            raise ScenarioError(str(path), "", None, f"{path.stat().st_size} bytes; {what} is at most "
                                 f"{MAX_FILE_BYTES} bytes")
         raw = path.read_bytes()
     except OSError as exc:
         raise ScenarioError(str(path), "", None, f"cannot read: {exc.strerror or exc}") from None
     try:
-        text = raw.decode("utf-8")
+        return raw.decode("utf-8")
     except UnicodeDecodeError as exc:
         raise ScenarioError(str(path), "", None, f"not UTF-8 text: {exc}") from None
-    return parse_scenario(text, str(path), overrides, table)
+
+
+def load_scenario(path, overrides: list[str] | None = None, table: TableSpec | None = None) -> Scenario:
+    path = Path(path)
+    return parse_scenario(read_input_text(path, "a scenario"), str(path), overrides, table)

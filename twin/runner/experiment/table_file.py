@@ -15,7 +15,7 @@ from pathlib import Path
 from ...core.geometry import CYLINDER_KEYS, LAYER_KEYS, PAPER_TABLE, LayerGeometry, TableSpec
 from ...core.hydraulics import CylinderParams
 from ...core.plant import cylinder_capacity_N, rated_cylinder_load_N, sized_cylinder
-from .scenario import MAX_FILE_BYTES, Limit, ScenarioError, _line_of, show
+from .scenario import MAX_FILE_BYTES, Limit, ScenarioError, _line_of, read_input_text, show
 
 #: The shipped tables (package data): ``paper.toml`` is the default of every command.
 TABLES_DIR = Path(__file__).resolve().parents[2] / "tables"
@@ -176,18 +176,7 @@ def _layer(source, text, layer, kw, limit_rad) -> LayerGeometry:
 def load_table(path) -> TableSpec:
     """A table file (ScenarioError on any problem)."""
     path = Path(path)
-    try:
-        if path.is_file() and path.stat().st_size > MAX_FILE_BYTES:
-            raise ScenarioError(str(path), "", None, f"{path.stat().st_size} bytes; a table file is at most "
-                                f"{MAX_FILE_BYTES} bytes")
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise ScenarioError(str(path), "", None, f"cannot read: {exc.strerror or exc}") from None
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise ScenarioError(str(path), "", None, f"not UTF-8 text: {exc}") from None
-    return parse_table(text, str(path))
+    return parse_table(read_input_text(path, "a table file"), str(path))
 
 
 def default_table() -> TableSpec:
