@@ -125,7 +125,14 @@ def build_fmus(out_dir: Path, notes: list[str] | None = None) -> dict[str, Path]
     An OSError of the build (full disk, read-only folder) is raised as such.
     """
     out_dir = Path(out_dir).resolve()
-    code = "import sys; from twin.fmu.build import _build_here; _build_here(sys.argv[1])"
+    run_build_process("twin.fmu.build", "_build_here", out_dir, notes, "the FMUs")
+    return {spec.model: out_dir / f"{spec.model}.fmu" for spec in FMUS}
+
+
+def run_build_process(module: str, function: str, out_dir: Path, notes: list[str] | None, what: str) -> None:
+    """Run ``module.function(out_dir)`` (which reports through ``report_build``) in a fresh Python process: its
+    OSError is raised here as such, another failure as RuntimeError naming ``what``; its notes go to ``notes``."""
+    code = f"import sys; from {module} import {function}; {function}(sys.argv[1])"
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
     proc = subprocess.run([sys.executable, "-c", code, str(out_dir)], capture_output=True, text=True, env=env,
                           encoding="utf-8", errors="replace")
@@ -135,19 +142,23 @@ def build_fmus(out_dir: Path, notes: list[str] | None = None) -> dict[str, Path]
             err, strerror, filename = json.loads(line[len(_OSERROR):])
             raise OSError(err, strerror, filename)
     if proc.returncode != 0:
-        raise RuntimeError(f"building the FMUs failed:\n{proc.stderr[-4000:]}")
+        raise RuntimeError(f"building {what} failed:\n{proc.stderr[-4000:]}")
     if notes is not None:
         notes.extend(line[6:] for line in lines if line.startswith("NOTE: "))
-    return {spec.model: out_dir / f"{spec.model}.fmu" for spec in FMUS}
 
 
-def _build_here(out_dir) -> None:
+def report_build(build, out_dir) -> None:
+    """In the build process: run ``build(out_dir)`` (returns notes), print its notes, an OSError as one line."""
     try:
-        for note in _build_fmus_here(Path(out_dir)):
+        for note in build(Path(out_dir)):
             print("NOTE: " + note)
     except OSError as exc:
         print(_OSERROR + json.dumps([exc.errno, exc.strerror, None if exc.filename is None else str(exc.filename)]))
         sys.exit(3)
+
+
+def _build_here(out_dir) -> None:
+    report_build(_build_fmus_here, out_dir)
 
 
 def _build_fmus_here(out_dir: Path) -> list[str]:

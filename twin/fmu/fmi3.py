@@ -18,16 +18,13 @@ The archives are repacked reproducibly (``reproducible.py``: the instantiation t
 """
 from __future__ import annotations
 
-import json
 import re
 import shutil
-import subprocess
-import os
 import sys
 import tempfile
 from pathlib import Path
 
-from .build import CORE, CORE_MODULES, FMU_SRC, FMUS, ROOT, FmuSpec, _OSERROR, _naming
+from .build import CORE, CORE_MODULES, FMU_SRC, FMUS, FmuSpec, _naming, report_build, run_build_process
 from .native import PYTHON_RECORD, compile_loader, compile_win64_loader, python_record
 from .reproducible import repack_fmu
 
@@ -117,28 +114,12 @@ def install_loader3(entries: dict[str, bytes], model: str, loader: bytes | None,
 def build_fmus3(out_dir: Path, notes: list[str] | None = None) -> dict[str, Path]:
     """Build the three FMI 3.0 FMUs into ``out_dir`` in a fresh Python process (as ``build.build_fmus``)."""
     out_dir = Path(out_dir).resolve()
-    code = "import sys; from twin.fmu.fmi3 import _build3_here; _build3_here(sys.argv[1])"
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
-    proc = subprocess.run([sys.executable, "-c", code, str(out_dir)], capture_output=True, text=True, env=env)
-    lines = proc.stdout.splitlines()
-    for line in lines:
-        if line.startswith(_OSERROR):
-            err, strerror, filename = json.loads(line[len(_OSERROR):])
-            raise OSError(err, strerror, filename)
-    if proc.returncode != 0:
-        raise RuntimeError(f"building the FMI 3.0 FMUs failed:\n{proc.stderr[-4000:]}")
-    if notes is not None:
-        notes.extend(line[6:] for line in lines if line.startswith("NOTE: "))
+    run_build_process("twin.fmu.fmi3", "_build3_here", out_dir, notes, "the FMI 3.0 FMUs")
     return {spec.model: out_dir / f"{spec.model}.fmu" for spec in FMUS}
 
 
 def _build3_here(out_dir) -> None:
-    try:
-        for note in _build_fmus3_here(Path(out_dir)):
-            print("NOTE: " + note)
-    except OSError as exc:
-        print(_OSERROR + json.dumps([exc.errno, exc.strerror, None if exc.filename is None else str(exc.filename)]))
-        sys.exit(3)
+    report_build(_build_fmus3_here, out_dir)
 
 
 def _build_fmus3_here(out_dir: Path) -> list[str]:
