@@ -94,14 +94,18 @@ def make_logger(run_id: str, run_dir: Path, paths: dict, scenario) -> McapLogger
             "seed": scenario.run["seed"], "python": platform.python_version(),
             **{f"version.{k}": v for k, v in package_versions().items()}, **RULES}
 
+    return McapLogger(Path(run_dir) / f"{run_id}.mcap", meta, flatten(scenario.as_dict()), artifacts,
+                      [TransformSpec("world", "table", table_transform())])
+
+
+def table_transform():
+    """``rows, master -> (translation, quaternions)``: the table's pose (world -> table) for a batch of steps
+    (rows of ``master.values``), as the log's /tf and the live stream write it."""
     cache = {}
 
     def table_tf(rows, master):
-        """The table's pose for a batch of steps (rows of ``master.values``)."""
         idx = cache.get(id(master))
         if idx is None:
             idx = cache[id(master)] = (master.index("table", "pitch_rad"), master.index("table", "roll_rad"))
         return (0.0, 0.0, 0.0), table_quaternions(rows[:, idx[0]], rows[:, idx[1]])
-
-    return McapLogger(Path(run_dir) / f"{run_id}.mcap", meta, flatten(scenario.as_dict()), artifacts,
-                      [TransformSpec("world", "table", table_tf)])
+    return table_tf

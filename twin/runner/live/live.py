@@ -6,7 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ...log.live import LiveStream, Sink, parse_serve_address, start_server
-from ..experiment.logsetup import table_quaternions
+from ..experiment.logsetup import table_transform
 from ..logtools.replay_scene import DEFAULT_RATE_HZ, ENTITY_ROOT, Scene, blueprint, has_display
 
 
@@ -39,16 +39,8 @@ def live_stream(sink: Sink, warn=None, rate_hz: float = DEFAULT_RATE_HZ, linger_
     paths: list = []
     metadata, final_metadata = _logger_metadata(paths), _final_metadata(paths)
 
-    cache = {}
-
-    def table_tf(rows, master):
-        idx = cache.get(id(master))
-        if idx is None:
-            idx = cache[id(master)] = (master.index("table", "pitch_rad"), master.index("table", "roll_rad"))
-        return (0.0, 0.0, 0.0), table_quaternions(rows[:, idx[0]], rows[:, idx[1]])
-
     return LiveStream(sink, ENTITY_ROOT, scene=Scene() if table is None else Scene(table), blueprint=blueprint(None),
-                      transforms=[("world", "table", table_tf)], metadata=metadata, final_metadata=final_metadata,
+                      transforms=[("world", "table", table_transform())], metadata=metadata, final_metadata=final_metadata,
                       rate_hz=rate_hz, warn=warn, server=server,
                       linger_s=linger_s)
 
