@@ -99,6 +99,9 @@ def test_payload_only_while_on_and_params_and_metadata(replayed):
         drawn = "Boxes3D:half_sizes" in b.schema.names
         events += [(int(x), drawn) for x in t]
     events.sort()
+    sizes = {tuple(np.round(np.asarray(v, dtype=float).ravel(), 6)) for b in chunks["/world/table/payload"]
+             if "Boxes3D:half_sizes" in b.schema.names for v in b.column("Boxes3D:half_sizes").to_pylist() if v}
+    assert sizes == {(0.15, 0.15, 0.1)}   # float32 in the recording; the paper table's box at every change
     assert not events[0][1] and events[0][0] <= starts[1]          # 0 kg session: cleared
     on = [t for t, d in events if d]
     assert on and all(t > starts[1] for t in on)                     # box only in the 2500 kg session

@@ -122,14 +122,14 @@ class Scene:
         """The payload box from each change of the payload on: drawn when > 0 kg, cleared at 0 kg."""
         import rerun as rr
 
-        l4, k = self.table.pitch.l_mm / 1e3, self.scale
+        l4, s = self.table.pitch.l_mm / 1e3, self.scale
         prev = np.concatenate([[np.nan if self.payload_kg is None else self.payload_kg], payload_kg[:-1]])
         for k in np.flatnonzero(payload_kg != prev):
             kg = float(payload_kg[k])
             rec.set_time("sim_time", duration=np.timedelta64(int(t_ns[k]), "ns"))
             if kg > 0:
-                rec.log("/world/table/payload", rr.Boxes3D(centers=[[0, 0, -l4 + 0.2 * k]],
-                                                            half_sizes=[[0.15 * k, 0.15 * k, 0.1 * k]],
+                rec.log("/world/table/payload", rr.Boxes3D(centers=[[0, 0, -l4 + 0.2 * s]],
+                                                            half_sizes=[[0.15 * s, 0.15 * s, 0.1 * s]],
                                                             colors=[[160, 160, 160]], labels=[f"payload {kg:g} kg"]))
             else:
                 rec.log("/world/table/payload", rr.Clear(recursive=False))
