@@ -289,9 +289,12 @@ def test_lookup_order_recorded_python_then_path_and_numpy_checked(host, unzipped
 
 def test_a_virtual_environment_is_started_as_itself(host, unzipped, tmp_path):
     """HLTST_FMU_PYTHON = a venv's python: the interpreter started inside the host reads that venv's site-packages
-    (a .pth file there records the process id and sys.prefix of every interpreter that reads it)."""
+    (a .pth file there records the process id and sys.prefix of every interpreter that reads it). The venv sees
+    the suite's interpreter's packages (tests/venvs.py), numpy among them, whichever interpreter that is."""
+    from venvs import make_venv
+
     venv = tmp_path / "venv"
-    subprocess.run([sys.executable, "-m", "venv", "--without-pip", "--system-site-packages", str(venv)], check=True)
+    make_venv(venv)
     (site,) = (venv / "lib").glob("python3*/site-packages")
     mark = tmp_path / "mark.txt"
     (site / "hltst_mark.pth").write_text(

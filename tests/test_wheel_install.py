@@ -3,15 +3,16 @@ repository, run from an empty folder there. ``twin fmu build`` and a reduced cam
 bytes as the same interpreter running the checkout; outputs land under the current folder, never beside the
 installed package.
 
-The venv sees the system's site-packages (``--system-site-packages``, the wheel installed with ``--no-deps``) so
-the test needs no download of the dependencies; it asserts that ``twin`` itself is imported from the venv's own
-site-packages, not from the checkout or its editable install. The FMUs are compared with a build by the *venv's*
+The venv sees the site folders of the interpreter that runs the suite (``tests/venvs.py``: a ``.pth`` file, not
+``--system-site-packages``, which would give the base interpreter's, without the lock when the suite runs in a
+venv), and the wheel is installed with ``--no-deps``, so the test needs no download of the dependencies; it
+asserts that ``twin`` itself is imported from the venv's own site-packages, not from the checkout or its editable
+install. The FMUs are compared with a build by the *venv's*
 interpreter from the checkout, because each FMU records the interpreter that built it
 (``resources/hltst_python.txt``, the loader's second choice) and its GUID is derived from every file; a build by
 another interpreter differs in exactly that file and the GUID (checked too).
 """
 import json
-import os
 import re
 import shutil
 import subprocess
@@ -22,6 +23,7 @@ from pathlib import Path
 import pytest
 
 from conftest import ROOT
+from venvs import clean_env, make_venv
 
 NAMES = ("SwingTable.fmu", "Compensator.fmu", "HydraulicCylinder.fmu", "HLTST.ssp")
 #: A campaign shrunk to a few seconds: one identification step per side, 3 validation runs, no load, two
@@ -34,16 +36,12 @@ SAME_RESULTS = ("report.json", "report.md", "validation.csv", "identification.cs
 
 def _venv_or_skip():
     try:
-        import ensurepip  # noqa: F401
         import venv  # noqa: F401
     except ImportError as exc:
         pytest.skip(f"no venv here ({exc}): cannot make a fresh virtual environment")
 
 
-def _env(**extra):
-    """The environment of a user's shell: no PYTHONPATH pointing into the checkout."""
-    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME", "VIRTUAL_ENV")}
-    return {**env, **extra}
+_env = clean_env  # the environment of a user's shell: no PYTHONPATH pointing into the checkout
 
 
 def _run(cmd, cwd, env=None, timeout=240):
@@ -94,10 +92,7 @@ def test_wheel_installs_and_runs_from_an_empty_folder(tmp_path, fmus):
     version = re.match(r"hltst_twin-([^-]+)-", wheel.name)[1]
 
     venv = tmp_path / "venv"
-    proc = _run([sys.executable, "-m", "venv", "--system-site-packages", "--without-pip", venv], cwd=tmp_path)
-    if proc.returncode != 0:
-        pytest.skip(f"python -m venv does not work here: {proc.stderr.strip()[-300:]}")
-    py, twin = venv / "bin" / "python", venv / "bin" / "twin"
+    py, twin = make_venv(venv), venv / "bin" / "twin"
     # this Python's pip installs into the venv (--python): the venv needs no pip of its own
     _ok(_run([sys.executable, "-m", "pip", "--python", py, "install", "-q", "--no-deps", "--ignore-installed",
               "--no-index", "--disable-pip-version-check", wheel], cwd=tmp_path))
