@@ -991,12 +991,12 @@ def main(argv=None) -> int:
     from .log.safetext import install_stream_errors
 
     install_stream_errors(sys.stdout, sys.stderr)   # a non-UTF-8 locale: escapes, never UnicodeEncodeError
-    parser = build_parser()
     try:
-        args = parser.parse_args(argv)
-    except SystemExit as exc:  # argparse exits 2 on bad usage
-        return int(exc.code or 0)
-    try:
+        parser = build_parser()   # imports numpy (the table's defaults): a missing dependency is caught below
+        try:
+            args = parser.parse_args(argv)
+        except SystemExit as exc:  # argparse exits 2 on bad usage
+            return int(exc.code or 0)
         return args.func(args)
     except BadInput as exc:
         print(f"twin: error: {exc}", file=sys.stderr)
@@ -1018,12 +1018,26 @@ def main(argv=None) -> int:
             print(f"twin: error: {exc.filename or ''}{': ' if exc.filename else ''}{exc.strerror or exc}",
                   file=sys.stderr)
         return EXIT_FAIL
+    except ImportError as exc:  # a dependency missing from this Python (or the FMU build's) is not a defect
+        from .runner.files.dependencies import dependency_problem
+
+        if os.environ.get("TWIN_DEBUG"):
+            raise
+        problem = dependency_problem(exc)
+        if problem is None:   # one of twin's own modules: a defect
+            return _internal_error(exc)
+        print(f"twin: error: {problem}", file=sys.stderr)
+        return EXIT_FAIL
     except Exception as exc:  # a defect of ours: one sentence, the traceback only when asked for
         if os.environ.get("TWIN_DEBUG"):
             raise
-        print(f"twin: internal error: {type(exc).__name__}: {exc} (a defect of twin; TWIN_DEBUG=1 shows the "
-              f"traceback)", file=sys.stderr)
-        return EXIT_FAIL
+        return _internal_error(exc)
+
+
+def _internal_error(exc: Exception) -> int:
+    print(f"twin: internal error: {type(exc).__name__}: {exc} (a defect of twin; TWIN_DEBUG=1 shows the "
+          f"traceback)", file=sys.stderr)
+    return EXIT_FAIL
 
 
 if __name__ == "__main__":

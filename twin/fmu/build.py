@@ -90,6 +90,8 @@ def _forget_build_modules(specs) -> None:
 
 LOCK_NAME = ".build.lock"
 _OSERROR = "HLTST_BUILD_OSERROR "
+#: the build process could not import a module: [class name, module name, message, the process's interpreter]
+_IMPORT_ERROR = "HLTST_BUILD_IMPORTERROR "
 
 
 @contextlib.contextmanager
@@ -131,8 +133,16 @@ def build_fmus(out_dir: Path, notes: list[str] | None = None) -> dict[str, Path]
 
 def run_build_process(module: str, function: str, out_dir: Path, notes: list[str] | None, what: str) -> None:
     """Run ``module.function(out_dir)`` (which reports through ``report_build``) in a fresh Python process: its
-    OSError is raised here as such, another failure as RuntimeError naming ``what``; its notes go to ``notes``."""
-    code = f"import sys; from {module} import {function}; {function}(sys.argv[1])"
+    OSError is raised here as such; a module it could not import as that ImportError (ModuleNotFoundError), with
+    ``interpreter`` (the child's Python) and ``needed_by`` ("building <what>") set, so the caller can say which
+    package that Python lacks; another failure as RuntimeError naming ``what``; its notes go to ``notes``."""
+    code = ("import json, sys\n"
+            "try:\n"
+            f"    from {module} import {function}\n"
+            "except ImportError as exc:\n"
+            f"    print({_IMPORT_ERROR!r} + json.dumps([type(exc).__name__, exc.name, str(exc), sys.executable]))\n"
+            "    sys.exit(3)\n"
+            f"{function}(sys.argv[1])\n")
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
     proc = subprocess.run([sys.executable, "-c", code, str(out_dir)], capture_output=True, text=True, env=env,
                           encoding="utf-8", errors="replace")
@@ -141,6 +151,11 @@ def run_build_process(module: str, function: str, out_dir: Path, notes: list[str
         if line.startswith(_OSERROR):
             err, strerror, filename = json.loads(line[len(_OSERROR):])
             raise OSError(err, strerror, filename)
+        if line.startswith(_IMPORT_ERROR):
+            kind, name, message, interpreter = json.loads(line[len(_IMPORT_ERROR):])
+            exc = (ModuleNotFoundError if kind == "ModuleNotFoundError" else ImportError)(message, name=name)
+            exc.interpreter, exc.needed_by = interpreter, f"building {what}"
+            raise exc
     if proc.returncode != 0:
         raise RuntimeError(f"building {what} failed:\n{proc.stderr[-4000:]}")
     if notes is not None:
@@ -148,12 +163,16 @@ def run_build_process(module: str, function: str, out_dir: Path, notes: list[str
 
 
 def report_build(build, out_dir) -> None:
-    """In the build process: run ``build(out_dir)`` (returns notes), print its notes, an OSError as one line."""
+    """In the build process: run ``build(out_dir)`` (returns notes), print its notes, an OSError or an
+    ImportError (a module this Python lacks: pythonfmu, numpy, …) as one line."""
     try:
         for note in build(Path(out_dir)):
             print("NOTE: " + note)
     except OSError as exc:
         print(_OSERROR + json.dumps([exc.errno, exc.strerror, None if exc.filename is None else str(exc.filename)]))
+        sys.exit(3)
+    except ImportError as exc:
+        print(_IMPORT_ERROR + json.dumps([type(exc).__name__, exc.name, str(exc), sys.executable]))
         sys.exit(3)
 
 

@@ -21,6 +21,7 @@ from ...log.atomic import write_atomic, write_failure
 from .campaign import (RunContext, identification_rows_data, progress_total, run_campaign, run_identification,
                        run_trajectory, run_uniform, validation_metrics, reductions)
 from ..files.data import write_identification_csv
+from ..files.dependencies import dependency_problem
 from .claims import audit_scope
 from .faults import Fault, FaultDetected
 from .report import campaign_report, design_table, write_rows_csv
@@ -134,7 +135,8 @@ def execute(scenario: Scenario, out_root: Path, progress: bool = True, build_dir
     except OSError as exc:  # full disk, read-only folder, …: say which file
         result.status, result.error = "failed", write_failure(exc)
     except Exception as exc:  # a defect of ours: the log is still finished and status.json tells the truth
-        result.status, result.error = "failed", f"internal error: {type(exc).__name__}: {exc}"
+        problem = dependency_problem(exc)   # unless it is a dependency this Python lacks (the environment)
+        result.status, result.error = "failed", problem or f"internal error: {type(exc).__name__}: {exc}"
     finally:
         ctx.phase = "stopping"              # from here on a signal is only recorded
         if bar is not None:

@@ -573,9 +573,11 @@ def _provenance(attachments: dict, commit: str) -> dict:
     try:
         paths = ensure_fmus(fmi=_fmi_version(attachments.get("SwingTable.fmu")))
         built = {p.name: p.read_bytes() for p in paths.values()}
-    except Exception as exc:   # no compiler, a read-only checkout without a build, …
-        return {"ok": None, "detail": f"not checked: this twin cannot build its FMUs here ({type(exc).__name__}: "
-                                      f"{str(exc)[:160]})"}
+    except Exception as exc:   # no compiler, an unusable cache folder, a missing pythonfmu, …
+        from ..files.dependencies import dependency_problem
+
+        why = dependency_problem(exc) or f"{type(exc).__name__}: {str(exc)[:160]}"
+        return {"ok": None, "detail": f"not checked: this twin cannot build its FMUs here ({why})"}
     differ = sorted(name for name, data in built.items() if attachments.get(name) != data)
     if differ:
         return {"ok": False, "differ": differ,
