@@ -135,7 +135,7 @@ def execute(scenario: Scenario, out_root: Path, progress: bool = True, build_dir
     except OSError as exc:  # full disk, read-only folder, …: say which file
         result.status, result.error = "failed", write_failure(exc)
     except Exception as exc:  # a defect of ours: the log is still finished and status.json tells the truth
-        problem = dependency_problem(exc)   # unless it is a dependency this Python lacks (the environment)
+        problem = dependency_problem(exc, needed_by="the run")   # unless a dependency this Python lacks
         result.status, result.error = "failed", problem or f"internal error: {type(exc).__name__}: {exc}"
     finally:
         ctx.phase = "stopping"              # from here on a signal is only recorded
