@@ -83,7 +83,7 @@ def install_command(interpreter: str, package: str) -> str:
 def dependency_problem(exc: BaseException, interpreter: str | None = None, needed_by: str | None = None) -> str | None:
     """One sentence for an ImportError of a module twin does not own (None for anything else): which package,
     which interpreter lacks it (``interpreter``, ``exc.interpreter`` or this one), how to install it.
-    ``needed_by`` (or ``exc.needed_by``) names what needed it ("building the FMUs"; default "twin")."""
+    ``exc.needed_by`` (set by the FMU build), else ``needed_by``, names what needed it (default "twin")."""
     name = getattr(exc, "name", None) if isinstance(exc, ImportError) else None
     if not name:
         return None
@@ -91,7 +91,7 @@ def dependency_problem(exc: BaseException, interpreter: str | None = None, neede
     if _ours(top):
         return None
     exe = str(interpreter or getattr(exc, "interpreter", None) or sys.executable)
-    who = needed_by or getattr(exc, "needed_by", None) or "twin"
+    who = getattr(exc, "needed_by", None) or needed_by or "twin"
     if top in sys.stdlib_module_names:
         return (f"{who} needs the standard module {top}, which this Python ({exe}) lacks ({exc}); use a complete "
                 f"CPython {sys.version_info[0]}.{sys.version_info[1]} build")
