@@ -1,12 +1,26 @@
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / "tests" / "data"
+
+#: One cache folder per test session, for this process and every process it starts (XDG_CACHE_HOME): the FMUs
+#: that runs build on demand are built once per session (about 3 s, FMI 3.0 another 3 s when a test needs them),
+#: and the suite writes nothing into ~/.cache or the checkout (Hypothesis' example database goes here too, not
+#: into ./.hypothesis). Removed when the session ends.
+SESSION_CACHE = Path(tempfile.mkdtemp(prefix="hltst-test-cache-"))
+os.environ["XDG_CACHE_HOME"] = str(SESSION_CACHE)
+os.environ["HYPOTHESIS_STORAGE_DIRECTORY"] = str(SESSION_CACHE / "hypothesis")
+
+
+def pytest_unconfigure(config):
+    shutil.rmtree(SESSION_CACHE, ignore_errors=True)
 
 
 def run_twin(*args, check_code=None, cwd=None):

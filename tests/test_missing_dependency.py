@@ -47,10 +47,12 @@ def test_fmu_build_without_pythonfmu_names_the_package_the_interpreter_and_the_i
 def test_a_campaign_without_pythonfmu_is_the_same_sentence(without_pythonfmu, tmp_path):
     """The newcomer's case of the issue: `twin campaign --no-log` builds the FMUs on demand."""
     py = without_pythonfmu
-    proc = _twin(py, "campaign", "--no-log", cwd=tmp_path, cache=tmp_path / "cache")
+    work = tmp_path / "work"
+    work.mkdir()
+    proc = _twin(py, "campaign", "--no-log", cwd=work, cache=tmp_path / "cache")
     _one_sentence(proc, f"building the FMUs needs the Python package pythonfmu, which is not installed in {py}; "
                         f"install twin's dependencies there: {py} {INSTALL}")
-    assert not (tmp_path / "logs").exists()
+    assert list(work.iterdir()) == []   # no run folder, no build: the cache is elsewhere
 
 
 def test_without_numpy_even_the_argument_parser_says_so(tmp_path):

@@ -902,7 +902,8 @@ def build_parser() -> argparse.ArgumentParser:
         r.add_argument("--table", metavar="FILE",
                        help="table description file (default: the scenario's table = \"FILE\", else tables/paper.toml)")
         r.add_argument("--fmi", type=int, choices=(2, 3), default=2,
-                       help="run the FMI 2.0 (default, build/fmu) or the FMI 3.0 FMUs (build/fmu3)")
+                       help="run the FMI 2.0 (default) or the FMI 3.0 FMUs (built on demand into the cache folder, "
+                            "$XDG_CACHE_HOME/hltst-twin)")
         r.add_argument("--live", action="store_true",
                        help="stream the replay recording to Rerun while the run goes on: a new viewer when a display "
                             "exists, else a gRPC server on 127.0.0.1:9876 (its URL is printed)")
@@ -990,6 +991,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     from .log.safetext import install_stream_errors
 
+    from .runner.files.cache import CacheError
+
     install_stream_errors(sys.stdout, sys.stderr)   # a non-UTF-8 locale: escapes, never UnicodeEncodeError
     try:
         parser = build_parser()   # imports numpy (the table's defaults): a missing dependency is caught below
@@ -1003,6 +1006,9 @@ def main(argv=None) -> int:
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("twin: interrupted", file=sys.stderr)
+        return EXIT_FAIL
+    except CacheError as exc:   # the user's cache folder (the FMUs built on demand) is full or not writable
+        print(f"twin: error: {exc}", file=sys.stderr)
         return EXIT_FAIL
     except BrokenPipeError:  # `twin … | head`: the reader left, nothing went wrong here
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())

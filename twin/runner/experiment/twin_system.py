@@ -1,4 +1,5 @@
-"""The HLTST system on our master: FMUs built on demand, "first attitude, then position" moves, settled reads.
+"""The HLTST system on our master: FMUs built on demand (``fmu_cache``), "first attitude, then position" moves,
+settled reads.
 
 A session is one co-simulation of HLTST.ssp with one controller mode and its parameters (FMU parameters are
 fixed after initialisation, so a new mode is a new session). ``move`` sends a target pose to the compensator,
@@ -8,9 +9,7 @@ retracted stop + displacement-sensor reading, mean of the layer's two cylinders)
 """
 from __future__ import annotations
 
-import hashlib
 import math
-import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -21,60 +20,12 @@ from ...core.kinematics import (check_stroke_range, compensated_inverse_mm, inve
                                load_aware_inverse_mm)
 from ...cosim.master import Master, SettleDetector
 from ...cosim.ssp import read_ssp
-from ...fmu.build import CORE, CORE_MODULES, FMU_SRC, PACKAGE, build_into, build_lock
-from ...fmu.native import NATIVE_SOURCES, python_record
 from ...fmu.ssp import CYLINDERS, parameter_bindings
 from .faults import FaultDetected
+from .fmu_cache import ensure_fmus  # noqa: F401  (runs build their FMUs on demand: fmu_cache.py)
 from .scenario import CONTROLLERS
 
 ORDER = ["compensator", *CYLINDERS, "table"]
-#: Where runs build their FMUs on demand: ``build/fmu`` (FMI 3.0: ``build/fmu3``) under the current folder
-#: (as ``twin fmu build``).
-DEFAULT_BUILD_DIR = Path("build") / "fmu"
-DEFAULT_BUILD_DIR3 = Path("build") / "fmu3"
-
-
-def _source_hash() -> str:
-    """What a build depends on: its sources and the interpreter it records (``python_record``), so a build made
-    by another Python (the system's, a venv's) is rebuilt rather than reused with the other's record."""
-    h = hashlib.sha256()
-    for f in sorted(FMU_SRC.glob("*.py")) + [CORE / m for m in CORE_MODULES] + \
-            sorted((PACKAGE / "fmu").glob("*.py")) + list(NATIVE_SOURCES):
-        h.update(f.name.encode() + f.read_bytes())
-    h.update(b"python\0" + python_record())
-    return h.hexdigest()
-
-
-def ensure_fmus(build_dir: Path | None = None, fmi: int = 2) -> dict[str, Path]:
-    """Build the FMUs and HLTST.ssp unless ``build_dir`` already holds a build of the current sources.
-
-    Under the folder's build lock: of two processes starting on a fresh checkout, one builds (atomically) and
-    the other waits, then finds the stamp of the same sources and reuses that build. ``fmi``: the FMUs' FMI
-    version, 2 (default folder build/fmu) or 3 (build/fmu3).
-    """
-    if fmi not in (2, 3):
-        raise ValueError(f"FMI version must be 2 or 3, got {fmi!r}")
-    # the default is relative: the current folder at the call
-    build_dir = Path(build_dir if build_dir is not None else DEFAULT_BUILD_DIR3 if fmi == 3 else DEFAULT_BUILD_DIR)
-    build_dir = build_dir.resolve()
-    stamp = build_dir / ".source-hash"
-    want = _source_hash() + ("\nfmi 3" if fmi == 3 else "")
-    names = ("SwingTable", "Compensator", "HydraulicCylinder", "HLTST")
-    paths = {n: build_dir / (f"{n}.ssp" if n == "HLTST" else f"{n}.fmu") for n in names}
-
-    def current() -> bool:  # the stamp is written last, after every file is in place
-        return stamp.exists() and stamp.read_text(encoding="utf-8") == want and all(p.exists() for p in paths.values())
-
-    if current():  # no lock needed (and none taken: a read-only checkout with a build works)
-        return paths
-    with build_lock(build_dir):
-        if current():  # another process built the same sources while this one waited
-            return paths
-        paths = build_into(build_dir, None, fmi=fmi)
-        tmp = stamp.with_name(stamp.name + ".tmp")
-        tmp.write_text(want, encoding="utf-8")
-        os.replace(tmp, stamp)
-    return paths
 
 
 @dataclass
