@@ -27,8 +27,10 @@ tolerance_mm = 40.0
 def test_sweep_runs_records_failures_and_resumes(tmp_path):
     f = tmp_path / "tiny.toml"
     f.write_text(SWEEP.format(base=ROOT / "scenarios" / "campaign.toml"))
-    out = tmp_path / "out"
-    proc = run_twin("sweep", f, "--workers", "2", "--out", out, "--json")
+    out, work = tmp_path / "out", tmp_path / "work"
+    work.mkdir()
+    proc = run_twin("sweep", f, "--workers", "2", "--out", out, "--json", cwd=work)
+    assert list(work.iterdir()) == []   # Dask's scratch space, the FMU build: never in the working folder
     res = json.loads(proc.stdout)
     assert res["tasks"] == 2 and res["scheduler"] == "dask-local"
     assert res["completed"] == 1 and res["failed"] == 1 and proc.returncode == 1

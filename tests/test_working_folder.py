@@ -5,9 +5,10 @@ runs build on demand go to the cache folder (tests/test_fmu_cache.py), Dask's sc
 to the temporary folder, matplotlib's settings to ~/.config.
 
 Each command runs in a fresh empty folder with HOME pointed at a temporary folder and XDG_CACHE_HOME at the
-session's cache (conftest.py; the FMUs are built once), with small options. Slow end to end: about 60 s on 2
-shared cores (20 commands, each a fresh interpreter; the sweep's Dask cluster alone ~15 s). `twin bench` is left
-out: it needs a checkout and a minute, and its benchmarks write only into temporary folders.
+session's cache (conftest.py; the FMUs are built once), with small options. Slow end to end: about 80 s here (2
+cores shared, load average 4–5; 19 commands, each a fresh interpreter). `twin sweep` is checked in tests/test_sweep.py (its sweep
+runs in an empty folder: the Dask cluster costs ~15 s, not paid twice). `twin bench` is left out: it needs a
+checkout and a minute, and its benchmarks write only into temporary folders.
 """
 import csv
 import math
@@ -23,27 +24,12 @@ from conftest import DATA, ROOT, SHORT_CAMPAIGN
 
 SMALL = [x for kv in SHORT_CAMPAIGN + ['experiment.controllers=["linear","compensated"]', "experiment.payloads_kg=[0.0]"]
          for x in ("--set", kv)]
-SWEEP = """name = "tiny"
-base = "{base}"
-samples = 1
-seed = 3
-spec_percent = 1.0
-[draw]
-payload_kg = [2500.0, 2500.0]
-[[classes]]
-name = "ok"
-tolerance_mm = 0.03
-[set]
-"experiment.runs" = 3
-"experiment.step_deg" = 5.0
-"experiment.controllers" = ["linear", "compensated"]
-"""
 
 
 @pytest.fixture(scope="module")
 def inputs(signed_campaign, tmp_path_factory):
     """A copy of the session's short campaign log, a record exported from it, its validation rows as a real
-    table's measured poses, a tiny sweep file."""
+    table's measured poses."""
     d = tmp_path_factory.mktemp("inputs")
     shutil.copytree(signed_campaign[0].parent, d / "run")   # the log with its manifest and signature
     log = d / "run" / signed_campaign[0].name
@@ -59,9 +45,7 @@ def inputs(signed_campaign, tmp_path_factory):
         for r in csv.DictReader(fh):
             w.writerow([r["controller"], r["payload_kg"]] + [repr(math.degrees(float(r[k]))) for k in (
                 "target_pitch_rad", "target_roll_rad", "pitch_measured_rad", "roll_measured_rad")])
-    sweep = d / "tiny.toml"
-    sweep.write_text(SWEEP.format(base=ROOT / "scenarios" / "campaign.toml"))
-    return {"log": log, "record": record, "measured": measured, "sweep": sweep}
+    return {"log": log, "record": record, "measured": measured}
 
 
 def _files(folder: Path) -> list[str]:
@@ -110,7 +94,6 @@ CASES = {
     "shadow --export-record": (["shadow", "--export-record", "{log}", "out.csv"], _only("out.csv")),
     "validate": (["validate", "{measured}", "--bootstrap", "100"], _nothing),
     "keygen": (["keygen", "k"], _only("k/twin-signing.key", "k/twin-signing.pub", must=["k/twin-signing.pub"])),
-    "sweep": (["sweep", "{sweep}", "--workers", "1", "--out", "o"], _only("o/tiny/*", must=["o/tiny/sweep.json"])),
     "fmu build": (["fmu", "build"], _only("build/fmu/*", must=[f"build/fmu/{n}" for n in (
         "SwingTable.fmu", "Compensator.fmu", "HydraulicCylinder.fmu", "HLTST.ssp")])),
 }
