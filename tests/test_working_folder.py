@@ -5,10 +5,10 @@ runs build on demand go to the cache folder (tests/test_fmu_cache.py), Dask's sc
 to the temporary folder, matplotlib's settings to ~/.config.
 
 Each command runs in a fresh empty folder with HOME pointed at a temporary folder and XDG_CACHE_HOME at the
-session's cache (conftest.py; the FMUs are built once), with small options. Slow end to end: about 80 s here (2
-cores shared, load average 4–5; 19 commands, each a fresh interpreter). `twin sweep` is checked in tests/test_sweep.py (its sweep
-runs in an empty folder: the Dask cluster costs ~15 s, not paid twice). `twin bench` is left out: it needs a
-checkout and a minute, and its benchmarks write only into temporary folders.
+session's cache (conftest.py; the FMUs are built once), with small options. Slow end to end: about 80 s here
+(2 cores shared, load average 4–5; 19 commands, each a fresh interpreter). `twin sweep` is checked in
+tests/test_sweep.py (its sweep runs in an empty folder: the Dask cluster costs ~15 s, not paid twice).
+`twin bench` is left out: it needs a checkout and a minute, and its benchmarks write only into temporary folders.
 """
 import csv
 import math
@@ -22,8 +22,8 @@ import pytest
 
 from conftest import DATA, ROOT, SHORT_CAMPAIGN
 
-SMALL = [x for kv in SHORT_CAMPAIGN + ['experiment.controllers=["linear","compensated"]', "experiment.payloads_kg=[0.0]"]
-         for x in ("--set", kv)]
+SMALL = [x for kv in [*SHORT_CAMPAIGN, 'experiment.controllers=["linear","compensated"]',
+                      "experiment.payloads_kg=[0.0]"] for x in ("--set", kv)]
 
 
 @pytest.fixture(scope="module")
