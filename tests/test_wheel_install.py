@@ -22,7 +22,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import ROOT
+from conftest import ROOT, SESSION_CACHE
 from venvs import clean_env, make_venv
 
 NAMES = ("SwingTable.fmu", "Compensator.fmu", "HydraulicCylinder.fmu", "HLTST.ssp")
@@ -149,6 +149,14 @@ def test_wheel_installs_and_runs_from_an_empty_folder(tmp_path, fmus):
     assert meta["run"]["git_commit"] == "unknown" and meta["run"]["version.hltst-twin"] == version
     for name in NAMES:
         assert attached[name] == (out / name).read_bytes(), name
+    # the campaign built its FMUs into the cache folder (the session's, conftest.py), keyed by the venv's python
+    records = set()
+    for d in (SESSION_CACHE / "hltst-twin" / "fmu").glob("fmi2-*"):
+        with zipfile.ZipFile(d / "SwingTable.fmu") as z:
+            if "resources/hltst_python.txt" in z.namelist():
+                records.add(z.read("resources/hltst_python.txt").split(b"\n")[0])
+    if "resources/hltst_python.txt" in _fmu_entries(out / "SwingTable.fmu"):   # with the native loader (cc)
+        assert f"executable {py}".encode() in records, records
     # the same campaign run from the checkout by the same interpreter: the same result files
     ref = json.loads(_ok(_run([py, "-m", "twin.cli", "campaign", *SMALL, "--json", "--no-log"], cwd=repo,
                               env=_env(PYTHONPATH=str(ROOT)))).stdout)

@@ -110,7 +110,10 @@ def ensure_fmus(build_dir: Path | None = None, fmi: int = 2) -> dict[str, Path]:
             if _use(folder, want):
                 return _paths(folder)
             _build_locked(folder, want, fmi)
-            prune(folder.parent, keep=folder)
+            try:
+                prune(folder.parent, keep=folder)
+            except OSError:   # housekeeping only: a build that is there is not lost over it
+                pass
     except OSError as exc:
         raise unusable(exc, "the FMU build") from None
     raise CacheError(f"the FMU build in {folder} was removed three times while this process was starting to use "
