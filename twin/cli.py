@@ -902,7 +902,8 @@ def build_parser() -> argparse.ArgumentParser:
         r.add_argument("--table", metavar="FILE",
                        help="table description file (default: the scenario's table = \"FILE\", else tables/paper.toml)")
         r.add_argument("--fmi", type=int, choices=(2, 3), default=2,
-                       help="run the FMI 2.0 (default, build/fmu) or the FMI 3.0 FMUs (build/fmu3)")
+                       help="run the FMI 2.0 (default) or the FMI 3.0 FMUs (built on demand into the cache folder, "
+                            "$XDG_CACHE_HOME/hltst-twin)")
         r.add_argument("--live", action="store_true",
                        help="stream the replay recording to Rerun while the run goes on: a new viewer when a display "
                             "exists, else a gRPC server on 127.0.0.1:9876 (its URL is printed)")
@@ -990,19 +991,24 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     from .log.safetext import install_stream_errors
 
+    from .runner.files.cache import CacheError
+
     install_stream_errors(sys.stdout, sys.stderr)   # a non-UTF-8 locale: escapes, never UnicodeEncodeError
-    parser = build_parser()
     try:
-        args = parser.parse_args(argv)
-    except SystemExit as exc:  # argparse exits 2 on bad usage
-        return int(exc.code or 0)
-    try:
+        parser = build_parser()   # imports numpy (the table's defaults): a missing dependency is caught below
+        try:
+            args = parser.parse_args(argv)
+        except SystemExit as exc:  # argparse exits 2 on bad usage
+            return int(exc.code or 0)
         return args.func(args)
     except BadInput as exc:
         print(f"twin: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("twin: interrupted", file=sys.stderr)
+        return EXIT_FAIL
+    except CacheError as exc:   # the user's cache folder (the FMUs built on demand) is full or not writable
+        print(f"twin: error: {exc}", file=sys.stderr)
         return EXIT_FAIL
     except BrokenPipeError:  # `twin … | head`: the reader left, nothing went wrong here
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
@@ -1018,12 +1024,26 @@ def main(argv=None) -> int:
             print(f"twin: error: {exc.filename or ''}{': ' if exc.filename else ''}{exc.strerror or exc}",
                   file=sys.stderr)
         return EXIT_FAIL
+    except ImportError as exc:  # a dependency missing from this Python (or the FMU build's) is not a defect
+        from .runner.files.dependencies import dependency_problem
+
+        if os.environ.get("TWIN_DEBUG"):
+            raise
+        problem = dependency_problem(exc)
+        if problem is None:   # one of twin's own modules: a defect
+            return _internal_error(exc)
+        print(f"twin: error: {problem}", file=sys.stderr)
+        return EXIT_FAIL
     except Exception as exc:  # a defect of ours: one sentence, the traceback only when asked for
         if os.environ.get("TWIN_DEBUG"):
             raise
-        print(f"twin: internal error: {type(exc).__name__}: {exc} (a defect of twin; TWIN_DEBUG=1 shows the "
-              f"traceback)", file=sys.stderr)
-        return EXIT_FAIL
+        return _internal_error(exc)
+
+
+def _internal_error(exc: Exception) -> int:
+    print(f"twin: internal error: {type(exc).__name__}: {exc} (a defect of twin; TWIN_DEBUG=1 shows the "
+          f"traceback)", file=sys.stderr)
+    return EXIT_FAIL
 
 
 if __name__ == "__main__":
