@@ -184,13 +184,21 @@ def _write_error(exc: OSError, target) -> str:
 
 def cmd_fmu_build(args) -> int:
     from .fmu.build import build_all
+    from .fmu.system_fmu import SystemFmuError
 
     notes: list[str] = []
     out = args.out or ("build/fmu3" if args.fmi == 3 else "build/fmu")
     try:
-        paths = build_all(Path(out), notes, _table(args), fmi=args.fmi)
+        paths = build_all(Path(out), notes, _table(args), fmi=args.fmi, system=True)
     except OSError as exc:
         print(f"twin: error: {_write_error(exc, out)}", file=sys.stderr)
+        return EXIT_FAIL
+    except SystemFmuError as exc:   # the FMUs and the SSP are in place; HLTST.fmu is not
+        for note in notes:
+            print(f"twin: {note}", file=sys.stderr)
+        written = ", ".join(str(p) for p in getattr(exc, "paths", {}).values())
+        which = f" for {args.table}" if args.table else ""
+        print(f"twin: error: HLTST.fmu{which} not built: {exc}. Written: {written}", file=sys.stderr)
         return EXIT_FAIL
     for note in notes:
         print(f"twin: {note}", file=sys.stderr)
@@ -976,12 +984,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     f = sub.add_parser("fmu", help="FMU tools")
     fsub = f.add_subparsers(dest="fmu_command", required=True)
-    fb = fsub.add_parser("build", help="build SwingTable.fmu, Compensator.fmu, HydraulicCylinder.fmu and HLTST.ssp")
+    fb = fsub.add_parser("build", help="build SwingTable.fmu, Compensator.fmu, HydraulicCylinder.fmu, HLTST.ssp and "
+                                       "HLTST.fmu (the whole table as one FMU, docs/fmus.md)")
     fb.add_argument("--out", default=None, help="output folder (default build/fmu; with --fmi 3: build/fmu3)")
     fb.add_argument("--fmi", type=int, choices=(2, 3), default=2,
                     help="FMI version of the FMUs: 2 (pythonfmu, default) or 3 (pythonfmu3)")
     fb.add_argument("--json", action="store_true")
-    fb.add_argument("--table", metavar="FILE", help="HLTST.ssp's parameter set for this table (default tables/paper.toml)")
+    fb.add_argument("--table", metavar="FILE",
+                    help="HLTST.ssp's parameter set and HLTST.fmu's start values for this table (default "
+                         "tables/paper.toml)")
     fb.set_defaults(func=cmd_fmu_build)
     _add_twin_beside_table_parsers(sub)   # issue 16
     return p

@@ -186,13 +186,17 @@ def _build_fmus_here(out_dir: Path) -> list[str]:
     return [note, win64_note]
 
 
-def build_into(out_dir: Path, notes: list[str] | None = None, table=None, fmi: int = 2) -> dict[str, Path]:
+def build_into(out_dir: Path, notes: list[str] | None = None, table=None, fmi: int = 2,
+               system: bool = False) -> dict[str, Path]:
     """Build the three FMUs and ``HLTST.ssp`` in a temporary folder inside ``out_dir`` and rename each into
     place (same folder: each rename is atomic). The caller holds ``build_lock(out_dir)``. An error before the
     renames (a full disk, a failed build) leaves ``out_dir`` unchanged; the temporary folder is always removed.
     ``table``: a ``TableSpec`` whose parameter bindings go into the SSP (None: the default table); ``fmi``: 2
-    (pythonfmu) or 3 (pythonfmu3, ``fmi3.py``)."""
+    (pythonfmu) or 3 (pythonfmu3, ``fmi3.py``). ``system``: also ``HLTST.fmu``, the system as one FMU
+    (``system_fmu.py``, from the same bindings); when it cannot be built, the FMUs and the SSP are still put in
+    place and then ``SystemFmuError`` is raised (``exc.paths``: what was written)."""
     from .ssp import parameter_bindings, write_ssp
+    from .system_fmu import SystemFmuError, build_system_fmu, write_problem
 
     if fmi not in (2, 3):
         raise ValueError(f"FMI version must be 2 or 3, got {fmi!r}")
@@ -208,10 +212,25 @@ def build_into(out_dir: Path, notes: list[str] | None = None, table=None, fmi: i
         with _naming(tmp / "HLTST.ssp"):
             bindings = None if table is None else parameter_bindings(table=table)
             paths["HLTST"] = write_ssp(tmp / "HLTST.ssp", paths, bindings)
+        failed = None
+        if system:
+            with _naming(tmp / "HLTST.fmu"):
+                try:
+                    note = build_system_fmu(tmp / "HLTST.fmu", paths, fmi, bindings)
+                    paths["HLTST.fmu"] = tmp / "HLTST.fmu"
+                    if notes is not None:
+                        notes.append(note)
+                except SystemFmuError as exc:
+                    failed = exc
+                except OSError as exc:   # a full disk or read-only folder while writing HLTST.fmu alone
+                    failed = SystemFmuError(write_problem(exc, out_dir / "HLTST.fmu"))
         final = {}
         for name, path in paths.items():
             os.replace(path, out_dir / path.name)
             final[name] = out_dir / path.name
+        if failed is not None:
+            failed.paths = final
+            raise failed
         return final
     except OSError as exc:  # name the file the user asked for, not its temporary twin
         if exc.filename is not None and str(exc.filename).startswith(str(tmp) + os.sep):
@@ -221,9 +240,11 @@ def build_into(out_dir: Path, notes: list[str] | None = None, table=None, fmi: i
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def build_all(out_dir: Path, notes: list[str] | None = None, table=None, fmi: int = 2) -> dict[str, Path]:
+def build_all(out_dir: Path, notes: list[str] | None = None, table=None, fmi: int = 2,
+              system: bool = False) -> dict[str, Path]:
     """Build the three FMUs and ``HLTST.ssp`` (with the parameter bindings of ``table``, a ``TableSpec``; None:
     the default table) into ``out_dir``, atomically and under the folder's build lock; ``notes`` (if given)
-    receives what the build says about its binaries. ``fmi``: 2 or 3 (the FMI version of the FMUs)."""
+    receives what the build says about its binaries. ``fmi``: 2 or 3 (the FMI version of the FMUs). ``system``:
+    also HLTST.fmu (see ``build_into``)."""
     with build_lock(out_dir):
-        return build_into(out_dir, notes, table, fmi)
+        return build_into(out_dir, notes, table, fmi, system)

@@ -28,6 +28,9 @@ CYLINDERS = {  # instance -> (layer, side)
     "cyl_roll_1": ("roll", 1),
     "cyl_roll_2": ("roll", 2),
 }
+#: every instance, in the master's Gauss–Seidel order (as the SSP lists them), and the FMU (model) of each
+INSTANCES = ("compensator", *CYLINDERS, "table")
+SOURCES = {"compensator": "Compensator", **{c: "HydraulicCylinder" for c in CYLINDERS}, "table": "SwingTable"}
 
 
 def connections() -> list[tuple[str, str, str, str]]:
@@ -89,11 +92,10 @@ def ssd_xml(bindings: dict[str, dict[str, object]], step_size_s: float = 0.001, 
     root = Element("ssd:SystemStructureDescription", {**NS, "version": "1.0", "name": "HLTST"})
     system = SubElement(root, "ssd:System", {"name": "HLTST", "description": "heavy-load swing table, pitch and roll"})
     elements = SubElement(system, "ssd:Elements")
-    sources = {"compensator": "Compensator", "table": "SwingTable", **{c: "HydraulicCylinder" for c in CYLINDERS}}
     conns = _connectors_by_instance()
-    for inst in ("compensator", *CYLINDERS, "table"):
+    for inst in INSTANCES:
         comp = SubElement(elements, "ssd:Component", {"name": inst, "type": "application/x-fmu-sharedlibrary",
-                                                      "source": f"resources/{sources[inst]}.fmu"})
+                                                      "source": f"resources/{SOURCES[inst]}.fmu"})
         cs = SubElement(comp, "ssd:Connectors")
         for name, kind in conns[inst]:
             c = SubElement(cs, "ssd:Connector", {"name": name, "kind": kind})

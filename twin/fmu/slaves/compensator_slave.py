@@ -43,7 +43,7 @@ class Compensator(HltstSlave):
         self.add("payload_prior_kg", 0.0, PARAM, "kg", "payload estimate before the first observation (mode 4)")
         self.add("estimate_time_constant_s", 0.2, PARAM, "s", "time constant of the payload estimate's filter")
         self.add("estimate_min_angle_deg", 0.5, PARAM, "deg", "tilt below which the payload is not observable")
-        self.add("mode", 2, PARAM, None,
+        self.add("mode", 0, PARAM, None,   # the default is HLTST.ssp's (its parameter set), the uncompensated baseline
                  "0 linear baseline (M8), 1 nominal (M3), 2 compensated (M7), 3 extended, 4 load_aware", integer=True)
         self.add("target_pitch_rad", 0.0, INPUT, "rad", "target pitch angle")
         self.add("target_roll_rad", 0.0, INPUT, "rad", "target roll angle")

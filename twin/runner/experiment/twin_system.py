@@ -175,6 +175,16 @@ class StopFlag:
             raise KeyboardInterrupt
 
 
+def session_parameters(plant: PlantParams, controller: Controller, table: TableSpec = PAPER_TABLE) -> dict:
+    """instance -> {parameter: value} that a session sets at initialisation: the table's bindings (HLTST.ssp's for
+    ``table``, without the payload input, set as an input), the plant's parameters, the controller's."""
+    params = {inst: {k: v for k, v in values.items() if k != "payload_kg"}
+              for inst, values in parameter_bindings(plant, table=table).items()}   # the table's own
+    params["table"].update({k: v for k, v in asdict(plant).items()})
+    params["compensator"].update(controller.fmu_parameters(plant))
+    return params
+
+
 class TwinSession:
     """One co-simulation of the HLTST system with one controller."""
 
@@ -184,10 +194,7 @@ class TwinSession:
         self.stop = stop or StopFlag()
         self.faults = faults if faults is not None else []   # pending Fault objects, sorted by time (shared)
         self.table = table
-        params = {inst: {k: v for k, v in values.items() if k != "payload_kg"}
-                  for inst, values in parameter_bindings(plant, table=table).items()}   # the table's own
-        params["table"].update({k: v for k, v in asdict(plant).items()})
-        params["compensator"].update(controller.fmu_parameters(plant))
+        params = session_parameters(plant, controller, table)
         self.master = Master(read_ssp(ssp), step_s=run["step_s"], order=ORDER, parameters=params,
                              start_time_s=0.0)
         self.master.time_offset_s = time_offset_s
