@@ -31,6 +31,25 @@ def fmus(tmp_path_factory):
     return build_all(tmp_path_factory.mktemp("fmu"))
 
 
+@pytest.fixture(scope="session")
+def system_fmu(fmus, tmp_path_factory):
+    """HLTST.fmu (FMI 2.0, the default table), built once per test session from ``fmus`` (about 2 s)."""
+    from twin.fmu.system_fmu import build_system_fmu
+
+    out = tmp_path_factory.mktemp("system") / "HLTST.fmu"
+    build_system_fmu(out, fmus, 2)
+    return out
+
+
+@pytest.fixture(scope="session")
+def fmus3(tmp_path_factory):
+    """The FMI 3.0 FMUs, HLTST.ssp and HLTST.fmu (FMI 3.0), built once per test session the way ``twin fmu build
+    --fmi 3`` builds them."""
+    from twin.fmu.build import build_all
+
+    return build_all(tmp_path_factory.mktemp("fmu3"), fmi=3, system=True)
+
+
 def load_slave(fmu_path, name, logging_on=True):
     """Instantiate one FMU with fmpy's FMU2Slave; returns (slave, vr, messages)."""
     from fmpy import extract, read_model_description

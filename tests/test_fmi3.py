@@ -36,13 +36,6 @@ needs_cc = pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler 
                                                                    "binary and the native host cannot be built")
 
 
-@pytest.fixture(scope="module")
-def fmus3(tmp_path_factory):
-    from twin.fmu.build import build_all
-
-    return build_all(tmp_path_factory.mktemp("fmu3"), fmi=3)
-
-
 def vrs(md):
     return {v.name: v.valueReference for v in md.modelVariables}
 
@@ -74,9 +67,9 @@ def test_fmi3_build_cli_is_reproducible_and_carries_the_loader(fmus3, tmp_path):
     pythonfmu3's binary beside it."""
     proc = run_twin("fmu", "build", "--fmi", "3", "--out", tmp_path / "cli", "--json", check_code=0)
     again = json.loads(proc.stdout)
-    assert set(again) == {*MODELS, "HLTST"}
+    assert set(again) == {*MODELS, "HLTST", "HLTST.fmu"}
     assert "x86_64-linux" in proc.stderr and "x86_64-windows" in proc.stderr   # what the build produced
-    for name in (*MODELS, "HLTST"):
+    for name in (*MODELS, "HLTST", "HLTST.fmu"):
         assert Path(again[name]).read_bytes() == Path(fmus3[name]).read_bytes(), name
     proc = run_twin("fmu", "build", "--fmi", "4", "--out", tmp_path / "bad")
     assert proc.returncode == 2 and "invalid choice" in proc.stderr and not (tmp_path / "bad").exists()

@@ -1,7 +1,8 @@
-"""Running an SSP in the independent FMI masters libcosimpy (OSP libcosim) and ecospy (Ecos).
+"""Running an SSP, or one FMU, in the independent FMI masters libcosimpy (OSP libcosim) and ecospy (Ecos).
 
-Used by the cross-check test and the benchmarks. Both apply the SSP's first parameter set; unconnected inputs
-are set before the run (libcosim: initial values; Ecos: after init, before the first step). Knows FMI only.
+Used by the cross-check tests and the benchmarks. For an SSP both apply its first parameter set; unconnected
+inputs are set before the run (libcosim: initial values; Ecos: after init, before the first step). One FMU (the
+system as one FMU, HLTST.fmu) is one slave / model of its own. Knows FMI only.
 """
 from __future__ import annotations
 
@@ -48,6 +49,62 @@ def run_ecos(ssp: Path, inputs: dict, stop_s: float, step_s: float, read: list[t
         sim.step(n)
         wall = time.perf_counter() - t0
         values = {(inst, var): sim.get_real(f"{inst}::{var}") for inst, var in read}
+    finally:
+        sim.terminate()
+    return {"values": values, "wall_s": wall, "steps": n}
+
+
+def run_libcosim_fmu(fmu: Path, parameters: dict, inputs: dict, stop_s: float, step_s: float,
+                     read: list[str]) -> dict:
+    """Simulate one FMU (``fmu``, one libcosim slave named after its file) to ``stop_s``; ``parameters`` and
+    ``inputs`` (variable name -> value; an int is an Integer) are libcosim initial values. Returns
+    {"values": {name: value}, "wall_s", "steps"}."""
+    from libcosimpy.CosimExecution import CosimExecution
+    from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
+    from libcosimpy.CosimObserver import CosimObserver
+    from libcosimpy.CosimSlave import CosimLocalSlave
+
+    log_output_level(CosimLogLevel.ERROR)
+    step_ns = int(round(step_s * 1e9))
+    ex = CosimExecution.from_step_size(step_size=step_ns)
+    index = ex.add_local_slave(local_slave=CosimLocalSlave(fmu_path=str(fmu), instance_name=Path(fmu).stem))
+    refs = {v.name.decode(): v.reference for v in ex.slave_variables(index)}
+    for name, value in {**parameters, **inputs}.items():
+        if isinstance(value, int) and not isinstance(value, bool):
+            ex.integer_initial_value(index, refs[name], value)
+        else:
+            ex.real_initial_value(index, refs[name], float(value))
+    obs = CosimObserver.create_last_value()
+    ex.add_observer(obs)
+    n = int(round(stop_s / step_s))
+    t0 = time.perf_counter()
+    ex.simulate_until(n * step_ns)
+    wall = time.perf_counter() - t0
+    values = {name: obs.last_real_values(index, [refs[name]])[0] for name in read}
+    return {"values": values, "wall_s": wall, "steps": n}
+
+
+def run_ecos_fmu(fmu: Path, parameters: dict, inputs: dict, stop_s: float, step_s: float, read: list[str]) -> dict:
+    """Simulate one FMU in Ecos (one model named after its file); ``parameters`` as its parameter set (applied at
+    initialisation), ``inputs`` set after initialisation, before the first step. Same return as
+    ``run_libcosim_fmu``."""
+    from ecospy.EcosSimulation import EcosSimulation
+    from ecospy.EcosSimulationStructure import EcosSimulationStructure
+
+    name = Path(fmu).stem
+    structure = EcosSimulationStructure()
+    structure.add_model(name, Path(fmu))
+    structure.add_parameter_set("p", {f"{name}::{k}": v for k, v in parameters.items()})
+    sim = EcosSimulation(step_size=step_s, structure=structure)
+    try:
+        sim.init(parameter_set="p")
+        for var, value in inputs.items():
+            sim.set_real(f"{name}::{var}", float(value))
+        n = int(round(stop_s / step_s))
+        t0 = time.perf_counter()
+        sim.step(n)
+        wall = time.perf_counter() - t0
+        values = {var: sim.get_real(f"{name}::{var}") for var in read}
     finally:
         sim.terminate()
     return {"values": values, "wall_s": wall, "steps": n}

@@ -266,7 +266,9 @@ def build_system_fmu(target: Path, fmu_paths: dict[str, Path], fmi: int = 2, bin
     dangling = dangling_inputs(models, exposed)
     if dangling:
         raise SystemFmuError(f"inputs neither connected nor exposed: {', '.join(dangling)}")
-    work = Path(tempfile.mkdtemp(prefix=".system-", dir=target.parent))
+    # the container's work (six FMUs unpacked, about 8 MB) in the system's temporary folder: only the archive
+    # goes beside the target
+    work = Path(tempfile.mkdtemp(prefix="hltst-system-"))
     try:
         with _toolbox_log() as records:
             try:
@@ -305,7 +307,12 @@ def build_system_fmu(target: Path, fmu_paths: dict[str, Path], fmi: int = 2, bin
         license_text = _toolbox_license()
         repack_fmu(built, lambda entries: _finish(entries, exposed, models, units, starts_by_name, fmi, version,
                                                   license_text))
-        os.replace(built, target)   # the same folder: atomic
+        part = target.with_name(f".{target.name}.part")
+        try:
+            shutil.copyfile(built, part)
+            os.replace(part, target)   # the same folder: atomic
+        finally:
+            part.unlink(missing_ok=True)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     counts = {k: sum(e.causality == k for e in exposed) for k in ("input", "output", "parameter")}
@@ -354,7 +361,9 @@ def _finish(entries: dict, exposed, models, units, starts_by_name, fmi, version,
 def finish_model_description(xml: bytes, exposed: list[Exposed], models, units: dict, starts_by_name: set,
                              fmi: int, version: str) -> bytes:
     """The container's model description, finished: its local variables (one per link, named like the output
-    of the interface that carries the same value) dropped and the FMI 2.0 ``ModelStructure`` indices renumbered;
+    of the interface that carries the same value) dropped, and in FMI 2.0 its explicit ``time`` (FMI 2.0 has an
+    implicit one; the FMI Library that libcosim uses refuses the explicit one without a start value) and the
+    ``ModelStructure`` indices renumbered;
     the FMUs' units on every variable and their ``UnitDefinitions``; descriptions that say which parameter sets
     two instances and which start value the container applies; author, license and description of this
     project."""
@@ -367,12 +376,16 @@ def finish_model_description(xml: bytes, exposed: list[Exposed], models, units: 
             if v.get("name") not in outputs:
                 raise SystemFmuError(f"the container's local {v.get('name')!r} is no output of the interface")
             mv.remove(v)
-    used = {"s"}
-    for v in mv:
+    used = set()
+    for v in list(mv):
         name = v.get("name")
         typed = v[0] if v.tag == "ScalarVariable" else v
         if name == "time":
-            typed.set("unit", "s")
+            if fmi == 2:   # implicit in FMI 2.0 (§2.2.7); FMI Library (libcosim's) refuses an explicit one
+                mv.remove(v)
+            else:          # FMI 3.0: exactly one independent variable
+                typed.set("unit", "s")
+                used.add("s")
             continue
         e = by_name.get(name)
         if e is None:
