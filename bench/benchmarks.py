@@ -2,7 +2,8 @@
 run on this machine (ours vs. a baseline), never a number compared with a constant.
 
 Keys (ratios are ours ÷ theirs unless named otherwise): realtime_factor, step_over_floor_ratio,
-logging_overhead_ratio, master_overhead_ratio, vs_libcosim_ratio, vs_ecos_ratio, analysis_speedup,
+logging_overhead_ratio, master_overhead_ratio, vs_libcosim_ratio, vs_ecos_ratio, system_fmu_over_master_ratio
+(HLTST.fmu in fmpy ÷ our master, same scenario: ``system_fmu_bench.py``), analysis_speedup,
 heatmap_over_arccos_ratio, heatmap_points_per_s, mcap_messages_per_s, mcap_writer_messages_per_s,
 mcap_bytes_per_message, campaign_s, sweep_speedup_2_workers; ``targets``: every target with its value and met.
 
@@ -388,6 +389,8 @@ def run_all(quick: bool = False) -> dict:
     out.update(bench_message_indexes(5000 if quick else 15000))   # 1000 / 3000 steps a round
     out.update(bench_writer(20_000 if quick else 70_000))
     out.update(bench_vs_others(1.0 if quick else 3.0))
+    from bench.system_fmu_bench import bench_system_fmu  # HLTST.fmu in fmpy beside the master
+    out.update(bench_system_fmu(quick))
     out.update(bench_analysis(300 if quick else 1000))
     out.update(bench_campaign(quick))
     out.update(bench_sweep(2 if quick else 6))
@@ -404,6 +407,7 @@ TARGETS = [  # key, target text, check
     ("master_overhead_ratio", "≤ 1.3", lambda v: v <= 1.3),
     ("vs_libcosim_ratio", "≤ 1.0", lambda v: v <= 1.0),
     ("vs_ecos_ratio", "≤ 1.0", lambda v: v <= 1.0),
+    ("system_fmu_over_master_ratio", "≤ 1.0", lambda v: v <= 1.0),
     ("analysis_speedup", "≥ 100", lambda v: v >= 100),
     ("heatmap_s", "< 1 s for 10⁶ points", lambda v: v < 1.0),
     ("heatmap_over_arccos_ratio", "≤ 1.5", lambda v: v <= 1.5),

@@ -64,6 +64,13 @@ def rows(r: dict) -> list[tuple]:
             out.append((f"vs {name} (same SSP, 1 ms, no logging, wall clock)",
                         f"{_num(g('ours_step_us'), '.0f')} µs/step",
                         f"{_num(g(theirs), '.0f')} µs/step", _num(r[key], ".2f"), key))
+    if "system_fmu_over_master_ratio" in r:
+        same = "" if g("system_fmu_same_numbers") else ", NOT the same numbers"
+        out.append((f"HLTST.fmu (the system as one FMU) in fmpy ÷ our master, the same trajectory "
+                    f"({_num(g('system_fmu_steps'), ',d')} steps){same}",
+                    f"{_num(g('system_fmu_step_us'), '.0f')} µs/step",
+                    f"{_num(g('system_fmu_master_step_us'), '.0f')} µs/step",
+                    _num(r["system_fmu_over_master_ratio"], ".2f"), "system_fmu_over_master_ratio"))
     if "heatmap_over_arccos_ratio" in r:
         out.append((f"heat map E, {_num(g('heatmap_points'), ',d')} points ÷ numpy float64 arccos of as many",
                     f"{_num(g('heatmap_s', 0) * 1e3, '.2f')} ms", f"{_num(g('arccos_s', 0) * 1e3, '.2f')} ms",

@@ -171,7 +171,11 @@ def dangling_inputs(models: dict[str, dict[str, Variable]], exposed: list[Expose
 
 
 def _value_text(value) -> str:
-    return str(int(value)) if isinstance(value, int) and not isinstance(value, bool) else repr(float(value))
+    """A start value as the container reads it back exactly (shortest round-trip text; 155.0 as 155)."""
+    if isinstance(value, int) and not isinstance(value, bool):
+        return str(int(value))
+    text = repr(float(value))
+    return text[:-2] if text.endswith(".0") else text
 
 
 def _differs(value, start: str | None) -> bool:
@@ -428,3 +432,47 @@ def finish_model_description(xml: bytes, exposed: list[Exposed], models, units: 
     root.set("version", "0.1.0")
     ET.indent(root)
     return b'<?xml version="1.0" encoding="UTF-8"?>\n' + ET.tostring(root, encoding="utf-8") + b"\n"
+
+
+
+def interface_markdown(model_description: bytes) -> str:
+    """HLTST.fmu's interface as a Markdown table, from its model description (FMI 2.0 or 3.0): one row per
+    variable in the model description's order, the four cylinders' variables of one name in one row
+    (``cyl_*.x``, the start values per layer when they differ); a start value the container applies is marked †."""
+    root = ET.fromstring(model_description)
+    rows, groups = [], {}
+    cyl = re.compile(r"(cyl_(pitch|roll)_[12])\.(.+)\Z")
+    for v in root.find("ModelVariables"):
+        if v.get("causality") == "independent":
+            continue
+        typed = v[0] if v.tag == "ScalarVariable" else v
+        desc = v.get("description", "")
+        applied = desc.endswith(CONTAINER_START)
+        start = typed.get("start")
+        row = {"name": f"`{v.get('name')}`", "causality": v.get("causality"),
+               "type": {"Float64": "Real", "Int32": "Integer"}.get(typed.tag, typed.tag), "unit": typed.get("unit", ""),
+               "start": "" if start is None else start + (" †" if applied else ""),
+               "description": (desc[: -len(CONTAINER_START)].rstrip() if applied else desc).replace("|", "\\|")}
+        m = cyl.match(v.get("name"))
+        if m is None:
+            rows.append(row)
+            continue
+        key = (m.group(3), row["causality"])
+        if key not in groups:
+            groups[key] = {**row, "name": f"`cyl_*.{m.group(3)}`", "starts": {}}
+            rows.append(groups[key])
+        groups[key]["starts"][m.group(1)] = (m.group(2), row["start"])
+    for row in rows:
+        starts = row.pop("starts", None)
+        if starts and len({s for _, s in starts.values()}) > 1:
+            by_layer = {}
+            for layer, s in starts.values():
+                by_layer.setdefault(layer, set()).add(s)
+            if all(len(s) == 1 for s in by_layer.values()):
+                row["start"] = ", ".join(f"{layer} {next(iter(s))}" for layer, s in by_layer.items())
+            else:
+                row["start"] = ", ".join(f"{inst} {s}" for inst, (_, s) in starts.items())
+    cols = ("name", "causality", "type", "unit", "start", "description")
+    lines = ["| variable | causality | type | unit | start | description |", "|---|---|---|---|---|---|"]
+    lines += ["| " + " | ".join(row[c] for c in cols) + " |" for row in rows]
+    return "\n".join(lines) + "\n"

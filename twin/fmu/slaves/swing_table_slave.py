@@ -24,7 +24,7 @@ _PLANT_DOC = {
     "incl_noise_deg": "inclinometer white-noise standard deviation",
     "incl_quantum_deg": "inclinometer resolution",
 }
-_UNITS = {"mm": "mm", "N_per_mm": "N/mm", "deg": "deg"}
+_UNITS = {"N_per_mm": "N/mm", "mm": "mm", "deg": "deg"}   # the first suffix that matches: N_per_mm before mm
 _NOISE_PAIRS = 256   # inclinometer noise samples drawn at a time (pairs: pitch, roll)
 _BITS = struct.Struct("5d").pack   # the four lengths and the payload as bytes: bitwise comparison
 

@@ -97,7 +97,8 @@ def _named_parameters(schedule: Schedule, names) -> dict[str, object]:
 def run_system_fmu(fmu_path: Path, schedule: Schedule, read=TABLE_ANGLES) -> dict:
     """Run ``schedule`` through HLTST.fmu at ``fmu_path`` (FMI 2.0 or 3.0, with fmpy). Returns ``values``
     (name -> array of n_steps + 1: after initialisation, then after each step), ``time_s`` (same length) and
-    ``step_wall_s`` (wall-clock seconds of the step loop: inputs, doStep and the reads)."""
+    ``step_wall_s`` / ``step_cpu_s`` (wall-clock / this thread's CPU seconds of the step loop: inputs, doStep
+    and the reads)."""
     from fmpy import extract, read_model_description
     from fmpy.fmi2 import FMU2Slave
     from fmpy.fmi3 import FMU3Slave
@@ -141,18 +142,45 @@ def run_system_fmu(fmu_path: Path, schedule: Schedule, read=TABLE_ANGLES) -> dic
             rows = np.empty((schedule.n_steps + 1, len(read)))
             rows[0] = get_real(out_vrs)
             h = schedule.step_s
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             for k in range(schedule.n_steps):
                 ev = events.get(k)
                 if ev is not None:
                     set_real(*ev)
                 s.doStep(currentCommunicationPoint=k * h, communicationStepSize=h)
                 rows[k + 1] = get_real(out_vrs)
-            wall = time.perf_counter() - t0
+            cpu, wall = time.thread_time() - c0, time.perf_counter() - t0
             s.terminate()
         finally:
             s.freeInstance()
     finally:
         shutil.rmtree(unzipped, ignore_errors=True)
     return {"values": {n: rows[:, j] for j, n in enumerate(read)},
-            "time_s": np.arange(schedule.n_steps + 1) * schedule.step_s, "step_wall_s": wall}
+            "time_s": np.arange(schedule.n_steps + 1) * schedule.step_s, "step_wall_s": wall, "step_cpu_s": cpu}
+
+
+def run_master(ssp: Path, schedule: Schedule, read=TABLE_ANGLES) -> dict:
+    """The same ``schedule`` on our master (``HLTST.ssp`` at ``ssp``, the runner's order); same return as
+    ``run_system_fmu``."""
+    from ...cosim.master import Master
+    from ...cosim.ssp import read_ssp
+    from .twin_system import ORDER
+
+    m = Master(read_ssp(ssp), step_s=schedule.step_s, order=ORDER, parameters=schedule.parameters)
+    try:
+        m.initialize()
+        idx = [m.index("table", n) for n in read]
+        rows = np.empty((schedule.n_steps + 1, len(read)))
+        rows[0] = m.values[idx]
+        events = schedule.events
+        t0, c0 = time.perf_counter(), time.thread_time()
+        for k in range(schedule.n_steps):
+            for inst, var, value in events.get(k, ()):
+                m.set_input(inst, var, value)
+            m.step()
+            rows[k + 1] = m.values[idx]
+        cpu, wall = time.thread_time() - c0, time.perf_counter() - t0
+    finally:
+        m.terminate()
+    return {"values": {n: rows[:, j] for j, n in enumerate(read)},
+            "time_s": np.arange(schedule.n_steps + 1) * schedule.step_s, "step_wall_s": wall, "step_cpu_s": cpu}
