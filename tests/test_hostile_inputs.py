@@ -360,8 +360,8 @@ def test_paths_and_messages_survive_a_non_utf8_locale(log, tmp_path):
     assert any(name in v for rec in meta.values() for v in rec.values()), meta.get("run")
     assert (folder / "r.rrd").stat().st_size > 0 and (folder / "sh" / "shadow.rrd").exists()
     assert not list(folder.glob(".replay-*"))
-    assert sorted(p.name for p in (folder / "fmu").glob("*.*[pu]")) == ["Compensator.fmu", "HLTST.ssp",
-                                                                  "HydraulicCylinder.fmu", "SwingTable.fmu"]
+    assert sorted(p.name for p in (folder / "fmu").glob("*.*[pu]")) == [
+        "Compensator.fmu", "HLTST.fmu", "HLTST.ssp", "HydraulicCylinder.fmu", "SwingTable.fmu"]
     assert json.loads((folder / "val" / "validation.json").read_text(encoding="utf-8"))["rows"] == 48
     assert read_log(run_log).fmu("table") is not None
 

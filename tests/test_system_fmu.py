@@ -75,7 +75,7 @@ def models_of(fmus):
     return {inst: read_variables(fmus[SOURCES[inst]])[0] for inst in INSTANCES}
 
 
-# -- the designed interface ----------------------------------------------------------------------------------------
+# -- the designed interface ------------------------------------------------------------------------------------------
 def test_interface_has_the_designed_names_and_validates_in_fmi2_and_fmi3(system_fmu, fmus3):
     mds = {2: read_model_description(str(system_fmu)), 3: read_model_description(str(fmus3["HLTST.fmu"]))}
     for fmi, path in ((2, system_fmu), (3, fmus3["HLTST.fmu"])):
@@ -96,7 +96,8 @@ def test_interface_has_the_designed_names_and_validates_in_fmi2_and_fmi3(system_
     assert {f"{c}.{x}" for c in CYLINDERS for x in ("length_mm", "p_a_Pa", "p_b_Pa", "velocity_mm_s")} <= by("output")
     assert {"delta_r4_mm", "delta_r5_mm", "mode"} <= by("parameter") and v["mode"].type == "Integer"
     assert {f"table.{x}" for x in ("pitch_r_mm", "L4_mm", "incl_noise_deg", "seed")} <= by("parameter")
-    assert {f"{c}.{x}" for c in CYLINDERS for x in ("length_min_mm", "bore_mm", "supply_pressure_Pa")} <= by("parameter")
+    assert {f"{c}.{x}" for c in CYLINDERS for x in ("length_min_mm", "bore_mm", "supply_pressure_Pa")} \
+        <= by("parameter")
     assert v["cyl_pitch_1.p_a_Pa"].unit == "Pa" and v["delta_r4_mm"].unit == "mm"
     assert v["table.contact_stiffness_N_per_mm"].unit == "N/mm"   # SwingTable declared "mm" before
     # the fault inputs: every one of every instance exposed under its instance's name
@@ -155,7 +156,7 @@ def test_an_fmu_the_container_refuses_is_a_clear_error_and_nothing_is_written(fm
     assert list(out.iterdir()) == []
 
 
-# -- the numbers of twin run -------------------------------------------------------------------------------------------
+# -- the numbers of twin run -----------------------------------------------------------------------------------------
 def _compare_with_twin_run(tmp_path, fmu_paths, table_args=(), table=None):
     scen = tmp_path / "scenario.toml"
     scen.write_text(SCENARIO)
@@ -238,6 +239,25 @@ def test_controller_parameters_set_before_initialisation_are_kept(system_fmu, fm
     assert get_r([vr["compensator.predicted_coupling_roll_rad"]])[0] != 0.0   # mode 2 with Δr4: a coupling
     s.terminate()
     s.freeInstance()
+
+
+def test_longer_communication_steps_are_internal_steps_of_1_ms(system_fmu, tmp_path):
+    """0.2 s as 200 steps of 1 ms, 20 of 10 ms and 80 of 2.5 ms (not a multiple: the container holds the pending
+    internal step): the same values bit for bit (the inputs held over a communication step)."""
+    got = []
+    for i, (h, n) in enumerate(((0.001, 200), (0.01, 20), (0.0025, 80))):
+        s, v = _slave(system_fmu, 2, tmp_path / str(i))
+        s.setupExperiment(startTime=0.0)
+        s.enterInitializationMode()
+        s.exitInitializationMode()
+        s.setReal([v["target_pitch_rad"].valueReference], [math.radians(2.0)])
+        for k in range(n):
+            s.doStep(k * h, h)
+        names = ("pitch_rad", "cyl_pitch_1.p_a_Pa", "table.force_roll_side2_N")
+        got.append(s.getReal([v[name].valueReference for name in names]))
+        s.terminate()
+        s.freeInstance()
+    assert got[0] == got[1] == got[2] and got[0][0] != 0.0
 
 
 def test_a_state_cannot_be_saved_and_says_so(system_fmu, tmp_path):
@@ -333,7 +353,7 @@ def test_libcosimpy_and_ecospy_run_hltst_fmu_as_one_component(system_fmu, fmus, 
         pytest.approx([math.degrees(x) for x in ref], abs=0.01)
 
 
-# -- the Windows binaries -----------------------------------------------------------------------------------------------
+# -- the Windows binaries --------------------------------------------------------------------------------------------
 OBJDUMP = shutil.which("x86_64-w64-mingw32-objdump")
 
 
@@ -350,7 +370,8 @@ def test_windows_binaries_are_the_containers_runtime_with_our_loaders_inside(sys
     with zipfile.ZipFile(path) as z:
         z.extract(f"binaries/{platform}/HLTST.dll", tmp_path)
         names = set(z.namelist())
-        embedded = {n: z.read(n) for n in names if re.fullmatch(rf"resources/0[0-5]/binaries/{platform}/[\w.]+\.dll", n)}
+        dll = re.compile(rf"resources/0[0-5]/binaries/{platform}/[\w.]+\.dll")
+        embedded = {n: z.read(n) for n in names if dll.fullmatch(n)}
     fmt, exports, imports = pe_tables(tmp_path / "binaries" / platform / "HLTST.dll")
     assert fmt == "pei-x86-64"
     want = set(FMI2_CS) if fmi == 2 else host3.fmi3_function_names()
@@ -366,7 +387,7 @@ def test_windows_binaries_are_the_containers_runtime_with_our_loaders_inside(sys
     assert len(embedded) == 2 * len(INSTANCES)   # the loader and pythonfmu's DLL beside it, per instance
 
 
-# -- twin fmu build, bad input -----------------------------------------------------------------------------------------
+# -- twin fmu build, bad input ---------------------------------------------------------------------------------------
 def test_twin_fmu_build_writes_hltst_fmu_reproducibly(system_fmu, tmp_path):
     """~7 s. The CLI writes HLTST.fmu beside the FMUs and the SSP, byte for byte the session's (reproducible:
     fixed zip times, GUID from the content) and says what it built."""
@@ -402,7 +423,24 @@ def test_a_missing_toolbox_is_one_message_and_the_fmus_and_the_ssp_are_still_wri
     assert 'name="pitch_r_mm"' in ssd and 'value="450.0"' in ssd   # the large table's bindings
 
 
-# -- docs ----------------------------------------------------------------------------------------------------------------
+def test_a_disk_full_only_for_hltst_fmu_leaves_the_fmus_and_the_ssp_written(tmp_path):
+    """~7 s, root only (a 3 MB tmpfs: room for the FMUs and the SSP, not for HLTST.fmu as well): exit 1 with one
+    sentence, the four files in place, no partial HLTST.fmu."""
+    from test_fmu_build_safety import finish, tmpfs, twin
+
+    with tmpfs(tmp_path / "small", "3m") as small:
+        out = small / "fmu"
+        rc, _, err = finish(twin("fmu", "build", "--out", out))
+        assert rc == 1 and "Traceback" not in err, err[-3000:]
+        assert f"twin: error: HLTST.fmu not built: no space left on device while writing {out}/HLTST.fmu" in err
+        assert sorted(p.name for p in out.iterdir()) == [".build.lock", "Compensator.fmu", "HLTST.ssp",
+                                                         "HydraulicCylinder.fmu", "SwingTable.fmu"]
+        for name in ("Compensator.fmu", "HLTST.ssp", "HydraulicCylinder.fmu", "SwingTable.fmu"):
+            with zipfile.ZipFile(out / name) as z:
+                assert z.testzip() is None
+
+
+# -- docs ------------------------------------------------------------------------------------------------------------
 def test_the_interface_table_in_the_docs_is_the_model_descriptions(system_fmu):
     """docs/fmus.md's interface table is generated from HLTST.fmu's model description (scripts/
     system_fmu_table.py rewrites it between its markers)."""

@@ -366,7 +366,7 @@ def finish_model_description(xml: bytes, exposed: list[Exposed], models, units: 
                              fmi: int, version: str) -> bytes:
     """The container's model description, finished: its local variables (one per link, named like the output
     of the interface that carries the same value) dropped, and in FMI 2.0 its explicit ``time`` (FMI 2.0 has an
-    implicit one; the FMI Library that libcosim uses refuses the explicit one without a start value) and the
+    implicit one; the FMI Library in libcosim reports the explicit one, which has no start value, as an error) and the
     ``ModelStructure`` indices renumbered;
     the FMUs' units on every variable and their ``UnitDefinitions``; descriptions that say which parameter sets
     two instances and which start value the container applies; author, license and description of this
@@ -385,7 +385,7 @@ def finish_model_description(xml: bytes, exposed: list[Exposed], models, units: 
         name = v.get("name")
         typed = v[0] if v.tag == "ScalarVariable" else v
         if name == "time":
-            if fmi == 2:   # implicit in FMI 2.0 (§2.2.7); FMI Library (libcosim's) refuses an explicit one
+            if fmi == 2:   # implicit in FMI 2.0; libcosim's FMI Library reports an explicit one as an error
                 mv.remove(v)
             else:          # FMI 3.0: exactly one independent variable
                 typed.set("unit", "s")
