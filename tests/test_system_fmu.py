@@ -340,17 +340,18 @@ def _other(which, path, parameters, inputs, stop_s, read):
     return json.loads(line[0][6:])
 
 
-@pytest.mark.parametrize("which", ["libcosim", "ecos"])
-def test_libcosimpy_and_ecospy_run_hltst_fmu_as_one_component(system_fmu, fmus, which):
-    """~4 s each. HLTST.fmu as the one slave of libcosim / model of Ecos, 0.5 s: where our master puts the table
-    (libcosim sets the targets before initialisation, Ecos after it, as the master: within 0.01°)."""
+@pytest.mark.parametrize("which,fmi", [("libcosim", 2), ("ecos", 2), ("ecos", 3)])
+def test_libcosimpy_and_ecospy_run_hltst_fmu_as_one_component(system_fmu, fmus, fmus3, which, fmi):
+    """~4 s each. HLTST.fmu as the one slave of libcosim / model of Ecos (FMI 2.0; Ecos also FMI 3.0; libcosim
+    reads FMI 1.0 and 2.0 only), 0.5 s: the table where our master puts it, to the last bit (libcosim sets the
+    targets before initialisation, Ecos after it as the master does: both give the master's numbers here)."""
     params = {"mode": 2, "delta_r4_mm": -0.25}
     inputs = {"target_pitch_rad": math.radians(2.0), "target_roll_rad": math.radians(-1.0)}
-    got = _other(which, system_fmu, params, inputs, 0.5, ["pitch_rad", "roll_rad"])
-    ref = _master_rows(fmus, {"compensator": params}, {("compensator", k): v for k, v in inputs.items()}, 500,
+    got = _other(which, fmus3["HLTST.fmu"] if fmi == 3 else system_fmu, params, inputs, 0.5, ["pitch_rad", "roll_rad"])
+    ref = _master_rows(fmus3 if fmi == 3 else fmus, {"compensator": params},
+                       {("compensator", k): v for k, v in inputs.items()}, 500,
                        [("table", "pitch_rad"), ("table", "roll_rad")])[-1]
-    assert [math.degrees(got["pitch_rad"]), math.degrees(got["roll_rad"])] == \
-        pytest.approx([math.degrees(x) for x in ref], abs=0.01)
+    assert [got["pitch_rad"], got["roll_rad"]] == ref   # bit for bit (JSON keeps a double exactly)
 
 
 # -- the Windows binaries --------------------------------------------------------------------------------------------
@@ -400,6 +401,8 @@ def test_twin_fmu_build_writes_hltst_fmu_reproducibly(system_fmu, tmp_path):
     with zipfile.ZipFile(system_fmu) as z:
         assert "FMU Manipulation Toolbox" in z.read("documentation/licenses/fmu-manipulation-toolbox.txt").decode()
         assert "Renault" in z.read("documentation/licenses/fmu-manipulation-toolbox.txt").decode()
+        page = z.read("documentation/index.html").decode()   # the FMU's own documentation says what it cannot do
+        assert "canGetAndSetFMUstate is false" in page and "<td>delta_r4_mm</td>" in page and "&#8224;" in page
 
 
 def test_a_missing_toolbox_is_one_message_and_the_fmus_and_the_ssp_are_still_written(tmp_path):

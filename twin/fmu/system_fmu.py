@@ -355,6 +355,7 @@ def _toolbox_license() -> str | None:
 def _finish(entries: dict, exposed, models, units, starts_by_name, fmi, version, license_text) -> None:
     entries["modelDescription.xml"] = finish_model_description(entries["modelDescription.xml"], exposed, models,
                                                                units, starts_by_name, fmi, version)
+    entries["documentation/index.html"] = documentation_html(entries["modelDescription.xml"], version)
     if license_text:
         entries["documentation/licenses/fmu-manipulation-toolbox.txt"] = (
             f"binaries/ of HLTST.fmu hold the FMU container runtime of the FMU Manipulation Toolbox {version}\n"
@@ -435,10 +436,14 @@ def finish_model_description(xml: bytes, exposed: list[Exposed], models, units: 
 
 
 
-def interface_markdown(model_description: bytes) -> str:
-    """HLTST.fmu's interface as a Markdown table, from its model description (FMI 2.0 or 3.0): one row per
-    variable in the model description's order, the four cylinders' variables of one name in one row
-    (``cyl_*.x``, the start values per layer when they differ); a start value the container applies is marked †."""
+
+_COLUMNS = ("variable", "causality", "type", "unit", "start", "description")
+
+
+def interface_rows(model_description: bytes) -> list[dict]:
+    """HLTST.fmu's interface from its model description (FMI 2.0 or 3.0): one row (``_COLUMNS``) per variable in
+    the model description's order, the four cylinders' variables of one name in one row (``cyl_*.x``, the start
+    values per layer when they differ); a start value the container applies is marked †."""
     root = ET.fromstring(model_description)
     rows, groups = [], {}
     cyl = re.compile(r"(cyl_(pitch|roll)_[12])\.(.+)\Z")
@@ -449,17 +454,17 @@ def interface_markdown(model_description: bytes) -> str:
         desc = v.get("description", "")
         applied = desc.endswith(CONTAINER_START)
         start = typed.get("start")
-        row = {"name": f"`{v.get('name')}`", "causality": v.get("causality"),
+        row = {"variable": v.get("name"), "causality": v.get("causality"),
                "type": {"Float64": "Real", "Int32": "Integer"}.get(typed.tag, typed.tag), "unit": typed.get("unit", ""),
                "start": "" if start is None else start + (" †" if applied else ""),
-               "description": (desc[: -len(CONTAINER_START)].rstrip() if applied else desc).replace("|", "\\|")}
+               "description": desc[: -len(CONTAINER_START)].rstrip() if applied else desc}
         m = cyl.match(v.get("name"))
         if m is None:
             rows.append(row)
             continue
         key = (m.group(3), row["causality"])
         if key not in groups:
-            groups[key] = {**row, "name": f"`cyl_*.{m.group(3)}`", "starts": {}}
+            groups[key] = {**row, "variable": f"cyl_*.{m.group(3)}", "starts": {}}
             rows.append(groups[key])
         groups[key]["starts"][m.group(1)] = (m.group(2), row["start"])
     for row in rows:
@@ -472,7 +477,46 @@ def interface_markdown(model_description: bytes) -> str:
                 row["start"] = ", ".join(f"{layer} {next(iter(s))}" for layer, s in by_layer.items())
             else:
                 row["start"] = ", ".join(f"{inst} {s}" for inst, (_, s) in starts.items())
-    cols = ("name", "causality", "type", "unit", "start", "description")
-    lines = ["| variable | causality | type | unit | start | description |", "|---|---|---|---|---|---|"]
-    lines += ["| " + " | ".join(row[c] for c in cols) + " |" for row in rows]
+    return rows
+
+
+def interface_markdown(model_description: bytes) -> str:
+    """``interface_rows`` as a Markdown table (the one in docs/fmus.md)."""
+    lines = ["| " + " | ".join(_COLUMNS) + " |", "|" + "---|" * len(_COLUMNS)]
+    for row in interface_rows(model_description):
+        cells = {**row, "variable": f"`{row['variable']}`", "description": row["description"].replace("|", "\\|")}
+        lines.append("| " + " | ".join(cells[c] for c in _COLUMNS) + " |")
     return "\n".join(lines) + "\n"
+
+
+def documentation_html(model_description: bytes, version: str) -> bytes:
+    """HLTST.fmu's ``documentation/index.html``: what it is, what it cannot do, its interface."""
+    from html import escape
+
+    root = ET.fromstring(model_description)
+    fmi = root.get("fmiVersion")
+    rows = "\n".join("<tr>" + "".join(f"<td>{escape(r[c])}</td>" for c in _COLUMNS) + "</tr>"
+                     for r in interface_rows(model_description))
+    head = "".join(f"<th>{c}</th>" for c in _COLUMNS)
+    text = f"""<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8"><title>HLTST.fmu</title></head><body>
+<h1>HLTST.fmu: the heavy-load swing table as one FMU (FMI {escape(fmi)} co-simulation)</h1>
+<p>{escape(root.get("description", ""))}. Built by <code>twin fmu build</code> of hltst-twin from the description of
+its HLTST.ssp: the instances compensator, cyl_pitch_1, cyl_pitch_2, cyl_roll_1, cyl_roll_2 and table, stepped in
+this order at the internal step of 1 ms (a longer communication step is done as steps of 1 ms). The FMU container
+runtime in binaries/ is the FMU Manipulation Toolbox {escape(version)}'s (licenses/); each instance is a whole FMU
+in resources/00 to 05, which starts a CPython 3 with numpy found on the machine (HLTST_FMU_PYTHON names one).</p>
+<p><b>No FMU state:</b> the container does not implement getting, setting or serialising the FMU state
+(canGetAndSetFMUstate is false); the calls return an error.</p>
+<p><b>Start values the container applies</b> (marked &#8224;): it sets them when initialisation begins
+(fmi2SetupExperiment / fmi3EnterInitializationMode), after anything set before; to change one of them, set it in
+Initialization Mode. Every other parameter keeps what the importer sets.</p>
+<p>Set <code>mode</code> (0 linear, 1 nominal, 2 compensated, 3 extended, 4 load_aware) and the identified
+<code>delta_r4_mm</code>, <code>delta_r5_mm</code> (twin identify) before initialisation; drive
+<code>target_pitch_rad</code>, <code>target_roll_rad</code> and <code>payload_kg</code>. cyl_* stands for the four
+cylinders.</p>
+<table border="1" cellspacing="0" cellpadding="3"><tr>{head}</tr>
+{rows}
+</table></body></html>
+"""
+    return text.encode("utf-8")
