@@ -320,9 +320,10 @@ def build_system_fmu(target: Path, fmu_paths: dict[str, Path], fmi: int = 2, bin
     finally:
         shutil.rmtree(work, ignore_errors=True)
     counts = {k: sum(e.causality == k for e in exposed) for k in ("input", "output", "parameter")}
-    bins = ", ".join(f"binaries/{p}/{NAME}.{'so' if 'linux' in p else 'dll'}" for p in _PLATFORM[fmi])
+    runtimes = sorted(n for n in names if re.fullmatch(rf"binaries/[^/]+/{NAME}\.(so|dll|dylib)", n))
+    untried = "; the Windows one not run here" if any(n.endswith(".dll") for n in runtimes) else ""
     return (f"{NAME}.fmu: the system as one FMI {fmi}.0 co-simulation FMU, built with the FMU Manipulation Toolbox "
-            f"{version}'s container (its runtime: {bins}; the Windows one not run here): {len(INSTANCES)} instances "
+            f"{version}'s container (its runtime: {', '.join(runtimes)}{untried}): {len(INSTANCES)} instances "
             f"stepped in the master's order at {step_s * 1e3:g} ms; {counts['input']} inputs, {counts['output']} "
             f"outputs, {counts['parameter']} parameters ({len(starts_by_name)} with a start value the container "
             f"applies)")

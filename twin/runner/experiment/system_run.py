@@ -117,12 +117,28 @@ def run_system_fmu(fmu_path: Path, schedule: Schedule, read=TABLE_ANGLES) -> dic
             out.append((var[exposed].valueReference, value))
         events[k] = ([vr for vr, _ in out], [v for _, v in out])
     unzipped = tempfile.mkdtemp(prefix="twin-hltst-")
+    messages: list[str] = []   # the FMU's log, kept (its runtime logs three lines at every instantiation)
     try:
         extract(str(fmu_path), unzipped)
         cls = FMU3Slave if fmi3 else FMU2Slave
         s = cls(guid=md.guid, unzipDirectory=unzipped, modelIdentifier=md.coSimulation.modelIdentifier,
                 instanceName="HLTST")
-        s.instantiate()
+        if fmi3:
+            from fmpy.fmi3 import fmi3LogMessageCallback
+
+            logger = fmi3LogMessageCallback(lambda env, status, category, message: messages.append(
+                (message or b"").decode(errors="replace")))
+            s.instantiate(logMessage=logger)
+        else:
+            from fmpy.fmi2 import fmi2CallbackFunctions, fmi2CallbackLoggerTYPE, calloc, free
+            from fmpy.fmi2 import fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE
+
+            callbacks = fmi2CallbackFunctions()
+            callbacks.logger = fmi2CallbackLoggerTYPE(lambda env, name, status, category, message: messages.append(
+                (message or b"").decode(errors="replace")))
+            callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+            callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+            s.instantiate(callbacks=callbacks)
         try:
             if fmi3:
                 s.enterInitializationMode(startTime=0.0)
@@ -151,6 +167,8 @@ def run_system_fmu(fmu_path: Path, schedule: Schedule, read=TABLE_ANGLES) -> dic
                 rows[k + 1] = get_real(out_vrs)
             cpu, wall = time.thread_time() - c0, time.perf_counter() - t0
             s.terminate()
+        except Exception as exc:   # fmpy's FMICallException: say what the FMU logged
+            raise RuntimeError(f"HLTST.fmu: {exc}; its log: {' / '.join(messages[-5:])}") from None
         finally:
             s.freeInstance()
     finally:
