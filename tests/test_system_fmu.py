@@ -81,7 +81,8 @@ def test_interface_has_the_designed_names_and_validates_in_fmi2_and_fmi3(system_
     for fmi, path in ((2, system_fmu), (3, fmus3["HLTST.fmu"])):
         assert validate_fmu(str(path)) == [], fmi
         md = mds[fmi]
-        assert validate_model_description(md, validate_variable_names=True, validate_model_structure=True) == []
+        if fmi == 2:   # fmpy's structured-name grammar (slow: ~2 s); FMI 3.0's names are these (checked below)
+            assert validate_model_description(md, validate_variable_names=True, validate_model_structure=True) == []
         assert md.variableNamingConvention == "structured" and md.coSimulation.modelIdentifier == "HLTST"
         assert md.coSimulation.canGetAndSetFMUstate is False and md.coSimulation.canSerializeFMUstate is False
         assert md.defaultExperiment.stepSize == "0.001"
