@@ -355,6 +355,37 @@ def test_libcosimpy_and_ecospy_run_hltst_fmu_as_one_component(system_fmu, fmus, 
     assert [got["pitch_rad"], got["roll_rad"]] == ref   # bit for bit (JSON keeps a double exactly)
 
 
+FMUSIM = os.environ.get("HLTST_FMUSIM") or shutil.which("fmusim")
+
+
+@pytest.mark.skipif(FMUSIM is None, reason="no fmusim (set HLTST_FMUSIM or put fmusim 0.0.39 on PATH; not part of "
+                                           "the project: built by hand, see docs/fmus.md)")
+def test_fmusim_runs_hltst_fmu_from_an_empty_environment_with_the_masters_numbers(system_fmu, fmus, fmus3, tmp_path):
+    """fmusim (the FMI reference simulator) from ``env -i``, FMI 2.0 and 3.0, start values for ``mode``,
+    ``delta_r4_mm`` and a target (set before initialisation, fmusim's way): exit status 0, the same CSV from both
+    versions, and our master's numbers to the CSV's 16 significant digits at every one of 500 steps."""
+    import csv
+
+    args = ["--output-interval", "0.001", "--stop-time", "0.5", "--start-value", "mode", "2",
+            "--start-value", "delta_r4_mm", "-0.25", "--start-value", "target_pitch_rad", "0.0349"]
+    out = {}
+    for fmi, path in ((2, system_fmu), (3, fmus3["HLTST.fmu"])):
+        csv_path = tmp_path / f"out{fmi}.csv"
+        proc = subprocess.run([FMUSIM, *args, "--output-file", str(csv_path), str(path)], capture_output=True,
+                              text=True, env={"PATH": "/usr/bin:/bin"}, cwd=tmp_path, timeout=300)
+        assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+        out[fmi] = csv_path.read_text()
+    assert out[2] == out[3]
+    rows = list(csv.DictReader(out[2].splitlines()))
+    read = [("table", "pitch_rad"), ("table", "roll_measured_rad"), ("cyl_roll_1", "p_a_Pa"),
+            ("compensator", "cmd_roll_side1_mm")]
+    ref = np.array(_master_rows(fmus, {"compensator": {"mode": 2, "delta_r4_mm": -0.25}},
+                                {("compensator", "target_pitch_rad"): 0.0349}, 500, read))
+    got = np.array([[float(r[exposed_name(*k, r)]) for k in read] for r in rows[1:]])
+    assert got.shape == ref.shape == (500, 4)
+    np.testing.assert_allclose(got, ref, rtol=1e-15, atol=0)
+
+
 # -- the Windows binaries --------------------------------------------------------------------------------------------
 OBJDUMP = shutil.which("x86_64-w64-mingw32-objdump")
 
