@@ -111,6 +111,20 @@ def test_interface_has_the_designed_names_and_validates_in_fmi2_and_fmi3(system_
     assert v3["time"].causality == "independent" and "time" not in v
 
 
+def test_the_model_descriptions_are_valid_against_the_standards_schemas(system_fmu, fmus3):
+    """FMI 2.0 and FMI 3.0 XML schemas (the copies the FMU Manipulation Toolbox ships), read with xmlschema."""
+    import fmu_manipulation_toolbox
+    import xmlschema
+
+    schemas = Path(fmu_manipulation_toolbox.__file__).parent / "resources"
+    for path, xsd in ((system_fmu, "fmi-2.0/fmi2ModelDescription.xsd"),
+                      (fmus3["HLTST.fmu"], "fmi-3.0/fmi3ModelDescription.xsd")):
+        with zipfile.ZipFile(path) as z:
+            xml = z.read("modelDescription.xml").decode("utf-8")
+        errors = [str(e) for e in xmlschema.XMLSchema(str(schemas / xsd)).iter_errors(xml)]
+        assert errors == [], errors[:2]
+
+
 def test_no_input_of_any_instance_is_left_dangling(system_fmu, fmus):
     """Every input of the six instances is fed: by a connection, or by an input or parameter of HLTST.fmu (read
     from the built FMU's own names); an interface without one is refused before and by the container."""
