@@ -223,7 +223,10 @@ def build_into(out_dir: Path, notes: list[str] | None = None, table=None, fmi: i
                 except SystemFmuError as exc:
                     failed = exc
                 except OSError as exc:   # a full disk or read-only folder while writing HLTST.fmu alone
-                    failed = SystemFmuError(write_problem(exc, out_dir / "HLTST.fmu"))
+                    where = exc.filename   # the system's temporary folder (the container's work), or ours
+                    if where is None or str(where).startswith(str(tmp) + os.sep):
+                        where = out_dir / "HLTST.fmu"
+                    failed = SystemFmuError(write_problem(exc, where))
         final = {}
         for name, path in paths.items():
             os.replace(path, out_dir / path.name)
