@@ -315,6 +315,9 @@ def build_system_fmu(target: Path, fmu_paths: dict[str, Path], fmi: int = 2, bin
         try:
             shutil.copyfile(built, part)
             os.replace(part, target)   # the same folder: atomic
+        except OSError as exc:   # copyfile names its source: the file that could not be written is the target
+            exc.filename = str(target)
+            raise
         finally:
             part.unlink(missing_ok=True)
     finally:
