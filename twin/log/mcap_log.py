@@ -377,10 +377,9 @@ class McapLogger:
             "written_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "wall_clock_s": round(time.monotonic() - self._t0, 3),
         }
-        mpath = manifest_path(self.path)
-        tmp = mpath.with_name(mpath.name + ".tmp")
-        tmp.write_text(json.dumps(manifest, indent=2), encoding="utf-8")
-        tmp.replace(mpath)
+        from .atomic import write_atomic
+
+        write_atomic(manifest_path(self.path), json.dumps(manifest, indent=2))
 
 
 class _Unbuffered:

@@ -432,8 +432,8 @@ def recover(path: Path, out_path: Path) -> dict:
     from mcap.writer import CompressionType, IndexType
 
     from .fastwriter import FastWriter
-    from .atomic import write_atomic
-    from .mcap_log import CHUNK_SIZE, _Unbuffered, manifest_path, sha256_file
+    from .atomic import AtomicFile, write_atomic
+    from .mcap_log import CHUNK_SIZE, manifest_path, sha256_file
 
     path, out_path = Path(path), Path(out_path)
     check_target(path, out_path)
@@ -443,11 +443,10 @@ def recover(path: Path, out_path: Path) -> dict:
     missing_att = sorted(f.attachment_names - {a.name for a in f.attachments})
     missing_meta = sorted(f.metadata_names - set(f.metadata))
     last_t = max((m[2] for m in f.messages), default=None)
-    tmp = out_path.with_name(f".{out_path.name}.{os.getpid()}.part")
     kept = 0
     try:
-        with open(tmp, "xb", buffering=0) as raw:
-            w = FastWriter(_Unbuffered(raw), chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD,
+        with AtomicFile(out_path, exclusive=True) as raw:   # linked into place at the end: never over a file
+            w = FastWriter(raw, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD,
                            index_types=IndexType.ALL, enable_crcs=True, enable_data_crcs=True)
             w.start(library="hltst-twin recover")
             schema_ids = {sid: w.register_schema(sc.name, sc.encoding, sc.data)
@@ -479,25 +478,15 @@ def recover(path: Path, out_path: Path) -> dict:
                     w.add_message(chan_ids[cid], t, data, pub, seq)
                     kept += 1
             w.finish()
-        manifest = {"log": out_path.name, "sha256": sha256_file(tmp), "bytes": tmp.stat().st_size,
-                    "status": "recovered", "recovered_from": path.name, "lost_messages": lost_total}
-        _link_new(tmp, out_path)
+            manifest = {"log": out_path.name, "sha256": sha256_file(raw.tmp), "bytes": raw.bytes,
+                        "status": "recovered", "recovered_from": path.name, "lost_messages": lost_total}
         try:
             write_atomic(manifest_path(out_path), json.dumps(manifest, indent=2), exclusive=True)
         except BaseException:
             _drop(out_path)  # ours: linked above
             raise
     except FileExistsError as exc:
-        _drop(tmp)
         raise RecoverError(f"{exc.filename} appeared while recovering; --recover never overwrites a file") from None
-    except OSError as exc:
-        _drop(tmp)
-        if exc.filename is None or str(exc.filename) == str(tmp):
-            exc.filename = str(out_path)
-        raise
-    except BaseException:
-        _drop(tmp)
-        raise
     return {"messages": kept, "chunks": len(f.chunks_ok), "truncated": f.truncated,
             "last_time_ns": last_t, "chunks_lost": len(f.bad_chunks),
             "attachments": len(f.attachments), "attachments_lost": missing_att, "metadata_lost": missing_meta,
@@ -531,21 +520,3 @@ def _drop(p: Path) -> None:
         p.unlink(missing_ok=True)
     except OSError:  # e.g. a read-only folder where nothing was created
         pass
-
-
-def _link_new(tmp: Path, out: Path) -> None:
-    """Move ``tmp`` to ``out`` only if ``out`` does not exist (a hard link fails on an existing name)."""
-    try:
-        os.link(tmp, out)
-    except FileExistsError:
-        raise RecoverError(f"{out} appeared while recovering; --recover never overwrites a file") from None
-    except OSError as exc:
-        import errno
-
-        if exc.errno not in (errno.EPERM, errno.ENOTSUP, errno.EXDEV, errno.EMLINK):
-            raise
-        if out.exists():
-            raise RecoverError(f"{out} exists; --recover never overwrites a file") from None
-        os.replace(tmp, out)
-        return
-    tmp.unlink()

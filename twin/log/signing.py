@@ -19,9 +19,9 @@ package's Ed25519 (RFC 8032); nothing here is home-made. Knows MCAP files and ke
 from __future__ import annotations
 
 import base64
+import contextlib
 import hashlib
 import json
-import os
 import stat
 from pathlib import Path
 
@@ -63,33 +63,17 @@ def _fingerprint(public_key) -> str:
     return hashlib.sha256(raw).hexdigest()
 
 
-def _write_new(path: Path, data: bytes, mode: int) -> None:
-    """Write ``data`` to a new file ``path`` with ``mode`` from its creation: temporary name, fsync, hard link
-    (which fails on an existing name), so a reader never sees a partial key and nothing is overwritten."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, mode)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, mode)   # whatever the umask
-        os.link(tmp, path)
-    finally:
-        try:
-            tmp.unlink()
-        except OSError:
-            pass
-
-
 def keygen(folder: Path) -> tuple[Path, Path]:
     """A new Ed25519 key pair in ``folder`` (created, mode 0700, when missing; its parent must exist). Returns
     (private key path, public key path); refuses (SigningError) when either file exists."""
     from cryptography.hazmat.primitives import serialization
     from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
+    from .atomic import write_atomic
+
     folder = Path(folder)
-    if not folder.exists():
+    made = not folder.exists()
+    if made:
         if not folder.parent.is_dir():
             raise SigningError(f"{folder}: no folder {folder.parent} to create it in")
         folder.mkdir(mode=0o700)
@@ -104,12 +88,23 @@ def keygen(folder: Path) -> tuple[Path, Path]:
                                     serialization.NoEncryption())
     public_pem = key.public_key().public_bytes(serialization.Encoding.PEM,
                                                serialization.PublicFormat.SubjectPublicKeyInfo)
+    # each key: temporary name with its mode from the creation, fsync, hard link (fails on an existing name), so
+    # a reader never sees a partial key and nothing is overwritten; a pair is written whole or not at all
+    written = []
     try:
-        _write_new(priv_path, private_pem, 0o600)
-        _write_new(pub_path, public_pem, 0o644)
-    except FileExistsError as exc:
-        raise SigningError(f"{exc.filename or priv_path} appeared while writing; twin keygen never overwrites "
-                           f"a key") from None
+        for path, pem, mode in ((priv_path, private_pem, 0o600), (pub_path, public_pem, 0o644)):
+            write_atomic(path, pem, exclusive=True, mode=mode)
+            written.append(path)
+    except BaseException as exc:
+        for path in written:
+            path.unlink(missing_ok=True)
+        if made:
+            with contextlib.suppress(OSError):
+                folder.rmdir()   # ours, and empty again
+        if isinstance(exc, FileExistsError):
+            raise SigningError(f"{exc.filename or priv_path} appeared while writing; twin keygen never overwrites "
+                               f"a key") from None
+        raise
     return priv_path, pub_path
 
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import hashlib
 import math
-import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -24,6 +23,7 @@ from ...cosim.ssp import read_ssp
 from ...fmu.build import CORE, CORE_MODULES, FMU_SRC, PACKAGE, build_into, build_lock
 from ...fmu.native import NATIVE_SOURCES, python_record
 from ...fmu.ssp import CYLINDERS, parameter_bindings
+from ...log.atomic import write_atomic
 from .faults import FaultDetected
 from .scenario import CONTROLLERS
 
@@ -71,9 +71,7 @@ def ensure_fmus(build_dir: Path | None = None, fmi: int = 2) -> dict[str, Path]:
         if current():  # another process built the same sources while this one waited
             return paths
         paths = build_into(build_dir, None, fmi=fmi)
-        tmp = stamp.with_name(stamp.name + ".tmp")
-        tmp.write_text(want, encoding="utf-8")
-        os.replace(tmp, stamp)
+        write_atomic(stamp, want)
     return paths
 
 

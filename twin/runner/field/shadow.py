@@ -12,6 +12,7 @@ RMSE overall and per time block; settled poses, Δr4/Δr5 re-estimated over a sl
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 from dataclasses import dataclass, field
@@ -174,7 +175,8 @@ def _read_record_mcap(path: Path) -> Record:
 
 def write_record(path: Path, rec: Record) -> Path:
     """Write a record as CSV or (suffix .mcap) MCAP, atomically."""
-    from ..files.outfiles import atomic_write_csv, temp_path_for
+    from ...log.atomic import AtomicFile
+    from ..files.outfiles import atomic_write_csv
 
     path = Path(path)
     if path.suffix.lower() != ".mcap":
@@ -184,26 +186,20 @@ def write_record(path: Path, rec: Record) -> Path:
 
     from ...log.proto import RecordEncoder, file_descriptor, file_descriptor_set
 
-    tmp = temp_path_for(path)
     enc = RecordEncoder(len(RECORD_COLUMNS))
-    try:
-        with open(tmp, "wb") as fh:
-            w = Writer(fh, compression=CompressionType.ZSTD)
-            w.start(profile="", library="hltst-twin")
-            sid = w.register_schema(f"{RECORD_PACKAGE}.{RECORD_MESSAGE}", "protobuf",
-                                    file_descriptor_set(file_descriptor(RECORD_MESSAGE, list(RECORD_COLUMNS),
-                                                                        package=RECORD_PACKAGE)))
-            cid = w.register_channel(RECORD_TOPIC, "protobuf", sid)
-            for i, row in enumerate(rec.table()):
-                t_ns = int(round(row[0] * 1e9))
-                w.add_message(cid, log_time=t_ns, data=enc.encode(row), publish_time=t_ns, sequence=i)
-            w.add_attachment(create_time=0, log_time=0, name="proto/hltst/TableRecord.proto",
-                             media_type="text/x-protobuf", data=RECORD_PROTO.encode())
-            w.finish()
-        tmp.replace(path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with AtomicFile(path) as fh:
+        w = Writer(fh, compression=CompressionType.ZSTD)
+        w.start(profile="", library="hltst-twin")
+        sid = w.register_schema(f"{RECORD_PACKAGE}.{RECORD_MESSAGE}", "protobuf",
+                                file_descriptor_set(file_descriptor(RECORD_MESSAGE, list(RECORD_COLUMNS),
+                                                                    package=RECORD_PACKAGE)))
+        cid = w.register_channel(RECORD_TOPIC, "protobuf", sid)
+        for i, row in enumerate(rec.table()):
+            t_ns = int(round(row[0] * 1e9))
+            w.add_message(cid, log_time=t_ns, data=enc.encode(row), publish_time=t_ns, sequence=i)
+        w.add_attachment(create_time=0, log_time=0, name="proto/hltst/TableRecord.proto",
+                         media_type="text/x-protobuf", data=RECORD_PROTO.encode())
+        w.finish()
     return path
 
 
@@ -510,46 +506,39 @@ class NewValues:
 
 def run_shadow(rec: Record, model: TableModel, settings: ShadowSettings, out_dir: Path | None,
                fmu_path: Path, reference_given: bool, live=None) -> dict:
-    """Predict, analyse, and with ``out_dir`` write shadow.json, shadow.mcap (+ manifest), shadow.rrd, shadow.png."""
-    from ..files.outfiles import atomic_write_text, temp_path_for
+    """Predict, analyse, and with ``out_dir`` write shadow.json, shadow.mcap (+ manifest), shadow.rrd, shadow.png.
+
+    Each file is written atomically (``twin.log.atomic``) in that order: after a failure (a full disk) the files
+    before it are complete, the others absent, and no temporary file is left."""
+    from ...log.atomic import atomic_path, write_atomic
 
     files = []
-    mcap_tmp = None
-    if out_dir is not None:
-        out_dir = Path(out_dir)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        mcap_tmp = temp_path_for(out_dir / "shadow.mcap")
-    try:
+    with contextlib.ExitStack() as stack:
+        mcap_tmp = None
+        if out_dir is not None:
+            out_dir = Path(out_dir)
+            out_dir.mkdir(parents=True, exist_ok=True)
+            mcap_tmp = stack.enter_context(atomic_path(out_dir / "shadow.mcap"))
+            stack.callback(_manifest_of(mcap_tmp).unlink, missing_ok=True)   # the logger's own, rewritten below
         pitch, roll = predict(rec, model, fmu_path, mcap_tmp, {"record": rec.source}, live=live)
-    except BaseException:
-        if mcap_tmp is not None:
-            mcap_tmp.unlink(missing_ok=True)
-            _manifest_of(mcap_tmp).unlink(missing_ok=True)
-        raise
-    result = analyse(rec, model, pitch, roll, settings, reference_given)
-    result["table"] = model.table.name
+        result = analyse(rec, model, pitch, roll, settings, reference_given)
+        result["table"] = model.table.name
+        man = _manifest_of(mcap_tmp) if mcap_tmp is not None else None
+        doc = json.loads(man.read_text(encoding="utf-8")) if man is not None and man.exists() else None
     if out_dir is not None:
         mcap = out_dir / "shadow.mcap"
-        mcap_tmp.replace(mcap)
-        man = _manifest_of(mcap_tmp)
-        if man.exists():
-            doc = json.loads(man.read_text(encoding="utf-8"))
+        if doc is not None:
             doc["log"] = mcap.name
-            atomic_write_text(out_dir / "shadow.manifest.json", json.dumps(texts(doc), indent=2))
-            man.unlink()
+            write_atomic(out_dir / "shadow.manifest.json", json.dumps(texts(doc), indent=2))
         files += ["shadow.mcap", "shadow.manifest.json"]
         from .shadow_replay import shadow_png, shadow_recording
 
-        rrd_tmp = temp_path_for(out_dir / "shadow.rrd")
-        shadow_recording(mcap, rrd_tmp)
-        rrd_tmp.replace(out_dir / "shadow.rrd")
-        png_tmp = temp_path_for(out_dir / "shadow.png")
-        shadow_png(png_tmp, rec, pitch, roll, result)
-        png_tmp.replace(out_dir / "shadow.png")
+        shadow_recording(mcap, out_dir / "shadow.rrd")
+        shadow_png(out_dir / "shadow.png", rec, pitch, roll, result)
         files += ["shadow.rrd", "shadow.png", "shadow.json"]
         result["files"] = files
         result["out"] = str(out_dir)
-        atomic_write_text(out_dir / "shadow.json", json.dumps(texts(result), indent=2))
+        write_atomic(out_dir / "shadow.json", json.dumps(texts(result), indent=2))
     return result
 
 

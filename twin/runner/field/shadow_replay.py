@@ -7,10 +7,12 @@ with one view per axis (measured and predicted overlaid) and one of the residual
 """
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import numpy as np
 
+from ...log.atomic import write_atomic
 from ...log.replay import time_column, write_recording
 
 
@@ -86,5 +88,7 @@ def shadow_png(path: Path, rec, pitch_pred_rad, roll_pred_rad, result: dict) -> 
     ax.set_xlabel("record time [s]")
     ax.legend(loc="best")
     fig.tight_layout()
-    fig.savefig(path, format="png")
+    buf = io.BytesIO()   # rendered in memory, then written atomically: a full disk never leaves half a figure
+    fig.savefig(buf, format="png")
     plt.close(fig)
+    write_atomic(path, buf.getvalue())

@@ -14,9 +14,6 @@ payloads independently. Each replicate recomputes the statistic exactly as the p
 from __future__ import annotations
 
 import math
-import os
-import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -238,21 +235,15 @@ def run_validate(rows: list[dict], baseline: str = "linear", replicates: int = 2
 
 
 def write_outputs(out: Path, rows: list[dict], metrics: list[dict], result: dict) -> list[str]:
-    """validation.json and the Fig. 11/12-style PNGs, each written under a temporary name and renamed."""
+    """validation.json and the Fig. 11/12-style PNGs, each written atomically (``write_atomic``)."""
     import json
 
-    from ..files.outfiles import atomic_write_text
+    from ...log.atomic import write_atomic
     from ..experiment.report import validation_figures
 
     out.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".validate-", dir=out))
-    try:
-        figs = validation_figures(tmp, rows, metrics) if rows else []
-        for name in figs:
-            os.replace(tmp / name, out / name)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-    atomic_write_text(out / "validation.json", json.dumps(texts({**result, "figures": figs}), indent=2))
+    figs = validation_figures(out, rows, metrics) if rows else []
+    write_atomic(out / "validation.json", json.dumps(texts({**result, "figures": figs}), indent=2))
     return figs
 
 
