@@ -26,6 +26,7 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from .fastreader import DamagedLog, check_data, iter_chunk_batches, iter_chunk_messages
+from .rrd_file import RrdFile
 
 LOG_LEVELS = {0: "TRACE", 1: "DEBUG", 2: "INFO", 3: "WARN", 4: "ERROR", 5: "CRITICAL"}
 
@@ -211,8 +212,10 @@ def write_recording(path: Path, out_rrd: Path, entity_root: dict, application_id
                     scene=None, blueprint=None, recording_id: str | None = None, every: int = 1,
                     rate_hz: float | None = None, flush_rows: int = 5_000) -> dict:
     """Stream the log at ``path`` into ``out_rrd``; ``entity_root`` maps an FMU instance to its entity path
-    (default /fmu/<instance>; ``None``: its columns go to the scene only). Kept rows are sent in batches of up to ``flush_rows`` steps (few large Rerun
-    chunks keep the .rrd small; memory stays bounded). Returns message counts read and rows sent per topic."""
+    (default /fmu/<instance>; ``None``: its columns go to the scene only). Kept rows are sent in batches of up to
+    ``flush_rows`` steps (few large Rerun chunks keep the .rrd small; memory stays bounded). ``out_rrd`` appears
+    whole or not at all: a write error (a full disk) raises an OSError naming it within one batch, and nothing is
+    left (``rrd_file.RrdFile``). Returns message counts read and rows sent per topic."""
     import rerun as rr
 
     path = Path(path)
@@ -226,48 +229,17 @@ def write_recording(path: Path, out_rrd: Path, entity_root: dict, application_id
     check_encodings(channels, schemas)   # a channel it cannot decode would be dropped without a word
     rec = rr.RecordingStream(application_id, recording_id=recording_id)
     rec.set_log_time_enabled(False)   # one timeline, sim_time: no wall clock in the recording
-    tmp = Path(out_rrd).with_name(Path(out_rrd).name + ".tmp")
-    release = None
+    out = RrdFile(rec, Path(out_rrd), blueprint)   # whole or not at all, in bounded time (rrd_file.py)
     try:
-        tmp, release = _save(rec, tmp, blueprint)
-        return _stream(rec, path, tmp, Path(out_rrd), summary, metadata, entity_root, scene, every, rate_hz,
-                       flush_rows)
+        counts = _stream(rec, out, path, summary, metadata, entity_root, scene, every, rate_hz, flush_rows)
+        out.commit()
     except BaseException:
-        rec.disconnect()
-        tmp.unlink(missing_ok=True)
+        out.abort()
         raise
-    finally:
-        if release is not None:
-            release()
+    return counts
 
 
-def _save(rec, tmp: Path, blueprint):
-    """``rec.save`` into a temporary file next to ``tmp``; returns (the file written, a function releasing the
-    alias). Rerun takes the path as UTF-8 text: a name that is not (a non-ASCII name under a non-UTF-8 locale)
-    is reached through an ASCII alias of its folder (/proc/self/fd/N, else a symlink), kept until the end."""
-    try:
-        str(tmp).encode("utf-8")
-        rec.save(str(tmp), default_blueprint=blueprint)
-        return tmp, lambda: None
-    except UnicodeEncodeError:
-        pass
-    import os
-    import shutil
-    import tempfile
-
-    folder = tmp.resolve().parent
-    name = f".replay-{os.getpid()}.rrd.tmp"
-    if Path("/proc/self/fd").is_dir():
-        fd = os.open(folder, os.O_RDONLY)
-        rec.save(f"/proc/self/fd/{fd}/{name}", default_blueprint=blueprint)
-        return folder / name, lambda: os.close(fd)
-    link_dir = tempfile.mkdtemp(prefix="twin-replay-")
-    os.symlink(folder, os.path.join(link_dir, "d"))
-    rec.save(os.path.join(link_dir, "d", name), default_blueprint=blueprint)
-    return folder / name, lambda: shutil.rmtree(link_dir, ignore_errors=True)
-
-
-def _stream(rec, path, tmp, out_rrd, summary, metadata, entity_root, scene, every, rate_hz, flush_rows) -> dict:
+def _stream(rec, out, path, summary, metadata, entity_root, scene, every, rate_hz, flush_rows) -> dict:
     import rerun as rr
 
     factory = DecoderFactory()
@@ -347,7 +319,7 @@ def _stream(rec, path, tmp, out_rrd, summary, metadata, entity_root, scene, ever
                                  columns=rr.Transform3D.columns(translation=tr, quaternion=q))
         if scene is not None and batch.fmu:
             scene.batch(rec, batch)
-        rec.flush()   # hand the batch to the file sink now: the SDK's buffers stay bounded
+        out.flush()   # hand the batch to the file now (the SDK's buffers stay bounded); raises a write error
 
     def other(cid, times, datas):
         name = schema_name[cid]
@@ -380,7 +352,4 @@ def _stream(rec, path, tmp, out_rrd, summary, metadata, entity_root, scene, ever
         if ends:
             send_aligned(int(min(ends)) - 1, False)   # rows strictly before the common horizon
     send_aligned(None, True)
-    rec.flush()
-    rec.disconnect()
-    tmp.replace(out_rrd)
     return {"messages": counts, "rows_sent": sent}
