@@ -987,6 +987,40 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+class _NamedStdout:
+    """``sys.stdout`` whose write errors name it ("no space left on device while writing standard output")."""
+
+    NAME = "standard output"
+
+    def __init__(self, stream):
+        self._stream = stream
+
+    def _named(self, call, *args):
+        try:
+            return call(*args)
+        except OSError as exc:
+            if exc.filename is None:
+                exc.filename = self.NAME
+            raise
+
+    def write(self, text):
+        return self._named(self._stream.write, text)
+
+    def flush(self):
+        return self._named(self._stream.flush)
+
+    def __getattr__(self, name):
+        return getattr(self._stream, name)
+
+
+def _silence_stdout() -> None:
+    """Standard output failed: point it at /dev/null, so that the flush at exit does not fail again."""
+    try:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    except (OSError, ValueError, AttributeError):   # not a file (a redirection inside Python)
+        pass
+
+
 def main(argv=None) -> int:
     from .log.safetext import install_stream_errors
 
@@ -996,8 +1030,11 @@ def main(argv=None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # argparse exits 2 on bad usage
         return int(exc.code or 0)
+    stdout, sys.stdout = sys.stdout, _NamedStdout(sys.stdout)
     try:
-        return args.func(args)
+        code = args.func(args)
+        sys.stdout.flush()   # what is still buffered fails here (a full disk behind `> FILE`), not at exit
+        return code
     except BadInput as exc:
         print(f"twin: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -1012,7 +1049,9 @@ def main(argv=None) -> int:
 
         from .log.atomic import write_failure
 
-        if exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EROFS):
+        if exc.filename == _NamedStdout.NAME:
+            _silence_stdout()
+        if exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EIO):
             print(f"twin: error: {write_failure(exc)}", file=sys.stderr)
         else:
             print(f"twin: error: {exc.filename or ''}{': ' if exc.filename else ''}{exc.strerror or exc}",
@@ -1024,6 +1063,8 @@ def main(argv=None) -> int:
         print(f"twin: internal error: {type(exc).__name__}: {exc} (a defect of twin; TWIN_DEBUG=1 shows the "
               f"traceback)", file=sys.stderr)
         return EXIT_FAIL
+    finally:
+        sys.stdout = stdout
 
 
 if __name__ == "__main__":

@@ -230,16 +230,19 @@ def run_task(task: dict, out_root: str, sign_key: str | None = None) -> dict:
     the run has ended; a folder of that name from an earlier, unrecorded attempt (a killed task, a worker that
     died after the rename) is replaced, never suffixed ``-r2``. Every attempt appends a line to
     ``tasks/<task-id>.attempts``, so a silent reschedule by Dask is counted."""
-    from ...log.atomic import write_atomic
+    from ...log.atomic import write_atomic, write_failure
     from ..experiment.campaign import preflight
     from ..experiment.run import execute
     from ..experiment.scenario import load_scenario
 
     root = Path(out_root)
     tasks_dir, runs = root / "tasks", root / "runs"
-    tasks_dir.mkdir(parents=True, exist_ok=True)
-    runs.mkdir(parents=True, exist_ok=True)
-    attempt = _count_attempt(tasks_dir / f"{task['task_id']}.attempts")
+    try:
+        tasks_dir.mkdir(parents=True, exist_ok=True)
+        runs.mkdir(parents=True, exist_ok=True)
+        attempt = _count_attempt(tasks_dir / f"{task['task_id']}.attempts")
+    except OSError as exc:   # a full disk, a read-only folder: a failed task like any other (no result file)
+        return {"task": task, "attempt": None, "status": "failed", "error": write_failure(exc)}
     d = task["deltas_mm"]
     sets = list(task["overrides"]) + [
         f"plant.delta_pitch_side1_mm={d[0]!r}", f"plant.delta_pitch_side2_mm={d[1]!r}",
@@ -265,14 +268,23 @@ def run_task(task: dict, out_root: str, sign_key: str | None = None) -> dict:
         out.update(status="failed", error=f"{type(exc).__name__}: {exc}", trace=traceback.format_exc(limit=3))
     finally:
         shutil.rmtree(tmp_root, ignore_errors=True)
-    write_atomic(tasks_dir / f"{task['task_id']}.json", json.dumps(out, default=str))
+    try:
+        write_atomic(tasks_dir / f"{task['task_id']}.json", json.dumps(out, default=str))
+    except OSError as exc:   # the result is not recorded: a rerun runs the task again
+        out.update(status="failed", error=write_failure(exc))
     return out
 
 
 def _count_attempt(path: Path) -> int:
-    """Append one line for this attempt; the number of lines is the attempt number (1 = first)."""
-    with open(path, "a") as fh:
-        fh.write(f"{os.getpid()}\n")
+    """Append one line for this attempt; the number of lines is the attempt number (1 = first). A failed append
+    (a full disk) leaves no empty file behind."""
+    try:
+        with open(path, "a") as fh:
+            fh.write(f"{os.getpid()}\n")
+    except OSError:
+        if path.exists() and path.stat().st_size == 0:
+            path.unlink()
+        raise
     with open(path) as fh:
         return sum(1 for _ in fh)
 
