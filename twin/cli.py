@@ -1051,7 +1051,7 @@ def main(argv=None) -> int:
 
         if exc.filename == _NamedStdout.NAME:
             _silence_stdout()
-        if exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EIO):
+        if exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EFBIG, errno.ETIMEDOUT):   # writes only
             print(f"twin: error: {write_failure(exc)}", file=sys.stderr)
         else:
             print(f"twin: error: {exc.filename or ''}{': ' if exc.filename else ''}{exc.strerror or exc}",

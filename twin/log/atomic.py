@@ -168,6 +168,4 @@ def write_failure(exc: OSError, path=None) -> str:
         return f"cannot write {where}: read-only file system"
     if exc.errno in (errno.EACCES, errno.EPERM):
         return f"cannot write {where}: permission denied"
-    if exc.errno == errno.EIO:
-        return f"input/output error while writing {where} (the disk or its connection failed)"
     return f"cannot write {where}: {exc.strerror or exc}"
