@@ -154,13 +154,15 @@ def test_a_rerun_recording_filling_the_disk(tmp_path, small_log, rrd_bytes, wher
 
 
 def test_a_sweep_with_its_dask_space_on_a_full_disk(tmp_path):
-    """Dask's workers (their scratch space, TMPDIR) and the sweep's own files on one full disk (10-15 s: a local
-    Dask cluster starts)."""
+    """Dask's worker space (its ``temporary-directory``) and the sweep's own files on one full disk (10-20 s: a
+    local Dask cluster starts). Dask's two lock files are its own, left by every sweep."""
     sweep = tmp_path / "tiny.toml"
     sweep.write_text(f'name = "tiny"\nbase = "{ROOT / "scenarios" / "campaign.toml"}"\nsamples = 1\nseed = 3\n'
                      '[[classes]]\nname = "ok"\ntolerance_mm = 0.03\n')
     d, o = on_tmpfs(tmp_path, "1m", ["sweep", sweep, "--workers", "1", "--out", "{D}/sw"], fill=True,
-                    env={"TMPDIR": str(tmp_path / "disk")})
+                    env={"DASK_TEMPORARY_DIRECTORY": str(tmp_path / "disk")})
+    assert "dask-scratch-space/global.lock" in o.files   # the workers' space was on the full disk
+    o.files = [f for f in o.files if f not in ("dask-scratch-space/global.lock", "dask-scratch-space/purge.lock")]
     assert_one_sentence(o, f"no space left on device while writing {d}/sw/tiny/sweep.json")
 
 
@@ -190,3 +192,27 @@ def test_a_write_error_other_than_a_full_disk(tmp_path, small_log, args, target)
     args = [a.replace("{log}", str(small_log)) for a in args]
     d, o = on_tmpfs(tmp_path, "64m", args, preexec=_file_size_limit(256 * 1024))
     assert_one_sentence(o, f"cannot write {target.replace('{D}', str(d))}: File too large")
+
+
+def test_the_pipe_is_a_fifo_where_there_is_no_proc(tmp_path, small_log, monkeypatch):
+    """Without /proc/self/fd (not Linux) Rerun's sink writes into a FIFO in a private temporary folder: the same
+    recording, and the FIFO's folder is gone once Rerun has opened it."""
+    import tempfile
+
+    import twin.log.rrd_file as rrd_file
+    from twin.runner.logtools.replay_scene import replay
+
+    if shutil.which("rerun") is None:
+        pytest.skip("no rerun binary on PATH to verify the recording")
+    monkeypatch.setattr(rrd_file, "PROC_FD", str(tmp_path / "no-proc"))
+    made, mkfifo = [], os.mkfifo
+    monkeypatch.setattr(os, "mkfifo", lambda path, mode: (made.append(path), mkfifo(path, mode))[1])
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
+    (tmp_path / "tmp").mkdir()
+    out = tmp_path / "fifo.rrd"
+    replay(small_log, out)
+    assert len(made) == 1 and made[0].startswith(str(tmp_path / "tmp"))
+    assert list((tmp_path / "tmp").iterdir()) == [] and sorted(p.name for p in tmp_path.iterdir()) == \
+        ["fifo.rrd", "tmp"]
+    proc = subprocess.run(["rerun", "rrd", "verify", str(out)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]

@@ -29,13 +29,23 @@ FLUSH_TIMEOUT_S = 60.0
 #: longest wait for the footer and the end of the stream after ``disconnect`` [s]
 END_TIMEOUT_S = 60.0
 _READ_BYTES = 1 << 20
+#: the pipe's capacity asked for [bytes] (Linux allows up to /proc/sys/fs/pipe-max-size, 1 MiB by default)
+PIPE_BYTES = 1 << 20
+#: where a process's open files have names (Linux); elsewhere the pipe is a FIFO in a private temporary folder
+PROC_FD = "/proc/self/fd"
 
 
 def _pipe() -> tuple[int, str, Callable[[], None]]:
     """(the read end, a name Rerun can open for writing, a function to call once Rerun has opened it)."""
-    if os.path.isdir("/proc/self/fd"):
+    if os.path.isdir(PROC_FD):
         r, w = os.pipe()
-        return r, f"/proc/self/fd/{w}", lambda: os.close(w)
+        try:   # a larger pipe: fewer wake-ups of the draining thread (Linux; else the default 64 KiB)
+            import fcntl
+
+            fcntl.fcntl(w, fcntl.F_SETPIPE_SZ, PIPE_BYTES)
+        except (ImportError, AttributeError, OSError):
+            pass
+        return r, f"{PROC_FD}/{w}", lambda: os.close(w)
     folder = tempfile.mkdtemp(prefix="twin-rrd-")
     fifo = os.path.join(folder, "stream")
     os.mkfifo(fifo, 0o600)
@@ -55,7 +65,7 @@ class RrdFile:
         self.error: BaseException | None = None
         self._thread = None
         try:
-            if not hasattr(os, "mkfifo") and not os.path.isdir("/proc/self/fd"):
+            if not hasattr(os, "mkfifo") and not os.path.isdir(PROC_FD):
                 # no pipe to hand Rerun (Windows): its sink writes the temporary file itself, unguarded
                 rec.save(str(self.out.tmp), default_blueprint=blueprint)
                 return
