@@ -393,6 +393,8 @@ def run_all(quick: bool = False) -> dict:
     out.update(bench_sweep(2 if quick else 6))
     from bench.replay_bench import bench_replay  # replay at scale: bench/replay_bench.py
     out.update(bench_replay(quick))
+    from bench.rrd_sink_bench import bench_rrd_sink  # the .rrd writer against Rerun's own file sink
+    out.update(bench_rrd_sink(quick))
     out["targets"] = check_targets(out)
     return out
 
