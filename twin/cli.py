@@ -170,27 +170,16 @@ def cmd_design(args) -> int:
     return EXIT_OK
 
 
-def _write_error(exc: OSError, target) -> str:
-    """A one-line message for an OSError while writing (full disk, read-only folder, no permission)."""
-    import errno
-
-    where = exc.filename or target
-    if exc.errno == errno.ENOSPC:
-        return f"no space left on device while writing {where}"
-    if exc.errno == errno.EROFS:
-        return f"cannot write {where}: read-only file system"
-    return f"cannot write {where}: {exc.strerror or exc}"
-
-
 def cmd_fmu_build(args) -> int:
     from .fmu.build import build_all
+    from .log.atomic import write_failure
 
     notes: list[str] = []
     out = args.out or ("build/fmu3" if args.fmi == 3 else "build/fmu")
     try:
         paths = build_all(Path(out), notes, _table(args), fmi=args.fmi)
     except OSError as exc:
-        print(f"twin: error: {_write_error(exc, out)}", file=sys.stderr)
+        print(f"twin: error: {write_failure(exc, out)}", file=sys.stderr)
         return EXIT_FAIL
     for note in notes:
         print(f"twin: {note}", file=sys.stderr)
