@@ -170,28 +170,17 @@ def cmd_design(args) -> int:
     return EXIT_OK
 
 
-def _write_error(exc: OSError, target) -> str:
-    """A one-line message for an OSError while writing (full disk, read-only folder, no permission)."""
-    import errno
-
-    where = exc.filename or target
-    if exc.errno == errno.ENOSPC:
-        return f"no space left on device while writing {where}"
-    if exc.errno == errno.EROFS:
-        return f"cannot write {where}: read-only file system"
-    return f"cannot write {where}: {exc.strerror or exc}"
-
-
 def cmd_fmu_build(args) -> int:
     from .fmu.build import build_all
     from .fmu.system_fmu import SystemFmuError
+    from .log.atomic import write_failure
 
     notes: list[str] = []
     out = args.out or ("build/fmu3" if args.fmi == 3 else "build/fmu")
     try:
         paths = build_all(Path(out), notes, _table(args), fmi=args.fmi, system=True)
     except OSError as exc:
-        print(f"twin: error: {_write_error(exc, out)}", file=sys.stderr)
+        print(f"twin: error: {write_failure(exc, out)}", file=sys.stderr)
         return EXIT_FAIL
     except SystemFmuError as exc:   # the FMUs and the SSP are in place; HLTST.fmu is not
         for note in notes:
@@ -999,19 +988,57 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+class _NamedStdout:
+    """``sys.stdout`` whose write errors name it ("no space left on device while writing standard output")."""
+
+    NAME = "standard output"
+
+    def __init__(self, stream):
+        self._stream = stream
+
+    def _named(self, call, *args):
+        try:
+            return call(*args)
+        except OSError as exc:
+            if exc.filename is None:
+                exc.filename = self.NAME
+            raise
+
+    def write(self, text):
+        return self._named(self._stream.write, text)
+
+    def flush(self):
+        return self._named(self._stream.flush)
+
+    def __getattr__(self, name):
+        return getattr(self._stream, name)
+
+
+def _silence_stdout() -> None:
+    """Standard output failed: point it at /dev/null, so that the flush at exit does not fail again."""
+    try:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    except (OSError, ValueError, AttributeError):   # not a file (a redirection inside Python)
+        pass
+
+
 def main(argv=None) -> int:
     from .log.safetext import install_stream_errors
 
     from .runner.files.cache import CacheError
 
     install_stream_errors(sys.stdout, sys.stderr)   # a non-UTF-8 locale: escapes, never UnicodeEncodeError
+    stdout = sys.stdout
     try:
         parser = build_parser()   # imports numpy (the table's defaults): a missing dependency is caught below
         try:
             args = parser.parse_args(argv)
         except SystemExit as exc:  # argparse exits 2 on bad usage
             return int(exc.code or 0)
-        return args.func(args)
+        sys.stdout = _NamedStdout(stdout)
+        code = args.func(args)
+        sys.stdout.flush()   # what is still buffered fails here (a full disk behind `> FILE`), not at exit
+        return code
     except BadInput as exc:
         print(f"twin: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -1029,7 +1056,9 @@ def main(argv=None) -> int:
 
         from .log.atomic import write_failure
 
-        if exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EROFS):
+        if exc.filename == _NamedStdout.NAME:
+            _silence_stdout()
+        if exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EFBIG, errno.ETIMEDOUT):   # writes only
             print(f"twin: error: {write_failure(exc)}", file=sys.stderr)
         else:
             print(f"twin: error: {exc.filename or ''}{': ' if exc.filename else ''}{exc.strerror or exc}",
@@ -1049,6 +1078,8 @@ def main(argv=None) -> int:
         if os.environ.get("TWIN_DEBUG"):
             raise
         return _internal_error(exc)
+    finally:
+        sys.stdout = stdout
 
 
 def _internal_error(exc: Exception) -> int:

@@ -31,6 +31,7 @@ from pathlib import Path
 
 from ...fmu.build import CORE, CORE_MODULES, FMU_SRC, LOCK_NAME, PACKAGE, build_into, build_lock
 from ...fmu.native import NATIVE_SOURCES, python_record
+from ...log.atomic import write_atomic
 from ..files.cache import CacheError, cache_root, unusable
 
 STAMP = ".source-hash"
@@ -83,13 +84,7 @@ def _build_locked(folder: Path, want: str, fmi: int) -> None:
         if _current(folder, want):  # another process built the same sources while this one waited
             return
         build_into(folder, None, fmi=fmi)
-        stamp = folder / STAMP
-        tmp = stamp.with_name(stamp.name + ".tmp")
-        try:
-            tmp.write_text(want, encoding="utf-8")
-            os.replace(tmp, stamp)
-        finally:
-            tmp.unlink(missing_ok=True)
+        write_atomic(folder / STAMP, want)
 
 
 def ensure_fmus(build_dir: Path | None = None, fmi: int = 2) -> dict[str, Path]:
