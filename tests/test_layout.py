@@ -3,7 +3,8 @@
     core  <-  fmu  <-  runner  <-  cli          (fmu/slaves use only the core, through its FMU-local copy)
     cosim, log: import nothing of core, fmu, runner or cli (they know FMI and MCAP, not the table)
 
-A module may import its own package and any package to its left; nothing imports cli.
+A module may import its own package and any package to its left; nothing imports cli (cli imports cli_opcua, the
+OPC UA commands, and hands them itself).
 """
 import ast
 from pathlib import Path
@@ -18,7 +19,8 @@ ALLOWED = {
     "log": set(),
     "fmu": {"core"},
     "runner": {"core", "cosim", "log", "fmu"},
-    "cli": {"core", "cosim", "log", "fmu", "runner"},
+    "cli": {"core", "cosim", "log", "fmu", "runner", "cli_opcua"},
+    "cli_opcua": {"core", "cosim", "log", "fmu", "runner"},   # the OPC UA commands, which cli adds
     "__main__": {"cli"},
     "__init__": set(),
 }
@@ -86,6 +88,7 @@ RUNNER_ALLOWED = {
     "logtools": {"experiment", "files"},
     "field": {"logtools", "experiment", "files"},
     "live": {"field", "logtools", "experiment", "files"},
+    "opcua": {"field", "logtools", "experiment", "files"},
     "sweep": {"experiment", "files"},
 }
 

@@ -683,6 +683,10 @@ def cmd_validate(args) -> int:
 
 
 def cmd_shadow(args) -> int:
+    if getattr(args, "opcua", None):      # live from a controller's OPC UA server
+        from .cli_opcua import cmd_shadow_opcua
+
+        return cmd_shadow_opcua(args)
     from .runner.files.data import DataError
     from .runner.field.shadow import ShadowSettings, human_text, read_record, record_from_log, run_shadow, write_record
 
@@ -844,6 +848,9 @@ def _add_twin_beside_table_parsers(sub) -> None:
     s.set_defaults(func=cmd_shadow)
 # -- end of issue 16 block -------------------------------------------------------------------------------------
 
+#: the helpers twin.cli_opcua (the OPC UA commands) shares with the commands here
+table_model, table_or_default, print_json = _table_model, _table_or_default, _print_json
+
 
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
@@ -984,6 +991,9 @@ def build_parser() -> argparse.ArgumentParser:
     fb.add_argument("--table", metavar="FILE", help="HLTST.ssp's parameter set for this table (default tables/paper.toml)")
     fb.set_defaults(func=cmd_fmu_build)
     _add_twin_beside_table_parsers(sub)   # issue 16
+    from .cli_opcua import add_parsers    # twin shadow --opcua, twin serve, twin rehearse
+
+    add_parsers(sub, sys.modules[__name__])
     return p
 
 

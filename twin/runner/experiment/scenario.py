@@ -150,6 +150,17 @@ LIMITS = {
     "identify / shadow: MCAP file": Limit(0, 1 << 30, "bytes", "a run's log or a record; checked before reading"),
     "identify / shadow: MCAP messages": Limit(0, 4_000_000, "messages", "from the file's statistics, before "
                                               "reading (a campaign log holds ~574 000)"),
+    "shadow --opcua: nodes": Limit(7, 8, "entries", "NODES.toml [nodes]: the record's columns, time_s optional"),
+    "shadow --opcua: node id": Limit(1, 512, "characters", "ns=<index>;s=…, nsu=<URI>;s=…, ns=<index>;i=…"),
+    "shadow --opcua: rate_hz": Limit(10.0, 1000.0, "Hz", "[sampling] rate_hz, else the stream's first interval"),
+    "shadow --opcua --idle-s": Limit(0.0, 86400.0, "s", "no new sample for this long ends the follow and the "
+                                     "reconnection attempts", lo_open=True),
+    "shadow --opcua --reconnect-max-s": Limit(0.1, 60.0, "s", "reconnection backoff: 0.1 s, doubled per failed "
+                                              "attempt up to this"),
+    "opcua: port": Limit(1, 65535, "", "of an opc.tcp:// address"),
+    "rehearse --rate": Limit(10.0, 1000.0, "Hz", "samples published per second; a multiple of 1/run.step_s"),
+    "rehearse --duration-s": Limit(0.0, 86400.0, "s", "0: until Ctrl-C or SIGTERM"),
+    "rehearse wear.time_s": Limit(0.0, 86400.0, "s", "the contour errors change at this time"),
 }
 
 

@@ -294,6 +294,52 @@ class LivePredictor:
             self.stream.close(status)
 
 
+class LiveTracker:
+    """Settled poses and drift events of samples that arrive one at a time: the engine of ``twin shadow
+    --follow`` and ``twin shadow --opcua``. ``rows`` is the caller's list of samples (``RECORD_COLUMNS`` order),
+    to which it appends; ``update()`` feeds the samples appended since the last call to the settled-pose
+    detector (``SettledSegmenter``, the offline rule; its interval is ``step_s``, else the first interval of the
+    segment) and every settled pose to the offline analysis' ``PoseTracker``, and returns the drift events
+    detected. ``gap()`` says that samples are missing after the last one: the settled run that it ends is
+    closed as the end of a record closes it, and the detection starts again with the next sample (no pose
+    spans a gap)."""
+
+    def __init__(self, rows: list, model, settings: ShadowSettings, reference_given: bool,
+                 step_s: float | None = None):
+        self.rows, self.settings, self.step_s = rows, settings, step_s
+        self.tracker = PoseTracker(model, settings, reference_given)
+        self.seg = None
+        self.base = 0           # first sample of the current segment (after the last gap)
+        self.fed = 0            # samples fed
+
+    def update(self) -> list[dict]:
+        out = []
+        rows = self.rows
+        while self.fed < len(rows):
+            if self.seg is None:
+                if self.step_s is None and len(rows) - self.base < 2:
+                    break
+                step = self.step_s if self.step_s is not None else rows[self.base + 1][0] - rows[self.base][0]
+                self.seg = SettledSegmenter(step, self.settings.settle_tol_mm, self.settings.dwell_s)
+            row = rows[self.fed]
+            self.fed += 1
+            out += self._closed(self.seg.feed(row[0], row[1:5], row[5]))
+        return out
+
+    def gap(self) -> list[dict]:
+        out = self.update()
+        if self.seg is not None:
+            out += self._closed(self.seg.finish())
+        self.seg, self.base = None, len(self.rows)
+        return out
+
+    def _closed(self, segments) -> list[dict]:
+        out = []
+        for a, b in segments:
+            out += self.tracker.add(_pose(self.rows, self.base + a, self.base + b))
+        return out
+
+
 @dataclass
 class FollowState:
     rows: list = field(default_factory=list)
@@ -312,14 +358,12 @@ def follow_record(path: Path, model, settings: ShadowSettings, reference_given: 
 
     follower = McapFollower(path) if path.suffix.lower() == ".mcap" else CsvFollower(path)
     st = FollowState()
-    tracker = PoseTracker(model, settings, reference_given)
-    seg = None
+    live_tracker = LiveTracker(st.rows, model, settings, reference_given)
     grown = clock()
 
     stopped = []                # signals received: the follow ends between samples, nothing is lost
 
     def take(new):
-        nonlocal seg
         for where, row in new:
             prev = (st.rows[-1:], st.where[-1:])
             check_record(_from_table(np.array(prev[0] + [row]), prev[1] + [where], str(path)), model.table) if st.rows \
@@ -333,17 +377,7 @@ def follow_record(path: Path, model, settings: ShadowSettings, reference_given: 
                                     f"the record must have a constant sample rate")
             if stopped:               # stopping: the rest is only read (the results come from the offline analysis)
                 continue
-            if seg is None and len(st.rows) >= 2:
-                seg = SettledSegmenter(st.rows[1][0] - st.rows[0][0], settings.settle_tol_mm, settings.dwell_s)
-                for r in st.rows[:-1]:
-                    closed(seg.feed(r[0], r[1:5], r[5]))
-            if seg is not None:
-                closed(seg.feed(row[0], row[1:5], row[5]))
-
-    def closed(segments):
-        for a, b in segments:
-            pose = _pose(st.rows, a, b)
-            for ev in tracker.add(pose):
+            for ev in live_tracker.update():
                 st.live_events.append((ev, len(st.rows)))
                 say(f"{drift_line(ev)} [live: {len(st.rows)} samples read]")
 

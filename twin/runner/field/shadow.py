@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -362,16 +362,27 @@ def analyse(rec: Record, model: TableModel, pitch_pred_rad: np.ndarray, roll_pre
     res = {"pitch": rec.pitch_measured_deg - np.degrees(pitch_pred_rad),
            "roll": rec.roll_measured_deg - np.degrees(roll_pred_rad)}
     t = rec.time_s
+    # a live stream's missing samples (``twin.runner.opcua``) are NaN measurements on the record's time grid:
+    # statistics leave them out and no settled pose spans them; a record read from a file has none
+    measured = np.isfinite(rec.pitch_measured_deg) & np.isfinite(rec.roll_measured_deg)
+    complete = bool(measured.all())
     blocks = []
     edges = np.arange(t[0], t[-1] + settings.block_s, settings.block_s)
     for a, b in zip(edges[:-1], edges[1:]):
         sel = (t >= a) & (t < b) if b < t[-1] else (t >= a)
+        if not complete:
+            sel &= measured
         if np.any(sel):
             blocks.append({"t_start_s": float(a), "t_end_s": float(min(b, t[-1])),
                            **{ax: residual_stats(res[ax][sel]) for ax in ("pitch", "roll")}})
-    poses = poses_from_record(t, rec.lengths_mm, rec.payload_kg, np.radians(rec.pitch_measured_deg),
-                              np.radians(rec.roll_measured_deg), pitch_pred_rad, roll_pred_rad,
-                              settings.settle_tol_mm, settings.dwell_s)
+    poses = []
+    for a, b in ([(0, rec.n)] if complete else measured_runs(measured)):
+        for p in poses_from_record(t[a:b], rec.lengths_mm[a:b], rec.payload_kg[a:b],
+                                   np.radians(rec.pitch_measured_deg[a:b]), np.radians(rec.roll_measured_deg[a:b]),
+                                   pitch_pred_rad[a:b], roll_pred_rad[a:b], settings.settle_tol_mm, settings.dwell_s):
+            poses.append(p if a == 0 else replace(p, first=p.first + a, last=p.last + a))
+    if not complete:
+        res = {ax: r[measured] for ax, r in res.items()}
     tracker = PoseTracker(model, settings, reference_given)
     for p in poses:
         tracker.add(p)
@@ -401,6 +412,13 @@ def analyse(rec: Record, model: TableModel, pitch_pred_rad: np.ndarray, roll_pre
         "skipped_windows": skipped,
         "drift_events": events,
     }
+
+
+def measured_runs(measured: np.ndarray) -> list[tuple[int, int]]:
+    """[start, stop) of every run of True in ``measured`` (the samples between a stream's gaps)."""
+    m = np.concatenate([[False], np.asarray(measured, dtype=bool), [False]])
+    edges = np.flatnonzero(m[1:] != m[:-1])
+    return [(int(a), int(b)) for a, b in zip(edges[0::2], edges[1::2])]
 
 
 class PoseTracker:
