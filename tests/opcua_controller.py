@@ -1,12 +1,13 @@
 """A table's controller played by the tests' own OPC UA server (asyncua), run as a separate process.
 
-    python3 tests/opcua_controller.py RECORD.csv PORT RATE_HZ [--prefix P] [--ns-uri URI] [--start N]
+    python3 tests/opcua_controller.py RECORD.csv PORT RATE_HZ [--speed F] [--prefix P] [--ns-uri URI] [--start N]
         [--stop N] [--pause-at N --pause-s S] [--bad-at N] [--nan-at N] [--repeat-at N] [--double-type COL]
         [--ready FILE]
 
 It publishes a record's samples (CSV of twin shadow's columns) at RATE_HZ on its own node ids
 (``ns=<its namespace>;s=<prefix>.<Column>``, names unlike any the twin uses), every value of one sample with one
-SourceTimestamp (start time + k / RATE_HZ), and ends after the last sample. Faults on request: a sample whose
+SourceTimestamp (start time + k / RATE_HZ), F times faster than real time (default 1), and ends after the last
+sample. Faults on request: a sample whose
 first length has a Bad status (``--bad-at``), or is NaN (``--nan-at``); a sample written twice with its
 timestamp (``--repeat-at``); the payload as an Int32 node (``--double-type payload_kg`` makes it wrong on
 purpose: Int32). ``--start``/``--stop`` publish a slice of the record, so a test can stop this server and
@@ -52,9 +53,10 @@ async def main(a) -> None:
     t0 = dt.datetime.fromtimestamp(a.t0_us / 1e6, dt.timezone.utc) if a.t0_us else \
         dt.datetime.now(dt.timezone.utc).replace(microsecond=0)
     stop = len(rows) if a.stop is None else min(a.stop, len(rows))
-    wall0 = time.monotonic() - a.start / a.rate
+    pace = a.rate * a.speed                   # samples per wall-clock second
+    wall0 = time.monotonic() - a.start / pace
     for k in range(a.start, stop):
-        due = wall0 + k / a.rate
+        due = wall0 + k / pace
         while (now := time.monotonic()) < due:
             await asyncio.sleep(min(due - now, 0.002))
         if k == a.pause_at:
@@ -95,5 +97,6 @@ if __name__ == "__main__":
     p.add_argument("--linger-s", type=float, default=0.5)
     p.add_argument("--ready", default=None)
     p.add_argument("--wait-subscriber", action="store_true")
+    p.add_argument("--speed", type=float, default=1.0)
     asyncio.run(main(p.parse_args()))
     sys.exit(0)

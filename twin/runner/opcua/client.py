@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import asyncio
 import datetime as _dt
-import logging
 import queue
 import threading
 
@@ -49,8 +48,6 @@ _EPOCH_UTC = _dt.datetime(1970, 1, 1, tzinfo=_dt.timezone.utc)
 _EPOCH = _dt.datetime(1970, 1, 1)
 _US = _dt.timedelta(microseconds=1)
 
-for _name in ("asyncua", "asyncio"):     # asyncua logs every reconnection attempt with a traceback; we report them
-    logging.getLogger(_name).setLevel(logging.CRITICAL)
 
 
 def ts_us(dt) -> int:

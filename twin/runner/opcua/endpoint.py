@@ -10,6 +10,7 @@ of the machine could read it). A server given ``--opcua-user`` admits that user 
 from __future__ import annotations
 
 import ipaddress
+import logging
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +23,9 @@ LOOPBACK = "127.0.0.1"
 #: the environment variable holding the password of ``--opcua-user``
 PASSWORD_ENV = "TWIN_OPCUA_PASSWORD"
 SCHEME = "opc.tcp"
+
+for _name in ("asyncua", "asyncio"):     # asyncua logs each reconnection attempt and its security set-up; the
+    logging.getLogger(_name).setLevel(logging.CRITICAL)      # commands report what matters in their own words
 
 
 @dataclass(frozen=True)

@@ -121,9 +121,6 @@ def parse_nodes(text: str, source: str = "<string>") -> NodeMap:
     if nodes is None:
         raise DataError(f"{source}: missing section [nodes] (a node id per record column: "
                         f"{', '.join(RECORD_COLUMNS)})")
-    count = LIMITS["shadow --opcua: nodes"]
-    if not count.lo <= len(nodes) <= count.hi:
-        raise _error(source, text, "nodes", None, f"{len(nodes)} entries; {count.text()} (the record's columns)")
     refs = []
     for col, value in nodes.items():
         if col not in RECORD_COLUMNS:
@@ -133,6 +130,10 @@ def parse_nodes(text: str, source: str = "<string>") -> NodeMap:
         except ValueError as exc:
             raise _error(source, text, "nodes", col, str(exc)) from None
         refs.append(NodeRef(col, value.strip(), ns, nsu, kind, ident))
+    count = LIMITS["shadow --opcua: nodes"]
+    if not count.lo <= len(nodes) <= count.hi:
+        raise _error(source, text, "nodes", None, f"{len(nodes)} entries; a node map has {count.text()} (the "
+                     f"record's columns)")
     missing = [c for c in REQUIRED_COLUMNS if c not in nodes]
     if missing:
         raise _error(source, text, "nodes", None, f"missing column(s) {', '.join(missing)}")

@@ -1,0 +1,430 @@
+"""The twin on the table's network over OPC UA: ``twin shadow --opcua`` against a controller of the tests' own
+(tests/opcua_controller.py: its own node ids, namespace, sample rate and wear, in a separate process),
+``twin serve`` (Commands compared with ``twin commands``), ``twin rehearse`` (the stand-in table) and the three
+together. Real asyncua servers on 127.0.0.1, never mocks."""
+import csv
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import ROOT, run_twin
+
+CONTROLLER = ROOT / "tests" / "opcua_controller.py"
+NS_URI = "urn:tests:held-out-controller"
+PREFIX = "Cell7.Tilter"
+NAMES = {"len_pitch_side1_mm": "PitchCylA.Len", "len_pitch_side2_mm": "PitchCylB.Len",
+         "len_roll_side1_mm": "RollCylA.Len", "len_roll_side2_mm": "RollCylB.Len", "payload_kg": "Load.Mass",
+         "pitch_measured_deg": "Tilt.X", "roll_measured_deg": "Tilt.Y"}
+RATE_HZ = 50.0                 # the controller's sample rate (the docs' examples use 100 Hz)
+WEAR_POSE = 17                 # δ52 −0.65 → −0.60 mm from this pose on: Δr5 +0.05 mm
+TRUTH_DR5_AFTER = 0.0 - (-0.60)   # Δr5 = δ52 − δ51 with δ51 = 0: −0.60 after the wear
+ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def nodes_toml(path: Path, **override) -> Path:
+    lines = ["[nodes]"]
+    for col, name in NAMES.items():
+        lines.append(f'{col} = "{override.get(col, f"nsu={NS_URI};s={PREFIX}.{name}")}"')
+    path.write_text("\n".join(lines) + f"\n\n[sampling]\nrate_hz = {RATE_HZ:g}\n", encoding="utf-8")
+    return path
+
+
+@pytest.fixture(scope="module")
+def worn_record(tmp_path_factory):
+    """A record of the tests' own table at 50 Hz: 34 settled poses (0.6 s each, 0.2 s moves) over a 2.5°
+    grid, the inclinometer with noise 0.005° and quantum 0.001°, and a wear from pose 17 on (δ52 −0.65 →
+    −0.60 mm), from the model core (no FMU: the controller's table is not the twin)."""
+    from twin.core.geometry import PAPER_TABLE, PlantParams
+    from twin.core.kinematics import inverse_mm
+    from twin.core.plant import pose_rad
+
+    rng = np.random.default_rng(7)
+    grid = [(p, r) for p in (-2.5, 0.0, 2.5) for r in (-2.5, 0.0, 2.5)]
+    targets = [grid[i % 9] if (i // 9) % 2 == 0 else grid[8 - i % 9] for i in range(34)]
+    rows, t = [], 0.0
+    prev = None
+    for i, (p_deg, r_deg) in enumerate(targets):
+        plant = PlantParams(delta_pitch_side2_mm=-0.25, delta_roll_side2_mm=-0.65 if i < WEAR_POSE else -0.60)
+        s4 = float(inverse_mm(math.radians(p_deg), PAPER_TABLE.pitch))
+        s5 = float(inverse_mm(math.radians(r_deg), PAPER_TABLE.roll))
+        hold = [(s4, s5)] * 30
+        move = [] if prev is None else [(prev[0] + (s4 - prev[0]) * k / 10, prev[1] + (s5 - prev[1]) * k / 10)
+                                        for k in range(1, 10)]
+        for a, b in move + hold:
+            pitch, roll = pose_rad(a, a, b, b, plant, 0.0, PAPER_TABLE.pitch, PAPER_TABLE.roll)
+            mp = round((math.degrees(pitch) + rng.normal(0, 0.005)) / 0.001) * 0.001
+            mr = round((math.degrees(roll) + rng.normal(0, 0.005)) / 0.001) * 0.001
+            rows.append([round(t, 6), a, a, b, b, 0.0, mp, mr])
+            t += 1.0 / RATE_HZ
+        prev = (s4, s5)
+    path = tmp_path_factory.mktemp("controller") / "record.csv"
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["time_s", *NAMES])
+        w.writerows(rows)
+    return {"csv": path, "n": len(rows)}
+
+
+def start_controller(record, port, *extra, ready_dir) -> subprocess.Popen:
+    ready = Path(ready_dir) / f"ready-{port}-{time.monotonic_ns()}"
+    proc = subprocess.Popen([sys.executable, str(CONTROLLER), str(record), str(port), str(RATE_HZ), "--ready",
+                             str(ready), *map(str, extra)], env=ENV, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 30
+    while not ready.exists():
+        assert proc.poll() is None, proc.stderr.read()
+        assert time.monotonic() < deadline, "the controller did not start"
+        time.sleep(0.05)
+    return proc
+
+
+def twin_popen(*args, cwd=None) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "twin.cli", *map(str, args)], env=ENV, cwd=cwd or ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def finish(proc, timeout=90):
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, err = proc.communicate()
+        raise AssertionError(f"timed out: {err[-3000:]}")
+    return proc.returncode, out, err
+
+
+# -- twin shadow --opcua --------------------------------------------------------------------------------------
+def test_shadow_over_opcua_prints_drift_live_and_ends_with_the_offline_results(worn_record, tmp_path):
+    """Every sample published (at 10× its rate) is used; the wear's drift event is printed while streaming; the
+    results equal the offline ``twin shadow`` of the run's log record.mcap (which holds every sample)."""
+    port = free_port()
+    ctl = start_controller(worn_record["csv"], port, "--wait-subscriber", "--speed", "10", ready_dir=tmp_path)
+    out = tmp_path / "live"
+    code, stdout, err = finish(twin_popen("shadow", "--opcua", f"opc.tcp://127.0.0.1:{port}/ctl", "--nodes",
+                                          nodes_toml(tmp_path / "nodes.toml"), "--idle-s", "1.5", "--json",
+                                          "--out", out))
+    ctl.wait(30)
+    assert code == 0, err[-3000:]
+    r = json.loads(stdout)
+    s = r["stream"]
+    assert s["counts"]["used"] == worn_record["n"] == r["samples"] and s["gaps"] == [] and r["gaps"] == []
+    assert s["counts"]["bad_status"] == s["counts"]["not_finite"] == s["counts"]["out_of_order"] == 0
+    assert s["sample_interval_s"] == pytest.approx(1 / RATE_HZ)
+    (ev,) = r["drift_events"]
+    assert ev["parameter"] == "delta_r5_mm" and abs(ev["to_mm"] - TRUTH_DR5_AFTER) < 3 * ev["to_se_mm"], ev
+    live = [line for line in err.splitlines() if line.startswith("DRIFT")]
+    assert len(live) == 1 and "delta_r5_mm" in live[0] and "[live:" in live[0], err[-2000:]
+    n_at = int(live[0].split("[live: ")[1].split()[0])
+    first_after = next(p for p in r["pose_list"] if p["pose"] == ev["pose"])
+    assert n_at < worn_record["n"] and n_at * (1 / RATE_HZ) >= first_after["t_end_s"] - 1e-6   # live, not at the end
+    offline = json.loads(run_twin("shadow", out / "record.mcap", "--json", "--no-log", check_code=0).stdout)
+    for key in ("files", "out", "stream", "gaps"):
+        r.pop(key, None)
+        offline.pop(key, None)
+    assert r == offline
+    shadow_json = json.loads((out / "shadow.json").read_text())
+    assert shadow_json["stream"]["counts"]["used"] == worn_record["n"]
+    assert run_twin("verify", out / "shadow.mcap").returncode == 0
+
+
+def test_a_server_restart_mid_stream_is_reconnected_and_every_fault_is_counted_not_used(worn_record, tmp_path):
+    """The controller publishes samples 0–399 (one Bad value at 100, a NaN at 150, sample 200 written twice) and
+    exits; another starts at the same port and continues at sample 405 on the same time line. The shadow
+    reconnects, states the gaps (1 at 100, 1 at 150, 5 at the restart) and uses everything else once."""
+    port = free_port()
+    t0 = (int(time.time()) + 2) * 1_000_000
+    nodes = nodes_toml(tmp_path / "nodes.toml")
+    first = start_controller(worn_record["csv"], port, "--wait-subscriber", "--speed", "10", "--stop", "400",
+                             "--t0-us", t0, "--bad-at", "100", "--nan-at", "150", "--repeat-at", "200",
+                             "--linger-s", "0.2", ready_dir=tmp_path)
+    shadow = twin_popen("shadow", "--opcua", f"opc.tcp://127.0.0.1:{port}/ctl", "--nodes", nodes, "--idle-s", "12",
+                        "--reconnect-max-s", "0.5", "--json", "--no-log")
+    first.wait(60)
+    second = start_controller(worn_record["csv"], port, "--wait-subscriber", "--speed", "10", "--start", "405",
+                              "--stop", "700", "--t0-us", t0, ready_dir=tmp_path)
+    second.wait(60)
+    time.sleep(0.5)
+    shadow.send_signal(signal.SIGINT)          # Ctrl-C: the results of what was received
+    code, stdout, err = finish(shadow)
+    assert code == 0, err[-3000:]
+    r = json.loads(stdout)
+    s = r["stream"]
+    assert s["ended"] == "interrupted" and "interrupted" in err
+    assert s["reconnects"] and s["reconnects"][0]["reconnected"] and "reconnected" in err, err[-2000:]
+    c = s["counts"]
+    assert c["bad_status"] == 1 and c["not_finite"] == 1 and c["repeated"] == 1, c
+    # time_s counts from sample 0: the Bad and the NaN sample are missing, 1 each, and 5 at the restart
+    gaps = [(round(g["start_s"] * RATE_HZ), round(g["end_s"] * RATE_HZ), g["missing"]) for g in r["gaps"]]
+    assert gaps == [(99, 101, 1), (149, 151, 1), (399, 405, 5)], gaps
+    assert r["samples"] == c["used"] == 700 - 7 and r["samples_on_grid"] == 700
+    assert r["residual"]["pitch"]["n"] == c["used"] and math.isfinite(r["residual"]["pitch"]["rmse_deg"])
+    # no settled pose spans a gap
+    for p in r["pose_list"]:
+        for a, b, _ in gaps:
+            assert not (p["t_start_s"] * RATE_HZ < b - 0.5 and p["t_end_s"] * RATE_HZ > a + 0.5), (p, a, b)
+
+
+def test_the_run_log_is_readable_when_the_shadow_is_killed(worn_record, tmp_path):
+    from mcap.stream_reader import StreamReader
+    from mcap.exceptions import EndOfFile
+    from mcap.records import Message
+
+    port = free_port()
+    ctl = start_controller(worn_record["csv"], port, "--wait-subscriber", ready_dir=tmp_path)
+    out = tmp_path / "killed"
+    shadow = twin_popen("shadow", "--opcua", f"opc.tcp://127.0.0.1:{port}/ctl", "--nodes",
+                        nodes_toml(tmp_path / "nodes.toml"), "--out", out)
+    log = out / "record.mcap"
+    deadline = time.monotonic() + 60
+    while not (log.exists() and log.stat().st_size > 5000):
+        assert shadow.poll() is None and time.monotonic() < deadline, shadow.stderr.read()[-2000:]
+        time.sleep(0.1)
+    shadow.kill()
+    shadow.wait(10)
+    ctl.kill()
+    ctl.wait(10)
+    messages = []
+    try:
+        for rec in StreamReader(open(log, "rb")).records:
+            if isinstance(rec, Message):
+                messages.append(rec)
+    except EndOfFile:
+        pass
+    assert len(messages) > 50
+    assert [m.sequence for m in messages] == list(range(len(messages)))
+    assert [m.log_time for m in messages][:2] == [0, round(1e9 / RATE_HZ)]
+
+
+def test_a_node_that_does_not_exist_or_has_another_type_is_refused_before_streaming(worn_record, tmp_path):
+    port = free_port()
+    ctl = start_controller(worn_record["csv"], port, "--wait-subscriber", "--wrong-type", "payload_kg",
+                           ready_dir=tmp_path)
+    try:
+        url = f"opc.tcp://127.0.0.1:{port}/ctl"
+        missing = nodes_toml(tmp_path / "missing.toml", roll_measured_deg=f"nsu={NS_URI};s={PREFIX}.Tilt.Z")
+        p = run_twin("shadow", "--opcua", url, "--nodes", missing, "--no-log")
+        assert p.returncode == 2 and "nodes.roll_measured_deg" in p.stderr and f"{PREFIX}.Tilt.Z" in p.stderr, p.stderr
+        assert "does not exist" in p.stderr and "Traceback" not in p.stderr
+        p = run_twin("shadow", "--opcua", url, "--nodes", nodes_toml(tmp_path / "typed.toml"), "--no-log")
+        assert p.returncode == 2 and "nodes.payload_kg" in p.stderr and "Int32" in p.stderr, p.stderr
+        p = run_twin("shadow", "--opcua", url, "--nodes", nodes_toml(tmp_path / "ns.toml",
+                                                                     payload_kg="nsu=urn:nowhere;s=X"), "--no-log")
+        assert p.returncode == 2 and "urn:nowhere" in p.stderr, p.stderr
+    finally:
+        ctl.kill()
+        ctl.wait(10)
+
+
+def test_a_node_map_with_a_bad_entry_names_its_line(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[nodes]\nlen_pitch_side1_mm = "ns=2;x=1"\n', encoding="utf-8")
+    p = run_twin("shadow", "--opcua", "opc.tcp://127.0.0.1:4840", "--nodes", bad, "--no-log")
+    assert p.returncode == 2 and f"{bad}:2: nodes.len_pitch_side1_mm" in p.stderr, p.stderr
+    bad.write_text('[nodes]\nlen_pitch_side1_mm = "ns=2;s=A"\n', encoding="utf-8")
+    p = run_twin("shadow", "--opcua", "opc.tcp://127.0.0.1:4840", "--nodes", bad, "--no-log")
+    assert p.returncode == 2 and "1 entries; a node map has [7, 8] entries" in p.stderr, p.stderr
+    nodes_toml(bad)
+    bad.write_text(bad.read_text().replace("rate_hz = 50", "rate_hz = 5000"), encoding="utf-8")
+    p = run_twin("shadow", "--opcua", "opc.tcp://127.0.0.1:4840", "--nodes", bad, "--no-log")
+    assert p.returncode == 2 and "sampling.rate_hz: must be within [10, 1000] Hz" in p.stderr, p.stderr
+    p = run_twin("shadow", "--opcua", "opc.tcp://127.0.0.1:4840", "--nodes", nodes_toml(bad), "--idle-s", "0")
+    assert p.returncode == 2 and "--idle-s" in p.stderr
+
+
+def test_an_endpoint_that_does_not_answer_is_exit_2_within_10_s_naming_the_url(tmp_path):
+    silent = socket.socket()
+    silent.bind(("127.0.0.1", 0))
+    silent.listen(4)                      # accepts connections, never answers OPC UA's Hello
+    url = f"opc.tcp://127.0.0.1:{silent.getsockname()[1]}"
+    nodes = nodes_toml(tmp_path / "nodes.toml")
+    try:
+        t = time.monotonic()
+        p = run_twin("shadow", "--opcua", url, "--nodes", nodes, "--no-log")
+        took = time.monotonic() - t
+    finally:
+        silent.close()
+    assert p.returncode == 2 and url in p.stderr and took < 10, (took, p.stderr)
+    closed = f"opc.tcp://127.0.0.1:{free_port()}"
+    p = run_twin("shadow", "--opcua", closed, "--nodes", nodes, "--no-log")
+    assert p.returncode == 2 and closed in p.stderr and "cannot connect" in p.stderr, p.stderr
+
+
+# -- twin serve -----------------------------------------------------------------------------------------------
+def _call(url, calls, cert=None, key=None):
+    """Run (method, args) calls against HLTST of the server at url; returns CallMethodResults."""
+    import asyncio
+
+    from asyncua import Client, ua
+
+    async def main():
+        async with Client(url, timeout=5) as client:
+            ns = await client.get_namespace_index("urn:hltst-twin")
+            obj = ua.NodeId("HLTST.", ns)
+            out = []
+            for method, args in calls:
+                req = ua.CallMethodRequest()
+                req.ObjectId, req.MethodId = obj, ua.NodeId(f"HLTST.{method}", ns)
+                req.InputArguments = [ua.Variant(float(a), ua.VariantType.Double) for a in args]
+                out.append((await client.uaclient.call([req]))[0])
+            model = {name: await client.get_node(ua.NodeId(f"HLTST.Model.{name}", ns)).read_value()
+                     for name in ("Table", "DeltaR4_mm", "DeltaR5_CI95_mm", "Mode", "Source")}
+            refusal = await client.get_node(ua.NodeId("HLTST.LastRefusal", ns)).read_value()
+            return out, model, refusal
+
+    return asyncio.run(main())
+
+
+def _serve(*args, cwd=None):
+    port = free_port()
+    proc = twin_popen("serve", "--opcua", port, *args, cwd=cwd)
+    url = f"opc.tcp://127.0.0.1:{port}"
+    deadline = time.monotonic() + 60
+    line = ""
+    while "serving HLTST" not in line:
+        assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read()
+        line = proc.stderr.readline()
+    return proc, url
+
+
+def test_serve_commands_are_exactly_twin_commands_and_refuse_out_of_range_targets(tmp_path):
+    targets = [(2.0, -1.5), (0.0, 0.0), (-4.9, 4.9), (5.0, -5.0), (1.234567, -3.21), (6.0, 0.0), (0.0, -7.5)]
+    csv_path = tmp_path / "targets.csv"
+    csv_path.write_text("pitch_deg,roll_deg\n" + "".join(f"{p!r},{r!r}\n" for p, r in targets))
+    for mode, payload, extra in (("compensated", 0.0, ()), ("load_aware", 1800.0, ("--table", ROOT / "tables" /
+                                                                                   "large_8t.toml"))):
+        ref = json.loads(run_twin("commands", "--targets", csv_path, "--delta-r4", "-0.25", "--delta-r5", "-0.65",
+                                  "--mode", mode, "--payload", payload, "--json", *extra, check_code=0).stdout)
+        proc, url = _serve("--delta-r4", "-0.25", "--delta-r5", "-0.65", "--mode", mode, *extra)
+        try:
+            calls = [("Commands", (p, r, payload)) for p, r in targets]
+            ok_rows = [row for row in ref["targets"] if row["status"] == "ok"]
+            calls += [("Predict", (row["len_pitch_side1_mm"], row["len_pitch_side2_mm"], row["len_roll_side1_mm"],
+                                   row["len_roll_side2_mm"], payload)) for row in ok_rows]
+            calls += [("Predict", (100.0, 180.0, 155.0, 155.0, 0.0)), ("Commands", (math.nan, 0.0, 0.0))]
+            results, model, refusal = _call(url, calls)
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            code, _, err = finish(proc, 20)
+        assert code == 0 and "served" in err, err
+        for row, res in zip(ref["targets"], results):
+            if row["status"] == "ok":
+                assert res.StatusCode.is_good(), (row, res)
+                assert [v.Value for v in res.OutputArguments] == [row[c] for c in (
+                    "len_pitch_side1_mm", "len_pitch_side2_mm", "len_roll_side1_mm", "len_roll_side2_mm")]
+            else:
+                assert res.StatusCode.value == 0x803C0000, res      # BadOutOfRange
+                reasons = [d.AdditionalInfo for d in res.InputArgumentDiagnosticInfos if d.AdditionalInfo]
+                assert reasons and reasons[0] == row["reason"], (reasons, row["reason"])
+        n = len(targets)
+        for row, res in zip(ok_rows, results[n:n + len(ok_rows)]):
+            assert res.StatusCode.is_good()
+            assert [v.Value for v in res.OutputArguments] == [row["predicted_pitch_deg"], row["predicted_roll_deg"]]
+        bad_len, bad_nan = results[-2:]
+        assert bad_len.StatusCode.value == 0x803C0000 and "len_pitch_side1_mm" in \
+            bad_len.InputArgumentDiagnosticInfos[0].AdditionalInfo
+        assert bad_nan.StatusCode.value == 0x80AB0000           # BadInvalidArgument
+        assert "finite" in refusal
+        assert model["DeltaR4_mm"] == -0.25 and model["Mode"] == mode and len(model["DeltaR5_CI95_mm"]) == 2
+        assert model["Table"] == ref["model"]["table"]
+
+
+def _certificate(tmp_path, name="twin"):
+    """A self-signed RSA certificate with an OPC UA application URI, made here with cryptography."""
+    import datetime as dt
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import rsa
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    key = rsa.generate_private_key(public_exponent=65537, key_size=2048)
+    subject = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)])
+    now = dt.datetime.now(dt.timezone.utc)
+    cert = (x509.CertificateBuilder().subject_name(subject).issuer_name(subject).public_key(key.public_key())
+            .serial_number(x509.random_serial_number()).not_valid_before(now - dt.timedelta(days=1))
+            .not_valid_after(now + dt.timedelta(days=30))
+            .add_extension(x509.SubjectAlternativeName([x509.UniformResourceIdentifier(f"urn:{name}"),
+                                                        x509.DNSName("localhost")]), critical=False)
+            .add_extension(x509.KeyUsage(digital_signature=True, content_commitment=True, key_encipherment=True,
+                                         data_encipherment=True, key_agreement=False, key_cert_sign=True,
+                                         crl_sign=False, encipher_only=False, decipher_only=False), critical=True)
+            .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]),
+                           critical=False)
+            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+            .sign(key, hashes.SHA256()))
+    c, k = tmp_path / f"{name}.der", tmp_path / f"{name}.pem"
+    c.write_bytes(cert.public_bytes(serialization.Encoding.DER))
+    k.write_bytes(key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.TraditionalOpenSSL,
+                                    serialization.NoEncryption()))
+    return c, k
+
+
+def test_a_server_on_another_address_needs_a_certificate_and_a_password_never_comes_from_the_command_line(tmp_path):
+    p = run_twin("serve", "--opcua", "opc.tcp://0.0.0.0:4840")
+    assert p.returncode == 2 and "needs --opcua-cert and --opcua-key" in p.stderr and "refusing" in p.stderr
+    p = run_twin("rehearse", "--opcua", "192.0.2.1:4840")
+    assert p.returncode == 2 and "needs --opcua-cert" in p.stderr
+    cert, key = _certificate(tmp_path)
+    other, _ = _certificate(tmp_path, "other")
+    p = run_twin("serve", "--opcua", "0.0.0.0:4840", "--opcua-cert", other, "--opcua-key", key)
+    assert p.returncode == 2 and "is not the key of the certificate" in p.stderr
+    env_free = {k: v for k, v in os.environ.items() if k != "TWIN_OPCUA_PASSWORD"}
+    p = subprocess.run([sys.executable, "-m", "twin.cli", "serve", "--opcua-user", "hmi"], capture_output=True,
+                       text=True, cwd=ROOT, env={**env_free, "PYTHONPATH": str(ROOT)})
+    assert p.returncode == 2 and "TWIN_OPCUA_PASSWORD" in p.stderr
+
+
+def test_an_encrypted_rehearsal_admits_only_a_client_with_a_certificate_and_the_password(tmp_path):
+    """rehearse with a certificate (Basic256Sha256 SignAndEncrypt only) and a user; shadow without security is
+    refused, with certificate, key, user and the password from the environment it streams."""
+    cert, key = _certificate(tmp_path, "table")
+    ccert, ckey = _certificate(tmp_path, "shadow")
+    port = free_port()
+    env = {**ENV, "TWIN_OPCUA_PASSWORD": "s3cret"}
+    reh = subprocess.Popen([sys.executable, "-m", "twin.cli", "rehearse", "--opcua", port, "--opcua-cert", cert,
+                            "--opcua-key", key, "--opcua-user", "shadow", "--duration-s", "25"], env=env, cwd=ROOT,
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = ""
+        while "rehearsing" not in line:
+            assert reh.poll() is None, reh.stderr.read()
+            line = reh.stderr.readline()
+        from twin.runner.opcua.rehearse import NODES
+
+        nodes = tmp_path / "rehearsal.toml"
+        nodes.write_text("[nodes]\n" + "".join(f'{c} = "{n}"\n' for c, n in NODES.items()))
+        url = f"opc.tcp://127.0.0.1:{port}"
+        plain = run_twin("shadow", "--opcua", url, "--nodes", nodes, "--no-log", "--idle-s", "1")
+        assert plain.returncode == 2 and url in plain.stderr, plain.stderr
+        wrong = subprocess.run([sys.executable, "-m", "twin.cli", "shadow", "--opcua", url, "--nodes", nodes,
+                                "--no-log", "--idle-s", "1", "--opcua-cert", ccert, "--opcua-key", ckey,
+                                "--opcua-user", "shadow"], capture_output=True, text=True, cwd=ROOT,
+                               env={**ENV, "TWIN_OPCUA_PASSWORD": "wrong"}, timeout=60)
+        assert wrong.returncode == 2, wrong.stderr
+        sh = subprocess.Popen([sys.executable, "-m", "twin.cli", "shadow", "--opcua", url, "--nodes", nodes,
+                               "--no-log", "--idle-s", "1", "--json", "--opcua-cert", ccert, "--opcua-key", ckey,
+                               "--opcua-user", "shadow"], env=env, cwd=ROOT, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True)
+        time.sleep(6)
+        sh.send_signal(signal.SIGTERM)
+        code, out, err = finish(sh)
+    finally:
+        reh.send_signal(signal.SIGTERM)
+        reh.wait(30)
+    assert code == 0, err[-2000:]
+    assert json.loads(out)["stream"]["counts"]["used"] > 20
