@@ -8,8 +8,8 @@ It publishes a record's samples (CSV of twin shadow's columns) at RATE_HZ on its
 (``ns=<its namespace>;s=<prefix>.<Column>``, names unlike any the twin uses), every value of one sample with one
 SourceTimestamp (start time + k / RATE_HZ), F times faster than real time (default 1), and ends after the last
 sample. Faults on request: a sample whose
-first length has a Bad status (``--bad-at``), or is NaN (``--nan-at``); a sample written twice with its
-timestamp (``--repeat-at``); the payload as an Int32 node (``--double-type payload_kg`` makes it wrong on
+first length has a Bad status (``--bad-at``), or is NaN (``--nan-at``); a sample written again with its
+timestamp and values changed by 0.001 (``--repeat-at``); the payload as an Int32 node (``--double-type payload_kg`` makes it wrong on
 purpose: Int32). ``--start``/``--stop`` publish a slice of the record, so a test can stop this server and
 start another one at the same port mid-stream (a restart); ``--t0-us`` fixes the first timestamp so the second
 server continues the first one's time line. ``--ready FILE`` is written once the server listens; ``--wait-subscriber`` starts publishing only once a client
@@ -19,6 +19,7 @@ import argparse
 import asyncio
 import csv
 import datetime as dt
+import os
 import sys
 import time
 
@@ -62,9 +63,9 @@ async def main(a) -> None:
         if k == a.pause_at:
             await asyncio.sleep(a.pause_s)
         ts = t0 + dt.timedelta(microseconds=round(k * 1e6 / a.rate))
-        for _ in range(2 if k == a.repeat_at else 1):
+        for again in range(2 if k == a.repeat_at else 1):
             for col, node in nodes.items():
-                v = float(rows[k][col])
+                v = float(rows[k][col]) + 0.001 * again     # a server notifies a rewrite only if something changed
                 status = ua.StatusCode(ua.StatusCodes.Good)
                 if col == "len_pitch_side1_mm" and k == a.bad_at:
                     status = ua.StatusCode(ua.StatusCodes.BadSensorFailure)
@@ -75,7 +76,10 @@ async def main(a) -> None:
                 await iserver.write_attribute_value(node.nodeid, ua.DataValue(variant, StatusCode=status,
                                                                               SourceTimestamp=ts, ServerTimestamp=ts))
     await asyncio.sleep(a.linger_s)
-    await server.stop()
+    try:
+        await asyncio.wait_for(server.stop(), 3.0)
+    finally:
+        os._exit(0)                 # the server and its connections end with the process
 
 
 if __name__ == "__main__":

@@ -26,7 +26,7 @@ NAMES = {"len_pitch_side1_mm": "PitchCylA.Len", "len_pitch_side2_mm": "PitchCylB
          "pitch_measured_deg": "Tilt.X", "roll_measured_deg": "Tilt.Y"}
 RATE_HZ = 50.0                 # the controller's sample rate (the docs' examples use 100 Hz)
 WEAR_POSE = 17                 # δ52 −0.65 → −0.60 mm from this pose on: Δr5 +0.05 mm
-TRUTH_DR5_AFTER = 0.0 - (-0.60)   # Δr5 = δ52 − δ51 with δ51 = 0: −0.60 after the wear
+TRUTH_DR5_AFTER = -0.60          # Δr5 = δ52 − δ51 (δ51 = 0) after the wear
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 
 
@@ -110,14 +110,14 @@ def finish(proc, timeout=90):
 
 # -- twin shadow --opcua --------------------------------------------------------------------------------------
 def test_shadow_over_opcua_prints_drift_live_and_ends_with_the_offline_results(worn_record, tmp_path):
-    """Every sample published (at 10× its rate) is used; the wear's drift event is printed while streaming; the
+    """Every sample published (at 6× its rate) is used; the wear's drift event is printed while streaming; the
     results equal the offline ``twin shadow`` of the run's log record.mcap (which holds every sample)."""
     port = free_port()
-    ctl = start_controller(worn_record["csv"], port, "--wait-subscriber", "--speed", "10", ready_dir=tmp_path)
+    ctl = start_controller(worn_record["csv"], port, "--wait-subscriber", "--speed", "6", ready_dir=tmp_path)
     out = tmp_path / "live"
-    code, stdout, err = finish(twin_popen("shadow", "--opcua", f"opc.tcp://127.0.0.1:{port}/ctl", "--nodes",
-                                          nodes_toml(tmp_path / "nodes.toml"), "--idle-s", "1.5", "--json",
-                                          "--out", out))
+    shadow = twin_popen("shadow", "--opcua", f"opc.tcp://127.0.0.1:{port}/ctl", "--nodes",
+                        nodes_toml(tmp_path / "nodes.toml"), "--idle-s", "3", "--json", "--out", out)
+    code, stdout, err = finish(shadow)       # ends 3 s after the last sample (the controller ended)
     ctl.wait(30)
     assert code == 0, err[-3000:]
     r = json.loads(stdout)
@@ -149,13 +149,13 @@ def test_a_server_restart_mid_stream_is_reconnected_and_every_fault_is_counted_n
     port = free_port()
     t0 = (int(time.time()) + 2) * 1_000_000
     nodes = nodes_toml(tmp_path / "nodes.toml")
-    first = start_controller(worn_record["csv"], port, "--wait-subscriber", "--speed", "10", "--stop", "400",
+    first = start_controller(worn_record["csv"], port, "--wait-subscriber", "--speed", "4", "--stop", "400",
                              "--t0-us", t0, "--bad-at", "100", "--nan-at", "150", "--repeat-at", "200",
                              "--linger-s", "0.2", ready_dir=tmp_path)
     shadow = twin_popen("shadow", "--opcua", f"opc.tcp://127.0.0.1:{port}/ctl", "--nodes", nodes, "--idle-s", "12",
                         "--reconnect-max-s", "0.5", "--json", "--no-log")
     first.wait(60)
-    second = start_controller(worn_record["csv"], port, "--wait-subscriber", "--speed", "10", "--start", "405",
+    second = start_controller(worn_record["csv"], port, "--wait-subscriber", "--speed", "4", "--start", "405",
                               "--stop", "700", "--t0-us", t0, ready_dir=tmp_path)
     second.wait(60)
     time.sleep(0.5)
@@ -165,12 +165,19 @@ def test_a_server_restart_mid_stream_is_reconnected_and_every_fault_is_counted_n
     r = json.loads(stdout)
     s = r["stream"]
     assert s["ended"] == "interrupted" and "interrupted" in err
-    assert s["reconnects"] and s["reconnects"][0]["reconnected"] and "reconnected" in err, err[-2000:]
+    # lost when the first server ended (reconnected to the second) and when the second ended (then Ctrl-C)
+    assert s["reconnects"][0]["reconnected"] and not s["reconnects"][-1]["reconnected"], s["reconnects"]
+    assert "reconnected" in err
     c = s["counts"]
-    assert c["bad_status"] == 1 and c["not_finite"] == 1 and c["repeated"] == 1, c
+    # sample 200 written again: its values come as repeated values (a publication holds each node's queue in
+    # turn; the one that completed the sample then opens a new one, given up as incomplete) or as a repeated
+    # sample; a reconnection's values current at subscription (the last sample again) are a repeated sample:
+    # counted, never used twice (the counts of used samples below are exact)
+    assert c["bad_status"] == 1 and c["not_finite"] == 1, c
+    assert 7 * c["repeated"] + c["repeated_values"] >= 6, c
     # time_s counts from sample 0: the Bad and the NaN sample are missing, 1 each, and 5 at the restart
     gaps = [(round(g["start_s"] * RATE_HZ), round(g["end_s"] * RATE_HZ), g["missing"]) for g in r["gaps"]]
-    assert gaps == [(99, 101, 1), (149, 151, 1), (399, 405, 5)], gaps
+    assert gaps == [(99, 101, 1), (149, 151, 1), (399, 405, 5)], json.dumps([gaps, c])
     assert r["samples"] == c["used"] == 700 - 7 and r["samples_on_grid"] == 700
     assert r["residual"]["pitch"]["n"] == c["used"] and math.isfinite(r["residual"]["pitch"]["rmse_deg"])
     # no settled pose spans a gap

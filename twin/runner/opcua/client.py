@@ -29,11 +29,11 @@ from .endpoint import Security, apply_client_security
 from .nodemap import NodeMap
 
 #: the first connection (and each reconnection attempt) must be made within this [s]
-CONNECT_TIMEOUT_S = 6.0
+CONNECT_TIMEOUT_S = 20.0
 #: each request must be answered within this [s]
-REQUEST_TIMEOUT_S = 3.0
-#: the keep-alive probe of the connection [s]
-WATCHDOG_S = 0.5
+REQUEST_TIMEOUT_S = 4.0
+#: the keep-alive probe of the connection: every WATCHDOG_S, answered within WATCHDOG_S [s]
+WATCHDOG_S = 2.0
 BACKOFF_START_S = 0.1
 #: the subscription's publishing interval [ms]: the latency it adds to a value
 PUBLISHING_INTERVAL_MS = 20.0
@@ -233,8 +233,14 @@ class ControllerStream:
 
         client.connection_lost_callback = on_lost
         batch = []
+        get = None      # one waiting get, kept across timeouts: Python 3.11's wait_for can drop an item it times out on
         while not self._stop.is_set() and not lost:
-            ev = await sub.next_event(timeout=FLUSH_S if batch else IDLE_WAIT_S)
+            if get is None:
+                get = asyncio.ensure_future(sub.next_event())
+            done, _ = await asyncio.wait({get}, timeout=FLUSH_S if batch else IDLE_WAIT_S)
+            ev = None
+            if done:
+                ev, get = get.result(), None
             if ev is None:
                 if batch:
                     self.out.put(("values", batch))
@@ -256,6 +262,8 @@ class ControllerStream:
                 code = ev.notification.Status
                 if code is not None and not code.is_good():
                     lost.append(f"the server ended the subscription ({code.name})")
+        if get is not None:
+            get.cancel()
         if batch:
             self.out.put(("values", batch))
         return lost[0] if lost else None

@@ -4,10 +4,12 @@
 sample's values with one timestamp). Each value arrives as (column, SourceTimestamp [µs since the epoch],
 StatusCode, value). A value with a Bad or Uncertain status, or NaN/±inf, is counted and not used. A sample is
 complete when every column has a usable value at its timestamp, and is handed on then. A sample still lacking a
-column is given up (counted as incomplete, not used) once every column it lacks has been notified at a later
-timestamp (each monitored item's notifications come in order, so nothing for it can still come), when more than
-``MAX_PENDING`` samples wait, or when the connection ends (``flush``). The values current at subscription, each
-stamped when it was last written, are such samples unless the controller wrote them together.
+column is given up (counted as incomplete, not used) once a later sample is complete: each monitored item's
+notifications come in order, so its missing value can no longer come. Also given up: the oldest beyond
+``MAX_PENDING`` waiting samples, and all when the connection ends (``flush``). The values current at
+subscription, each stamped when it was last written (possibly later than the samples that follow, when the
+controller's clock and its samples' stamps differ), are incomplete samples unless the controller wrote them
+together.
 
 ``TimeGrid``: the complete samples in time order, at the record's constant interval (``rate_hz`` of the node
 map, else the first interval). A sample whose timestamp is the last one's is repeated, an earlier one out of
@@ -55,56 +57,43 @@ class SampleAssembler:
         self.n = n_columns
         self.counts = counts or Counts()
         self.pending: dict[int, list] = {}          # timestamp -> values (None: not yet)
-        self.latest = [None] * n_columns            # per column: the latest timestamp notified
 
     def add(self, column: int, ts_us: int, status: int, value) -> list:
         c = self.counts
         c.values += 1
         sev = status & _SEVERITY_MASK
-        usable = False
         if sev & 0x80000000:
             c.bad_status += 1
-        elif sev == _UNCERTAIN:
+            return []
+        if sev == _UNCERTAIN:
             c.uncertain_status += 1
-        elif isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            return []
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
             c.not_finite += 1
-        else:
-            usable = True
-        prev = self.latest[column]
-        if prev is None or ts_us > prev:
-            self.latest[column] = ts_us
-        out = []
-        if usable:
-            g = self.pending.get(ts_us)
-            if g is None:
-                g = self.pending[ts_us] = [None] * self.n
-            if g[column] is not None:
-                c.repeated_values += 1
-            else:
-                g[column] = float(value)
-                if all(v is not None for v in g):
-                    del self.pending[ts_us]
-                    out.append((ts_us, g))
-        if prev is None or ts_us > prev:
-            self._give_up_settled()
-        if len(self.pending) > MAX_PENDING:
-            for ts in sorted(self.pending)[:len(self.pending) - MAX_PENDING]:
-                del self.pending[ts]
+            return []
+        g = self.pending.get(ts_us)
+        if g is None:
+            g = self.pending[ts_us] = [None] * self.n
+            if len(self.pending) > MAX_PENDING:
+                del self.pending[min(self.pending)]
                 c.incomplete += 1
-        return out
-
-    def _give_up_settled(self) -> None:
-        latest = self.latest
-        for ts in [t for t, g in self.pending.items()
-                   if all(v is not None or (latest[j] is not None and latest[j] > t) for j, v in enumerate(g))]:
-            del self.pending[ts]
-            self.counts.incomplete += 1
+        if g[column] is not None:
+            c.repeated_values += 1
+            return []
+        g[column] = float(value)
+        if any(v is None for v in g):
+            return []
+        del self.pending[ts_us]
+        older = [t for t in self.pending if t < ts_us]
+        for t in older:
+            del self.pending[t]
+        c.incomplete += len(older)
+        return [(ts_us, g)]
 
     def flush(self) -> None:
-        """The connection ended: every waiting sample is given up; columns start afresh."""
+        """The connection ended: every waiting sample is given up."""
         self.counts.incomplete += len(self.pending)
         self.pending.clear()
-        self.latest = [None] * self.n
 
 
 @dataclass

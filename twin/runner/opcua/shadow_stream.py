@@ -176,29 +176,16 @@ class ShadowStream:
                     item = stream.out.get(timeout=0.05)
                 except queue.Empty:
                     continue
-                kind = item[0]
-                if kind == "values":
-                    used = st.counts.used
-                    for col, ts, status, value in item[1]:
-                        if ts is None:
-                            st.no_timestamp += 1
-                            st.counts.values += 1
-                            continue
-                        for ts_done, vals in self.asm.add(col, ts, status, value):
-                            self._events(self.take(ts_done, vals))
-                            if self.full:
-                                break
-                    if st.counts.used > used:
-                        new_at = self.clock()
-                    if self.log is not None:
-                        self.log.flush()
+                if self._values(item):
+                    new_at = self.clock()
                     if self.publish is not None and len(st.rows) >= 2:
                         self.publish.feed(st.rows, st.grid_ts)
                         estimates = self.live.tracker.estimates
                         if len(estimates) > served:
                             served = len(estimates)
                             self.publish.estimate(estimates[-1])
-                elif kind == "lost":
+                kind = item[0]
+                if kind == "lost":
                     self.asm.flush()
                     connected = False
                     st.reconnects.append({"lost_after_samples": st.counts.used, "reason": item[1],
@@ -217,9 +204,34 @@ class ShadowStream:
             stream.stop()
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
-        # what the last connection still held is read no further; the samples waiting for a column are incomplete
-        self.asm.flush()
+        while not self.full:        # the values already received are used; the connection is read no further
+            try:
+                self._values(stream.out.get_nowait())
+            except queue.Empty:
+                break
+        self.asm.flush()            # the samples still waiting for a column are incomplete
         return st
+
+    def _values(self, item) -> bool:
+        """Take a ("values", batch) item of the client; whether it gave a new used sample."""
+        if item[0] != "values":
+            return False
+        st = self.st
+        used = st.counts.used
+        for col, ts, status, value in item[1]:
+            if ts is None:
+                st.no_timestamp += 1
+                st.counts.values += 1
+                continue
+            for ts_done, vals in self.asm.add(col, ts, status, value):
+                self._events(self.take(ts_done, vals))
+                if self.full:
+                    break
+            if self.full:
+                break
+        if self.log is not None:
+            self.log.flush()
+        return st.counts.used > used
 
     def _events(self, events) -> None:
         for ev in events:
