@@ -198,7 +198,7 @@ def test_the_run_log_is_readable_when_the_shadow_is_killed(worn_record, tmp_path
                         nodes_toml(tmp_path / "nodes.toml"), "--out", out)
     log = out / "record.mcap"
     deadline = time.monotonic() + 60
-    while not (log.exists() and log.stat().st_size > 5000):
+    while not (log.exists() and log.stat().st_size > 20000):
         assert shadow.poll() is None and time.monotonic() < deadline, shadow.stderr.read()[-2000:]
         time.sleep(0.1)
     shadow.kill()
@@ -403,8 +403,8 @@ def test_an_encrypted_rehearsal_admits_only_a_client_with_a_certificate_and_the_
     ccert, ckey = _certificate(tmp_path, "shadow")
     port = free_port()
     env = {**ENV, "TWIN_OPCUA_PASSWORD": "s3cret"}
-    reh = subprocess.Popen([sys.executable, "-m", "twin.cli", "rehearse", "--opcua", port, "--opcua-cert", cert,
-                            "--opcua-key", key, "--opcua-user", "shadow", "--duration-s", "25"], env=env, cwd=ROOT,
+    reh = subprocess.Popen([sys.executable, "-m", "twin.cli", "rehearse", "--opcua", str(port), "--opcua-cert", cert,
+                            "--opcua-key", key, "--opcua-user", "shadow", "--duration-s", "120"], env=env, cwd=ROOT,
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         line = ""
@@ -417,17 +417,21 @@ def test_an_encrypted_rehearsal_admits_only_a_client_with_a_certificate_and_the_
         nodes.write_text("[nodes]\n" + "".join(f'{c} = "{n}"\n' for c, n in NODES.items()))
         url = f"opc.tcp://127.0.0.1:{port}"
         plain = run_twin("shadow", "--opcua", url, "--nodes", nodes, "--no-log", "--idle-s", "1")
-        assert plain.returncode == 2 and url in plain.stderr, plain.stderr
+        assert plain.returncode == 2 and url in plain.stderr and "SecurityPolicy#None" in plain.stderr, plain.stderr
         wrong = subprocess.run([sys.executable, "-m", "twin.cli", "shadow", "--opcua", url, "--nodes", nodes,
                                 "--no-log", "--idle-s", "1", "--opcua-cert", ccert, "--opcua-key", ckey,
                                 "--opcua-user", "shadow"], capture_output=True, text=True, cwd=ROOT,
                                env={**ENV, "TWIN_OPCUA_PASSWORD": "wrong"}, timeout=60)
-        assert wrong.returncode == 2, wrong.stderr
+        assert wrong.returncode == 2 and "BadUserAccessDenied" in wrong.stderr, wrong.stderr
         sh = subprocess.Popen([sys.executable, "-m", "twin.cli", "shadow", "--opcua", url, "--nodes", nodes,
                                "--no-log", "--idle-s", "1", "--json", "--opcua-cert", ccert, "--opcua-key", ckey,
                                "--opcua-user", "shadow"], env=env, cwd=ROOT, stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True)
-        time.sleep(6)
+        line = ""
+        while "nodes subscribed" not in line:
+            assert sh.poll() is None, sh.stderr.read()
+            line = sh.stderr.readline()
+        time.sleep(2)
         sh.send_signal(signal.SIGTERM)
         code, out, err = finish(sh)
     finally:

@@ -114,7 +114,7 @@ def cmd_shadow_opcua(args) -> int:
         raise BadInput(str(exc)) from None
     sec = _security(args)
     serve = _server_endpoint(args, "--serve-opcua", args.serve_opcua) if args.serve_opcua else None
-    fmu = ensure_fmus()["SwingTable"]
+    fmu = ensure_fmus()["SwingTable"] if serve is not None else None    # else built when the stream ends
     out = None
     if not args.no_log:
         out = Path(args.out or Path("logs") / "shadow" / time.strftime("opcua-%Y%m%d-%H%M%S", time.gmtime()))
@@ -157,7 +157,8 @@ def cmd_shadow_opcua(args) -> int:
         rec = stream.record()
     except DataError as exc:
         raise BadInput(str(exc)) from None
-    result = run_shadow(rec, model, settings, out, fmu, reference_given=bool(args.identified))
+    result = run_shadow(rec, model, settings, out, fmu or ensure_fmus()["SwingTable"],
+                        reference_given=bool(args.identified))
     result["stream"] = summary
     result["gaps"] = summary["gaps"]
     if summary["gaps"]:

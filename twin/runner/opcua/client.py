@@ -31,7 +31,7 @@ from .nodemap import NodeMap
 #: the first connection (and each reconnection attempt) must be made within this [s]
 CONNECT_TIMEOUT_S = 20.0
 #: each request must be answered within this [s]
-REQUEST_TIMEOUT_S = 4.0
+REQUEST_TIMEOUT_S = 3.0
 #: the keep-alive probe of the connection: every WATCHDOG_S, answered within WATCHDOG_S [s]
 WATCHDOG_S = 2.0
 BACKOFF_START_S = 0.1
@@ -84,12 +84,14 @@ async def check_nodes(client, nodemap: NodeMap, node_ids: list) -> None:
     nodes = [client.get_node(n) for n in node_ids]
     classes = await client.read_attributes(nodes, ua.AttributeIds.NodeClass)
     types = await client.read_attributes(nodes, ua.AttributeIds.DataType)
-    for ref, cls, typ in zip(nodemap.nodes, classes, types):
+    for ref, cls in zip(nodemap.nodes, classes):          # every node exists before any type is looked at
         where = f"{nodemap.source}: nodes.{ref.column}: node {ref.text}"
         if not cls.StatusCode.is_good():
             raise DataError(f"{where} does not exist on the server ({cls.StatusCode.name})")
         if cls.Value.Value != ua.NodeClass.Variable:
             raise DataError(f"{where} is not a variable (node class {ua.NodeClass(cls.Value.Value).name})")
+    for ref, typ in zip(nodemap.nodes, types):
+        where = f"{nodemap.source}: nodes.{ref.column}: node {ref.text}"
         dtype = typ.Value.Value if typ.StatusCode.is_good() else None
         if not (isinstance(dtype, ua.NodeId) and dtype.NamespaceIndex == 0 and dtype.Identifier in (_DOUBLE, _FLOAT)):
             name = await _type_name(client, dtype)
@@ -120,14 +122,21 @@ class ControllerStream:
         self._loop = None
         self._wake = None
 
-    def start(self) -> None:
-        """Connect, check the nodes and subscribe; DataError when the first attempt fails (URL, node)."""
+    def start(self, should_stop=None) -> None:
+        """Connect, check the nodes and subscribe; DataError when the first attempt fails (URL, node);
+        KeyboardInterrupt when ``should_stop()`` (a signal flag) turns true meanwhile."""
         self._thread = threading.Thread(target=lambda: asyncio.run(self._main()), name="opcua-client", daemon=True)
         self._thread.start()
-        first = self.out.get()        # the first attempt always reports: connected or fatal
+        while True:                   # the first attempt always reports: connected or fatal
+            try:
+                first = self.out.get(timeout=0.1)
+                break
+            except queue.Empty:
+                if should_stop is not None and should_stop():
+                    self.stop(1.0)
+                    raise KeyboardInterrupt from None
         if first[0] == "fatal":
-            self._thread.join(5.0)
-            raise first[1]
+            raise first[1]            # the thread (a daemon) ends on its own
 
     def stop(self, timeout_s: float = 5.0) -> None:
         self._stop.set()
@@ -216,7 +225,7 @@ class ControllerStream:
                     raise DataError(f"{self.nodemap.source}: nodes.{ref.column}: node {ref.text}: the server refused "
                                     f"to monitor it ({res.name})")
         except BaseException:
-            await _quiet_disconnect(client)
+            await _quiet_disconnect(client, 0.5)
             raise
         return client, sub
 
@@ -274,8 +283,8 @@ def _reason(exc: BaseException) -> str:
     return text if len(text) <= 200 else text[:197] + "..."
 
 
-async def _quiet_disconnect(client) -> None:
+async def _quiet_disconnect(client, timeout_s: float = 2.0) -> None:
     try:
-        await asyncio.wait_for(client.disconnect(), 2.0)
+        await asyncio.wait_for(client.disconnect(), timeout_s)
     except BaseException:
         pass

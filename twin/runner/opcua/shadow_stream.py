@@ -152,12 +152,18 @@ class ShadowStream:
 
         st = self.st
         stream = ControllerStream(self.url, self.nodemap, self.security, self.reconnect_max_s)
-        stream.start()
         stopped = []
         previous = {}
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 previous[sig] = signal.signal(sig, lambda signum, frame: stopped.append(signum))
+        try:
+            stream.start(should_stop=lambda: bool(stopped))
+        except BaseException:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+            raise
+        self.warn(f"twin: {self.url}: connected; {len(self.nodemap.nodes)} nodes subscribed")
         new_at = self.clock()
         connected = True
         served = 0              # window estimates served
