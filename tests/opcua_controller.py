@@ -49,7 +49,10 @@ async def main(a) -> None:
         open(a.ready, "w").write("ready\n")
     if a.wait_subscriber:          # publish once a client monitors every node (a deterministic test)
         subs = iserver.subscription_service.subscriptions
+        deadline = time.monotonic() + 90
         while sum(len(s.monitored_item_srv._monitored_items) for s in list(subs.values())) < len(nodes):
+            if time.monotonic() > deadline:          # nobody came: a test that failed; end
+                os._exit(1)
             await asyncio.sleep(0.01)
     t0 = dt.datetime.fromtimestamp(a.t0_us / 1e6, dt.timezone.utc) if a.t0_us else \
         dt.datetime.now(dt.timezone.utc).replace(microsecond=0)

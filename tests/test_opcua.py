@@ -439,3 +439,92 @@ def test_an_encrypted_rehearsal_admits_only_a_client_with_a_certificate_and_the_
         reh.wait(30)
     assert code == 0, err[-2000:]
     assert json.loads(out)["stream"]["counts"]["used"] > 20
+
+
+# -- rehearse + shadow --opcua + serve, together --------------------------------------------------------------
+def _wait_line(proc, text, timeout_s=90):
+    deadline = time.monotonic() + timeout_s
+    lines = []
+    while not lines or text not in lines[-1]:
+        assert proc.poll() is None and time.monotonic() < deadline, "".join(lines) + proc.stderr.read()
+        lines.append(proc.stderr.readline())
+    return lines
+
+
+def test_rehearse_shadow_and_serve_together_find_the_wear(tmp_path):
+    """Real time, about a minute (50 s of the table's clock): the stand-in table (a wear of δ52 −0.65 → −0.60 mm at t = 30 s), the twin's
+    server giving the set points (Commands), the shadow following the table and serving its residuals; a
+    driver of the tests' own moves the table pose by pose. The shadow finds the wear (Δr5, live and in its
+    results) and serves residuals and the event while it runs."""
+    import asyncio
+
+    from asyncua import Client, ua
+
+    from twin.runner.opcua.rehearse import NODES
+
+    wear_s, hold_s = 30.0, 0.8
+    table_port, serve_port, shadow_port = free_port(), free_port(), free_port()
+    reh = twin_popen("rehearse", "--opcua", table_port, "--set", f"wear.time_s={wear_s}", "--set",
+                     "wear.delta_roll_side2_mm=-0.60", "--duration-s", "60", "--json")
+    srv = twin_popen("serve", "--opcua", serve_port, "--delta-r4", "-0.25", "--delta-r5", "-0.65")
+    _wait_line(reh, "rehearsing")
+    _wait_line(srv, "serving HLTST")
+    nodes = tmp_path / "rehearsal.toml"
+    nodes.write_text("[nodes]\n" + "".join(f'{c} = "{n}"\n' for c, n in NODES.items()))
+    sh = twin_popen("shadow", "--opcua", f"opc.tcp://127.0.0.1:{table_port}", "--nodes", nodes, "--window", "4",
+                    "--idle-s", "2", "--json", "--out", tmp_path / "shadow", "--serve-opcua", shadow_port)
+    served = {}
+
+    async def drive():
+        async with Client(f"opc.tcp://127.0.0.1:{table_port}", timeout=5) as table, \
+                Client(f"opc.tcp://127.0.0.1:{serve_port}", timeout=5) as twin:
+            ns_t = await table.get_namespace_index("urn:hltst-twin")
+            ns_s = await twin.get_namespace_index("urn:hltst-twin")
+            clock = table.get_node(ua.NodeId("Table.time_s", ns_t))
+            setpoints = [table.get_node(ua.NodeId(f"Table.Setpoints.{c}", ns_t)) for c in
+                         ("len_pitch_side1_mm", "len_pitch_side2_mm", "len_roll_side1_mm", "len_roll_side2_mm")]
+            hltst = twin.get_node(ua.NodeId("HLTST.", ns_s))
+            commands = twin.get_node(ua.NodeId("HLTST.Commands", ns_s))
+            targets = [(p, r) for p in (-2.5, 0.0, 2.5) for r in (-2.5, 0.0, 2.5)]
+            i = 0
+            while await clock.read_value() < wear_s + 8 * hold_s:
+                p, r = targets[i % len(targets)] if (i // 9) % 2 == 0 else targets[8 - i % 9]
+                lengths = await hltst.call_method(commands, p, r, 0.0)
+                for node, v in zip(setpoints, lengths):
+                    await node.write_value(ua.Variant(float(v), ua.VariantType.Double))
+                t_set = await clock.read_value()
+                while await clock.read_value() < t_set + hold_s:
+                    await asyncio.sleep(0.05)
+                i += 1
+        async with Client(f"opc.tcp://127.0.0.1:{shadow_port}", timeout=5) as shadow:
+            ns = await shadow.get_namespace_index("urn:hltst-twin")
+            for name in ("Samples", "PitchResidual_deg", "RollResidual_deg", "DriftEvents", "LastDriftParameter",
+                         "DeltaR5_mm"):
+                served[name] = await shadow.get_node(ua.NodeId(f"HLTST.Shadow.{name}", ns)).read_value()
+
+    try:
+        _wait_line(sh, "nodes subscribed")
+        asyncio.run(drive())
+        reh.send_signal(signal.SIGTERM)
+        code, out, err = finish(sh)
+        rcode, rout, rerr = finish(reh)
+    finally:
+        for p in (reh, srv, sh):
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        srv.wait(30)
+    assert code == 0 and rcode == 0, (err[-3000:], rerr[-2000:])
+    r = json.loads(out)
+    events = r["drift_events"]
+    assert [ev["parameter"] for ev in events] == ["delta_r5_mm"], json.dumps([r["poses"], r["estimates"][-6:]])[:3000]
+    ev = events[0]
+    # time_s is the table's own clock (its time_s node is mapped): the change is located at the wear
+    assert wear_s - hold_s - 1e-9 <= ev["change_time_s"] <= wear_s + 2 * hold_s and abs(ev["to_mm"] + 0.60) < 0.01, ev
+    assert any("DRIFT" in line and "delta_r5_mm" in line for line in err.splitlines())
+    assert r["stream"]["gaps"] == [] and r["stream"]["counts"]["used"] == r["samples"] > 1000
+    assert served["Samples"] > 1000 and served["DriftEvents"] == 1 and served["LastDriftParameter"] == "delta_r5_mm"
+    # the served residuals are the twin's (a model with Δr = 0 here: a bias of about −0.13°), as in the results
+    for axis in ("pitch", "roll"):
+        res = r["residual"][axis]
+        assert abs(served[f"{axis.title()}Residual_deg"] - res["bias_deg"]) < 3 * res["std_deg"] + 0.005, (served, res)
+    assert json.loads(rout)["worn"] and json.loads(rout)["samples"] >= r["samples"]

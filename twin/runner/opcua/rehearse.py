@@ -39,7 +39,7 @@ PUBLISHED = ("time_s", "len_pitch_side1_mm", "len_pitch_side2_mm", "len_roll_sid
              "payload_kg", "pitch_measured_deg", "roll_measured_deg")
 WEAR_KEYS = ("delta_pitch_side1_mm", "delta_pitch_side2_mm", "delta_roll_side1_mm", "delta_roll_side2_mm")
 #: the node map of a rehearsal for ``twin shadow --opcua`` (NODES.toml's [nodes])
-NODES = {c: f"nsu={NAMESPACE};s=Table.{c}" for c in PUBLISHED if c != "time_s"}
+NODES = {c: f"nsu={NAMESPACE};s=Table.{c}" for c in PUBLISHED}
 STEP_S = 0.001
 
 
