@@ -393,6 +393,8 @@ def run_all(quick: bool = False) -> dict:
     out.update(bench_sweep(2 if quick else 6))
     from bench.replay_bench import bench_replay  # replay at scale: bench/replay_bench.py
     out.update(bench_replay(quick))
+    from bench.opcua_bench import bench_opcua  # live shadow over OPC UA: bench/opcua_bench.py
+    out.update(bench_opcua(quick))
     out["targets"] = check_targets(out)
     return out
 
@@ -412,6 +414,7 @@ TARGETS = [  # key, target text, check
     ("campaign_s", "< 300 s", lambda v: v < 300),
     ("sweep_speedup_2_workers", "near-linear (→ 2)", lambda v: v >= 1.6),
     ("replay_rss_growth_ratio", "≤ 1.5 for a log 100× (quick: 10×) as long", lambda v: v <= 1.5),
+    ("opcua_samples_per_s", "≥ 500 (5× a 100 Hz controller)", lambda v: v >= 500),
 ]
 
 

@@ -116,6 +116,13 @@ def rows(r: dict) -> list[tuple]:
                     f"{_num(g(f'replay_{sizes[-1]}s_peak_rss_mb'), '.0f')} MB",
                     f"{_num(g(f'replay_{sizes[0]}s_peak_rss_mb'), '.0f')} MB",
                     _num(r["replay_rss_growth_ratio"], ".2f"), "replay_rss_growth_ratio"))
+    if "opcua_samples_per_s" in r:
+        lossy = g("opcua_first_lossy_rate")
+        out.append(("`twin shadow --opcua`: samples/s taken with none lost (7 values a sample, a separate server "
+                    "process, logging on; wall clock)", f"{_num(r['opcua_samples_per_s'], '.0f')} samples/s",
+                    "a 100 Hz controller: 100/s", f"{_num(r['opcua_samples_per_s'] / 100.0, '.1f')}×"
+                    + (f" (lost at {lossy:g}/s)" if lossy else " (none lost at any rate: the server's limit)"),
+                    "opcua_samples_per_s"))
     return out
 
 

@@ -78,6 +78,7 @@ async def main(a) -> None:
                     ua.Variant(v, ua.VariantType.Double)
                 await iserver.write_attribute_value(node.nodeid, ua.DataValue(variant, StatusCode=status,
                                                                               SourceTimestamp=ts, ServerTimestamp=ts))
+        await asyncio.sleep(0)          # a server behind its pace still publishes (its loop must run)
     await asyncio.sleep(a.linger_s)
     try:
         await asyncio.wait_for(server.stop(), 3.0)
