@@ -528,3 +528,51 @@ def test_rehearse_shadow_and_serve_together_find_the_wear(tmp_path):
         res = r["residual"][axis]
         assert abs(served[f"{axis.title()}Residual_deg"] - res["bias_deg"]) < 3 * res["std_deg"] + 0.005, (served, res)
     assert json.loads(rout)["worn"] and json.loads(rout)["samples"] >= r["samples"]
+
+
+# -- the pieces, without a server -----------------------------------------------------------------------------
+def test_samples_are_assembled_by_timestamp_and_every_unusable_value_or_sample_is_counted():
+    from twin.runner.opcua.samples import Counts, SampleAssembler, TimeGrid
+
+    c = Counts()
+    a = SampleAssembler(3, c)
+    good, uncertain, bad = 0, 0x408F0000, 0x80320000
+    out = []
+    for col, ts, status, v in [(0, 10, good, 1.0), (1, 10, good, 2.0), (2, 10, good, 3.0),      # complete
+                               (0, 20, uncertain, 1.0), (1, 20, good, 2.0), (2, 20, good, 3.0),  # Uncertain
+                               (0, 30, good, float("inf")), (1, 30, good, 2.0),                  # inf
+                               (0, 40, good, 1.0), (0, 40, good, 9.0), (1, 40, good, 2.0),      # a value twice
+                               (2, 30, bad, 0.0), (2, 40, good, 3.0)]:
+        out += a.add(col, ts, status, v)
+    assert [t for t, _ in out] == [10, 40] and out[1][1] == [1.0, 2.0, 3.0]   # the first value of a column kept
+    assert (c.uncertain_status, c.not_finite, c.bad_status, c.repeated_values, c.incomplete) == (1, 1, 1, 1, 2)
+    g = TimeGrid(0.01, c)
+    placed = [g.place(ts, t) for ts, t in ((100, 0.0),)]
+    g.used(100, 0.0, placed[0])
+    for ts, t, want in ((110, 0.01, 1), (110, 0.01, None), (105, 0.005, None), (140, 0.04, 3), (143, 0.0431, None)):
+        k = g.place(ts, t)
+        assert k == want, (ts, t, k)
+        if k is not None:
+            g.used(ts, t, k)
+    assert (c.repeated, c.out_of_order, c.off_grid, c.used) == (1, 1, 1, 3)
+    assert [x.as_dict() for x in g.gaps] == [{"start_s": 0.01, "end_s": 0.04, "missing": 2}]
+
+
+def test_addresses_and_security_files_are_checked_before_any_connection(tmp_path):
+    from twin.runner.files.data import DataError
+    from twin.runner.opcua.endpoint import parse_endpoint, security_from
+
+    assert parse_endpoint("", "--opcua", server=True).url == "opc.tcp://127.0.0.1:4840"
+    assert parse_endpoint("4841", "--opcua", server=True).url == "opc.tcp://127.0.0.1:4841"
+    ep = parse_endpoint("0.0.0.0:4842", "--opcua", server=True)
+    assert ep.url == "opc.tcp://0.0.0.0:4842" and not ep.loopback
+    for text, msg in (("http://plc:4840", "not an opc.tcp://"), ("opc.tcp://plc:99999", "port"),
+                      ("opc.tcp://user:pw@plc:4840", "no user or password"), ("opc.tcp://:4840", "names no host")):
+        with pytest.raises(ValueError, match=msg):
+            parse_endpoint(text, "--opcua")
+    cert, key = _certificate(tmp_path)
+    with pytest.raises(DataError, match="go together"):
+        security_from(cert, None, None)
+    with pytest.raises(DataError, match="not an X.509 certificate"):
+        security_from(key, key, None)
+    assert security_from(cert, key, "op", {"TWIN_OPCUA_PASSWORD": "pw"}).password == "pw"
