@@ -281,7 +281,7 @@ def _call(url, calls, cert=None, key=None):
     async def main():
         async with Client(url, timeout=5) as client:
             ns = await client.get_namespace_index("urn:hltst-twin")
-            obj = ua.NodeId("HLTST.", ns)
+            obj = ua.NodeId("HLTST", ns)
             out = []
             for method, args in calls:
                 req = ua.CallMethodRequest()
@@ -483,7 +483,7 @@ def test_rehearse_shadow_and_serve_together_find_the_wear(tmp_path):
             clock = table.get_node(ua.NodeId("Table.time_s", ns_t))
             setpoints = [table.get_node(ua.NodeId(f"Table.Setpoints.{c}", ns_t)) for c in
                          ("len_pitch_side1_mm", "len_pitch_side2_mm", "len_roll_side1_mm", "len_roll_side2_mm")]
-            hltst = twin.get_node(ua.NodeId("HLTST.", ns_s))
+            hltst = twin.get_node(ua.NodeId("HLTST", ns_s))
             commands = twin.get_node(ua.NodeId("HLTST.Commands", ns_s))
             targets = [(p, r) for p in (-2.5, 0.0, 2.5) for r in (-2.5, 0.0, 2.5)]
             i = 0

@@ -158,7 +158,8 @@ LIMITS = {
     "shadow --opcua --reconnect-max-s": Limit(0.1, 60.0, "s", "reconnection backoff: 0.1 s, doubled per failed "
                                               "attempt up to this"),
     "opcua: port": Limit(1, 65535, "", "of an opc.tcp:// address"),
-    "rehearse --rate": Limit(10.0, 1000.0, "Hz", "samples published per second; a multiple of 1/run.step_s"),
+    "rehearse --rate": Limit(10.0, 1000.0, "Hz", "samples published per second, each a whole number of the "
+                             "master's 1 ms steps"),
     "rehearse --duration-s": Limit(0.0, 86400.0, "s", "0: until Ctrl-C or SIGTERM"),
     "rehearse wear.time_s": Limit(0.0, 86400.0, "s", "the contour errors change at this time"),
 }

@@ -1,7 +1,8 @@
 """The controller's values over an OPC UA subscription (asyncua's client), in a thread with its own event loop.
 
-``ControllerStream.start()`` connects (at most ``CONNECT_TIMEOUT_S``; an endpoint that does not answer is a
-``DataError`` naming the URL), checks every node of the node map (``check_nodes``: it exists and is a variable of
+``ControllerStream.start()`` connects (each request answered within ``REQUEST_TIMEOUT_S``, the whole set-up
+within ``CONNECT_TIMEOUT_S``; an endpoint that does not answer or refuses is a ``DataError`` naming the URL),
+checks every node of the node map (``check_nodes``: it exists and is a variable of
 type Double or Float, else a ``DataError`` naming the column and the node id) and subscribes: one monitored item
 per column, sampling interval 0 (the server's fastest: every write), queue ``QUEUE_SIZE`` with the oldest
 discarded, and a DataChangeFilter whose trigger is StatusValueTimestamp (with OPC UA's default trigger,

@@ -1,6 +1,7 @@
 """The twin as an OPC UA server (asyncua) for a table's controller and its HMI: ``twin serve --opcua``.
 
-Address space, in the namespace ``NAMESPACE`` (browse names; node ids ``ns=<its index>;s=HLTST.<path>``):
+Address space, in the namespace ``NAMESPACE`` (browse names; node ids ``ns=<its index>;s=HLTST`` and
+``s=HLTST.<path>``, e.g. ``s=HLTST.Commands``, ``s=HLTST.Model.DeltaR4_mm``):
 
     Objects/HLTST
       Commands(pitch_deg, roll_deg, payload_kg) -> (len_pitch_side1_mm, len_pitch_side2_mm, len_roll_side1_mm,
@@ -136,7 +137,7 @@ async def add_hltst(server, ns: int, model, mode: str = "compensated") -> dict:
     def nid(path):
         return ua.NodeId(f"HLTST.{path}", ns)
 
-    hltst = await server.nodes.objects.add_object(nid(""), ua.QualifiedName("HLTST", ns))
+    hltst = await server.nodes.objects.add_object(ua.NodeId("HLTST", ns), ua.QualifiedName("HLTST", ns))
     nodes = {"HLTST": hltst}
     refusal = await hltst.add_variable(nid("LastRefusal"), ua.QualifiedName("LastRefusal", ns),
                                        ua.Variant("", ua.VariantType.String))
