@@ -112,6 +112,7 @@ class TimeGrid:
 
     step_s: float | None = None             # the declared interval, else set from the first one
     counts: Counts = field(default_factory=Counts)
+    derived: bool = False                   # step_s was taken from the first interval
     gaps: list = field(default_factory=list)
     last_ts_us: int | None = None           # SourceTimestamp of the last used sample
     last_time_s: float | None = None
@@ -137,6 +138,13 @@ class TimeGrid:
             return 1            # the first interval is the record's (the caller sets step_s)
         k = max(1, round(dt / self.step_s))
         if abs(dt - k * self.step_s) > 1e-3 * self.step_s * (1 if k == 1 else k) + 1e-9:
+            m = round(self.step_s / dt)
+            if self.derived and m >= 2 and abs(m * dt - self.step_s) <= 1e-3 * self.step_s + 1e-9:
+                from ..files.data import DataError     # the first interval held a gap: the rate is a guess no more
+
+                raise DataError(f"the samples come every {dt:.6g} s, but the first interval (taken as the rate) was "
+                                f"{self.step_s:.6g} s: samples were missing there; give the rate as [sampling] "
+                                f"rate_hz in the node map")
             c.off_grid += 1
             return None
         return k

@@ -101,7 +101,10 @@ class ShadowStream:
         """One complete sample; the drift events it detects."""
         st, grid = self.st, self.grid
         row = self._row(ts_us, values)
-        k = grid.place(ts_us, row[0])
+        try:
+            k = grid.place(ts_us, row[0])
+        except DataError as exc:
+            raise DataError(f"{self.url}: {exc}") from None
         if k is None:
             return []
         problem = self._problem(row)
@@ -120,7 +123,7 @@ class ShadowStream:
             if (msg := lim.problem(rate)):
                 raise DataError(f"{self.url}: the samples' rate {rate:.6g} Hz (their first interval): {msg}; set "
                                 f"[sampling] rate_hz in {self.nodemap.source} if the first interval is not the rate")
-            grid.step_s = row[0] - grid.last_time_s
+            grid.step_s, grid.derived = row[0] - grid.last_time_s, True
             self.live.step_s = grid.step_s
         if k >= 2:
             if len(st.rows) + k > self.max_samples:
