@@ -583,3 +583,15 @@ def test_addresses_and_security_files_are_checked_before_any_connection(tmp_path
     with pytest.raises(DataError, match="not an X.509 certificate"):
         security_from(key, key, None)
     assert security_from(cert, key, "op", {"TWIN_OPCUA_PASSWORD": "pw"}).password == "pw"
+
+
+def test_rehearse_refuses_bad_settings_before_starting():
+    for args, msg in ((["--set", "wear.time_s=5"], "a wear needs wear.time_s and at least one"),
+                      (["--rate", "333"], "whole number of the master's 1 ms steps"),
+                      (["--rate", "5000"], "--rate: must be within [10, 1000] Hz"),
+                      (["--set", "plant.bogus=1"], "--set plant.bogus: unknown"),
+                      (["--set", "wear.delta_roll_side2_mm=9", "--set", "wear.time_s=1"],
+                       "--set wear.delta_roll_side2_mm: must be within [-5, 5] mm"),
+                      (["--duration-s", "-1"], "--duration-s: must be within")):
+        p = run_twin("rehearse", "--opcua", "4840", *args)
+        assert p.returncode == 2 and msg in p.stderr and "Traceback" not in p.stderr, (args, p.stderr)
