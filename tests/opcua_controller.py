@@ -1,19 +1,19 @@
 """A table's controller played by the tests' own OPC UA server (asyncua), run as a separate process.
 
-    python3 tests/opcua_controller.py RECORD.csv PORT RATE_HZ [--speed F] [--prefix P] [--ns-uri URI] [--start N]
-        [--stop N] [--pause-at N --pause-s S] [--bad-at N] [--nan-at N] [--repeat-at N] [--double-type COL]
-        [--ready FILE]
+    python3 tests/opcua_controller.py RECORD.csv PORT RATE_HZ [--speed F] [--prefix P] [--ns-uri URI]
+        [--start N] [--stop N] [--t0-us US] [--pause-at N --pause-s S] [--bad-at N] [--nan-at N]
+        [--repeat-at N] [--wrong-type COL] [--linger-s S] [--ready FILE] [--wait-subscriber]
 
 It publishes a record's samples (CSV of twin shadow's columns) at RATE_HZ on its own node ids
-(``ns=<its namespace>;s=<prefix>.<Column>``, names unlike any the twin uses), every value of one sample with one
+(``ns=<its namespace>;s=<prefix>.<name>``, names unlike any the twin uses), every value of one sample with one
 SourceTimestamp (start time + k / RATE_HZ), F times faster than real time (default 1), and ends after the last
-sample. Faults on request: a sample whose
-first length has a Bad status (``--bad-at``), or is NaN (``--nan-at``); a sample written again with its
-timestamp and values changed by 0.001 (``--repeat-at``); the payload as an Int32 node (``--double-type payload_kg`` makes it wrong on
-purpose: Int32). ``--start``/``--stop`` publish a slice of the record, so a test can stop this server and
-start another one at the same port mid-stream (a restart); ``--t0-us`` fixes the first timestamp so the second
-server continues the first one's time line. ``--ready FILE`` is written once the server listens; ``--wait-subscriber`` starts publishing only once a client
-monitors every node (a real controller publishes all along; the tests want every sample).
+sample. Faults on request: a sample whose first length has a Bad status (``--bad-at``), or is NaN
+(``--nan-at``); a sample written again with its timestamp and values changed by 0.001 (``--repeat-at``); a
+column as an Int32 node (``--wrong-type payload_kg``: a wrong data type on purpose). ``--start``/``--stop``
+publish a slice of the record, so a test can stop this server and start another one at the same port
+mid-stream (a restart); ``--t0-us`` fixes the first timestamp so the second server continues the first one's
+time line. ``--ready FILE`` is written once the server listens; ``--wait-subscriber`` starts publishing only
+once a client monitors every node (a real controller publishes all along; the tests want every sample).
 """
 import argparse
 import asyncio

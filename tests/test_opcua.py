@@ -452,10 +452,10 @@ def _wait_line(proc, text, timeout_s=90):
 
 
 def test_rehearse_shadow_and_serve_together_find_the_wear(tmp_path):
-    """Real time, about a minute (50 s of the table's clock): the stand-in table (a wear of δ52 −0.65 → −0.60 mm at t = 30 s), the twin's
-    server giving the set points (Commands), the shadow following the table and serving its residuals; a
-    driver of the tests' own moves the table pose by pose. The shadow finds the wear (Δr5, live and in its
-    results) and serves residuals and the event while it runs."""
+    """Real time, about a minute (50 s of the table's clock): the stand-in table (a wear of δ52 −0.65 → −0.60 mm
+    at t = 30 s), the twin's server giving the set points (Commands), the shadow following the table and serving
+    its residuals; a driver of the tests' own moves the table pose by pose. The shadow finds the wear (Δr5, live
+    and in its results) and serves residuals and the event while it runs."""
     import asyncio
 
     from asyncua import Client, ua

@@ -243,7 +243,8 @@ async def add_shadow(server, ns: int, parent) -> dict:
     nodes["Samples"] = await sh.add_variable(ua.NodeId("HLTST.Shadow.Samples", ns), ua.QualifiedName("Samples", ns),
                                              ua.Variant(0, ua.VariantType.UInt64))
     nodes["DriftEvents"] = await sh.add_variable(ua.NodeId("HLTST.Shadow.DriftEvents", ns),
-                                                 ua.QualifiedName("DriftEvents", ns), ua.Variant(0, ua.VariantType.UInt32))
+                                                 ua.QualifiedName("DriftEvents", ns),
+                                                 ua.Variant(0, ua.VariantType.UInt32))
     for name in ("LastDriftEvent", "LastDriftParameter"):
         nodes[name] = await sh.add_variable(ua.NodeId(f"HLTST.Shadow.{name}", ns), ua.QualifiedName(name, ns),
                                             ua.Variant("", ua.VariantType.String))
@@ -332,9 +333,11 @@ class ShadowPublisher:
 
         iserver = self.thread.server.iserver
         for name, v in strings.items():
-            await iserver.write_attribute_value(self.nodes[name].nodeid, ua.DataValue(ua.Variant(v, ua.VariantType.String)))
+            await iserver.write_attribute_value(self.nodes[name].nodeid,
+                                                ua.DataValue(ua.Variant(v, ua.VariantType.String)))
         for name, v in doubles.items():
-            await iserver.write_attribute_value(self.nodes[name].nodeid, ua.DataValue(ua.Variant(float(v), ua.VariantType.Double)))
+            await iserver.write_attribute_value(self.nodes[name].nodeid,
+                                                ua.DataValue(ua.Variant(float(v), ua.VariantType.Double)))
         if events is not None:
             await iserver.write_attribute_value(self.nodes["DriftEvents"].nodeid,
                                                 ua.DataValue(ua.Variant(events, ua.VariantType.UInt32)))
