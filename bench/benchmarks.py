@@ -398,6 +398,8 @@ def run_all(quick: bool = False) -> dict:
     out.update(bench_replay(quick))
     from bench.rrd_sink_bench import bench_rrd_sink  # the .rrd writer against Rerun's own file sink
     out.update(bench_rrd_sink(quick))
+    from bench.opcua_bench import bench_opcua  # live shadow over OPC UA: bench/opcua_bench.py
+    out.update(bench_opcua(quick))
     out["targets"] = check_targets(out)
     return out
 
@@ -418,6 +420,7 @@ TARGETS = [  # key, target text, check
     ("campaign_s", "< 300 s", lambda v: v < 300),
     ("sweep_speedup_2_workers", "near-linear (→ 2)", lambda v: v >= 1.6),
     ("replay_rss_growth_ratio", "≤ 1.5 for a log 100× (quick: 10×) as long", lambda v: v <= 1.5),
+    ("opcua_samples_per_s", "≥ 500 (5× a 100 Hz controller)", lambda v: v >= 500),
 ]
 
 
