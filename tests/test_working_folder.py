@@ -9,6 +9,8 @@ session's cache (conftest.py; the FMUs are built once), with small options. Slow
 (2 cores shared, load average 4–5; 19 commands, each a fresh interpreter). `twin sweep` is checked in
 tests/test_sweep.py (its sweep runs in an empty folder: the Dask cluster costs ~15 s, not paid twice).
 `twin bench` is left out: it needs a checkout and a minute, and its benchmarks write only into temporary folders.
+The servers (`twin serve`, `twin rehearse`) run until SIGTERM and must write nothing; a last test checks that every
+command of the parser is covered here or named with the reason.
 """
 import csv
 import math
@@ -123,3 +125,64 @@ def test_a_command_writes_only_what_it_documents(name, inputs, tmp_path):
     assert not stray, stray
     if name == "run --no-log":
         assert not [f for f in _files(work) if f.endswith(".mcap")]
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+#: the commands that serve until stopped: run in an empty folder, stopped with SIGTERM once they say they serve
+#: (rehearse also ends by itself after --duration-s); they write nothing
+SERVERS = {
+    "serve": ["serve", "--opcua", "{port}", "--delta-r4", "-0.25", "--delta-r5", "-0.65"],
+    "rehearse": ["rehearse", "--opcua", "{port}", "--duration-s", "30"],
+}
+
+
+@pytest.mark.parametrize("name", list(SERVERS))
+def test_a_server_command_writes_nothing(name, tmp_path):
+    import signal
+    import time
+
+    work, home = tmp_path / "work", tmp_path / "home"
+    work.mkdir()
+    home.mkdir()
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "HOME": str(home)}
+    args = [a.format(port=_free_port()) for a in SERVERS[name]]
+    proc = subprocess.Popen([sys.executable, "-m", "twin.cli", *args], cwd=work, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        line, deadline = "", time.monotonic() + 120
+        while "opc.tcp://" not in line and time.monotonic() < deadline and proc.poll() is None:
+            line = proc.stderr.readline()
+        assert "opc.tcp://" in line, (line, proc.poll())
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, (proc.returncode, err[-3000:])
+    assert _files(work) == [], _files(work)
+    stray = [f for f in _files(home) if not f.startswith(".config/")]
+    assert not stray, stray
+
+
+#: commands checked elsewhere, with the reason
+ELSEWHERE = {"sweep": "tests/test_sweep.py runs its sweep in an empty folder",
+             "bench": "needs a checkout and minutes; its benchmarks write only into temporary folders"}
+
+
+def test_every_command_is_checked():
+    import argparse
+
+    from twin.cli import build_parser
+
+    (sub,) = [a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)]
+    covered = {args[0] for args, _ in CASES.values() if not args[0].startswith("-")} | set(SERVERS) | set(ELSEWHERE)
+    assert set(sub.choices) <= covered, f"commands with no working-folder check: {set(sub.choices) - covered}"
