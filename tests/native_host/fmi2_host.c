@@ -22,6 +22,10 @@
  *                             fmusim's --initial-fmu-state-file); prints "loadfile INAME N bytes"
  *   tryload INAME PATH        as loadfile, but a refusal does not end the host: prints "tryload INAME status S"
  *   tryset INAME SRC          fmi2SetFMUstate(INAME, the state saved in SRC's slot); prints "tryset INAME status S"
+ *   get INAME VR              fmi2GetReal of one value, printed "get INAME VR v" (%.17g)
+ *   tryget INAME VR           the same, but a refusal does not end the host: "tryget INAME VR status S[ v]"
+ *   tryreal INAME VR VALUE    fmi2SetReal of one value; prints "tryreal INAME VR status S"
+ *   reset INAME               fmi2Reset
  *   free INAME                fmi2Terminate + fmi2FreeInstance (drops its conns, outs and order entry)
  *   unload NAME               dlclose
  * Every FMI status other than fmi2OK ends the host with exit status 3; the FMU's log messages are printed as
@@ -50,6 +54,7 @@ typedef struct {
     fmi2EnterInitializationModeTYPE *EnterInitializationMode;
     fmi2ExitInitializationModeTYPE *ExitInitializationMode;
     fmi2TerminateTYPE *Terminate;
+    fmi2ResetTYPE *Reset;
     fmi2GetRealTYPE *GetReal;
     fmi2SetRealTYPE *SetReal;
     fmi2SetIntegerTYPE *SetInteger;
@@ -156,7 +161,7 @@ static void cmd_load(const char *name, const char *dir, const char *id) {
     for (size_t i = 0; i < sizeof ALL / sizeof *ALL; i++)
         if (!dlsym(f->h, ALL[i])) die("%s does not export %s", path, ALL[i]);
     SYM(f, GetTypesPlatform); SYM(f, GetVersion); SYM(f, Instantiate); SYM(f, FreeInstance);
-    SYM(f, SetupExperiment); SYM(f, EnterInitializationMode); SYM(f, ExitInitializationMode); SYM(f, Terminate);
+    SYM(f, SetupExperiment); SYM(f, EnterInitializationMode); SYM(f, ExitInitializationMode); SYM(f, Terminate); SYM(f, Reset);
     SYM(f, GetReal); SYM(f, SetReal); SYM(f, SetInteger); SYM(f, GetFMUstate); SYM(f, SetFMUstate);
     SYM(f, FreeFMUstate); SYM(f, SerializedFMUstateSize); SYM(f, SerializeFMUstate); SYM(f, DeSerializeFMUstate);
     SYM(f, DoStep);
@@ -299,6 +304,27 @@ int main(int argc, char **argv) {
             fmi2ValueReference vr = (fmi2ValueReference)strtoul(b, NULL, 10);
             fmi2Real v = strtod(c, NULL);
             check(in->fmu->SetReal(in->c, &vr, 1, &v), "fmi2SetReal", a);
+        } else if (!strcmp(cmd, "get") || !strcmp(cmd, "tryget")) {
+            Inst *in = find_inst(a);
+            fmi2ValueReference vr = (fmi2ValueReference)strtoul(b, NULL, 10);
+            fmi2Real v = 0.0;
+            fmi2Status s = in->fmu->GetReal(in->c, &vr, 1, &v);
+            if (cmd[0] == 'g') {
+                check(s, "fmi2GetReal", a);
+                printf("get %s %s %.17g\n", a, b, v);
+            } else if (s == fmi2OK) {
+                printf("tryget %s %s status %d %.17g\n", a, b, (int)s, v);
+            } else {
+                printf("tryget %s %s status %d\n", a, b, (int)s);
+            }
+        } else if (!strcmp(cmd, "tryreal")) {
+            Inst *in = find_inst(a);
+            fmi2ValueReference vr = (fmi2ValueReference)strtoul(b, NULL, 10);
+            fmi2Real v = strtod(c, NULL);
+            printf("tryreal %s %s status %d\n", a, b, (int)in->fmu->SetReal(in->c, &vr, 1, &v));
+        } else if (!strcmp(cmd, "reset")) {
+            Inst *in = find_inst(a);
+            check(in->fmu->Reset(in->c), "fmi2Reset", a);
         } else if (!strcmp(cmd, "int")) {
             Inst *in = find_inst(a);
             fmi2ValueReference vr = (fmi2ValueReference)strtoul(b, NULL, 10);

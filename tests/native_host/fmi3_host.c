@@ -22,6 +22,10 @@
  *                             prints "loadfile INAME N bytes"
  *   tryload INAME PATH        as loadfile, but a refusal does not end the host: prints "tryload INAME status S"
  *   tryset INAME SRC          fmi3SetFMUState(INAME, the state saved in SRC's slot); prints "tryset INAME status S"
+ *   get INAME VR              fmi3GetFloat64 of one value, printed "get INAME VR v" (%.17g)
+ *   tryget INAME VR           the same, but a refusal does not end the host: "tryget INAME VR status S[ v]"
+ *   tryreal INAME VR VALUE    fmi3SetFloat64 of one value; prints "tryreal INAME VR status S"
+ *   reset INAME               fmi3Reset
  *   free INAME                fmi3Terminate + fmi3FreeInstance (drops its conns, outs and order entry)
  *   unload NAME               dlclose
  * Every FMI status other than fmi3OK ends the host with exit status 3; the FMU's log messages are printed as
@@ -48,6 +52,7 @@ typedef struct {
     fmi3EnterInitializationModeTYPE *EnterInitializationMode;
     fmi3ExitInitializationModeTYPE *ExitInitializationMode;
     fmi3TerminateTYPE *Terminate;
+    fmi3ResetTYPE *Reset;
     fmi3GetFloat64TYPE *GetFloat64;
     fmi3SetFloat64TYPE *SetFloat64;
     fmi3SetInt32TYPE *SetInt32;
@@ -159,7 +164,7 @@ static void cmd_load(const char *name, const char *dir, const char *id) {
     for (size_t i = 0; i < sizeof ALL / sizeof *ALL; i++)
         if (!dlsym(f->h, ALL[i])) die("%s does not export %s", path, ALL[i]);
     SYM(f, GetVersion); SYM(f, InstantiateCoSimulation); SYM(f, FreeInstance); SYM(f, EnterInitializationMode);
-    SYM(f, ExitInitializationMode); SYM(f, Terminate); SYM(f, GetFloat64); SYM(f, SetFloat64); SYM(f, SetInt32);
+    SYM(f, ExitInitializationMode); SYM(f, Terminate); SYM(f, Reset); SYM(f, GetFloat64); SYM(f, SetFloat64); SYM(f, SetInt32);
     SYM(f, GetFMUState); SYM(f, SetFMUState); SYM(f, FreeFMUState); SYM(f, SerializedFMUStateSize);
     SYM(f, SerializeFMUState); SYM(f, DeserializeFMUState); SYM(f, DoStep);
     printf("version %s %s\n", name, f->GetVersion());
@@ -306,6 +311,27 @@ int main(int argc, char **argv) {
             fmi3ValueReference vr = (fmi3ValueReference)strtoul(b, NULL, 10);
             fmi3Float64 v = strtod(c, NULL);
             check(in->fmu->SetFloat64(in->c, &vr, 1, &v, 1), "fmi3SetFloat64", a);
+        } else if (!strcmp(cmd, "get") || !strcmp(cmd, "tryget")) {
+            Inst *in = find_inst(a);
+            fmi3ValueReference vr = (fmi3ValueReference)strtoul(b, NULL, 10);
+            fmi3Float64 v = 0.0;
+            fmi3Status s = in->fmu->GetFloat64(in->c, &vr, 1, &v, 1);
+            if (cmd[0] == 'g') {
+                check(s, "fmi3GetFloat64", a);
+                printf("get %s %s %.17g\n", a, b, v);
+            } else if (s == fmi3OK) {
+                printf("tryget %s %s status %d %.17g\n", a, b, (int)s, v);
+            } else {
+                printf("tryget %s %s status %d\n", a, b, (int)s);
+            }
+        } else if (!strcmp(cmd, "tryreal")) {
+            Inst *in = find_inst(a);
+            fmi3ValueReference vr = (fmi3ValueReference)strtoul(b, NULL, 10);
+            fmi3Float64 v = strtod(c, NULL);
+            printf("tryreal %s %s status %d\n", a, b, (int)in->fmu->SetFloat64(in->c, &vr, 1, &v, 1));
+        } else if (!strcmp(cmd, "reset")) {
+            Inst *in = find_inst(a);
+            check(in->fmu->Reset(in->c), "fmi3Reset", a);
         } else if (!strcmp(cmd, "int")) {
             Inst *in = find_inst(a);
             fmi3ValueReference vr = (fmi3ValueReference)strtoul(b, NULL, 10);

@@ -39,6 +39,7 @@
 #include <windows.h>
 
 #include <stdarg.h>
+#include <stdint.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -67,6 +68,7 @@ typedef SRWLOCK lock_t;
 #include <signal.h>
 #include <spawn.h>
 #include <stdarg.h>
+#include <stdint.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -530,24 +532,29 @@ static int ensure_ready(char *msg, size_t cap) {
 
 #ifdef HLTST_LOADER_FMI3
 typedef fmi3Instance comp_t;
+typedef fmi3ValueReference vr_t;
 typedef fmi3FMUState fmustate_t;
 typedef fmi3Status status_t;
 typedef fmi3LogMessageCallback logger_t;
 typedef fmi3InstanceEnvironment env_t;
+#define ST_OK fmi3OK
 #define ST_WARNING fmi3Warning
 #define ST_ERROR fmi3Error
 #else
 typedef fmi2Component comp_t;
+typedef fmi2ValueReference vr_t;
 typedef fmi2FMUstate fmustate_t;
 typedef fmi2Status status_t;
 typedef fmi2CallbackLogger logger_t;
 typedef fmi2ComponentEnvironment env_t;
+#define ST_OK fmi2OK
 #define ST_WARNING fmi2Warning
 #define ST_ERROR fmi2Error
 #endif
 
-/* What the state functions need of an instance: its GUID / instantiation token (a state names the one it was taken
- * with) and the host's logger (copied at instantiation). */
+/* The host's handle of an instance (its fmi2Component / fmi3Instance): pythonfmu's instance `c`, what the state
+ * functions need (its GUID / instantiation token: a state names the one it was taken with; the host's logger,
+ * copied at instantiation) and the values it was last given and read (see "values one at a time" below). */
 typedef struct Instance {
     struct Instance *next;
     comp_t c;
@@ -555,6 +562,31 @@ typedef struct Instance {
     char name[128];
     logger_t logger;
     env_t env;
+    /* values one at a time */
+    int cache_on;             /* HLTST_FMU_VALUE_CACHE is not "0" (read at instantiation) */
+    int stats;                /* HLTST_FMU_CALL_STATS is set: the counts below go to stderr at fmi2FreeInstance */
+    int depth;                /* forwarded calls in progress: a call made from inside one bypasses the cache */
+    int stepping;             /* in Step Mode: a Set of accepted value references is buffered */
+    int step_after_init;      /* FMI 3.0: ExitInitializationMode enters Step Mode (co-simulation, no event mode) */
+    uint64_t epoch;           /* incremented by every call that may change a value (starts at 1) */
+    size_t cap;               /* the per-reference slots below cover value references 0 .. cap - 1 */
+    double *value;            /* value[r]: read from Python in epoch valid[r] */
+    uint64_t *valid;
+    uint64_t *asked;          /* asked[r] == epoch: the host read r in this epoch (it is in `record`) */
+    uint64_t *planned;        /* planned[r] == plan_id: r is in `plan` */
+    unsigned char *accepted;  /* a forwarded Set of r returned OK */
+    vr_t *record;             /* the references the host read in this epoch, once each */
+    size_t nrecord, record_cap;
+    unsigned reads;           /* the host's reads (Get calls) in this epoch */
+    vr_t *plan;               /* the references read in the last epoch with reads: read at once at the first miss */
+    double *plan_v;
+    size_t nplan, plan_cap, plan_v_cap;
+    uint64_t plan_id;
+    int plan_read;            /* the plan was read in this epoch */
+    vr_t *set_vr;             /* buffered Sets, in the host's order */
+    double *set_v;
+    size_t nset, set_cap;
+    unsigned long long n_get, n_get_python, n_set, n_set_python, n_flush, n_other;
 } Instance;
 
 typedef struct State {
@@ -572,9 +604,16 @@ static State *g_states = NULL;
 #define STATE_MAGIC "HLTST-FMU-STATE"
 #define STATE_FORMAT 1
 
-static void remember_instance(comp_t c, const char *name, const char *guid, logger_t logger, env_t env) {
+static int env_flag(const char *name, int dflt) {
+    const char *v = getenv(name);
+    if (!v || !*v) return dflt;
+    return strcmp(v, "0") != 0;
+}
+
+/* The host's handle of pythonfmu's instance `c`, registered; NULL when out of memory. */
+static Instance *remember_instance(comp_t c, const char *name, const char *guid, logger_t logger, env_t env) {
     Instance *in = calloc(1, sizeof *in);
-    if (!in) return; /* then its state functions return an error */
+    if (!in) return NULL;
     in->c = c;
     snprintf(in->guid, sizeof in->guid, "%s", guid ? guid : "");
     for (char *p = in->guid; *p; p++)
@@ -582,32 +621,45 @@ static void remember_instance(comp_t c, const char *name, const char *guid, logg
     snprintf(in->name, sizeof in->name, "%s", name ? name : "");
     in->logger = logger;
     in->env = env;
+    in->cache_on = env_flag("HLTST_FMU_VALUE_CACHE", 1);
+    in->stats = env_flag("HLTST_FMU_CALL_STATS", 0);
+    in->epoch = 1;
+    in->plan_id = 1;
     lock(&g_reg_lock);
     in->next = g_instances;
     g_instances = in;
     unlock(&g_reg_lock);
+    return in;
 }
 
-static void forget_instance(comp_t c) {
+static void forget_instance(Instance *gone) {
     lock(&g_reg_lock);
     for (Instance **p = &g_instances; *p; p = &(*p)->next)
-        if ((*p)->c == c) {
-            Instance *in = *p;
-            *p = in->next;
-            free(in);
+        if (*p == gone) {
+            *p = gone->next;
             break;
         }
     unlock(&g_reg_lock);
+    free(gone->value);
+    free(gone->valid);
+    free(gone->asked);
+    free(gone->planned);
+    free(gone->accepted);
+    free(gone->record);
+    free(gone->plan);
+    free(gone->plan_v);
+    free(gone->set_vr);
+    free(gone->set_v);
+    free(gone);
 }
 
-static int lookup_instance(comp_t c, Instance *out) {
-    int found = 0;
+/* The Instance behind a host's handle, or NULL when this binary did not hand it out (used by the state functions,
+ * which refuse a foreign handle with an error; the other functions trust the host, as pythonfmu does). */
+static Instance *registered_instance(void *handle) {
+    Instance *found = NULL;
     lock(&g_reg_lock);
     for (Instance *in = g_instances; in && !found; in = in->next)
-        if (in->c == c) {
-            *out = *in;
-            found = 1;
-        }
+        if ((void *)in == handle) found = in;
     unlock(&g_reg_lock);
     return found;
 }
@@ -732,6 +784,303 @@ static int check_state_bytes(const char *guid, const void *bytes, size_t n, char
     return 0;
 }
 
+/* ---- values one at a time (both FMI versions) --------------------------------------------------------------
+ *
+ * Every call into pythonfmu costs the same ~1.3 µs whether it carries one value or forty (the GIL, a Python list
+ * each way, a method call, its log buffer), and many hosts pass one value per call: the FMU Manipulation
+ * Toolbox's container, per link, so that HLTST.fmu made 58 such calls per step where our master makes 18. The
+ * loader therefore keeps, per instance:
+ *
+ * - a read cache of the Real (Float64) values. Every call other than a value Get (fmi2GetReal/Integer/Boolean/
+ *   String; FMI 3.0: fmi3GetFloat32 ... fmi3GetBinary) ends the epoch (`values_changed`): DoStep, every Set,
+ *   Enter/ExitInitializationMode, SetupExperiment, Terminate, Reset, CancelStep, the state calls, and every
+ *   other (before and after it runs, so that a host's call from inside it, a callback's, is never served from a
+ *   value read before). Within an epoch a value read from Python is served again from the cache, bit for bit;
+ *   the first Get that misses reads, in one call, the references the host read in the last epoch that had reads
+ *   (the "plan"), when they include every reference asked for and are more than those. A host that reads its
+ *   values in one call per step (our master, fmpy) thus makes exactly the calls it makes without the cache; the
+ *   container, which reads an instance's outputs one by one after its DoStep, makes one read per instance and
+ *   step. A reference is planned only after a Get of it returned fmi2OK; a read of the plan that does not return
+ *   OK is not used: the host's own request is then passed on as it came, with its own status.
+ * - buffered Sets: in Step Mode (after ExitInitializationMode, FMI 3.0 also EnterStepMode, until Terminate,
+ *   Reset or any status above Warning) a SetReal (SetFloat64) whose every reference was already accepted by a
+ *   forwarded Set of this instance (status OK) is kept, and every other call first passes the kept values on, in
+ *   the host's order, in one Set. Any other Set (a reference not accepted before: an unknown one, or the first of
+ *   a kind) is passed on at once, so its error comes at that call. The slaves' set_real / set_float64
+ *   (hltst_fmu_base.py, hltst_fmu3_base.py) store any double into a Real variable in any mode (pythonfmu's C++
+ *   checks neither), so a value the loader has kept is one Python accepts: what can still fail is the transfer
+ *   itself (Python out of memory). Then the call that passes the values on returns that status, does not run,
+ *   and the host's logger gets a message saying which Set it was. FMI leaves where an FMU keeps an input between
+ *   its Set and the next DoStep to the FMU: this buffer is that storage, a Get after a Set reads the set value,
+ *   and a state taken after a Set contains it.
+ *
+ * The cache is per instance (an instance is used by one thread at a time; several live in one process), covers
+ * value references below VR_SLOTS (our FMUs' are dense from 0; a larger one is passed on as it comes) and scalar
+ * variables only (FMI 3.0: a call with nValues != nValueReferences is passed on). HLTST_FMU_VALUE_CACHE=0 in the
+ * environment at instantiation turns it off for that instance (every call passed on as it comes);
+ * HLTST_FMU_CALL_STATS=1 prints the instance's counts at FreeInstance to stderr (one line: calls from the host,
+ * calls into Python). */
+
+#define VR_SLOTS 65536u
+#define SET_BUFFER_MAX 4096u /* values kept at most: more are passed on first */
+
+static status_t worse(status_t a, status_t b) { return a > b ? a : b; }
+
+/* Slots for value references 0 .. r; -1 (nothing changed) when r is beyond VR_SLOTS or memory is short. */
+static int ensure_slots(Instance *in, vr_t r) {
+    if ((size_t)r < in->cap) return 0;
+    if (r >= VR_SLOTS) return -1;
+    size_t cap = in->cap ? in->cap : 64;
+    while (cap <= (size_t)r) cap *= 2;
+    if (cap > VR_SLOTS) cap = VR_SLOTS;
+    double *value = calloc(cap, sizeof *value);
+    uint64_t *valid = calloc(cap, sizeof *valid), *asked = calloc(cap, sizeof *asked);
+    uint64_t *planned = calloc(cap, sizeof *planned);
+    unsigned char *accepted = calloc(cap, 1);
+    if (!value || !valid || !asked || !planned || !accepted) {
+        free(value);
+        free(valid);
+        free(asked);
+        free(planned);
+        free(accepted);
+        return -1;
+    }
+    if (in->cap) {
+        memcpy(value, in->value, in->cap * sizeof *value);
+        memcpy(valid, in->valid, in->cap * sizeof *valid);
+        memcpy(asked, in->asked, in->cap * sizeof *asked);
+        memcpy(planned, in->planned, in->cap * sizeof *planned);
+        memcpy(accepted, in->accepted, in->cap);
+    }
+    free(in->value);
+    free(in->valid);
+    free(in->asked);
+    free(in->planned);
+    free(in->accepted);
+    in->value = value;
+    in->valid = valid;
+    in->asked = asked;
+    in->planned = planned;
+    in->accepted = accepted;
+    in->cap = cap;
+    return 0;
+}
+
+/* Room for `n` more references in the record of this epoch; -1 when memory is short (nothing changed). */
+static int reserve_record(Instance *in, size_t n) {
+    if (in->nrecord + n <= in->record_cap) return 0;
+    size_t c = in->record_cap ? in->record_cap : 16;
+    while (c < in->nrecord + n) c *= 2;
+    vr_t *r = realloc(in->record, c * sizeof *r);
+    if (!r) return -1;
+    in->record = r;
+    in->record_cap = c;
+    return 0;
+}
+
+/* The end of a reading epoch: what the host read in it (if anything) becomes the plan of the next one. */
+static void values_changed(Instance *in) {
+    if (in->reads) {
+        vr_t *t = in->plan;
+        size_t tc = in->plan_cap;
+        in->plan = in->record;
+        in->plan_cap = in->record_cap;
+        in->nplan = in->nrecord;
+        in->record = t;
+        in->record_cap = tc;
+        in->nrecord = 0;
+        in->reads = 0;
+        in->plan_id++;
+        for (size_t i = 0; i < in->nplan; i++) in->planned[in->plan[i]] = in->plan_id;
+        if (in->nplan > in->plan_v_cap) {
+            double *v = realloc(in->plan_v, in->plan_cap * sizeof *v);
+            if (v) {
+                in->plan_v = v;
+                in->plan_v_cap = in->plan_cap;
+            } else {
+                in->nplan = 0; /* no room to read it: no plan */
+            }
+        }
+    }
+    in->epoch++;
+    in->plan_read = 0;
+}
+
+static status_t fwd_get_reals(Instance *in, const vr_t vr[], size_t n, double v[]) {
+    in->n_get_python++;
+    in->depth++;
+#ifdef HLTST_LOADER_FMI3
+    status_t st = g_fwd.GetFloat64(in->c, vr, n, v, n);
+#else
+    status_t st = g_fwd.GetReal(in->c, vr, n, v);
+#endif
+    in->depth--;
+    return st;
+}
+
+static status_t fwd_set_reals(Instance *in, const vr_t vr[], size_t n, const double v[]) {
+    in->depth++;
+#ifdef HLTST_LOADER_FMI3
+    status_t st = g_fwd.SetFloat64(in->c, vr, n, v, n);
+#else
+    status_t st = g_fwd.SetReal(in->c, vr, n, v);
+#endif
+    in->depth--;
+    return st;
+}
+
+#ifdef HLTST_LOADER_FMI3
+#define SET_REAL_NAME "fmi3SetFloat64"
+#else
+#define SET_REAL_NAME "fmi2SetReal"
+#endif
+
+/* Pass the buffered Sets on (one call); its status. */
+static status_t flush_sets(Instance *in) {
+    size_t n = in->nset;
+    in->nset = 0;
+    in->n_flush++;
+    status_t st = fwd_set_reals(in, in->set_vr, n, in->set_v);
+    values_changed(in);
+    if (st > ST_WARNING) {
+        in->stepping = 0;
+        refuse(in, SET_REAL_NAME " of %zu value(s) since the last other call (kept by the loader, passed on now) "
+                   "returned status %d: this call did not run", n, (int)st);
+    }
+    return st;
+}
+
+/* Before a call other than a Get: the buffered Sets passed on (a status above Warning: the call must not run and
+ * returns it; else it runs, and after_call follows), the epoch ended, the call counted. */
+static status_t before_call(Instance *in) {
+    in->n_other++;
+    status_t st = in->nset ? flush_sets(in) : ST_OK;
+    values_changed(in);
+    if (st <= ST_WARNING) in->depth++;
+    return st;
+}
+
+/* After it: the epoch ended again (values may have changed while it ran); Step Mode left on an error. */
+static status_t after_call(Instance *in, status_t st, status_t pre) {
+    in->depth--;
+    values_changed(in);
+    if (st > ST_WARNING) in->stepping = 0;
+    return worse(st, pre);
+}
+
+/* Before a value Get of another type: only the buffered Sets passed on (the cache stays valid). */
+static status_t before_read(Instance *in) { return in->nset ? flush_sets(in) : ST_OK; }
+
+static status_t get_reals(Instance *in, const vr_t vr[], size_t n, double v[]) {
+    in->n_get++;
+    status_t st = in->nset ? flush_sets(in) : ST_OK;
+    if (st > ST_WARNING) return st;
+    if (!in->cache_on || in->depth) return worse(st, fwd_get_reals(in, vr, n, v));
+    uint64_t e = in->epoch;
+    int hit = 1, planned = !in->plan_read && in->nplan > n;
+    for (size_t i = 0; i < n; i++) {
+        vr_t r = vr[i];
+        if ((size_t)r >= in->cap) {
+            hit = planned = 0;
+            break;
+        }
+        if (in->valid[r] != e) hit = 0;
+        if (in->planned[r] != in->plan_id) planned = 0;
+    }
+    status_t got = ST_OK;
+    if (!hit && planned) {
+        in->plan_read = 1;
+        if (fwd_get_reals(in, in->plan, in->nplan, in->plan_v) == ST_OK) {
+            for (size_t j = 0; j < in->nplan; j++) {
+                in->value[in->plan[j]] = in->plan_v[j];
+                in->valid[in->plan[j]] = e;
+            }
+            hit = 1;
+        }
+    }
+    if (hit) {
+        for (size_t i = 0; i < n; i++) v[i] = in->value[vr[i]];
+    } else {
+        got = fwd_get_reals(in, vr, n, v);
+        if (got != ST_OK) return worse(st, got); /* nothing kept or planned from a read that did not succeed */
+        vr_t top = 0;
+        for (size_t i = 0; i < n; i++)
+            if (vr[i] > top) top = vr[i];
+        if (n && ensure_slots(in, top) != 0) return st; /* beyond the slots: served, not kept */
+        for (size_t i = 0; i < n; i++) {
+            in->value[vr[i]] = v[i];
+            in->valid[vr[i]] = e;
+        }
+    }
+    /* what the host read in this epoch: the plan of the next */
+    in->reads++;
+    if (reserve_record(in, n) == 0) {
+        for (size_t i = 0; i < n; i++)
+            if (in->asked[vr[i]] != e) {
+                in->asked[vr[i]] = e;
+                in->record[in->nrecord++] = vr[i];
+            }
+    }
+    return st;
+}
+
+/* Room for `n` more buffered Sets (both arrays); -1 when memory is short (nothing changed). */
+static int reserve_sets(Instance *in, size_t n) {
+    if (in->nset + n <= in->set_cap) return 0;
+    size_t c = in->set_cap ? in->set_cap : 16;
+    while (c < in->nset + n) c *= 2;
+    vr_t *r = realloc(in->set_vr, c * sizeof *r);
+    if (!r) return -1;
+    in->set_vr = r;
+    double *x = realloc(in->set_v, c * sizeof *x);
+    if (!x) return -1; /* set_vr is larger than set_cap says: harmless */
+    in->set_v = x;
+    in->set_cap = c;
+    return 0;
+}
+
+static status_t set_reals(Instance *in, const vr_t vr[], size_t n, const double v[]) {
+    in->n_set++;
+    if (in->cache_on && in->stepping && !in->depth && n <= SET_BUFFER_MAX) {
+        size_t i = 0;
+        while (i < n && (size_t)vr[i] < in->cap && in->accepted[vr[i]]) i++;
+        if (i == n && in->nset + n > SET_BUFFER_MAX) { /* a host that only sets: passed on every so often */
+            status_t st = flush_sets(in);
+            if (st > ST_WARNING) return st;
+        }
+        if (i == n && reserve_sets(in, n) == 0) {
+            memcpy(in->set_vr + in->nset, vr, n * sizeof *vr);
+            memcpy(in->set_v + in->nset, v, n * sizeof *v);
+            in->nset += n;
+            values_changed(in);
+            return ST_OK;
+        }
+    }
+    status_t pre = in->nset ? flush_sets(in) : ST_OK;
+    if (pre > ST_WARNING) return pre;
+    values_changed(in);
+    in->n_set_python++;
+    status_t st = fwd_set_reals(in, vr, n, v);
+    values_changed(in);
+    if (st > ST_WARNING) in->stepping = 0;
+    if (st == ST_OK && in->cache_on && n) {
+        vr_t top = 0;
+        for (size_t i = 0; i < n; i++)
+            if (vr[i] > top) top = vr[i];
+        if (ensure_slots(in, top) == 0)
+            for (size_t i = 0; i < n; i++) in->accepted[vr[i]] = 1;
+    }
+    return worse(st, pre);
+}
+
+static void print_stats(const Instance *in) {
+    if (!in->stats) return;
+    fprintf(stderr, "HLTST_FMU_CALL_STATS instance=%s cache=%d get=%llu get_python=%llu set=%llu set_python=%llu "
+                    "flush=%llu other=%llu\n", in->name, in->cache_on, in->n_get, in->n_get_python, in->n_set,
+            in->n_set_python, in->n_flush, in->n_other);
+    fflush(stderr);
+}
+
 #ifndef HLTST_LOADER_FMI3
 /* ---- the FMI 2.0 co-simulation API ----------------------------------------------------------------------------- */
 
@@ -767,21 +1116,50 @@ EXPORT fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, 
         return NULL;
     }
     fmi2Component c = inst(instanceName, fmuType, fmuGUID, fmuResourceLocation, functions, visible, loggingOn);
-    if (c)
-        remember_instance(c, instanceName, fmuGUID, functions ? functions->logger : NULL,
-                          functions ? functions->componentEnvironment : NULL);
-    return c;
+    if (!c) return NULL;
+    Instance *in = remember_instance(c, instanceName, fmuGUID, functions ? functions->logger : NULL,
+                                     functions ? functions->componentEnvironment : NULL);
+    if (!in) {
+        g_fwd.FreeInstance(c);
+        if (functions && functions->logger)
+            functions->logger(functions->componentEnvironment, instanceName ? instanceName : "", fmi2Error, "error",
+                              "fmi2Instantiate: out of memory");
+        return NULL;
+    }
+    return (fmi2Component)in;
 }
 
-#define FWD(name, ...)                          \
-    do {                                        \
-        if (!g_fwd.name) return fmi2Error;      \
-        return g_fwd.name(__VA_ARGS__);         \
+/* Every call but a value Get: the buffered Sets passed on first, the read cache's epoch ended before and after. */
+#define FWD(name, c, ...)                                               \
+    do {                                                                \
+        Instance *in_ = (Instance *)(c);                                \
+        if (!in_ || !g_fwd.name) return fmi2Error;                      \
+        fmi2Status pre_ = before_call(in_);                             \
+        if (pre_ > fmi2Warning) return pre_;                            \
+        fmi2Status st_ = g_fwd.name(in_->c, ##__VA_ARGS__);             \
+        return after_call(in_, st_, pre_);                              \
+    } while (0)
+
+/* A value Get of another type than Real: the buffered Sets passed on first; the cache stays valid. */
+#define FWD_READ(name, c, ...)                                          \
+    do {                                                                \
+        Instance *in_ = (Instance *)(c);                                \
+        if (!in_ || !g_fwd.name) return fmi2Error;                      \
+        fmi2Status pre_ = before_read(in_);                             \
+        if (pre_ > fmi2Warning) return pre_;                            \
+        in_->depth++;                                                   \
+        fmi2Status st_ = g_fwd.name(in_->c, ##__VA_ARGS__);             \
+        in_->depth--;                                                   \
+        return worse(st_, pre_);                                        \
     } while (0)
 
 EXPORT void fmi2FreeInstance(fmi2Component c) {
-    forget_instance(c);
-    if (c && g_fwd.FreeInstance) g_fwd.FreeInstance(c);
+    Instance *in = (Instance *)c;
+    if (!in) return;
+    print_stats(in);
+    comp_t inner = in->c;
+    forget_instance(in); /* buffered Sets are dropped: nothing can read them any more */
+    if (inner && g_fwd.FreeInstance) g_fwd.FreeInstance(inner);
 }
 
 EXPORT fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean on, size_t n, const fmi2String cat[]) {
@@ -791,24 +1169,43 @@ EXPORT fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean tolDef, fmi2R
                                       fmi2Boolean stopDef, fmi2Real stop) {
     FWD(SetupExperiment, c, tolDef, tol, start, stopDef, stop);
 }
-EXPORT fmi2Status fmi2EnterInitializationMode(fmi2Component c) { FWD(EnterInitializationMode, c); }
-EXPORT fmi2Status fmi2ExitInitializationMode(fmi2Component c) { FWD(ExitInitializationMode, c); }
-EXPORT fmi2Status fmi2Terminate(fmi2Component c) { FWD(Terminate, c); }
-EXPORT fmi2Status fmi2Reset(fmi2Component c) { FWD(Reset, c); }
+EXPORT fmi2Status fmi2EnterInitializationMode(fmi2Component c) {
+    if (c) ((Instance *)c)->stepping = 0;
+    FWD(EnterInitializationMode, c);
+}
+EXPORT fmi2Status fmi2ExitInitializationMode(fmi2Component c) {
+    Instance *in = (Instance *)c;
+    if (!in || !g_fwd.ExitInitializationMode) return fmi2Error;
+    fmi2Status pre = before_call(in);
+    if (pre > fmi2Warning) return pre;
+    fmi2Status st = after_call(in, g_fwd.ExitInitializationMode(in->c), pre);
+    in->stepping = st <= fmi2Warning; /* Step Mode (slaveInitialized) */
+    return st;
+}
+EXPORT fmi2Status fmi2Terminate(fmi2Component c) {
+    if (c) ((Instance *)c)->stepping = 0;
+    FWD(Terminate, c);
+}
+EXPORT fmi2Status fmi2Reset(fmi2Component c) {
+    if (c) ((Instance *)c)->stepping = 0;
+    FWD(Reset, c);
+}
 EXPORT fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2Real v[]) {
-    FWD(GetReal, c, vr, n, v);
+    if (!c || !g_fwd.GetReal) return fmi2Error;
+    return get_reals((Instance *)c, vr, n, v);
 }
 EXPORT fmi2Status fmi2GetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2Integer v[]) {
-    FWD(GetInteger, c, vr, n, v);
+    FWD_READ(GetInteger, c, vr, n, v);
 }
 EXPORT fmi2Status fmi2GetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2Boolean v[]) {
-    FWD(GetBoolean, c, vr, n, v);
+    FWD_READ(GetBoolean, c, vr, n, v);
 }
 EXPORT fmi2Status fmi2GetString(fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2String v[]) {
-    FWD(GetString, c, vr, n, v);
+    FWD_READ(GetString, c, vr, n, v);
 }
 EXPORT fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t n, const fmi2Real v[]) {
-    FWD(SetReal, c, vr, n, v);
+    if (!c || !g_fwd.SetReal) return fmi2Error;
+    return set_reals((Instance *)c, vr, n, v);
 }
 EXPORT fmi2Status fmi2SetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t n, const fmi2Integer v[]) {
     FWD(SetInteger, c, vr, n, v);
@@ -821,85 +1218,103 @@ EXPORT fmi2Status fmi2SetString(fmi2Component c, const fmi2ValueReference vr[], 
 }
 /* FMU states: pythonfmu's fmi2FMUstate is a Python object; the host gets a State (registered here) that wraps
  * it and names the instance's GUID, so a state pointer that this binary did not hand out, or one of another
- * build, is refused with fmi2Error and a message instead of being passed to Python as an object. */
-EXPORT fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *s) {
-    if (!g_fwd.GetFMUstate || !s) return fmi2Error;
-    Instance me;
-    if (!lookup_instance(c, &me)) return fmi2Error;
+ * build, is refused with fmi2Error and a message instead of being passed to Python as an object. Each of these
+ * calls passes the buffered Sets on first and ends the read cache's epoch, as every other call does. */
+static fmi2Status get_fmu_state(Instance *me, fmi2FMUstate *s) {
     State *w = NULL;
     if (*s) {   /* FMI 2.0: a non-NULL *s is a state to overwrite */
         w = registered_state(*s);
-        if (!w) return refuse(&me, "fmi2GetFMUstate: the state to overwrite was not created by this FMU");
+        if (!w) return refuse(me, "fmi2GetFMUstate: the state to overwrite was not created by this FMU");
     }
     fmi2FMUstate inner = NULL;
-    fmi2Status st = g_fwd.GetFMUstate(c, &inner);
+    fmi2Status st = g_fwd.GetFMUstate(me->c, &inner);
     if (st > fmi2Warning || !inner) return st > fmi2Warning ? st : fmi2Error;
     if (w) {
         fmi2FMUstate old = w->inner;
         w->inner = inner;
-        snprintf(w->guid, sizeof w->guid, "%s", me.guid);
-        if (old) g_fwd.FreeFMUstate(c, &old);
-    } else if (!(*s = wrap_state(inner, me.guid))) {
-        g_fwd.FreeFMUstate(c, &inner);
-        return refuse(&me, "fmi2GetFMUstate: out of memory");
+        snprintf(w->guid, sizeof w->guid, "%s", me->guid);
+        if (old) g_fwd.FreeFMUstate(me->c, &old);
+    } else if (!(*s = wrap_state(inner, me->guid))) {
+        g_fwd.FreeFMUstate(me->c, &inner);
+        return refuse(me, "fmi2GetFMUstate: out of memory");
     }
     return st;
 }
-EXPORT fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate s) {
-    if (!g_fwd.SetFMUstate) return fmi2Error;
-    Instance me;
-    if (!lookup_instance(c, &me)) return fmi2Error;
+static fmi2Status set_fmu_state(Instance *me, fmi2FMUstate s) {
     State *w = registered_state(s);
-    if (!w) return refuse(&me, "fmi2SetFMUstate: not a state of this FMU (it was not created by this FMU's "
-                               "fmi2GetFMUstate or fmi2DeSerializeFMUstate)");
-    if (strcmp(w->guid, me.guid) != 0)
-        return refuse(&me, "fmi2SetFMUstate: state of another build: its GUID is %s, this instance's is %s", w->guid,
-                      me.guid);
-    return g_fwd.SetFMUstate(c, w->inner);
+    if (!w) return refuse(me, "fmi2SetFMUstate: not a state of this FMU (it was not created by this FMU's "
+                              "fmi2GetFMUstate or fmi2DeSerializeFMUstate)");
+    if (strcmp(w->guid, me->guid) != 0)
+        return refuse(me, "fmi2SetFMUstate: state of another build: its GUID is %s, this instance's is %s", w->guid,
+                      me->guid);
+    return g_fwd.SetFMUstate(me->c, w->inner);
 }
-EXPORT fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate *s) {
-    if (!g_fwd.FreeFMUstate) return fmi2Error;
-    if (!s || !*s) return fmi2OK;
-    Instance me;
-    if (!lookup_instance(c, &me)) return fmi2Error;
+static fmi2Status free_fmu_state(Instance *me, fmi2FMUstate *s) {
     State *w = unregister_state(*s);
-    if (!w) return refuse(&me, "fmi2FreeFMUstate: not a state of this FMU");
-    fmi2Status st = w->inner ? g_fwd.FreeFMUstate(c, &w->inner) : fmi2OK;
+    if (!w) return refuse(me, "fmi2FreeFMUstate: not a state of this FMU");
+    fmi2Status st = w->inner ? g_fwd.FreeFMUstate(me->c, &w->inner) : fmi2OK;
     free(w);
     *s = NULL;
     return st;
 }
+static fmi2Status state_size(Instance *me, fmi2FMUstate s, size_t *size) {
+    State *w = registered_state(s);
+    if (!w) return refuse(me, "fmi2SerializedFMUstateSize: not a state of this FMU");
+    return g_fwd.SerializedFMUstateSize(me->c, w->inner, size);
+}
+static fmi2Status serialize_state(Instance *me, fmi2FMUstate s, fmi2Byte b[], size_t size) {
+    State *w = registered_state(s);
+    if (!w) return refuse(me, "fmi2SerializeFMUstate: not a state of this FMU");
+    return g_fwd.SerializeFMUstate(me->c, w->inner, b, size);
+}
+static fmi2Status deserialize_state(Instance *me, const fmi2Byte b[], size_t size, fmi2FMUstate *s) {
+    char why[512];
+    if (check_state_bytes(me->guid, b, size, why, sizeof why) != 0)
+        return refuse(me, "fmi2DeSerializeFMUstate: %s", why);
+    fmi2FMUstate inner = NULL;
+    fmi2Status st = g_fwd.DeSerializeFMUstate(me->c, b, size, &inner);
+    if (st > fmi2Warning || !inner) return st > fmi2Warning ? st : fmi2Error;
+    if (!(*s = wrap_state(inner, me->guid))) {
+        g_fwd.FreeFMUstate(me->c, &inner);
+        return refuse(me, "fmi2DeSerializeFMUstate: out of memory");
+    }
+    return st;
+}
+/* A state call on a registered instance (a handle this binary did not hand out: fmi2Error), wrapped in
+ * before_call / after_call. */
+#define STATE_CALL(expr)                                                \
+    do {                                                                \
+        Instance *me = registered_instance(c);                          \
+        if (!me) return fmi2Error;                                      \
+        fmi2Status pre_ = before_call(me);                              \
+        if (pre_ > fmi2Warning) return pre_;                            \
+        return after_call(me, (expr), pre_);                            \
+    } while (0)
+
+EXPORT fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *s) {
+    if (!g_fwd.GetFMUstate || !s) return fmi2Error;
+    STATE_CALL(get_fmu_state(me, s));
+}
+EXPORT fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate s) {
+    if (!g_fwd.SetFMUstate) return fmi2Error;
+    STATE_CALL(set_fmu_state(me, s));
+}
+EXPORT fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate *s) {
+    if (!g_fwd.FreeFMUstate) return fmi2Error;
+    if (!s || !*s) return fmi2OK;
+    STATE_CALL(free_fmu_state(me, s));
+}
 EXPORT fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate s, size_t *size) {
     if (!g_fwd.SerializedFMUstateSize) return fmi2Error;
-    Instance me;
-    if (!lookup_instance(c, &me)) return fmi2Error;
-    State *w = registered_state(s);
-    if (!w) return refuse(&me, "fmi2SerializedFMUstateSize: not a state of this FMU");
-    return g_fwd.SerializedFMUstateSize(c, w->inner, size);
+    STATE_CALL(state_size(me, s, size));
 }
 EXPORT fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate s, fmi2Byte b[], size_t size) {
     if (!g_fwd.SerializeFMUstate) return fmi2Error;
-    Instance me;
-    if (!lookup_instance(c, &me)) return fmi2Error;
-    State *w = registered_state(s);
-    if (!w) return refuse(&me, "fmi2SerializeFMUstate: not a state of this FMU");
-    return g_fwd.SerializeFMUstate(c, w->inner, b, size);
+    STATE_CALL(serialize_state(me, s, b, size));
 }
 EXPORT fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte b[], size_t size, fmi2FMUstate *s) {
     if (!g_fwd.DeSerializeFMUstate || !s) return fmi2Error;
-    Instance me;
-    if (!lookup_instance(c, &me)) return fmi2Error;
-    char why[512];
-    if (check_state_bytes(me.guid, b, size, why, sizeof why) != 0)
-        return refuse(&me, "fmi2DeSerializeFMUstate: %s", why);
-    fmi2FMUstate inner = NULL;
-    fmi2Status st = g_fwd.DeSerializeFMUstate(c, b, size, &inner);
-    if (st > fmi2Warning || !inner) return st > fmi2Warning ? st : fmi2Error;
-    if (!(*s = wrap_state(inner, me.guid))) {
-        g_fwd.FreeFMUstate(c, &inner);
-        return refuse(&me, "fmi2DeSerializeFMUstate: out of memory");
-    }
-    return st;
+    STATE_CALL(deserialize_state(me, b, size, s));
 }
 EXPORT fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReference u[], size_t nu,
                                                const fmi2ValueReference z[], size_t nz, const fmi2Real dv[],

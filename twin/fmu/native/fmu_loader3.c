@@ -22,10 +22,29 @@
 #define EXPORT __attribute__((visibility("default")))
 #endif
 
-#define FWD(name, ...)                          \
-    do {                                        \
-        if (!g_fwd.name) return fmi3Error;      \
-        return g_fwd.name(__VA_ARGS__);         \
+/* Every call but a value Get: the buffered Sets passed on first, the read cache's epoch ended before and after
+ * (fmu_loader.c, "values one at a time"). */
+#define FWD(name, inst, ...)                                            \
+    do {                                                                \
+        Instance *in_ = (Instance *)(inst);                             \
+        if (!in_ || !g_fwd.name) return fmi3Error;                      \
+        fmi3Status pre_ = before_call(in_);                             \
+        if (pre_ > fmi3Warning) return pre_;                            \
+        fmi3Status st_ = g_fwd.name(in_->c, ##__VA_ARGS__);             \
+        return after_call(in_, st_, pre_);                              \
+    } while (0)
+
+/* A value Get of another type than Float64: the buffered Sets passed on first; the cache stays valid. */
+#define FWD_READ(name, inst, ...)                                       \
+    do {                                                                \
+        Instance *in_ = (Instance *)(inst);                             \
+        if (!in_ || !g_fwd.name) return fmi3Error;                      \
+        fmi3Status pre_ = before_read(in_);                             \
+        if (pre_ > fmi3Warning) return pre_;                            \
+        in_->depth++;                                                   \
+        fmi3Status st_ = g_fwd.name(in_->c, ##__VA_ARGS__);             \
+        in_->depth--;                                                   \
+        return worse(st_, pre_);                                        \
     } while (0)
 
 EXPORT const char *fmi3GetVersion(void) { return fmi3Version; }
@@ -52,6 +71,18 @@ static int ready_for_instance(fmi3String instanceName, fmi3InstanceEnvironment e
     return rc;
 }
 
+/* The host's handle of pythonfmu3's new instance `c` (NULL: none, and pythonfmu3's freed when out of memory). */
+static Instance *handle_of(fmi3Instance c, fmi3String name, fmi3String token, fmi3LogMessageCallback log,
+                           fmi3InstanceEnvironment env) {
+    if (!c) return NULL;
+    Instance *in = remember_instance(c, name, token, log, env);
+    if (!in) {
+        g_fwd.FreeInstance(c);
+        if (log) log(env, fmi3Error, "logStatusError", "fmi3Instantiate: out of memory");
+    }
+    return in;
+}
+
 EXPORT fmi3Instance fmi3InstantiateCoSimulation(fmi3String instanceName, fmi3String instantiationToken,
                                                 fmi3String resourcePath, fmi3Boolean visible, fmi3Boolean loggingOn,
                                                 fmi3Boolean eventModeUsed, fmi3Boolean earlyReturnAllowed,
@@ -65,8 +96,9 @@ EXPORT fmi3Instance fmi3InstantiateCoSimulation(fmi3String instanceName, fmi3Str
                                                    loggingOn, eventModeUsed, earlyReturnAllowed,
                                                    requiredIntermediateVariables, nRequiredIntermediateVariables,
                                                    instanceEnvironment, logMessage, intermediateUpdate);
-    if (c) remember_instance(c, instanceName, instantiationToken, logMessage, instanceEnvironment);
-    return c;
+    Instance *in = handle_of(c, instanceName, instantiationToken, logMessage, instanceEnvironment);
+    if (in) in->step_after_init = !eventModeUsed; /* ExitInitializationMode enters Step Mode */
+    return (fmi3Instance)in;
 }
 
 EXPORT fmi3Instance fmi3InstantiateModelExchange(fmi3String instanceName, fmi3String instantiationToken,
@@ -76,8 +108,7 @@ EXPORT fmi3Instance fmi3InstantiateModelExchange(fmi3String instanceName, fmi3St
     if (ready_for_instance(instanceName, instanceEnvironment, logMessage) != 0) return NULL;
     fmi3Instance c = g_fwd.InstantiateModelExchange(instanceName, instantiationToken, resourcePath, visible,
                                                     loggingOn, instanceEnvironment, logMessage);
-    if (c) remember_instance(c, instanceName, instantiationToken, logMessage, instanceEnvironment);
-    return c;
+    return (fmi3Instance)handle_of(c, instanceName, instantiationToken, logMessage, instanceEnvironment);
 }
 
 EXPORT fmi3Instance fmi3InstantiateScheduledExecution(fmi3String instanceName, fmi3String instantiationToken,
@@ -92,13 +123,16 @@ EXPORT fmi3Instance fmi3InstantiateScheduledExecution(fmi3String instanceName, f
     fmi3Instance c = g_fwd.InstantiateScheduledExecution(instanceName, instantiationToken, resourcePath, visible,
                                                          loggingOn, instanceEnvironment, logMessage, clockUpdate,
                                                          lockPreemption, unlockPreemption);
-    if (c) remember_instance(c, instanceName, instantiationToken, logMessage, instanceEnvironment);
-    return c;
+    return (fmi3Instance)handle_of(c, instanceName, instantiationToken, logMessage, instanceEnvironment);
 }
 
 EXPORT void fmi3FreeInstance(fmi3Instance instance) {
-    forget_instance(instance);
-    if (instance && g_fwd.FreeInstance) g_fwd.FreeInstance(instance);
+    Instance *in = (Instance *)instance;
+    if (!in) return;
+    print_stats(in);
+    fmi3Instance inner = in->c;
+    forget_instance(in); /* buffered Sets are dropped: nothing can read them any more */
+    if (inner && g_fwd.FreeInstance) g_fwd.FreeInstance(inner);
 }
 
 /* ---- every other FMI 3.0 function: forwarded (generated from fmi3FunctionTypes.h, in its order) ------------- */
@@ -110,63 +144,91 @@ EXPORT fmi3Status fmi3SetDebugLogging(fmi3Instance instance, fmi3Boolean logging
 EXPORT fmi3Status fmi3EnterInitializationMode(fmi3Instance instance, fmi3Boolean toleranceDefined,
                                               fmi3Float64 tolerance, fmi3Float64 startTime,
                                               fmi3Boolean stopTimeDefined, fmi3Float64 stopTime) {
+    if (instance) ((Instance *)instance)->stepping = 0;
     FWD(EnterInitializationMode, instance, toleranceDefined, tolerance, startTime, stopTimeDefined, stopTime);
 }
-EXPORT fmi3Status fmi3ExitInitializationMode(fmi3Instance instance) { FWD(ExitInitializationMode, instance); }
-EXPORT fmi3Status fmi3EnterEventMode(fmi3Instance instance) { FWD(EnterEventMode, instance); }
-EXPORT fmi3Status fmi3Terminate(fmi3Instance instance) { FWD(Terminate, instance); }
-EXPORT fmi3Status fmi3Reset(fmi3Instance instance) { FWD(Reset, instance); }
+/* Step Mode begins (a co-simulation instance without event mode, FMI 3.0 §4.2) ... */
+static fmi3Status into_step_mode(Instance *in, fmi3Status st) {
+    in->stepping = st <= fmi3Warning;
+    return st;
+}
+EXPORT fmi3Status fmi3ExitInitializationMode(fmi3Instance instance) {
+    Instance *in = (Instance *)instance;
+    if (!in || !g_fwd.ExitInitializationMode) return fmi3Error;
+    fmi3Status pre = before_call(in);
+    if (pre > fmi3Warning) return pre;
+    fmi3Status st = after_call(in, g_fwd.ExitInitializationMode(in->c), pre);
+    return in->step_after_init ? into_step_mode(in, st) : st;
+}
+/* ... and ends (Event Mode, Configuration Mode, Terminate, Reset; or any status above Warning, after_call) */
+#define LEAVE_STEP_MODE(instance) do { if (instance) ((Instance *)(instance))->stepping = 0; } while (0)
+EXPORT fmi3Status fmi3EnterEventMode(fmi3Instance instance) {
+    LEAVE_STEP_MODE(instance);
+    FWD(EnterEventMode, instance);
+}
+EXPORT fmi3Status fmi3Terminate(fmi3Instance instance) {
+    LEAVE_STEP_MODE(instance);
+    FWD(Terminate, instance);
+}
+EXPORT fmi3Status fmi3Reset(fmi3Instance instance) {
+    LEAVE_STEP_MODE(instance);
+    FWD(Reset, instance);
+}
 EXPORT fmi3Status fmi3GetFloat32(fmi3Instance instance, const fmi3ValueReference valueReferences[],
                                  size_t nValueReferences, fmi3Float32 values[], size_t nValues) {
-    FWD(GetFloat32, instance, valueReferences, nValueReferences, values, nValues);
+    FWD_READ(GetFloat32, instance, valueReferences, nValueReferences, values, nValues);
 }
 EXPORT fmi3Status fmi3GetFloat64(fmi3Instance instance, const fmi3ValueReference valueReferences[],
                                  size_t nValueReferences, fmi3Float64 values[], size_t nValues) {
-    FWD(GetFloat64, instance, valueReferences, nValueReferences, values, nValues);
+    if (nValues == nValueReferences) { /* scalars: through the read cache */
+        if (!instance || !g_fwd.GetFloat64) return fmi3Error;
+        return get_reals((Instance *)instance, valueReferences, nValueReferences, values);
+    }
+    FWD_READ(GetFloat64, instance, valueReferences, nValueReferences, values, nValues);
 }
 EXPORT fmi3Status fmi3GetInt8(fmi3Instance instance, const fmi3ValueReference valueReferences[],
                               size_t nValueReferences, fmi3Int8 values[], size_t nValues) {
-    FWD(GetInt8, instance, valueReferences, nValueReferences, values, nValues);
+    FWD_READ(GetInt8, instance, valueReferences, nValueReferences, values, nValues);
 }
 EXPORT fmi3Status fmi3GetUInt8(fmi3Instance instance, const fmi3ValueReference valueReferences[],
                                size_t nValueReferences, fmi3UInt8 values[], size_t nValues) {
-    FWD(GetUInt8, instance, valueReferences, nValueReferences, values, nValues);
+    FWD_READ(GetUInt8, instance, valueReferences, nValueReferences, values, nValues);
 }
 EXPORT fmi3Status fmi3GetInt16(fmi3Instance instance, const fmi3ValueReference valueReferences[],
                                size_t nValueReferences, fmi3Int16 values[], size_t nValues) {
-    FWD(GetInt16, instance, valueReferences, nValueReferences, values, nValues);
+    FWD_READ(GetInt16, instance, valueReferences, nValueReferences, values, nValues);
 }
 EXPORT fmi3Status fmi3GetUInt16(fmi3Instance instance, const fmi3ValueReference valueReferences[],
                                 size_t nValueReferences, fmi3UInt16 values[], size_t nValues) {
-    FWD(GetUInt16, instance, valueReferences, nValueReferences, values, nValues);
+    FWD_READ(GetUInt16, instance, valueReferences, nValueReferences, values, nValues);
 }
 EXPORT fmi3Status fmi3GetInt32(fmi3Instance instance, const fmi3ValueReference valueReferences[],
                                size_t nValueReferences, fmi3Int32 values[], size_t nValues) {
-    FWD(GetInt32, instance, valueReferences, nValueReferences, values, nValues);
+    FWD_READ(GetInt32, instance, valueReferences, nValueReferences, values, nValues);
 }
 EXPORT fmi3Status fmi3GetUInt32(fmi3Instance instance, const fmi3ValueReference valueReferences[],
                                 size_t nValueReferences, fmi3UInt32 values[], size_t nValues) {
-    FWD(GetUInt32, instance, valueReferences, nValueReferences, values, nValues);
+    FWD_READ(GetUInt32, instance, valueReferences, nValueReferences, values, nValues);
 }
 EXPORT fmi3Status fmi3GetInt64(fmi3Instance instance, const fmi3ValueReference valueReferences[],
                                size_t nValueReferences, fmi3Int64 values[], size_t nValues) {
-    FWD(GetInt64, instance, valueReferences, nValueReferences, values, nValues);
+    FWD_READ(GetInt64, instance, valueReferences, nValueReferences, values, nValues);
 }
 EXPORT fmi3Status fmi3GetUInt64(fmi3Instance instance, const fmi3ValueReference valueReferences[],
                                 size_t nValueReferences, fmi3UInt64 values[], size_t nValues) {
-    FWD(GetUInt64, instance, valueReferences, nValueReferences, values, nValues);
+    FWD_READ(GetUInt64, instance, valueReferences, nValueReferences, values, nValues);
 }
 EXPORT fmi3Status fmi3GetBoolean(fmi3Instance instance, const fmi3ValueReference valueReferences[],
                                  size_t nValueReferences, fmi3Boolean values[], size_t nValues) {
-    FWD(GetBoolean, instance, valueReferences, nValueReferences, values, nValues);
+    FWD_READ(GetBoolean, instance, valueReferences, nValueReferences, values, nValues);
 }
 EXPORT fmi3Status fmi3GetString(fmi3Instance instance, const fmi3ValueReference valueReferences[],
                                 size_t nValueReferences, fmi3String values[], size_t nValues) {
-    FWD(GetString, instance, valueReferences, nValueReferences, values, nValues);
+    FWD_READ(GetString, instance, valueReferences, nValueReferences, values, nValues);
 }
 EXPORT fmi3Status fmi3GetBinary(fmi3Instance instance, const fmi3ValueReference valueReferences[],
                                 size_t nValueReferences, size_t valueSizes[], fmi3Binary values[], size_t nValues) {
-    FWD(GetBinary, instance, valueReferences, nValueReferences, valueSizes, values, nValues);
+    FWD_READ(GetBinary, instance, valueReferences, nValueReferences, valueSizes, values, nValues);
 }
 EXPORT fmi3Status fmi3GetClock(fmi3Instance instance, const fmi3ValueReference valueReferences[],
                                size_t nValueReferences, fmi3Clock values[]) {
@@ -178,6 +240,10 @@ EXPORT fmi3Status fmi3SetFloat32(fmi3Instance instance, const fmi3ValueReference
 }
 EXPORT fmi3Status fmi3SetFloat64(fmi3Instance instance, const fmi3ValueReference valueReferences[],
                                  size_t nValueReferences, const fmi3Float64 values[], size_t nValues) {
+    if (nValues == nValueReferences) { /* scalars: buffered when their references were accepted before */
+        if (!instance || !g_fwd.SetFloat64) return fmi3Error;
+        return set_reals((Instance *)instance, valueReferences, nValueReferences, values);
+    }
     FWD(SetFloat64, instance, valueReferences, nValueReferences, values, nValues);
 }
 EXPORT fmi3Status fmi3SetInt8(fmi3Instance instance, const fmi3ValueReference valueReferences[],
@@ -245,86 +311,104 @@ EXPORT fmi3Status fmi3GetVariableDependencies(fmi3Instance instance, fmi3ValueRe
  * in fmu_loader.c) that wraps it and names the instance's instantiation token. A pointer this binary did not hand
  * out, a state of another instantiation token, or serialised bytes whose header line does not check (another FMU
  * or build, damaged or truncated) are refused here with fmi3Error and a message; Python never sees them. */
-EXPORT fmi3Status fmi3GetFMUState(fmi3Instance instance, fmi3FMUState* FMUState) {
-    if (!g_fwd.GetFMUState || !g_fwd.FreeFMUState || !FMUState) return fmi3Error;
-    Instance me;
-    if (!lookup_instance(instance, &me)) return fmi3Error;
+static fmi3Status get_fmu_state(Instance *me, fmi3FMUState *FMUState) {
     State *w = NULL;
     if (*FMUState) { /* FMI 3.0: a non-NULL *FMUState is a state to overwrite */
         w = registered_state(*FMUState);
-        if (!w) return refuse(&me, "fmi3GetFMUState: the state to overwrite was not created by this FMU");
+        if (!w) return refuse(me, "fmi3GetFMUState: the state to overwrite was not created by this FMU");
     }
     fmi3FMUState inner = NULL;
-    fmi3Status st = g_fwd.GetFMUState(instance, &inner);
+    fmi3Status st = g_fwd.GetFMUState(me->c, &inner);
     if (st > fmi3Warning || !inner) return st > fmi3Warning ? st : fmi3Error;
     if (w) {
         fmi3FMUState old = w->inner;
         w->inner = inner;
-        snprintf(w->guid, sizeof w->guid, "%s", me.guid);
-        if (old) g_fwd.FreeFMUState(instance, &old);
-    } else if (!(*FMUState = wrap_state(inner, me.guid))) {
-        g_fwd.FreeFMUState(instance, &inner);
-        return refuse(&me, "fmi3GetFMUState: out of memory");
+        snprintf(w->guid, sizeof w->guid, "%s", me->guid);
+        if (old) g_fwd.FreeFMUState(me->c, &old);
+    } else if (!(*FMUState = wrap_state(inner, me->guid))) {
+        g_fwd.FreeFMUState(me->c, &inner);
+        return refuse(me, "fmi3GetFMUState: out of memory");
     }
     return st;
 }
-EXPORT fmi3Status fmi3SetFMUState(fmi3Instance instance, fmi3FMUState FMUState) {
-    if (!g_fwd.SetFMUState) return fmi3Error;
-    Instance me;
-    if (!lookup_instance(instance, &me)) return fmi3Error;
+static fmi3Status set_fmu_state(Instance *me, fmi3FMUState FMUState) {
     State *w = registered_state(FMUState);
-    if (!w) return refuse(&me, "fmi3SetFMUState: not a state of this FMU (it was not created by this FMU's "
-                               "fmi3GetFMUState or fmi3DeserializeFMUState)");
-    if (strcmp(w->guid, me.guid) != 0)
-        return refuse(&me, "fmi3SetFMUState: state of another build: its instantiation token is %s, this "
-                           "instance's is %s", w->guid, me.guid);
-    return g_fwd.SetFMUState(instance, w->inner);
+    if (!w) return refuse(me, "fmi3SetFMUState: not a state of this FMU (it was not created by this FMU's "
+                              "fmi3GetFMUState or fmi3DeserializeFMUState)");
+    if (strcmp(w->guid, me->guid) != 0)
+        return refuse(me, "fmi3SetFMUState: state of another build: its instantiation token is %s, this "
+                          "instance's is %s", w->guid, me->guid);
+    return g_fwd.SetFMUState(me->c, w->inner);
 }
-EXPORT fmi3Status fmi3FreeFMUState(fmi3Instance instance, fmi3FMUState* FMUState) {
-    if (!g_fwd.FreeFMUState) return fmi3Error;
-    if (!FMUState || !*FMUState) return fmi3OK;
-    Instance me;
-    if (!lookup_instance(instance, &me)) return fmi3Error;
+static fmi3Status free_fmu_state(Instance *me, fmi3FMUState *FMUState) {
     State *w = unregister_state(*FMUState);
-    if (!w) return refuse(&me, "fmi3FreeFMUState: not a state of this FMU");
-    fmi3Status st = w->inner ? g_fwd.FreeFMUState(instance, &w->inner) : fmi3OK;
+    if (!w) return refuse(me, "fmi3FreeFMUState: not a state of this FMU");
+    fmi3Status st = w->inner ? g_fwd.FreeFMUState(me->c, &w->inner) : fmi3OK;
     free(w);
     *FMUState = NULL;
     return st;
 }
+static fmi3Status state_size(Instance *me, fmi3FMUState FMUState, size_t *size) {
+    State *w = registered_state(FMUState);
+    if (!w) return refuse(me, "fmi3SerializedFMUStateSize: not a state of this FMU");
+    return g_fwd.SerializedFMUStateSize(me->c, w->inner, size);
+}
+static fmi3Status serialize_state(Instance *me, fmi3FMUState FMUState, fmi3Byte serializedState[], size_t size) {
+    State *w = registered_state(FMUState);
+    if (!w) return refuse(me, "fmi3SerializeFMUState: not a state of this FMU");
+    return g_fwd.SerializeFMUState(me->c, w->inner, serializedState, size);
+}
+static fmi3Status deserialize_state(Instance *me, const fmi3Byte serializedState[], size_t size,
+                                    fmi3FMUState *FMUState) {
+    char why[512];
+    if (check_state_bytes(me->guid, serializedState, size, why, sizeof why) != 0)
+        return refuse(me, "fmi3DeserializeFMUState: %s", why);
+    fmi3FMUState inner = NULL;
+    fmi3Status st = g_fwd.DeserializeFMUState(me->c, serializedState, size, &inner);
+    if (st > fmi3Warning || !inner) return st > fmi3Warning ? st : fmi3Error;
+    if (!(*FMUState = wrap_state(inner, me->guid))) {
+        g_fwd.FreeFMUState(me->c, &inner);
+        return refuse(me, "fmi3DeserializeFMUState: out of memory");
+    }
+    return st;
+}
+/* A state call on a registered instance (a handle this binary did not hand out: fmi3Error), wrapped in
+ * before_call / after_call like every other call. */
+#define STATE_CALL(expr)                                                \
+    do {                                                                \
+        Instance *me = registered_instance(instance);                   \
+        if (!me) return fmi3Error;                                      \
+        fmi3Status pre_ = before_call(me);                              \
+        if (pre_ > fmi3Warning) return pre_;                            \
+        return after_call(me, (expr), pre_);                            \
+    } while (0)
+
+EXPORT fmi3Status fmi3GetFMUState(fmi3Instance instance, fmi3FMUState* FMUState) {
+    if (!g_fwd.GetFMUState || !g_fwd.FreeFMUState || !FMUState) return fmi3Error;
+    STATE_CALL(get_fmu_state(me, FMUState));
+}
+EXPORT fmi3Status fmi3SetFMUState(fmi3Instance instance, fmi3FMUState FMUState) {
+    if (!g_fwd.SetFMUState) return fmi3Error;
+    STATE_CALL(set_fmu_state(me, FMUState));
+}
+EXPORT fmi3Status fmi3FreeFMUState(fmi3Instance instance, fmi3FMUState* FMUState) {
+    if (!g_fwd.FreeFMUState) return fmi3Error;
+    if (!FMUState || !*FMUState) return fmi3OK;
+    STATE_CALL(free_fmu_state(me, FMUState));
+}
 EXPORT fmi3Status fmi3SerializedFMUStateSize(fmi3Instance instance, fmi3FMUState FMUState, size_t* size) {
     if (!g_fwd.SerializedFMUStateSize) return fmi3Error;
-    Instance me;
-    if (!lookup_instance(instance, &me)) return fmi3Error;
-    State *w = registered_state(FMUState);
-    if (!w) return refuse(&me, "fmi3SerializedFMUStateSize: not a state of this FMU");
-    return g_fwd.SerializedFMUStateSize(instance, w->inner, size);
+    STATE_CALL(state_size(me, FMUState, size));
 }
 EXPORT fmi3Status fmi3SerializeFMUState(fmi3Instance instance, fmi3FMUState FMUState, fmi3Byte serializedState[],
                                         size_t size) {
     if (!g_fwd.SerializeFMUState) return fmi3Error;
-    Instance me;
-    if (!lookup_instance(instance, &me)) return fmi3Error;
-    State *w = registered_state(FMUState);
-    if (!w) return refuse(&me, "fmi3SerializeFMUState: not a state of this FMU");
-    return g_fwd.SerializeFMUState(instance, w->inner, serializedState, size);
+    STATE_CALL(serialize_state(me, FMUState, serializedState, size));
 }
 EXPORT fmi3Status fmi3DeserializeFMUState(fmi3Instance instance, const fmi3Byte serializedState[], size_t size,
                                           fmi3FMUState* FMUState) {
     if (!g_fwd.DeserializeFMUState || !g_fwd.FreeFMUState || !FMUState) return fmi3Error;
-    Instance me;
-    if (!lookup_instance(instance, &me)) return fmi3Error;
-    char why[512];
-    if (check_state_bytes(me.guid, serializedState, size, why, sizeof why) != 0)
-        return refuse(&me, "fmi3DeserializeFMUState: %s", why);
-    fmi3FMUState inner = NULL;
-    fmi3Status st = g_fwd.DeserializeFMUState(instance, serializedState, size, &inner);
-    if (st > fmi3Warning || !inner) return st > fmi3Warning ? st : fmi3Error;
-    if (!(*FMUState = wrap_state(inner, me.guid))) {
-        g_fwd.FreeFMUState(instance, &inner);
-        return refuse(&me, "fmi3DeserializeFMUState: out of memory");
-    }
-    return st;
+    STATE_CALL(deserialize_state(me, serializedState, size, FMUState));
 }
 EXPORT fmi3Status fmi3GetDirectionalDerivative(fmi3Instance instance, const fmi3ValueReference unknowns[],
                                                size_t nUnknowns, const fmi3ValueReference knowns[], size_t nKnowns,
@@ -339,7 +423,10 @@ EXPORT fmi3Status fmi3GetAdjointDerivative(fmi3Instance instance, const fmi3Valu
                                            size_t nSensitivity) {
     FWD(GetAdjointDerivative, instance, unknowns, nUnknowns, knowns, nKnowns, seed, nSeed, sensitivity, nSensitivity);
 }
-EXPORT fmi3Status fmi3EnterConfigurationMode(fmi3Instance instance) { FWD(EnterConfigurationMode, instance); }
+EXPORT fmi3Status fmi3EnterConfigurationMode(fmi3Instance instance) {
+    LEAVE_STEP_MODE(instance);
+    FWD(EnterConfigurationMode, instance);
+}
 EXPORT fmi3Status fmi3ExitConfigurationMode(fmi3Instance instance) { FWD(ExitConfigurationMode, instance); }
 EXPORT fmi3Status fmi3GetIntervalDecimal(fmi3Instance instance, const fmi3ValueReference valueReferences[],
                                          size_t nValueReferences, fmi3Float64 intervals[],
@@ -418,7 +505,13 @@ EXPORT fmi3Status fmi3GetNumberOfEventIndicators(fmi3Instance instance, size_t* 
 EXPORT fmi3Status fmi3GetNumberOfContinuousStates(fmi3Instance instance, size_t* nContinuousStates) {
     FWD(GetNumberOfContinuousStates, instance, nContinuousStates);
 }
-EXPORT fmi3Status fmi3EnterStepMode(fmi3Instance instance) { FWD(EnterStepMode, instance); }
+EXPORT fmi3Status fmi3EnterStepMode(fmi3Instance instance) {
+    Instance *in = (Instance *)instance;
+    if (!in || !g_fwd.EnterStepMode) return fmi3Error;
+    fmi3Status pre = before_call(in);
+    if (pre > fmi3Warning) return pre;
+    return into_step_mode(in, after_call(in, g_fwd.EnterStepMode(in->c), pre));
+}
 EXPORT fmi3Status fmi3GetOutputDerivatives(fmi3Instance instance, const fmi3ValueReference valueReferences[],
                                            size_t nValueReferences, const fmi3Int32 orders[], fmi3Float64 values[],
                                            size_t nValues) {

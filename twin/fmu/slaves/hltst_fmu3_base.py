@@ -141,6 +141,8 @@ class HltstSlave(Fmi3Slave):
             return super().get_float64(vrs)   # pythonfmu3's TypeError for a non-Float64 reference
 
     def set_float64(self, vrs, values):
+        """As the FMI 2.0 base's set_real: any double into a Float64 variable, in any mode (the loader relies on
+        it)."""
         names = self._float_names()
         d = self.__dict__
         for vr, value in zip(vrs, values):

@@ -256,6 +256,9 @@ class HltstSlave(Fmi2Slave):
             return super().get_real(vrs)  # raises pythonfmu's TypeError for a non-Real reference
 
     def set_real(self, vrs, values):
+        """Store each value into its Real variable, any double in any mode (a non-Real reference raises). The
+        native loader relies on this: it keeps a Set of references Python accepted before until the instance's
+        next call (fmu_loader.c, "values one at a time"); tests/test_value_cache.py checks it."""
         names = self._real_names()
         d = self.__dict__
         for vr, value in zip(vrs, values):
