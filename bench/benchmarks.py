@@ -3,9 +3,11 @@ run on this machine (ours vs. a baseline), never a number compared with a consta
 
 Keys (ratios are ours ÷ theirs unless named otherwise): realtime_factor, step_over_floor_ratio,
 logging_overhead_ratio, master_overhead_ratio, vs_libcosim_ratio, vs_ecos_ratio, system_fmu_over_master_ratio
-(HLTST.fmu in fmpy ÷ our master, same scenario: ``system_fmu_bench.py``), analysis_speedup,
-heatmap_over_arccos_ratio, heatmap_points_per_s, mcap_messages_per_s, mcap_writer_messages_per_s,
-mcap_bytes_per_message, campaign_s, sweep_speedup_2_workers; ``targets``: every target with its value and met.
+(HLTST.fmu in fmpy ÷ our master, same scenario: ``system_fmu_bench.py``), system_fmu_cache_off_over_on_ratio
+(HLTST.fmu with the loader's value cache off ÷ on), loader_per_value_reads_over_batched_ratio_cache_off / _on
+(``loader_call_bench.py``), analysis_speedup, heatmap_over_arccos_ratio,
+heatmap_points_per_s, mcap_messages_per_s, mcap_writer_messages_per_s, mcap_bytes_per_message, campaign_s,
+sweep_speedup_2_workers; ``targets``: every target with its value and met.
 
 Step times (the FMI-call floor, our master on trivial FMUs, the real system without and with the logger) are
 measured interleaved in rounds, as the thread's CPU time (``time.thread_time``: the machine may be shared, and
@@ -391,6 +393,8 @@ def run_all(quick: bool = False) -> dict:
     out.update(bench_vs_others(1.0 if quick else 3.0))
     from bench.system_fmu_bench import bench_system_fmu  # HLTST.fmu in fmpy beside the master
     out.update(bench_system_fmu(quick))
+    from bench.loader_call_bench import bench_loader_calls  # one FMI call through the loader, one value or many
+    out.update(bench_loader_calls(quick))
     out.update(bench_analysis(300 if quick else 1000))
     out.update(bench_campaign(quick))
     out.update(bench_sweep(2 if quick else 6))

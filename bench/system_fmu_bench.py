@@ -6,10 +6,16 @@ The scenario is the shipped ``trajectory_demo`` (7 s, 7000 steps of 1 ms; ``--qu
 table's four angles from its values. HLTST.fmu in fmpy: set the inputs (one ``fmi2SetReal``), ``fmi2DoStep``, the
 four angles (one ``fmi2GetReal``). Both are the thread's CPU time of the step loop (the container calls the six
 FMUs in the calling thread), rounds taken in turn, fastest round; both runs must give the same angles bit for bit.
+
+A third run, reported beside them (``system_fmu_step_us_cache_off``, ``system_fmu_cache_off_over_on_ratio``):
+HLTST.fmu with the native loader's value cache off (``HLTST_FMU_VALUE_CACHE=0``: each of the container's
+one-value Sets and Gets a call into Python, as before the cache), in the same rounds, with the same numbers.
 """
 from __future__ import annotations
 
+import os
 import tempfile
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +27,24 @@ from twin.runner.experiment.system_run import run_master, run_system_fmu, trajec
 from twin.runner.experiment.twin_system import ensure_fmus
 
 
+@contextmanager
+def _value_cache(on: bool):
+    """HLTST_FMU_VALUE_CACHE for the instances created inside (the loader reads it at instantiation)."""
+    old = os.environ.get("HLTST_FMU_VALUE_CACHE")
+    os.environ["HLTST_FMU_VALUE_CACHE"] = "1" if on else "0"
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop("HLTST_FMU_VALUE_CACHE", None)
+        else:
+            os.environ["HLTST_FMU_VALUE_CACHE"] = old
+
+
+def _same(a: dict, b: dict) -> bool:
+    return all(np.array_equal(a["values"][k].view(np.uint64), b["values"][k].view(np.uint64)) for k in a["values"])
+
+
 def bench_system_fmu(quick: bool = False, rounds: int = 3) -> dict:
     paths = ensure_fmus()
     schedule = trajectory_schedule(load_scenario(ROOT / "scenarios" / "trajectory_demo.toml"))
@@ -29,14 +53,19 @@ def bench_system_fmu(quick: bool = False, rounds: int = 3) -> dict:
     with tempfile.TemporaryDirectory() as d:
         fmu = Path(d) / "HLTST.fmu"
         build_system_fmu(fmu, paths, 2)
-        ours, theirs = [], []
+        ours, theirs, uncached = [], [], []
         for _ in range(rounds):
-            a = run_master(paths["HLTST"], schedule)
-            b = run_system_fmu(fmu, schedule)
+            with _value_cache(True):
+                a = run_master(paths["HLTST"], schedule)
+                b = run_system_fmu(fmu, schedule)
+            with _value_cache(False):
+                c = run_system_fmu(fmu, schedule)
             ours.append(a["step_cpu_s"])
             theirs.append(b["step_cpu_s"])
-    same = all(np.array_equal(a["values"][k].view(np.uint64), b["values"][k].view(np.uint64)) for k in a["values"])
+            uncached.append(c["step_cpu_s"])
     n = schedule.n_steps
     return {"system_fmu_step_us": min(theirs) / n * 1e6, "system_fmu_master_step_us": min(ours) / n * 1e6,
-            "system_fmu_over_master_ratio": min(theirs) / min(ours), "system_fmu_same_numbers": bool(same),
-            "system_fmu_steps": n}
+            "system_fmu_over_master_ratio": min(theirs) / min(ours),
+            "system_fmu_same_numbers": bool(_same(a, b) and _same(a, c)), "system_fmu_steps": n,
+            "system_fmu_step_us_cache_off": min(uncached) / n * 1e6,
+            "system_fmu_cache_off_over_on_ratio": min(uncached) / min(theirs)}

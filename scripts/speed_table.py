@@ -71,6 +71,18 @@ def rows(r: dict) -> list[tuple]:
                     f"{_num(g('system_fmu_step_us'), '.0f')} µs/step",
                     f"{_num(g('system_fmu_master_step_us'), '.0f')} µs/step",
                     _num(r["system_fmu_over_master_ratio"], ".2f"), "system_fmu_over_master_ratio"))
+    if "system_fmu_cache_off_over_on_ratio" in r:
+        out.append(("HLTST.fmu with the loader's value cache off (`HLTST_FMU_VALUE_CACHE=0`) ÷ on (reported)",
+                    f"{_num(g('system_fmu_step_us_cache_off'), '.0f')} µs/step",
+                    f"{_num(g('system_fmu_step_us'), '.0f')} µs/step",
+                    _num(r["system_fmu_cache_off_over_on_ratio"], ".2f"), None))
+    for cache, state in (("off", "off: every call into Python"), ("on", "on")):
+        key = f"loader_per_value_reads_over_batched_ratio_cache_{cache}"
+        if key in r:
+            out.append((f"a DoStep and {_num(g('loader_outputs_read'), 'd')} outputs read one per fmi2GetReal ÷ in "
+                        f"one, through the loader, value cache {state} (reported)",
+                        f"{_num(g(f'loader_step_get_1_us_cache_{cache}'), '.2f')} µs",
+                        f"{_num(g(f'loader_step_get_n_us_cache_{cache}'), '.2f')} µs", _num(r[key], ".2f"), None))
     if "heatmap_over_arccos_ratio" in r:
         out.append((f"heat map E, {_num(g('heatmap_points'), ',d')} points ÷ numpy float64 arccos of as many",
                     f"{_num(g('heatmap_s', 0) * 1e3, '.2f')} ms", f"{_num(g('arccos_s', 0) * 1e3, '.2f')} ms",

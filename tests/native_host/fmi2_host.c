@@ -161,7 +161,8 @@ static void cmd_load(const char *name, const char *dir, const char *id) {
     for (size_t i = 0; i < sizeof ALL / sizeof *ALL; i++)
         if (!dlsym(f->h, ALL[i])) die("%s does not export %s", path, ALL[i]);
     SYM(f, GetTypesPlatform); SYM(f, GetVersion); SYM(f, Instantiate); SYM(f, FreeInstance);
-    SYM(f, SetupExperiment); SYM(f, EnterInitializationMode); SYM(f, ExitInitializationMode); SYM(f, Terminate); SYM(f, Reset);
+    SYM(f, SetupExperiment); SYM(f, EnterInitializationMode); SYM(f, ExitInitializationMode); SYM(f, Terminate);
+    SYM(f, Reset);
     SYM(f, GetReal); SYM(f, SetReal); SYM(f, SetInteger); SYM(f, GetFMUstate); SYM(f, SetFMUstate);
     SYM(f, FreeFMUstate); SYM(f, SerializedFMUstateSize); SYM(f, SerializeFMUstate); SYM(f, DeSerializeFMUstate);
     SYM(f, DoStep);

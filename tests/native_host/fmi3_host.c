@@ -164,7 +164,8 @@ static void cmd_load(const char *name, const char *dir, const char *id) {
     for (size_t i = 0; i < sizeof ALL / sizeof *ALL; i++)
         if (!dlsym(f->h, ALL[i])) die("%s does not export %s", path, ALL[i]);
     SYM(f, GetVersion); SYM(f, InstantiateCoSimulation); SYM(f, FreeInstance); SYM(f, EnterInitializationMode);
-    SYM(f, ExitInitializationMode); SYM(f, Terminate); SYM(f, Reset); SYM(f, GetFloat64); SYM(f, SetFloat64); SYM(f, SetInt32);
+    SYM(f, ExitInitializationMode); SYM(f, Terminate); SYM(f, Reset); SYM(f, GetFloat64); SYM(f, SetFloat64);
+    SYM(f, SetInt32);
     SYM(f, GetFMUState); SYM(f, SetFMUState); SYM(f, FreeFMUState); SYM(f, SerializedFMUStateSize);
     SYM(f, SerializeFMUState); SYM(f, DeserializeFMUState); SYM(f, DoStep);
     printf("version %s %s\n", name, f->GetVersion());
