@@ -86,7 +86,7 @@ def cmd_shadow_opcua(args) -> int:
     from .runner.experiment.twin_system import ensure_fmus
     from .runner.field.shadow import ShadowSettings, human_text, run_shadow
     from .runner.files.data import DataError
-    from .runner.files.outfiles import atomic_write_text
+    from .log.atomic import write_atomic
     from .runner.opcua.nodemap import load_nodes
     from .runner.opcua.shadow_stream import ShadowStream
 
@@ -165,7 +165,7 @@ def cmd_shadow_opcua(args) -> int:
         result["samples_on_grid"], result["samples"] = result["samples"], c.used
     if out is not None:
         result["files"] = ["record.mcap", *result["files"]]
-        atomic_write_text(out / "shadow.json", json.dumps(texts(result), indent=2))
+        write_atomic(out / "shadow.json", json.dumps(texts(result), indent=2))
     if args.json:
         print_json(result)
     else:
