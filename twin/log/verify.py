@@ -36,10 +36,12 @@ import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
-from mcap.records import Attachment, Channel, Footer, Message, Metadata, Schema
+from mcap.records import Attachment, Channel, Footer, Metadata, Schema
 
+from .chunkwalk import index_offsets, walk_chunk
 from .fastreader import BadRecord, chunk_records, read_summary, summary_problem, summary_start, walk
 from .mcap_log import manifest_path, sha256_file
 
@@ -60,7 +62,8 @@ class Scan:
 
     schemas: dict = field(default_factory=dict)
     channels: dict = field(default_factory=dict)
-    messages: dict = field(default_factory=dict)      # channel id -> list of sequences
+    messages: dict = field(default_factory=dict)      # channel id -> sequences (uint32 array, file order)
+    log_times: dict = field(default_factory=dict)     # channel id -> log times [ns] (uint64 array, file order)
     attachments: list = field(default_factory=list)
     metadata: dict = field(default_factory=dict)
     footer: Footer | None = None
@@ -74,21 +77,42 @@ class Scan:
     footer_at: int | None = None                      # byte offset of the footer the walk read
     summary_from_end: bool = False                    # footer and summary read from the end after a stop
     bytes_total: int = 0
+    _parts: dict = field(default_factory=dict, repr=False)   # channel id -> [(sequences, log times)] per chunk
+
+    def add_messages(self, channel_id: int, sequences: np.ndarray, log_times: np.ndarray) -> None:
+        """Messages of one channel (in file order) of one chunk."""
+        self._parts.setdefault(channel_id, []).append((sequences, log_times))
+
+    def finish(self) -> None:
+        """Join the chunks' arrays into ``messages`` and ``log_times`` (one channel at a time)."""
+        for cid in list(self._parts):
+            parts = self._parts.pop(cid)
+            self.messages[cid] = np.concatenate([p[0] for p in parts]).astype(np.uint32, copy=False)
+            self.log_times[cid] = np.concatenate([p[1] for p in parts]).astype(np.uint64, copy=False)
 
 
-def scan(path: Path, validate: bool = True, on_message=None) -> Scan:
+def scan(path: Path, validate: bool = True) -> Scan:
     """Read every record in order (``fastreader.walk``: the walk stops at the first record that cannot be one,
     so a file cannot make it take longer than its bytes allow). A chunk whose CRC fails (or that does not
     decompress) is recorded in ``damaged`` and skipped; the walk goes on after it since its length is intact.
-    When the walk stops early and the footer and summary are intact (their CRC matches), the chunks the
-    summary's index lists after the stop are read from there, and the footer is taken from the file's end."""
+    A chunk's records are walked by ``chunkwalk.walk_chunk`` with the MessageIndex records that follow it as
+    the hint (they decide how fast, never what is read). When the walk stops early and the footer and summary
+    are intact (their CRC matches), the chunks the summary's index lists after the stop are read from there,
+    and the footer is taken from the file's end."""
     path = Path(path)
     out = Scan(bytes_total=path.stat().st_size)
     size = out.bytes_total
     crc = zlib.crc32(MAGIC)
+    pending = None        # (offset, body) of the last chunk, read once the message indexes after it are in
+    indexes = []          # bodies of the MessageIndex records after it
     with open(path, "rb") as fh:
         try:
             for offset, op, body in walk(fh, 8, size):
+                if op == Opcode.MESSAGE_INDEX and pending is not None:
+                    indexes.append(body)
+                elif pending is not None:
+                    _take_chunk(out, *pending, validate, indexes)
+                    pending, indexes = None, []
                 if op == Opcode.DATA_END:
                     stored = struct.unpack_from("<I", body, 0)[0] if len(body) >= 4 else 0
                     if validate and stored and stored != crc:
@@ -103,7 +127,7 @@ def scan(path: Path, validate: bool = True, on_message=None) -> Scan:
                     crc = zlib.crc32(body, zlib.crc32(_HEAD.pack(op, len(body)), crc))
                 if op == Opcode.CHUNK:
                     out.chunks_seen += 1
-                    _take_chunk(out, offset, body, validate, on_message)
+                    pending = (offset, body)
                 elif op in _PARSE:
                     try:
                         rec = _PARSE[op].read(ReadDataStream(io.BytesIO(body)))
@@ -115,14 +139,19 @@ def scan(path: Path, validate: bool = True, on_message=None) -> Scan:
                             zlib.crc32(body[:len(body) - 4]) != struct.unpack_from("<I", body, len(body) - 4)[0]:
                         out.damaged.append({"offset": offset, "kind": f"attachment {rec.name[:80]!r}",
                                             "detail": "CRC mismatch: its bytes changed"})
-                    _take(out, rec, on_message)
+                    _take(out, rec)
                     if op == Opcode.FOOTER:
                         out.footer_at = offset
                         break
+            if pending is not None:
+                _take_chunk(out, *pending, validate, indexes)
         except BadRecord as exc:
+            if pending is not None:
+                _take_chunk(out, *pending, validate, indexes)
             out.error = str(exc)
             out.stopped_at = exc.offset
-            _after_stop(path, out, validate, on_message)
+            _after_stop(path, out, validate)
+    out.finish()
     return out
 
 
@@ -132,9 +161,18 @@ _PARSE = {Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel, Opcode.ATTACHMENT: Att
           Opcode.FOOTER: Footer}
 
 
-def _take_chunk(out: Scan, offset: int, body: bytes, validate: bool, on_message) -> None:
-    """A chunk's schemas, channels and messages; a damaged one goes to ``out.damaged`` whole (nothing of it is
-    taken)."""
+def _take_chunk(out: Scan, offset: int, body: bytes, validate: bool, indexes=()) -> None:
+    """A chunk's schemas, channels and messages (``indexes``: the bodies of the MessageIndex records after it,
+    the walk's hint); a damaged one goes to ``out.damaged`` whole (nothing of it is taken)."""
+    inner = []
+
+    def parse(op, data):
+        try:
+            inner.append(_PARSE[op].read(ReadDataStream(io.BytesIO(data))))
+        except Exception as exc:
+            raise ValueError(f"{_PARSE[op].__name__} record in the chunk does not parse "
+                             f"({type(exc).__name__})") from None
+
     try:
         t0, t1 = struct.unpack_from("<QQ", body, 0)
         records = chunk_records(body) if validate else None
@@ -143,7 +181,7 @@ def _take_chunk(out: Scan, offset: int, body: bytes, validate: bool, on_message)
 
             _a, _b, size, _c, compression, data = chunk_fields(body)
             records = _decompress(compression, data, size)
-        inner = list(_chunk_inner(records, on_message is not None))
+        msgs = walk_chunk(records, index_offsets(indexes), parse)
     except (ValueError, struct.error) as exc:
         t0, t1 = (struct.unpack_from("<QQ", body, 0) if len(body) >= 16 else (0, 0))
         out.damaged.append({"offset": offset, "kind": f"chunk {out.chunks_seen}",
@@ -151,52 +189,22 @@ def _take_chunk(out: Scan, offset: int, body: bytes, validate: bool, on_message)
                                       f"counted", "start_ns": t0, "end_ns": t1})
         return
     out.chunks_ok += 1
-    msgs = out.messages
     for r in inner:
-        if type(r) is tuple:   # (channel id, sequence) of a message when nobody wants the message itself
-            seqs = msgs.get(r[0])
-            if seqs is None:
-                seqs = msgs[r[0]] = []
-            seqs.append(r[1])
-        else:
-            _take(out, r, on_message)
+        _take(out, r)
+    ch = msgs.channel
+    if len(ch) and ch.min() == ch.max():
+        out.add_messages(int(ch[0]), msgs.sequence, msgs.log_time)
+        return
+    for cid in np.flatnonzero(np.bincount(ch)).tolist():
+        sel = ch == cid
+        out.add_messages(cid, msgs.sequence[sel], msgs.log_time[sel])
 
 
-def _chunk_inner(records: bytes, whole: bool):
-    """Schema, Channel and Message records of a chunk, messages as (channel id, sequence) unless ``whole``
-    (ValueError at an invalid record)."""
-    p, end = 0, len(records)
-    while p < end:
-        if end - p < 9:
-            raise ValueError(f"record header at byte {p} of the chunk is cut off")
-        op, ln = _HEAD.unpack_from(records, p)
-        if op == 0 or ln > end - p - 9:
-            raise ValueError(f"invalid record at byte {p} of the chunk (opcode {op:#04x}, length {ln})")
-        p += 9
-        if op == Opcode.MESSAGE:
-            if ln < 22:
-                raise ValueError(f"message record at byte {p - 9} of the chunk is shorter than its header")
-            ch, seq, t, pub = _MSG.unpack_from(records, p)
-            yield (Message(channel_id=ch, sequence=seq, log_time=t, publish_time=pub, data=records[p + 22:p + ln])
-                   if whole else (ch, seq))
-        elif op in (Opcode.SCHEMA, Opcode.CHANNEL):
-            try:
-                yield _PARSE[op].read(ReadDataStream(io.BytesIO(records[p:p + ln])))
-            except Exception as exc:
-                raise ValueError(f"{_PARSE[op].__name__} record in the chunk does not parse "
-                                 f"({type(exc).__name__})") from None
-        p += ln
-
-
-def _take(out: Scan, r, on_message) -> None:
+def _take(out: Scan, r) -> None:
     if isinstance(r, Schema):
         out.schemas[r.id] = r
     elif isinstance(r, Channel):
         out.channels[r.id] = r
-    elif isinstance(r, Message):
-        out.messages.setdefault(r.channel_id, []).append(r.sequence)
-        if on_message is not None:
-            on_message(r)
     elif isinstance(r, Attachment):
         out.attachments.append(r)
     elif isinstance(r, Metadata):
@@ -205,9 +213,10 @@ def _take(out: Scan, r, on_message) -> None:
         out.footer = r
 
 
-def _after_stop(path: Path, out: Scan, validate: bool, on_message) -> None:
+def _after_stop(path: Path, out: Scan, validate: bool) -> None:
     """The walk stopped at ``out.stopped_at``: when the footer and summary are intact, take the footer, the
-    summary's schemas and channels, and every chunk its index lists after the stop."""
+    summary's schemas and channels, and every chunk its index lists after the stop (the MessageIndex records
+    the index puts after each one are the walk's hint)."""
     if summary_problem(path) is not None:
         return
     try:
@@ -241,7 +250,22 @@ def _after_stop(path: Path, out: Scan, validate: bool, on_message) -> None:
                 out.damaged.append({"offset": ci.chunk_start_offset, "kind": f"chunk {out.chunks_seen}",
                                     "detail": "no chunk record where the summary's index says"})
                 continue
-            _take_chunk(out, ci.chunk_start_offset, blob[9:], validate, on_message)
+            hint = []
+            if 0 < ci.message_index_length <= (start or out.bytes_total) - ci.chunk_start_offset - ci.chunk_length:
+                hint = _message_index_bodies(fh.read(ci.message_index_length))
+            _take_chunk(out, ci.chunk_start_offset, blob[9:], validate, hint)
+
+
+def _message_index_bodies(data: bytes) -> list:
+    """The bodies of the MessageIndex records at the start of ``data`` (up to the first record that is not one)."""
+    out, p = [], 0
+    while len(data) - p >= 9:
+        op, ln = _HEAD.unpack_from(data, p)
+        if op != Opcode.MESSAGE_INDEX or ln > len(data) - p - 9:
+            break
+        out.append(data[p + 9:p + 9 + ln])
+        p += 9 + ln
+    return out
 
 
 def verify(path: Path, public_key=None) -> list[Check]:
@@ -257,8 +281,7 @@ def verify(path: Path, public_key=None) -> list[Check]:
         return [Check("records", False, f"cannot read {path}: {exc}")]
     if head != MAGIC:
         return [Check("records", False, f"{path} is not an MCAP file (bad magic)")]
-    times = _StepTimes()
-    s = scan(path, on_message=times.take)
+    s = scan(path)
     with open(path, "rb") as fh:
         fh.seek(max(0, s.bytes_total - 8))
         ends_with_magic = fh.read(8) == MAGIC
@@ -291,7 +314,7 @@ def verify(path: Path, public_key=None) -> list[Check]:
         checks.append(Check("summary", False, "no summary section (file not finished)"))
     end = s.metadata.get("run_end")
     per_step = {cid: ch for cid, ch in s.channels.items() if ch.topic.startswith(PER_STEP_PREFIXES)}
-    largest = max((max(v) + 1 for cid, v in s.messages.items() if cid in per_step and v), default=0)
+    largest = max((int(v.max()) + 1 for cid, v in s.messages.items() if cid in per_step and len(v)), default=0)
     steps, source, steps_problem = largest, "largest sequence (no run_end record)", None
     if end is not None:
         raw = end.get("steps")
@@ -324,21 +347,23 @@ def verify(path: Path, public_key=None) -> list[Check]:
     checks.append(Check("counts", not checks_counts_bad and bool(per_step) and steps_problem is None, detail))
     gaps = []
     for cid, ch in per_step.items():
-        seqs = s.messages.get(cid, [])
+        seqs = s.messages.get(cid, _NONE).astype(np.int64)
         declared = lost_by_topic.get(ch.topic, 0)
         if declared:  # a recovered log: gaps exactly where messages were declared lost, no repeats
-            ok = seqs == sorted(set(seqs)) and all(0 <= q < steps for q in seqs) and steps - len(seqs) == declared
+            ok = (bool(np.all(seqs[1:] > seqs[:-1])) and (not len(seqs) or int(seqs[-1]) < steps)
+                  and steps - len(seqs) == declared)      # strictly increasing in file order, all below steps
             if not ok:
                 gaps.append(f"{ch.topic}[{cid}] sequences do not match the {declared} declared lost")
-        elif seqs != list(range(len(seqs))):
-            ss = sorted(seqs)
-            missing = next((i for i, q in enumerate(ss) if q != i), len(ss))
+        elif not np.array_equal(seqs, np.arange(len(seqs))):
+            ss = np.sort(seqs)
+            off = np.flatnonzero(ss != np.arange(len(ss)))
+            missing = int(off[0]) if len(off) else len(ss)
             gaps.append(f"{ch.topic}[{cid}] first gap at sequence {missing}")
     n_declared = sum(lost_by_topic.get(t, 0) for t in {ch.topic for ch in per_step.values()})
     checks.append(Check("sequence", not gaps, ("no gaps" if not n_declared else
                                                 f"gaps only where the recovery declares losses ({n_declared})")
                         if not gaps else "; ".join(gaps)))
-    checks.append(check_step_times(s, times, steps, lost_by_topic))
+    checks.append(check_step_times(s, steps, lost_by_topic))
     if recovered is not None:
         checks.append(recovered)
     if origin is not None:
@@ -389,31 +414,16 @@ def verify(path: Path, public_key=None) -> list[Check]:
     return checks
 
 
-class _StepTimes:
-    """Per channel id, the log time of every message in file order (beside ``Scan.messages``' sequences)."""
-
-    def __init__(self):
-        from array import array
-
-        self._array = array
-        self.times: dict = {}
-
-    def take(self, r) -> None:
-        a = self.times.get(r.channel_id)
-        if a is None:
-            a = self.times[r.channel_id] = self._array("q")
-        a.append(r.log_time)
+_NONE = np.zeros(0, dtype=np.uint32)
 
 
 #: |log_time − sequence × step| allowed [ns]: the logger rounds (offset + k·h)·1e9 of float times
 STEP_TIME_TOL_NS = 1
 
 
-def check_step_times(s: Scan, times: _StepTimes, steps: int, lost_by_topic: dict) -> Check:
+def check_step_times(s: Scan, steps: int, lost_by_topic: dict) -> Check:
     """``steps``: log_time = sequence × step on every channel; every step 0 … steps − 1 once on each per-step
     channel (a recovered file: missing only as many as declared lost, inside the declared time ranges)."""
-    import numpy as np
-
     raw = (s.metadata.get("run") or {}).get("step_size_s")
     try:
         step_s = float(str(raw).strip())
@@ -426,52 +436,48 @@ def check_step_times(s: Scan, times: _StepTimes, steps: int, lost_by_topic: dict
     ranges = _declared_ranges(s.metadata.get("recovered"))
     per_step = 0
     for cid, ch in sorted(s.channels.items()):
-        seqs = np.asarray(s.messages.get(cid, []), dtype=np.int64)
-        t = np.frombuffer(times.times.get(cid, b""), dtype=np.int64) if cid in times.times else np.zeros(0, np.int64)
+        seqs = s.messages.get(cid, _NONE).astype(np.int64)
         name = f"{ch.topic}[{cid}]"
-        if len(t) != len(seqs):
-            problems.append(f"{name}: {len(seqs)} sequences, {len(t)} log times")
-            continue
         if len(seqs) == 0:
             continue
-        bad = np.flatnonzero((seqs < 0) | (seqs >= steps))
+        bad = np.flatnonzero(seqs >= steps)        # sequences are u32: never negative
         if len(bad):
             i = int(bad[0])
             problems.append(f"{name}: message {i} references step {int(seqs[i])}, the log has steps 0 … {steps - 1}")
             continue
-        off = np.abs(t - np.rint(seqs * (step_s * 1e9)).astype(np.int64))
-        bad = np.flatnonzero(off > STEP_TIME_TOL_NS)
+        bad = _off_step(s.log_times[cid], seqs, step_s)
         if len(bad):
             i = int(bad[0])
-            problems.append(f"{name}: message {i} (sequence {int(seqs[i])}) has log_time {int(t[i])} ns, step "
-                            f"{int(seqs[i])} is at {round(int(seqs[i]) * step_s * 1e9)} ns")
+            problems.append(f"{name}: message {i} (sequence {int(seqs[i])}) has log_time {int(s.log_times[cid][i])} "
+                            f"ns, step {int(seqs[i])} is at {round(int(seqs[i]) * step_s * 1e9)} ns")
             continue
         if not ch.topic.startswith(PER_STEP_PREFIXES):
             continue
         per_step += 1
-        u, c = np.unique(seqs, return_counts=True)     # no allocation by the (untrusted) step count
-        if np.any(c > 1):
-            k = int(np.flatnonzero(c > 1)[0])
-            problems.append(f"{name}: step {int(u[k])} appears {int(c[k])} times")
-            continue
+        if np.all(seqs[1:] > seqs[:-1]):               # in order, once each (what a log holds): no sort
+            u = seqs
+        else:
+            u, c = np.unique(seqs, return_counts=True)     # no allocation by the (untrusted) step count
+            if np.any(c > 1):
+                k = int(np.flatnonzero(c > 1)[0])
+                problems.append(f"{name}: step {int(u[k])} appears {int(c[k])} times")
+                continue
         n_missing = steps - len(u)
         declared = lost_by_topic.get(ch.topic, 0)
-        starts, ends = np.r_[0, u + 1], np.r_[u - 1, steps - 1]      # the gaps [start, end] between present steps
-        gaps = [(int(x), int(y)) for x, y in zip(starts, ends) if x <= y]
+        gaps = _gaps(u, steps)
         if n_missing != declared:
             if not n_missing:
                 problems.append(f"{name}: {declared} declared lost, none missing")
             elif declared:
-                problems.append(f"{name}: {n_missing} steps missing (the first {gaps[0][0]}), {declared} declared "
-                                f"lost")
+                problems.append(f"{name}: {n_missing} steps missing (the first {gaps.first()}), {declared} "
+                                f"declared lost")
             else:
-                problems.append(f"{name}: step {gaps[0][0]} missing")
+                problems.append(f"{name}: step {gaps.first()} missing")
             continue
         if gaps and ranges is not None:
-            spans = _step_spans(ranges.get(ch.topic, []), step_s, steps)
-            outside = next((g for g in gaps if not any(a <= g[0] and g[1] <= b for a, b in spans)), None)
+            outside = gaps.first_outside(_step_spans(ranges.get(ch.topic, []), step_s, steps))
             if outside is not None:
-                problems.append(f"{name}: step {outside[0]} is missing outside the time ranges the recovery "
+                problems.append(f"{name}: step {outside} is missing outside the time ranges the recovery "
                                 f"declares lost")
     if problems:
         return Check("steps", False, "; ".join(problems[:6]) + (f"; {len(problems) - 6} more" if len(problems) > 6
@@ -479,6 +485,51 @@ def check_step_times(s: Scan, times: _StepTimes, steps: int, lost_by_topic: dict
     return Check("steps", True, f"log_time = sequence × {step_s:g} s on every channel; steps 0 … {steps - 1} once "
                                 f"on each of {per_step} per-step channels" +
                  (" (less the declared losses)" if any(lost_by_topic.values()) else ""))
+
+
+class _gaps:
+    """The runs [start, end] of steps 0 … steps − 1 missing from ``u`` (sorted, distinct, non-empty): the ones
+    before each present step as arrays, the one after the last present step apart (``steps`` may exceed int64)."""
+
+    def __init__(self, u: np.ndarray, steps: int):
+        starts = np.r_[0, u[:-1] + 1]
+        keep = starts <= u - 1
+        self.start, self.end = starts[keep], u[keep] - 1
+        last = int(u[-1]) + 1
+        self.tail = (last, steps - 1) if last <= steps - 1 else None
+
+    def __bool__(self) -> bool:
+        return bool(len(self.start)) or self.tail is not None
+
+    def first(self) -> int:
+        return int(self.start[0]) if len(self.start) else self.tail[0]
+
+    def first_outside(self, spans: list) -> int | None:
+        """The first step of the first gap that lies in none of ``spans`` (sorted, disjoint [a, b]), or None."""
+        if len(self.start):    # these gaps lie below 2^32 (sequences are u32): spans clipped to int64 compare
+            a = np.array([min(x, 1 << 62) for x, _ in spans], dtype=np.int64)
+            b = np.array([min(y, 1 << 62) for _, y in spans], dtype=np.int64)
+            k = np.searchsorted(a, self.start, side="right") - 1
+            inside = np.zeros(len(self.start), dtype=bool)
+            ok = k >= 0
+            inside[ok] = self.end[ok] <= b[k[ok]]
+            out = np.flatnonzero(~inside)
+            if len(out):
+                return int(self.start[out[0]])
+        if self.tail is not None and not any(a <= self.tail[0] and self.tail[1] <= b for a, b in spans):
+            return self.tail[0]
+        return None
+
+
+def _off_step(log_times: np.ndarray, seqs: np.ndarray, step_s: float) -> np.ndarray:
+    """Indexes of the messages whose log time [ns] (uint64) is more than ``STEP_TIME_TOL_NS`` from
+    round(sequence × step); a step time beyond int64 [ns] is off whatever the log time."""
+    want = np.rint(seqs * (step_s * 1e9))
+    fits = want < 2.0 ** 63
+    t = log_times.astype(np.int64)     # wraps above 2^63 − 1: those never fit (``big``)
+    big = log_times > np.uint64(2 ** 63 - 1)
+    off = np.abs(t - np.where(fits, want, 0).astype(np.int64))
+    return np.flatnonzero(~fits | big | (off > STEP_TIME_TOL_NS))
 
 
 def check_recovery_source(path: Path, meta) -> Check | None:
