@@ -47,6 +47,8 @@ BATCH_STEPS = 512
 #: zstd level of the chunks: 1 compresses a chunk of this log ~25 % faster than mcap's default 3 for ~3 % more bytes
 #: (measured on 1 MiB chunks of a moving table: 1.09 vs 1.44 ms per MiB, ratio 5.24 vs 5.42; README "Speed")
 ZSTD_LEVEL = 1
+#: chunk compression (``CompressionType``); read when a logger opens its file, like the constants above
+COMPRESSION = CompressionType.ZSTD
 LEVELS = {"debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
 
 
@@ -156,7 +158,7 @@ class McapLogger:
 
         self.path = Path(path)
         self._fh = _Unbuffered(open(self.path, "wb", buffering=0))
-        self.writer = FastWriter(self._fh, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD,
+        self.writer = FastWriter(self._fh, chunk_size=CHUNK_SIZE, compression=COMPRESSION,
                              zstd_level=ZSTD_LEVEL, index_types=INDEX_TYPES, use_chunking=True, use_statistics=True,
                              use_summary_offsets=True, enable_crcs=True, enable_data_crcs=True)
         self.writer.start(profile="", library="hltst-twin")

@@ -179,9 +179,10 @@ def sign_log(log_path: Path, key) -> Path:
     return write_atomic(signature_path(log_path), json.dumps(doc, indent=2) + "\n")
 
 
-def check_signature(log_path: Path, public_key) -> tuple[bool, str]:
+def check_signature(log_path: Path, public_key, digest: tuple[str, int] | None = None) -> tuple[bool, str]:
     """(ok, one sentence): the log's sidecar signature is by ``public_key`` (a key or the path of one) over
-    the log's current bytes."""
+    the log's current bytes; ``digest``: their (SHA-256 hex, size) when the caller has just read them (``twin
+    verify``'s manifest check), else they are read here."""
     from cryptography.exceptions import InvalidSignature
 
     if not hasattr(public_key, "verify"):
@@ -207,7 +208,7 @@ def check_signature(log_path: Path, public_key) -> tuple[bool, str]:
     if signer != mine:
         return False, (f"signed by another key (key SHA-256 {signer[:16]}…), not by this public key "
                        f"({mine[:16]}…)")
-    digest, size = _file_digest(log_path)
+    digest, size = digest if digest is not None else _file_digest(log_path)
     try:
         public_key.verify(sig, _message(signed_digest, signed_size))
     except InvalidSignature:

@@ -273,7 +273,6 @@ def verify(path: Path, public_key=None) -> list[Check]:
     ``signature`` (``twin.log.signing.check_signature``): an unsigned log, another key's signature or a change
     after signing fails."""
     path = Path(path)
-    checks: list[Check] = []
     try:
         with open(path, "rb") as fh:
             head = fh.read(8)
@@ -281,7 +280,13 @@ def verify(path: Path, public_key=None) -> list[Check]:
         return [Check("records", False, f"cannot read {path}: {exc}")]
     if head != MAGIC:
         return [Check("records", False, f"{path} is not an MCAP file (bad magic)")]
-    s = scan(path)
+    return check_scan(path, scan(path), public_key)
+
+
+def check_scan(path: Path, s: Scan, public_key=None) -> list[Check]:
+    """The checks of ``verify`` on what a read of the file at ``path`` found (``scan``; ``bench/verify_bench.py``
+    fills a ``Scan`` with mcap's own reader to time the same checks that way)."""
+    checks: list[Check] = []
     with open(path, "rb") as fh:
         fh.seek(max(0, s.bytes_total - 8))
         ends_with_magic = fh.read(8) == MAGIC
@@ -389,6 +394,7 @@ def verify(path: Path, public_key=None) -> list[Check]:
         checks.append(Check("attachments", not problems,
                             f"{len(s.attachments)} attachments match their SHA-256" if not problems
                             else "; ".join(problems)))
+    file_digest = None
     mpath = manifest_path(path)
     if not mpath.exists():
         checks.append(Check("manifest", False, f"no manifest {mpath.name} next to the log"))
@@ -404,13 +410,13 @@ def verify(path: Path, public_key=None) -> list[Check]:
             checks.append(Check("manifest", False, f"{mpath.name} is not a valid manifest: "
                                                    f"{type(exc).__name__}: {str(exc)[:200]}"))
         else:
-            got = sha256_file(path)
+            got, n = file_digest = _digest(path)
             checks.append(Check("manifest", got == want, "file SHA-256 matches the manifest" if got == want
                                 else f"file SHA-256 {got[:16]}… differs from the manifest's {want[:16]}…"))
     if public_key is not None:
         from .signing import check_signature
 
-        checks.append(Check("signature", *check_signature(path, public_key)))
+        checks.append(Check("signature", *check_signature(path, public_key, file_digest)))
     return checks
 
 
@@ -485,6 +491,16 @@ def check_step_times(s: Scan, steps: int, lost_by_topic: dict) -> Check:
     return Check("steps", True, f"log_time = sequence × {step_s:g} s on every channel; steps 0 … {steps - 1} once "
                                 f"on each of {per_step} per-step channels" +
                  (" (less the declared losses)" if any(lost_by_topic.values()) else ""))
+
+
+def _digest(path: Path) -> tuple[str, int]:
+    """(SHA-256 hex, bytes) of the file, read once for the manifest and the signature checks."""
+    h, n = hashlib.sha256(), 0
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+            n += len(block)
+    return h.hexdigest(), n
 
 
 class _gaps:
