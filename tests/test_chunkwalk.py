@@ -187,3 +187,65 @@ def test_scan_reads_the_same_messages_from_a_log_whose_message_indexes_lie(short
     checks = {c.name: c for c in verify(bad)}
     assert not checks["records"].ok and "data section" in checks["records"].detail   # the change is seen
     assert all(checks[k].ok for k in ("counts", "sequence", "steps")), checks
+
+
+def _mcap_decoded(path):
+    """Every message decoded by mcap's reader and the protobuf classes of the file's schemas, per topic."""
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    out = {}
+    with open(path, "rb") as fh:
+        for _, channel, message, decoded in make_reader(fh, decoder_factories=[DecoderFactory()]) \
+                .iter_decoded_messages(log_time_order=False):
+            out.setdefault(channel.topic, []).append((message.log_time, decoded))
+    return out
+
+
+def _same_as_mcap(log, path):
+    ref = _mcap_decoded(path)
+    assert {c.topic for c in log.channels.values()} == set(ref)
+    for ch in log.channels.values():
+        want = ref[ch.topic]
+        assert np.asarray(ch.times_ns).tolist() == [t for t, _ in want], ch.topic
+        if ch.columns:
+            for name, col in ch.columns.items():
+                assert col.tobytes() == np.array([getattr(m, name) for _, m in want]).tobytes(), (ch.topic, name)
+        else:
+            assert [m.SerializeToString() for m in ch.messages] == [m.SerializeToString() for _, m in want]
+
+
+def test_read_log_gives_what_mcaps_reader_decodes_in_one_or_two_passes(short_log):
+    from twin.log.replay import chunk_data_for, read_log
+
+    log = read_log(short_log)
+    _same_as_mcap(log, short_log)
+    assert log.fmu("table").columns and len(log.topic("/tf")[0].messages) == len(log.fmu("table").times_ns)
+    chunks = chunk_data_for(short_log)        # the audit's one pass: verify collects, read_log decodes
+    assert all(c.ok for c in verify(short_log, on_chunk=chunks.add))
+    assert set(chunks.doubles) == {cid for cid, c in log.channels.items() if c.topic.startswith("/fmu/")}
+    _same_as_mcap(read_log(short_log, chunks), short_log)
+
+
+def test_read_log_decodes_messages_of_another_layout_by_protobuf(short_log, tmp_path):
+    """Messages that protobuf writes (a 0.0 field left out, so not the logger's fixed layout) in some chunks:
+    those chunks are decoded by protobuf, the others as doubles, and the columns are what protobuf gives."""
+    from forge import message_class, rewrite
+    from twin.log.replay import chunk_data_for, read_log
+
+    cls = message_class(short_log, "/fmu/table")
+
+    def reencode(topic, seq, t, data):
+        if topic == "/fmu/table" and seq < 3:
+            msg = cls.FromString(data)
+            msg.payload_kg = 0.0                 # proto3 leaves a 0.0 out: a shorter message
+            data = msg.SerializeToString()
+        return seq, t, data
+
+    forged = rewrite(short_log, tmp_path / "mixed.mcap", message=reencode)
+    chunks = chunk_data_for(forged)
+    verify(forged, on_chunk=chunks.add)
+    table = next(cid for cid, c in read_summary(forged).channels.items() if c.topic == "/fmu/table")
+    assert {p[0] for p in chunks.parts(table)} == {"values", "bytes"}
+    _same_as_mcap(read_log(forged), forged)
+    _same_as_mcap(read_log(forged, chunks), forged)

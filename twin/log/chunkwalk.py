@@ -142,3 +142,98 @@ def walk_chunk(records: bytes, hint=None, parse_other=None) -> ChunkMessages:
         head = _headers(win, positions) if len(positions) else np.zeros(0, dtype=HEADER_DTYPE)
     return ChunkMessages(positions, head["ch"], head["seq"], head["log"], head["pub"], head["len"], others,
                          n_runs, n_singles)
+
+
+class ChunkData:
+    """Per channel, the log times and message data of the chunks given to ``add``, in file order.
+
+    ``doubles`` (channel id -> field count): each chunk's messages of those channels are decoded at once when
+    they are all laid out as ``proto.double_message_layout`` (``proto.double_values`` through strided views of
+    the chunk's rows), so only the values are kept; a chunk where they
+    are not is kept as bytes. Other channels' messages are kept as their data bytes back to back (a uint8
+    array) with their sizes: one row copy per message when they all have one size, else rows as wide as the
+    widest, cut to size. ``parts(cid)``: per chunk ("values", (k, n) float64) or ("bytes", flat, sizes);
+    ``flat(cid)``: (bytes back to back, start of each, size of each) of a channel kept as bytes;
+    ``messages(cid)``: a list of bytes."""
+
+    def __init__(self, doubles: dict | None = None):
+        self.doubles = dict(doubles or {})
+        self._times: dict = {}
+        self._data: dict = {}
+
+    def add(self, records: bytes, msgs: ChunkMessages) -> None:
+        from .proto import double_width
+
+        ch = msgs.channel
+        if not len(ch):
+            return
+        buf = np.frombuffer(records, dtype=np.uint8)
+        if ch.min() == ch.max():
+            groups = [(int(ch[0]), slice(None))]
+        else:
+            groups = [(cid, ch == cid) for cid in np.flatnonzero(np.bincount(ch)).tolist()]
+        for cid, sel in groups:
+            pos = msgs.position[sel] + _HEADER_BYTES
+            size = msgs.length[sel].astype(np.int64) - 22
+            self._times.setdefault(cid, []).append(msgs.log_time[sel])
+            parts = self._data.setdefault(cid, [])
+            n = self.doubles.get(cid)
+            lo, hi = int(size.min()), int(size.max())
+            if n is not None and lo == hi == double_width(n):
+                values = _double_runs(buf, pos, lo, n)
+                if values is not None:
+                    parts.append(("values", values))
+                    continue
+            if lo == hi:
+                win = np.lib.stride_tricks.as_strided(buf, shape=(len(buf) - lo + 1, lo), strides=(1, 1),
+                                                      writeable=False)
+                flat = np.ascontiguousarray(win[pos]).reshape(-1) if lo else np.zeros(0, np.uint8)
+            else:
+                src = buf if int(pos.max()) + hi <= len(buf) else np.concatenate([buf, np.zeros(hi, np.uint8)])
+                win = np.lib.stride_tricks.as_strided(src, shape=(len(src) - hi + 1, hi), strides=(1, 1),
+                                                      writeable=False)
+                flat = win[pos][np.arange(hi) < size[:, None]]
+            parts.append(("bytes", flat, size))
+
+    def channels(self) -> list[int]:
+        return list(self._times)
+
+    def times(self, cid: int):
+        """Log times [ns]: an int64 array, or a list of ints when one is beyond int64 (a hostile log)."""
+        parts = self._times.get(cid, [])
+        t = np.concatenate(parts) if parts else np.zeros(0, np.uint64)
+        if len(t) and int(t.max()) > 2 ** 63 - 1:
+            return t.tolist()
+        return t.astype(np.int64)
+
+    def parts(self, cid: int) -> list:
+        return self._data.get(cid, [])
+
+    def flat(self, cid: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        parts = self._data.get(cid, [])
+        if any(p[0] != "bytes" for p in parts):
+            raise ValueError(f"channel {cid} was decoded chunk by chunk (``parts``)")
+        if not parts:
+            return np.zeros(0, np.uint8), np.zeros(0, np.int64), np.zeros(0, np.int64)
+        flat = np.concatenate([p[1] for p in parts]) if len(parts) > 1 else parts[0][1]
+        size = np.concatenate([p[2] for p in parts]) if len(parts) > 1 else parts[0][2]
+        return flat, np.cumsum(size) - size, size
+
+    def messages(self, cid: int) -> list:
+        flat, starts, size = self.flat(cid)
+        raw = flat.tobytes()
+        return [raw[a:a + n] for a, n in zip(starts.tolist(), size.tolist())]
+
+    def drop(self, cid: int) -> None:
+        self._times.pop(cid, None)
+        self._data.pop(cid, None)
+
+
+def _double_runs(buf: np.ndarray, pos: np.ndarray, width: int, n_fields: int) -> np.ndarray | None:
+    """``proto.double_values`` of the messages at ``pos`` (each ``width`` bytes): the rows copied once (one
+    row copy each), then read through strided views; None when one is not of the layout."""
+    from .proto import double_values
+
+    win = np.lib.stride_tricks.as_strided(buf, shape=(len(buf) - width + 1, width), strides=(1, 1),
+                                          writeable=False)
+    return double_values(np.ascontiguousarray(win[pos]).reshape(-1), 0, len(pos), width, n_fields)

@@ -318,6 +318,53 @@ def _chunk_at(fh, ci, size: int) -> bytes:
     return chunk_records(blob[9:])
 
 
+def _chunk_and_hint(fh, ci, size: int, end: int):
+    """(checked records, message offsets its MessageIndex records list) of the chunk an index entry points to
+    (the records the chunk index says follow it, read with it when they lie before ``end``: only a hint for
+    ``chunkwalk.walk_chunk``); ValueError saying why not."""
+    from .chunkwalk import index_offsets
+
+    n_idx = ci.message_index_length
+    if not (0 < n_idx and ci.chunk_start_offset + ci.chunk_length + n_idx <= end):
+        return _chunk_at(fh, ci, size), None
+    if ci.chunk_start_offset < 8 or ci.chunk_length < 9:
+        raise ValueError(f"the index puts it at bytes {ci.chunk_start_offset}+{ci.chunk_length}, outside the "
+                         f"file ({size} bytes)")
+    fh.seek(ci.chunk_start_offset)
+    blob = fh.read(ci.chunk_length + n_idx)
+    op, length = _RECORD.unpack_from(blob, 0)
+    if op != Opcode.CHUNK or length != ci.chunk_length - 9:
+        raise ValueError("no chunk record where the index says")
+    bodies, p, view = [], ci.chunk_length, memoryview(blob)
+    while len(blob) - p >= 9:
+        op, ln = _RECORD.unpack_from(blob, p)
+        if op != Opcode.MESSAGE_INDEX or ln > len(blob) - p - 9:
+            break
+        bodies.append(view[p + 9:p + 9 + ln])
+        p += 9 + ln
+    return chunk_records(view[9:ci.chunk_length]), index_offsets(bodies)
+
+
+def iter_chunk_tables(path: Path, summary=None):
+    """Yield (records, ``chunkwalk.ChunkMessages``) of every chunk the summary's index lists, in file order,
+    each walked with the MessageIndex records after it as the hint; DamagedLog (saying what is lost) at the
+    first chunk that fails its checks, before anything of it is yielded. The summary must have a chunk index."""
+    from .chunkwalk import walk_chunk
+
+    path = Path(path)
+    summary = summary if summary is not None else read_summary(path)
+    size = path.stat().st_size
+    end = summary_start(path) or size
+    with open(path, "rb") as fh:
+        for ci in _sorted_index(summary):
+            try:
+                records, hint = _chunk_and_hint(fh, ci, size, end)
+                msgs = walk_chunk(records, hint)
+            except (ValueError, struct.error):
+                raise DamagedLog(damage_text(path, summary)) from None
+            yield records, msgs
+
+
 def damage(path: Path, summary=None) -> tuple[list[ChunkDamage], dict, dict]:
     """Check every chunk the index lists: (the damaged ones, messages per channel id in the intact ones,
     messages per channel id the statistics expect, empty when there are none)."""

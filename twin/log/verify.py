@@ -91,14 +91,16 @@ class Scan:
             self.log_times[cid] = np.concatenate([p[1] for p in parts]).astype(np.uint64, copy=False)
 
 
-def scan(path: Path, validate: bool = True) -> Scan:
+def scan(path: Path, validate: bool = True, on_chunk=None) -> Scan:
     """Read every record in order (``fastreader.walk``: the walk stops at the first record that cannot be one,
     so a file cannot make it take longer than its bytes allow). A chunk whose CRC fails (or that does not
     decompress) is recorded in ``damaged`` and skipped; the walk goes on after it since its length is intact.
     A chunk's records are walked by ``chunkwalk.walk_chunk`` with the MessageIndex records that follow it as
     the hint (they decide how fast, never what is read). When the walk stops early and the footer and summary
     are intact (their CRC matches), the chunks the summary's index lists after the stop are read from there,
-    and the footer is taken from the file's end."""
+    and the footer is taken from the file's end. ``on_chunk(records, messages)`` (``chunkwalk.ChunkMessages``)
+    is called on every intact chunk, in the order read (``twin audit`` collects the log's data in the same
+    pass)."""
     path = Path(path)
     out = Scan(bytes_total=path.stat().st_size)
     size = out.bytes_total
@@ -111,7 +113,7 @@ def scan(path: Path, validate: bool = True) -> Scan:
                 if op == Opcode.MESSAGE_INDEX and pending is not None:
                     indexes.append(body)
                 elif pending is not None:
-                    _take_chunk(out, *pending, validate, indexes)
+                    _take_chunk(out, *pending, validate, indexes, on_chunk)
                     pending, indexes = None, []
                 if op == Opcode.DATA_END:
                     stored = struct.unpack_from("<I", body, 0)[0] if len(body) >= 4 else 0
@@ -144,13 +146,13 @@ def scan(path: Path, validate: bool = True) -> Scan:
                         out.footer_at = offset
                         break
             if pending is not None:
-                _take_chunk(out, *pending, validate, indexes)
+                _take_chunk(out, *pending, validate, indexes, on_chunk)
         except BadRecord as exc:
             if pending is not None:
-                _take_chunk(out, *pending, validate, indexes)
+                _take_chunk(out, *pending, validate, indexes, on_chunk)
             out.error = str(exc)
             out.stopped_at = exc.offset
-            _after_stop(path, out, validate)
+            _after_stop(path, out, validate, on_chunk)
     out.finish()
     return out
 
@@ -161,7 +163,7 @@ _PARSE = {Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel, Opcode.ATTACHMENT: Att
           Opcode.FOOTER: Footer}
 
 
-def _take_chunk(out: Scan, offset: int, body: bytes, validate: bool, indexes=()) -> None:
+def _take_chunk(out: Scan, offset: int, body: bytes, validate: bool, indexes=(), on_chunk=None) -> None:
     """A chunk's schemas, channels and messages (``indexes``: the bodies of the MessageIndex records after it,
     the walk's hint); a damaged one goes to ``out.damaged`` whole (nothing of it is taken)."""
     inner = []
@@ -191,6 +193,8 @@ def _take_chunk(out: Scan, offset: int, body: bytes, validate: bool, indexes=())
     out.chunks_ok += 1
     for r in inner:
         _take(out, r)
+    if on_chunk is not None:
+        on_chunk(records, msgs)
     ch = msgs.channel
     if len(ch) and ch.min() == ch.max():
         out.add_messages(int(ch[0]), msgs.sequence, msgs.log_time)
@@ -213,7 +217,7 @@ def _take(out: Scan, r) -> None:
         out.footer = r
 
 
-def _after_stop(path: Path, out: Scan, validate: bool) -> None:
+def _after_stop(path: Path, out: Scan, validate: bool, on_chunk=None) -> None:
     """The walk stopped at ``out.stopped_at``: when the footer and summary are intact, take the footer, the
     summary's schemas and channels, and every chunk its index lists after the stop (the MessageIndex records
     the index puts after each one are the walk's hint)."""
@@ -253,7 +257,7 @@ def _after_stop(path: Path, out: Scan, validate: bool) -> None:
             hint = []
             if 0 < ci.message_index_length <= (start or out.bytes_total) - ci.chunk_start_offset - ci.chunk_length:
                 hint = _message_index_bodies(fh.read(ci.message_index_length))
-            _take_chunk(out, ci.chunk_start_offset, blob[9:], validate, hint)
+            _take_chunk(out, ci.chunk_start_offset, blob[9:], validate, hint, on_chunk)
 
 
 def _message_index_bodies(data: bytes) -> list:
@@ -268,10 +272,10 @@ def _message_index_bodies(data: bytes) -> list:
     return out
 
 
-def verify(path: Path, public_key=None) -> list[Check]:
+def verify(path: Path, public_key=None, on_chunk=None) -> list[Check]:
     """Every check of the module docstring; with ``public_key`` (an Ed25519 public key or its PEM file) also
     ``signature`` (``twin.log.signing.check_signature``): an unsigned log, another key's signature or a change
-    after signing fails."""
+    after signing fails. ``on_chunk``: see ``scan``."""
     path = Path(path)
     try:
         with open(path, "rb") as fh:
@@ -280,7 +284,7 @@ def verify(path: Path, public_key=None) -> list[Check]:
         return [Check("records", False, f"cannot read {path}: {exc}")]
     if head != MAGIC:
         return [Check("records", False, f"{path} is not an MCAP file (bad magic)")]
-    return check_scan(path, scan(path), public_key)
+    return check_scan(path, scan(path, on_chunk=on_chunk), public_key)
 
 
 def check_scan(path: Path, s: Scan, public_key=None) -> list[Check]:

@@ -31,7 +31,7 @@ import numpy as np
 
 from ...core.design import uniform_design
 from ...core.identify import IdentificationData, compensated_model_text, fit
-from ...log.replay import read_log
+from ...log.replay import chunk_data_for, read_log
 from ...log.verify import verify
 from ..experiment.campaign import (controller_from_fit, design_targets_deg, identification_targets_deg, reductions,
                        validation_metrics)
@@ -312,10 +312,30 @@ def _tf_deviation(log) -> float:
     msgs = tf[0].messages
     if len(msgs) != len(table.times_ns):
         return math.inf
-    q = np.array([(m.rotation.x, m.rotation.y, m.rotation.z, m.rotation.w) for m in msgs], dtype=float)
     want = table_quaternions(np.asarray(table.columns["pitch_rad"]), np.asarray(table.columns["roll_rad"]))
+    if _tf_bytes_are(msgs, np.asarray(tf[0].times_ns, dtype=np.int64), want):
+        return 0.0      # byte for byte the logger's encoding of these rotations: they decode to exactly ``want``
+    q = np.array([(m.rotation.x, m.rotation.y, m.rotation.z, m.rotation.w) for m in msgs], dtype=float)
     d = np.abs(q - want)
     return float(np.max(d)) if d.size else 0.0
+
+
+def _tf_bytes_are(msgs, times_ns: np.ndarray, rotations: np.ndarray) -> bool:
+    """Are the /tf messages' bytes exactly what the logger writes for these rotations (zero translation, the
+    frames of the first message) at these times? Then they decode to exactly those rotations."""
+    from ...log.proto import FrameTransformEncoder
+
+    raw = getattr(msgs, "raw", None)
+    if raw is None or not len(times_ns) or times_ns.min() < 0:
+        return False
+    flat, _starts, size = raw
+    first = msgs.decode_one(0)
+    enc = FrameTransformEncoder(first.parent_frame_id, first.child_frame_id)
+    runs = enc.encode_runs(times_ns, np.zeros((len(times_ns), 3)), rotations)
+    widths = np.concatenate([np.full(b - a, data.shape[1], np.int64) for a, b, data in runs])
+    if not np.array_equal(widths, size):
+        return False
+    return bool(np.array_equal(np.concatenate([data.reshape(-1) for _, _, data in runs]), flat))
 
 
 def _trajectory_points(log, session, exp, run, scenario) -> list[dict]:
@@ -607,7 +627,8 @@ def audit(path: Path, resimulate: bool = True) -> dict:
     from ..experiment.claims import claim_rule
 
     path = Path(path)
-    checks = verify(path)
+    chunks = chunk_data_for(path)   # the messages of every chunk, collected while verify reads them (one pass)
+    checks = verify(path, on_chunk=chunks.add)
     failed = [f"{c.name}: {c.detail}" for c in checks if not c.ok]
     out = {"log": str(path), "verified": not failed, "verify_failures": failed, "rel_tol": REL_TOL,
            "abs_tol": ABS_TOL, "tables": {}, "claims": {}, "checks": {}, "resimulation": None, "recovered": None,
@@ -624,7 +645,8 @@ def audit(path: Path, resimulate: bool = True) -> dict:
         out["error"] = ("no report.json attached to the log (the run did not finish its report)" if report is None
                         else "the attached report.json is not a JSON object")
         return out
-    log = read_log(path)
+    log = read_log(path, chunks)
+    del chunks
     attachments = _attachments(path)
     try:
         scenario = _unflatten(log.metadata.get("parameters", {}))
