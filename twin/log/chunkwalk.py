@@ -48,6 +48,24 @@ class ChunkMessages:
     others: list = field(default_factory=list)
     runs: int = 0
     singles: int = 0
+    _groups: list | None = field(default=None, repr=False)
+
+    def by_channel(self) -> list:
+        """[(channel id, positions, lengths, sequences, log times)] per channel, in the order of the ids, each
+        channel's messages in file order (computed once, shared by verify and the audit's collection)."""
+        if self._groups is None:
+            ch = self.channel
+            if not len(ch):
+                self._groups = []
+            elif ch.min() == ch.max():
+                self._groups = [(int(ch[0]), self.position, self.length, self.sequence, self.log_time)]
+            else:
+                self._groups = []
+                for cid in np.flatnonzero(np.bincount(ch)).tolist():
+                    sel = ch == cid
+                    self._groups.append((cid, self.position[sel], self.length[sel], self.sequence[sel],
+                                         self.log_time[sel]))
+        return self._groups
 
 
 def index_offsets(bodies) -> np.ndarray:
@@ -64,6 +82,14 @@ def index_offsets(bodies) -> np.ndarray:
     return np.concatenate(parts) if parts else np.zeros(0, dtype=np.uint64)
 
 
+def windows(buf: np.ndarray, width: int) -> np.ndarray:
+    """Every ``width``-byte window of ``buf`` (1-D uint8, ``len(buf) >= width``) as the rows of a read-only
+    (len − width + 1, width) view: row p is bytes p … p + width − 1 (no copy)."""
+    win = np.ndarray((len(buf) - width + 1, width), np.uint8, buf, 0, (1, 1))
+    win.flags.writeable = False
+    return win
+
+
 def _headers(win: np.ndarray, positions: np.ndarray) -> np.ndarray:
     """The 31-byte headers at ``positions`` as a ``HEADER_DTYPE`` array (one row copy per record)."""
     return np.ascontiguousarray(win[positions]).view(HEADER_DTYPE).reshape(len(positions))
@@ -77,8 +103,7 @@ def walk_chunk(records: bytes, hint=None, parse_other=None) -> ChunkMessages:
     off, opcode 0, a length past the chunk's end, a message shorter than its 22-byte header."""
     n = len(records)
     buf = np.frombuffer(records, dtype=np.uint8)
-    win = (np.lib.stride_tricks.as_strided(buf, shape=(n - _HEADER_BYTES + 1, _HEADER_BYTES), strides=(1, 1),
-                                           writeable=False) if n >= _HEADER_BYTES else None)
+    win = windows(buf, _HEADER_BYTES) if n >= _HEADER_BYTES else None
     cand = np.zeros(0, dtype=np.int64)
     if hint is not None and win is not None and len(hint):
         h = np.asarray(hint)
@@ -164,18 +189,11 @@ class ChunkData:
     def add(self, records: bytes, msgs: ChunkMessages) -> None:
         from .proto import double_width
 
-        ch = msgs.channel
-        if not len(ch):
-            return
         buf = np.frombuffer(records, dtype=np.uint8)
-        if ch.min() == ch.max():
-            groups = [(int(ch[0]), slice(None))]
-        else:
-            groups = [(cid, ch == cid) for cid in np.flatnonzero(np.bincount(ch)).tolist()]
-        for cid, sel in groups:
-            pos = msgs.position[sel] + _HEADER_BYTES
-            size = msgs.length[sel].astype(np.int64) - 22
-            self._times.setdefault(cid, []).append(msgs.log_time[sel])
+        for cid, position, length, _seq, log_time in msgs.by_channel():
+            pos = position + _HEADER_BYTES
+            size = length.astype(np.int64) - 22
+            self._times.setdefault(cid, []).append(log_time)
             parts = self._data.setdefault(cid, [])
             n = self.doubles.get(cid)
             lo, hi = int(size.min()), int(size.max())
@@ -185,14 +203,14 @@ class ChunkData:
                     parts.append(("values", values))
                     continue
             if lo == hi:
-                win = np.lib.stride_tricks.as_strided(buf, shape=(len(buf) - lo + 1, lo), strides=(1, 1),
-                                                      writeable=False)
-                flat = np.ascontiguousarray(win[pos]).reshape(-1) if lo else np.zeros(0, np.uint8)
-            else:
-                src = buf if int(pos.max()) + hi <= len(buf) else np.concatenate([buf, np.zeros(hi, np.uint8)])
-                win = np.lib.stride_tricks.as_strided(src, shape=(len(src) - hi + 1, hi), strides=(1, 1),
-                                                      writeable=False)
-                flat = win[pos][np.arange(hi) < size[:, None]]
+                flat = np.ascontiguousarray(windows(buf, lo)[pos]).reshape(-1) if lo else np.zeros(0, np.uint8)
+            else:   # rows as wide as the widest, cut to each one's size (the last rows padded: past the end)
+                inside = pos + hi <= len(buf)
+                rows = np.zeros((len(pos), hi), np.uint8)
+                rows[inside] = windows(buf, hi)[pos[inside]]
+                for i in np.flatnonzero(~inside).tolist():
+                    rows[i, :len(buf) - pos[i]] = buf[pos[i]:]
+                flat = rows[np.arange(hi) < size[:, None]]
             parts.append(("bytes", flat, size))
 
     def channels(self) -> list[int]:
@@ -234,6 +252,4 @@ def _double_runs(buf: np.ndarray, pos: np.ndarray, width: int, n_fields: int) ->
     row copy each), then read through strided views; None when one is not of the layout."""
     from .proto import double_values
 
-    win = np.lib.stride_tricks.as_strided(buf, shape=(len(buf) - width + 1, width), strides=(1, 1),
-                                          writeable=False)
-    return double_values(np.ascontiguousarray(win[pos]).reshape(-1), 0, len(pos), width, n_fields)
+    return double_values(np.ascontiguousarray(windows(buf, width)[pos]).reshape(-1), 0, len(pos), width, n_fields)

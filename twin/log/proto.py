@@ -212,7 +212,7 @@ def double_message_layout(n_fields: int) -> tuple[bytes, list[int]]:
 
 @functools.lru_cache(maxsize=256)
 def _double_runs_of(n_fields: int) -> tuple[int, tuple]:
-    """(message size, ((first field, fields, key bytes, key offset, key bytes wanted), …)) of
+    """(message size, ((first field, fields, key bytes, key offset, keys wanted, key dtype), …)) of
     ``double_message_layout(n_fields)``: fields 1..15 have 1-byte keys 9 bytes apart, the rest 2-byte keys 10
     bytes apart."""
     template, offsets = double_message_layout(n_fields)
@@ -223,7 +223,8 @@ def _double_runs_of(n_fields: int) -> tuple[int, tuple]:
         if n:
             at = offsets[start] - key_bytes
             want = want_all[at + (np.arange(n)[:, None] * (key_bytes + 8) + np.arange(key_bytes))].copy()
-            runs.append((start, n, key_bytes, at, want))
+            key_type = np.dtype("u1") if key_bytes == 1 else np.dtype("<u2")   # a key as one integer
+            runs.append((start, n, key_bytes, at, want.view(key_type).reshape(n), key_type))
     return len(template), tuple(runs)
 
 
@@ -235,15 +236,16 @@ def double_width(n_fields: int) -> int:
 def double_values(buf: np.ndarray, first: int, count: int, stride: int, n_fields: int) -> np.ndarray | None:
     """The doubles of ``count`` messages laid out as ``double_message_layout(n_fields)`` (every field present)
     that start at byte ``first`` of ``buf`` (a 1-D uint8 array) and every ``stride`` bytes after it, read through
-    strided views (no copy of the messages): a (count, n_fields) float64 array when every key byte is the
-    layout's, else None. ValueError when the messages do not lie inside ``buf``."""
+    strided views (no copy of the messages): a (count, n_fields) float64 array, column-major (each field's
+    values contiguous), when every key byte is the layout's, else None. ValueError when the messages do not
+    lie inside ``buf``."""
     width, runs = _double_runs_of(n_fields)
     if count and (first < 0 or stride < 1 or first + (count - 1) * stride + width > len(buf)):
         raise ValueError("the messages do not lie inside the buffer")
-    out = np.empty((count, n_fields))
-    for start, n, key_bytes, at, want in runs:
+    out = np.empty((count, n_fields), order="F")
+    for start, n, key_bytes, at, want, key_type in runs:
         gap = key_bytes + 8
-        keys = np.ndarray((count, n, key_bytes), np.uint8, buf, first + at, (stride, gap, 1))
+        keys = np.ndarray((count, n), key_type, buf, first + at, (stride, gap))
         if not (keys == want).all():
             return None
         out[:, start:start + n] = np.ndarray((count, n), "<f8", buf, first + at + key_bytes, (stride, gap))

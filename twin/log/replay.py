@@ -210,8 +210,12 @@ def _columns(ch: ChannelData, schema, parts: list) -> None:
             msgs = [decoder(raw[a:a + n]) for a, n in zip(starts, size.tolist())]
             blocks.append(np.array([[getattr(m, n) for n in names] for m in msgs], dtype=float).reshape(
                 len(msgs), len(names)))
-    cols = np.concatenate(blocks) if len(blocks) > 1 else blocks[0]
-    ch.columns = {n: np.ascontiguousarray(cols[:, j]) for j, n in enumerate(names)}
+    cols = np.empty((len(names), sum(len(b) for b in blocks)))   # one row per field: the columns, contiguous
+    at = 0
+    for b in blocks:
+        cols[:, at:at + len(b)] = b.T
+        at += len(b)
+    ch.columns = {n: cols[j] for j, n in enumerate(names)}
 
 
 class Messages(Sequence):

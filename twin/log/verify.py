@@ -195,13 +195,8 @@ def _take_chunk(out: Scan, offset: int, body: bytes, validate: bool, indexes=(),
         _take(out, r)
     if on_chunk is not None:
         on_chunk(records, msgs)
-    ch = msgs.channel
-    if len(ch) and ch.min() == ch.max():
-        out.add_messages(int(ch[0]), msgs.sequence, msgs.log_time)
-        return
-    for cid in np.flatnonzero(np.bincount(ch)).tolist():
-        sel = ch == cid
-        out.add_messages(cid, msgs.sequence[sel], msgs.log_time[sel])
+    for cid, _pos, _len, seq, log_time in msgs.by_channel():
+        out.add_messages(cid, seq, log_time)
 
 
 def _take(out: Scan, r) -> None:
@@ -290,6 +285,7 @@ def verify(path: Path, public_key=None, on_chunk=None) -> list[Check]:
 def check_scan(path: Path, s: Scan, public_key=None) -> list[Check]:
     """The checks of ``verify`` on what a read of the file at ``path`` found (``scan``; ``bench/verify_bench.py``
     fills a ``Scan`` with mcap's own reader to time the same checks that way)."""
+    path = Path(path)
     checks: list[Check] = []
     with open(path, "rb") as fh:
         fh.seek(max(0, s.bytes_total - 8))
