@@ -4,7 +4,9 @@ run on this machine (ours vs. a baseline), never a number compared with a consta
 Keys (ratios are ours ÷ theirs unless named otherwise): realtime_factor, step_over_floor_ratio,
 logging_overhead_ratio, master_overhead_ratio, vs_libcosim_ratio, vs_ecos_ratio, analysis_speedup,
 heatmap_over_arccos_ratio, heatmap_points_per_s, mcap_messages_per_s, mcap_writer_messages_per_s,
-mcap_bytes_per_message, campaign_s, sweep_speedup_2_workers; ``targets``: every target with its value and met.
+mcap_bytes_per_message, campaign_s, sweep_speedup_2_workers, verify_* and audit_* (``bench/verify_bench.py``),
+log_* and layout_* (``bench/layout_bench.py``), replay_* (``bench/replay_bench.py``); ``targets``: every target
+with its value and met.
 
 Step times (the FMI-call floor, our master on trivial FMUs, the real system without and with the logger) are
 measured interleaved in rounds, as the thread's CPU time (``time.thread_time``: the machine may be shared, and
@@ -333,16 +335,24 @@ def bench_analysis(n: int, repeats: int = 31) -> dict:
             "heatmap_direct_s": t_dir, "heatmap_direct_over_arccos_ratio": t_dir / t_arccos}
 
 
-def bench_campaign(quick: bool) -> dict:
-    args = [sys.executable, "-m", "twin.cli", "campaign", "--out", tempfile.mkdtemp(prefix="twin-bench-"), "--json"]
+def bench_campaign(quick: bool, out_dir: Path | None = None) -> dict:
+    """The default campaign (reduced with ``quick``), wall clock, written under ``out_dir`` (a new temporary folder
+    when None)."""
+    out_dir = out_dir if out_dir is not None else Path(tempfile.mkdtemp(prefix="twin-bench-"))
+    args = [sys.executable, "-m", "twin.cli", "campaign", "--out", str(out_dir), "--json"]
     if quick:
         args += ["--set", "experiment.step_deg=2.5", "--set", "experiment.runs=5"]
+    import resource
+
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     proc = subprocess.run(args, capture_output=True, text=True, cwd=ROOT, timeout=1800)
     wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if proc.returncode != 0:
         raise RuntimeError(proc.stderr[-2000:])
-    return {"campaign_s": wall, "campaign_reduced": quick}
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return {"campaign_s": wall, "campaign_cpu_s": cpu, "campaign_reduced": quick}
 
 
 def bench_sweep(tasks: int) -> dict:
@@ -389,7 +399,21 @@ def run_all(quick: bool = False) -> dict:
     out.update(bench_writer(20_000 if quick else 70_000))
     out.update(bench_vs_others(1.0 if quick else 3.0))
     out.update(bench_analysis(300 if quick else 1000))
-    out.update(bench_campaign(quick))
+    import shutil
+
+    from bench.layout_bench import bench_layouts   # the size of an hour, chunk size × compression
+    from bench.longlog import RECORD_S, record_moving
+    from bench.verify_bench import bench_audit, bench_verify   # verify and audit on long logs
+
+    campaign_dir = Path(tempfile.mkdtemp(prefix="twin-bench-"))
+    try:
+        out.update(bench_campaign(quick, campaign_dir))
+        rows = record_moving(int(round(RECORD_S * 1000)))   # the real system's rows the long logs repeat
+        out.update(bench_verify(quick, rows))
+        out.update(bench_layouts(quick, rows))
+        out.update(bench_audit(quick, next(campaign_dir.glob("*/*.mcap"), None), out.get("campaign_cpu_s")))
+    finally:
+        shutil.rmtree(campaign_dir, ignore_errors=True)
     out.update(bench_sweep(2 if quick else 6))
     from bench.replay_bench import bench_replay  # replay at scale: bench/replay_bench.py
     out.update(bench_replay(quick))
@@ -412,6 +436,10 @@ TARGETS = [  # key, target text, check
     ("campaign_s", "< 300 s", lambda v: v < 300),
     ("sweep_speedup_2_workers", "near-linear (→ 2)", lambda v: v >= 1.6),
     ("replay_rss_growth_ratio", "≤ 1.5 for a log 100× (quick: 10×) as long", lambda v: v <= 1.5),
+    ("verify_mb_per_s", "≥ 50 MB/s (200 MB log; quick: 100 MB)", lambda v: v >= 50),
+    ("verify_cost_growth_ratio", "≤ 1.25 (linear)", lambda v: v <= 1.25),
+    ("audit_resim_over_run", "≤ 1.1", lambda v: v <= 1.1),
+    ("audit_rest_over_verify", "≤ 1.0", lambda v: v <= 1.0),
 ]
 
 
@@ -427,7 +455,16 @@ def table(results: dict) -> str:
              f"{'figure':<28s} {'value':>14s}  {'target':<22s} met"]
     for t in targets:
         lines.append(f"{t['key']:<28s} {t['value']:>14.3f}  {t['target']:<22s} {'met' if t['met'] else 'NOT MET'}")
-    shown = {t["key"] for t in targets} | {"targets"}
+    shown = {t["key"] for t in targets} | {"targets", "layout_grid"}
+    grid = results.get("layout_grid") or []
+    if grid:
+        lines += ["", f"{'layout':<18s} {'kB/s':>7s} {'GB/h':>6s} {'write':>6s}  read ÷ fastest layout (Foxglove full, "
+                      f"windows, mcap, replay, read_log)"]
+        for row in grid:
+            ratios = " ".join(f"{row.get(k + '_over_best', float('nan')):5.2f}" for k in (
+                "foxglove_full", "foxglove_window", "mcap", "ours_replay", "ours_read_log"))
+            lines.append(f"{row['layout']:<18s} {row['data_bytes_per_sim_s'] / 1e3:7.1f} {row['gb_per_hour']:6.2f} "
+                         f"{row['write_over_default']:6.2f}  {ratios}{'  (default)' if row['default'] else ''}")
     lines += ["", "details: " + ", ".join(f"{k}={v:.2f}" if isinstance(v, float) else f"{k}={v}"
                                         for k, v in results.items() if k not in shown)]
     return "\n".join(lines)

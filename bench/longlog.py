@@ -80,7 +80,8 @@ def write_long_log(out_dir: Path, name: str, *, mb: float | None = None, steps: 
     (checked after every chunk, so the file ends within one chunk of it). ``rows``: the values to repeat
     (default: ``record_moving`` of ``RECORD_S``). ``index_types``, ``chunk_size``, ``compression`` (``"zstd"``,
     ``"lz4"``, ``"none"``), ``zstd_level``: the logger's layout settings for this log (default: the logger's
-    own). Returns path, steps, sim_s, bytes, messages."""
+    own). Returns path, steps, sim_s, bytes, messages and write_cpu_s (the thread CPU time of writing the steps:
+    the logger's ``on_step`` calls and the last chunk)."""
     import twin.log.mcap_log as mcap_log
     from mcap.writer import CompressionType
 
@@ -112,6 +113,9 @@ def write_long_log(out_dir: Path, name: str, *, mb: float | None = None, steps: 
     n_rows = len(rows)
     k = 0
     on_step = logger.on_step
+    import time
+
+    c0 = time.thread_time()
     while True:
         if steps is not None and k >= steps - 1:
             break
@@ -123,6 +127,7 @@ def write_long_log(out_dir: Path, name: str, *, mb: float | None = None, steps: 
         m.time_s = k * h
         on_step(m)
     logger.end_simulation()
+    loop_cpu_s = time.thread_time() - c0
     report = {"kind": "bench long log", "steps": logger.step_count, "recorded_rows": n_rows,
               "note": "rows of the real system repeated by bench/longlog.py"}
     logger.attach_report(json.dumps(report, indent=1).encode())
@@ -130,7 +135,7 @@ def write_long_log(out_dir: Path, name: str, *, mb: float | None = None, steps: 
     m.observers.remove(logger)
     m.terminate()
     return {"path": logger.path, "steps": logger.step_count, "sim_s": logger.step_count * h,
-            "bytes": logger.path.stat().st_size, "messages": logger.message_count}
+            "bytes": logger.path.stat().st_size, "messages": logger.message_count, "write_cpu_s": loop_cpu_s}
 
 
 def main(argv=None) -> int:

@@ -5,9 +5,9 @@
 //   node bench/ts_read_speed.js LOG.mcap TOPIC WINDOW_NS
 //
 // Resolves its packages from tests/ts_reader/node_modules (`npm ci` there). Times, each as wall and CPU
-// seconds: opening the file (summary, indexes), a full forward read of every message (CRCs validated), and a
-// topic + time-window read of WINDOW_NS nanoseconds in the middle of the log (what a Foxglove panel does when
-// it seeks), forwards. Prints one JSON object.
+// seconds: opening the file (summary, indexes), a full forward read of every message (CRCs validated), and five
+// topic + time-window reads of WINDOW_NS nanoseconds each, at 10, 30, 50, 70 and 90 % of the log (what a Foxglove
+// panel does when it seeks), forwards, timed together. Prints one JSON object.
 "use strict";
 
 const path = require("path");
@@ -65,16 +65,23 @@ async function main() {
       readable: fileReadable(fh),
       decompressHandlers: {
         zstd: (buffer, size) => zstd.decompress(buffer, Number(size)),
-        lz4: (buffer, size) => lz4.decompress(buffer, Number(size)),
+        lz4: (buffer, size) => lz4(buffer, Number(size)),   // the module is the decompress function
       },
     }));
     const reader = open.value;
     const start = reader.statistics.messageStartTime;
-    const end = reader.statistics.messageEndTime;
-    const mid = start + (end - start) / 2n;
+    const span = reader.statistics.messageEndTime - start - BigInt(windowNs);
     const full = await timed(() => readAll(reader, {}));
-    const window = await timed(() => readAll(reader, { topics: [topic], startTime: mid,
-      endTime: mid + BigInt(windowNs) }));
+    const window = await timed(async () => {   // windows starting at 10 %, 30 %, 50 %, 70 %, 90 % of the log
+      const total = { count: 0, bytes: 0 };
+      for (const f of [1n, 3n, 5n, 7n, 9n]) {
+        const t0 = start + (span * f) / 10n;
+        const r = await readAll(reader, { topics: [topic], startTime: t0, endTime: t0 + BigInt(windowNs) });
+        total.count += r.count;
+        total.bytes += r.bytes;
+      }
+      return total;
+    });
     const out = {
       open: { wall_s: open.wall_s, cpu_s: open.cpu_s },
       full: { ...full.value, wall_s: full.wall_s, cpu_s: full.cpu_s },

@@ -11,11 +11,14 @@ checks (``verify.check_scan``) on a ``Scan`` filled by mcap's ``StreamReader`` (
 validated by mcap, every record parsed by it; it skips attachment CRCs, which ours also checks).
 
 audit: real runs (``twin run`` of a trajectory of 20 s, and of 200 s in full mode, the bench's moving-target
-trajectory of ``replay_bench``; plus the default campaign's log when ``run_all`` has one). For each, in a fresh
+trajectory of ``replay_bench``; plus the default campaign's log and CPU time when ``run_all`` has them). For
+each, in a fresh
 process: ``verify``, ``audit --no-resimulate`` and the full ``audit``, CPU time; the re-execution is the full
 audit minus the one without it, compared with the run's own CPU time (measured when the bench ran it) and its
 manifest ``wall_clock_s``; the rest of the audit is the audit without re-execution minus its verify, compared
-with verify.
+with verify (judged on the longest log: a cost per MB; the fits and the analysis the audit redoes are a fixed
+cost). The same two commands are also timed as a user runs them (``twin verify LOG``, ``twin audit LOG
+--no-resimulate`` in fresh processes, imports included: ``cli_*``).
 """
 from __future__ import annotations
 
@@ -186,9 +189,23 @@ def _run_trajectory(sim_s: float, out: Path) -> dict:
     return {"log": next(run_dir.glob("*.mcap")), "run_cpu_s": cpu, "run_wall_s": wall}
 
 
+def _cli_cpu(*args: str) -> float:
+    """CPU time (user + system) of ``python3 -m twin.cli ARGS`` in a fresh process: what a user's command costs,
+    imports included."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    proc = subprocess.run([sys.executable, "-m", "twin.cli", *args], capture_output=True, text=True, env=_env(),
+                          cwd=ROOT)
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if proc.returncode != 0:
+        raise RuntimeError(f"twin {' '.join(args)} failed: {proc.stderr[-2000:]}")
+    return (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+
+
 def audit_costs(log: Path, run_cpu_s: float | None = None) -> dict:
     """The audit's costs on ``log`` (a finished run's log), in a fresh process: see the module docstring."""
     r = _child(_AUDIT_CHILD, str(log))
+    cli_verify = _cli_cpu("verify", str(log))
+    cli_audit = _cli_cpu("audit", str(log), "--no-resimulate")
     if not all(v["ok"] for v in r.values()):
         raise RuntimeError(f"the audit of {log} is not OK: {r}")
     manifest = json.loads(log.with_name(log.stem + ".manifest.json").read_text())
@@ -202,6 +219,8 @@ def audit_costs(log: Path, run_cpu_s: float | None = None) -> dict:
            "run_manifest_wall_s": manifest["wall_clock_s"],
            "audit_cpu_s_per_sim_s": r["audit"]["cpu_s"] / (steps * 1e-3), "audit_cpu_s_per_mb": r["audit"]["cpu_s"] / mb,
            "rest_over_verify": rest / r["verify"]["cpu_s"],
+           "cli_verify_cpu_s": cli_verify, "cli_audit_no_resim_cpu_s": cli_audit,
+           "cli_rest_over_verify": (cli_audit - cli_verify) / cli_verify,
            "resim_over_run_wall": resim / manifest["wall_clock_s"]}
     if run_cpu_s is not None:
         out["run_cpu_s"] = run_cpu_s
@@ -209,7 +228,7 @@ def audit_costs(log: Path, run_cpu_s: float | None = None) -> dict:
     return out
 
 
-def bench_audit(quick: bool = False, campaign_log: Path | None = None) -> dict:
+def bench_audit(quick: bool = False, campaign_log: Path | None = None, campaign_cpu_s: float | None = None) -> dict:
     sims = (20.0,) if quick else (20.0, 200.0)
     out = {}
     with tempfile.TemporaryDirectory(prefix="twin-audit-bench-") as tmp:
@@ -218,10 +237,12 @@ def bench_audit(quick: bool = False, campaign_log: Path | None = None) -> dict:
             for k, v in audit_costs(run["log"], run["run_cpu_s"]).items():
                 out[f"audit_traj{int(s)}s_{k}"] = v
     if campaign_log is not None and Path(campaign_log).exists():
-        for k, v in audit_costs(Path(campaign_log)).items():
+        for k, v in audit_costs(Path(campaign_log), campaign_cpu_s).items():
             out[f"audit_campaign_{k}"] = v
-    keys = [k[:-len("_rest_over_verify")] for k in out if k.endswith("_rest_over_verify")]
-    out["audit_rest_over_verify"] = max(out[f"{k}_rest_over_verify"] for k in keys)
+    keys = [k[:-len("_audit_cpu_s")] for k in out if k.endswith("_audit_cpu_s") and not k.endswith("_no_resim_audit_cpu_s")]
+    longest = max(keys, key=lambda k: out[f"{k}_mcap_mb"])
+    out["audit_longest_log"] = longest[len("audit_"):]
+    out["audit_rest_over_verify"] = out[f"{longest}_rest_over_verify"]
     resim = [out[f"{k}_resim_over_run_cpu"] for k in keys if f"{k}_resim_over_run_cpu" in out]
     out["audit_resim_over_run"] = max(resim)
     return out

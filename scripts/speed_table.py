@@ -5,7 +5,9 @@
 (or ``… --json | python3 scripts/speed_table.py -``). Replaces what lies between ``<!-- speed:begin -->`` and
 ``<!-- speed:end -->`` in docs/speed.md (``--readme`` for another file) with the machine the run was made on and
 one row per figure: ours, the baseline measured side by side, the ratio, the target and whether the bench found
-it met. The file is written atomically (temp name + rename). Bad input: exit 2 with ``FILE: message``.
+it met; and, when the file has ``<!-- layout:begin -->`` / ``<!-- layout:end -->`` markers and the run measured
+them, the table of log layouts (chunk size × compression, ``bench/layout_bench.py``). The file is written
+atomically (temp name + rename). Bad input: exit 2 with ``FILE: message``.
 """
 from __future__ import annotations
 
@@ -111,6 +113,59 @@ def rows(r: dict) -> list[tuple]:
                     f"100 Hz; wall clock)", f"{_num(g(f'replay_{s}s_seconds'), '.1f')} s, peak RSS "
                     f"{_num(g(f'replay_{s}s_peak_rss_mb'), '.0f')} MB",
                     "—", f".rrd {_num(g(f'replay_{s}s_rrd_over_mcap'), '.2f')}× the MCAP", None))
+    vsizes = r.get("verify_sizes_mb") or []
+    for mb in vsizes:
+        k = f"verify_{mb}mb"
+        if f"{k}_mb_per_s" not in r:
+            continue
+        cpu, wall = g(f"{k}_mb_per_s_cpu_range") or [None, None], g(f"{k}_mb_per_s_wall_range") or [None, None]
+        first = mb == vsizes[0] and "verify_mcap_reader_mb_per_s" in r
+        out.append((f"`twin verify`, {_num(g(f'{k}_file_mb'), '.0f')} MB log ({_num(g(f'{k}_sim_s'), '.0f')} s "
+                    f"simulated, table moving), every check; MB/s by CPU time (range of {g('verify_repeats', '?')} "
+                    f"runs; wall clock)",
+                    f"{_num(cpu[1], '.0f')} MB/s ({_num(cpu[0], '.0f')}–{_num(cpu[1], '.0f')}; wall "
+                    f"{_num(wall[0], '.0f')}–{_num(wall[1], '.0f')}), peak RSS {_num(g(f'{k}_peak_rss_mb'), '.0f')} MB",
+                    f"mcap's StreamReader, same checks: {_num(g('verify_mcap_reader_mb_per_s'), '.1f')} MB/s"
+                    if first else "—",
+                    f"{_num(g('verify_vs_mcap_reader_speedup'), '.1f')}× faster" if first else "—",
+                    "verify_mb_per_s" if mb == g("verify_target_log_mb") else None))
+    if "verify_cost_growth_ratio" in r and vsizes:
+        out.append((f"`twin verify` CPU per MB, {vsizes[-1]} MB ÷ {vsizes[0]} MB log (linear)",
+                    f"{_num(1 / g(f'verify_{vsizes[-1]}mb_mb_per_s'), '.4f')} s/MB",
+                    f"{_num(1 / g(f'verify_{vsizes[0]}mb_mb_per_s'), '.4f')} s/MB",
+                    _num(r["verify_cost_growth_ratio"], ".2f"), "verify_cost_growth_ratio"))
+    for name in sorted({k[len("audit_"):-len("_audit_cpu_s")] for k in r
+                        if k.startswith("audit_") and k.endswith("_audit_cpu_s")}):
+        k = f"audit_{name}"
+        what = "default campaign" if name == "campaign" else f"trajectory {name[len('traj'):]}"
+        out.append((f"`twin audit`, {what} ({_num(g(f'{k}_sim_s'), '.0f')} s simulated, "
+                    f"{_num(g(f'{k}_mcap_mb'), '.1f')} MB): CPU time; re-execution ÷ the run's own CPU time",
+                    f"{_num(g(f'{k}_audit_cpu_s'), '.1f')} s ({_num(g(f'{k}_audit_cpu_s_per_sim_s'), '.3f')} s per "
+                    f"simulated s, {_num(g(f'{k}_audit_cpu_s_per_mb'), '.3f')} s per MB); re-execution "
+                    f"{_num(g(f'{k}_resim_cpu_s'), '.1f')} s",
+                    f"the run: {_num(g(f'{k}_run_cpu_s'), '.1f')} s CPU (manifest wall clock "
+                    f"{_num(g(f'{k}_run_manifest_wall_s'), '.1f')} s)",
+                    _num(g(f"{k}_resim_over_run_cpu"), ".2f"), None))
+        out.append((f"`twin audit` without re-execution, less its verify, ÷ verify ({what}; in brackets the "
+                    f"commands as run, fresh processes, imports included)",
+                    f"{_num(g(f'{k}_rest_cpu_s'), '.2f')} s (`twin audit --no-resimulate`: "
+                    f"{_num(g(f'{k}_cli_audit_no_resim_cpu_s'), '.1f')} s)",
+                    f"verify: {_num(g(f'{k}_verify_cpu_s'), '.2f')} s (`twin verify`: "
+                    f"{_num(g(f'{k}_cli_verify_cpu_s'), '.1f')} s)",
+                    f"{_num(g(f'{k}_rest_over_verify'), '.2f')} ({_num(g(f'{k}_cli_rest_over_verify'), '.2f')})", None))
+    if "audit_resim_over_run" in r:
+        out.append(("`twin audit` re-execution ÷ the run's own CPU time, largest of the logs above",
+                    "—", "—", _num(r["audit_resim_over_run"], ".2f"), "audit_resim_over_run"))
+    if "audit_rest_over_verify" in r:
+        out.append((f"`twin audit` without re-execution − its verify, ÷ verify, on the longest log above "
+                    f"({g('audit_longest_log', '?')}: the cost per MB)",
+                    "—", "—", _num(r["audit_rest_over_verify"], ".2f"), "audit_rest_over_verify"))
+    if "log_bytes_per_sim_s_with_message_indexes" in r:
+        w, wo = r["log_bytes_per_sim_s_with_message_indexes"], g("log_bytes_per_sim_s_without_message_indexes")
+        out.append((f"log data bytes per simulated second, 1 kHz, table moving ({g('layout_default', '?')})",
+                    f"{_num(w / 1e3, '.0f')} kB/s with message indexes ({_num(w * 3.6e-6, '.2f')} GB an hour)",
+                    f"{_num(wo / 1e3, '.0f')} kB/s without ({_num(wo * 3.6e-6, '.2f')} GB an hour)"
+                    if wo else "—", _num(w / wo, ".2f") if wo else "—", None))
     if "replay_rss_growth_ratio" in r and sizes:
         out.append((f"replay peak RSS, {sizes[-1]} s ÷ {sizes[0]} s simulated (memory bounded)",
                     f"{_num(g(f'replay_{sizes[-1]}s_peak_rss_mb'), '.0f')} MB",
@@ -144,11 +199,46 @@ def render(results: dict) -> str:
     return "\n".join(lines)
 
 
-def replace_block(text: str, block: str, name: str) -> str:
-    a, b = text.find(BEGIN), text.find(END)
+LAYOUT_BEGIN, LAYOUT_END = "<!-- layout:begin -->", "<!-- layout:end -->"
+_READERS = (("foxglove_full", "Foxglove, every message"), ("foxglove_window", "Foxglove, five 1 s windows (ms)"),
+            ("mcap", "mcap (Python)"), ("ours_replay", "`twin replay`'s reader"), ("ours_read_log", "`read_log`"))
+
+
+def render_layouts(results: dict) -> str | None:
+    """The chunk size × compression table of ``bench/layout_bench.py`` (None when the run has none)."""
+    grid = results.get("layout_grid")
+    if not grid:
+        return None
+    readers = [(k, name) for k, name in _READERS if any(f"{k}_over_best" in row for row in grid)]
+    lines = [LAYOUT_BEGIN,
+             f"Generated by `scripts/speed_table.py` from the same run: {_num(results.get('layout_sim_s'), '.0f')} s "
+             f"simulated per layout, the moving table; write and full-read times are CPU ms per simulated second, the "
+             f"window reads CPU ms in all (fastest of the rounds); in brackets ÷ the default layout's (write) or the "
+             f"fastest layout's (reads). Chosen by the bench (smallest log read at full speed by every reader, writing "
+             f"within its budget): **{results.get('layout_choice') or 'none'}**.",
+             "",
+             "| layout | kB per simulated s | GB an hour | chunks | write | " +
+             " | ".join(name for _, name in readers) + " | full speed |",
+             "|---|---|---|---|---|" + "---|" * len(readers) + "---|"]
+    for row in grid:
+        cells = [f"{row['layout']}{' (default)' if row.get('default') else ''}",
+                 _num(row["data_bytes_per_sim_s"] / 1e3, ".0f"), _num(row["gb_per_hour"], ".2f"),
+                 str(row.get("chunks", "—")),
+                 f"{_num(row['write_cpu_s_per_sim_s'] * 1e3, '.1f')} ({_num(row['write_over_default'], '.2f')})"]
+        for k, _ in readers:
+            v = row.get(f"{k}_cpu_s" if k == "foxglove_window" else f"{k}_cpu_s_per_sim_s")
+            cells.append("—" if v is None else f"{_num(v * 1e3, '.1f')} ({_num(row[f'{k}_over_best'], '.2f')})")
+        cells.append("yes" if row.get("eligible") else "no")
+        lines.append("| " + " | ".join(cells) + " |")
+    lines.append(LAYOUT_END)
+    return "\n".join(lines)
+
+
+def replace_block(text: str, block: str, name: str, begin: str = BEGIN, end: str = END) -> str:
+    a, b = text.find(begin), text.find(end)
     if a < 0 or b < 0 or b < a:
-        raise BadInput(f"{name}: no {BEGIN} … {END} markers")
-    return text[:a] + block + text[b + len(END):]
+        raise BadInput(f"{name}: no {begin} … {end} markers")
+    return text[:a] + block + text[b + len(end):]
 
 
 def write_atomic(path: Path, text: str) -> None:
@@ -179,6 +269,7 @@ def main(argv=None) -> int:
             raise BadInput(f"{name}:{exc.lineno}: not JSON: {exc.msg}") from None
         try:
             block = render(results)
+            layouts = render_layouts(results)
         except BadInput as exc:
             raise BadInput(f"{name}: {exc}") from None
         except (KeyError, TypeError, ValueError) as exc:
@@ -187,7 +278,10 @@ def main(argv=None) -> int:
             text = args.readme.read_text(encoding="utf-8")
         except OSError as exc:
             raise BadInput(f"{args.readme}: {exc.strerror}") from None
-        write_atomic(args.readme, replace_block(text, block, str(args.readme)))
+        text = replace_block(text, block, str(args.readme))
+        if layouts is not None and LAYOUT_BEGIN in text:
+            text = replace_block(text, layouts, str(args.readme), LAYOUT_BEGIN, LAYOUT_END)
+        write_atomic(args.readme, text)
     except BadInput as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -11,7 +11,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import qmc
 
 #: Above this many candidate generators the search samples them instead (seeded).
 MAX_GENERATORS = 20000
@@ -73,6 +72,8 @@ def uniform_design(runs: int, factors: int = 2, seed: int = 0) -> UniformDesign:
     else:
         rng = np.random.default_rng(seed)
         candidates = (tuple(sorted(rng.choice(coprime, factors - 1, replace=False))) for _ in range(MAX_GENERATORS))
+    from scipy.stats import qmc   # here, not at import: scipy.stats takes ~1.7 s to import
+
     best = None
     for rest in candidates:
         gen = (1, *rest)

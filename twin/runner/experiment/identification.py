@@ -9,7 +9,6 @@ import numpy as np
 from ...log.atomic import write_atomic
 from ...core.geometry import PAPER_TABLE, TableSpec
 from ...core.identify import FitResult, IdentificationData, compensated_model_text, fit
-from .figures import residual_png
 
 
 def fit_summary(res: FitResult) -> dict:
@@ -117,6 +116,8 @@ def run_identify(data: IdentificationData, L4_mm: float, L5_mm: float, extended:
         fits.append(lf)
         result["load"] = fit_summary(lf)
     if out_dir is not None:
+        from .figures import residual_png   # here, not at import: matplotlib takes ~0.7 s (twin audit needs none)
+
         out_dir.mkdir(parents=True, exist_ok=True)
         for f in fits:
             residual_png(out_dir / f"residuals_{f.model}.png", f.layer, None, f.residual_mm,
