@@ -458,10 +458,10 @@ def table(results: dict) -> str:
     shown = {t["key"] for t in targets} | {"targets", "layout_grid"}
     grid = results.get("layout_grid") or []
     if grid:
-        lines += ["", f"{'layout':<18s} {'kB/s':>7s} {'GB/h':>6s} {'write':>6s}  read ÷ fastest layout (Foxglove full, "
+        lines += ["", f"{'layout':<18s} {'kB/s':>7s} {'GB/h':>6s} {'write':>6s}  read ÷ default layout (Foxglove full, "
                       f"windows, mcap, replay, read_log)"]
         for row in grid:
-            ratios = " ".join(f"{row.get(k + '_over_best', float('nan')):5.2f}" for k in (
+            ratios = " ".join(f"{row.get(k + '_over_default', float('nan')):5.2f}" for k in (
                 "foxglove_full", "foxglove_window", "mcap", "ours_replay", "ours_read_log"))
             lines.append(f"{row['layout']:<18s} {row['data_bytes_per_sim_s'] / 1e3:7.1f} {row['gb_per_hour']:6.2f} "
                          f"{row['write_over_default']:6.2f}  {ratios}{'  (default)' if row['default'] else ''}")

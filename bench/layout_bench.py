@@ -10,17 +10,19 @@ only the logger's chunk size (``mcap_log.CHUNK_SIZE``), compression (``mcap_log.
   summary are a fixed ~1 MB per log) and that × 3600 s;
 - writing: the logger's CPU time per simulated second (thread CPU of the write loop: encoding, compression,
   message indexes, writes);
-- reading, each as CPU time per simulated second, fastest of ``READ_ROUNDS`` (the readers run in turn):
-  Foxglove's indexed reader (``bench/ts_read_speed.js``: @mcap/core's McapIndexedReader through node, CRCs
-  validated) reading every message, and five 1 s windows of /fmu/table at 10 … 90 % of the log (a panel
-  seeking: it decompresses every chunk a window touches), timed together; mcap's Python reader (``make_reader().iter_messages()``, log
-  time order); our replay's reader (``fastreader.iter_chunk_batches``, what ``twin replay`` streams) and
-  ``replay.read_log`` (audit, identify, shadow).
+- reading, each as CPU time: Foxglove's indexed reader (``bench/ts_read_speed.js``: @mcap/core's
+  McapIndexedReader through node, CRCs validated) reading every message, and five 1 s windows of /fmu/table at
+  10 … 90 % of the log (a panel seeking: it decompresses every chunk a window touches), timed together; mcap's
+  Python reader (``make_reader().iter_messages()``, log time order); our replay's reader
+  (``fastreader.iter_chunk_batches``, what ``twin replay`` streams) and ``replay.read_log`` (audit, identify,
+  shadow).
 
-A layout reads "at full speed" when every full read is within ``FULL_SPEED`` of the fastest layout's for that
-reader and Foxglove's window reads within ``WINDOW_SPEED``; ``layout_choice`` is the smallest log (data bytes
-per simulated second) read at full speed whose writing costs at most ``WRITE_BUDGET`` × the default layout's
-(the logger runs inside every 1 ms step: ``twin bench``'s logging cost ≤ 1.2 is judged with it).
+Every layout is written and read once in each of ``ROUNDS`` rounds, in turn; a layout's figure is its fastest
+round, and its ratio to the default layout the median over the rounds of the two measured in the same round
+(a busy stretch of the shared machine slows both). A layout reads "at full speed" when every full read's ratio
+is at most ``FULL_SPEED`` and Foxglove's window reads' at most ``WINDOW_SPEED``; ``layout_choice`` is the
+smallest log (data bytes per simulated second) read at full speed whose writing costs at most ``WRITE_EXTRA_US``
+more logger CPU per step than the default's (the logger runs inside every 1 ms step).
 """
 from __future__ import annotations
 
@@ -32,24 +34,26 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-LAYOUT_S = 20.0
+LAYOUT_S = 30.0
 QUICK_LAYOUT_S = 10.0
-READ_ROUNDS = 3
-#: a full read within this of the fastest layout's time is "at full speed" (the rounds' spread on a shared machine
-#: is ~±10 %: only the decompression differs between layouts, every reader's per-message work does not)
-FULL_SPEED = 1.25
-#: the five 1 s window reads of Foxglove's reader within this of the fastest layout's (a seek decompresses every
-#: chunk the window touches: this is where the chunk size shows)
+#: rounds: each writes and reads every layout in turn (the first write is the log read in every round)
+ROUNDS = 3
+#: a full read whose time ÷ the default layout's (median of the rounds' ratios) is at most this reads "at full
+#: speed" (only the decompression differs between layouts; every reader's per-message work does not)
+FULL_SPEED = 1.15
+#: the five 1 s window reads of Foxglove's reader at most this × the default's (a seek decompresses every chunk
+#: a window touches: this is where the chunk size shows)
 WINDOW_SPEED = 1.5
-#: writing within this of the default layout's CPU time (the logger runs inside every 1 ms step)
-WRITE_BUDGET = 1.25
+#: writing may cost at most this much more logger CPU per 1 ms step than the default layout's [µs] (~3 % of the
+#: logged step: ``twin bench``'s logging cost ≤ 1.2 has ~5 µs of headroom)
+WRITE_EXTRA_US = 2.0
 KIB = 1024
 #: (chunk size [bytes], compression, zstd level)
-FULL_GRID = [(c, "zstd", lv) for c in (256 * KIB, 1024 * KIB, 4096 * KIB) for lv in (1, 3, 9)] + \
+FULL_GRID = [(256 * KIB, "zstd", 1), (256 * KIB, "zstd", 3)] + \
+            [(1024 * KIB, "zstd", lv) for lv in (1, 2, 3, 9)] + [(4096 * KIB, "zstd", lv) for lv in (1, 3, 9)] + \
             [(16384 * KIB, "zstd", 3), (1024 * KIB, "lz4", None), (1024 * KIB, "zstd", 19), (1024 * KIB, "none", None)]
-QUICK_GRID = [(1024 * KIB, "zstd", 1), (1024 * KIB, "zstd", 3), (4096 * KIB, "zstd", 3), (1024 * KIB, "lz4", None)]
-#: writes of each layout's log (the fastest counts), except the slow zstd 19
-WRITE_ROUNDS = 3
+QUICK_GRID = [(1024 * KIB, "zstd", 1), (1024 * KIB, "zstd", 2), (1024 * KIB, "zstd", 3), (4096 * KIB, "zstd", 3),
+              (1024 * KIB, "lz4", None)]
 
 
 def _name(chunk: int, compression: str, level) -> str:
@@ -67,18 +71,10 @@ def _data_bytes(path: Path) -> tuple[int, int, int]:
             len(s.chunk_indexes))
 
 
-def _write(tmp: Path, name: str, rows, sim_s: float, rounds: int = 1, **layout) -> dict:
-    """The log of a layout, written ``rounds`` times (the same bytes each time); write_cpu_s the fastest."""
+def _write(tmp: Path, name: str, rows, sim_s: float, **layout) -> dict:
     from bench.longlog import write_long_log
 
-    cpu = []
-    for _ in range(rounds):
-        info = write_long_log(tmp, name, steps=int(round(sim_s * 1000)), rows=rows, **layout)
-        cpu.append(info["write_cpu_s"])
-        if len(cpu) < rounds:
-            info["path"].unlink()
-            info["path"].with_name(info["path"].stem + ".manifest.json").unlink()
-    info["write_cpu_s"] = min(cpu)
+    info = write_long_log(tmp, name, steps=int(round(sim_s * 1000)), rows=rows, **layout)
     info["chunk_bytes"], info["index_bytes"], info["chunks"] = _data_bytes(info["path"])
     return info
 
@@ -148,43 +144,52 @@ def bench_layouts(quick: bool = False, rows=None) -> dict:
         out["log_message_index_share"] = 1 - sizes["without"] / sizes["with"]
         logs = []
         for i, (chunk, compression, level) in enumerate(grid):
-            info = _write(tmp, f"layout-{i}", rows, sim_s, 1 if level == 19 else WRITE_ROUNDS, chunk_size=chunk,
-                          compression=compression, zstd_level=level if level is not None else mcap_log.ZSTD_LEVEL)
+            info = _write(tmp, f"layout-{i}", rows, sim_s, chunk_size=chunk, compression=compression,
+                          zstd_level=level if level is not None else mcap_log.ZSTD_LEVEL)
             logs.append(((chunk, compression, level), info))
-        reads = {k: {} for k in ("foxglove_full", "foxglove_window", "mcap", "ours_replay", "ours_read_log")}
-        for _ in range(READ_ROUNDS):
+        readers = ("foxglove_full", "foxglove_window", "mcap", "ours_replay", "ours_read_log")
+        times = {k: {layout: [] for layout, _ in logs} for k in readers + ("write",)}
+        for r in range(2 if quick else ROUNDS):
             for layout, info in logs:
+                if r and layout[2] != 19:   # the same log written again (the same bytes): its write time this round
+                    again = _write(tmp, f"again-{r}", rows, sim_s, chunk_size=layout[0], compression=layout[1],
+                                   zstd_level=layout[2] if layout[2] is not None else mcap_log.ZSTD_LEVEL)
+                    times["write"][layout].append(again["write_cpu_s"])
+                    again["path"].unlink()
+                    again["path"].with_name(again["path"].stem + ".manifest.json").unlink()
+                elif not r:
+                    times["write"][layout].append(info["write_cpu_s"])
                 ts = _node_read(info["path"])
                 if ts is not None:
-                    for k, part in (("foxglove_full", "full"), ("foxglove_window", "window")):
-                        reads[k][layout] = min(reads[k].get(layout, float("inf")), ts[part]["cpu_s"])
-                m = _mcap_read(info["path"])
-                reads["mcap"][layout] = min(reads["mcap"].get(layout, float("inf")), m)
+                    times["foxglove_full"][layout].append(ts["full"]["cpu_s"])
+                    times["foxglove_window"][layout].append(ts["window"]["cpu_s"])
+                times["mcap"][layout].append(_mcap_read(info["path"]))
                 a, b = _ours(info["path"])
-                reads["ours_replay"][layout] = min(reads["ours_replay"].get(layout, float("inf")), a)
-                reads["ours_read_log"][layout] = min(reads["ours_read_log"].get(layout, float("inf")), b)
-        best = {k: min(v.values()) for k, v in reads.items() if v}
-        default_write = next(info["write_cpu_s"] for layout, info in logs if layout == default)
+                times["ours_replay"][layout].append(a)
+                times["ours_read_log"][layout].append(b)
+        measured = [k for k in readers if times[k][default]]
         table = []
         for layout, info in logs:
             row = {"layout": _name(*layout), "chunk_bytes_limit": layout[0], "compression": layout[1],
-                   "zstd_level": layout[2], "default": layout == default,
+                   "zstd_level": layout[2], "default": layout == default, "chunks": info["chunks"],
                    "data_bytes_per_sim_s": (info["chunk_bytes"] + info["index_bytes"]) / info["sim_s"],
-                   "gb_per_hour": (info["chunk_bytes"] + info["index_bytes"]) / info["sim_s"] * 3600 / 1e9,
-                   "write_cpu_s_per_sim_s": info["write_cpu_s"] / info["sim_s"], "chunks": info["chunks"]}
-            for k, v in reads.items():
-                if layout in v:   # full reads per simulated second of log; the windows: the five reads' total
-                    row[f"{k}_cpu_s" if k == "foxglove_window" else f"{k}_cpu_s_per_sim_s"] = \
-                        v[layout] if k == "foxglove_window" else v[layout] / info["sim_s"]
-                    row[f"{k}_over_best"] = v[layout] / best[k]
-            row["full_speed"] = all(row.get(f"{k}_over_best", 1.0) <= (WINDOW_SPEED if k == "foxglove_window"
-                                                                         else FULL_SPEED) for k in reads if reads[k])
-            row["write_over_default"] = info["write_cpu_s"] / default_write
-            row["eligible"] = row["full_speed"] and row["write_over_default"] <= WRITE_BUDGET
+                   "gb_per_hour": (info["chunk_bytes"] + info["index_bytes"]) / info["sim_s"] * 3600 / 1e9}
+            for k in measured + ["write"]:
+                t, base = times[k][layout], times[k][default]
+                per = 1.0 if k == "foxglove_window" else info["sim_s"]   # the windows: ms in all
+                row[f"{k}_cpu_s" if k == "foxglove_window" else f"{k}_cpu_s_per_sim_s"] = min(t) / per
+                row[f"{k}_over_default"] = _paired(t, base)
+            row["write_cpu_s_per_sim_s"] = min(times["write"][layout]) / info["sim_s"]
+            # extra logger CPU per 1 ms step [µs]: (s per simulated s) × 1e6 µs / 1000 steps
+            row["write_extra_us_per_step"] = (min(times["write"][layout]) - min(times["write"][default])) / \
+                info["sim_s"] * 1e3
+            row["full_speed"] = all(row[f"{k}_over_default"] <= (WINDOW_SPEED if k == "foxglove_window"
+                                                                  else FULL_SPEED) for k in measured)
+            row["eligible"] = row["full_speed"] and row["write_extra_us_per_step"] <= WRITE_EXTRA_US
             table.append(row)
             info["path"].unlink()
     out["layout_grid"] = table
-    out["layout_readers"] = [k for k in reads if reads[k]]
+    out["layout_readers"] = measured
     ok = [r for r in table if r["eligible"]]
     choice = min(ok, key=lambda r: r["data_bytes_per_sim_s"]) if ok else None
     out["layout_choice"] = choice["layout"] if choice else None
@@ -193,6 +198,16 @@ def bench_layouts(quick: bool = False, rows=None) -> dict:
     if choice:
         out["layout_choice_over_default_bytes"] = choice["data_bytes_per_sim_s"] / d["data_bytes_per_sim_s"]
     return out
+
+
+def _paired(times: list, base: list) -> float:
+    """The median over rounds of time ÷ the default layout's in the same round (a round reads every layout in
+    turn, so a slower or faster stretch of a shared machine cancels); one time against the median otherwise."""
+    import statistics
+
+    if len(times) == len(base):
+        return statistics.median(t / b for t, b in zip(times, base))
+    return statistics.median(times) / statistics.median(base)
 
 
 def main(argv=None) -> int:

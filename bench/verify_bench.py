@@ -12,12 +12,12 @@ validated by mcap, every record parsed by it; it skips attachment CRCs, which ou
 
 audit: real runs (``twin run`` of a trajectory of 20 s, and of 200 s in full mode, the bench's moving-target
 trajectory of ``replay_bench``; plus the default campaign's log and CPU time when ``run_all`` has them). For
-each, in a fresh
-process: ``verify``, ``audit --no-resimulate`` and the full ``audit``, CPU time; the re-execution is the full
-audit minus the one without it, compared with the run's own CPU time (measured when the bench ran it) and its
+each, in a fresh process, CPU time of: ``verify`` and ``audit(resimulate=False)`` (first calls: ``first_*``),
+both again (warm: the cost of the work, without the process's first-use costs), and the full ``audit``; the
+re-execution is the full audit minus the warm one without it, compared with the run's own CPU time (measured when the bench ran it) and its
 manifest ``wall_clock_s``; the rest of the audit is the audit without re-execution minus its verify, compared
-with verify (judged on the longest log: a cost per MB; the fits and the analysis the audit redoes are a fixed
-cost). The same two commands are also timed as a user runs them (``twin verify LOG``, ``twin audit LOG
+with verify (judged warm, on the longest log: a cost per MB; the fits and the analysis the audit redoes are a
+fixed cost). The same two commands are also timed as a user runs them (``twin verify LOG``, ``twin audit LOG
 --no-resimulate`` in fresh processes, imports included: ``cli_*``).
 """
 from __future__ import annotations
@@ -65,7 +65,9 @@ from twin.log.verify import verify
 from twin.runner.logtools.audit import audit
 p = sys.argv[1]
 out = {}
-for key, fn in (("verify", lambda: all(c.ok for c in verify(p))), ("audit_no_resim", lambda: audit(p, False)["ok"]),
+for key, fn in (("verify_first", lambda: all(c.ok for c in verify(p))),
+                ("audit_no_resim_first", lambda: audit(p, False)["ok"]),
+                ("verify", lambda: all(c.ok for c in verify(p))), ("audit_no_resim", lambda: audit(p, False)["ok"]),
                 ("audit", lambda: audit(p, True)["ok"])):
     t0, c0 = time.perf_counter(), time.process_time()
     ok = fn()
@@ -213,12 +215,14 @@ def audit_costs(log: Path, run_cpu_s: float | None = None) -> dict:
     mb = log.stat().st_size / 1e6
     resim = r["audit"]["cpu_s"] - r["audit_no_resim"]["cpu_s"]
     rest = r["audit_no_resim"]["cpu_s"] - r["verify"]["cpu_s"]
+    rest_first = r["audit_no_resim_first"]["cpu_s"] - r["verify_first"]["cpu_s"]
     out = {"sim_s": steps * 1e-3, "mcap_mb": mb, "verify_cpu_s": r["verify"]["cpu_s"],
            "audit_cpu_s": r["audit"]["cpu_s"], "audit_no_resim_cpu_s": r["audit_no_resim"]["cpu_s"],
            "audit_wall_s": r["audit"]["wall_s"], "resim_cpu_s": resim, "rest_cpu_s": rest,
            "run_manifest_wall_s": manifest["wall_clock_s"],
            "audit_cpu_s_per_sim_s": r["audit"]["cpu_s"] / (steps * 1e-3), "audit_cpu_s_per_mb": r["audit"]["cpu_s"] / mb,
            "rest_over_verify": rest / r["verify"]["cpu_s"],
+           "first_rest_over_verify": rest_first / r["verify_first"]["cpu_s"],
            "cli_verify_cpu_s": cli_verify, "cli_audit_no_resim_cpu_s": cli_audit,
            "cli_rest_over_verify": (cli_audit - cli_verify) / cli_verify,
            "resim_over_run_wall": resim / manifest["wall_clock_s"]}

@@ -23,7 +23,10 @@ Checks, each reported as one line:
    topic. Counts and sequences of such a file are checked against steps minus the declared losses, so a
    recovered file verifies OK when it is intact and says what it lacks; it never claims counts = steps.
 Hostile metadata (a non-numeric ``steps``, missing keys, a manifest that is a folder) fails a check with the
-reason. ``recover`` (``twin.log.recover``) resynchronises after damage and keeps every intact chunk and
+reason. Each chunk's records are walked in runs (``twin.log.chunkwalk``: the MessageIndex records after the chunk
+say where its messages are, and the chain of records from its first byte is checked against them, never
+assumed), and the counts, sequences and step times are checked on per-channel arrays, so a log verifies at
+~100 MB/s (docs/speed.md). ``recover`` (``twin.log.recover``) resynchronises after damage and keeps every intact chunk and
 attachment in a new, well-formed MCAP file. Knows MCAP only.
 """
 from __future__ import annotations

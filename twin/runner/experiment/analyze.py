@@ -11,7 +11,6 @@ from ...log.atomic import write_atomic
 from ...core import analysis
 from ...core.geometry import PAPER_TABLE, TableSpec
 from ...core.kinematics import linear_fit, theta_m_rad
-from .figures import heat_map_png
 
 VOLATILITY_DELTAS_MM = (-0.03, -0.02, -0.01, 0.01, 0.02, 0.03)
 
@@ -73,6 +72,8 @@ def run_analysis(settings: AnalysisSettings, out_dir: Path | None = None, table:
             "bound_percent": settings.bound_percent,
         }
         if out_dir is not None:
+            from .figures import heat_map_png   # matplotlib only where figures are drawn (twin audit draws none)
+
             heat_map_png(out_dir / f"heatmap_independent_{name}.png", strokes, deltas, indep.values_percent,
                          f"{name}: independent error E [%]", "contour error δ [mm]")
             heat_map_png(out_dir / f"heatmap_coupling_{name}.png", strokes, delta_rs, coup.values_percent,

@@ -13,7 +13,6 @@ from ...core.identify import compensated_model_text
 from ...log.atomic import write_atomic
 from .campaign import PERCENT_MIN_TARGET_DEG, reductions, validation_metrics
 from .claims import audit_scope
-from .figures import bars_png, residual_png, scatter_design_png
 from .identification import fit_summary
 
 
@@ -50,6 +49,8 @@ def design_table(design) -> dict:
 
 
 def validation_figures(out: Path, rows: list[dict], metrics: list[dict]) -> list[str]:
+    from .figures import bars_png   # matplotlib only where figures are drawn (twin audit draws none)
+
     files = []
     payloads = sorted({r["payload_kg"] for r in rows})
     controllers = list(dict.fromkeys(r["controller"] for r in rows))
@@ -86,6 +87,8 @@ def campaign_report(out: Path, scenario, result: dict, truth: dict, analysis: di
                     partial: str | None = None) -> dict:
     """Write report.json, report.md, CSVs and figures for a campaign; returns the report dict. ``partial``:
     why the report is incomplete (it then carries ``"partial": true`` and the reason)."""
+    from .figures import residual_png, scatter_design_png   # matplotlib only where figures are drawn
+
     fit_ = result["fit"]
     rows = result["rows"]
     metrics = validation_metrics(rows, "measured")
