@@ -14,7 +14,7 @@ Layout of a log (docs/logs.md):
 Time base: log_time = publish_time = simulation time in ns; sequence = the step the message belongs to (over
 the whole run): for /fmu/* and /tf the step written, for /events, /moves and /params the last step written
 before them (the state they describe). No wall clock inside the file: the same run gives the same bytes.
-zstd chunks of ~1 MiB, chunk and message indexes, summary, chunk and data CRCs. The file is written
+zstd chunks (level 3) of ~1 MiB, chunk and message indexes, summary, chunk and data CRCs. The file is written
 unbuffered, so a killed process leaves every finished chunk on disk; ``end_simulation`` writes the open chunk
 and fsyncs after the last step. The logger knows MCAP and the master's observer interface, nothing of the table.
 """
@@ -36,6 +36,9 @@ from .safetext import text
 from .proto import (FrameTransformEncoder, double_message_layout, file_descriptor, file_descriptor_set, message_class,
                     proto_text)
 
+#: uncompressed bytes of records a chunk holds before it is closed: 1 MiB (~0.8 s at 1 kHz); smaller chunks slow
+#: ``read_log`` (256 KiB: ~1.5×), larger ones Foxglove's seeks (4 MiB: ~1.6×) and gain nothing at level 3 below
+#: 4 MiB (``bench/layout_bench.py``)
 CHUNK_SIZE = 1024 * 1024
 #: every index mcap writes: chunk, message (one MessageIndex record per channel after each chunk: Foxglove's
 #: TypeScript reader needs them), attachment and metadata indexes (docs/logs.md, "On-disk layout")
@@ -44,9 +47,11 @@ INDEX_TYPES = IndexType.CHUNK | IndexType.MESSAGE | IndexType.ATTACHMENT | Index
 #: (``_next_batch_end``), so batching does not hold back a chunk that would be complete on disk (a kill loses the
 #: open chunk, as without batching)
 BATCH_STEPS = 512
-#: zstd level of the chunks: 1 compresses a chunk of this log ~25 % faster than mcap's default 3 for ~3 % more bytes
-#: (measured on 1 MiB chunks of a moving table: 1.09 vs 1.44 ms per MiB, ratio 5.24 vs 5.42; README "Speed")
-ZSTD_LEVEL = 1
+#: zstd level of the chunks (mcap's own default): of the layouts ``bench/layout_bench.py`` measures, the smallest log
+#: that Foxglove's reader, mcap's Python reader and ours still read at full speed with at most 2 µs more logger CPU
+#: per step: 1 MiB chunks at level 3 are 4.4 % smaller than at level 1 (334 vs 349 kB per simulated second, message
+#: indexes included) for ~0.9 µs per step (docs/speed.md, "The size of an hour")
+ZSTD_LEVEL = 3
 #: chunk compression (``CompressionType``); read when a logger opens its file, like the constants above
 COMPRESSION = CompressionType.ZSTD
 LEVELS = {"debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
