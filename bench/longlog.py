@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -113,8 +114,6 @@ def write_long_log(out_dir: Path, name: str, *, mb: float | None = None, steps: 
     n_rows = len(rows)
     k = 0
     on_step = logger.on_step
-    import time
-
     c0 = time.thread_time()
     while True:
         if steps is not None and k >= steps - 1:
