@@ -156,3 +156,28 @@ def test_killed_worker_is_rescheduled_without_a_duplicate_run_folder(tmp_path):
     assert proc.returncode == 0 and res["completed"] == 1, stderr[-2000:]
     assert res["retries"] == 1 and res["retried_tasks"] == {attempts.name.split(".")[0]: 1}
     assert len(list((out / "tiny" / "runs").iterdir())) == 1  # one folder, no -r2, no temporaries
+
+
+def test_a_sweep_at_one_payload_only_aggregates_that_load():
+    """A sweep whose campaigns validate at no load only (experiment.payloads_kg=[0.0]) aggregates that load and
+    states none for the rated one (it ended in 'max() arg is an empty sequence' before)."""
+    from twin.runner.sweep.sweep import aggregate
+
+    def result(i, err):
+        return {"status": "ok", "run_id": f"r{i}", "task": {"class": "pm0.01", "tolerance_mm": 0.01, "task_id": i},
+                "summary": {"validation": [
+                    {"controller": c, "payload_kg": 0.0, "max_abs_error_percent": e,
+                     "mean_abs_error_percent": e / 3} for c, e in (("linear", 10 * err), ("compensated", err))]}}
+
+    agg = aggregate([result(0, 0.5), result(1, 2.0)], spec_percent=1.0)
+    (entry,) = agg["classes"]
+    comp = entry["controllers"]["compensated"]
+    assert set(comp) == {"no_load"}
+    assert comp["no_load"]["yield"] == 0.5
+    assert comp["no_load"]["max_abs_error_percent"]["max"] == 2.0
+    assert agg["worst_cases"][0]["run_id"] == "r1"
+    from twin.runner.sweep.sweep import summary_lines
+
+    lines = summary_lines({**agg, "completed": 2, "tasks": 2, "failed": 0, "skipped_existing": 0,
+                           "scheduler": "local", "out": "logs/sweep"})
+    assert any("compensated" in ln and "no load  50.0 %" in ln and "rated" not in ln for ln in lines), lines

@@ -501,7 +501,7 @@ DEFAULT_SWEEP = Path(__file__).resolve().parent / "scenarios" / "sweep_tolerance
 
 def cmd_sweep(args) -> int:
     from .runner.experiment.scenario import ScenarioError
-    from .runner.sweep.sweep import load_sweep, run_sweep
+    from .runner.sweep.sweep import load_sweep, run_sweep, summary_lines
 
     if args.workers is not None and args.scheduler:
         raise BadInput("give --workers or --scheduler, not both")
@@ -518,16 +518,7 @@ def cmd_sweep(args) -> int:
     if args.json:
         _print_json(summary)
     else:
-        print(f"{summary['completed']} of {summary['tasks']} tables done ({summary['failed']} failed, "
-              f"{summary['skipped_existing']} from an earlier run) on {summary['scheduler']}")
-        for c in summary["classes"]:
-            for ctrl, cd in c["controllers"].items():
-                print(f"±{c['tolerance_mm']:g} mm {ctrl:<12s} yield within {summary['spec_percent']:g} %: "
-                      f"no load {cd['no_load']['yield'] * 100:5.1f} %, rated {cd['rated']['yield'] * 100:5.1f} %; "
-                      f"max |err| p95 {cd['rated']['max_abs_error_percent']['p95']:.3f} % at rated load")
-        for w in summary["worst_cases"][:3]:
-            print(f"worst: {w['max_abs_error_percent']:.3f} % ({w['class']}, run {w['run_id']})")
-        print(f"results: {summary['out']}/sweep.json")
+        print("\n".join(summary_lines(summary)))
     return EXIT_OK if summary["failed"] == 0 else EXIT_FAIL
 
 

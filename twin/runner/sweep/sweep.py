@@ -337,11 +337,14 @@ def aggregate(results: list[dict], spec_percent: float) -> dict:
             ctrls = list(dict.fromkeys(m["controller"] for m in rs[0]["summary"]["validation"]))
             for c in ctrls:
                 cd = {}
-                for load in ("no_load", "rated"):
+                loads = {"no_load" if m["payload_kg"] == 0 else "rated" for m in rs[0]["summary"]["validation"]}
+                for load in [x for x in ("no_load", "rated") if x in loads]:   # a sweep may run one load only
                     maxes, maes = [], []
                     for r in rs:
                         ms = [m for m in r["summary"]["validation"] if m["controller"] == c and
                               ((m["payload_kg"] == 0) == (load == "no_load"))]
+                        if not ms:   # this table's campaign validated no pose at this load
+                            continue
                         maxes.append(max(m["max_abs_error_percent"] for m in ms))
                         maes.append(max(m["mean_abs_error_percent"] for m in ms))
                     within = [x <= spec_percent for x in maxes]
@@ -359,6 +362,26 @@ def aggregate(results: list[dict], spec_percent: float) -> dict:
                             for w in worst[:5]],
             "failures": [{"task_id": r["task"]["task_id"], "error": r.get("error")} for r in results
                          if r.get("status") != "ok"]}
+
+
+def summary_lines(summary: dict) -> list[str]:
+    """The lines ``twin sweep`` prints for a ``run_sweep`` summary: tables done, per class and controller the yield
+    within the spec [%] at each load the campaigns validated and the p95 of the max |error| [%] at the heaviest,
+    the worst cases, where the results are."""
+    lines = [f"{summary['completed']} of {summary['tasks']} tables done ({summary['failed']} failed, "
+             f"{summary['skipped_existing']} from an earlier run) on {summary['scheduler']}"]
+    names = {"no_load": "no load", "rated": "rated"}
+    for c in summary["classes"]:
+        for ctrl, cd in c["controllers"].items():
+            yields = ", ".join(f"{names[k]} {cd[k]['yield'] * 100:5.1f} %" for k in ("no_load", "rated") if k in cd)
+            heaviest = "rated" if "rated" in cd else "no_load"
+            lines.append(f"±{c['tolerance_mm']:g} mm {ctrl:<12s} yield within {summary['spec_percent']:g} %: {yields}; "
+                         f"max |err| p95 {cd[heaviest]['max_abs_error_percent']['p95']:.3f} % at "
+                         f"{'rated load' if heaviest == 'rated' else 'no load'}")
+    for w in summary["worst_cases"][:3]:
+        lines.append(f"worst: {w['max_abs_error_percent']:.3f} % ({w['class']}, run {w['run_id']})")
+    lines.append(f"results: {summary['out']}/sweep.json")
+    return lines
 
 
 def run_sweep(sweep: Sweep, out: Path, workers: int | None = None, scheduler: str | None = None,
