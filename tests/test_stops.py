@@ -263,11 +263,22 @@ def test_an_analysis_error_without_a_stop_is_still_an_internal_error(tmp_path, m
     assert result.status == "failed" and "internal error: ImportError" in result.error
 
 
-def test_the_report_figures_need_no_import_after_the_simulation():
+def test_the_report_figures_need_no_import_after_the_simulation(tmp_path):
     """A stop during the analysis can land inside the first import of an extension module (matplotlib's Agg
-    renderer was one: the partial report then failed with "type RendererAgg is already registered"). Importing
-    the report's figure module loads that renderer, so it is in place before any stop can interrupt it."""
-    code = ("import sys; import twin.runner.experiment.run; "
-            "print('matplotlib.backends._backend_agg' in sys.modules)")
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
-    assert proc.returncode == 0 and proc.stdout.strip() == "True", proc.stderr[-2000:]
+    renderer was one: the partial report then failed with "type RendererAgg is already registered"). A run that
+    will analyse loads the report's figure module, and with it that renderer, before its first step; one that
+    will not (the sweep's tasks, the audit's re-execution) does not pay for matplotlib."""
+    code = ("import sys, pathlib\n"
+            "from twin.runner.experiment import run\n"
+            "from twin.runner.experiment.scenario import load_scenario\n"
+            "def first_step(*a):\n"
+            "    print('matplotlib.backends._backend_agg' in sys.modules)\n"
+            "    raise SystemExit(0)\n"
+            "run._dispatch = first_step\n"
+            "print('matplotlib.backends._backend_agg' in sys.modules)\n"
+            f"run.execute(load_scenario(pathlib.Path({str(ROOT / 'scenarios' / 'campaign.toml')!r})), "
+            f"pathlib.Path({str(tmp_path)!r}), progress=False, log=False, analysis=sys.argv[1] == 'yes')\n")
+    for analysis, loaded in (("yes", "True"), ("no", "False")):
+        proc = subprocess.run([sys.executable, "-c", code, analysis], capture_output=True, text=True, cwd=ROOT)
+        assert proc.returncode == 0 and proc.stdout.split() == ["False", loaded], (analysis, proc.stdout,
+                                                                                   proc.stderr[-2000:])

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import math
 import os
 import re
@@ -419,7 +420,11 @@ def run_sweep(sweep: Sweep, out: Path, workers: int | None = None, scheduler: st
         import os
 
         n = workers or os.cpu_count() or 1
-        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None)
+        # silence_logs: the workers' own log lines (a heartbeat that fails while the cluster closes after an
+        # error, e.g. a full disk) would bury the one sentence twin prints; a task that fails is reported
+        # through its future, in the results, not through the workers' log
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                               silence_logs=logging.CRITICAL)
         client = Client(cluster)
         address = "dask-local"
     results = list(done)
