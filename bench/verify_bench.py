@@ -91,29 +91,67 @@ def _child(code: str, *args: str, timeout: float = 3600) -> dict:
 
 def scan_with_mcap(path):
     """A ``verify.Scan`` of the file filled by mcap's own ``StreamReader`` (validate_crcs: every chunk's CRC and
-    the data-section CRC; every record parsed by mcap, messages one by one)."""
+    the data-section CRC; every record parsed by mcap, messages one by one), with the same facts for the
+    ``indexes`` check (each record's offset from the sizes of the records before it, each message's position in
+    its chunk from the sizes of the records before it there)."""
     import numpy as np
-    from mcap.records import Attachment, Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema
+    from mcap.data_stream import RecordBuilder
+    from mcap.records import (Attachment, Channel, Chunk, ChunkIndex, DataEnd, Footer, Message, MessageIndex,
+                              Metadata, Schema, Statistics)
     from mcap.stream_reader import StreamReader, breakup_chunk
 
     from twin.log.verify import Scan
 
+    def size(rec) -> int:
+        if isinstance(rec, Chunk):
+            return 9 + 28 + 4 + len(rec.compression.encode()) + 8 + len(rec.data)
+        if isinstance(rec, Message):
+            return 9 + 22 + len(rec.data)
+        b = RecordBuilder()
+        rec.write(b)
+        return len(b.end())
+
+    def take_chunk(at, chunk, facts, index_records):
+        pos, chans, logs, p = [], [], [], 0
+        for r in breakup_chunk(chunk, validate_crc=True):
+            if isinstance(r, Message):
+                seqs.setdefault(r.channel_id, []).append(r.sequence)
+                times.setdefault(r.channel_id, []).append(r.log_time)
+                pos.append(p)
+                chans.append(r.channel_id)
+                logs.append(r.log_time)
+            elif isinstance(r, Schema):
+                s.schemas[r.id] = r
+            elif isinstance(r, Channel):
+                s.channels[r.id] = r
+            p += size(r)
+        s.chunks_ok += 1
+        position, channel = np.array(pos, dtype=np.int64), np.array(chans, dtype=np.uint16)
+        log_time = np.array(logs, dtype=np.uint64)
+        groups = [(int(c), position[channel == c], log_time[channel == c]) for c in np.unique(channel).tolist()]
+        facts.add_chunk(at, size(chunk), chunk.message_start_time, chunk.message_end_time, chunk.compression,
+                        len(chunk.data), chunk.uncompressed_size, position, channel, log_time, groups,
+                        index_records)
+
     path = Path(path)
     s = Scan(bytes_total=path.stat().st_size)
+    facts = s.indexes
     seqs, times = {}, {}
+    at, pending, index_records = 8, None, []
     with open(path, "rb") as fh:
         for rec in StreamReader(fh, validate_crcs=True, emit_chunks=True).records:
+            n = size(rec) if not isinstance(rec, (Attachment, Metadata)) else None
+            if isinstance(rec, MessageIndex) and pending is not None:
+                b = RecordBuilder()
+                rec.write(b)
+                index_records.append((at, b.end()[9:]))
+            elif pending is not None:
+                take_chunk(*pending, facts, index_records)
+                pending, index_records = None, []
             if isinstance(rec, Chunk):
                 s.chunks_seen += 1
-                for r in breakup_chunk(rec, validate_crc=True):
-                    if isinstance(r, Message):
-                        seqs.setdefault(r.channel_id, []).append(r.sequence)
-                        times.setdefault(r.channel_id, []).append(r.log_time)
-                    elif isinstance(r, Schema):
-                        s.schemas[r.id] = r
-                    elif isinstance(r, Channel):
-                        s.channels[r.id] = r
-                s.chunks_ok += 1
+                facts.chunk_offsets.add(at)
+                pending = (at, rec)
             elif isinstance(rec, Schema):
                 s.schemas[rec.id] = rec
             elif isinstance(rec, Channel):
@@ -122,11 +160,23 @@ def scan_with_mcap(path):
                 s.attachments.append(rec)
             elif isinstance(rec, Metadata):
                 s.metadata[rec.name] = dict(rec.metadata)
+                facts.metadata_records += 1
+            elif isinstance(rec, ChunkIndex):
+                facts.chunk_indexes.append(rec)
+            elif isinstance(rec, Statistics):
+                facts.statistics = rec
             elif isinstance(rec, DataEnd):
                 s.data_end = True
             elif isinstance(rec, Footer):
                 s.footer = rec
                 s.footer_at = s.bytes_total - 37
+            if n is None:
+                b = RecordBuilder()
+                rec.write(b)
+                n = len(b.end())
+            at += n
+        if pending is not None:
+            take_chunk(*pending, facts, index_records)
     for cid in seqs:
         s.add_messages(cid, np.array(seqs[cid], dtype=np.uint32), np.array(times[cid], dtype=np.uint64))
     s.finish()

@@ -42,10 +42,11 @@ from pathlib import Path
 import numpy as np
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
-from mcap.records import Attachment, Channel, Footer, Metadata, Schema
+from mcap.records import Attachment, Channel, ChunkIndex, Footer, Metadata, Schema, Statistics
 
 from .chunkwalk import index_offsets, walk_chunk
-from .fastreader import BadRecord, chunk_records, read_summary, summary_problem, summary_start, walk
+from .fastreader import BadRecord, chunk_fields, chunk_records, read_summary, summary_problem, summary_start, walk
+from .indexcheck import IndexAudit
 from .mcap_log import manifest_path, sha256_file
 
 PER_STEP_PREFIXES = ("/fmu/", "/tf")
@@ -80,6 +81,7 @@ class Scan:
     footer_at: int | None = None                      # byte offset of the footer the walk read
     summary_from_end: bool = False                    # footer and summary read from the end after a stop
     bytes_total: int = 0
+    indexes: IndexAudit | None = field(default_factory=IndexAudit)   # what the indexes say (None: not gathered)
     _parts: dict = field(default_factory=dict, repr=False)   # channel id -> [(sequences, log times)] per chunk
 
     def add_messages(self, channel_id: int, sequences: np.ndarray, log_times: np.ndarray) -> None:
@@ -109,12 +111,12 @@ def scan(path: Path, validate: bool = True, on_chunk=None) -> Scan:
     size = out.bytes_total
     crc = zlib.crc32(MAGIC)
     pending = None        # (offset, body) of the last chunk, read once the message indexes after it are in
-    indexes = []          # bodies of the MessageIndex records after it
+    indexes = []          # (offset, body) of the MessageIndex records after it
     with open(path, "rb") as fh:
         try:
             for offset, op, body in walk(fh, 8, size):
                 if op == Opcode.MESSAGE_INDEX and pending is not None:
-                    indexes.append(body)
+                    indexes.append((offset, body))
                 elif pending is not None:
                     _take_chunk(out, *pending, validate, indexes, on_chunk)
                     pending, indexes = None, []
@@ -132,7 +134,18 @@ def scan(path: Path, validate: bool = True, on_chunk=None) -> Scan:
                     crc = zlib.crc32(body, zlib.crc32(_HEAD.pack(op, len(body)), crc))
                 if op == Opcode.CHUNK:
                     out.chunks_seen += 1
+                    out.indexes.chunk_offsets.add(offset)
                     pending = (offset, body)
+                elif op in _SUMMARY_INDEX and out.data_end:
+                    try:
+                        rec = _SUMMARY_INDEX[op].read(ReadDataStream(io.BytesIO(body)))
+                    except Exception as exc:
+                        raise BadRecord(offset, f"{_SUMMARY_INDEX[op].__name__} record does not parse "
+                                                f"({type(exc).__name__})") from None
+                    if op == Opcode.CHUNK_INDEX:
+                        out.indexes.chunk_indexes.append(rec)
+                    else:
+                        out.indexes.statistics = rec
                 elif op in _PARSE:
                     try:
                         rec = _PARSE[op].read(ReadDataStream(io.BytesIO(body)))
@@ -144,6 +157,8 @@ def scan(path: Path, validate: bool = True, on_chunk=None) -> Scan:
                             zlib.crc32(body[:len(body) - 4]) != struct.unpack_from("<I", body, len(body) - 4)[0]:
                         out.damaged.append({"offset": offset, "kind": f"attachment {rec.name[:80]!r}",
                                             "detail": "CRC mismatch: its bytes changed"})
+                    if op == Opcode.METADATA and not out.data_end:
+                        out.indexes.metadata_records += 1
                     _take(out, rec)
                     if op == Opcode.FOOTER:
                         out.footer_at = offset
@@ -164,11 +179,13 @@ _HEAD = struct.Struct("<BQ")
 _MSG = struct.Struct("<HIQQ")
 _PARSE = {Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel, Opcode.ATTACHMENT: Attachment, Opcode.METADATA: Metadata,
           Opcode.FOOTER: Footer}
+_SUMMARY_INDEX = {Opcode.CHUNK_INDEX: ChunkIndex, Opcode.STATISTICS: Statistics}
 
 
 def _take_chunk(out: Scan, offset: int, body: bytes, validate: bool, indexes=(), on_chunk=None) -> None:
-    """A chunk's schemas, channels and messages (``indexes``: the bodies of the MessageIndex records after it,
-    the walk's hint); a damaged one goes to ``out.damaged`` whole (nothing of it is taken)."""
+    """A chunk's schemas, channels and messages (``indexes``: (file offset, body) of the MessageIndex records
+    after it, the walk's hint, compared with the messages by ``out.indexes``); a damaged one goes to
+    ``out.damaged`` whole (nothing of it is taken)."""
     inner = []
 
     def parse(op, data):
@@ -179,14 +196,13 @@ def _take_chunk(out: Scan, offset: int, body: bytes, validate: bool, indexes=(),
                              f"({type(exc).__name__})") from None
 
     try:
-        t0, t1 = struct.unpack_from("<QQ", body, 0)
+        t0, t1, size, _crc, compression, data = chunk_fields(body)
         records = chunk_records(body) if validate else None
         if records is None:
-            from .fastreader import _decompress, chunk_fields
+            from .fastreader import _decompress
 
-            _a, _b, size, _c, compression, data = chunk_fields(body)
             records = _decompress(compression, data, size)
-        msgs = walk_chunk(records, index_offsets(indexes), parse)
+        msgs = walk_chunk(records, index_offsets([b for _, b in indexes]), parse)
     except (ValueError, struct.error) as exc:
         t0, t1 = (struct.unpack_from("<QQ", body, 0) if len(body) >= 16 else (0, 0))
         out.damaged.append({"offset": offset, "kind": f"chunk {out.chunks_seen}",
@@ -198,8 +214,12 @@ def _take_chunk(out: Scan, offset: int, body: bytes, validate: bool, indexes=(),
         _take(out, r)
     if on_chunk is not None:
         on_chunk(records, msgs)
-    for cid, _pos, _len, seq, log_time in msgs.by_channel():
+    groups = msgs.by_channel()
+    for cid, _pos, _len, seq, log_time in groups:
         out.add_messages(cid, seq, log_time)
+    if out.indexes is not None:
+        out.indexes.add_chunk(offset, 9 + len(body), t0, t1, compression, len(data), size, msgs.position,
+                              msgs.channel, msgs.log_time, [(g[0], g[1], g[4]) for g in groups], indexes)
 
 
 def _take(out: Scan, r) -> None:
@@ -228,6 +248,8 @@ def _after_stop(path: Path, out: Scan, validate: bool, on_chunk=None) -> None:
     if summary is None:
         return
     out.summary_from_end = True
+    out.indexes.chunk_indexes = list(summary.chunk_indexes)
+    out.indexes.statistics = summary.statistics
     start = summary_start(path)
     with open(path, "rb") as fh:
         fh.seek(out.bytes_total - 37)
@@ -248,24 +270,26 @@ def _after_stop(path: Path, out: Scan, validate: bool, on_chunk=None) -> None:
             blob = fh.read(ci.chunk_length)
             op, length = _HEAD.unpack_from(blob, 0) if len(blob) >= 9 else (0, 0)
             out.chunks_seen += 1
+            out.indexes.chunk_offsets.add(ci.chunk_start_offset)
             if op != Opcode.CHUNK or length != ci.chunk_length - 9:
                 out.damaged.append({"offset": ci.chunk_start_offset, "kind": f"chunk {out.chunks_seen}",
                                     "detail": "no chunk record where the summary's index says"})
                 continue
             hint = []
             if 0 < ci.message_index_length <= (start or out.bytes_total) - ci.chunk_start_offset - ci.chunk_length:
-                hint = _message_index_bodies(fh.read(ci.message_index_length))
+                hint = _message_index_bodies(fh.read(ci.message_index_length), ci.chunk_start_offset + ci.chunk_length)
             _take_chunk(out, ci.chunk_start_offset, blob[9:], validate, hint, on_chunk)
 
 
-def _message_index_bodies(data: bytes) -> list:
-    """The bodies of the MessageIndex records at the start of ``data`` (up to the first record that is not one)."""
+def _message_index_bodies(data: bytes, at: int = 0) -> list:
+    """(file offset, body) of the MessageIndex records at the start of ``data`` (read from byte ``at`` of the
+    file), up to the first record that is not one."""
     out, p = [], 0
     while len(data) - p >= 9:
         op, ln = _HEAD.unpack_from(data, p)
         if op != Opcode.MESSAGE_INDEX or ln > len(data) - p - 9:
             break
-        out.append(data[p + 9:p + 9 + ln])
+        out.append((at + p, data[p + 9:p + 9 + ln]))
         p += 9 + ln
     return out
 
@@ -320,6 +344,7 @@ def check_scan(path: Path, s: Scan, public_key=None) -> list[Check]:
         checks.append(Check("summary", False, "no summary section (the footer records none)"))
     else:
         checks.append(Check("summary", False, "no summary section (file not finished)"))
+    checks.append(check_indexes(s))
     end = s.metadata.get("run_end")
     per_step = {cid: ch for cid, ch in s.channels.items() if ch.topic.startswith(PER_STEP_PREFIXES)}
     largest = max((int(v.max()) + 1 for cid, v in s.messages.items() if cid in per_step and len(v)), default=0)
@@ -424,6 +449,19 @@ def check_scan(path: Path, s: Scan, public_key=None) -> list[Check]:
 
 
 _NONE = np.zeros(0, dtype=np.uint32)
+
+
+def check_indexes(s: Scan) -> Check:
+    """``indexes`` (``twin.log.indexcheck``): the MessageIndex records after every chunk, the summary's
+    ChunkIndex records and its Statistics agree with what the chunks hold."""
+    if s.indexes is None:
+        return Check("indexes", False, "the indexes were not gathered by this read of the file")
+    if s.footer is None or not s.footer.summary_start:
+        return Check("indexes", False, "no summary section: no ChunkIndex or Statistics to compare")
+    complete = s.error is None and s.data_end
+    damaged = sum(1 for d in s.damaged if d["kind"].startswith("chunk"))
+    ok, detail = s.indexes.check(s.channels, complete, damaged, s.chunks_seen, len(s.attachments), len(s.schemas))
+    return Check("indexes", ok, detail)
 
 
 #: |log_time − sequence × step| allowed [ns]: the logger rounds (offset + k·h)·1e9 of float times
