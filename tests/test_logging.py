@@ -180,7 +180,7 @@ def test_truncated_log_is_reported_and_recovered(logged, tmp_path):
 def test_cli_verify_ok_and_not_mcap(logged, tmp_path):
     res, _, _ = logged
     proc = run_twin("verify", _log_path(res), check_code=0)
-    assert "verdict: OK" in proc.stdout and proc.stdout.count("PASS") == 7   # records … manifest, steps
+    assert "verdict: OK" in proc.stdout and proc.stdout.count("PASS") == 8   # records … manifest, steps, indexes
     junk = tmp_path / "junk.mcap"
     junk.write_bytes(b"hello world" * 10)
     proc = run_twin("verify", junk)

@@ -82,9 +82,14 @@ class IndexAudit:
         order; ``channel``; ``log_time`` [ns]), ``groups`` [(channel id, positions, log times)] per channel
         in file order; ``index_records`` [(file offset, body)] of the MessageIndex records after it."""
         n = len(position)
-        lo = hi = None
+        if len(groups) == 1:
+            cids, pos_all, t_all = [groups[0][0]], groups[0][1], groups[0][2]
+        else:
+            cids = [g[0] for g in groups]
+            pos_all = np.concatenate([g[1] for g in groups]) if groups else position
+            t_all = np.concatenate([g[2] for g in groups]) if groups else log_time
         if n:
-            lo, hi = int(log_time.min()), int(log_time.max())
+            lo, hi = int(t_all.min()), int(t_all.max())
             self.t_min = lo if self.t_min is None else min(self.t_min, lo)
             self.t_max = hi if self.t_max is None else max(self.t_max, hi)
             if (start_ns, end_ns) != (lo, hi):
@@ -109,12 +114,21 @@ class IndexAudit:
                 continue
             offsets[cid] = at
             pairs = np.frombuffer(body, dtype="<u8", count=nbytes // 8, offset=6)
-            parsed[cid] = (pairs[0::2], pairs[1::2])
+            parsed[cid] = (pairs[0::2], pairs[1::2].view("<i8"))   # offsets as the walk's int64 positions
         self.chunks.append(ChunkFacts(offset, length, start_ns, end_ns, compression, compressed_size,
                                       uncompressed_size, offsets, index_length, n))
         if not index_records:
             return
         self.with_index += 1
+        if len(parsed) == len(cids) and all(c in parsed for c in cids):   # one pass over the whole chunk
+            if len(cids) == 1:
+                idx_t, idx_off = parsed[cids[0]]
+            else:
+                idx_t = np.concatenate([parsed[c][0] for c in cids])
+                idx_off = np.concatenate([parsed[c][1] for c in cids])
+            if len(idx_off) == len(pos_all) and np.array_equal(idx_off, pos_all) and np.array_equal(idx_t, t_all):
+                self.entries += len(idx_off)
+                return
         present = set()
         for cid, pos, t in groups:
             present.add(cid)

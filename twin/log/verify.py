@@ -6,6 +6,9 @@ Checks, each reported as one line:
    one (opcode 0, a length beyond the file) stops the walk there, and the summary and footer are then read
    from the end of the file when their CRC matches (with the chunks the index lists after the stop);
 2. ``summary``: the summary section with its statistics and chunk index is present;
+   ``indexes`` (``twin.log.indexcheck``): the MessageIndex records after every chunk list exactly its messages,
+   and the summary's ChunkIndex records and Statistics equal the chunks (what indexed readers such as Foxglove
+   go by); not applicable to the MessageIndex part of a log written without message indexes;
 3. ``counts``: every /fmu/* and /tf channel has one message per step (steps from ``run_end``, else from the
    largest sequence);
 4. ``sequence``: no gap and no repeat in the sequence numbers of those channels;
