@@ -140,7 +140,8 @@ class IndexAudit:
             self.entries += len(got[0])
             if len(got[1]) == len(pos) and np.array_equal(got[1], pos) and np.array_equal(got[0], t):
                 continue
-            self._problem(offset, cid, _differ(cid, got[0], got[1], pos, t, position, channel))
+            self._problem(offset, cid, _differ(cid, got[0], got[1], pos, t, position, channel)
+                          if len(self.problems) < _KEEP else "")      # only the first ones are named
         for cid in parsed:
             if cid not in present:
                 self._problem(offset, cid, f"a MessageIndex record of {len(parsed[cid][0])} entries for a channel "
