@@ -17,7 +17,7 @@ import pytest
 from mcap.data_stream import ReadDataStream, RecordBuilder
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.records import AttachmentIndex, ChunkIndex, MetadataIndex, Statistics, SummaryOffset
+from mcap.records import AttachmentIndex, Channel, ChunkIndex, MetadataIndex, Statistics, SummaryOffset
 from mcap.writer import IndexType
 
 import twin.log.mcap_log as mcap_log
@@ -128,6 +128,10 @@ def _reassemble(src: Path, dst: Path, data_edit=None, summary_edit=None) -> Path
             if summary_edit is not None:
                 summary_edit(st)
             body = _encode(st)[9:]
+        elif op == Opcode.CHANNEL and summary_edit is not None:
+            ch = _read(Channel, body)
+            summary_edit(ch)
+            body = _encode(ch)[9:]
         elif op == Opcode.SUMMARY_OFFSET:
             so = _read(SummaryOffset, body)
             so.group_start = moved[so.group_start]
@@ -316,3 +320,22 @@ def test_a_forged_index_fails_the_audit(clean, tmp_path):
     assert not out["ok"] and out["verdict"] == "MISMATCH"
     assert [f.split(":")[0] for f in out["verify_failures"]] == ["indexes"], out["verify_failures"]
     assert "Statistics message_end_time" in out["verify_failures"][0]
+
+
+def test_a_channel_renamed_only_in_the_summary(clean, tmp_path):
+    """The summary's copy of a Channel record gives its id another topic (of the same length, so no offset
+    moves): an indexed reader, which takes the channels from the summary, shows the data under that name."""
+    first = next(ch for ch in make_reader(open(clean, "rb")).get_summary().channels.values())
+    renamed = first.topic.upper() if first.topic.upper() != first.topic else first.topic[::-1]
+
+    def edit(rec):
+        if isinstance(rec, Channel) and rec.id == first.id:
+            rec.topic = renamed
+
+    forged = _reassemble(clean, tmp_path / clean.name, summary_edit=edit)
+    with open(forged, "rb") as fh:
+        assert make_reader(fh).get_summary().channels[first.id].topic == renamed   # what a viewer would list
+    ix = _only_indexes_fail(forged)
+    assert ix.detail.startswith("record at byte ") and \
+        f"a Channel record redefines channel {first.id}: topic {renamed!r} (first {first.topic!r})" in ix.detail, \
+        ix.detail

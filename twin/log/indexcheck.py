@@ -75,6 +75,18 @@ class IndexAudit:
         if len(self.problems) < _KEEP:
             self.problems.append((offset, cid, text))
 
+    def redefined(self, offset: int, record, first) -> None:
+        """A Schema or Channel record at (or in the chunk at) ``offset`` that gives an id already defined
+        other contents: a problem named by the id and the first field that differs."""
+        kind = type(record).__name__
+        fields = ("topic", "message_encoding", "schema_id", "metadata") if kind == "Channel" else \
+            ("name", "encoding", "data")
+        what = next((f for f in fields if getattr(record, f, None) != getattr(first, f, None)), "contents")
+        shown = {"data": "its data"}.get(what, f"{what} {getattr(record, what, None)!r:.80} "
+                                                 f"(first {getattr(first, what, None)!r:.80})")
+        self._problem(offset, record.id if kind == "Channel" else None,
+                      f"a {kind} record redefines {kind.lower()} {record.id}: {shown}")
+
     def add_chunk(self, offset: int, length: int, start_ns: int, end_ns: int, compression: str,
                   compressed_size: int, uncompressed_size: int, position: np.ndarray, channel: np.ndarray,
                   log_time: np.ndarray, groups, index_records) -> None:
@@ -153,10 +165,11 @@ class IndexAudit:
         the walk read the whole file (a ChunkIndex for a chunk not seen is then a forgery, and the statistics'
         counts can be compared); ``damaged``: chunks that failed their CRC; the data section's counts."""
         def where(offset, cid):
+            at = f"{'chunk' if offset in self.chunk_offsets else 'record'} at byte {offset}"
             if cid is None:
-                return f"chunk at byte {offset}"
+                return at
             ch = channels.get(cid)
-            return f"chunk at byte {offset}, {ch.topic if ch is not None else 'channel'}[{cid}]"
+            return f"{at}, {ch.topic if ch is not None else 'channel'}[{cid}]"
 
         problems = [f"{where(o, c)}: {t}" for o, c, t in self.problems]
         n_problems = self.n_problems

@@ -162,7 +162,7 @@ def scan(path: Path, validate: bool = True, on_chunk=None) -> Scan:
                                             "detail": "CRC mismatch: its bytes changed"})
                     if op == Opcode.METADATA and not out.data_end:
                         out.indexes.metadata_records += 1
-                    _take(out, rec)
+                    _take(out, rec, offset)
                     if op == Opcode.FOOTER:
                         out.footer_at = offset
                         break
@@ -214,7 +214,7 @@ def _take_chunk(out: Scan, offset: int, body: bytes, validate: bool, indexes=(),
         return
     out.chunks_ok += 1
     for r in inner:
-        _take(out, r)
+        _take(out, r, offset)
     if on_chunk is not None:
         on_chunk(records, msgs)
     groups = msgs.by_channel()
@@ -225,11 +225,17 @@ def _take_chunk(out: Scan, offset: int, body: bytes, validate: bool, indexes=(),
                               msgs.channel, msgs.log_time, [(g[0], g[1], g[4]) for g in groups], indexes)
 
 
-def _take(out: Scan, r) -> None:
-    if isinstance(r, Schema):
-        out.schemas[r.id] = r
-    elif isinstance(r, Channel):
-        out.channels[r.id] = r
+def _take(out: Scan, r, offset: int = 0) -> None:
+    """One parsed record into ``out``; a Schema or Channel record that repeats an id with other contents (the
+    summary's copy, or a chunk's, differing from the first) is an ``indexes`` problem: readers that take the
+    summary's (the indexed ones) would show another topic, encoding or schema than the data section's."""
+    if isinstance(r, (Schema, Channel)):
+        known = out.schemas if isinstance(r, Schema) else out.channels
+        first = known.get(r.id)
+        if first is None:
+            known[r.id] = r
+        elif first != r:
+            out.indexes.redefined(offset, r, first)
     elif isinstance(r, Attachment):
         out.attachments.append(r)
     elif isinstance(r, Metadata):
@@ -257,10 +263,8 @@ def _after_stop(path: Path, out: Scan, validate: bool, on_chunk=None) -> None:
     with open(path, "rb") as fh:
         fh.seek(out.bytes_total - 37)
         out.footer = Footer.read(ReadDataStream(io.BytesIO(fh.read(29)[9:])))
-        for sid, sch in summary.schemas.items():
-            out.schemas.setdefault(sid, sch)
-        for cid, ch in summary.channels.items():
-            out.channels.setdefault(cid, ch)
+        for rec in (*summary.schemas.values(), *summary.channels.values()):
+            _take(out, rec, start or 0)
         after = sorted((ci for ci in summary.chunk_indexes if ci.chunk_start_offset > out.stopped_at),
                        key=lambda c: c.chunk_start_offset)
         out.chunks_listed = len(summary.chunk_indexes)
