@@ -1,4 +1,4 @@
-"""Experiments on the twin and their metrics: identification, uniform-design validation, trajectory, campaign.
+"""Experiments on the twin: identification, uniform-design validation, trajectory, campaign.
 
 All experiments run on ``TwinSession`` (our master on HLTST.ssp). Sessions of one run share one time line
 (each starts where the previous ended) so that one log holds the whole run.
@@ -16,9 +16,6 @@ from ...core.identify import IdentificationData, fit
 from ...cosim.master import FMI_STATUS, FMIError
 from .scenario import Scenario
 from .twin_system import Controller, SettledPose, StopFlag, TwinSession
-
-#: Percent errors are undefined for |target| below this [deg] (docs/model.md "Experiments").
-PERCENT_MIN_TARGET_DEG = 0.5
 
 
 def identification_targets_deg(layers, step_deg: float, max_deg: float) -> list[tuple[str, float, float]]:
@@ -214,65 +211,6 @@ def run_trajectory(scenario: Scenario, ctx: RunContext) -> list[dict]:
         return out
 
     return _closing(ctx, session, go)
-
-
-# -- metrics ------------------------------------------------------------------------------------------------
-def axis_metrics(target_rad, actual_rad) -> dict:
-    """Errors of one axis: percent statistics over |target| ≥ 0.5°, absolute ones over all points."""
-    t = np.asarray(target_rad, dtype=float)
-    a = np.asarray(actual_rad, dtype=float)
-    err = a - t
-    use = np.abs(np.degrees(t)) >= PERCENT_MIN_TARGET_DEG
-    pct = err[use] / t[use] * 100.0
-    out = {
-        "n_points": int(t.size),
-        "n_percent_points": int(use.sum()),
-        "mean_error_percent": float(np.mean(pct)) if pct.size else None,
-        "mean_abs_error_percent": float(np.mean(np.abs(pct))) if pct.size else None,
-        "max_abs_error_percent": float(np.max(np.abs(pct))) if pct.size else None,
-        "max_error_percent_signed": float(pct[np.argmax(np.abs(pct))]) if pct.size else None,
-        "rmse_rad": float(np.sqrt(np.mean(err**2))),
-        "mean_abs_error_rad": float(np.mean(np.abs(err))),
-        "max_abs_error_rad": float(np.max(np.abs(err))),
-    }
-    return out
-
-
-def validation_metrics(rows: list[dict], use: str = "measured") -> list[dict]:
-    """One entry per (payload, controller, axis); ``use`` = "measured" (inclinometer) or "true" (plant truth)."""
-    out = []
-    keys = sorted({(r["payload_kg"], r["controller"]) for r in rows}, key=lambda k: (k[0], k[1]))
-    order = {c: i for i, c in enumerate(dict.fromkeys(r["controller"] for r in rows))}
-    keys.sort(key=lambda k: (k[0], order[k[1]]))
-    for payload, controller in keys:
-        sel = [r for r in rows if r["payload_kg"] == payload and r["controller"] == controller]
-        for axis in ("pitch", "roll"):
-            col = f"{axis}_measured_rad" if use == "measured" else f"{axis}_rad"
-            m = axis_metrics([r[f"target_{axis}_rad"] for r in sel], [r[col] for r in sel])
-            out.append({"payload_kg": payload, "controller": controller, "axis": axis, **m})
-    return out
-
-
-def reductions(metrics: list[dict], baseline: str = "linear") -> list[dict]:
-    """Reduction of mean absolute error and RMSE of every controller against the baseline, per payload/axis."""
-    out = []
-    base = {(m["payload_kg"], m["axis"]): m for m in metrics if m["controller"] == baseline}
-    for m in metrics:
-        if m["controller"] == baseline or (m["payload_kg"], m["axis"]) not in base:
-            continue
-        b = base[(m["payload_kg"], m["axis"])]
-
-        def red(key):
-            if b[key] in (None, 0) or m[key] is None:
-                return None
-            return float((1.0 - m[key] / b[key]) * 100.0)
-
-        out.append({"payload_kg": m["payload_kg"], "axis": m["axis"], "controller": m["controller"],
-                    "baseline": baseline,
-                    "mean_abs_error_reduction_percent": red("mean_abs_error_percent"),
-                    "mean_abs_error_rad_reduction_percent": red("mean_abs_error_rad"),
-                    "rmse_reduction_percent": red("rmse_rad")})
-    return out
 
 
 def controller_from_fit(name: str, plain, extended=None, load=None) -> Controller:

@@ -9,30 +9,7 @@ import numpy as np
 from ...log.atomic import write_atomic
 from ...core.geometry import PAPER_TABLE, TableSpec
 from ...core.identify import FitResult, IdentificationData, compensated_model_text, fit
-
-
-def fit_summary(res: FitResult) -> dict:
-    ci = res.ci95()
-    out = {
-        "model": res.model,
-        "parameters": res.names,
-        "beta": res.beta.tolist(),
-        "delta_r4_mm": float(res.beta[0]),
-        "delta_r5_mm": float(res.beta[1]),
-        "std_err_mm": res.std_err.tolist(),
-        "ci95_mm": ci.tolist(),
-        "sse_mm2": res.sse_mm2,
-        "r2": res.r2,
-        "jacobian_shape": list(res.jacobian.shape),
-        "jtj": res.jtj.tolist(),
-        "sensitivity_shape": list(res.sensitivity.shape),
-        "condition_number": res.condition_number,
-        "sigma_mm": float(np.sqrt(res.sigma2_mm2)),
-        "aic": res.aic,
-        "n_rows": res.n_rows,
-    }
-    out.update(res.extra)
-    return out
+from .metrics import fit_summary
 
 
 #: A fit whose residuals in one layer have a larger RMS than this [mm] does not describe the rows (the largest

@@ -11,9 +11,8 @@ import numpy as np
 
 from ...core.identify import compensated_model_text
 from ...log.atomic import write_atomic
-from .campaign import PERCENT_MIN_TARGET_DEG, reductions, validation_metrics
 from .claims import audit_scope
-from .identification import fit_summary
+from .metrics import PERCENT_MIN_TARGET_DEG, fit_summary, load_sensitivity, reductions, validation_metrics
 
 
 PERCENT_ERROR_NOTE = (f"percent errors are (actual − target)/target × 100 per axis, over targets with "
@@ -134,22 +133,6 @@ def campaign_report(out: Path, scenario, result: dict, truth: dict, analysis: di
     write_atomic(out / "report.json", json.dumps(report, indent=2, default=_json_default))
     write_atomic(out / "report.md", campaign_markdown(report))
     return report
-
-
-def load_sensitivity(metrics: list[dict]) -> list[dict]:
-    """Per controller and axis: mean absolute error [%] at the largest payload ÷ at no load."""
-    out = []
-    payloads = sorted({m["payload_kg"] for m in metrics})
-    if len(payloads) < 2 or payloads[0] != 0:
-        return out
-    for c in dict.fromkeys(m["controller"] for m in metrics):
-        for axis in ("pitch", "roll"):
-            lo = next(m for m in metrics if m["controller"] == c and m["axis"] == axis and m["payload_kg"] == 0)
-            hi = next(m for m in metrics if m["controller"] == c and m["axis"] == axis and m["payload_kg"] == payloads[-1])
-            if lo["mean_abs_error_percent"] and hi["mean_abs_error_percent"] is not None:
-                out.append({"controller": c, "axis": axis, "payload_kg": payloads[-1],
-                            "rated_over_no_load_mean_abs_error": hi["mean_abs_error_percent"] / lo["mean_abs_error_percent"]})
-    return out
 
 
 def _json_default(o):

@@ -19,11 +19,12 @@ from ...core.identify import fit
 from ...cosim.master import FMIError
 from ...log.atomic import write_atomic, write_failure
 from .campaign import (RunContext, identification_rows_data, progress_total, run_campaign, run_identification,
-                       run_trajectory, run_uniform, validation_metrics, reductions)
+                       run_trajectory, run_uniform)
 from ..files.data import write_identification_csv
 from ..files.dependencies import dependency_problem
 from .claims import audit_scope
 from .faults import Fault, FaultDetected
+from .metrics import fit_summary, reductions, validation_metrics
 from .report import campaign_report, design_table, write_rows_csv
 from .scenario import Scenario
 from .twin_system import Controller, ensure_fmus
@@ -239,8 +240,6 @@ def _dispatch(scenario: Scenario, ctx: RunContext, run_dir: Path, analysis: bool
         ctrl = Controller.from_section(c["mode"], c)
         data, _ = run_identification(scenario, ctx, ctrl)
         write_identification_csv(run_dir / "identification.csv", data)
-        from .identification import fit_summary
-
         geoms = {"pitch": scenario.table.pitch, "roll": scenario.table.roll}
         res = fit(data, plant.L4_mm, plant.L5_mm, model="radius", **geoms)
         paper = fit(data, plant.L4_mm, plant.L5_mm, model="plain", **geoms)

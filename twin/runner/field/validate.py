@@ -2,8 +2,8 @@
 
 Input: one row per validation pose, columns ``controller, payload_kg, target_pitch_deg, target_roll_deg,
 measured_pitch_deg, measured_roll_deg`` (any number of controllers and payloads). The metrics are the campaign's
-own functions (``campaign.axis_metrics`` through ``validation_metrics``, ``reductions``,
-``report.load_sensitivity``): percent errors (actual − target)/target·100 over targets with |angle| ≥ 0.5°,
+own functions (``metrics.axis_metrics`` through ``validation_metrics``, ``reductions``,
+``load_sensitivity``): percent errors (actual − target)/target·100 over targets with |angle| ≥ 0.5°,
 mean/max absolute error, RMSE, reductions against the baseline controller, rated ÷ no-load ratios.
 
 Confidence intervals: a percentile bootstrap over poses (``replicates`` resamples, seeded). Within a payload, the
@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ...log.safetext import texts
-from ..experiment.campaign import PERCENT_MIN_TARGET_DEG, reductions, validation_metrics
+from ..experiment.metrics import PERCENT_MIN_TARGET_DEG, load_sensitivity, reductions, validation_metrics
 from ..files.csvtable import read_csv_columns
 from ..files.data import DataError
 
@@ -81,7 +81,7 @@ BLOCK_VALUES = 1 << 20
 
 
 class _Axis:
-    """Per-pose terms of ``campaign.axis_metrics`` for one axis, so a replicate is gathers and sums."""
+    """Per-pose terms of ``metrics.axis_metrics`` for one axis, so a replicate is gathers and sums."""
 
     def __init__(self, target: np.ndarray, actual: np.ndarray):
         err = actual - target
@@ -95,7 +95,7 @@ class _Axis:
 
 
 def _axis_stats(ax: _Axis, idx: np.ndarray) -> dict:
-    """The statistics of ``campaign.axis_metrics`` for each row of ``idx`` (b × n indices) at once."""
+    """The statistics of ``metrics.axis_metrics`` for each row of ``idx`` (b × n indices) at once."""
     n_use = ax.use[idx].sum(axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
         mean_pct = np.where(n_use > 0, ax.pct[idx].sum(axis=1) / n_use, np.nan)
@@ -182,7 +182,6 @@ def bootstrap(rows: list[dict], baseline: str | None, replicates: int, seed: int
 def run_validate(rows: list[dict], baseline: str = "linear", replicates: int = 2000, seed: int = 0,
                  out_dir: Path | None = None) -> dict:
     """The validation report of measured rows; with ``out_dir`` also validation.json and the PNG figures."""
-    from ..experiment.report import load_sensitivity
 
     controllers = list(dict.fromkeys(r["controller"] for r in rows))
     payloads = sorted({r["payload_kg"] for r in rows})

@@ -33,9 +33,8 @@ from ...core.design import uniform_design
 from ...core.identify import IdentificationData, compensated_model_text, fit
 from ...log.replay import chunk_data_for, read_log
 from ...log.verify import verify
-from ..experiment.campaign import (controller_from_fit, design_targets_deg, identification_targets_deg, reductions,
-                       validation_metrics)
-from ..experiment.identification import fit_summary
+from ..experiment.campaign import controller_from_fit, design_targets_deg, identification_targets_deg
+from ..experiment.metrics import fit_summary, reductions, validation_metrics
 from ..experiment.scenario import CONTROLLERS
 from ..experiment.twin_system import CYLINDERS, Controller
 
@@ -229,7 +228,8 @@ def recompute(log, scenario: dict) -> tuple[dict, dict]:
             logged = s["params"]["compensator"]
             checks.setdefault("controller_parameters", []).append(max(abs(v - float(logged[k])) for k, v in c.items()))
     elif kind == "campaign":
-        from ..experiment.report import design_table, load_sensitivity
+        from ..experiment.metrics import load_sensitivity
+        from ..experiment.report import design_table
 
         data = _identification(sessions[0], exp, "identification", checks)
         plain = fit(data, L4, L5, model="radius", **geoms)
