@@ -77,7 +77,7 @@ def _compensator_commands(fmu, params: dict, targets_deg, payload_kg: float) -> 
 
 @pytest.mark.parametrize("mode", ["linear", "nominal", "compensated", "extended", "load_aware"])
 def test_commands_agree_with_the_compensator_fmu(mode, identified_json, tmp_path):
-    from twin.runner.experiment.scenario import CONTROLLERS
+    from twin.core.control import CONTROLLERS
     from twin.runner.experiment.twin_system import ensure_fmus
 
     doc = json.loads(identified_json.read_text())

@@ -10,7 +10,8 @@ import numpy as np
 
 from twin.core.geometry import PlantParams
 from twin.runner.experiment.scenario import SCHEMA
-from twin.runner.experiment.twin_system import Controller, TwinSession, ensure_fmus
+from twin.core.control import Controller
+from twin.runner.experiment.twin_system import TwinSession, ensure_fmus
 
 
 def _session():

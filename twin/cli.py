@@ -785,7 +785,7 @@ def _follow(args, model, settings, live=None):
 
 
 def _add_twin_beside_table_parsers(sub) -> None:
-    from .runner.experiment.scenario import CONTROLLERS
+    from .core.control import CONTROLLERS
 
     c = sub.add_parser("commands", help="cylinder set points for a real table's controller, per target pose")
     c.add_argument("--targets", metavar="FILE", help="CSV with columns pitch_deg,roll_deg")

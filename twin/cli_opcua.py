@@ -272,7 +272,7 @@ def add_parsers(sub, cli) -> None:
     """``twin serve``, ``twin rehearse`` and the ``--opcua`` options of ``twin shadow``; ``cli`` is the running
     ``twin.cli`` module."""
     global _CLI
-    from .runner.experiment.scenario import CONTROLLERS
+    from .core.control import CONTROLLERS
 
     _CLI = cli
     s = sub.choices["shadow"]

@@ -10,12 +10,13 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from ...core.control import Controller
 from ...core.design import uniform_design
 from ...core.geometry import PAPER_TABLE, TableSpec
 from ...core.identify import IdentificationData, fit
 from ...cosim.master import FMI_STATUS, FMIError
 from .scenario import Scenario
-from .twin_system import Controller, SettledPose, StopFlag, TwinSession
+from .twin_system import SettledPose, StopFlag, TwinSession
 
 
 def identification_targets_deg(layers, step_deg: float, max_deg: float) -> list[tuple[str, float, float]]:

@@ -14,6 +14,7 @@ import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ...core.control import Controller
 from ...core.geometry import PlantParams
 from ...core.identify import fit
 from ...cosim.master import FMIError
@@ -27,7 +28,7 @@ from .faults import Fault, FaultDetected
 from .metrics import fit_summary, reductions, validation_metrics
 from .report import campaign_report, design_table, write_rows_csv
 from .scenario import Scenario
-from .twin_system import Controller, ensure_fmus
+from .twin_system import ensure_fmus
 
 
 @dataclass

@@ -16,10 +16,10 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ...core.control import CONTROLLERS
 from ...core.geometry import ANGLE_LIMIT_RAD, G_M_PER_S2, PAPER_TABLE, PlantParams, TableSpec
 
 KINDS = ("identification", "uniform_design", "trajectory", "campaign")
-CONTROLLERS = {"linear": 0, "nominal": 1, "compensated": 2, "extended": 3, "load_aware": 4}
 ANGLE_LIMIT_DEG = math.degrees(ANGLE_LIMIT_RAD)
 #: The table a scenario is being checked against (its working range and rated payload bound the angles and
 #: payloads; ``LIMITS`` gives the default table's bounds).

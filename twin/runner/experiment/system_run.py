@@ -21,11 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
+from ...core.control import Controller
 from ...fmu.ssp import connections
 from ...fmu.system_fmu import exposed_name
 from .faults import Fault
 from .scenario import Scenario
-from .twin_system import Controller, session_parameters
+from .twin_system import session_parameters
 
 #: what ``run_system_fmu`` reads by default: the table's true and measured angles
 TABLE_ANGLES = ("pitch_rad", "roll_rad", "pitch_measured_rad", "roll_measured_rad")

@@ -12,8 +12,8 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ...core.control import Controller
 from ...core.geometry import G_M_PER_S2, PAPER_TABLE, PITCH, ROLL, PlantParams, TableSpec
-from ..experiment.twin_system import Controller
 
 
 #: Support stiffness used when the identified compliance is not positive [N/mm].

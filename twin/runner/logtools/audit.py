@@ -29,14 +29,14 @@ from pathlib import Path
 
 import numpy as np
 
+from ...core.control import CONTROLLERS, Controller
 from ...core.design import uniform_design
 from ...core.identify import IdentificationData, compensated_model_text, fit
 from ...log.replay import chunk_data_for, read_log
+from ...fmu.ssp import CYLINDERS
 from ...log.verify import verify
 from ..experiment.campaign import controller_from_fit, design_targets_deg, identification_targets_deg
 from ..experiment.metrics import fit_summary, reductions, validation_metrics
-from ..experiment.scenario import CONTROLLERS
-from ..experiment.twin_system import CYLINDERS, Controller
 
 REL_TOL = 1e-9
 ABS_TOL = 1e-15
