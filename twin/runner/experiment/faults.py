@@ -1,4 +1,4 @@
-"""Fault injection and the twin's fault reactions.
+"""Fault injection: the kinds of a scenario's ``[[faults]]`` entries and how each reaches the FMUs.
 
 A scenario's ``[[faults]]`` entries (time_s, instance, kind, value) are applied through the FMUs'
 fault-injection inputs when the run's time reaches ``time_s``:
@@ -16,7 +16,8 @@ fault-injection inputs when the run's time reaches ``time_s``:
 Reactions (as a position controller would): a layer whose two cylinders differ by more than
 ``run.pair_divergence_mm`` stops its move and holds (the targets freeze at the measured pose), a dropped-out
 inclinometer ends the move, an FMU error terminates every instance; each is an ``/events`` error and the run
-ends with status "fault" or "failed" and exit code 1, its log complete up to that point.
+ends with status "fault" or "failed" and exit code 1, its log complete up to that point. The reactions are the
+session's (``twin_system.TwinSession``, which raises ``FaultDetected``).
 """
 from __future__ import annotations
 
@@ -35,10 +36,6 @@ KINDS = {
     "end_stop": (CYLINDER_INSTANCES, "fault_cmd_offset_mm", None, 60.0),
     "fmu_error": (INSTANCES, "fault_fail", 1.0, None),
 }
-
-
-class FaultDetected(RuntimeError):
-    """The twin detected a fault and stopped; the message says what and when."""
 
 
 @dataclass(frozen=True)

@@ -24,11 +24,11 @@ from .campaign import (RunContext, identification_rows_data, progress_total, run
 from ..files.data import write_identification_csv
 from ..files.dependencies import dependency_problem
 from .claims import audit_scope
-from .faults import Fault, FaultDetected
+from .faults import Fault
 from .metrics import fit_summary, reductions, validation_metrics
 from .report import campaign_report, design_table, write_rows_csv
 from .scenario import Scenario
-from .twin_system import ensure_fmus
+from .twin_system import FaultDetected, ensure_fmus
 
 
 @dataclass

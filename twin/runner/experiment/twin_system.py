@@ -20,10 +20,13 @@ from ...core.geometry import PAPER_TABLE, PlantParams, TableSpec
 from ...cosim.master import Master, SettleDetector
 from ...cosim.ssp import read_ssp
 from ...fmu.ssp import CYLINDERS, parameter_bindings
-from .faults import FaultDetected
 from .fmu_cache import ensure_fmus  # noqa: F401  (runs build their FMUs on demand: fmu_cache.py)
 
 ORDER = ["compensator", *CYLINDERS, "table"]
+
+
+class FaultDetected(RuntimeError):
+    """The twin detected a fault and stopped; the message says what and when."""
 
 
 @dataclass
