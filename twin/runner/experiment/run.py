@@ -21,7 +21,7 @@ from ...cosim.master import FMIError
 from ...log.atomic import write_atomic, write_failure
 from .campaign import (RunContext, identification_rows_data, progress_total, run_campaign, run_identification,
                        run_trajectory, run_uniform)
-from ..files.data import write_identification_csv
+from ..files.outfiles import write_identification_csv
 from ..files.dependencies import dependency_problem
 from .claims import audit_scope
 from .faults import Fault

@@ -155,20 +155,3 @@ def _rows(reader, path):
         except csv.Error as exc:
             raise DataError(f"{path}: row {reader.line_num}: {exc}") from None
         yield reader.line_num, row
-
-
-def write_identification_csv(path, data: IdentificationData) -> None:
-    """Write rows in the same format (used by the twin's identification runs), atomically."""
-    import io
-
-    from ...log.atomic import write_atomic
-
-    fh = io.StringIO(newline="")
-    w = csv.writer(fh)
-    w.writerow(COLUMNS + ("payload_kg",))
-    step = {name: 0 for name in LAYER_CODES}
-    for i in range(data.n_rows):
-        step[data.layer[i]] += 1
-        w.writerow([data.layer[i], step[data.layer[i]]] +
-                   [f"{getattr(data, c)[i]:.9f}" for c in FLOAT_COLUMNS] + [f"{data.payload_kg[i]:g}"])
-    write_atomic(path, fh.getvalue())
