@@ -14,7 +14,7 @@ only the logger's chunk size (``mcap_log.CHUNK_SIZE``), compression (``mcap_log.
   McapIndexedReader through node, CRCs validated) reading every message, and five 1 s windows of /fmu/table at
   10 … 90 % of the log (a panel seeking: it decompresses every chunk a window touches), timed together; mcap's
   Python reader (``make_reader().iter_messages()``, log time order); our replay's reader
-  (``fastreader.iter_chunk_batches``, what ``twin replay`` streams) and ``replay.read_log`` (audit, identify,
+  (``fastreader.iter_chunk_batches``, what ``twin replay`` streams) and ``reader.read_log`` (audit, identify,
   shadow).
 
 Every layout is written and read once in each of ``ROUNDS`` rounds, in turn; a layout's figure is its fastest
@@ -104,7 +104,7 @@ def _mcap_read(path: Path) -> float:
 
 def _ours(path: Path) -> tuple[float, float]:
     from twin.log.fastreader import iter_chunk_batches
-    from twin.log.replay import read_log
+    from twin.log.reader import read_log
 
     t0 = time.process_time()
     for _ in iter_chunk_batches(path):

@@ -17,8 +17,8 @@ def messages(run_dir: Path) -> dict:
 
 
 def params(run_dir: Path) -> list[dict]:
-    """The /params records as {instance: {name: value}} per message (``twin.log.replay.read_log``)."""
-    from twin.log.replay import read_log
+    """The /params records as {instance: {name: value}} per message (``twin.log.reader.read_log``)."""
+    from twin.log.reader import read_log
 
     log = read_log(next(run_dir.glob("*.mcap")))
     return [(m.instance, dict(zip(m.names, m.values))) for m in log.topic("/params")[0].messages]

@@ -268,7 +268,7 @@ def test_shadow_without_drift(records, tmp_path):
     for ax in ("pitch", "roll"):
         for kind in ("measured", "predicted", "residual"):
             assert rows[f"/shadow/{ax}/{kind}_deg"] == r["samples"]
-    from twin.log.replay import read_log
+    from twin.log.reader import read_log
 
     ch = read_log(tmp_path / "shadow.mcap").fmu("shadow")
     _, a = _read_csv(records["dir"] / "a.csv")

@@ -216,7 +216,7 @@ def _same_as_mcap(log, path):
 
 
 def test_read_log_gives_what_mcaps_reader_decodes_in_one_or_two_passes(short_log):
-    from twin.log.replay import chunk_data_for, read_log
+    from twin.log.reader import chunk_data_for, read_log
 
     log = read_log(short_log)
     _same_as_mcap(log, short_log)
@@ -231,7 +231,7 @@ def test_read_log_decodes_messages_of_another_layout_by_protobuf(short_log, tmp_
     """Messages that protobuf writes (a 0.0 field left out, so not the logger's fixed layout) in some chunks:
     those chunks are decoded by protobuf, the others as doubles, and the columns are what protobuf gives."""
     from forge import message_class, rewrite
-    from twin.log.replay import chunk_data_for, read_log
+    from twin.log.reader import chunk_data_for, read_log
 
     cls = message_class(short_log, "/fmu/table")
 

@@ -42,7 +42,7 @@ def test_fault_is_detected_and_the_log_verifies(tmp_path, kind, instance, needle
     log = run_dir / f"{res['run_id']}.mcap"
     checks = verify(log)
     assert all(c.ok for c in checks), checks
-    from twin.log.replay import read_log
+    from twin.log.reader import read_log
 
     events = [m.message for m in read_log(log).topic("/events")[0].messages]
     assert any(e.startswith("fault injected: " + kind) for e in events)

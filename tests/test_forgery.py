@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from twin.log.replay import read_log
+from twin.log.reader import read_log
 from twin.log.verify import verify
 from twin.runner.logtools.audit import audit, human_text
 from twin.runner.logtools.resimulate import resimulate

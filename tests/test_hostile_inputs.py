@@ -22,7 +22,7 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from twin.log.fastreader import iter_chunk_messages, read_summary
-from twin.log.replay import read_log
+from twin.log.reader import read_log
 from twin.runner.experiment.run import execute
 from twin.runner.experiment.scenario import parse_scenario
 

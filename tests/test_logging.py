@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from twin.log.mcap_log import manifest_path
-from twin.log.replay import read_log
+from twin.log.reader import read_log
 from twin.log.verify import verify
 from twin.runner.experiment.run import execute
 from twin.runner.experiment.scenario import parse_scenario

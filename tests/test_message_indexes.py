@@ -17,7 +17,7 @@ import twin.log.mcap_log as mcap_log
 from twin.log.fastreader import iter_chunk_messages, read_summary
 from twin.log.fastwriter import FastWriter, StepBlock
 from twin.log.recover import recover
-from twin.log.replay import read_log
+from twin.log.reader import read_log
 from twin.log.verify import verify
 from twin.runner.experiment.run import execute
 from twin.runner.experiment.scenario import parse_scenario

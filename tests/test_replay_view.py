@@ -105,7 +105,7 @@ def test_payload_only_while_on_and_params_and_metadata(replayed):
     assert not events[0][1] and events[0][0] <= starts[1]          # 0 kg session: cleared
     on = [t for t, d in events if d]
     assert on and all(t > starts[1] for t in on)                     # box only in the 2500 kg session
-    from twin.log.replay import read_log
+    from twin.log.reader import read_log
 
     table = read_log(log).fmu("table")
     kg = table.columns["payload_kg"]

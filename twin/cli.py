@@ -466,7 +466,8 @@ def cmd_replay(args) -> int:
             raise BadInput(f"--save {args.save}: no folder {folder}")
         if not os.access(folder, os.W_OK):
             raise BadInput(f"--save {args.save}: cannot write in {folder}")
-    from .log.replay import DamagedLog, ForeignEncoding
+    from .log.fastreader import DamagedLog
+    from .log.reader import ForeignEncoding
 
     try:
         result = replay(path, Path(args.save) if args.save else None, every=args.every, rate_hz=args.rate)

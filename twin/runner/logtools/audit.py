@@ -32,7 +32,7 @@ import numpy as np
 from ...core.control import CONTROLLERS, Controller
 from ...core.design import uniform_design
 from ...core.identify import IdentificationData, compensated_model_text, fit
-from ...log.replay import chunk_data_for, read_log
+from ...log.reader import chunk_data_for, read_log
 from ...fmu.ssp import CYLINDERS
 from ...log.verify import verify
 from ..experiment.campaign import controller_from_fit, design_targets_deg, identification_targets_deg

@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 
 from ...core.identify import IdentificationData
-from ...log.fastreader import read_summary, readable
-from ...log.replay import DamagedLog, ForeignEncoding, check_encodings, read_log
+from ...log.fastreader import DamagedLog, read_summary, readable
+from ...log.reader import ForeignEncoding, check_encodings, read_log
 from ..files.data import DataError
 from ..experiment.twin_system import CYLINDERS
 
@@ -25,7 +25,7 @@ TWIN_SCHEMAS = {"/fmu/table": "hltst.fmu.SwingTable", "/fmu/compensator": "hltst
 
 
 def load_log(path: Path, what: str = "the log", expect: dict | None = None, per_topic: dict | None = None):
-    """Every message of a readable MCAP file (``twin.log.replay.read_log``), or a DataError that says why not.
+    """Every message of a readable MCAP file (``twin.log.reader.read_log``), or a DataError that says why not.
 
     Bounds (LIMITS "identify / shadow: MCAP file" and "… messages"; ``per_topic``: topic → (most messages,
     LIMITS key)) are checked before any message is read, from the file size and its statistics. ``expect``

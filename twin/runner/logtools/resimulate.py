@@ -67,7 +67,7 @@ def resimulate(path: Path, log=None) -> dict:
     compared, ``first_difference`` (None, or channel, field, step, time_s, logged, resimulated), ``fmus``
     (attached FMU = the SSP's), ``lost_from_step`` (a recovered log: the first step it lacks; the re-execution
     stops there and is not ok), ``wall_clock_s``; raises ``ResimulationError`` when the log cannot be run."""
-    from ...log.replay import read_log
+    from ...log.reader import read_log
 
     path = Path(path)
     t0 = time.monotonic()
