@@ -1,5 +1,5 @@
 """The .rrd writer of `twin replay`: Rerun's file sink writing into a pipe that twin drains into an atomic file
-(``twin/log/rrd_file.py``, what the replay does) against Rerun's file sink writing the file itself
+(``twin/log/rerun/rrd_file.py``, what the replay does) against Rerun's file sink writing the file itself
 (``RecordingStream.save`` onto a temporary name, then a rename: the replay before issue 30), side by side on one
 campaign log. Each replay runs in a fresh process, the two alternating; reports the median wall time, the median
 CPU time (user + system, all threads: the wall clock swings with a shared machine's load) and the largest peak RSS
@@ -23,7 +23,7 @@ ROOT = Path(__file__).resolve().parents[1]
 _CHILD = """
 import json, os, resource, sys, time
 from pathlib import Path
-import twin.log.replay as replay
+import twin.log.rerun.replay as replay
 
 class FileSinkItself:
     '''The replay's writer before issue 30: Rerun's file sink on a temporary name, renamed at the end.'''

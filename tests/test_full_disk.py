@@ -199,7 +199,7 @@ def test_the_pipe_is_a_fifo_where_there_is_no_proc(tmp_path, small_log, monkeypa
     recording, and the FIFO's folder is gone once Rerun has opened it."""
     import tempfile
 
-    import twin.log.rrd_file as rrd_file
+    import twin.log.rerun.rrd_file as rrd_file
     from twin.runner.logtools.replay_scene import replay
 
     if shutil.which("rerun") is None:

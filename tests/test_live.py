@@ -233,7 +233,7 @@ def test_live_bad_options_are_refused(short_scenario, tmp_path):
         p = run_twin("run", short_scenario, "--out", tmp_path, *args, check_code=2)
         assert msg in p.stderr and "Traceback" not in p.stderr, (args, p.stderr)
     assert not any(tmp_path.iterdir())
-    from twin.log.live import parse_serve_address
+    from twin.log.rerun.live import parse_serve_address
 
     assert parse_serve_address(None) == ("127.0.0.1", 9876) and parse_serve_address("9000") == ("127.0.0.1", 9000)
     assert parse_serve_address("0.0.0.0:9001") == ("0.0.0.0", 9001)

@@ -293,7 +293,7 @@ def _live_observers(args, table=None) -> list:
 
 def _serve_address(text: str) -> str:
     """``--serve [ADDR]``: PORT, HOST or HOST:PORT (checked here, used by the live stream)."""
-    from .log.live import parse_serve_address
+    from .log.rerun.live import parse_serve_address
 
     if text:
         try:

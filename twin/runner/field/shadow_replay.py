@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from ...log.atomic import write_atomic
-from ...log.replay import time_column, write_recording
+from ...log.rerun.replay import time_column, write_recording
 
 
 class _ShadowScene:

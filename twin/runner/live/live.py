@@ -1,11 +1,11 @@
-"""The live view of a run (``twin run|campaign --live``): ``twin.log.live.LiveStream`` with the table's replay
+"""The live view of a run (``twin run|campaign --live``): ``twin.log.rerun.live.LiveStream`` with the table's replay
 scene, entity roots, /tf and blueprint, so that the live recording is the one ``twin replay`` makes of the log
 (the blueprint's plots follow the run instead of spanning a known end)."""
 from __future__ import annotations
 
 from pathlib import Path
 
-from ...log.live import LiveStream, Sink, parse_serve_address, start_server
+from ...log.rerun.live import LiveStream, Sink, parse_serve_address, start_server
 from ..experiment.logsetup import table_transform
 from ..logtools.replay_scene import DEFAULT_RATE_HZ, ENTITY_ROOT, Scene, blueprint, has_display
 

@@ -24,7 +24,7 @@ import numpy as np
 from ...core.geometry import PAPER_TABLE, TableSpec
 from ...core.kinematics import forward_rad, theta_m_rad
 from ...fmu.ssp import CYLINDERS
-from ...log.replay import time_column, write_recording
+from ...log.rerun.replay import time_column, write_recording
 
 ENTITY_ROOT = {"table": "/table", "compensator": "/compensator", **{c: f"/cylinders/{c}" for c in CYLINDERS}}
 ARROW_GRID_NS = 10_000_000      # cylinder arrows every 10 ms (exact on the log's integer-ns times)

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .mcap_log import LEVELS
+from ..mcap_log import LEVELS
 from .replay import LOG_LEVELS, Batch, _metadata_text, time_column
 
 #: items (row batches, events, session starts) the queue holds before it drops

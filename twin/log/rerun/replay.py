@@ -22,8 +22,8 @@ import numpy as np
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from .fastreader import check_data, iter_chunk_batches
-from .reader import check_encodings, fast_doubles
+from ..fastreader import check_data, iter_chunk_batches
+from ..reader import check_encodings, fast_doubles
 from .rrd_file import RrdFile
 
 LOG_LEVELS = {0: "TRACE", 1: "DEBUG", 2: "INFO", 3: "WARN", 4: "ERROR", 5: "CRITICAL"}

@@ -22,7 +22,7 @@ import threading
 from collections.abc import Callable
 from pathlib import Path
 
-from .atomic import AtomicFile
+from ..atomic import AtomicFile
 
 #: longest wait for Rerun to hand a flushed batch to the pipe [s] (a batch is ~1 MB: milliseconds on any disk)
 FLUSH_TIMEOUT_S = 60.0
