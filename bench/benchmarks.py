@@ -35,9 +35,9 @@ from twin.core.geometry import PITCH
 from twin.cosim.master import Master
 from twin.cosim.ssp import read_ssp
 from twin.fmu.build import ROOT
-from twin.runner.experiment.logsetup import make_logger
-from twin.runner.experiment.scenario import load_scenario
-from twin.runner.experiment.twin_system import ORDER, ensure_fmus
+from twin.runner.outputs.logsetup import make_logger
+from twin.runner.inputs.scenario import load_scenario
+from twin.runner.session.twin_system import ORDER, ensure_fmus
 
 TARGET = (math.radians(2.0), math.radians(-1.5))
 #: the moving workload of ``bench_steps``: the target alternates between these every MOVE_EVERY steps (0.25 s),

@@ -20,7 +20,7 @@ from pathlib import Path
 
 from fmpy import extract, read_model_description
 
-from twin.runner.experiment.twin_system import ensure_fmus
+from twin.runner.session.twin_system import ensure_fmus
 
 HERE = Path(__file__).resolve().parent
 HEADERS = HERE.parent / "twin" / "fmu" / "native" / "fmi2"

@@ -31,9 +31,9 @@ import numpy as np
 from twin.cosim.master import Master
 from twin.cosim.ssp import read_ssp
 from twin.fmu.build import ROOT
-from twin.runner.experiment.logsetup import make_logger
-from twin.runner.experiment.scenario import load_scenario
-from twin.runner.experiment.twin_system import ORDER, ensure_fmus
+from twin.runner.outputs.logsetup import make_logger
+from twin.runner.inputs.scenario import load_scenario
+from twin.runner.session.twin_system import ORDER, ensure_fmus
 
 #: simulated seconds of the real system recorded and then repeated [s]
 RECORD_S = 60.0

@@ -22,9 +22,9 @@ import numpy as np
 
 from twin.fmu.build import ROOT
 from twin.fmu.system_fmu import build_system_fmu
-from twin.runner.experiment.scenario import load_scenario
-from twin.runner.experiment.system_run import run_master, run_system_fmu, trajectory_schedule
-from twin.runner.experiment.twin_system import ensure_fmus
+from twin.runner.inputs.scenario import load_scenario
+from twin.runner.experiments.system_run import run_master, run_system_fmu, trajectory_schedule
+from twin.runner.session.twin_system import ensure_fmus
 
 
 @contextmanager

@@ -100,10 +100,10 @@ def signed_campaign(tmp_path_factory):
     import dataclasses
     from unittest import mock
 
-    import twin.runner.experiment.analyze as analyze
+    import twin.runner.experiments.analyze as analyze
     from twin.log.signing import keygen
-    from twin.runner.experiment.run import execute
-    from twin.runner.experiment.scenario import load_scenario
+    from twin.runner.experiments.run import execute
+    from twin.runner.inputs.scenario import load_scenario
 
     root = tmp_path_factory.mktemp("signed_campaign")
     private, public = keygen(root / "keys")

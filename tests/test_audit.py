@@ -19,8 +19,8 @@ from mcap_protobuf.decoder import DecoderFactory
 from twin.log.mcap_log import manifest_path
 from twin.log.verify import recover
 from twin.runner.logtools.audit import audit
-from twin.runner.experiment.run import execute
-from twin.runner.experiment.scenario import load_scenario
+from twin.runner.experiments.run import execute
+from twin.runner.inputs.scenario import load_scenario
 
 from conftest import ROOT, run_twin
 
@@ -33,7 +33,7 @@ def campaign(tmp_path_factory):
     """A short real campaign; the MCAP file is copied at the moment the analysis starts."""
     out = tmp_path_factory.mktemp("campaign")
     scenario = load_scenario(ROOT / "scenarios" / "campaign.toml", SETS)
-    import twin.runner.experiment.analyze as analyze
+    import twin.runner.experiments.analyze as analyze
 
     real = analyze.run_analysis
     snap = out / "at_analysis.mcap"

@@ -6,7 +6,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 from twin.cli import main
-from twin.runner.experiment.scenario import ScenarioError, load_scenario, parse_scenario
+from twin.runner.inputs.scenario import ScenarioError, load_scenario, parse_scenario
 
 from conftest import ROOT, run_twin
 

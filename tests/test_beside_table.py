@@ -78,7 +78,7 @@ def _compensator_commands(fmu, params: dict, targets_deg, payload_kg: float) -> 
 @pytest.mark.parametrize("mode", ["linear", "nominal", "compensated", "extended", "load_aware"])
 def test_commands_agree_with_the_compensator_fmu(mode, identified_json, tmp_path):
     from twin.core.control import CONTROLLERS
-    from twin.runner.experiment.twin_system import ensure_fmus
+    from twin.runner.session.twin_system import ensure_fmus
 
     doc = json.loads(identified_json.read_text())
     payload = 1800.0
@@ -321,7 +321,7 @@ def test_shadow_bad_input(records, tmp_path):
             w.writerows(rows)
         return f
 
-    from twin.runner.files.data import DataError
+    from twin.runner.inputs.data import DataError
     from twin.runner.field.shadow import read_record
 
     def refused(rows, cols=header):

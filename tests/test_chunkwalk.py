@@ -160,8 +160,8 @@ def _scramble_message_indexes(data: bytes, summary, how: str) -> bytes:
 @pytest.fixture(scope="module")
 def short_log(tmp_path_factory):
     """A real log of a short trajectory (a few chunks)."""
-    from twin.runner.experiment.run import execute
-    from twin.runner.experiment.scenario import parse_scenario
+    from twin.runner.experiments.run import execute
+    from twin.runner.inputs.scenario import parse_scenario
 
     scen = parse_scenario('name = "walk"\nkind = "trajectory"\n[run]\nseed = 1\nhold_s = 1.6\n[controller]\n'
                           'mode = "linear"\n[load]\npayload_kg = 0.0\n[experiment]\n'

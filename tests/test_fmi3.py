@@ -207,8 +207,8 @@ def test_campaign_gives_the_same_numbers_with_fmi2_and_fmi3(tmp_path):
     """A reduced campaign (identification, fit, validation at 0 and 2500 kg; the numerical analysis left out) run
     with each FMI version: every number of the report and every CSV equal (within 1e-12; in fact bit for bit)."""
     from twin.cli import DEFAULT_CAMPAIGN
-    from twin.runner.experiment.run import execute
-    from twin.runner.experiment.scenario import load_scenario
+    from twin.runner.experiments.run import execute
+    from twin.runner.inputs.scenario import load_scenario
 
     reduced = ["experiment.step_deg=2.5", "experiment.max_deg=2.5", "experiment.runs=5",
                'experiment.controllers=["linear", "compensated"]']

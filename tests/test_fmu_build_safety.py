@@ -46,7 +46,7 @@ def test_two_concurrent_fmu_builds_into_one_folder(fmus, tmp_path):
 def test_two_first_runs_build_once_and_share_the_build(tmp_path):
     """Two processes that need the FMUs on a fresh checkout: one builds, the other waits and reuses it."""
     build = tmp_path / "build"
-    code = ("import os, sys; from twin.runner.experiment.twin_system import ensure_fmus; p = ensure_fmus(sys.argv[1]); "
+    code = ("import os, sys; from twin.runner.session.twin_system import ensure_fmus; p = ensure_fmus(sys.argv[1]); "
             "print(*[os.stat(p[k]).st_ino for k in sorted(p)])")
     procs = [subprocess.Popen([sys.executable, "-c", code, str(build)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                               text=True, env=ENV) for _ in range(2)]

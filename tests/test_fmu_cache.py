@@ -21,7 +21,7 @@ from conftest import ROOT, SESSION_CACHE
 
 NAMES = ("SwingTable.fmu", "Compensator.fmu", "HydraulicCylinder.fmu", "HLTST.ssp")
 #: prints the build folder and the inodes of its files (the same inodes: the same build, not a rebuild)
-ENSURE = ("import os, sys; from twin.runner.experiment.twin_system import ensure_fmus; p = ensure_fmus(); "
+ENSURE = ("import os, sys; from twin.runner.session.twin_system import ensure_fmus; p = ensure_fmus(); "
           "print(p['HLTST'].parent, *[os.stat(p[k]).st_ino for k in sorted(p)]); sys.stdout.flush(); "
           "sys.stdin.read() if len(sys.argv) > 1 else None")
 
@@ -72,7 +72,7 @@ def _aged(folder: Path, days: float) -> None:
 def test_changed_sources_get_their_own_build_and_old_unused_builds_are_removed(tmp_path):
     """A copy of the package with one slave changed: a new folder with other FMU bytes (the stale build is not
     reused); after that build, the builds unused for more than a day go, except the one a process still holds."""
-    from twin.runner.experiment.fmu_cache import PRUNE_AFTER_S, prune
+    from twin.runner.session.fmu_cache import PRUNE_AFTER_S, prune
 
     cache = tmp_path / "cache"
     holder = subprocess.Popen([sys.executable, "-c", ENSURE, "hold"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
@@ -128,7 +128,7 @@ def _tmpfs(path: Path, size: str):
 
 
 def test_a_read_only_cache_with_a_build_works_and_without_one_says_how_to_choose_another(record, tmp_path):
-    from twin.runner.experiment.fmu_cache import build_folder, ensure_fmus
+    from twin.runner.session.fmu_cache import build_folder, ensure_fmus
 
     built = ensure_fmus()["HLTST"].parent   # the session's build (the same interpreter and sources)
     work = tmp_path / "work"
@@ -167,7 +167,7 @@ def test_a_full_cache_says_so_and_leaves_no_partial_build(record, tmp_path):
 def test_the_cache_folder_follows_xdg_and_ignores_a_relative_one(tmp_path, monkeypatch):
     """XDG base directory rules: $XDG_CACHE_HOME/hltst-twin when absolute, else ~/.cache/hltst-twin (a relative
     XDG_CACHE_HOME would put the cache in whatever folder twin starts in)."""
-    from twin.runner.files.cache import cache_root
+    from twin.runner.session.cache import cache_root
 
     monkeypatch.setenv("HOME", str(tmp_path / "home"))
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))

@@ -12,8 +12,8 @@ from twin.log.reader import read_log
 from twin.log.verify import verify
 from twin.runner.logtools.audit import audit, human_text
 from twin.runner.logtools.resimulate import resimulate
-from twin.runner.experiment.run import execute
-from twin.runner.experiment.scenario import parse_scenario
+from twin.runner.experiments.run import execute
+from twin.runner.inputs.scenario import parse_scenario
 
 from conftest import run_twin
 from forge import copy_log, message_class, raw_messages, report_change, rewrite
@@ -100,7 +100,7 @@ def _retruth(path, name: str, value: float):
     """A forger's rewrite of a plant parameter everywhere it is written: /params, the parameters metadata, the
     attached scenario.toml and the report (truth and the flags derived from it)."""
     from twin.core.geometry import PlantParams
-    from twin.runner.experiment.run import plant_truth
+    from twin.runner.experiments.run import plant_truth
 
     params_cls = message_class(path, "/params")
     table = next(m for m in read_log(path).topic("/params")[0].messages if m.instance == "table")
@@ -305,7 +305,7 @@ def test_a_trajectory_with_faults_is_re_executed_bit_for_bit(tmp_path):
 
 def test_docs_list_every_claim_rule():
     from conftest import ROOT
-    from twin.runner.experiment.claims import NOT_AUDITED, RECOMPUTED
+    from twin.runner.outputs.claims import NOT_AUDITED, RECOMPUTED
 
     text = (ROOT / "docs" / "audit.md").read_text()
     for key in [*RECOMPUTED, *NOT_AUDITED]:

@@ -23,8 +23,8 @@ from mcap.writer import Writer
 
 from twin.log.fastreader import iter_chunk_messages, read_summary
 from twin.log.reader import read_log
-from twin.runner.experiment.run import execute
-from twin.runner.experiment.scenario import parse_scenario
+from twin.runner.experiments.run import execute
+from twin.runner.inputs.scenario import parse_scenario
 
 from twin.cli import main
 
@@ -389,7 +389,7 @@ def _measured(tmp_path, n, name="m.csv", header=MEASURED_HEADER, seed=0):
 
 
 def test_user_files_are_bounded_before_work_and_refuse_duplicated_columns(log, tmp_path, monkeypatch):
-    from twin.runner.experiment.scenario import LIMITS, Limit
+    from twin.runner.inputs.scenario import LIMITS, Limit
 
     # a duplicated column: named, with both positions, in every file a user hands over
     dup = _measured(tmp_path, 5, "dup.csv", MEASURED_HEADER + ["measured_pitch_deg"])

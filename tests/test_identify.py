@@ -5,7 +5,7 @@ import pytest
 
 from twin.core.identify import IdentificationData, fit
 from twin.core.kinematics import compensated_inverse_mm
-from twin.runner.files.data import load_identification_csv
+from twin.runner.inputs.data import load_identification_csv
 
 from conftest import run_twin
 
@@ -102,7 +102,7 @@ def test_cli_identify_bad_input(paper_csv, tmp_path, mutate, needle):
 
 def test_identify_refuses_fits_no_table_can_give(tmp_path):
     """Δr far beyond ±10 mm, or residuals of tens of mm, mean the rows are not from this mechanism: exit 2."""
-    from twin.runner.experiment.identification import run_identify
+    from twin.runner.experiments.identification import run_identify
 
     with pytest.raises(ValueError, match=r"delta_r4_mm = \+15.*beyond ±10 mm"):
         run_identify(synthetic(15.0, -0.65, 0.005, 1), 132.4, 250.9, False)

@@ -16,9 +16,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 from twin.cli import build_parser, main
-from twin.runner.experiment.campaign import preflight
-from twin.runner.files.data import load_identification_csv
-from twin.runner.experiment.scenario import (EXPERIMENT_KEYS, LIMITS, SCHEMA, ScenarioError, limits_markdown,
+from twin.runner.experiments.campaign import preflight
+from twin.runner.inputs.data import load_identification_csv
+from twin.runner.inputs.scenario import (EXPERIMENT_KEYS, LIMITS, SCHEMA, ScenarioError, limits_markdown,
                                   parse_scenario)
 
 from conftest import DATA, ROOT, run_twin

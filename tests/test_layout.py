@@ -83,13 +83,15 @@ def test_fmu_slaves_import_only_the_core_copy_and_their_base():
 
 #: inside twin/runner/: what each subpackage may import of the others (runner/__init__.py says why)
 RUNNER_ALLOWED = {
-    "files": set(),
-    "experiment": {"files"},
-    "logtools": {"experiment", "files"},
-    "field": {"logtools", "experiment", "files"},
-    "live": {"field", "logtools", "experiment", "files"},
-    "opcua": {"field", "logtools", "experiment", "files"},
-    "sweep": {"experiment", "files"},
+    "inputs": set(),
+    "session": {"inputs"},
+    "outputs": {"inputs"},
+    "experiments": {"inputs", "session", "outputs"},
+    "logtools": {"experiments", "outputs", "session", "inputs"},
+    "field": {"logtools", "experiments", "outputs", "session", "inputs"},
+    "live": {"field", "logtools", "experiments", "outputs", "session", "inputs"},
+    "opcua": {"field", "logtools", "experiments", "outputs", "session", "inputs"},
+    "sweep": {"experiments", "outputs", "session", "inputs"},
 }
 
 

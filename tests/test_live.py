@@ -298,8 +298,8 @@ print(time.monotonic(), flush=True)
 def drift_record(tmp_path_factory):
     """Two identification runs of the twin (2.5° steps, 17 settled poses each) exported at 100 Hz, the second
     with Δr4 0.05 mm larger and another noise seed, concatenated in time; the first run's identification."""
-    from twin.runner.experiment.run import execute
-    from twin.runner.experiment.scenario import load_scenario
+    from twin.runner.experiments.run import execute
+    from twin.runner.inputs.scenario import load_scenario
     from twin.runner.field.shadow import record_from_log, write_record
 
     d = tmp_path_factory.mktemp("drift")

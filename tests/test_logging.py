@@ -11,8 +11,8 @@ import pytest
 from twin.log.mcap_log import manifest_path
 from twin.log.reader import read_log
 from twin.log.verify import verify
-from twin.runner.experiment.run import execute
-from twin.runner.experiment.scenario import parse_scenario
+from twin.runner.experiments.run import execute
+from twin.runner.inputs.scenario import parse_scenario
 
 from conftest import run_twin
 
@@ -215,9 +215,9 @@ def test_a_chunk_reaches_the_disk_at_the_step_that_fills_it(fmus, tmp_path):
     from twin.cosim.master import Master
     from twin.cosim.ssp import read_ssp
     from twin.log.mcap_log import BATCH_STEPS
-    from twin.runner.experiment.logsetup import make_logger
-    from twin.runner.experiment.scenario import load_scenario
-    from twin.runner.experiment.twin_system import ORDER
+    from twin.runner.outputs.logsetup import make_logger
+    from twin.runner.inputs.scenario import load_scenario
+    from twin.runner.session.twin_system import ORDER
 
     from conftest import ROOT
 

@@ -19,8 +19,8 @@ from twin.log.fastwriter import FastWriter, StepBlock
 from twin.log.recover import recover
 from twin.log.reader import read_log
 from twin.log.verify import verify
-from twin.runner.experiment.run import execute
-from twin.runner.experiment.scenario import parse_scenario
+from twin.runner.experiments.run import execute
+from twin.runner.inputs.scenario import parse_scenario
 
 SHORT = """name = "idx"
 kind = "trajectory"

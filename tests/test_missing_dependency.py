@@ -70,7 +70,7 @@ def test_what_is_not_the_environment_stays_a_defect_and_a_broken_package_says_so
     import sys
     from importlib.metadata import version
 
-    from twin.runner.files.dependencies import dependency_problem, pypi_name
+    from twin.runner.session.dependencies import dependency_problem, pypi_name
 
     def error_of(code):
         try:

@@ -556,7 +556,7 @@ def test_samples_are_assembled_by_timestamp_and_every_unusable_value_or_sample_i
             g.used(ts, t, k)
     assert (c.repeated, c.out_of_order, c.off_grid, c.used) == (1, 1, 1, 3)
     assert [x.as_dict() for x in g.gaps] == [{"start_s": 0.01, "end_s": 0.04, "missing": 2}]
-    from twin.runner.files.data import DataError
+    from twin.runner.inputs.data import DataError
 
     g = TimeGrid(0.02, Counts(), derived=True)       # a rate taken from a first interval that held a gap
     g.used(0, 0.0, 0)
@@ -566,7 +566,7 @@ def test_samples_are_assembled_by_timestamp_and_every_unusable_value_or_sample_i
 
 
 def test_addresses_and_security_files_are_checked_before_any_connection(tmp_path):
-    from twin.runner.files.data import DataError
+    from twin.runner.inputs.data import DataError
     from twin.runner.opcua.endpoint import parse_endpoint, security_from
 
     assert parse_endpoint("", "--opcua", server=True).url == "opc.tcp://127.0.0.1:4840"

@@ -15,8 +15,8 @@ from twin.log.fastreader import iter_chunk_messages, read_summary
 from twin.log.mcap_log import manifest_path
 from twin.log.recover import recover
 from twin.log.verify import verify
-from twin.runner.experiment.run import execute
-from twin.runner.experiment.scenario import parse_scenario
+from twin.runner.experiments.run import execute
+from twin.runner.inputs.scenario import parse_scenario
 
 SHORT = """name = "rec"
 kind = "trajectory"

@@ -18,9 +18,9 @@ SIGNALS = [("table", "pitch_rad"), ("table", "roll_rad"), ("table", "pitch_measu
 
 def trajectory():
     from twin.core.geometry import PlantParams
-    from twin.runner.experiment.scenario import SCHEMA
+    from twin.runner.inputs.scenario import SCHEMA
     from twin.core.control import Controller
-    from twin.runner.experiment.twin_system import TwinSession, ensure_fmus
+    from twin.runner.session.twin_system import TwinSession, ensure_fmus
 
     run = {k: f.default for k, f in SCHEMA["run"].items()}
     s = TwinSession(ensure_fmus()["HLTST"], PlantParams(seed=3), Controller("compensated", -0.25, -0.65), 2500.0, run)

@@ -7,8 +7,8 @@ import pytest
 from mcap.reader import make_reader
 
 from twin.runner.logtools.replay_scene import query_matches, screenshot, view_specs, viewer_unavailable
-from twin.runner.experiment.run import execute
-from twin.runner.experiment.scenario import parse_scenario
+from twin.runner.experiments.run import execute
+from twin.runner.inputs.scenario import parse_scenario
 
 from conftest import run_twin
 

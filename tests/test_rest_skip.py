@@ -9,9 +9,9 @@ import math
 import numpy as np
 
 from twin.core.geometry import PlantParams
-from twin.runner.experiment.scenario import SCHEMA
+from twin.runner.inputs.scenario import SCHEMA
 from twin.core.control import Controller
-from twin.runner.experiment.twin_system import TwinSession, ensure_fmus
+from twin.runner.session.twin_system import TwinSession, ensure_fmus
 
 
 def _session():

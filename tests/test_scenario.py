@@ -1,6 +1,6 @@
 import pytest
 
-from twin.runner.experiment.scenario import ScenarioError, load_scenario, parse_scenario
+from twin.runner.inputs.scenario import ScenarioError, load_scenario, parse_scenario
 
 from conftest import ROOT, run_twin
 

@@ -228,9 +228,9 @@ def test_a_stop_inside_an_import_of_the_analysis_still_interrupts(tmp_path, monk
     initialization failed"), not as KeyboardInterrupt: with a stop requested it is a stop, not an internal error."""
     import time
 
-    import twin.runner.experiment.analyze as analyze
-    from twin.runner.experiment.run import execute
-    from twin.runner.experiment.scenario import load_scenario
+    import twin.runner.experiments.analyze as analyze
+    from twin.runner.experiments.run import execute
+    from twin.runner.inputs.scenario import load_scenario
 
     def interrupted_import(*args, **kwargs):
         try:
@@ -250,9 +250,9 @@ def test_a_stop_inside_an_import_of_the_analysis_still_interrupts(tmp_path, monk
 
 
 def test_an_analysis_error_without_a_stop_is_still_an_internal_error(tmp_path, monkeypatch):
-    import twin.runner.experiment.analyze as analyze
-    from twin.runner.experiment.run import execute
-    from twin.runner.experiment.scenario import load_scenario
+    import twin.runner.experiments.analyze as analyze
+    from twin.runner.experiments.run import execute
+    from twin.runner.inputs.scenario import load_scenario
 
     def broken(*args, **kwargs):
         raise ImportError("initialization failed")
@@ -267,7 +267,7 @@ def test_the_report_figures_need_no_import_after_the_simulation():
     """A stop during the analysis can land inside the first import of an extension module (matplotlib's Agg
     renderer was one: the partial report then failed with "type RendererAgg is already registered"). Importing
     the report's figure module loads that renderer, so it is in place before any stop can interrupt it."""
-    code = ("import sys; import twin.runner.experiment.run; "
+    code = ("import sys; import twin.runner.experiments.run; "
             "print('matplotlib.backends._backend_agg' in sys.modules)")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
     assert proc.returncode == 0 and proc.stdout.strip() == "True", proc.stderr[-2000:]

@@ -82,7 +82,7 @@ def test_shipped_sweep_file_is_valid():
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from twin.runner.experiment.scenario import ScenarioError
+from twin.runner.inputs.scenario import ScenarioError
 from twin.runner.sweep.sweep import MAX_SEED, SAFE_NAME, load_sweep
 
 BASE = ROOT / "scenarios" / "campaign.toml"

@@ -30,9 +30,9 @@ from twin.fmu.ssp import CYLINDERS, INSTANCES, SOURCES, connections, parameter_b
 from twin.fmu.system_fmu import (CONTAINER_START, STRUCTURED_NAME, SystemFmuError, build_system_fmu, dangling_inputs,
                                  exposed_name, interface, interface_markdown, read_variables)
 from twin.log.reader import read_log
-from twin.runner.experiment.scenario import load_scenario
-from twin.runner.experiment.system_run import TABLE_ANGLES, run_system_fmu, trajectory_schedule
-from twin.runner.experiment.table_file import load_table
+from twin.runner.inputs.scenario import load_scenario
+from twin.runner.experiments.system_run import TABLE_ANGLES, run_system_fmu, trajectory_schedule
+from twin.runner.inputs.table_file import load_table
 
 MODELS = ("SwingTable", "Compensator", "HydraulicCylinder")
 LARGE = ROOT / "tables" / "large_8t.toml"

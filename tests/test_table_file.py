@@ -14,7 +14,7 @@ from conftest import ROOT, run_twin
 from twin.cli import main
 from twin.core.geometry import PAPER_TABLE, LayerGeometry, PlantParams
 from twin.core.plant import pose_rad
-from twin.runner.experiment.table_file import load_table
+from twin.runner.inputs.table_file import load_table
 
 PAPER = ROOT / "tables" / "paper.toml"
 
@@ -184,7 +184,7 @@ def test_a_reduced_campaign_on_the_large_table_identifies_the_plant_truth(tmp_pa
     audit = json.loads(twin(capsys, "audit", log, "--json")[0])
     assert audit["ok"], audit
     from mcap.reader import make_reader
-    from twin.runner.experiment.table_file import table_from_parameters
+    from twin.runner.inputs.table_file import table_from_parameters
 
     with open(log, "rb") as fh:
         meta = {m.name: dict(m.metadata) for m in make_reader(fh).iter_metadata()}
@@ -267,7 +267,7 @@ def test_sizing_rule(tmp_path):
         assert getattr(c, key) == pytest.approx(k * getattr(p, key))
     # a given bore that cannot hold the load is refused
     f.write_text(_variant(BASE, "rated_payload_kg = 2500.0", "rated_payload_kg = 200000.0"))
-    from twin.runner.experiment.scenario import ScenarioError
+    from twin.runner.inputs.scenario import ScenarioError
 
     with pytest.raises(ScenarioError, match=r"t.toml:\d+: cylinders.bore_mm: a 63 mm bore"):
         load_table(f)
@@ -284,8 +284,8 @@ def test_sweep_runs_on_the_given_table():
 
 
 def test_working_range_and_rated_load_follow_the_table(capsys):
-    from twin.runner.experiment.campaign import design_targets_deg
-    from twin.runner.experiment.scenario import ScenarioError, load_scenario
+    from twin.runner.experiments.campaign import design_targets_deg
+    from twin.runner.inputs.scenario import ScenarioError, load_scenario
 
     odd = ROOT / "tests" / "data" / "table_odd_4deg.toml"
     table = load_table(odd)
@@ -379,7 +379,7 @@ def test_rows_beyond_table_1_inside_the_stated_end_stops(tmp_path, paper_csv, ca
 
 
 def test_a_sweep_draws_the_tables_rated_payload_unless_it_states_one(tmp_path):
-    from twin.runner.experiment.scenario import ScenarioError
+    from twin.runner.inputs.scenario import ScenarioError
     from twin.runner.sweep.sweep import load_sweep, make_tasks
 
     base = (ROOT / "scenarios" / "campaign.toml").resolve()

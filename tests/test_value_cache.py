@@ -193,8 +193,8 @@ def test_hltst_fmu_crosses_into_python_once_per_instance_for_its_reads_and_its_s
     import numpy as np
 
     from twin.fmu.build import ROOT as root
-    from twin.runner.experiment.scenario import load_scenario
-    from twin.runner.experiment.system_run import run_system_fmu, trajectory_schedule
+    from twin.runner.inputs.scenario import load_scenario
+    from twin.runner.experiments.system_run import run_system_fmu, trajectory_schedule
 
     schedule = trajectory_schedule(load_scenario(root / "scenarios" / "trajectory_demo.toml"))
     steps = schedule.n_steps = 1000

@@ -35,8 +35,8 @@ def _table(args):
     path = getattr(args, "table", None)
     if path is None:
         return None
-    from .runner.experiment.scenario import ScenarioError
-    from .runner.experiment.table_file import load_table
+    from .runner.inputs.scenario import ScenarioError
+    from .runner.inputs.table_file import load_table
 
     try:
         return load_table(Path(path))
@@ -45,13 +45,13 @@ def _table(args):
 
 
 def _table_or_default(args):
-    from .runner.experiment.table_file import default_table
+    from .runner.inputs.table_file import default_table
 
     return _table(args) or default_table()
 
 
 def cmd_analyze(args) -> int:
-    from .runner.experiment.analyze import AnalysisSettings, run_analysis
+    from .runner.experiments.analyze import AnalysisSettings, run_analysis
 
     try:
         settings = AnalysisSettings(stroke_step_mm=args.stroke_step, bound_percent=args.bound,
@@ -85,7 +85,7 @@ def cmd_analyze(args) -> int:
 
 
 def cmd_identify(args) -> int:
-    from .runner.experiment.identification import human_text, run_identify
+    from .runner.experiments.identification import human_text, run_identify
 
     table = _table(args)
     data, table = _load_identification(Path(args.data), table)
@@ -108,8 +108,8 @@ def cmd_identify(args) -> int:
 def _load_identification(path: Path, table=None):
     """(rows, table): a CSV's rows checked against ``table`` (default: the default table), or a run's log's rows
     with the log's own table (``table``, when given, must be the same)."""
-    from .runner.files.data import DataError, load_identification_csv
-    from .runner.experiment.table_file import default_table
+    from .runner.inputs.data import DataError, load_identification_csv
+    from .runner.inputs.table_file import default_table
 
     try:
         exists = path.exists()
@@ -119,7 +119,7 @@ def _load_identification(path: Path, table=None):
         raise BadInput(f"{path}: no such file")
     if path.suffix == ".mcap":
         from .runner.logtools.logdata import identification_from_mcap
-        from .runner.experiment.table_file import same_table_or_error, table_of_log
+        from .runner.inputs.table_file import same_table_or_error, table_of_log
 
         try:
             data = identification_from_mcap(path)   # says why when the file is not a readable twin log
@@ -144,7 +144,7 @@ def cmd_design(args) -> int:
     import numpy as np
 
     from .core.design import search_work
-    from .runner.experiment.scenario import MAX_DESIGN_WORK
+    from .runner.inputs.scenario import MAX_DESIGN_WORK
 
     work = search_work(args.runs, args.factors)
     if work > MAX_DESIGN_WORK:
@@ -203,8 +203,8 @@ DEFAULT_CAMPAIGN = Path(__file__).resolve().parent / "scenarios" / "campaign.tom
 
 
 def _load_scenario(path, overrides, table=None):
-    from .runner.experiment.campaign import preflight
-    from .runner.experiment.scenario import ScenarioError, load_scenario
+    from .runner.experiments.campaign import preflight
+    from .runner.inputs.scenario import ScenarioError, load_scenario
 
     try:
         scenario = load_scenario(path, overrides, table)
@@ -232,7 +232,7 @@ def _sign_key(args):
 
 
 def _execute(args, scenario) -> int:
-    from .runner.experiment.run import execute, headline
+    from .runner.experiments.run import execute, headline
 
     key = _sign_key(args)
     try:
@@ -501,7 +501,7 @@ DEFAULT_SWEEP = Path(__file__).resolve().parent / "scenarios" / "sweep_tolerance
 
 
 def cmd_sweep(args) -> int:
-    from .runner.experiment.scenario import ScenarioError
+    from .runner.inputs.scenario import ScenarioError
     from .runner.sweep.sweep import load_sweep, run_sweep
 
     if args.workers is not None and args.scheduler:
@@ -565,7 +565,7 @@ def cmd_bench(args) -> int:
 def _bounded(option: str, kind=float):
     """argparse type: a number within ``LIMITS[option]`` (finite; bounds in README "Limits"), else exit 2 naming
     the option."""
-    from .runner.experiment.scenario import LIMITS
+    from .runner.inputs.scenario import LIMITS
 
     def parse(text: str):
         try:
@@ -609,7 +609,7 @@ def cmd_commands(args) -> int:
     import numpy as np
 
     from .runner.field.commands import COLUMNS, command_rows, csv_cells, load_targets_csv
-    from .runner.files.data import DataError
+    from .runner.inputs.data import DataError
 
     given = [args.targets is not None, args.design is not None, args.pitch is not None or args.roll is not None]
     if sum(given) != 1:
@@ -625,7 +625,7 @@ def cmd_commands(args) -> int:
         except DataError as exc:
             raise BadInput(str(exc)) from None
     elif args.design is not None:
-        from .runner.experiment.campaign import design_targets_deg
+        from .runner.experiments.campaign import design_targets_deg
 
         try:
             targets = design_targets_deg(args.design, model.table)[0]
@@ -643,7 +643,7 @@ def cmd_commands(args) -> int:
         _print_json({"mode": args.mode, "payload_kg": args.payload, "model": model.as_dict(), "targets": rows,
                      "refused": refused})
     elif args.csv:
-        from .runner.files.outfiles import atomic_write_csv
+        from .runner.outputs.outfiles import atomic_write_csv
 
         atomic_write_csv(Path(args.csv), list(COLUMNS), [csv_cells(r) for r in rows])
         print(f"wrote {len(rows)} targets ({refused} refused) to {args.csv}")
@@ -659,10 +659,10 @@ def cmd_commands(args) -> int:
 
 
 def cmd_validate(args) -> int:
-    from .runner.files.data import DataError
+    from .runner.inputs.data import DataError
     from .runner.field.validate import human_text, load_measured_csv, run_validate
 
-    from .runner.experiment.scenario import LIMITS
+    from .runner.inputs.scenario import LIMITS
 
     if (msg := LIMITS["validate --bootstrap"].problem(args.bootstrap)):
         raise BadInput(f"--bootstrap: {msg}")
@@ -685,7 +685,7 @@ def cmd_shadow(args) -> int:
         from .cli_opcua import cmd_shadow_opcua
 
         return cmd_shadow_opcua(args)
-    from .runner.files.data import DataError
+    from .runner.inputs.data import DataError
     from .runner.field.shadow import ShadowSettings, human_text, read_record, record_from_log, run_shadow, write_record
 
     if args.export_record:
@@ -722,7 +722,7 @@ def cmd_shadow(args) -> int:
                 rec = read_record(Path(args.record), model.table)
         except DataError as exc:
             raise BadInput(str(exc)) from None
-        from .runner.experiment.twin_system import ensure_fmus
+        from .runner.session.twin_system import ensure_fmus
 
         out = None if args.no_log else Path(args.out or Path("logs") / "shadow" / Path(args.record).stem)
         result = run_shadow(rec, model, settings, out, ensure_fmus()["SwingTable"],
@@ -771,7 +771,7 @@ def _follow(args, model, settings, live=None):
     out = sys.stderr if args.json else sys.stdout
     fmu = None
     if live is not None:
-        from .runner.experiment.twin_system import ensure_fmus
+        from .runner.session.twin_system import ensure_fmus
 
         fmu = ensure_fmus()["SwingTable"]
     rec, st = follow_record(path, model, settings, bool(args.identified), args.idle_s, args.poll_s,
@@ -1036,7 +1036,7 @@ def _silence_stdout() -> None:
 def main(argv=None) -> int:
     from .log.safetext import install_stream_errors
 
-    from .runner.files.cache import CacheError
+    from .runner.session.cache import CacheError
 
     install_stream_errors(sys.stdout, sys.stderr)   # a non-UTF-8 locale: escapes, never UnicodeEncodeError
     stdout = sys.stdout
@@ -1076,7 +1076,7 @@ def main(argv=None) -> int:
                   file=sys.stderr)
         return EXIT_FAIL
     except ImportError as exc:  # a dependency missing from this Python (or the FMU build's) is not a defect
-        from .runner.files.dependencies import dependency_problem
+        from .runner.session.dependencies import dependency_problem
 
         if os.environ.get("TWIN_DEBUG"):
             raise

@@ -19,7 +19,7 @@ def _bad():
 
 
 def _checked(option: str, value, limit_key: str):
-    from .runner.experiment.scenario import LIMITS
+    from .runner.inputs.scenario import LIMITS
 
     if (msg := LIMITS[limit_key].problem(value)):
         raise _bad()(f"{option}: {msg}")
@@ -27,7 +27,7 @@ def _checked(option: str, value, limit_key: str):
 
 
 def _security(args):
-    from .runner.files.data import DataError
+    from .runner.inputs.data import DataError
     from .runner.opcua.endpoint import security_from
 
     try:
@@ -46,7 +46,7 @@ def _endpoint(text: str, option: str, server: bool):
 
 
 def _server_endpoint(args, option: str, text: str):
-    from .runner.files.data import DataError
+    from .runner.inputs.data import DataError
     from .runner.opcua.endpoint import check_server_security
 
     ep = _endpoint(text, option, server=True)
@@ -83,9 +83,9 @@ def _wait_for_signal(duration_s: float = 0.0) -> str:
 def cmd_shadow_opcua(args) -> int:
     EXIT_OK, print_json, table_model = 0, _CLI.print_json, _CLI.table_model
     from .log.safetext import texts
-    from .runner.experiment.twin_system import ensure_fmus
+    from .runner.session.twin_system import ensure_fmus
     from .runner.field.shadow import ShadowSettings, human_text, run_shadow
-    from .runner.files.data import DataError
+    from .runner.inputs.data import DataError
     from .log.atomic import write_atomic
     from .runner.opcua.nodemap import load_nodes
     from .runner.opcua.shadow_stream import ShadowStream
@@ -193,7 +193,7 @@ def _start_shadow_server(serve, model, fmu):
 
 
 def _start(thread) -> None:
-    from .runner.files.data import DataError
+    from .runner.inputs.data import DataError
 
     try:
         thread.start()
@@ -228,7 +228,7 @@ def cmd_serve(args) -> int:
 # -- twin rehearse --------------------------------------------------------------------------------------------
 def cmd_rehearse(args) -> int:
     EXIT_OK, table_or_default = 0, _CLI.table_or_default
-    from .runner.files.data import DataError
+    from .runner.inputs.data import DataError
     from .runner.opcua.rehearse import Rehearsal, parse_sets
 
     ep, sec = _server_endpoint(args, "--opcua", args.opcua)
@@ -238,7 +238,7 @@ def cmd_rehearse(args) -> int:
         settings = parse_sets(args.set, table, args.rate)
     except DataError as exc:
         raise _bad()(str(exc)) from None
-    from .runner.experiment.twin_system import ensure_fmus
+    from .runner.session.twin_system import ensure_fmus
 
     reh = Rehearsal(ep, sec, table, settings, ensure_fmus(),
                     warn=lambda line: print(line, file=sys.stderr, flush=True))

@@ -67,8 +67,8 @@ def csv_cells(row: dict) -> list:
 
 def load_targets_csv(path) -> np.ndarray:
     """Targets (pitch_deg, roll_deg) from a CSV with those columns; DataError names file, line and column."""
-    from ..files.csvtable import read_csv_columns
-    from ..experiment.scenario import LIMITS
+    from ..inputs.csvtable import read_csv_columns
+    from ..inputs.scenario import LIMITS
 
     cols, _lines = read_csv_columns(path, ("pitch_deg", "roll_deg"), max_bytes=LIMITS["commands: targets file"].hi,
                                     max_rows=LIMITS["commands: targets rows"].hi, what="a targets file")

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from ...core.tracking import Pose, SettledSegmenter
-from ..files.data import DataError
+from ..inputs.data import DataError
 from .shadow import (LENGTHS, RECORD_COLUMNS, RECORD_TOPIC, PoseTracker, Record, ShadowSettings, _from_table,
                      check_record)
 

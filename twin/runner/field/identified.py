@@ -81,7 +81,7 @@ class TableModel:
         except (KeyError, TypeError, ValueError) as exc:
             raise IdentifiedError(f"{path}: key {exc}: missing or not a number (expected identification.json of "
                                   f"twin identify --out)") from None
-        from ..experiment.table_file import same_table_or_error
+        from ..inputs.table_file import same_table_or_error
 
         try:
             made_for = TableSpec.from_dict(doc["table"]) if isinstance(doc.get("table"), dict) else PAPER_TABLE

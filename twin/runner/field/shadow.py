@@ -24,7 +24,7 @@ from ...core.geometry import G_M_PER_S2, PAPER_TABLE, TableSpec
 from ...core.tracking import (MIN_SEGMENT_POSES, DriftTracker, estimate_after_change, fit_side_differences,
                              locate_change, pose_rows, poses_from_record, t95)
 from ...log.safetext import texts
-from ..files.data import DataError
+from ..inputs.data import DataError
 from .identified import TableModel
 
 LENGTHS = ("len_pitch_side1_mm", "len_pitch_side2_mm", "len_roll_side1_mm", "len_roll_side2_mm")
@@ -127,7 +127,7 @@ def _from_table(a: np.ndarray, where: list, source: str) -> Record:
 def read_record(path, table: TableSpec = PAPER_TABLE) -> Record:
     """A record from CSV (columns ``RECORD_COLUMNS``) or MCAP (topic /record); checked against ``table``
     (``check_record``)."""
-    from ..experiment.scenario import LIMITS
+    from ..inputs.scenario import LIMITS
 
     path = Path(path)
     if not path.is_file():
@@ -139,7 +139,7 @@ def read_record(path, table: TableSpec = PAPER_TABLE) -> Record:
     if path.suffix.lower() == ".mcap":
         rec = _read_record_mcap(path)
     else:
-        from ..files.csvtable import read_csv_columns
+        from ..inputs.csvtable import read_csv_columns
 
         cols, lines = read_csv_columns(path, RECORD_COLUMNS, finite=False, max_bytes=max_bytes,
                                        max_rows=LIMITS["shadow: record samples"].hi, what="a record")
@@ -152,7 +152,7 @@ def read_record(path, table: TableSpec = PAPER_TABLE) -> Record:
 def _read_record_mcap(path: Path) -> Record:
     from ..logtools.logdata import load_log
 
-    from ..experiment.scenario import LIMITS
+    from ..inputs.scenario import LIMITS
 
     log = load_log(path, "the record", expect={RECORD_TOPIC: f"{RECORD_PACKAGE}.{RECORD_MESSAGE}"},
                    per_topic={RECORD_TOPIC: (LIMITS["shadow: record samples"].hi, "shadow: record samples")})
@@ -176,7 +176,7 @@ def _read_record_mcap(path: Path) -> Record:
 def write_record(path: Path, rec: Record) -> Path:
     """Write a record as CSV or (suffix .mcap) MCAP, atomically."""
     from ...log.atomic import AtomicFile
-    from ..files.outfiles import atomic_write_csv
+    from ..outputs.outfiles import atomic_write_csv
 
     path = Path(path)
     if path.suffix.lower() != ".mcap":

@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 
 from ...log.safetext import texts
-from ..experiment.metrics import PERCENT_MIN_TARGET_DEG, load_sensitivity, reductions, validation_metrics
-from ..files.csvtable import read_csv_columns
-from ..files.data import DataError
+from ..outputs.metrics import PERCENT_MIN_TARGET_DEG, load_sensitivity, reductions, validation_metrics
+from ..inputs.csvtable import read_csv_columns
+from ..inputs.data import DataError
 
 NUMERIC = ("payload_kg", "target_pitch_deg", "target_roll_deg", "measured_pitch_deg", "measured_roll_deg")
 CI_METRICS = ("mean_error_percent", "mean_abs_error_percent", "max_abs_error_percent", "mean_abs_error_rad",
@@ -32,7 +32,7 @@ CI_REDUCTIONS = ("mean_abs_error_reduction_percent", "mean_abs_error_rad_reducti
 def load_measured_csv(path) -> list[dict]:
     """Rows in the campaign's row format (angles in rad, ``run`` = pose number within its controller/payload).
     Bounded before work by LIMITS "validate: measured poses file" (bytes) and "… rows"."""
-    from ..experiment.scenario import LIMITS
+    from ..inputs.scenario import LIMITS
 
     cols, lines = read_csv_columns(path, NUMERIC, ("controller",),
                                    max_bytes=LIMITS["validate: measured poses file"].hi,
@@ -238,7 +238,7 @@ def write_outputs(out: Path, rows: list[dict], metrics: list[dict], result: dict
     import json
 
     from ...log.atomic import write_atomic
-    from ..experiment.report import validation_figures
+    from ..outputs.report import validation_figures
 
     out.mkdir(parents=True, exist_ok=True)
     figs = validation_figures(out, rows, metrics) if rows else []

@@ -6,7 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ...log.rerun.live import LiveStream, Sink, parse_serve_address, start_server
-from ..experiment.logsetup import table_transform
+from ..outputs.logsetup import table_transform
 from ..logtools.replay_scene import DEFAULT_RATE_HZ, ENTITY_ROOT, Scene, blueprint, has_display
 
 

@@ -17,7 +17,7 @@ Sessions: identification (protocol targets, linear controller), the rated-load i
 is validated, then validation sessions (payload × controller) whose odd moves are the design runs.
 
 The identification fits use ``twin.core.identify.fit`` and the tables the metric functions of
-``twin.runner.experiment.campaign``; every number is compared with the attached report: a mismatch is
+``twin.runner.experiments.campaign``; every number is compared with the attached report: a mismatch is
 |a − b| > ``REL_TOL`` · max(|a|, |b|) + ``ABS_TOL``, or differing text, booleans, None or list lengths.
 """
 from __future__ import annotations
@@ -35,8 +35,8 @@ from ...core.identify import IdentificationData, compensated_model_text, fit
 from ...log.reader import chunk_data_for, read_log
 from ...fmu.ssp import CYLINDERS
 from ...log.verify import verify
-from ..experiment.campaign import controller_from_fit, design_targets_deg, identification_targets_deg
-from ..experiment.metrics import fit_summary, reductions, validation_metrics
+from ..experiments.campaign import controller_from_fit, design_targets_deg, identification_targets_deg
+from ..outputs.metrics import fit_summary, reductions, validation_metrics
 
 REL_TOL = 1e-9
 ABS_TOL = 1e-15
@@ -51,7 +51,7 @@ class AuditError(ValueError):
 def log_table(scenario: dict):
     """The ``TableSpec`` a run used, from its ``parameters`` metadata (``scenario["table"]``; older logs: the
     paper's table)."""
-    from ..experiment.table_file import table_from_parameters
+    from ..inputs.table_file import table_from_parameters
 
     return table_from_parameters({f"table.{k}": json.dumps(v) for k, v in (scenario.get("table") or {}).items()})
 
@@ -228,8 +228,8 @@ def recompute(log, scenario: dict) -> tuple[dict, dict]:
             logged = s["params"]["compensator"]
             checks.setdefault("controller_parameters", []).append(max(abs(v - float(logged[k])) for k, v in c.items()))
     elif kind == "campaign":
-        from ..experiment.metrics import load_sensitivity
-        from ..experiment.report import design_table
+        from ..outputs.metrics import load_sensitivity
+        from ..outputs.report import design_table
 
         data = _identification(sessions[0], exp, "identification", checks)
         plain = fit(data, L4, L5, model="radius", **geoms)
@@ -304,7 +304,7 @@ def _moves_deviation(log, sessions: list[dict], step_s: float) -> float:
 def _tf_deviation(log) -> float:
     """Largest deviation of /tf's rotations from the table's logged true pitch and roll (quaternion of pitch
     about y, then roll about the pitched x): inf when the count differs."""
-    from ..experiment.logsetup import table_quaternions
+    from ..outputs.logsetup import table_quaternions
 
     tf, table = log.topic("/tf"), log.fmu("table")
     if not tf or table is None:
@@ -460,8 +460,8 @@ def _truth_flags(ci95, truth: dict) -> list[bool]:
 
 def _analysis_settings(stated: dict, seed: int):
     """The settings a report's ``analysis`` states, bounded like ``twin analyze``'s options before any work."""
-    from ..experiment.analyze import AnalysisSettings
-    from ..experiment.scenario import LIMITS
+    from ..experiments.analyze import AnalysisSettings
+    from ..inputs.scenario import LIMITS
 
     p, classes = stated["pitch"], stated["monte_carlo"]["classes"]
     settings = AnalysisSettings(
@@ -489,10 +489,10 @@ def _expected_claims(kind: str, scenario: dict, report: dict, tables: dict, plan
                      attachments: dict, step_s: float) -> tuple[dict, dict]:
     """The values the audit recomputes for the report's keys that are not signal tables, and for each one the
     reason it could not be recomputed (those fail)."""
-    from ..experiment.claims import audit_scope
-    from ..experiment.report import PERCENT_ERROR_NOTE, design_table, figure_names
-    from ..experiment.run import plant_truth
-    from ..experiment.scenario import ScenarioError, parse_scenario
+    from ..outputs.claims import audit_scope
+    from ..outputs.report import PERCENT_ERROR_NOTE, design_table, figure_names
+    from ..experiments.run import plant_truth
+    from ..inputs.scenario import ScenarioError, parse_scenario
 
     want, cannot = {"kind": kind}, {}
     partial = bool(report.get("partial"))
@@ -541,7 +541,7 @@ def _expected_claims(kind: str, scenario: dict, report: dict, tables: dict, plan
         want["figures"] = figure_names(exp["payloads_kg"])
     if "analysis" in report:
         try:
-            from ..experiment.analyze import run_analysis
+            from ..experiments.analyze import run_analysis
 
             settings = _analysis_settings(report["analysis"], scenario["run"]["seed"])
             table = log_table(scenario)
@@ -588,13 +588,13 @@ def _provenance(attachments: dict, commit: str) -> dict:
     """Are the attached FMUs and SSP byte for byte the ones this twin builds from its sources? (The builds are
     reproducible, ``twin.fmu.reproducible``.) The re-execution shows that the attached FMUs give the logged
     signals; this shows that they are the project's FMUs, not ones made to give those signals."""
-    from ..experiment.twin_system import ensure_fmus
+    from ..session.twin_system import ensure_fmus
 
     try:
         paths = ensure_fmus(fmi=_fmi_version(attachments.get("SwingTable.fmu")))
         built = {p.name: p.read_bytes() for p in paths.values()}
     except Exception as exc:   # no compiler, an unusable cache folder, a missing pythonfmu, …
-        from ..files.dependencies import dependency_problem
+        from ..session.dependencies import dependency_problem
 
         why = dependency_problem(exc) or f"{type(exc).__name__}: {str(exc)[:160]}"
         return {"ok": None, "detail": f"not checked: this twin cannot build its FMUs here ({why})"}
@@ -626,7 +626,7 @@ def audit(path: Path, resimulate: bool = True) -> dict:
     scenario and the code; compare; re-execute the attached FMUs (``resimulate``). Returns the verdict
     (``ok``), ``tables`` (the signal tables), ``claims`` (every report key: pass / fail / not audited / lost,
     with how or why), ``checks`` (consistency), ``resimulation``, ``recovered`` and ``verdict`` text."""
-    from ..experiment.claims import claim_rule
+    from ..outputs.claims import claim_rule
 
     path = Path(path)
     chunks = chunk_data_for(path)   # the messages of every chunk, collected while verify reads them (one pass)

@@ -14,8 +14,8 @@ import numpy as np
 from ...core.identify import IdentificationData
 from ...log.fastreader import DamagedLog, read_summary, readable
 from ...log.reader import ForeignEncoding, check_encodings, read_log
-from ..files.data import DataError
-from ..experiment.twin_system import CYLINDERS
+from ..inputs.data import DataError
+from ..session.twin_system import CYLINDERS
 
 ROW_EVENT = "identification row: layer "
 #: The twin's own topics and their schemas (what ``twin identify`` and ``--export-record`` read).
@@ -31,7 +31,7 @@ def load_log(path: Path, what: str = "the log", expect: dict | None = None, per_
     LIMITS key)) are checked before any message is read, from the file size and its statistics. ``expect``
     maps a topic to the schema it must have: those channels must be protobuf with that schema
     (``check_encodings``). A damaged chunk is refused with what it loses (``DamagedLog``), never read."""
-    from ..experiment.scenario import LIMITS
+    from ..inputs.scenario import LIMITS
 
     path = Path(path)
     max_bytes = LIMITS["identify / shadow: MCAP file"].hi

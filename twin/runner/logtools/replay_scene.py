@@ -207,7 +207,7 @@ def replay(log_path: Path, save: Path | None = None, every: int | None = None, r
         stats = reader.get_summary().statistics
     if every is None and rate_hz is None:
         rate_hz = DEFAULT_RATE_HZ
-    from ..experiment.table_file import table_from_parameters
+    from ..inputs.table_file import table_from_parameters
 
     table = table_from_parameters(metas.get("parameters", {}))   # the log's own table
     counts = write_recording(log_path, out, ENTITY_ROOT, scene=Scene(table),

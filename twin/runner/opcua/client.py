@@ -25,7 +25,7 @@ import datetime as _dt
 import queue
 import threading
 
-from ..files.data import DataError
+from ..inputs.data import DataError
 from .endpoint import Security, apply_client_security
 from .nodemap import NodeMap
 

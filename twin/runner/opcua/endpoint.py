@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import urlsplit
 
-from ..files.data import DataError
+from ..inputs.data import DataError
 
 DEFAULT_PORT = 4840
 LOOPBACK = "127.0.0.1"
@@ -55,7 +55,7 @@ class Endpoint:
 def parse_endpoint(text: str, option: str, server: bool = False) -> Endpoint:
     """``opc.tcp://HOST:PORT[/PATH]``; a server also takes ``PORT`` or ``HOST:PORT`` (host default 127.0.0.1,
     port 4840). ValueError names the option."""
-    from ..experiment.scenario import LIMITS
+    from ..inputs.scenario import LIMITS
 
     text = (text or "").strip()
     if len(text) > 1024 or not text.isprintable():

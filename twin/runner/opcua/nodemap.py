@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..field.shadow import RECORD_COLUMNS
-from ..files.data import DataError
+from ..inputs.data import DataError
 
 #: the columns a node map must give (time_s is optional: the SourceTimestamp stands for it)
 REQUIRED_COLUMNS = tuple(c for c in RECORD_COLUMNS if c != "time_s")
@@ -83,7 +83,7 @@ def _error(source, text, section, key, message) -> DataError:
 
 def parse_node_id(text: str) -> tuple[int | None, str | None, str, str]:
     """(namespace index, namespace URI, kind, identifier) of a node id string; ValueError when it is none."""
-    from ..experiment.scenario import LIMITS
+    from ..inputs.scenario import LIMITS
 
     lim = LIMITS["shadow --opcua: node id"]
     if not isinstance(text, str) or not lim.lo <= len(text) <= lim.hi:
@@ -102,7 +102,7 @@ def parse_node_id(text: str) -> tuple[int | None, str | None, str, str]:
 
 def parse_nodes(text: str, source: str = "<string>") -> NodeMap:
     """Parse and check a node map's TOML text."""
-    from ..experiment.scenario import LIMITS
+    from ..inputs.scenario import LIMITS
 
     try:
         data = tomllib.loads(text)
@@ -161,7 +161,7 @@ def parse_nodes(text: str, source: str = "<string>") -> NodeMap:
 
 def load_nodes(path) -> NodeMap:
     """A node map from a TOML file (at most the scenario files' size)."""
-    from ..experiment.scenario import ScenarioError, read_input_text
+    from ..inputs.scenario import ScenarioError, read_input_text
 
     path = Path(path)
     if not path.is_file():

@@ -30,7 +30,7 @@ import threading
 import time
 from dataclasses import asdict, dataclass, field
 
-from ..files.data import DataError
+from ..inputs.data import DataError
 from .endpoint import Endpoint, Security
 from .server import NAMESPACE, ServerThread
 
@@ -62,7 +62,7 @@ class RehearsalSettings:
 
 def parse_sets(sets: list[str], table, rate_hz: float) -> RehearsalSettings:
     """``--set KEY=VALUE`` items and ``--rate``; DataError naming the item."""
-    from ..experiment.scenario import LIMITS
+    from ..inputs.scenario import LIMITS
 
     if (msg := LIMITS["rehearse --rate"].problem(rate_hz)):
         raise DataError(f"--rate: {msg}")

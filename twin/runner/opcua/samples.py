@@ -140,7 +140,7 @@ class TimeGrid:
         if abs(dt - k * self.step_s) > 1e-3 * self.step_s * (1 if k == 1 else k) + 1e-9:
             m = round(self.step_s / dt)
             if self.derived and m >= 2 and abs(m * dt - self.step_s) <= 1e-3 * self.step_s + 1e-9:
-                from ..files.data import DataError     # the first interval held a gap: the rate is a guess no more
+                from ..inputs.data import DataError     # the first interval held a gap: the rate is a guess no more
 
                 raise DataError(f"the samples come every {dt:.6g} s, but the first interval (taken as the rate) was "
                                 f"{self.step_s:.6g} s: samples were missing there; give the rate as [sampling] "

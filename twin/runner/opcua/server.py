@@ -33,7 +33,7 @@ import asyncio
 import math
 import threading
 
-from ..files.data import DataError
+from ..inputs.data import DataError
 from .endpoint import Endpoint, Security, apply_server_security
 
 NAMESPACE = "urn:hltst-twin"

@@ -31,7 +31,7 @@ import numpy as np
 
 from ..field.follow import LiveTracker
 from ..field.shadow import LENGTHS, RECORD_COLUMNS, Record, ShadowSettings, drift_line
-from ..files.data import DataError
+from ..inputs.data import DataError
 from .nodemap import NodeMap
 from .samples import Counts, SampleAssembler, TimeGrid
 
@@ -59,7 +59,7 @@ class ShadowStream:
     def __init__(self, url: str, nodemap: NodeMap, security, model, settings: ShadowSettings, reference_given: bool,
                  idle_s: float, reconnect_max_s: float, say=print, warn=print, record_log=None, publish=None,
                  clock=time.monotonic, max_samples: int | None = None):
-        from ..experiment.scenario import LIMITS
+        from ..inputs.scenario import LIMITS
 
         self.url, self.nodemap, self.security = url, nodemap, security
         self.model, self.settings = model, settings
@@ -116,7 +116,7 @@ class ShadowStream:
             return []
         events = []
         if k == 1 and grid.step_s is None:
-            from ..experiment.scenario import LIMITS
+            from ..inputs.scenario import LIMITS
 
             rate = 1.0 / (row[0] - grid.last_time_s)
             lim = LIMITS["shadow --opcua: rate_hz"]

@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..experiment.scenario import NUM, Field, ScenarioError, _check_value, _line_of, array_table_line
+from ..inputs.scenario import NUM, Field, ScenarioError, _check_value, _line_of, array_table_line
 
 #: Names become folder and file names (the sweep folder, task ids): the rule of run names, never a path.
 SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}")
@@ -174,13 +174,13 @@ def load_sweep(path, samples: int | None = None, table_file: str | None = None) 
         raise ScenarioError(src, "set", None, "must be a table of \"section.key\" = value")
     overrides = [f"{k}={json.dumps(v)}" for k, v in sets.items()]
     base = (path.parent / out[""]["base"]).resolve()
-    from ..experiment.scenario import load_scenario
+    from ..inputs.scenario import load_scenario
 
     if not base.is_file():
         raise ScenarioError(src, "base", _line_of(text, "", "base"), f"{base} is not a file")
     table = None
     if table_file is not None:
-        from ..experiment.table_file import load_table
+        from ..inputs.table_file import load_table
 
         table_file = str(Path(table_file).resolve())
         table = load_table(table_file)
@@ -231,9 +231,9 @@ def run_task(task: dict, out_root: str, sign_key: str | None = None) -> dict:
     died after the rename) is replaced, never suffixed ``-r2``. Every attempt appends a line to
     ``tasks/<task-id>.attempts``, so a silent reschedule by Dask is counted."""
     from ...log.atomic import write_atomic, write_failure
-    from ..experiment.campaign import preflight
-    from ..experiment.run import execute
-    from ..experiment.scenario import load_scenario
+    from ..experiments.campaign import preflight
+    from ..experiments.run import execute
+    from ..inputs.scenario import load_scenario
 
     root = Path(out_root)
     tasks_dir, runs = root / "tasks", root / "runs"
@@ -254,7 +254,7 @@ def run_task(task: dict, out_root: str, sign_key: str | None = None) -> dict:
     try:
         table = None
         if task.get("table"):
-            from ..experiment.table_file import load_table
+            from ..inputs.table_file import load_table
 
             table = load_table(task["table"])
         scenario = load_scenario(task["base"], sets, table)
@@ -368,7 +368,7 @@ def run_sweep(sweep: Sweep, out: Path, workers: int | None = None, scheduler: st
     from dask.distributed import Client, LocalCluster, as_completed
 
     from ...log.atomic import write_atomic
-    from ..experiment.twin_system import ensure_fmus
+    from ..session.twin_system import ensure_fmus
 
     ensure_fmus()  # build once, here, before workers start using the build
     sweep_dir = Path(out) / sweep.name

@@ -15,8 +15,8 @@ from ...core.design import uniform_design
 from ...core.geometry import PAPER_TABLE, TableSpec
 from ...core.identify import IdentificationData, fit
 from ...cosim.master import FMI_STATUS, FMIError
-from .scenario import Scenario
-from .twin_system import SettledPose, StopFlag, TwinSession
+from ..inputs.scenario import Scenario
+from ..session.twin_system import SettledPose, StopFlag, TwinSession
 
 
 def identification_targets_deg(layers, step_deg: float, max_deg: float) -> list[tuple[str, float, float]]:
@@ -49,7 +49,7 @@ class RunContext:
     stop: StopFlag = field(default_factory=StopFlag)
     faults: list = field(default_factory=list)     # pending faults of the run, sorted by time
     #: results so far, by file stem ("identification", "identification_rated_load", "validation", "trajectory"):
-    #: rows appended as each move ends, so a fault or a stop still writes them (``twin.runner.experiment.run``)
+    #: rows appended as each move ends, so a fault or a stop still writes them (``twin.runner.experiments.run``)
     partial: dict = field(default_factory=dict)
     phase: str = "simulation"        # "simulation", then "analysis" (a stop signal then interrupts at once)
     sessions: int = 0                # sessions started so far

@@ -1,7 +1,7 @@
 """The FMUs and HLTST.ssp that runs need, built on demand into the user's cache folder.
 
 ``ensure_fmus()`` returns a build of the current sources by the current interpreter, in
-``<cache>/fmu/fmi<N>-<key>/`` (``<cache>``: ``twin.runner.files.cache``, ``$XDG_CACHE_HOME/hltst-twin``), where
+``<cache>/fmu/fmi<N>-<key>/`` (``<cache>``: ``twin.runner.session.cache``, ``$XDG_CACHE_HOME/hltst-twin``), where
 ``key`` hashes everything the build depends on (``source_hash``): the FMU slaves, the model core copied into
 each FMU, the build code and the native loader's sources, the interpreter each FMU records
 (``resources/hltst_python.txt``) and the FMI version. A run's table (``--table FILE``) is not part of it: the
@@ -32,7 +32,7 @@ from pathlib import Path
 from ...fmu.build import CORE, CORE_MODULES, FMU_SRC, LOCK_NAME, PACKAGE, build_into, build_lock
 from ...fmu.native import NATIVE_SOURCES, python_record
 from ...log.atomic import write_atomic
-from ..files.cache import CacheError, cache_root, unusable
+from .cache import CacheError, cache_root, unusable
 
 STAMP = ".source-hash"
 NAMES = ("SwingTable", "Compensator", "HydraulicCylinder", "HLTST")

@@ -167,7 +167,7 @@ LIMITS = {
 
 def limits_markdown() -> str:
     """The README "Limits" table (generated from ``LIMITS`` and the identification row bounds)."""
-    from ..files.data import row_limits_text
+    from .data import row_limits_text
 
     rows = ["| value | allowed | note |", "|---|---|---|"]
     rows += [f"| `{k}` | {v.text()} | {v.why} |" for k, v in LIMITS.items()]
@@ -319,7 +319,7 @@ SCHEMA = {
 FAULT_FIELDS = {
     "time_s": Field(NUM, None, _non_negative, "run time at which the fault starts"),
     "instance": Field((str,), None, None, "FMU instance"),
-    "kind": Field((str,), None, None, "fault kind (twin.runner.experiment.faults.KINDS)"),
+    "kind": Field((str,), None, None, "fault kind (twin.runner.inputs.faults.KINDS)"),
     "value": Field(NUM, None, None, "magnitude, kind-specific (optional)"),
 }
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from ...core.identify import LAYER_CODES, IdentificationData
 from ...log.atomic import write_atomic
-from .data import COLUMNS, FLOAT_COLUMNS
+from ..inputs.data import COLUMNS, FLOAT_COLUMNS
 
 
 def atomic_write_csv(path: Path, header: list[str], rows: list[list]) -> Path:

@@ -24,9 +24,9 @@ import numpy as np
 from ...core.control import Controller
 from ...fmu.ssp import connections
 from ...fmu.system_fmu import exposed_name
-from .faults import Fault
-from .scenario import Scenario
-from .twin_system import session_parameters
+from ..inputs.faults import Fault
+from ..inputs.scenario import Scenario
+from ..session.twin_system import session_parameters
 
 #: what ``run_system_fmu`` reads by default: the table's true and measured angles
 TABLE_ANGLES = ("pitch_rad", "roll_rad", "pitch_measured_rad", "roll_measured_rad")
@@ -183,7 +183,7 @@ def run_master(ssp: Path, schedule: Schedule, read=TABLE_ANGLES) -> dict:
     ``run_system_fmu``."""
     from ...cosim.master import Master
     from ...cosim.ssp import read_ssp
-    from .twin_system import ORDER
+    from ..session.twin_system import ORDER
 
     m = Master(read_ssp(ssp), step_s=schedule.step_s, order=ORDER, parameters=schedule.parameters)
     try:

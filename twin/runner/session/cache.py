@@ -1,7 +1,7 @@
 """The user's cache folder: ``$XDG_CACHE_HOME/hltst-twin``, default ``~/.cache/hltst-twin``.
 
 twin keeps there what it makes on demand and can make again (the FMUs and HLTST.ssp that runs build:
-``twin.runner.experiment.fmu_cache``), so that a command writes in the working folder only what it documents.
+``twin.runner.session.fmu_cache``), so that a command writes in the working folder only what it documents.
 A relative ``XDG_CACHE_HOME`` is ignored, as the XDG base directory specification says (it would put the cache
 in whatever folder twin is started in). ``unusable`` turns an OSError while writing the cache (a full disk, a
 read-only or foreign folder) into a ``CacheError``: one sentence naming the folder and how to choose another.

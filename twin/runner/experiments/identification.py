@@ -9,7 +9,7 @@ import numpy as np
 from ...log.atomic import write_atomic
 from ...core.geometry import PAPER_TABLE, TableSpec
 from ...core.identify import FitResult, IdentificationData, compensated_model_text, fit
-from .metrics import fit_summary
+from ..outputs.metrics import fit_summary
 
 
 #: A fit whose residuals in one layer have a larger RMS than this [mm] does not describe the rows (the largest
@@ -21,7 +21,7 @@ def check_plausible(res: FitResult) -> None:
     """Refuse (ValueError) a fit no table of this design can give: estimates beyond the bounds a controller
     accepts (README "Limits": |Δr| <= 10 mm, |δ̄| <= 5 mm, …) or a layer's RMS residual above MAX_RESIDUAL_RMS_MM;
     either means the rows do not come from this mechanism."""
-    from .scenario import LIMITS
+    from ..inputs.scenario import LIMITS
 
     for layer in np.unique(res.layer):
         r = res.residual_mm[res.layer == layer]
@@ -93,7 +93,7 @@ def run_identify(data: IdentificationData, L4_mm: float, L5_mm: float, extended:
         fits.append(lf)
         result["load"] = fit_summary(lf)
     if out_dir is not None:
-        from .figures import residual_png   # here, not at import: matplotlib takes ~0.7 s (twin audit needs none)
+        from ..outputs.figures import residual_png   # here, not at import: matplotlib takes ~0.7 s (twin audit needs none)
 
         out_dir.mkdir(parents=True, exist_ok=True)
         for f in fits:

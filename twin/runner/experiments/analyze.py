@@ -72,7 +72,7 @@ def run_analysis(settings: AnalysisSettings, out_dir: Path | None = None, table:
             "bound_percent": settings.bound_percent,
         }
         if out_dir is not None:
-            from .figures import heat_map_png   # matplotlib only where figures are drawn (twin audit draws none)
+            from ..outputs.figures import heat_map_png   # matplotlib only where figures are drawn (twin audit draws none)
 
             heat_map_png(out_dir / f"heatmap_independent_{name}.png", strokes, deltas, indep.values_percent,
                          f"{name}: independent error E [%]", "contour error δ [mm]")

@@ -21,14 +21,14 @@ from ...cosim.master import FMIError
 from ...log.atomic import write_atomic, write_failure
 from .campaign import (RunContext, identification_rows_data, progress_total, run_campaign, run_identification,
                        run_trajectory, run_uniform)
-from ..files.outfiles import write_identification_csv
-from ..files.dependencies import dependency_problem
-from .claims import audit_scope
-from .faults import Fault
-from .metrics import fit_summary, reductions, validation_metrics
-from .report import campaign_report, design_table, write_rows_csv
-from .scenario import Scenario
-from .twin_system import FaultDetected, ensure_fmus
+from ..outputs.outfiles import write_identification_csv
+from ..session.dependencies import dependency_problem
+from ..outputs.claims import audit_scope
+from ..inputs.faults import Fault
+from ..outputs.metrics import fit_summary, reductions, validation_metrics
+from ..outputs.report import campaign_report, design_table, write_rows_csv
+from ..inputs.scenario import Scenario
+from ..session.twin_system import FaultDetected, ensure_fmus
 
 
 @dataclass
@@ -114,7 +114,7 @@ def execute(scenario: Scenario, out_root: Path, progress: bool = True, build_dir
         # status "running" now: a killed run says so, and the final status can reuse its space on a full disk
         write_atomic(run_dir / "status.json", json.dumps({"run_id": run_id, "status": "running"}).ljust(1024))
         if log:
-            from .logsetup import make_logger
+            from ..outputs.logsetup import make_logger
 
             observers.insert(0, make_logger(run_id, run_dir, paths, scenario))
         if progress:
