@@ -10,7 +10,7 @@ from pathlib import Path
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, IndexType, Writer
 
-from twin.log.fastreader import _decompress
+from twin.log.fastreader import decompress
 from twin.log.mcap_log import manifest_path
 
 
@@ -26,7 +26,7 @@ def raw_messages(path):
             compression = blob[pos + 4:pos + 4 + n].decode()
             pos += 4 + n
             (n,) = struct.unpack_from("<Q", blob, pos)
-            records = _decompress(compression, blob[pos + 8:pos + 8 + n], ci.uncompressed_size)
+            records = decompress(compression, blob[pos + 8:pos + 8 + n], ci.uncompressed_size)
             p = 0
             while p < len(records):
                 op, ln = struct.unpack_from("<BQ", records, p)

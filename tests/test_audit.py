@@ -59,7 +59,7 @@ def _raw(path):
     """(channel id, sequence, log time, publish time, data) of every message, chunk by chunk (fast)."""
     import struct
 
-    from twin.log.fastreader import _decompress
+    from twin.log.fastreader import decompress
 
     with open(path, "rb") as fh:
         summary = make_reader(fh).get_summary()
@@ -71,7 +71,7 @@ def _raw(path):
             compression = blob[pos + 4:pos + 4 + n].decode()
             pos += 4 + n
             (n,) = struct.unpack_from("<Q", blob, pos)
-            records = _decompress(compression, blob[pos + 8:pos + 8 + n], ci.uncompressed_size)
+            records = decompress(compression, blob[pos + 8:pos + 8 + n], ci.uncompressed_size)
             p = 0
             while p < len(records):
                 op, ln = struct.unpack_from("<BQ", records, p)

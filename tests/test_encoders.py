@@ -196,7 +196,7 @@ def test_writer_survives_a_profiler_that_keeps_frames(tmp_path):
     import sys
 
     from twin.log.fastwriter import StepBlock
-    from twin.log.mcap_log import _Unbuffered
+    from twin.log.mcap_log import Unbuffered
 
     held = []
 
@@ -209,7 +209,7 @@ def test_writer_survives_a_profiler_that_keeps_frames(tmp_path):
     enc = StepEncoder([5, 20])
     sys.setprofile(keep_frames)
     try:
-        w = FastWriter(_Unbuffered(raw), compression=CompressionType.ZSTD, chunk_size=4096)
+        w = FastWriter(Unbuffered(raw), compression=CompressionType.ZSTD, chunk_size=4096)
         w.start()
         sid = w.register_schema("x", "protobuf", b"")
         chans = [w.register_channel(f"/c{i}", "protobuf", sid) for i in range(2)]

@@ -108,8 +108,9 @@ def build_lock(out_dir: Path):
 
 
 @contextlib.contextmanager
-def _naming(path: Path):
-    """An OSError without a file name (zipfile's writes) gets ``path``, the file being written."""
+def naming(path: Path):
+    """A context in which an OSError without a file name (zipfile's writes) gets ``path``, the file being
+    written, so that the message names it."""
     try:
         yield
     except OSError as exc:
@@ -127,7 +128,7 @@ def build_fmus(out_dir: Path, notes: list[str] | None = None) -> dict[str, Path]
     An OSError of the build (full disk, read-only folder) is raised as such.
     """
     out_dir = Path(out_dir).resolve()
-    run_build_process("twin.fmu.build", "_build_here", out_dir, notes, "the FMUs")
+    run_build_process("twin.fmu.build", "build_here", out_dir, notes, "the FMUs")
     return {spec.model: out_dir / f"{spec.model}.fmu" for spec in FMUS}
 
 
@@ -176,7 +177,8 @@ def report_build(build, out_dir) -> None:
         sys.exit(3)
 
 
-def _build_here(out_dir) -> None:
+def build_here(out_dir) -> None:
+    """The build process's entry (``run_build_process``): build the FMI 2.0 FMUs into ``out_dir``."""
     report_build(_build_fmus_here, out_dir)
 
 
@@ -194,7 +196,7 @@ def _build_fmus_here(out_dir: Path) -> list[str]:
                 script, project = stage_fmu_sources(tmp, spec)
                 sys.path.insert(0, str(script.parent))
                 target = out_dir / f"{spec.model}.fmu"
-                with _naming(target):
+                with naming(target):
                     path = FmuBuilder.build_FMU(script, dest=target, project_files=project,
                                                 canGetAndSetFMUstate=True, canSerializeFMUstate=True)
                     repack_fmu(Path(path), None if loader is None and win64 is None else
@@ -228,12 +230,12 @@ def build_into(out_dir: Path, notes: list[str] | None = None, table=None, fmi: i
             paths = build_fmus3(tmp, notes)
         else:
             paths = build_fmus(tmp, notes)
-        with _naming(tmp / "HLTST.ssp"):
+        with naming(tmp / "HLTST.ssp"):
             bindings = None if table is None else parameter_bindings(table=table)
             paths["HLTST"] = write_ssp(tmp / "HLTST.ssp", paths, bindings)
         failed = None
         if system:
-            with _naming(tmp / "HLTST.fmu"):
+            with naming(tmp / "HLTST.fmu"):
                 try:
                     note = build_system_fmu(tmp / "HLTST.fmu", paths, fmi, bindings)
                     paths["HLTST.fmu"] = tmp / "HLTST.fmu"

@@ -24,7 +24,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from .build import CORE, CORE_MODULES, FMU_SRC, FMUS, FmuSpec, _naming, report_build, run_build_process
+from .build import CORE, CORE_MODULES, FMU_SRC, FMUS, FmuSpec, naming, report_build, run_build_process
 from .native import PYTHON_RECORD, compile_loader, compile_win64_loader, python_record
 from .reproducible import repack_fmu
 
@@ -114,11 +114,12 @@ def install_loader3(entries: dict[str, bytes], model: str, loader: bytes | None,
 def build_fmus3(out_dir: Path, notes: list[str] | None = None) -> dict[str, Path]:
     """Build the three FMI 3.0 FMUs into ``out_dir`` in a fresh Python process (as ``build.build_fmus``)."""
     out_dir = Path(out_dir).resolve()
-    run_build_process("twin.fmu.fmi3", "_build3_here", out_dir, notes, "the FMI 3.0 FMUs")
+    run_build_process("twin.fmu.fmi3", "build3_here", out_dir, notes, "the FMI 3.0 FMUs")
     return {spec.model: out_dir / f"{spec.model}.fmu" for spec in FMUS}
 
 
-def _build3_here(out_dir) -> None:
+def build3_here(out_dir) -> None:
+    """The build process's entry (``run_build_process``): build the FMI 3.0 FMUs into ``out_dir``."""
     report_build(_build_fmus3_here, out_dir)
 
 
@@ -137,7 +138,7 @@ def _build_fmus3_here(out_dir: Path) -> list[str]:
             old_path = list(sys.path)
             sys.path.insert(0, str(script.parent))
             try:
-                with _naming(target):
+                with naming(target):
                     built = FmuBuilder.build_FMU(script, dest=out_dir, project_files=project,
                                                  canGetAndSetFMUState=True, canSerializeFMUState=True,
                                                  canHandleVariableCommunicationStepSize=True)

@@ -54,7 +54,7 @@ class BadRecord(Exception):
         self.offset, self.why = offset, why
 
 
-def _decompress(compression: str, data: bytes, size: int) -> bytes:
+def decompress(compression: str, data: bytes, size: int) -> bytes:
     """A chunk's records, never more than ``size`` bytes (the chunk header's uncompressed size): a compressed
     frame that would grow beyond it is refused, not decompressed (ValueError)."""
     if compression == "":
@@ -75,9 +75,6 @@ def _decompress(compression: str, data: bytes, size: int) -> bytes:
             raise ValueError(f"the lz4 frame holds more than the chunk header's {size} bytes (or is cut off)")
         return out
     raise ValueError(f"unsupported chunk compression {compression!r}")
-
-
-decompress = _decompress
 
 
 def walk(fh, start: int, end: int):
@@ -135,7 +132,7 @@ def chunk_records(body: bytes) -> bytes:
     if size > MAX_CHUNK_BYTES:
         raise ValueError(f"uncompressed size {size} bytes is beyond the {MAX_CHUNK_BYTES >> 20} MiB a chunk may hold")
     try:
-        records = _decompress(compression, data, size)
+        records = decompress(compression, data, size)
     except ValueError as exc:
         if "unsupported" in str(exc):
             raise

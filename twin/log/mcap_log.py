@@ -162,7 +162,7 @@ class McapLogger:
         from mcap_protobuf.schema import build_file_descriptor_set
 
         self.path = Path(path)
-        self._fh = _Unbuffered(open(self.path, "wb", buffering=0))
+        self._fh = Unbuffered(open(self.path, "wb", buffering=0))
         self.writer = FastWriter(self._fh, chunk_size=CHUNK_SIZE, compression=COMPRESSION,
                              zstd_level=ZSTD_LEVEL, index_types=INDEX_TYPES, use_chunking=True, use_statistics=True,
                              use_summary_offsets=True, enable_crcs=True, enable_data_crcs=True)
@@ -389,7 +389,7 @@ class McapLogger:
         write_atomic(manifest_path(self.path), json.dumps(manifest, indent=2))
 
 
-class _Unbuffered:
+class Unbuffered:
     """Hands every write straight to the OS (mcap would wrap a raw file in a BufferedWriter it never flushes
     before ``finish``), so a killed process leaves every finished chunk on disk."""
 

@@ -182,10 +182,10 @@ def _take_chunk(out: Scan, offset: int, body: bytes, validate: bool, indexes=(),
         t0, t1 = struct.unpack_from("<QQ", body, 0)
         records = chunk_records(body) if validate else None
         if records is None:
-            from .fastreader import _decompress, chunk_fields
+            from .fastreader import decompress, chunk_fields
 
             _a, _b, size, _c, compression, data = chunk_fields(body)
-            records = _decompress(compression, data, size)
+            records = decompress(compression, data, size)
         msgs = walk_chunk(records, index_offsets(indexes), parse)
     except (ValueError, struct.error) as exc:
         t0, t1 = (struct.unpack_from("<QQ", body, 0) if len(body) >= 16 else (0, 0))

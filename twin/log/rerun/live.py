@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..mcap_log import LEVELS
-from .replay import LOG_LEVELS, Batch, _metadata_text, time_column
+from .replay import LOG_LEVELS, Batch, metadata_markdown, time_column
 
 #: items (row batches, events, session starts) the queue holds before it drops
 QUEUE_ITEMS = 256
@@ -362,7 +362,7 @@ class LiveStream:
 
         kind = item[0]
         if kind == "start" or (kind == "end" and item[1] is not None):
-            rec.log("/run", rr.TextDocument(_metadata_text(item[1]), media_type=rr.MediaType.MARKDOWN), static=True)
+            rec.log("/run", rr.TextDocument(metadata_markdown(item[1]), media_type=rr.MediaType.MARKDOWN), static=True)
             if kind == "start" and self.scene is not None:
                 self.scene.start(rec, item[1])
         elif kind == "params":

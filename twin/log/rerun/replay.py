@@ -72,7 +72,7 @@ def time_column(times_ns):
     return rr.TimeColumn("sim_time", duration=np.asarray(times_ns, dtype=np.int64).astype("timedelta64[ns]"))
 
 
-def _metadata_text(metadata: dict) -> str:
+def metadata_markdown(metadata: dict) -> str:
     """The log's metadata records as markdown (values exactly as stored)."""
     lines = ["# Run metadata", ""]
     for name, record in metadata.items():
@@ -125,7 +125,7 @@ def _stream(rec, out, path, summary, metadata, entity_root, scene, every, rate_h
     schema_name = {cid: schemas[ch.schema_id].name if ch.schema_id in schemas else "" for cid, ch in channels.items()}
     per_step = [cid for cid in channels if topic[cid].startswith(("/fmu/", "/tf")) and decoders[cid] is not None]
     fields = {}
-    rec.log("/run", rr.TextDocument(_metadata_text(metadata), media_type=rr.MediaType.MARKDOWN), static=True)
+    rec.log("/run", rr.TextDocument(metadata_markdown(metadata), media_type=rr.MediaType.MARKDOWN), static=True)
     if scene is not None:
         scene.start(rec, metadata)
     dec = {cid: Decimator(every, rate_hz) for cid in per_step}

@@ -196,8 +196,8 @@ def run_trajectory(scenario: Scenario, ctx: RunContext) -> list[dict]:
                 session.watch_inclinometer()
             s4, s5 = session.measured_strokes_mm()
             session.record("move", experiment="trajectory", row=i, target_pitch_rad=math.radians(p),
-                           target_roll_rad=math.radians(r), move_start_ns=session._ns(k0),
-                           window_start_ns=session._ns(m.step_index), window_end_ns=session._ns(m.step_index),
+                           target_roll_rad=math.radians(r), move_start_ns=session.log_time_ns(k0),
+                           window_start_ns=session.log_time_ns(m.step_index), window_end_ns=session.log_time_ns(m.step_index),
                            pitch_measured_rad=m.get("table", "pitch_measured_rad"),
                            roll_measured_rad=m.get("table", "roll_measured_rad"), pitch_rad=m.get("table", "pitch_rad"),
                            roll_rad=m.get("table", "roll_rad"), stroke_pitch_mm=s4, stroke_roll_mm=s5,

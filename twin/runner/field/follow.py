@@ -33,7 +33,7 @@ import numpy as np
 
 from ...core.tracking import Pose, SettledSegmenter
 from ..inputs.data import DataError
-from .shadow import (LENGTHS, RECORD_COLUMNS, RECORD_TOPIC, PoseTracker, Record, ShadowSettings, _from_table,
+from .shadow import (LENGTHS, RECORD_COLUMNS, RECORD_TOPIC, PoseTracker, Record, ShadowSettings, record_from_rows,
                      check_record)
 
 MAX_READ_BYTES = 4 * 1024 * 1024
@@ -366,7 +366,7 @@ def follow_record(path: Path, model, settings: ShadowSettings, reference_given: 
     def take(new):
         for where, row in new:
             prev = (st.rows[-1:], st.where[-1:])
-            check_record(_from_table(np.array(prev[0] + [row]), prev[1] + [where], str(path)), model.table) if st.rows \
+            check_record(record_from_rows(np.array(prev[0] + [row]), prev[1] + [where], str(path)), model.table) if st.rows \
                 else _check_first(row, where, path)
             st.rows.append(row)
             st.where.append(where)
@@ -426,7 +426,7 @@ def follow_record(path: Path, model, settings: ShadowSettings, reference_given: 
     if len(st.rows) < 2:
         raise DataError(f"{path}: {len(st.rows)} samples read before the record stopped growing; a record needs "
                         f"at least 2")
-    rec = _from_table(np.array(st.rows, dtype=float), st.where, str(path))
+    rec = record_from_rows(np.array(st.rows, dtype=float), st.where, str(path))
     check_record(rec, model.table)
     return rec, st
 

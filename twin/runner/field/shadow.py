@@ -120,7 +120,9 @@ def check_record(rec: Record, table: TableSpec = PAPER_TABLE) -> None:
         raise DataError(f"{rec.where[bad[0]]}: payload_kg: {float(rec.payload_kg[bad[0]])!r} is negative")
 
 
-def _from_table(a: np.ndarray, where: list, source: str) -> Record:
+def record_from_rows(a: np.ndarray, where: list, source: str) -> Record:
+    """A ``Record`` of the rows of ``a`` ((n, 8), columns in ``RECORD_COLUMNS`` order), not checked; ``where`` names
+    each row for messages (``FILE:LINE``, a message number), ``source`` the file."""
     return Record(a[:, 0].copy(), a[:, 1:5].copy(), a[:, 5].copy(), a[:, 6].copy(), a[:, 7].copy(), where, source)
 
 
@@ -143,7 +145,7 @@ def read_record(path, table: TableSpec = PAPER_TABLE) -> Record:
 
         cols, lines = read_csv_columns(path, RECORD_COLUMNS, finite=False, max_bytes=max_bytes,
                                        max_rows=LIMITS["shadow: record samples"].hi, what="a record")
-        rec = _from_table(np.column_stack([cols[c] for c in RECORD_COLUMNS]), [f"{path}:{n}" for n in lines],
+        rec = record_from_rows(np.column_stack([cols[c] for c in RECORD_COLUMNS]), [f"{path}:{n}" for n in lines],
                           str(path))
     check_record(rec, table)
     return rec
@@ -170,7 +172,7 @@ def _read_record_mcap(path: Path) -> Record:
     if missing:
         raise DataError(f"{path}: {RECORD_TOPIC}: message lacks field(s) {', '.join(missing)}")
     a = np.array([[getattr(m, c) for c in RECORD_COLUMNS] for m in msgs], dtype=float)
-    return _from_table(a, [f"{path}: {RECORD_TOPIC} message {i + 1}" for i in range(len(msgs))], str(path))
+    return record_from_rows(a, [f"{path}: {RECORD_TOPIC} message {i + 1}" for i in range(len(msgs))], str(path))
 
 
 def write_record(path: Path, rec: Record) -> Path:
@@ -234,7 +236,7 @@ def record_from_log(log_path: Path, rate_hz: float | None = None) -> Record:
         if k < 1 or abs(k * step * rate_hz - 1.0) > 1e-6:
             raise DataError(f"--rate {rate_hz:g} Hz: the log's rate {1 / step:g} Hz is not an integer multiple")
         a = a[::k]
-    return _from_table(a, [f"{log_path}: sample {i + 1}" for i in range(len(a))], str(log_path))
+    return record_from_rows(a, [f"{log_path}: sample {i + 1}" for i in range(len(a))], str(log_path))
 
 
 # -- the twin beside the record ------------------------------------------------------------------------------

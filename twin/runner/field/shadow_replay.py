@@ -16,7 +16,7 @@ from ...log.atomic import write_atomic
 from ...log.rerun.replay import time_column, write_recording
 
 
-class _ShadowScene:
+class ShadowScene:
     """The /fmu/shadow columns of each replayed batch under /shadow/<axis>/{measured,predicted,residual}_deg."""
 
     full_rate_instances = ()
@@ -37,7 +37,9 @@ class _ShadowScene:
                                  columns=rr.Scalars.columns(scalars=cols[f"{axis}_{kind}_deg"]))
 
 
-def _blueprint():
+def shadow_blueprint():
+    """The blueprint of a shadow recording (offline and live): one view per axis, measured and predicted
+    overlaid, and one of the residuals."""
     import rerun.blueprint as rrb
 
     return rrb.Blueprint(rrb.Vertical(
@@ -53,8 +55,8 @@ def _blueprint():
 def shadow_recording(mcap_path: Path, rrd_path: Path) -> dict:
     """Stream the shadow log into ``rrd_path``: the overlay under /shadow/…, the FMU's own signals under
     /twin/table, every sample (records are 10–1000 Hz)."""
-    return write_recording(mcap_path, rrd_path, {"table": "/twin/table", "shadow": None}, scene=_ShadowScene(),
-                           blueprint=_blueprint())
+    return write_recording(mcap_path, rrd_path, {"table": "/twin/table", "shadow": None}, scene=ShadowScene(),
+                           blueprint=shadow_blueprint())
 
 
 def shadow_png(path: Path, rec, pitch_pred_rad, roll_pred_rad, result: dict) -> None:

@@ -362,7 +362,7 @@ class Scenario:
         return d
 
 
-def _line_of(text: str, section: str, key: str | None) -> int | None:
+def line_of(text: str, section: str, key: str | None) -> int | None:
     """1-based line of ``key`` inside ``[section]`` (or of the section header when key is None)."""
     lines = text.splitlines()
     current = ""
@@ -405,11 +405,11 @@ def _type_name(types) -> str:
     return {str: "a string", int: "an integer", list: "a list", bool: "true/false"}.get(types[0], str(types))
 
 
-def _check_value(source, text, section, key, value, spec: Field, line=None, name=None):
+def check_value(source, text, section, key, value, spec: Field, line=None, name=None):
     """Type, finiteness, ``LIMITS`` bound (of the value, or of each entry and the count of a list) and the
     field's own check; returns the value (numbers of NUM fields as float)."""
     full = name or (f"{section}.{key}" if section else key)
-    line = line if line is not None else _line_of(text, section, key)
+    line = line if line is not None else line_of(text, section, key)
 
     def fail(msg):
         raise ScenarioError(source, full, line or None, msg)
@@ -474,13 +474,13 @@ def parse_scenario(text: str, source: str = "<string>", overrides: list[str] | N
     for key, value in data.items():
         if isinstance(value, dict):
             if key not in SCHEMA or key == "":
-                raise ScenarioError(source, key, _line_of(text, key, None),
+                raise ScenarioError(source, key, line_of(text, key, None),
                                     f"unknown section [{key}]; known: {', '.join(s for s in SCHEMA if s)}")
         elif key in SCHEMA:
-            raise ScenarioError(source, key, _line_of(text, "", key) or _line_of(text, key, None),
+            raise ScenarioError(source, key, line_of(text, "", key) or line_of(text, key, None),
                                 f"must be a [{key}] table, got {show(value)}")
         elif key not in SCHEMA[""]:
-            raise ScenarioError(source, key, _line_of(text, "", key),
+            raise ScenarioError(source, key, line_of(text, "", key),
                                 f"unknown key; known top-level keys: {', '.join(SCHEMA[''])}")
     for key in ("name", "kind"):
         if key not in data:
@@ -500,7 +500,7 @@ def _scenario_table(source: str, text: str, name) -> TableSpec:
 
     if name is None:
         return default_table()
-    where = (source, "table", _line_of(text, "", "table"))
+    where = (source, "table", line_of(text, "", "table"))
     if not isinstance(name, str) or not name or len(name) > MAX_STRING_CHARS:
         raise ScenarioError(*where, f"must be the path of a table file, got {show(name)}")
     path = Path(name)
@@ -524,12 +524,12 @@ def _parse_checked(data, faults, text, source, overrides, table) -> Scenario:
             if section == "" and isinstance(value, dict):
                 continue
             if key not in fields_:
-                raise ScenarioError(source, f"{section}.{key}" if section else key, _line_of(text, section, key),
+                raise ScenarioError(source, f"{section}.{key}" if section else key, line_of(text, section, key),
                                     f"unknown key in [{section}]; known: {', '.join(fields_)}")
             if section == "experiment" and key not in EXPERIMENT_KEYS[(kind := out[""]["kind"])]:
-                raise ScenarioError(source, f"experiment.{key}", _line_of(text, "experiment", key),
+                raise ScenarioError(source, f"experiment.{key}", line_of(text, "experiment", key),
                                     f"not used by kind {kind!r} (it uses: {', '.join(sorted(EXPERIMENT_KEYS[kind]))})")
-            out[section][key] = _check_value(source, text, section, key, value, fields_[key])
+            out[section][key] = check_value(source, text, section, key, value, fields_[key])
     kind = out[""]["kind"]
     applied = []
     overridden = set()
@@ -543,7 +543,7 @@ def _parse_checked(data, faults, text, source, overrides, table) -> Scenario:
             raise ScenarioError("--set", f"{section}.{key}", None, f"unknown key in [{section}]; known: {', '.join(fields_)}")
         if section == "experiment" and key not in EXPERIMENT_KEYS[kind]:
             raise ScenarioError("--set", f"{section}.{key}", None, f"not used by kind {kind!r}")
-        out[section][key] = _check_value("--set", "", section, key, value, fields_[key], line=0)
+        out[section][key] = check_value("--set", "", section, key, value, fields_[key], line=0)
         applied.append(f"{section}.{key}={value!r}")
         overridden.add(f"{section}.{key}")
     # defaults (the plant's machine parts and the campaign's rated payload from the table)
@@ -564,7 +564,7 @@ def _parse_checked(data, faults, text, source, overrides, table) -> Scenario:
             if key not in FAULT_FIELDS:
                 raise ScenarioError(source, f"faults[{k}].{key}", _fault_line(text, k, key),
                                     f"unknown key; known: {', '.join(FAULT_FIELDS)}")
-            item[key] = _check_value(source, text, "faults", key, value, FAULT_FIELDS[key],
+            item[key] = check_value(source, text, "faults", key, value, FAULT_FIELDS[key],
                                      line=_fault_line(text, k, key), name=f"faults[{k}].{key}")
         for key in ("time_s", "instance", "kind"):
             if key not in item:
@@ -594,7 +594,7 @@ def _parse_checked(data, faults, text, source, overrides, table) -> Scenario:
     try:
         PlantParams(**out["plant"])
     except ValueError as exc:
-        raise ScenarioError(source, "plant", _line_of(text, "plant", None), str(exc)) from None
+        raise ScenarioError(source, "plant", line_of(text, "plant", None), str(exc)) from None
     return Scenario(out[""]["name"], kind, out[""].get("description", ""), out["run"], out["plant"],
                     out["controller"], out["load"], out["experiment"], checked_faults, source, text, applied, table)
 
@@ -616,7 +616,7 @@ def _check_together(out: dict, kind: str, source: str, text: str, overridden: se
     def fail(section, key, msg):
         if f"{section}.{key}" in overridden:
             raise ScenarioError("--set", f"{section}.{key}", None, msg)
-        raise ScenarioError(source, f"{section}.{key}", _line_of(text, section, key), msg)
+        raise ScenarioError(source, f"{section}.{key}", line_of(text, section, key), msg)
 
     run, e, plant = out["run"], out["experiment"], out["plant"]
     steps = run["max_move_s"] / run["step_s"]

@@ -15,7 +15,7 @@ from pathlib import Path
 from ...core.geometry import CYLINDER_KEYS, LAYER_KEYS, PAPER_TABLE, LayerGeometry, TableSpec
 from ...core.hydraulics import CylinderParams
 from ...core.plant import cylinder_capacity_N, rated_cylinder_load_N, sized_cylinder
-from .scenario import MAX_FILE_BYTES, Limit, ScenarioError, _line_of, read_input_text, show
+from .scenario import MAX_FILE_BYTES, Limit, ScenarioError, line_of, read_input_text, show
 
 #: The shipped tables (package data): ``paper.toml`` is the default of every command.
 TABLES_DIR = Path(__file__).resolve().parents[2] / "tables"
@@ -41,7 +41,7 @@ SIZING_MARGIN = 2.0
 
 
 def _number(source, text, section, key, value, limit: Limit, integer: bool = False):
-    where = (source, f"{section}.{key}" if section else key, _line_of(text, section, key))
+    where = (source, f"{section}.{key}" if section else key, line_of(text, section, key))
     if isinstance(value, bool) or not isinstance(value, (int, float)) or (integer and not isinstance(value, int)):
         raise ScenarioError(*where, f"must be {'an integer' if integer else 'a number'}, got {show(value)}")
     if (msg := limit.problem(value)):
@@ -65,12 +65,12 @@ def parse_table(text: str, source: str = "<string>") -> TableSpec:
     for key, value in data.items():
         if isinstance(value, dict):
             if key not in SECTIONS:
-                raise ScenarioError(source, key, _line_of(text, key, None),
+                raise ScenarioError(source, key, line_of(text, key, None),
                                     f"unknown section [{key}]; known: {', '.join(SECTIONS)}")
         elif key in SECTIONS:
-            raise ScenarioError(source, key, _line_of(text, "", key), f"must be a [{key}] table, got {show(value)}")
+            raise ScenarioError(source, key, line_of(text, "", key), f"must be a [{key}] table, got {show(value)}")
         elif key not in TOP:
-            raise ScenarioError(source, key, _line_of(text, "", key),
+            raise ScenarioError(source, key, line_of(text, "", key),
                                 f"unknown key; known top-level keys: {', '.join(TOP)}")
     for key in (*TOP, "pitch", "roll"):
         if key not in data:
@@ -78,7 +78,7 @@ def parse_table(text: str, source: str = "<string>") -> TableSpec:
                                 f"missing section [{key}] (required)")
     name = data["name"]
     if not (isinstance(name, str) and 1 <= len(name) <= 64 and name.isprintable()):
-        raise ScenarioError(source, "name", _line_of(text, "", "name"), f"must be a name of 1-64 printable "
+        raise ScenarioError(source, "name", line_of(text, "", "name"), f"must be a name of 1-64 printable "
                             f"characters, got {show(name)}")
     rated = _number(source, text, "", "rated_payload_kg", data["rated_payload_kg"], TOP["rated_payload_kg"])
     limit_deg = _number(source, text, "", "angle_limit_deg", data["angle_limit_deg"], TOP["angle_limit_deg"])
@@ -87,11 +87,11 @@ def parse_table(text: str, source: str = "<string>") -> TableSpec:
         sec = data[layer]
         for key in sec:
             if key not in LAYER_KEYS:
-                raise ScenarioError(source, f"{layer}.{key}", _line_of(text, layer, key),
+                raise ScenarioError(source, f"{layer}.{key}", line_of(text, layer, key),
                                     f"unknown key in [{layer}]; known: {', '.join(LAYER_KEYS)}")
         for key in REQUIRED_LAYER_KEYS:
             if key not in sec:
-                raise ScenarioError(source, f"{layer}.{key}", _line_of(text, layer, None), "missing value (required)")
+                raise ScenarioError(source, f"{layer}.{key}", line_of(text, layer, None), "missing value (required)")
         kw = {key: _number(source, text, layer, key, sec[key], LENGTH) for key in sec}
         layers[layer] = _layer(source, text, layer, kw, math.radians(limit_deg))
     machine = {}
@@ -100,7 +100,7 @@ def parse_table(text: str, source: str = "<string>") -> TableSpec:
         sec = data.get(section, {})
         for key, value in sec.items():
             if key not in limits:
-                raise ScenarioError(source, f"{section}.{key}", _line_of(text, section, key),
+                raise ScenarioError(source, f"{section}.{key}", line_of(text, section, key),
                                     f"unknown key in [{section}]; known: {', '.join(limits)}")
             machine[(section, key)] = _number(source, text, section, key, value, limits[key],
                                               integer=(section, key) == ("pulleys", "per_side"))
@@ -110,7 +110,7 @@ def parse_table(text: str, source: str = "<string>") -> TableSpec:
     except ValueError as exc:
         key = next((k for k in cyl_given if k in str(exc)), None)
         raise ScenarioError(source, f"cylinders.{key}" if key else "cylinders",
-                            _line_of(text, "cylinders", key), str(exc)) from None
+                            line_of(text, "cylinders", key), str(exc)) from None
     pitch, roll = layers["pitch"], layers["roll"]
     limit_rad = math.radians(limit_deg)
     if "bore_mm" in cyl_given:
@@ -118,7 +118,7 @@ def parse_table(text: str, source: str = "<string>") -> TableSpec:
         load = rated_cylinder_load_N(pitch, roll, rated, limit_rad)
         capacity = cylinder_capacity_N(cylinder)
         if capacity < load:
-            raise ScenarioError(source, "cylinders.bore_mm", _line_of(text, "cylinders", "bore_mm"),
+            raise ScenarioError(source, "cylinders.bore_mm", line_of(text, "cylinders", "bore_mm"),
                                 f"a {cylinder.bore_mm:g} mm bore at {cylinder.supply_pressure_Pa / 1e6:g} MPa holds "
                                 f"{capacity:.0f} N; the rated payload loads a cylinder with {load:.0f} N")
     else:
@@ -137,7 +137,7 @@ def parse_table(text: str, source: str = "<string>") -> TableSpec:
 def _layer(source, text, layer, kw, limit_rad) -> LayerGeometry:
     """One layer, with each relation checked against the file's lines."""
     def fail(key, msg):
-        raise ScenarioError(source, f"{layer}.{key}", _line_of(text, layer, key), msg)
+        raise ScenarioError(source, f"{layer}.{key}", line_of(text, layer, key), msg)
 
     if not kw["s_min_mm"] < kw["s_m_mm"] < kw["s_max_mm"]:
         key = "s_m_mm" if kw["s_min_mm"] < kw["s_max_mm"] else "s_min_mm"

@@ -49,7 +49,7 @@ def shadow_live_stream(sink: Sink, warn=None, linger_s: float = 1.0):
     """For ``twin shadow --live``: a factory ``(record, predicted indices) -> LiveStream`` of the shadow recording
     (``shadow_replay``: /shadow/<axis>/{measured,predicted,residual}_deg, the FMU under /twin/table, every sample)."""
     from ..field.shadow import SHADOW_FIELDS, shadow_values
-    from ..field.shadow_replay import _ShadowScene, _blueprint
+    from ..field.shadow_replay import ShadowScene, shadow_blueprint
 
     server = start_server(sink.host, sink.port) if sink.kind == "serve" else None
 
@@ -61,8 +61,8 @@ def shadow_live_stream(sink: Sink, warn=None, linger_s: float = 1.0):
 
     def make(rec, pred):
         paths: list = []
-        return LiveStream(sink, {"table": "/twin/table", "shadow": None}, scene=_ShadowScene(),
-                          blueprint=_blueprint(), metadata=_logger_metadata(paths),
+        return LiveStream(sink, {"table": "/twin/table", "shadow": None}, scene=ShadowScene(),
+                          blueprint=shadow_blueprint(), metadata=_logger_metadata(paths),
                           final_metadata=_final_metadata(paths), rate_hz=None, warn=warn,
                           server=server, linger_s=linger_s,
                           extra_instances={"shadow": (SHADOW_FIELDS, lambda m: shadow_values(rec, pred, m))})

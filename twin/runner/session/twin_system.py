@@ -120,7 +120,7 @@ class TwinSession:
             if on_move is not None:
                 on_move(self.master, rec)
 
-    def _ns(self, step_index: int) -> int:
+    def log_time_ns(self, step_index: int) -> int:
         """Log time [ns] of a step of this session (as the logger stamps it)."""
         m = self.master
         return int(round((m.time_offset_s + step_index * m.step_s) * 1e9))
@@ -164,8 +164,8 @@ class TwinSession:
         pose = SettledPose(pitch_rad, roll_rad, float(values[self._true[0]]), float(values[self._true[1]]),
                            float(avg[0]), float(avg[1]), s4, s5, t0, m.time_s, settled)
         self.record("move", experiment=experiment, row=int(row), layer=layer, target_pitch_rad=float(pitch_rad),
-                    target_roll_rad=float(roll_rad), move_start_ns=self._ns(k0),
-                    window_start_ns=self._ns(m.step_index - w + 1), window_end_ns=self._ns(m.step_index),
+                    target_roll_rad=float(roll_rad), move_start_ns=self.log_time_ns(k0),
+                    window_start_ns=self.log_time_ns(m.step_index - w + 1), window_end_ns=self.log_time_ns(m.step_index),
                     pitch_measured_rad=pose.pitch_measured_rad, roll_measured_rad=pose.roll_measured_rad,
                     pitch_rad=pose.pitch_rad, roll_rad=pose.roll_rad, stroke_pitch_mm=s4, stroke_roll_mm=s5,
                     settle_time_s=m.time_s - t0, settled=settled)

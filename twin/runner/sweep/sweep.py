@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..inputs.scenario import NUM, Field, ScenarioError, _check_value, _line_of, array_table_line
+from ..inputs.scenario import NUM, Field, ScenarioError, check_value, line_of, array_table_line
 
 #: Names become folder and file names (the sweep folder, task ids): the rule of run names, never a path.
 SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}")
@@ -87,7 +87,7 @@ CLASS_FIELDS = {"name": Field((str,), None, _safe_name),
 
 def _class_line(text: str, index: int, key: str | None) -> int | None:
     """Line of ``key`` in the index-th [[classes]] table (or of its header; or of an inline ``classes =``)."""
-    return array_table_line(text, "classes", index, key) or _line_of(text, "", "classes")
+    return array_table_line(text, "classes", index, key) or line_of(text, "", "classes")
 
 
 @dataclass
@@ -127,15 +127,15 @@ def load_sweep(path, samples: int | None = None, table_file: str | None = None) 
             continue
         if isinstance(value, dict):
             if key != "draw":
-                raise ScenarioError(src, key, _line_of(text, key, None), "unknown section; known: draw, classes, set")
+                raise ScenarioError(src, key, line_of(text, key, None), "unknown section; known: draw, classes, set")
             for k, v in value.items():
                 if k not in SWEEP_SCHEMA["draw"]:
-                    raise ScenarioError(src, f"draw.{k}", _line_of(text, "draw", k), "unknown key")
-                out["draw"][k] = _check_value(src, text, "draw", k, v, SWEEP_SCHEMA["draw"][k])
+                    raise ScenarioError(src, f"draw.{k}", line_of(text, "draw", k), "unknown key")
+                out["draw"][k] = check_value(src, text, "draw", k, v, SWEEP_SCHEMA["draw"][k])
         elif key not in SWEEP_SCHEMA[""]:
-            raise ScenarioError(src, key, _line_of(text, "", key), f"unknown key; known: {', '.join(SWEEP_SCHEMA[''])}")
+            raise ScenarioError(src, key, line_of(text, "", key), f"unknown key; known: {', '.join(SWEEP_SCHEMA[''])}")
         else:
-            out[""][key] = _check_value(src, text, "", key, value, SWEEP_SCHEMA[""][key])
+            out[""][key] = check_value(src, text, "", key, value, SWEEP_SCHEMA[""][key])
     if "name" not in out[""]:
         raise ScenarioError(src, "name", None, "missing value (required)")
     for section, fields_ in SWEEP_SCHEMA.items():
@@ -154,7 +154,7 @@ def load_sweep(path, samples: int | None = None, table_file: str | None = None) 
                                 _class_line(text, i, extra[0] if extra else None),
                                 "needs exactly name and tolerance_mm")
         for k, f in CLASS_FIELDS.items():
-            _check_value(src, text, "", f"classes[{i}].{k}", c[k], f, line=_class_line(text, i, k))
+            check_value(src, text, "", f"classes[{i}].{k}", c[k], f, line=_class_line(text, i, k))
         if c["name"] in (n for n, _ in classes):
             raise ScenarioError(src, f"classes[{i}].name", _class_line(text, i, "name"),
                                 f"{c['name']!r} is used by an earlier class (names must differ)")
@@ -162,7 +162,7 @@ def load_sweep(path, samples: int | None = None, table_file: str | None = None) 
     if not classes:
         raise ScenarioError(src, "classes", None, "needs at least one [[classes]] entry")
     n_samples = out[""]["samples"] if samples is None else samples
-    skey, sline = ("--samples", None) if samples is not None else ("samples", _line_of(text, "", "samples"))
+    skey, sline = ("--samples", None) if samples is not None else ("samples", line_of(text, "", "samples"))
     if not 1 <= n_samples <= MAX_SAMPLES:
         raise ScenarioError(src, skey, sline, f"must be 1 … {MAX_SAMPLES}")
     if n_samples * len(classes) > MAX_TASKS:
@@ -177,7 +177,7 @@ def load_sweep(path, samples: int | None = None, table_file: str | None = None) 
     from ..inputs.scenario import load_scenario
 
     if not base.is_file():
-        raise ScenarioError(src, "base", _line_of(text, "", "base"), f"{base} is not a file")
+        raise ScenarioError(src, "base", line_of(text, "", "base"), f"{base} is not a file")
     table = None
     if table_file is not None:
         from ..inputs.table_file import load_table
@@ -186,13 +186,13 @@ def load_sweep(path, samples: int | None = None, table_file: str | None = None) 
         table = load_table(table_file)
     base_scenario = load_scenario(base, overrides, table)  # checked now, before anything runs
     if base_scenario.kind != "campaign":
-        raise ScenarioError(src, "base", _line_of(text, "", "base"), f"{base} is not a campaign scenario")
+        raise ScenarioError(src, "base", line_of(text, "", "base"), f"{base} is not a campaign scenario")
     d = out["draw"]
     rated = base_scenario.table.rated_payload_kg
     if "payload_kg" in (data.get("draw") or {}):   # stated: within what the scenario accepts for this table
         payload = tuple(float(x) for x in d["payload_kg"])
         if payload[1] > 2.0 * rated:
-            raise ScenarioError(src, "draw.payload_kg", _line_of(text, "draw", "payload_kg"),
+            raise ScenarioError(src, "draw.payload_kg", line_of(text, "draw", "payload_kg"),
                                 f"must be at most 2x the rated {rated:g} kg of table {base_scenario.table.name!r}, "
                                 f"got {payload[1]:g}")
     else:   # not stated: the table's own rated payload
