@@ -507,7 +507,7 @@ def test_a_viewer_that_does_not_keep_up_costs_drops_not_time():
     steps at full speed, the bounded queue drops what does not fit, and kept = sent + dropped."""
     import threading
 
-    from twin.log import live as live_mod
+    from twin.log.rerun import live as live_mod
 
     class FakeMaster:
         step_s, time_offset_s, time_s, step_index = 0.001, 0.0, 0.0, 0
