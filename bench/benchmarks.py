@@ -34,7 +34,7 @@ from twin.core.analysis import independent_heat_map
 from twin.core.geometry import PITCH
 from twin.cosim.master import Master
 from twin.cosim.ssp import read_ssp
-from twin.fmu.build import ROOT
+from twin.fmu.common import ROOT
 from twin.runner.outputs.logsetup import make_logger
 from twin.runner.inputs.scenario import load_scenario
 from twin.runner.session.twin_system import ORDER, ensure_fmus

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from twin.fmu.build import ROOT
+from twin.fmu.common import ROOT
 from twin.fmu.system_fmu import build_system_fmu
 from twin.runner.inputs.scenario import load_scenario
 from twin.runner.experiments.system_run import run_master, run_system_fmu, trajectory_schedule

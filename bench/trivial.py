@@ -8,7 +8,8 @@ import sys
 import tempfile
 from pathlib import Path
 
-from twin.fmu.build import FMUS, ROOT, stage_fmu_sources
+from twin.fmu.build import stage_fmu_sources
+from twin.fmu.common import FMUS, ROOT
 from twin.fmu.reproducible import repack_fmu
 from twin.fmu.ssp import write_ssp
 

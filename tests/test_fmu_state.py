@@ -182,7 +182,7 @@ def base_module():
     """The FMUs' adapter module, imported from its source (it is shipped into each FMU under a unique name)."""
     import importlib.util
 
-    from twin.fmu.build import FMU_SRC
+    from twin.fmu.common import FMU_SRC
 
     spec = importlib.util.spec_from_file_location("hltst_fmu_base_for_tests", FMU_SRC / "hltst_fmu_base.py")
     mod = importlib.util.module_from_spec(spec)

@@ -192,7 +192,7 @@ def test_hltst_fmu_crosses_into_python_once_per_instance_for_its_reads_and_its_s
     as our master makes), and the same numbers bit for bit."""
     import numpy as np
 
-    from twin.fmu.build import ROOT as root
+    from twin.fmu.common import ROOT as root
     from twin.runner.inputs.scenario import load_scenario
     from twin.runner.experiments.system_run import run_system_fmu, trajectory_schedule
 

@@ -4,7 +4,7 @@
 with its identified parameters [mm, mm/kg]: its cylinder commands on a table (the FMU's equations, from
 ``kinematics``), the check of targets against the working range and the end stops before a run, and the FMU
 parameters a session sets. Lengths in mm, angles in rad. Not one of the modules copied into the FMUs
-(``twin.fmu.build.CORE_MODULES``): the FMU computes its commands itself.
+(``twin.fmu.common.CORE_MODULES``): the FMU computes its commands itself.
 """
 from __future__ import annotations
 

@@ -24,7 +24,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from .build import CORE, CORE_MODULES, FMU_SRC, FMUS, FmuSpec, naming, report_build, run_build_process
+from .common import CORE, CORE_MODULES, FMU_SRC, FMUS, FmuSpec, naming, report_build, run_build_process
 from .native import PYTHON_RECORD, compile_loader, compile_win64_loader, python_record
 from .reproducible import repack_fmu
 

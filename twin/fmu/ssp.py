@@ -11,7 +11,7 @@ from pathlib import Path
 from xml.etree.ElementTree import Element, SubElement, indent, tostring
 
 from ..core.geometry import CYLINDER_KEYS, PAPER_TABLE, PlantParams, TableSpec
-from .build import FMUS
+from .common import FMUS
 from .reproducible import ZIP_DATE
 
 NS = {

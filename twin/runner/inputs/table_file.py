@@ -15,7 +15,7 @@ from pathlib import Path
 from ...core.geometry import CYLINDER_KEYS, LAYER_KEYS, PAPER_TABLE, LayerGeometry, TableSpec
 from ...core.hydraulics import CylinderParams
 from ...core.plant import cylinder_capacity_N, rated_cylinder_load_N, sized_cylinder
-from .scenario import MAX_FILE_BYTES, Limit, ScenarioError, line_of, read_input_text, show
+from .toml_text import MAX_FILE_BYTES, Limit, ScenarioError, line_of, read_input_text, show
 
 #: The shipped tables (package data): ``paper.toml`` is the default of every command.
 TABLES_DIR = Path(__file__).resolve().parents[2] / "tables"

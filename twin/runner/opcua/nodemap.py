@@ -161,7 +161,7 @@ def parse_nodes(text: str, source: str = "<string>") -> NodeMap:
 
 def load_nodes(path) -> NodeMap:
     """A node map from a TOML file (at most the scenario files' size)."""
-    from ..inputs.scenario import ScenarioError, read_input_text
+    from ..inputs.toml_text import ScenarioError, read_input_text
 
     path = Path(path)
     if not path.is_file():

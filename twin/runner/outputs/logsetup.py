@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ...fmu.build import ROOT
+from ...fmu.common import ROOT
 from ...log.mcap_log import McapLogger, TransformSpec
 
 PACKAGES = ("hltst-twin", "numpy", "scipy", "fmpy", "pythonfmu", "mcap", "mcap-protobuf-support", "protobuf",

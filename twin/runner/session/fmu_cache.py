@@ -29,7 +29,8 @@ import shutil
 import time
 from pathlib import Path
 
-from ...fmu.build import CORE, CORE_MODULES, FMU_SRC, LOCK_NAME, PACKAGE, build_into, build_lock
+from ...fmu.build import LOCK_NAME, build_into, build_lock
+from ...fmu.common import CORE, CORE_MODULES, FMU_SRC, PACKAGE
 from ...fmu.native import NATIVE_SOURCES, python_record
 from ...log.atomic import write_atomic
 from .cache import CacheError, cache_root, unusable

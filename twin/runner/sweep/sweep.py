@@ -41,7 +41,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..inputs.scenario import NUM, Field, ScenarioError, check_value, line_of, array_table_line
+from ..inputs.scenario import NUM, Field, check_value
+from ..inputs.toml_text import ScenarioError, array_table_line, line_of
 
 #: Names become folder and file names (the sweep folder, task ids): the rule of run names, never a path.
 SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}")
