@@ -1,6 +1,7 @@
 """The import rule of the README's Layout, enforced: imports inside twin/ point one way.
 
     core  <-  fmu  <-  runner  <-  cli          (fmu/slaves use only the core, through its FMU-local copy)
+    log   <-  fmu                               (the atomic writer: every file twin writes goes through log.atomic)
     cosim, log: import nothing of core, fmu, runner or cli (they know FMI and MCAP, not the table)
 
 A module may import its own package and any package to its left; nothing imports cli (cli imports cli_opcua, the
@@ -17,7 +18,7 @@ ALLOWED = {
     "core": set(),
     "cosim": set(),
     "log": set(),
-    "fmu": {"core"},
+    "fmu": {"core", "log"},   # log: its atomic writer and write-failure sentence (log imports nothing back)
     "runner": {"core", "cosim", "log", "fmu"},
     "cli": {"core", "cosim", "log", "fmu", "runner", "cli_opcua"},
     "cli_opcua": {"core", "cosim", "log", "fmu", "runner"},   # the OPC UA commands, which cli adds

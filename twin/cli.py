@@ -15,19 +15,9 @@ class BadInput(Exception):
 
 
 def _print_json(obj) -> None:
-    from .log.safetext import texts
+    from .log.safetext import json_default, texts
 
-    print(json.dumps(texts(obj), indent=2, default=_json_default))
-
-
-def _json_default(o):
-    import numpy as np
-
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.generic):
-        return o.item()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+    print(json.dumps(texts(obj), indent=2, default=json_default))
 
 
 def _table(args):

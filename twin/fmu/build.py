@@ -130,7 +130,8 @@ def build_into(out_dir: Path, notes: list[str] | None = None, table=None, fmi: i
     (``system_fmu.py``, from the same bindings); when it cannot be built, the FMUs and the SSP are still put in
     place and then ``SystemFmuError`` is raised (``exc.paths``: what was written)."""
     from .ssp import parameter_bindings, write_ssp
-    from .system_fmu import SystemFmuError, build_system_fmu, write_problem
+    from ..log.atomic import write_failure
+    from .system_fmu import SystemFmuError, build_system_fmu
 
     if fmi not in (2, 3):
         raise ValueError(f"FMI version must be 2 or 3, got {fmi!r}")
@@ -160,7 +161,8 @@ def build_into(out_dir: Path, notes: list[str] | None = None, table=None, fmi: i
                     where = exc.filename   # the system's temporary folder (the container's work), or ours
                     if where is None or str(where).startswith(str(tmp) + os.sep):
                         where = out_dir / "HLTST.fmu"
-                    failed = SystemFmuError(write_problem(exc, where))
+                    exc.filename = str(where)
+                    failed = SystemFmuError(write_failure(exc))
         final = {}
         for name, path in paths.items():
             os.replace(path, out_dir / path.name)

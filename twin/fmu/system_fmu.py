@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import os
 import re
 import shutil
 import sys
@@ -42,6 +41,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from xml.etree import ElementTree as ET
 
+from ..log.atomic import AtomicFile
 from .reproducible import repack_fmu
 from .ssp import INSTANCES, SOURCES, connections, parameter_bindings
 
@@ -311,15 +311,9 @@ def build_system_fmu(target: Path, fmu_paths: dict[str, Path], fmi: int = 2, bin
         license_text = _toolbox_license()
         repack_fmu(built, lambda entries: _finish(entries, exposed, models, units, starts_by_name, fmi, version,
                                                   license_text))
-        part = target.with_name(f".{target.name}.part")
-        try:
-            shutil.copyfile(built, part)
-            os.replace(part, target)   # the same folder: atomic
-        except OSError as exc:   # copyfile names its source: the file that could not be written is the target
-            exc.filename = str(target)
-            raise
-        finally:
-            part.unlink(missing_ok=True)
+        with open(built, "rb") as src, AtomicFile(target) as dst:   # an OSError of the write names the target
+            for block in iter(lambda: src.read(1 << 20), b""):
+                dst.write(block)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     counts = {k: sum(e.causality == k for e in exposed) for k in ("input", "output", "parameter")}
@@ -330,17 +324,6 @@ def build_system_fmu(target: Path, fmu_paths: dict[str, Path], fmi: int = 2, bin
             f"stepped in the master's order at {step_s * 1e3:g} ms; {counts['input']} inputs, {counts['output']} "
             f"outputs, {counts['parameter']} parameters ({len(starts_by_name)} with a start value the container "
             f"applies)")
-
-
-def write_problem(exc: OSError, where: Path) -> str:
-    """One sentence for an OSError while writing ``where`` (full disk, read-only folder)."""
-    import errno
-
-    if exc.errno == errno.ENOSPC:
-        return f"no space left on device while writing {where}"
-    if exc.errno == errno.EROFS:
-        return f"cannot write {where}: read-only file system"
-    return f"cannot write {where}: {exc.strerror or exc}"
 
 
 def _toolbox_license() -> str | None:

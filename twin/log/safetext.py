@@ -6,7 +6,7 @@ back but a UTF-8 encoder (MCAP metadata, Rerun, a JSON reader) refuses. ``text``
 text: the escaped bytes decoded as UTF-8 (``logs/prüfung-τ`` again), anything that is not UTF-8 as ``\\xNN``.
 ``stream_errors`` is the error handler the CLI gives stdout/stderr: escaped file-name bytes are written back as
 the bytes they were (the terminal shows the name the user typed), any other character the stream's encoding
-cannot hold as a backslash escape. Knows nothing of the table.
+cannot hold as a backslash escape. ``json_default`` writes numpy values as JSON. Knows nothing of the table.
 """
 from __future__ import annotations
 
@@ -42,6 +42,18 @@ def texts(obj):
     if isinstance(obj, (list, tuple)):
         return [texts(v) for v in obj]
     return obj
+
+
+def json_default(o):
+    """``json.dumps``'s ``default`` for twin's values: a numpy array as a list, a numpy scalar as its Python
+    number; anything else is a TypeError naming its type."""
+    import numpy as np   # loaded already wherever a numpy value exists
+
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
 def _stream_errors(exc: UnicodeError):

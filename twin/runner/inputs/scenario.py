@@ -18,7 +18,8 @@ from pathlib import Path
 
 from ...core.control import CONTROLLERS
 from ...core.geometry import ANGLE_LIMIT_RAD, G_M_PER_S2, PAPER_TABLE, PlantParams, TableSpec
-from .toml_text import MAX_FILE_BYTES, Limit, ScenarioError, array_table_line, line_of, read_input_text, show
+from .toml_text import (MAX_FILE_BYTES, Limit, ScenarioError, array_table_line, line_of, parse_toml, read_input_text,
+                        show)
 
 KINDS = ("identification", "uniform_design", "trajectory", "campaign")
 ANGLE_LIMIT_DEG = math.degrees(ANGLE_LIMIT_RAD)
@@ -381,21 +382,7 @@ def parse_scenario(text: str, source: str = "<string>", overrides: list[str] | N
     (``--table``) if given, else the file's top-level ``table = "FILE"`` (relative to the scenario file), else the
     default table; its working range and rated payload bound the scenario's angles and payloads, and its machine
     parts are the plant's defaults."""
-    if len(text) > MAX_FILE_BYTES:
-        raise ScenarioError(source, "", None, f"{len(text)} characters; a scenario is at most {MAX_FILE_BYTES} bytes")
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        m = re.search(r"line (\d+)", str(exc))
-        raise ScenarioError(source, "", int(m.group(1)) if m else None, f"not valid TOML: {exc}") from None
-    except RecursionError:
-        raise ScenarioError(source, "", _deep_line(text), "not valid TOML: nested too deeply") from None
-    except (UnicodeDecodeError, ValueError) as exc:
-        m = re.search(r"\d{4000,}", text)
-        if m:
-            raise ScenarioError(source, "", text.count("\n", 0, m.start()) + 1,
-                                "not valid TOML: an integer of more than 4000 digits") from None
-        raise ScenarioError(source, "", None, f"not valid TOML: {show(str(exc), 200)}") from None
+    data = parse_toml(text, source, "a scenario")
     faults = data.pop("faults", [])
     if not isinstance(faults, list) or not all(isinstance(f, dict) for f in faults):
         raise ScenarioError(source, "faults", _fault_line(text, 0, None), "must be [[faults]] tables")
@@ -525,17 +512,6 @@ def _parse_checked(data, faults, text, source, overrides, table) -> Scenario:
         raise ScenarioError(source, "plant", line_of(text, "plant", None), str(exc)) from None
     return Scenario(out[""]["name"], kind, out[""].get("description", ""), out["run"], out["plant"],
                     out["controller"], out["load"], out["experiment"], checked_faults, source, text, applied, table)
-
-
-def _deep_line(text: str, depth_limit: int = 100) -> int | None:
-    """Line where brackets/braces first nest deeper than ``depth_limit`` (approximate: strings not skipped)."""
-    depth = 0
-    for i, line in enumerate(text.splitlines(), start=1):
-        for ch in line:
-            depth += 1 if ch in "[{" else -1 if ch in "]}" else 0
-            if depth > depth_limit:
-                return i
-    return None
 
 
 def _check_together(out: dict, kind: str, source: str, text: str, overridden: set) -> None:

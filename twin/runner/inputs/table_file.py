@@ -8,14 +8,13 @@ Every problem raises ``ScenarioError`` ('FILE:LINE: key: message'), like a scena
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import replace
 from pathlib import Path
 
 from ...core.geometry import CYLINDER_KEYS, LAYER_KEYS, PAPER_TABLE, LayerGeometry, TableSpec
 from ...core.hydraulics import CylinderParams
 from ...core.plant import cylinder_capacity_N, rated_cylinder_load_N, sized_cylinder
-from .toml_text import MAX_FILE_BYTES, Limit, ScenarioError, line_of, read_input_text, show
+from .toml_text import Limit, ScenarioError, line_of, parse_toml, read_input_text, show
 
 #: The shipped tables (package data): ``paper.toml`` is the default of every command.
 TABLES_DIR = Path(__file__).resolve().parents[2] / "tables"
@@ -51,17 +50,7 @@ def _number(source, text, section, key, value, limit: Limit, integer: bool = Fal
 
 def parse_table(text: str, source: str = "<string>") -> TableSpec:
     """Parse and validate table TOML text."""
-    if len(text) > MAX_FILE_BYTES:
-        raise ScenarioError(source, "", None, f"{len(text)} characters; a table file is at most {MAX_FILE_BYTES} bytes")
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        import re
-
-        m = re.search(r"line (\d+)", str(exc))
-        raise ScenarioError(source, "", int(m.group(1)) if m else None, f"not valid TOML: {exc}") from None
-    except (RecursionError, ValueError) as exc:
-        raise ScenarioError(source, "", None, f"not valid TOML: {show(str(exc), 200)}") from None
+    data = parse_toml(text, source, "a table file")
     for key, value in data.items():
         if isinstance(value, dict):
             if key not in SECTIONS:

@@ -1,13 +1,14 @@
 """What every TOML input file of the runner shares (scenarios, table files, sweeps, OPC UA node maps): reading
-one within ``MAX_FILE_BYTES``, the error that names file, key and line (``ScenarioError``), finding a key's
-line in the text (``line_of``, ``array_table_line``), a documented bound of one number (``Limit``) and a user
-value shortened for a message (``show``). Imports nothing of the runner: ``scenario`` and ``table_file`` both
-build on it.
+one within ``MAX_FILE_BYTES`` (``read_input_text``) and parsing it (``parse_toml``), the error that names file,
+key and line (``ScenarioError``), finding a key's line in the text (``line_of``, ``array_table_line``), a
+documented bound of one number (``Limit``) and a user value shortened for a message (``show``). Imports nothing
+of the runner: ``scenario`` and ``table_file`` both build on it.
 """
 from __future__ import annotations
 
 import math
 import re
+import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -105,6 +106,37 @@ def array_table_line(text: str, table: str, index: int, key: str | None) -> int 
         if in_it and key is not None and re.match(rf'^["\']?{re.escape(key)}["\']?\s*=', s):
             return i
     return header
+
+
+def nesting_line(text: str, depth_limit: int = 100) -> int | None:
+    """Line where brackets/braces first nest deeper than ``depth_limit`` (approximate: strings not skipped)."""
+    depth = 0
+    for i, line in enumerate(text.splitlines(), start=1):
+        for ch in line:
+            depth += 1 if ch in "[{" else -1 if ch in "]}" else 0
+            if depth > depth_limit:
+                return i
+    return None
+
+
+def parse_toml(text: str, source: str, what: str) -> dict:
+    """The TOML ``text`` of ``what`` ("a scenario", "a table file", …) from ``source`` as a dict; ScenarioError
+    naming the line where it can (a syntax error, nesting over 100 deep, an integer of more than 4000 digits)."""
+    if len(text) > MAX_FILE_BYTES:
+        raise ScenarioError(source, "", None, f"{len(text)} characters; {what} is at most {MAX_FILE_BYTES} bytes")
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        m = re.search(r"line (\d+)", str(exc))
+        raise ScenarioError(source, "", int(m.group(1)) if m else None, f"not valid TOML: {exc}") from None
+    except RecursionError:
+        raise ScenarioError(source, "", nesting_line(text), "not valid TOML: nested too deeply") from None
+    except (UnicodeDecodeError, ValueError) as exc:
+        m = re.search(r"\d{4000,}", text)
+        if m:
+            raise ScenarioError(source, "", text.count("\n", 0, m.start()) + 1,
+                                "not valid TOML: an integer of more than 4000 digits") from None
+        raise ScenarioError(source, "", None, f"not valid TOML: {show(str(exc), 200)}") from None
 
 
 def read_input_text(path: Path, what: str) -> str:

@@ -35,6 +35,7 @@ from ...core.identify import IdentificationData, compensated_model_text, fit
 from ...log.reader import chunk_data_for, read_log
 from ...fmu.ssp import CYLINDERS
 from ...log.verify import verify
+from ...log.safetext import json_default
 from ..experiments.campaign import controller_from_fit, design_targets_deg, identification_targets_deg
 from ..outputs.metrics import fit_summary, reductions, validation_metrics
 
@@ -409,14 +410,6 @@ def _ok(a, b) -> bool:
     return a == b
 
 
-def _plain(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.generic):
-        return o.item()
-    raise TypeError(type(o).__name__)
-
-
 
 
 def _report_of(path: Path):
@@ -547,7 +540,7 @@ def _expected_claims(kind: str, scenario: dict, report: dict, tables: dict, plan
             table = log_table(scenario)
             an = run_analysis(settings, None, table)   # the log's own table
             want["analysis"] = json.loads(json.dumps({k: an[k] for k in ("pitch", "roll", "monte_carlo")},
-                                                     default=_plain))
+                                                     default=json_default))
         except (AuditError, KeyError, IndexError, TypeError, ValueError) as exc:
             cannot["analysis"] = f"the analysis cannot be redone from the settings it states: {str(exc)[:200]}"
     return want, cannot
@@ -689,7 +682,7 @@ def audit(path: Path, resimulate: bool = True) -> dict:
             tables, consistency = recompute(log, scen)
         except (AuditError, KeyError, IndexError, TypeError, ValueError) as exc:   # a log of another shape
             error = f"cannot rebuild the run from the log: {exc}"
-    tables = json.loads(json.dumps(tables, default=_plain))   # the report's JSON types
+    tables = json.loads(json.dumps(tables, default=json_default))   # the report's JSON types
     want, cannot = _expected_claims(kind, scenario, report, tables, plant, attachments, step_s)
     ok = error is None and not n_lost and not partial
     for name, table in tables.items():

@@ -7,10 +7,9 @@ import json
 import math
 from pathlib import Path
 
-import numpy as np
-
 from ...core.identify import compensated_model_text
 from ...log.atomic import write_atomic
+from ...log.safetext import json_default
 from .claims import audit_scope
 from .metrics import PERCENT_MIN_TARGET_DEG, fit_summary, load_sensitivity, reductions, validation_metrics
 
@@ -130,17 +129,9 @@ def campaign_report(out: Path, scenario, result: dict, truth: dict, analysis: di
     report["figures"] = figs
     report["audit_scope"] = audit_scope(report, partial=bool(partial))
     write_rows_csv(out / "validation.csv", rows)
-    write_atomic(out / "report.json", json.dumps(report, indent=2, default=_json_default))
+    write_atomic(out / "report.json", json.dumps(report, indent=2, default=json_default))
     write_atomic(out / "report.md", campaign_markdown(report))
     return report
-
-
-def _json_default(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.generic):
-        return o.item()
-    raise TypeError(type(o).__name__)
 
 
 def campaign_markdown(r: dict) -> str:

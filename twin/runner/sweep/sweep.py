@@ -42,7 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from ..inputs.scenario import NUM, Field, check_value
-from ..inputs.toml_text import ScenarioError, array_table_line, line_of
+from ..inputs.toml_text import ScenarioError, array_table_line, line_of, parse_toml, read_input_text
 
 #: Names become folder and file names (the sweep folder, task ids): the rule of run names, never a path.
 SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}")
@@ -109,19 +109,9 @@ class Sweep:
 
 def load_sweep(path, samples: int | None = None, table_file: str | None = None) -> Sweep:
     """A sweep file, checked with its base scenario (on the table of ``table_file`` when given)."""
-    import tomllib
-
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-        data = tomllib.loads(text)
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ScenarioError(str(path), "", None, f"cannot read: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        m = re.search(r"line (\d+)", str(exc))
-        raise ScenarioError(str(path), "", int(m.group(1)) if m else None, f"not valid TOML: {exc}") from None
-    except RecursionError:
-        raise ScenarioError(str(path), "", None, "not valid TOML: nested too deeply") from None
+    text = read_input_text(path, "a sweep file")
+    data = parse_toml(text, str(path), "a sweep file")
     src = str(path)
     out = {"": {}, "draw": {}}
     for key, value in data.items():
