@@ -233,7 +233,7 @@ def test_live_bad_options_are_refused(short_scenario, tmp_path):
         p = run_twin("run", short_scenario, "--out", tmp_path, *args, check_code=2)
         assert msg in p.stderr and "Traceback" not in p.stderr, (args, p.stderr)
     assert not any(tmp_path.iterdir())
-    from twin.log.live import parse_serve_address
+    from twin.log.rerun.live import parse_serve_address
 
     assert parse_serve_address(None) == ("127.0.0.1", 9876) and parse_serve_address("9000") == ("127.0.0.1", 9000)
     assert parse_serve_address("0.0.0.0:9001") == ("0.0.0.0", 9001)
@@ -298,8 +298,8 @@ print(time.monotonic(), flush=True)
 def drift_record(tmp_path_factory):
     """Two identification runs of the twin (2.5° steps, 17 settled poses each) exported at 100 Hz, the second
     with Δr4 0.05 mm larger and another noise seed, concatenated in time; the first run's identification."""
-    from twin.runner.experiment.run import execute
-    from twin.runner.experiment.scenario import load_scenario
+    from twin.runner.experiments.run import execute
+    from twin.runner.inputs.scenario import load_scenario
     from twin.runner.field.shadow import record_from_log, write_record
 
     d = tmp_path_factory.mktemp("drift")
@@ -507,7 +507,7 @@ def test_a_viewer_that_does_not_keep_up_costs_drops_not_time():
     steps at full speed, the bounded queue drops what does not fit, and kept = sent + dropped."""
     import threading
 
-    from twin.log import live as live_mod
+    from twin.log.rerun import live as live_mod
 
     class FakeMaster:
         step_s, time_offset_s, time_s, step_index = 0.001, 0.0, 0.0, 0

@@ -228,9 +228,9 @@ def test_a_stop_inside_an_import_of_the_analysis_still_interrupts(tmp_path, monk
     initialization failed"), not as KeyboardInterrupt: with a stop requested it is a stop, not an internal error."""
     import time
 
-    import twin.runner.experiment.analyze as analyze
-    from twin.runner.experiment.run import execute
-    from twin.runner.experiment.scenario import load_scenario
+    import twin.runner.experiments.analyze as analyze
+    from twin.runner.experiments.run import execute
+    from twin.runner.inputs.scenario import load_scenario
 
     def interrupted_import(*args, **kwargs):
         try:
@@ -250,9 +250,9 @@ def test_a_stop_inside_an_import_of_the_analysis_still_interrupts(tmp_path, monk
 
 
 def test_an_analysis_error_without_a_stop_is_still_an_internal_error(tmp_path, monkeypatch):
-    import twin.runner.experiment.analyze as analyze
-    from twin.runner.experiment.run import execute
-    from twin.runner.experiment.scenario import load_scenario
+    import twin.runner.experiments.analyze as analyze
+    from twin.runner.experiments.run import execute
+    from twin.runner.inputs.scenario import load_scenario
 
     def broken(*args, **kwargs):
         raise ImportError("initialization failed")
@@ -269,8 +269,8 @@ def test_the_report_figures_need_no_import_after_the_simulation(tmp_path):
     will analyse loads the report's figure module, and with it that renderer, before its first step; one that
     will not (the sweep's tasks, the audit's re-execution) does not pay for matplotlib."""
     code = ("import sys, pathlib\n"
-            "from twin.runner.experiment import run\n"
-            "from twin.runner.experiment.scenario import load_scenario\n"
+            "from twin.runner.experiments import run\n"
+            "from twin.runner.inputs.scenario import load_scenario\n"
             "def first_step(*a):\n"
             "    print('matplotlib.backends._backend_agg' in sys.modules)\n"
             "    raise SystemExit(0)\n"

@@ -23,8 +23,8 @@ from mcap.writer import IndexType
 import twin.log.mcap_log as mcap_log
 from twin.log.mcap_log import manifest_path
 from twin.log.verify import verify
-from twin.runner.experiment.run import execute
-from twin.runner.experiment.scenario import parse_scenario
+from twin.runner.experiments.run import execute
+from twin.runner.inputs.scenario import parse_scenario
 
 from conftest import run_twin
 

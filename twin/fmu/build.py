@@ -13,42 +13,15 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
-import json
 import os
 import shutil
-import subprocess
 import sys
 import tempfile
-from dataclasses import dataclass
 from pathlib import Path
 
+from .common import CORE, CORE_MODULES, FMU_SRC, FMUS, FmuSpec, naming, report_build, run_build_process
 from .native import compile_loader, compile_win64_loader, install_loader
 from .reproducible import repack_fmu
-
-#: The installed package (``twin/``) and the folder that holds it: the source checkout, or site-packages. What
-#: twin reads at run time is package data under PACKAGE; ROOT only goes on the build process's import path
-#: (outputs default under the current folder, never beside the package).
-PACKAGE = Path(__file__).resolve().parents[1]
-ROOT = PACKAGE.parent
-#: The FMU slave modules and their adapter, shipped as package data (``twin/fmu/slaves/``).
-FMU_SRC = Path(__file__).resolve().parent / "slaves"
-CORE = PACKAGE / "core"
-
-#: The model-core modules an FMU needs (numpy only; analysis/identify/design need scipy and stay out).
-CORE_MODULES = ("__init__.py", "geometry.py", "kinematics.py", "errors.py", "plant.py", "hydraulics.py")
-
-
-@dataclass(frozen=True)
-class FmuSpec:
-    model: str
-    script: str
-
-
-FMUS = (
-    FmuSpec("SwingTable", "swing_table_slave.py"),
-    FmuSpec("Compensator", "compensator_slave.py"),
-    FmuSpec("HydraulicCylinder", "hydraulic_cylinder_slave.py"),
-)
 
 _BUILD_MODULES = ("hltst_core", "hltst_fmu_base")
 
@@ -89,9 +62,6 @@ def _forget_build_modules(specs) -> None:
 
 
 LOCK_NAME = ".build.lock"
-_OSERROR = "HLTST_BUILD_OSERROR "
-#: the build process could not import a module: [class name, module name, message, the process's interpreter]
-_IMPORT_ERROR = "HLTST_BUILD_IMPORTERROR "
 
 
 @contextlib.contextmanager
@@ -107,17 +77,6 @@ def build_lock(out_dir: Path):
         os.close(fd)  # releases the lock
 
 
-@contextlib.contextmanager
-def _naming(path: Path):
-    """An OSError without a file name (zipfile's writes) gets ``path``, the file being written."""
-    try:
-        yield
-    except OSError as exc:
-        if exc.filename is None:
-            exc.filename = str(path)
-        raise
-
-
 def build_fmus(out_dir: Path, notes: list[str] | None = None) -> dict[str, Path]:
     """Build SwingTable.fmu, Compensator.fmu and HydraulicCylinder.fmu into ``out_dir``; returns name → path.
 
@@ -127,56 +86,12 @@ def build_fmus(out_dir: Path, notes: list[str] | None = None) -> dict[str, Path]
     An OSError of the build (full disk, read-only folder) is raised as such.
     """
     out_dir = Path(out_dir).resolve()
-    run_build_process("twin.fmu.build", "_build_here", out_dir, notes, "the FMUs")
+    run_build_process("twin.fmu.build", "build_here", out_dir, notes, "the FMUs")
     return {spec.model: out_dir / f"{spec.model}.fmu" for spec in FMUS}
 
 
-def run_build_process(module: str, function: str, out_dir: Path, notes: list[str] | None, what: str) -> None:
-    """Run ``module.function(out_dir)`` (which reports through ``report_build``) in a fresh Python process: its
-    OSError is raised here as such; a module it could not import as that ImportError (ModuleNotFoundError), with
-    ``interpreter`` (the child's Python) and ``needed_by`` ("building <what>") set, so the caller can say which
-    package that Python lacks; another failure as RuntimeError naming ``what``; its notes go to ``notes``."""
-    code = ("import json, sys\n"
-            "try:\n"
-            f"    from {module} import {function}\n"
-            "except ImportError as exc:\n"
-            f"    print({_IMPORT_ERROR!r} + json.dumps([type(exc).__name__, exc.name, str(exc), sys.executable]))\n"
-            "    sys.exit(3)\n"
-            f"{function}(sys.argv[1])\n")
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
-    proc = subprocess.run([sys.executable, "-c", code, str(out_dir)], capture_output=True, text=True, env=env,
-                          encoding="utf-8", errors="replace")
-    lines = proc.stdout.splitlines()
-    for line in lines:
-        if line.startswith(_OSERROR):
-            err, strerror, filename = json.loads(line[len(_OSERROR):])
-            raise OSError(err, strerror, filename)
-        if line.startswith(_IMPORT_ERROR):
-            kind, name, message, interpreter = json.loads(line[len(_IMPORT_ERROR):])
-            exc = (ModuleNotFoundError if kind == "ModuleNotFoundError" else ImportError)(message, name=name)
-            exc.interpreter, exc.needed_by = interpreter, f"building {what}"
-            raise exc
-    if proc.returncode != 0:
-        raise RuntimeError(f"building {what} failed:\n{proc.stderr[-4000:]}")
-    if notes is not None:
-        notes.extend(line[6:] for line in lines if line.startswith("NOTE: "))
-
-
-def report_build(build, out_dir) -> None:
-    """In the build process: run ``build(out_dir)`` (returns notes), print its notes, an OSError or an
-    ImportError (a module this Python lacks: pythonfmu, numpy, …) as one line."""
-    try:
-        for note in build(Path(out_dir)):
-            print("NOTE: " + note)
-    except OSError as exc:
-        print(_OSERROR + json.dumps([exc.errno, exc.strerror, None if exc.filename is None else str(exc.filename)]))
-        sys.exit(3)
-    except ImportError as exc:
-        print(_IMPORT_ERROR + json.dumps([type(exc).__name__, exc.name, str(exc), sys.executable]))
-        sys.exit(3)
-
-
-def _build_here(out_dir) -> None:
+def build_here(out_dir) -> None:
+    """The build process's entry (``run_build_process``): build the FMI 2.0 FMUs into ``out_dir``."""
     report_build(_build_fmus_here, out_dir)
 
 
@@ -194,7 +109,7 @@ def _build_fmus_here(out_dir: Path) -> list[str]:
                 script, project = stage_fmu_sources(tmp, spec)
                 sys.path.insert(0, str(script.parent))
                 target = out_dir / f"{spec.model}.fmu"
-                with _naming(target):
+                with naming(target):
                     path = FmuBuilder.build_FMU(script, dest=target, project_files=project,
                                                 canGetAndSetFMUstate=True, canSerializeFMUstate=True)
                     repack_fmu(Path(path), None if loader is None and win64 is None else
@@ -215,7 +130,8 @@ def build_into(out_dir: Path, notes: list[str] | None = None, table=None, fmi: i
     (``system_fmu.py``, from the same bindings); when it cannot be built, the FMUs and the SSP are still put in
     place and then ``SystemFmuError`` is raised (``exc.paths``: what was written)."""
     from .ssp import parameter_bindings, write_ssp
-    from .system_fmu import SystemFmuError, build_system_fmu, write_problem
+    from ..log.atomic import write_failure
+    from .system_fmu import SystemFmuError, build_system_fmu
 
     if fmi not in (2, 3):
         raise ValueError(f"FMI version must be 2 or 3, got {fmi!r}")
@@ -228,12 +144,12 @@ def build_into(out_dir: Path, notes: list[str] | None = None, table=None, fmi: i
             paths = build_fmus3(tmp, notes)
         else:
             paths = build_fmus(tmp, notes)
-        with _naming(tmp / "HLTST.ssp"):
+        with naming(tmp / "HLTST.ssp"):
             bindings = None if table is None else parameter_bindings(table=table)
             paths["HLTST"] = write_ssp(tmp / "HLTST.ssp", paths, bindings)
         failed = None
         if system:
-            with _naming(tmp / "HLTST.fmu"):
+            with naming(tmp / "HLTST.fmu"):
                 try:
                     note = build_system_fmu(tmp / "HLTST.fmu", paths, fmi, bindings)
                     paths["HLTST.fmu"] = tmp / "HLTST.fmu"
@@ -245,7 +161,8 @@ def build_into(out_dir: Path, notes: list[str] | None = None, table=None, fmi: i
                     where = exc.filename   # the system's temporary folder (the container's work), or ours
                     if where is None or str(where).startswith(str(tmp) + os.sep):
                         where = out_dir / "HLTST.fmu"
-                    failed = SystemFmuError(write_problem(exc, where))
+                    exc.filename = str(where)
+                    failed = SystemFmuError(write_failure(exc))
         final = {}
         for name, path in paths.items():
             os.replace(path, out_dir / path.name)

@@ -24,7 +24,7 @@ from ...core.geometry import G_M_PER_S2, PAPER_TABLE, TableSpec
 from ...core.tracking import (MIN_SEGMENT_POSES, DriftTracker, estimate_after_change, fit_side_differences,
                              locate_change, pose_rows, poses_from_record, t95)
 from ...log.safetext import texts
-from ..files.data import DataError
+from ..inputs.data import DataError
 from .identified import TableModel
 
 LENGTHS = ("len_pitch_side1_mm", "len_pitch_side2_mm", "len_roll_side1_mm", "len_roll_side2_mm")
@@ -120,14 +120,16 @@ def check_record(rec: Record, table: TableSpec = PAPER_TABLE) -> None:
         raise DataError(f"{rec.where[bad[0]]}: payload_kg: {float(rec.payload_kg[bad[0]])!r} is negative")
 
 
-def _from_table(a: np.ndarray, where: list, source: str) -> Record:
+def record_from_rows(a: np.ndarray, where: list, source: str) -> Record:
+    """A ``Record`` of the rows of ``a`` ((n, 8), columns in ``RECORD_COLUMNS`` order), not checked; ``where`` names
+    each row for messages (``FILE:LINE``, a message number), ``source`` the file."""
     return Record(a[:, 0].copy(), a[:, 1:5].copy(), a[:, 5].copy(), a[:, 6].copy(), a[:, 7].copy(), where, source)
 
 
 def read_record(path, table: TableSpec = PAPER_TABLE) -> Record:
     """A record from CSV (columns ``RECORD_COLUMNS``) or MCAP (topic /record); checked against ``table``
     (``check_record``)."""
-    from ..experiment.scenario import LIMITS
+    from ..inputs.scenario import LIMITS
 
     path = Path(path)
     if not path.is_file():
@@ -139,11 +141,11 @@ def read_record(path, table: TableSpec = PAPER_TABLE) -> Record:
     if path.suffix.lower() == ".mcap":
         rec = _read_record_mcap(path)
     else:
-        from ..files.csvtable import read_csv_columns
+        from ..inputs.csvtable import read_csv_columns
 
         cols, lines = read_csv_columns(path, RECORD_COLUMNS, finite=False, max_bytes=max_bytes,
                                        max_rows=LIMITS["shadow: record samples"].hi, what="a record")
-        rec = _from_table(np.column_stack([cols[c] for c in RECORD_COLUMNS]), [f"{path}:{n}" for n in lines],
+        rec = record_from_rows(np.column_stack([cols[c] for c in RECORD_COLUMNS]), [f"{path}:{n}" for n in lines],
                           str(path))
     check_record(rec, table)
     return rec
@@ -152,7 +154,7 @@ def read_record(path, table: TableSpec = PAPER_TABLE) -> Record:
 def _read_record_mcap(path: Path) -> Record:
     from ..logtools.logdata import load_log
 
-    from ..experiment.scenario import LIMITS
+    from ..inputs.scenario import LIMITS
 
     log = load_log(path, "the record", expect={RECORD_TOPIC: f"{RECORD_PACKAGE}.{RECORD_MESSAGE}"},
                    per_topic={RECORD_TOPIC: (LIMITS["shadow: record samples"].hi, "shadow: record samples")})
@@ -170,13 +172,13 @@ def _read_record_mcap(path: Path) -> Record:
     if missing:
         raise DataError(f"{path}: {RECORD_TOPIC}: message lacks field(s) {', '.join(missing)}")
     a = np.array([[getattr(m, c) for c in RECORD_COLUMNS] for m in msgs], dtype=float)
-    return _from_table(a, [f"{path}: {RECORD_TOPIC} message {i + 1}" for i in range(len(msgs))], str(path))
+    return record_from_rows(a, [f"{path}: {RECORD_TOPIC} message {i + 1}" for i in range(len(msgs))], str(path))
 
 
 def write_record(path: Path, rec: Record) -> Path:
     """Write a record as CSV or (suffix .mcap) MCAP, atomically."""
     from ...log.atomic import AtomicFile
-    from ..files.outfiles import atomic_write_csv
+    from ..outputs.outfiles import atomic_write_csv
 
     path = Path(path)
     if path.suffix.lower() != ".mcap":
@@ -234,7 +236,7 @@ def record_from_log(log_path: Path, rate_hz: float | None = None) -> Record:
         if k < 1 or abs(k * step * rate_hz - 1.0) > 1e-6:
             raise DataError(f"--rate {rate_hz:g} Hz: the log's rate {1 / step:g} Hz is not an integer multiple")
         a = a[::k]
-    return _from_table(a, [f"{log_path}: sample {i + 1}" for i in range(len(a))], str(log_path))
+    return record_from_rows(a, [f"{log_path}: sample {i + 1}" for i in range(len(a))], str(log_path))
 
 
 # -- the twin beside the record ------------------------------------------------------------------------------

@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 
 from ...core.identify import IdentificationData
-from ...log.fastreader import read_summary, readable
-from ...log.replay import DamagedLog, ForeignEncoding, check_encodings, read_log
-from ..files.data import DataError
-from ..experiment.twin_system import CYLINDERS
+from ...log.fastreader import DamagedLog, read_summary, readable
+from ...log.reader import ForeignEncoding, check_encodings, read_log
+from ..inputs.data import DataError
+from ..session.twin_system import CYLINDERS
 
 ROW_EVENT = "identification row: layer "
 #: The twin's own topics and their schemas (what ``twin identify`` and ``--export-record`` read).
@@ -25,13 +25,13 @@ TWIN_SCHEMAS = {"/fmu/table": "hltst.fmu.SwingTable", "/fmu/compensator": "hltst
 
 
 def load_log(path: Path, what: str = "the log", expect: dict | None = None, per_topic: dict | None = None):
-    """Every message of a readable MCAP file (``twin.log.replay.read_log``), or a DataError that says why not.
+    """Every message of a readable MCAP file (``twin.log.reader.read_log``), or a DataError that says why not.
 
     Bounds (LIMITS "identify / shadow: MCAP file" and "… messages"; ``per_topic``: topic → (most messages,
     LIMITS key)) are checked before any message is read, from the file size and its statistics. ``expect``
     maps a topic to the schema it must have: those channels must be protobuf with that schema
     (``check_encodings``). A damaged chunk is refused with what it loses (``DamagedLog``), never read."""
-    from ..experiment.scenario import LIMITS
+    from ..inputs.scenario import LIMITS
 
     path = Path(path)
     max_bytes = LIMITS["identify / shadow: MCAP file"].hi

@@ -16,10 +16,12 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ...core.control import CONTROLLERS
 from ...core.geometry import ANGLE_LIMIT_RAD, G_M_PER_S2, PAPER_TABLE, PlantParams, TableSpec
+from .toml_text import (MAX_FILE_BYTES, Limit, ScenarioError, array_table_line, line_of, parse_toml, read_input_text,
+                        show)
 
 KINDS = ("identification", "uniform_design", "trajectory", "campaign")
-CONTROLLERS = {"linear": 0, "nominal": 1, "compensated": 2, "extended": 3, "load_aware": 4}
 ANGLE_LIMIT_DEG = math.degrees(ANGLE_LIMIT_RAD)
 #: The table a scenario is being checked against (its working range and rated payload bound the angles and
 #: payloads; ``LIMITS`` gives the default table's bounds).
@@ -28,8 +30,6 @@ _TABLE = contextvars.ContextVar("scenario_table", default=PAPER_TABLE)
 
 #: FMU Integer parameters are 32-bit signed (FMI 2.0 fmi2Integer): seeds are 0 … 2^31 − 1.
 INT32_MAX = 2**31 - 1
-#: Scenario files larger than this are refused before parsing [bytes].
-MAX_FILE_BYTES = 1 << 20
 #: Longest string value (description, --set value) [characters].
 MAX_STRING_CHARS = 4096
 #: Simulated steps per move (``run.max_move_s / run.step_s``) and per trajectory (its end time / step_s).
@@ -40,39 +40,6 @@ MAX_TRAJECTORY_STEPS = 10_000_000
 MAX_DEFLECTION_MM = 5.0
 #: Largest generator search of ``twin design`` (candidates × runs² × factors, candidates <= 20000; at most ~10 s).
 MAX_DESIGN_WORK = 1e9
-
-
-@dataclass(frozen=True)
-class Limit:
-    """A documented bound of one number: ``lo`` … ``hi`` (``lo`` itself excluded when ``lo_open``)."""
-
-    lo: float
-    hi: float
-    unit: str = ""
-    why: str = ""
-    lo_open: bool = False
-
-    def text(self) -> str:
-        u = f" {self.unit}" if self.unit else ""
-        def fmt(x):
-            return str(x) if isinstance(x, int) else f"{x:g}"
-
-        return f"{'(' if self.lo_open else '['}{fmt(self.lo)}, {fmt(self.hi)}]{u}"
-
-    def problem(self, value) -> str | None:
-        """None when ``value`` is a finite number within the bound, else the message."""
-        if isinstance(value, float) and not math.isfinite(value):
-            return f"must be finite, got {value!r}"
-        ok = (value > self.lo if self.lo_open else value >= self.lo) and value <= self.hi
-        return None if ok else f"must be within {self.text()}, got {show(value)}"
-
-
-def show(value, width: int = 40) -> str:
-    """repr() of a user value, shortened (an integer of 5000 digits must not flood the message)."""
-    if isinstance(value, int) and not isinstance(value, bool) and abs(value) > 10**18:
-        return f"an integer of {len(str(abs(value))) if abs(value) < 10**4000 else 'over 4000'} digits"
-    text = repr(value)
-    return text if len(text) <= width else text[:width - 3] + "..."
 
 
 _MM5 = Limit(-5.0, 5.0, "mm", "contour error of one side; the mechanism stays defined")
@@ -167,21 +134,12 @@ LIMITS = {
 
 def limits_markdown() -> str:
     """The README "Limits" table (generated from ``LIMITS`` and the identification row bounds)."""
-    from ..files.data import row_limits_text
+    from .data import row_limits_text
 
     rows = ["| value | allowed | note |", "|---|---|---|"]
     rows += [f"| `{k}` | {v.text()} | {v.why} |" for k, v in LIMITS.items()]
     rows += [f"| `identify: {k}` | {text} | {why} |" for k, text, why in row_limits_text()]
     return "\n".join(rows)
-
-
-class ScenarioError(ValueError):
-    """A scenario problem; str() is 'FILE:LINE: KEY: message'."""
-
-    def __init__(self, source: str, key: str, line: int | None, message: str):
-        self.source, self.key, self.line, self.message = source, key, line, message
-        where = f"{source}:{line}" if line else source
-        super().__init__(f"{where}: {key}: {message}" if key else f"{where}: {message}")
 
 
 @dataclass(frozen=True)
@@ -319,7 +277,7 @@ SCHEMA = {
 FAULT_FIELDS = {
     "time_s": Field(NUM, None, _non_negative, "run time at which the fault starts"),
     "instance": Field((str,), None, None, "FMU instance"),
-    "kind": Field((str,), None, None, "fault kind (twin.runner.experiment.faults.KINDS)"),
+    "kind": Field((str,), None, None, "fault kind (twin.runner.inputs.faults.KINDS)"),
     "value": Field(NUM, None, None, "magnitude, kind-specific (optional)"),
 }
 
@@ -362,35 +320,6 @@ class Scenario:
         return d
 
 
-def _line_of(text: str, section: str, key: str | None) -> int | None:
-    """1-based line of ``key`` inside ``[section]`` (or of the section header when key is None)."""
-    lines = text.splitlines()
-    current = ""
-    header_line = None
-    for i, raw in enumerate(lines, start=1):
-        s = raw.strip()
-        m = re.match(r"^\[\s*([A-Za-z0-9_.-]+)\s*\]", s)
-        if m:
-            current = m.group(1)
-            if current == section:
-                header_line = i
-                if key is None:
-                    return i
-            continue
-        if current == section and key is not None:
-            if re.match(rf'^["\']?{re.escape(key)}["\']?\s*=', s):
-                return i
-    if key is not None and header_line is None and section:  # dotted keys (run.seed = 1), inline tables
-        k, sec = re.escape(key), re.escape(section)
-        for pattern in (rf'^\s*["\']?{sec}["\']?\s*\.\s*["\']?{k}["\']?\s*=',
-                        rf'^\s*["\']?{sec}["\']?\s*=.*[{{,\s]["\']?{k}["\']?\s*=',
-                        rf'(^|[.{{,\s])["\']?{k}["\']?\s*='):
-            for i, raw in enumerate(lines, start=1):
-                if re.search(pattern, raw):
-                    return i
-    return header_line
-
-
 def _type_ok(value, types) -> bool:
     if isinstance(value, bool):
         return bool in types
@@ -405,11 +334,11 @@ def _type_name(types) -> str:
     return {str: "a string", int: "an integer", list: "a list", bool: "true/false"}.get(types[0], str(types))
 
 
-def _check_value(source, text, section, key, value, spec: Field, line=None, name=None):
+def check_value(source, text, section, key, value, spec: Field, line=None, name=None):
     """Type, finiteness, ``LIMITS`` bound (of the value, or of each entry and the count of a list) and the
     field's own check; returns the value (numbers of NUM fields as float)."""
     full = name or (f"{section}.{key}" if section else key)
-    line = line if line is not None else _line_of(text, section, key)
+    line = line if line is not None else line_of(text, section, key)
 
     def fail(msg):
         raise ScenarioError(source, full, line or None, msg)
@@ -453,34 +382,20 @@ def parse_scenario(text: str, source: str = "<string>", overrides: list[str] | N
     (``--table``) if given, else the file's top-level ``table = "FILE"`` (relative to the scenario file), else the
     default table; its working range and rated payload bound the scenario's angles and payloads, and its machine
     parts are the plant's defaults."""
-    if len(text) > MAX_FILE_BYTES:
-        raise ScenarioError(source, "", None, f"{len(text)} characters; a scenario is at most {MAX_FILE_BYTES} bytes")
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        m = re.search(r"line (\d+)", str(exc))
-        raise ScenarioError(source, "", int(m.group(1)) if m else None, f"not valid TOML: {exc}") from None
-    except RecursionError:
-        raise ScenarioError(source, "", _deep_line(text), "not valid TOML: nested too deeply") from None
-    except (UnicodeDecodeError, ValueError) as exc:
-        m = re.search(r"\d{4000,}", text)
-        if m:
-            raise ScenarioError(source, "", text.count("\n", 0, m.start()) + 1,
-                                "not valid TOML: an integer of more than 4000 digits") from None
-        raise ScenarioError(source, "", None, f"not valid TOML: {show(str(exc), 200)}") from None
+    data = parse_toml(text, source, "a scenario")
     faults = data.pop("faults", [])
     if not isinstance(faults, list) or not all(isinstance(f, dict) for f in faults):
         raise ScenarioError(source, "faults", _fault_line(text, 0, None), "must be [[faults]] tables")
     for key, value in data.items():
         if isinstance(value, dict):
             if key not in SCHEMA or key == "":
-                raise ScenarioError(source, key, _line_of(text, key, None),
+                raise ScenarioError(source, key, line_of(text, key, None),
                                     f"unknown section [{key}]; known: {', '.join(s for s in SCHEMA if s)}")
         elif key in SCHEMA:
-            raise ScenarioError(source, key, _line_of(text, "", key) or _line_of(text, key, None),
+            raise ScenarioError(source, key, line_of(text, "", key) or line_of(text, key, None),
                                 f"must be a [{key}] table, got {show(value)}")
         elif key not in SCHEMA[""]:
-            raise ScenarioError(source, key, _line_of(text, "", key),
+            raise ScenarioError(source, key, line_of(text, "", key),
                                 f"unknown key; known top-level keys: {', '.join(SCHEMA[''])}")
     for key in ("name", "kind"):
         if key not in data:
@@ -500,7 +415,7 @@ def _scenario_table(source: str, text: str, name) -> TableSpec:
 
     if name is None:
         return default_table()
-    where = (source, "table", _line_of(text, "", "table"))
+    where = (source, "table", line_of(text, "", "table"))
     if not isinstance(name, str) or not name or len(name) > MAX_STRING_CHARS:
         raise ScenarioError(*where, f"must be the path of a table file, got {show(name)}")
     path = Path(name)
@@ -524,12 +439,12 @@ def _parse_checked(data, faults, text, source, overrides, table) -> Scenario:
             if section == "" and isinstance(value, dict):
                 continue
             if key not in fields_:
-                raise ScenarioError(source, f"{section}.{key}" if section else key, _line_of(text, section, key),
+                raise ScenarioError(source, f"{section}.{key}" if section else key, line_of(text, section, key),
                                     f"unknown key in [{section}]; known: {', '.join(fields_)}")
             if section == "experiment" and key not in EXPERIMENT_KEYS[(kind := out[""]["kind"])]:
-                raise ScenarioError(source, f"experiment.{key}", _line_of(text, "experiment", key),
+                raise ScenarioError(source, f"experiment.{key}", line_of(text, "experiment", key),
                                     f"not used by kind {kind!r} (it uses: {', '.join(sorted(EXPERIMENT_KEYS[kind]))})")
-            out[section][key] = _check_value(source, text, section, key, value, fields_[key])
+            out[section][key] = check_value(source, text, section, key, value, fields_[key])
     kind = out[""]["kind"]
     applied = []
     overridden = set()
@@ -543,7 +458,7 @@ def _parse_checked(data, faults, text, source, overrides, table) -> Scenario:
             raise ScenarioError("--set", f"{section}.{key}", None, f"unknown key in [{section}]; known: {', '.join(fields_)}")
         if section == "experiment" and key not in EXPERIMENT_KEYS[kind]:
             raise ScenarioError("--set", f"{section}.{key}", None, f"not used by kind {kind!r}")
-        out[section][key] = _check_value("--set", "", section, key, value, fields_[key], line=0)
+        out[section][key] = check_value("--set", "", section, key, value, fields_[key], line=0)
         applied.append(f"{section}.{key}={value!r}")
         overridden.add(f"{section}.{key}")
     # defaults (the plant's machine parts and the campaign's rated payload from the table)
@@ -564,7 +479,7 @@ def _parse_checked(data, faults, text, source, overrides, table) -> Scenario:
             if key not in FAULT_FIELDS:
                 raise ScenarioError(source, f"faults[{k}].{key}", _fault_line(text, k, key),
                                     f"unknown key; known: {', '.join(FAULT_FIELDS)}")
-            item[key] = _check_value(source, text, "faults", key, value, FAULT_FIELDS[key],
+            item[key] = check_value(source, text, "faults", key, value, FAULT_FIELDS[key],
                                      line=_fault_line(text, k, key), name=f"faults[{k}].{key}")
         for key in ("time_s", "instance", "kind"):
             if key not in item:
@@ -594,20 +509,9 @@ def _parse_checked(data, faults, text, source, overrides, table) -> Scenario:
     try:
         PlantParams(**out["plant"])
     except ValueError as exc:
-        raise ScenarioError(source, "plant", _line_of(text, "plant", None), str(exc)) from None
+        raise ScenarioError(source, "plant", line_of(text, "plant", None), str(exc)) from None
     return Scenario(out[""]["name"], kind, out[""].get("description", ""), out["run"], out["plant"],
                     out["controller"], out["load"], out["experiment"], checked_faults, source, text, applied, table)
-
-
-def _deep_line(text: str, depth_limit: int = 100) -> int | None:
-    """Line where brackets/braces first nest deeper than ``depth_limit`` (approximate: strings not skipped)."""
-    depth = 0
-    for i, line in enumerate(text.splitlines(), start=1):
-        for ch in line:
-            depth += 1 if ch in "[{" else -1 if ch in "]}" else 0
-            if depth > depth_limit:
-                return i
-    return None
 
 
 def _check_together(out: dict, kind: str, source: str, text: str, overridden: set) -> None:
@@ -616,7 +520,7 @@ def _check_together(out: dict, kind: str, source: str, text: str, overridden: se
     def fail(section, key, msg):
         if f"{section}.{key}" in overridden:
             raise ScenarioError("--set", f"{section}.{key}", None, msg)
-        raise ScenarioError(source, f"{section}.{key}", _line_of(text, section, key), msg)
+        raise ScenarioError(source, f"{section}.{key}", line_of(text, section, key), msg)
 
     run, e, plant = out["run"], out["experiment"], out["plant"]
     steps = run["max_move_s"] / run["step_s"]
@@ -664,27 +568,6 @@ def _check_together(out: dict, kind: str, source: str, text: str, overridden: se
                  f"at most {MAX_TRAJECTORY_STEPS:g}")
 
 
-def array_table_line(text: str, table: str, index: int, key: str | None) -> int | None:
-    """Line of ``key`` in the index-th ``[[table]]`` of a TOML text (or of that table's header; None if absent)."""
-    seen, in_it, header = -1, False, None
-    for i, raw in enumerate(text.splitlines(), start=1):
-        s = raw.strip()
-        if s.startswith("[[") and s.rstrip("]").strip("[ ").strip() == table:
-            seen += 1
-            in_it = seen == index
-            if in_it:
-                header = i
-                if key is None:
-                    return i
-            continue
-        if s.startswith("["):
-            in_it = False
-            continue
-        if in_it and key is not None and re.match(rf'^["\']?{re.escape(key)}["\']?\s*=', s):
-            return i
-    return header
-
-
 def _fault_line(text: str, index: int, key: str | None) -> int | None:
     """Line of ``key`` in the index-th [[faults]] table (or of its header)."""
     return array_table_line(text, "faults", index, key)
@@ -708,22 +591,6 @@ def _parse_override(item: str):
     except ValueError as exc:  # e.g. an integer of more than 4300 digits
         raise ScenarioError("--set", path, None, f"not a value: {show(str(exc), 200)}") from None
     return parts[0], parts[1], value
-
-
-def read_input_text(path: Path, what: str) -> str:
-    """The UTF-8 text of a TOML input file (``what``: "a scenario", "a table file"), at most MAX_FILE_BYTES;
-    ScenarioError naming the file otherwise."""
-    try:
-        if path.is_file() and path.stat().st_size > MAX_FILE_BYTES:
-            raise ScenarioError(str(path), "", None, f"{path.stat().st_size} bytes; {what} is at most "
-                                f"{MAX_FILE_BYTES} bytes")
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise ScenarioError(str(path), "", None, f"cannot read: {exc.strerror or exc}") from None
-    try:
-        return raw.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise ScenarioError(str(path), "", None, f"not UTF-8 text: {exc}") from None
 
 
 def load_scenario(path, overrides: list[str] | None = None, table: TableSpec | None = None) -> Scenario:

@@ -14,19 +14,21 @@ import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ...core.control import Controller
 from ...core.geometry import PlantParams
 from ...core.identify import fit
 from ...cosim.master import FMIError
 from ...log.atomic import write_atomic, write_failure
 from .campaign import (RunContext, identification_rows_data, progress_total, run_campaign, run_identification,
-                       run_trajectory, run_uniform, validation_metrics, reductions)
-from ..files.data import write_identification_csv
-from ..files.dependencies import dependency_problem
-from .claims import audit_scope
-from .faults import Fault, FaultDetected
-from .report import campaign_report, design_table, write_rows_csv
-from .scenario import Scenario
-from .twin_system import Controller, ensure_fmus
+                       run_trajectory, run_uniform)
+from ..outputs.outfiles import write_identification_csv
+from ..session.dependencies import dependency_problem
+from ..outputs.claims import audit_scope
+from ..inputs.faults import Fault
+from ..outputs.metrics import fit_summary, reductions, validation_metrics
+from ..outputs.report import campaign_report, design_table, write_rows_csv
+from ..inputs.scenario import Scenario
+from ..session.twin_system import FaultDetected, ensure_fmus
 
 
 @dataclass
@@ -84,7 +86,7 @@ def execute(scenario: Scenario, out_root: Path, progress: bool = True, build_dir
     if analysis:
         # the report's figures load matplotlib's Agg renderer now, before any stop can land inside that first
         # import during the analysis (it then failed with "type RendererAgg is already registered")
-        from . import figures  # noqa: F401
+        from ..outputs import figures  # noqa: F401
     paths = ensure_fmus(build_dir, fmi) if build_dir else ensure_fmus(fmi=fmi)
     run_id, run_dir = new_run_dir(out_root, run_id_for(scenario))
     result = RunResult(run_id, run_dir, "ok")
@@ -116,7 +118,7 @@ def execute(scenario: Scenario, out_root: Path, progress: bool = True, build_dir
         # status "running" now: a killed run says so, and the final status can reuse its space on a full disk
         write_atomic(run_dir / "status.json", json.dumps({"run_id": run_id, "status": "running"}).ljust(1024))
         if log:
-            from .logsetup import make_logger
+            from ..outputs.logsetup import make_logger
 
             observers.insert(0, make_logger(run_id, run_dir, paths, scenario))
         if progress:
@@ -243,8 +245,6 @@ def _dispatch(scenario: Scenario, ctx: RunContext, run_dir: Path, analysis: bool
         ctrl = Controller.from_section(c["mode"], c)
         data, _ = run_identification(scenario, ctx, ctrl)
         write_identification_csv(run_dir / "identification.csv", data)
-        from .identification import fit_summary
-
         geoms = {"pitch": scenario.table.pitch, "roll": scenario.table.roll}
         res = fit(data, plant.L4_mm, plant.L5_mm, model="radius", **geoms)
         paper = fit(data, plant.L4_mm, plant.L5_mm, model="plain", **geoms)
