@@ -4,7 +4,7 @@
     python3 scripts/cli_reference.py            # rewrite docs/cli.md
     python3 scripts/cli_reference.py --check    # exit 1 if docs/cli.md is not what the parser gives now
 
-Each option is documented once, in its `help=` text in twin/cli.py; this page only lays them out.
+Each option is documented once, in its `help=` text in twin/cli/; this page only lays them out.
 tests/test_docs.py fails when the page and the parser disagree.
 """
 from __future__ import annotations

@@ -6,6 +6,7 @@ import io
 import pytest
 
 from twin import cli
+from twin.cli import experiments
 
 
 def _main(*args):
@@ -40,7 +41,7 @@ def test_a_defect_is_one_sentence_and_exit_1(monkeypatch):
     def broken(args):
         raise ZeroDivisionError("boom")
 
-    monkeypatch.setattr(cli, "cmd_design", broken)
+    monkeypatch.setattr(experiments, "cmd_design", broken)
     monkeypatch.delenv("TWIN_DEBUG", raising=False)
     code, out, err = _main("design", "--runs", "5")
     assert code == 1 and "internal error: ZeroDivisionError: boom" in err and "Traceback" not in err

@@ -206,7 +206,7 @@ def test_fmi3_fault_is_an_fmi_error_with_the_message(fmus3):
 def test_campaign_gives_the_same_numbers_with_fmi2_and_fmi3(tmp_path):
     """A reduced campaign (identification, fit, validation at 0 and 2500 kg; the numerical analysis left out) run
     with each FMI version: every number of the report and every CSV equal (within 1e-12; in fact bit for bit)."""
-    from twin.cli import DEFAULT_CAMPAIGN
+    from twin.cli.runs import DEFAULT_CAMPAIGN
     from twin.runner.experiments.run import execute
     from twin.runner.inputs.scenario import load_scenario
 

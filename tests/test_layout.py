@@ -4,8 +4,8 @@
     log   <-  fmu                               (the atomic writer: every file twin writes goes through log.atomic)
     cosim, log: import nothing of core, fmu, runner or cli (they know FMI and MCAP, not the table)
 
-A module may import its own package and any package to its left; nothing imports cli (cli imports cli_opcua, the
-OPC UA commands, and hands them itself). Inside runner/, the subpackages point one way too (``RUNNER_ALLOWED``).
+A module may import its own package and any package to its left; nothing imports cli (the package twin/cli/:
+the parser and one module per command group). Inside runner/, the subpackages point one way too (``RUNNER_ALLOWED``).
 
 And the house rules of issue 31: a folder of twin/ holds at most 12 modules; no module imports or reads another
 module's ``_private`` name; the modules of twin/ import each other without a circle.
@@ -23,8 +23,7 @@ ALLOWED = {
     "log": set(),
     "fmu": {"core", "log"},   # log: its atomic writer and write-failure sentence (log imports nothing back)
     "runner": {"core", "cosim", "log", "fmu"},
-    "cli": {"core", "cosim", "log", "fmu", "runner", "cli_opcua"},
-    "cli_opcua": {"core", "cosim", "log", "fmu", "runner"},   # the OPC UA commands, which cli adds
+    "cli": {"core", "cosim", "log", "fmu", "runner"},
     "__main__": {"cli"},
     "__init__": set(),
 }

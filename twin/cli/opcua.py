@@ -1,8 +1,6 @@
 """The OPC UA commands of ``twin``: ``twin shadow --opcua``, ``twin serve``, ``twin rehearse``
-(``twin.runner.opcua``). ``add_parsers(sub, cli)`` adds them to the CLI's parser; ``twin.cli`` calls it with
-itself (the module object that runs: ``__main__`` under ``python -m twin.cli``), whose ``BadInput`` (exit 2),
-``table_model``, ``table_or_default`` and ``print_json`` the commands here use, and hands ``twin shadow
---opcua`` over to ``cmd_shadow_opcua``."""
+(``twin.runner.opcua``). ``add_parsers(sub)`` adds them to the CLI's parser (the ``--opcua`` options to ``twin
+shadow``'s, which hands ``twin shadow --opcua`` over to ``cmd_shadow_opcua``)."""
 from __future__ import annotations
 
 import json
@@ -10,51 +8,46 @@ import sys
 import time
 from pathlib import Path
 
-
-_CLI = None          # the twin.cli module that built the parser
-
-
-def _bad():
-    return _CLI.BadInput
+from .options import EXIT_OK, BadInput, print_json, table_model, table_or_default
 
 
 def _checked(option: str, value, limit_key: str):
-    from .runner.inputs.scenario import LIMITS
+    from ..runner.inputs.scenario import LIMITS
 
     if (msg := LIMITS[limit_key].problem(value)):
-        raise _bad()(f"{option}: {msg}")
+        raise BadInput(f"{option}: {msg}")
     return value
 
 
 def _security(args):
-    from .runner.inputs.data import DataError
-    from .runner.opcua.endpoint import security_from
+    from ..runner.inputs.data import DataError
+    from ..runner.opcua.endpoint import security_from
 
     try:
         return security_from(args.opcua_cert, args.opcua_key, args.opcua_user)
     except DataError as exc:
-        raise _bad()(str(exc)) from None
+        raise BadInput(str(exc)) from None
 
 
 def _endpoint(text: str, option: str, server: bool):
-    from .runner.opcua.endpoint import parse_endpoint
+    from ..runner.opcua.endpoint import parse_endpoint
 
     try:
         return parse_endpoint(text, option, server)
     except ValueError as exc:
-        raise _bad()(str(exc)) from None
+        raise BadInput(str(exc)) from None
 
 
 def _server_endpoint(args, option: str, text: str):
-    from .runner.inputs.data import DataError
-    from .runner.opcua.endpoint import check_server_security
+    from ..runner.inputs.data import DataError
+    from ..runner.opcua.endpoint import check_server_security
 
     ep = _endpoint(text, option, server=True)
     sec = _security(args)
     try:
         check_server_security(ep, sec, option)
     except DataError as exc:
-        raise _bad()(str(exc)) from None
+        raise BadInput(str(exc)) from None
     return ep, sec
 
 
@@ -81,16 +74,14 @@ def _wait_for_signal(duration_s: float = 0.0) -> str:
 
 # -- twin shadow --opcua --------------------------------------------------------------------------------------
 def cmd_shadow_opcua(args) -> int:
-    EXIT_OK, print_json, table_model = 0, _CLI.print_json, _CLI.table_model
-    from .log.safetext import texts
-    from .runner.session.twin_system import ensure_fmus
-    from .runner.field.shadow import ShadowSettings, human_text, run_shadow
-    from .runner.inputs.data import DataError
-    from .log.atomic import write_atomic
-    from .runner.opcua.nodemap import load_nodes
-    from .runner.opcua.shadow_stream import ShadowStream
+    from ..log.safetext import texts
+    from ..runner.session.twin_system import ensure_fmus
+    from ..runner.field.shadow import ShadowSettings, human_text, run_shadow
+    from ..runner.inputs.data import DataError
+    from ..log.atomic import write_atomic
+    from ..runner.opcua.nodemap import load_nodes
+    from ..runner.opcua.shadow_stream import ShadowStream
 
-    BadInput = _bad()
     if args.record or args.follow or args.export_record:
         raise BadInput("--opcua takes no RECORD, --follow or --export-record: the controller's server is the record")
     if args.live or args.connect or args.serve is not None:
@@ -123,7 +114,7 @@ def cmd_shadow_opcua(args) -> int:
     log = thread = publisher = None
     try:
         if out is not None:
-            from .runner.opcua.recordlog import RecordLog
+            from ..runner.opcua.recordlog import RecordLog
 
             log = RecordLog(out / "record.mcap", {"url": ep.url, "nodes": str(args.nodes)})
         if serve is not None:
@@ -178,7 +169,7 @@ def cmd_shadow_opcua(args) -> int:
 
 
 def _start_shadow_server(serve, model, fmu):
-    from .runner.opcua.server import ServerThread, ShadowPublisher, add_hltst, add_shadow
+    from ..runner.opcua.server import ServerThread, ShadowPublisher, add_hltst, add_shadow
 
     ep, sec = serve
     nodes = {}
@@ -193,18 +184,17 @@ def _start_shadow_server(serve, model, fmu):
 
 
 def _start(thread) -> None:
-    from .runner.inputs.data import DataError
+    from ..runner.inputs.data import DataError
 
     try:
         thread.start()
     except DataError as exc:
-        raise _bad()(str(exc)) from None
+        raise BadInput(str(exc)) from None
 
 
 # -- twin serve -----------------------------------------------------------------------------------------------
 def cmd_serve(args) -> int:
-    EXIT_OK, table_model = 0, _CLI.table_model
-    from .runner.opcua.server import ServerThread, add_hltst
+    from ..runner.opcua.server import ServerThread, add_hltst
 
     ep, sec = _server_endpoint(args, "--opcua", args.opcua)
     model = table_model(args)
@@ -227,9 +217,8 @@ def cmd_serve(args) -> int:
 
 # -- twin rehearse --------------------------------------------------------------------------------------------
 def cmd_rehearse(args) -> int:
-    EXIT_OK, table_or_default = 0, _CLI.table_or_default
-    from .runner.inputs.data import DataError
-    from .runner.opcua.rehearse import Rehearsal, parse_sets
+    from ..runner.inputs.data import DataError
+    from ..runner.opcua.rehearse import Rehearsal, parse_sets
 
     ep, sec = _server_endpoint(args, "--opcua", args.opcua)
     _checked("--duration-s", args.duration_s, "rehearse --duration-s")
@@ -237,15 +226,15 @@ def cmd_rehearse(args) -> int:
     try:
         settings = parse_sets(args.set, table, args.rate)
     except DataError as exc:
-        raise _bad()(str(exc)) from None
-    from .runner.session.twin_system import ensure_fmus
+        raise BadInput(str(exc)) from None
+    from ..runner.session.twin_system import ensure_fmus
 
     reh = Rehearsal(ep, sec, table, settings, ensure_fmus(),
                     warn=lambda line: print(line, file=sys.stderr, flush=True))
     try:
         reh.start()
     except DataError as exc:
-        raise _bad()(str(exc)) from None
+        raise BadInput(str(exc)) from None
     print(f"twin: rehearsing table {table.name} at {ep.url} ({settings.rate_hz:g} samples/s, real time"
           f"{'; ' + settings.wear_text() if settings.wear else ''})", file=sys.stderr, flush=True)
     try:
@@ -256,7 +245,7 @@ def cmd_rehearse(args) -> int:
     print(f"twin: rehearsed {status['sim_s']:.3f} s ({status['samples']} samples published, lateness p99 "
           f"{status['lateness_p99_ms']:.2f} ms) until {why}", file=sys.stderr)
     if args.json:
-        _CLI.print_json(status)
+        print_json(status)
     return EXIT_OK
 
 
@@ -268,13 +257,10 @@ def _security_options(p) -> None:
                                                         "variable TWIN_OPCUA_PASSWORD, never from the command line")
 
 
-def add_parsers(sub, cli) -> None:
-    """``twin serve``, ``twin rehearse`` and the ``--opcua`` options of ``twin shadow``; ``cli`` is the running
-    ``twin.cli`` module."""
-    global _CLI
-    from .core.control import CONTROLLERS
+def add_parsers(sub) -> None:
+    """``twin serve``, ``twin rehearse`` and the ``--opcua`` options of ``twin shadow``."""
+    from ..core.control import CONTROLLERS
 
-    _CLI = cli
     s = sub.choices["shadow"]
     g = s.add_argument_group("live over OPC UA (docs/beside-a-real-table.md)")
     g.add_argument("--opcua", metavar="URL", help="shadow the table live: subscribe to the controller's OPC UA "

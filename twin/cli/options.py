@@ -1,0 +1,142 @@
+"""What several commands of ``twin`` share: the exit codes, the refusal ``BadInput`` (exit 2), JSON printing,
+``--table FILE``, the table model of ``--identified``/``--delta-r4``/``--delta-r5``, ``--sign-key`` and the
+argparse types of the options that are checked before any work."""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+EXIT_OK, EXIT_FAIL, EXIT_BAD_INPUT = 0, 1, 2
+
+
+class BadInput(Exception):
+    """A user error: printed without a traceback, exit code 2."""
+
+
+def print_json(obj) -> None:
+    from ..log.safetext import json_default, texts
+
+    print(json.dumps(texts(obj), indent=2, default=json_default))
+
+
+def table_option(args):
+    """The table of ``--table FILE`` (exit 2 naming FILE:LINE: key on a bad file), or None when not given."""
+    path = getattr(args, "table", None)
+    if path is None:
+        return None
+    from ..runner.inputs.scenario import ScenarioError
+    from ..runner.inputs.table_file import load_table
+
+    try:
+        return load_table(Path(path))
+    except ScenarioError as exc:
+        raise BadInput(str(exc)) from None
+
+
+def table_or_default(args):
+    from ..runner.inputs.table_file import default_table
+
+    return table_option(args) or default_table()
+
+
+def sign_key(args):
+    """The private key of ``--sign-key`` (checked before any work: exit 2 when unusable), or None."""
+    if not getattr(args, "sign_key", None):
+        return None
+    if getattr(args, "no_log", False):
+        raise BadInput("--sign-key signs the log; it cannot go with --no-log")
+    from ..log.signing import SigningError, load_private_key
+
+    try:
+        load_private_key(Path(args.sign_key))
+    except SigningError as exc:
+        raise BadInput(f"--sign-key {exc}") from None
+    return Path(args.sign_key)
+
+
+
+def realtime_factor(text: str) -> float:
+    """``--realtime [FACTOR]``: a number within the pacer's bounds."""
+    from ..cosim.pacing import MAX_FACTOR, MIN_FACTOR
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not MIN_FACTOR <= value <= MAX_FACTOR:
+        raise argparse.ArgumentTypeError(f"must be within [{MIN_FACTOR:g}, {MAX_FACTOR:g}], got {text}")
+    return value
+
+
+
+def serve_address(text: str) -> str:
+    """``--serve [ADDR]``: PORT, HOST or HOST:PORT (checked here, used by the live stream)."""
+    from ..log.rerun.live import parse_serve_address
+
+    if text:
+        try:
+            parse_serve_address(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc).removeprefix("--serve: ")) from None
+    return text
+
+
+def rerun_url(text: str) -> str:
+    if not text.startswith(("rerun://", "rerun+http://", "rerun+https://")):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a Rerun gRPC URL (rerun+http://HOST:PORT/proxy)")
+    return text
+
+
+def positive_hz(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not 0 < value <= 10000:
+        raise argparse.ArgumentTypeError(f"must be within (0, 10000] Hz, got {text}")
+    return value
+
+
+
+def bounded(option: str, kind=float):
+    """argparse type: a number within ``LIMITS[option]`` (finite; bounds in README "Limits"), else exit 2 naming
+    the option."""
+    from ..runner.inputs.scenario import LIMITS
+
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            shown = repr(text) if len(text) <= 40 else repr(text[:37]) + "..."
+            raise argparse.ArgumentTypeError(f"{shown} is not {'an integer' if kind is int else 'a number'}") from None
+        if (msg := LIMITS[option].problem(value)):
+            raise argparse.ArgumentTypeError(msg)
+        return value
+
+    return parse
+
+
+# -- the table model of twin commands, shadow and serve (issue 16) ---------------------------------------------
+def table_model(args):
+    from ..runner.field.identified import IdentifiedError, TableModel
+
+    if args.identified and (args.delta_r4 is not None or args.delta_r5 is not None):
+        raise BadInput("give --identified or --delta-r4/--delta-r5, not both")
+    table = table_or_default(args)
+    if args.identified:
+        try:
+            return TableModel.from_identification(Path(args.identified), table)
+        except IdentifiedError as exc:
+            raise BadInput(str(exc)) from None
+    import math
+
+    values = {}
+    for key in ("delta_r4", "delta_r5"):
+        v = getattr(args, key)
+        if v is not None and not (math.isfinite(v) and abs(v) <= 5.0):
+            raise BadInput(f"--{key.replace('_', '-')}: {v!r} must be a finite side difference within ±5 mm")
+        values[f"{key}_mm"] = float(v or 0.0)
+    return TableModel.given(table, **values)
+
+
