@@ -5,7 +5,8 @@
     cosim, log: import nothing of core, fmu, runner or cli (they know FMI and MCAP, not the table)
 
 A module may import its own package and any package to its left; nothing imports cli (the package twin/cli/:
-the parser and one module per command group). Inside runner/, the subpackages point one way too (``RUNNER_ALLOWED``).
+the parser and one module per command group, each at most 400 lines). Every package may import twin/errors.py
+(the exception classes), which imports nothing. Inside runner/, the subpackages point one way too (``RUNNER_ALLOWED``).
 
 And the house rules of issue 31: a folder of twin/ holds at most 12 modules; no module imports or reads another
 module's ``_private`` name; the modules of twin/ import each other without a circle.
@@ -26,7 +27,10 @@ ALLOWED = {
     "cli": {"core", "cosim", "log", "fmu", "runner"},
     "__main__": {"cli"},
     "__init__": set(),
+    "errors": set(),   # the exception classes (twin/errors.py): imports nothing, so every package may import it
 }
+#: what every package may import besides ALLOWED: the package's own ``__init__``, the version, the exceptions
+EVERYONE_MAY_IMPORT = ("__init__", "__version__", "errors")
 
 
 def _package_of(path: Path) -> str:
@@ -67,7 +71,7 @@ def test_imports_inside_twin_point_one_way():
         allowed = ALLOWED.get(pkg)
         assert allowed is not None, f"{path.relative_to(ROOT)}: a new top-level package; add it to ALLOWED"
         for line, target in _imported_twin_packages(path):
-            if target != pkg and target not in allowed and target not in ("__init__", "__version__"):
+            if target != pkg and target not in allowed and target not in EVERYONE_MAY_IMPORT:
                 bad.append(f"{path.relative_to(ROOT)}:{line}: {pkg} imports twin.{target}")
     assert not bad, "\n".join(bad)
 
@@ -82,6 +86,23 @@ def test_fmu_slaves_import_only_the_core_copy_and_their_base():
                 if name.split(".")[0] in ("twin",):
                     bad.append(f"{path.relative_to(ROOT)}:{node.lineno}: imports {name} (an FMU carries hltst_core)")
     assert not bad, "\n".join(bad)
+
+
+def test_the_exceptions_module_imports_nothing():
+    """twin/errors.py is imported by cosim and log, which know nothing of the table: it imports nothing itself."""
+    tree = ast.parse((PKG / "errors.py").read_text(encoding="utf-8"))
+    assert not [n.lineno for n in ast.walk(tree) if isinstance(n, (ast.Import, ast.ImportFrom))]
+
+
+#: the most lines one module of the CLI (twin/cli/) may hold: the parser and the dispatch, the work in the library
+MAX_CLI_MODULE_LINES = 400
+
+
+def test_every_cli_module_is_at_most_400_lines():
+    long = [f"{p.relative_to(ROOT)}: {n} lines" for p in sorted((PKG / "cli").glob("*.py"))
+            if (n := len(p.read_text(encoding="utf-8").splitlines())) > MAX_CLI_MODULE_LINES]
+    assert not long, f"CLI modules over {MAX_CLI_MODULE_LINES} lines (move the work into the library):\n" + \
+        "\n".join(long)
 
 
 #: inside twin/runner/: what each subpackage may import of the others (runner/__init__.py says why)

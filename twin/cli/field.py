@@ -14,7 +14,6 @@ def cmd_commands(args) -> int:
     import numpy as np
 
     from ..runner.field.commands import COLUMNS, command_rows, csv_cells, load_targets_csv
-    from ..runner.inputs.data import DataError
 
     given = [args.targets is not None, args.design is not None, args.pitch is not None or args.roll is not None]
     if sum(given) != 1:
@@ -25,10 +24,7 @@ def cmd_commands(args) -> int:
         raise BadInput(f"--payload: {args.payload!r} must be a finite mass in [0, 100000] kg")
     model = table_model(args)
     if args.targets is not None:
-        try:
-            targets = load_targets_csv(Path(args.targets))
-        except DataError as exc:
-            raise BadInput(str(exc)) from None
+        targets = load_targets_csv(Path(args.targets))
     elif args.design is not None:
         from ..runner.experiments.campaign import design_targets_deg
 
@@ -64,17 +60,13 @@ def cmd_commands(args) -> int:
 
 
 def cmd_validate(args) -> int:
-    from ..runner.inputs.data import DataError
     from ..runner.field.validate import human_text, load_measured_csv, run_validate
 
     from ..runner.inputs.scenario import LIMITS
 
     if (msg := LIMITS["validate --bootstrap"].problem(args.bootstrap)):
         raise BadInput(f"--bootstrap: {msg}")
-    try:
-        rows = load_measured_csv(Path(args.measured))
-    except DataError as exc:
-        raise BadInput(str(exc)) from None
+    rows = load_measured_csv(Path(args.measured))
     result = run_validate(rows, args.baseline, args.bootstrap, args.seed, Path(args.out) if args.out else None)
     if args.json:
         print_json(result)
@@ -90,7 +82,6 @@ def cmd_shadow(args) -> int:
         from .opcua import cmd_shadow_opcua
 
         return cmd_shadow_opcua(args)
-    from ..runner.inputs.data import DataError
     from ..runner.field.shadow import ShadowSettings, human_text, read_record, record_from_log, run_shadow, write_record
 
     if args.export_record:
@@ -101,10 +92,7 @@ def cmd_shadow(args) -> int:
             raise BadInput("--export-record: OUT must be a new file, not the log itself")
         if args.rate is not None and not args.rate >= 10.0:
             raise BadInput(f"--rate: {args.rate!r} Hz; a record needs >= 10 Hz")
-        try:
-            rec = record_from_log(log, args.rate)
-        except DataError as exc:
-            raise BadInput(str(exc)) from None
+        rec = record_from_log(log, args.rate)
         write_record(out, rec)
         print(f"wrote {rec.n} samples at {1.0 / rec.step_s:.4g} Hz to {out}")
         return EXIT_OK
@@ -119,14 +107,11 @@ def cmd_shadow(args) -> int:
     model = table_model(args)
     live = factory = _shadow_live(args) if args.live or args.connect or args.serve is not None else None
     try:
-        try:
-            if args.follow:
-                rec = _follow(args, model, settings, live)
-                live = None       # the live view went along with the follow
-            else:
-                rec = read_record(Path(args.record), model.table)
-        except DataError as exc:
-            raise BadInput(str(exc)) from None
+        if args.follow:
+            rec = _follow(args, model, settings, live)
+            live = None       # the live view went along with the follow
+        else:
+            rec = read_record(Path(args.record), model.table)
         from ..runner.session.twin_system import ensure_fmus
 
         out = None if args.no_log else Path(args.out or Path("logs") / "shadow" / Path(args.record).stem)

@@ -10,17 +10,14 @@ from .options import EXIT_FAIL, EXIT_OK, BadInput, print_json
 
 
 def cmd_verify(args) -> int:
-    from ..log.recover import RecoverError, check_target
+    from ..log.recover import check_target
     from ..log.verify import recover, verify
 
     path = Path(args.log)
     if not path.is_file():
         raise BadInput(f"{path}: no such file")
     if args.recover:
-        try:
-            check_target(path, Path(args.recover))  # before any work: never overwrite, folder must exist
-        except RecoverError as exc:
-            raise BadInput(str(exc)) from None
+        check_target(path, Path(args.recover))  # before any work: never overwrite, folder must exist
     public_key = None
     if args.key:
         from ..log.signing import SigningError, load_public_key
@@ -33,10 +30,7 @@ def cmd_verify(args) -> int:
     ok = all(c.ok for c in checks)
     out = {"log": str(path), "ok": ok, "checks": [c.__dict__ for c in checks]}
     if args.recover:
-        try:
-            out["recovered"] = recover(path, Path(args.recover))
-        except RecoverError as exc:
-            raise BadInput(str(exc)) from None
+        out["recovered"] = recover(path, Path(args.recover))
     if args.json:
         print_json(out)
     else:
@@ -126,12 +120,9 @@ def cmd_audit(args) -> int:
 
 
 def cmd_keygen(args) -> int:
-    from ..log.signing import SigningError, keygen
+    from ..log.signing import keygen
 
-    try:
-        private, public = keygen(Path(args.folder))
-    except SigningError as exc:
-        raise BadInput(str(exc)) from None
+    private, public = keygen(Path(args.folder))
     if args.json:
         print_json({"private_key": str(private), "public_key": str(public)})
     else:

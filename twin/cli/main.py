@@ -1,14 +1,25 @@
 """The ``twin`` parser and ``main()``: the commands of each group are added in the order of ``twin --help``, and
-``main`` turns what a command raises into an exit code and one line on stderr. Exit codes: 0 success, 2 bad
-input, 1 failure."""
+``main`` turns what a command raises into an exit code and one line on stderr, here only: 0 success; 2 bad input
+(``twin.errors.InputError``: the library's refusals, the CLI's ``BadInput``, and argparse's usage errors); 1 a
+failure (``twin.errors.RunError``, an OSError such as a full disk, a missing dependency, an interruption, or a
+defect of twin, whose traceback only TWIN_DEBUG=1 shows)."""
 from __future__ import annotations
 
 import argparse
 import os
 import sys
 
+from ..errors import InputError, RunError, TwinError
 from . import experiments, field, fmu, logs, opcua, runs, sweep
-from .options import EXIT_BAD_INPUT, EXIT_FAIL, EXIT_OK, BadInput
+from .options import EXIT_BAD_INPUT, EXIT_FAIL, EXIT_OK
+
+#: the exit code of each kind of ``TwinError`` (twin/errors.py), first match wins; any other TwinError: 1
+EXIT_CODES = ((InputError, EXIT_BAD_INPUT), (RunError, EXIT_FAIL))
+
+
+def exit_code(exc: TwinError) -> int:
+    """The exit code ``main`` gives ``exc``: 2 for a refusal of the input, 1 for a failure of the run."""
+    return next((code for kind, code in EXIT_CODES if isinstance(exc, kind)), EXIT_FAIL)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -66,8 +77,6 @@ def _silence_stdout() -> None:
 def main(argv=None) -> int:
     from ..log.safetext import install_stream_errors
 
-    from ..runner.session.cache import CacheError
-
     install_stream_errors(sys.stdout, sys.stderr)   # a non-UTF-8 locale: escapes, never UnicodeEncodeError
     stdout = sys.stdout
     try:
@@ -80,14 +89,11 @@ def main(argv=None) -> int:
         code = args.func(args)
         sys.stdout.flush()   # what is still buffered fails here (a full disk behind `> FILE`), not at exit
         return code
-    except BadInput as exc:
+    except TwinError as exc:   # a refusal of the input (exit 2) or a failure of the run (exit 1): one sentence
         print(f"twin: error: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        return exit_code(exc)
     except KeyboardInterrupt:
         print("twin: interrupted", file=sys.stderr)
-        return EXIT_FAIL
-    except CacheError as exc:   # the user's cache folder (the FMUs built on demand) is full or not writable
-        print(f"twin: error: {exc}", file=sys.stderr)
         return EXIT_FAIL
     except BrokenPipeError:  # `twin … | head`: the reader left, nothing went wrong here
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())

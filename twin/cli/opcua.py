@@ -20,13 +20,9 @@ def _checked(option: str, value, limit_key: str):
 
 
 def _security(args):
-    from ..runner.inputs.data import DataError
     from ..runner.opcua.endpoint import security_from
 
-    try:
-        return security_from(args.opcua_cert, args.opcua_key, args.opcua_user)
-    except DataError as exc:
-        raise BadInput(str(exc)) from None
+    return security_from(args.opcua_cert, args.opcua_key, args.opcua_user)
 
 
 def _endpoint(text: str, option: str, server: bool):
@@ -39,15 +35,11 @@ def _endpoint(text: str, option: str, server: bool):
 
 
 def _server_endpoint(args, option: str, text: str):
-    from ..runner.inputs.data import DataError
     from ..runner.opcua.endpoint import check_server_security
 
     ep = _endpoint(text, option, server=True)
     sec = _security(args)
-    try:
-        check_server_security(ep, sec, option)
-    except DataError as exc:
-        raise BadInput(str(exc)) from None
+    check_server_security(ep, sec, option)
     return ep, sec
 
 
@@ -77,7 +69,6 @@ def cmd_shadow_opcua(args) -> int:
     from ..log.safetext import texts
     from ..runner.session.twin_system import ensure_fmus
     from ..runner.field.shadow import ShadowSettings, human_text, run_shadow
-    from ..runner.inputs.data import DataError
     from ..log.atomic import write_atomic
     from ..runner.opcua.nodemap import load_nodes
     from ..runner.opcua.shadow_stream import ShadowStream
@@ -99,10 +90,7 @@ def cmd_shadow_opcua(args) -> int:
     args.delta_r4 = args.delta_r5 = None
     model = table_model(args)
     ep = _endpoint(args.opcua, "--opcua", server=False)
-    try:
-        nodemap = load_nodes(Path(args.nodes))
-    except DataError as exc:
-        raise BadInput(str(exc)) from None
+    nodemap = load_nodes(Path(args.nodes))
     sec = _security(args)
     serve = _server_endpoint(args, "--serve-opcua", args.serve_opcua) if args.serve_opcua else None
     fmu = ensure_fmus()["SwingTable"] if serve is not None else None    # else built when the stream ends
@@ -125,10 +113,7 @@ def cmd_shadow_opcua(args) -> int:
                               warn=lambda line: print(line, file=sys.stderr, flush=True), record_log=log,
                               publish=publisher)
         print(f"twin: following {ep.url} ({len(nodemap.nodes)} nodes of {args.nodes})", file=sys.stderr, flush=True)
-        try:
-            st = stream.run()
-        except DataError as exc:
-            raise BadInput(str(exc)) from None
+        st = stream.run()
     finally:
         if log is not None:
             log.close()
@@ -144,10 +129,7 @@ def cmd_shadow_opcua(args) -> int:
           f"{len(summary['gaps'])} gap(s), {c.incomplete} incomplete, {c.bad_status + c.uncertain_status} values "
           f"with a Bad/Uncertain status, {c.not_finite} not finite, {c.repeated} repeated, {c.out_of_order} out of "
           f"order; {len(st.live_events)} drift event(s) printed live; ended: {why}", file=sys.stderr, flush=True)
-    try:
-        rec = stream.record()
-    except DataError as exc:
-        raise BadInput(str(exc)) from None
+    rec = stream.record()
     result = run_shadow(rec, model, settings, out, fmu or ensure_fmus()["SwingTable"],
                         reference_given=bool(args.identified))
     result["stream"] = summary
@@ -184,12 +166,8 @@ def _start_shadow_server(serve, model, fmu):
 
 
 def _start(thread) -> None:
-    from ..runner.inputs.data import DataError
 
-    try:
-        thread.start()
-    except DataError as exc:
-        raise BadInput(str(exc)) from None
+    thread.start()
 
 
 # -- twin serve -----------------------------------------------------------------------------------------------
@@ -217,24 +195,17 @@ def cmd_serve(args) -> int:
 
 # -- twin rehearse --------------------------------------------------------------------------------------------
 def cmd_rehearse(args) -> int:
-    from ..runner.inputs.data import DataError
     from ..runner.opcua.rehearse import Rehearsal, parse_sets
 
     ep, sec = _server_endpoint(args, "--opcua", args.opcua)
     _checked("--duration-s", args.duration_s, "rehearse --duration-s")
     table = table_or_default(args)
-    try:
-        settings = parse_sets(args.set, table, args.rate)
-    except DataError as exc:
-        raise BadInput(str(exc)) from None
+    settings = parse_sets(args.set, table, args.rate)
     from ..runner.session.twin_system import ensure_fmus
 
     reh = Rehearsal(ep, sec, table, settings, ensure_fmus(),
                     warn=lambda line: print(line, file=sys.stderr, flush=True))
-    try:
-        reh.start()
-    except DataError as exc:
-        raise BadInput(str(exc)) from None
+    reh.start()
     print(f"twin: rehearsing table {table.name} at {ep.url} ({settings.rate_hz:g} samples/s, real time"
           f"{'; ' + settings.wear_text() if settings.wear else ''})", file=sys.stderr, flush=True)
     try:

@@ -7,11 +7,14 @@ import argparse
 import json
 from pathlib import Path
 
+from ..errors import InputError
+
 EXIT_OK, EXIT_FAIL, EXIT_BAD_INPUT = 0, 1, 2
 
 
-class BadInput(Exception):
-    """A user error: printed without a traceback, exit code 2."""
+class BadInput(InputError):
+    """A refusal of the command line itself (an option, a combination of options): exit 2, like every
+    ``InputError`` of the library."""
 
 
 def print_json(obj) -> None:
@@ -25,13 +28,9 @@ def table_option(args):
     path = getattr(args, "table", None)
     if path is None:
         return None
-    from ..runner.inputs.scenario import ScenarioError
     from ..runner.inputs.table_file import load_table
 
-    try:
-        return load_table(Path(path))
-    except ScenarioError as exc:
-        raise BadInput(str(exc)) from None
+    return load_table(Path(path))
 
 
 def table_or_default(args):
@@ -119,16 +118,13 @@ def bounded(option: str, kind=float):
 
 # -- the table model of twin commands, shadow and serve (issue 16) ---------------------------------------------
 def table_model(args):
-    from ..runner.field.identified import IdentifiedError, TableModel
+    from ..runner.field.identified import TableModel
 
     if args.identified and (args.delta_r4 is not None or args.delta_r5 is not None):
         raise BadInput("give --identified or --delta-r4/--delta-r5, not both")
     table = table_or_default(args)
     if args.identified:
-        try:
-            return TableModel.from_identification(Path(args.identified), table)
-        except IdentifiedError as exc:
-            raise BadInput(str(exc)) from None
+        return TableModel.from_identification(Path(args.identified), table)
     import math
 
     values = {}

@@ -5,6 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from ..errors import RunError
 from .options import (EXIT_FAIL, EXIT_OK, BadInput, positive_hz, print_json, realtime_factor, rerun_url,
                       serve_address, sign_key, table_option)
 
@@ -29,11 +30,7 @@ def _execute(args, scenario) -> int:
     from ..runner.experiments.run import execute, headline
 
     key = sign_key(args)
-    try:
-        observers = _live_observers(args, scenario.table)
-    except LiveUnavailable as exc:
-        print(f"twin: error: {exc}", file=sys.stderr)
-        return EXIT_FAIL
+    observers = _live_observers(args, scenario.table)    # LiveUnavailable: exit 1 before the run
     try:
         result = execute(scenario, Path(args.out), progress=not args.json and sys.stderr.isatty() or args.progress,
                          log=not args.no_log, fmi=args.fmi, extra_observers=observers, sign_key=key)
@@ -102,7 +99,7 @@ def _live_stream(args, table=None):
     return stream
 
 
-class LiveUnavailable(Exception):
+class LiveUnavailable(RunError):
     """The live view could not be set up (its server did not start): exit 1 before the run."""
 
 

@@ -12,7 +12,6 @@ DEFAULT_SWEEP = Path(__file__).resolve().parents[1] / "scenarios" / "sweep_toler
 
 
 def cmd_sweep(args) -> int:
-    from ..runner.inputs.scenario import ScenarioError
     from ..runner.sweep.sweep import load_sweep, run_sweep, summary_lines
 
     if args.workers is not None and args.scheduler:
@@ -21,10 +20,7 @@ def cmd_sweep(args) -> int:
         raise BadInput("--samples must be >= 1")
     if args.workers is not None and not 1 <= args.workers <= 256:
         raise BadInput("--workers must be 1 … 256 (local worker processes)")
-    try:
-        sweep = load_sweep(Path(args.sweep) if args.sweep else DEFAULT_SWEEP, args.samples, args.table)
-    except ScenarioError as exc:
-        raise BadInput(str(exc)) from None
+    sweep = load_sweep(Path(args.sweep) if args.sweep else DEFAULT_SWEEP, args.samples, args.table)
     summary = run_sweep(sweep, Path(args.out), args.workers, args.scheduler,
                         progress=not args.json and sys.stderr.isatty(), sign_key=sign_key(args))
     if args.json:

@@ -29,6 +29,7 @@ from fmpy.fmi2 import calloc as _calloc, free as _free
 from fmpy.fmi3 import FMU3Slave
 
 from .ssp import SystemDescription
+from ..errors import RunError
 
 FMI_STATUS = {0: "fmi2OK", 1: "fmi2Warning", 2: "fmi2Discard", 3: "fmi2Error", 4: "fmi2Fatal", 5: "fmi2Pending"}
 FMI3_STATUS = {0: "fmi3OK", 1: "fmi3Warning", 2: "fmi3Discard", 3: "fmi3Error", 4: "fmi3Fatal"}
@@ -38,7 +39,7 @@ _c_double_p = ctypes.POINTER(ctypes.c_double)
 _c_uint_p = ctypes.POINTER(ctypes.c_uint)
 
 
-class FMIError(RuntimeError):
+class FMIError(RunError, RuntimeError):
     """An FMU call failed; carries the instance, the FMI function, the status and the simulation time."""
 
     def __init__(self, instance: str, function: str, status: int, time_s: float, messages: list[str]):

@@ -14,6 +14,7 @@ import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from xml.etree import ElementTree as ET
+from ..errors import InputError
 
 SSD = "{http://ssp-standard.org/SSP1/SystemStructureDescription}"
 SSV = "{http://ssp-standard.org/SSP1/SystemStructureParameterValues}"
@@ -21,7 +22,7 @@ SSC = "{http://ssp-standard.org/SSP1/SystemStructureCommon}"
 OSP = "{http://opensimulationplatform.com/SSP/OSPAnnotations}"
 
 
-class SspError(ValueError):
+class SspError(InputError, ValueError):
     """The package is not a system this master can run; the message says why."""
 
 

@@ -44,6 +44,7 @@ from xml.etree import ElementTree as ET
 from ..log.atomic import AtomicFile
 from .reproducible import repack_fmu
 from .ssp import INSTANCES, SOURCES, connections, parameter_bindings
+from ..errors import RunError
 
 #: the container's name (its modelIdentifier and file HLTST.fmu)
 NAME = "HLTST"
@@ -64,7 +65,7 @@ TOOLBOX = "fmu_manipulation_toolbox"
 _PLATFORM = {2: ("linux64", "win64"), 3: ("x86_64-linux", "x86_64-windows")}
 
 
-class SystemFmuError(RuntimeError):
+class SystemFmuError(RunError, RuntimeError):
     """HLTST.fmu could not be built; the message names the cause (the toolbox, an FMU it refused, the table)."""
 
 

@@ -30,6 +30,7 @@ from pathlib import Path
 
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
+from ..errors import InputError
 
 MAGIC = b"\x89MCAP0\r\n"
 #: Largest uncompressed chunk a reader accepts [bytes] (the twin writes ~1 MiB chunks).
@@ -42,7 +43,7 @@ _MSG = struct.Struct("<HIQQ")
 _FOOTER = struct.Struct("<BQQQI")   # opcode, length (20), summary_start, summary_offset_start, summary_crc
 
 
-class DamagedLog(ValueError):
+class DamagedLog(InputError, ValueError):
     """A chunk of the log fails its checks; the message says which chunks and what is lost."""
 
 

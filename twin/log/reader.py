@@ -17,8 +17,9 @@ from mcap_protobuf.decoder import DecoderFactory
 from .chunkwalk import ChunkData
 from .fastreader import DamagedLog, check_data, iter_chunk_messages, iter_chunk_tables, read_summary
 from .proto import double_message_layout, double_values
+from ..errors import InputError
 
-class ForeignEncoding(ValueError):
+class ForeignEncoding(InputError, ValueError):
     """A channel whose messages are not protobuf with a protobuf schema (or not the schema a reader needs)."""
 
 

@@ -30,6 +30,7 @@ from mcap.records import (Attachment, AttachmentIndex, Channel, Chunk, ChunkInde
                           MessageIndex, Metadata, MetadataIndex, Schema, Statistics, SummaryOffset)
 
 from .fastreader import decompress
+from ..errors import InputError
 
 MAGIC = b"\x89MCAP0\r\n"
 PER_STEP_PREFIXES = ("/fmu/", "/tf")
@@ -48,7 +49,7 @@ _MIN_BODY = {Opcode.HEADER: 8, Opcode.FOOTER: 20, Opcode.SCHEMA: 14, Opcode.CHAN
 MAX_UNCOMPRESSED_CHUNK = 1 << 30
 
 
-class RecoverError(Exception):
+class RecoverError(InputError):
     """The recovery cannot start or cannot write its output (the message says why)."""
 
 

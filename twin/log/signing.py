@@ -24,6 +24,7 @@ import hashlib
 import json
 import stat
 from pathlib import Path
+from ..errors import InputError
 
 PRIVATE_NAME = "twin-signing.key"
 PUBLIC_NAME = "twin-signing.pub"
@@ -33,7 +34,7 @@ SIGNED_PREFIX = b"hltst-twin log signature v1\n"
 MAX_KEY_BYTES = 16 * 1024
 
 
-class SigningError(ValueError):
+class SigningError(InputError, ValueError):
     """A key or signature problem the user can fix; str() says which file and why."""
 
 

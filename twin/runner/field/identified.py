@@ -14,13 +14,14 @@ from pathlib import Path
 
 from ...core.control import Controller
 from ...core.geometry import G_M_PER_S2, PAPER_TABLE, PITCH, ROLL, PlantParams, TableSpec
+from ...errors import InputError
 
 
 #: Support stiffness used when the identified compliance is not positive [N/mm].
 RIGID_N_PER_MM = 1e12
 
 
-class IdentifiedError(ValueError):
+class IdentifiedError(InputError, ValueError):
     """identification.json cannot be used; the message names the file and the key."""
 
 

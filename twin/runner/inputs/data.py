@@ -14,6 +14,7 @@ import numpy as np
 
 from ...core.geometry import ANGLE_LIMIT_RAD, END_STOP_MARGIN_MM, LAYERS, PAPER_TABLE, TableSpec
 from ...core.identify import LAYER_CODES, IdentificationData
+from ...errors import InputError
 
 COLUMNS = ("layer", "step", "target_pitch_rad", "target_roll_rad", "actual_pitch_rad", "actual_roll_rad",
            "stroke_mm")
@@ -42,7 +43,7 @@ def row_limits_text() -> list[tuple[str, str, str]]:
     return out
 
 
-class DataError(ValueError):
+class DataError(InputError, ValueError):
     """Bad input data; the message names file, row and column."""
 
 

@@ -11,6 +11,7 @@ import re
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
+from ...errors import InputError
 
 #: A TOML input file (scenario, table file, sweep, node map) larger than this is refused before parsing [bytes].
 MAX_FILE_BYTES = 1 << 20
@@ -49,7 +50,7 @@ def show(value, width: int = 40) -> str:
     return text if len(text) <= width else text[:width - 3] + "..."
 
 
-class ScenarioError(ValueError):
+class ScenarioError(InputError, ValueError):
     """A scenario problem; str() is 'FILE:LINE: KEY: message'."""
 
     def __init__(self, source: str, key: str, line: int | None, message: str):

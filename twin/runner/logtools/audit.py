@@ -38,13 +38,14 @@ from ...log.verify import verify
 from ...log.safetext import json_default
 from ..experiments.campaign import controller_from_fit, design_targets_deg, identification_targets_deg
 from ..outputs.metrics import fit_summary, reductions, validation_metrics
+from ...errors import InputError
 
 REL_TOL = 1e-9
 ABS_TOL = 1e-15
 MODE_NAME = {v: k for k, v in CONTROLLERS.items()}
 
 
-class AuditError(ValueError):
+class AuditError(InputError, ValueError):
     """The log cannot be audited (not a finished hltst-twin run log, no report, inconsistent moves)."""
 
 

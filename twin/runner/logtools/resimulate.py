@@ -26,9 +26,10 @@ import numpy as np
 
 from ...cosim.master import FMIError, Master
 from ...cosim.ssp import SspError, read_ssp
+from ...errors import InputError
 
 
-class ResimulationError(ValueError):
+class ResimulationError(InputError, ValueError):
     """The log cannot be re-executed (no SSP attached, channels that do not match the FMUs, …)."""
 
 

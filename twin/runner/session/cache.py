@@ -11,11 +11,12 @@ from __future__ import annotations
 import errno
 import os
 from pathlib import Path
+from ...errors import RunError
 
 APP = "hltst-twin"
 
 
-class CacheError(Exception):
+class CacheError(RunError):
     """The cache folder cannot be used: the message names it and says how to choose another (exit 1)."""
 
 

@@ -21,11 +21,12 @@ from ...cosim.master import Master, SettleDetector
 from ...cosim.ssp import read_ssp
 from ...fmu.ssp import CYLINDERS, parameter_bindings
 from .fmu_cache import ensure_fmus  # noqa: F401  (runs build their FMUs on demand: fmu_cache.py)
+from ...errors import RunError
 
 ORDER = ["compensator", *CYLINDERS, "table"]
 
 
-class FaultDetected(RuntimeError):
+class FaultDetected(RunError, RuntimeError):
     """The twin detected a fault and stopped; the message says what and when."""
 
 
