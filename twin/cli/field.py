@@ -5,7 +5,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from .options import BadInput, EXIT_OK, bounded, print_json, rerun_url, serve_address, table_model
+from .options import (EXIT_OK, BadInput, bounded, checked, existing_file, live_sink, print_json, rerun_url,
+                      serve_address, shadow_settings, table_model)
 
 
 def cmd_commands(args) -> int:
@@ -62,10 +63,7 @@ def cmd_commands(args) -> int:
 def cmd_validate(args) -> int:
     from ..runner.field.validate import human_text, load_measured_csv, run_validate
 
-    from ..runner.inputs.scenario import LIMITS
-
-    if (msg := LIMITS["validate --bootstrap"].problem(args.bootstrap)):
-        raise BadInput(f"--bootstrap: {msg}")
+    checked("--bootstrap", args.bootstrap, "validate --bootstrap")
     rows = load_measured_csv(Path(args.measured))
     result = run_validate(rows, args.baseline, args.bootstrap, args.seed, Path(args.out) if args.out else None)
     if args.json:
@@ -82,7 +80,7 @@ def cmd_shadow(args) -> int:
         from .opcua import cmd_shadow_opcua
 
         return cmd_shadow_opcua(args)
-    from ..runner.field.shadow import ShadowSettings, human_text, read_record, record_from_log, run_shadow, write_record
+    from ..runner.field.shadow import human_text, read_record, record_from_log, run_shadow, write_record
 
     if args.export_record:
         if args.record or args.identified:
@@ -98,11 +96,7 @@ def cmd_shadow(args) -> int:
         return EXIT_OK
     if not args.record:
         raise BadInput("give a RECORD.(csv|mcap), or --export-record LOG.mcap OUT.csv")
-    settings = ShadowSettings(args.drift_mm, args.window, args.settle_tol_mm, args.dwell_s, args.block_s)
-    try:
-        settings.check()
-    except ValueError as exc:
-        raise BadInput(str(exc)) from None
+    settings = shadow_settings(args)
     args.delta_r4 = args.delta_r5 = None
     model = table_model(args)
     live = factory = _shadow_live(args) if args.live or args.connect or args.serve is not None else None
@@ -131,11 +125,9 @@ def cmd_shadow(args) -> int:
 
 def _shadow_live(args):
     """``twin shadow --live``: the shadow recording streamed while the twin runs beside the record."""
-    from ..runner.live.live import choose_sink, shadow_live_stream
+    from ..runner.live.live import shadow_live_stream
 
-    if args.connect and args.serve is not None:
-        raise BadInput("--connect and --serve: give one (a running viewer's URL, or serve one)")
-    sink = choose_sink(args.connect, args.serve or None, args.serve is not None)
+    sink = live_sink(args)
     try:
         make = shadow_live_stream(sink, warn=lambda msg: print(f"twin: {msg}", file=sys.stderr, flush=True),
                                   linger_s=args.serve_linger)
@@ -155,9 +147,7 @@ def _follow(args, model, settings, live=None):
     if not 0 < args.idle_s <= 86400 or not 0.001 <= args.poll_s <= 60:
         raise BadInput(f"--idle-s must be within (0, 86400] s and --poll-s within [0.001, 60] s, got "
                        f"{args.idle_s}, {args.poll_s}")
-    path = Path(args.record)
-    if not path.is_file():
-        raise BadInput(f"{path}: no such file")
+    path = existing_file(args.record)
     out = sys.stderr if args.json else sys.stdout
     fmu = None
     if live is not None:

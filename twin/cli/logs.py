@@ -6,16 +6,14 @@ import os
 import sys
 from pathlib import Path
 
-from .options import EXIT_FAIL, EXIT_OK, BadInput, print_json
+from .options import EXIT_FAIL, EXIT_OK, BadInput, existing_file, print_json
 
 
 def cmd_verify(args) -> int:
     from ..log.recover import check_target
     from ..log.verify import recover, verify
 
-    path = Path(args.log)
-    if not path.is_file():
-        raise BadInput(f"{path}: no such file")
+    path = existing_file(args.log)
     if args.recover:
         check_target(path, Path(args.recover))  # before any work: never overwrite, folder must exist
     public_key = None
@@ -70,9 +68,7 @@ def cmd_replay(args) -> int:
     from ..log.fastreader import readable
     from ..runner.logtools.replay_scene import replay
 
-    path = Path(args.log)
-    if not path.is_file():
-        raise BadInput(f"{path}: no such file")
+    path = existing_file(args.log)
     problem = readable(path)
     if problem:
         raise BadInput(f"{path}: cannot read the log ({problem}); twin verify says why, --recover repairs it")
@@ -108,9 +104,7 @@ def cmd_replay(args) -> int:
 def cmd_audit(args) -> int:
     from ..runner.logtools.audit import audit, human_text
 
-    path = Path(args.log)
-    if not path.is_file():
-        raise BadInput(f"{path}: no such file")
+    path = existing_file(args.log)
     result = audit(path, resimulate=not args.no_resimulate)
     if args.json:
         print_json(result)

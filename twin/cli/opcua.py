@@ -8,15 +8,7 @@ import sys
 import time
 from pathlib import Path
 
-from .options import EXIT_OK, BadInput, print_json, table_model, table_or_default
-
-
-def _checked(option: str, value, limit_key: str):
-    from ..runner.inputs.scenario import LIMITS
-
-    if (msg := LIMITS[limit_key].problem(value)):
-        raise BadInput(f"{option}: {msg}")
-    return value
+from .options import EXIT_OK, BadInput, checked, print_json, shadow_settings, table_model, table_or_default
 
 
 def _security(args):
@@ -68,7 +60,7 @@ def _wait_for_signal(duration_s: float = 0.0) -> str:
 def cmd_shadow_opcua(args) -> int:
     from ..log.safetext import texts
     from ..runner.session.twin_system import ensure_fmus
-    from ..runner.field.shadow import ShadowSettings, human_text, run_shadow
+    from ..runner.field.shadow import human_text, run_shadow
     from ..log.atomic import write_atomic
     from ..runner.opcua.nodemap import load_nodes
     from ..runner.opcua.shadow_stream import ShadowStream
@@ -80,13 +72,9 @@ def cmd_shadow_opcua(args) -> int:
                        "OPC UA with --serve-opcua URL, or replay shadow.rrd afterwards")
     if not args.nodes:
         raise BadInput("--opcua needs --nodes NODES.toml (a node id per record column)")
-    settings = ShadowSettings(args.drift_mm, args.window, args.settle_tol_mm, args.dwell_s, args.block_s)
-    try:
-        settings.check()
-    except ValueError as exc:
-        raise BadInput(str(exc)) from None
-    _checked("--idle-s", args.idle_s, "shadow --opcua --idle-s")
-    _checked("--reconnect-max-s", args.reconnect_max_s, "shadow --opcua --reconnect-max-s")
+    settings = shadow_settings(args)
+    checked("--idle-s", args.idle_s, "shadow --opcua --idle-s")
+    checked("--reconnect-max-s", args.reconnect_max_s, "shadow --opcua --reconnect-max-s")
     args.delta_r4 = args.delta_r5 = None
     model = table_model(args)
     ep = _endpoint(args.opcua, "--opcua", server=False)
@@ -198,7 +186,7 @@ def cmd_rehearse(args) -> int:
     from ..runner.opcua.rehearse import Rehearsal, parse_sets
 
     ep, sec = _server_endpoint(args, "--opcua", args.opcua)
-    _checked("--duration-s", args.duration_s, "rehearse --duration-s")
+    checked("--duration-s", args.duration_s, "rehearse --duration-s")
     table = table_or_default(args)
     settings = parse_sets(args.set, table, args.rate)
     from ..runner.session.twin_system import ensure_fmus

@@ -136,3 +136,46 @@ def table_model(args):
     return TableModel.given(table, **values)
 
 
+def existing_file(text: str) -> Path:
+    """The path of a file a command reads (a log, a record), or exit 2: ``PATH: no such file``."""
+    path = Path(text)
+    if not path.is_file():
+        raise BadInput(f"{path}: no such file")
+    return path
+
+
+def checked(option: str, value, limit_key: str):
+    """``value`` of ``option`` within ``LIMITS[limit_key]`` (README "Limits"), else exit 2 naming the option."""
+    from ..runner.inputs.scenario import LIMITS
+
+    if (msg := LIMITS[limit_key].problem(value)):
+        raise BadInput(f"{option}: {msg}")
+    return value
+
+
+def live_sink(args):
+    """Where ``--live`` / ``--connect URL`` / ``--serve [ADDR]`` stream (twin run, campaign, shadow): one of
+    --connect and --serve, ``--serve-linger`` within [0, 3600] s, a usable address; else exit 2."""
+    from ..runner.live.live import choose_sink
+
+    if args.connect and args.serve is not None:
+        raise BadInput("--connect and --serve: give one (a running viewer's URL, or serve one)")
+    if not 0 <= args.serve_linger <= 3600:
+        raise BadInput(f"--serve-linger must be within [0, 3600] s, got {args.serve_linger}")
+    try:
+        return choose_sink(args.connect, args.serve or None, args.serve is not None)
+    except ValueError as exc:
+        raise BadInput(str(exc)) from None
+
+
+def shadow_settings(args):
+    """The drift detector's settings of ``twin shadow`` (``--drift-mm``, ``--window``, ``--settle-tol-mm``,
+    ``--dwell-s``, ``--block-s``), checked (exit 2 naming the option); ``twin shadow --opcua`` shares them."""
+    from ..runner.field.shadow import ShadowSettings
+
+    settings = ShadowSettings(args.drift_mm, args.window, args.settle_tol_mm, args.dwell_s, args.block_s)
+    try:
+        settings.check()
+    except ValueError as exc:
+        raise BadInput(str(exc)) from None
+    return settings

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from ..errors import RunError
 from .options import (EXIT_FAIL, EXIT_OK, BadInput, positive_hz, print_json, realtime_factor, rerun_url,
-                      serve_address, sign_key, table_option)
+                      serve_address, sign_key, table_option, live_sink)
 
 DEFAULT_CAMPAIGN = Path(__file__).resolve().parents[1] / "scenarios" / "campaign.toml"
 
@@ -74,16 +74,9 @@ def _live_observers(args, table=None) -> list:
 def _live_stream(args, table=None):
     """The live Rerun stream of ``--live`` / ``--connect URL`` / ``--serve [ADDR]`` (bad address: exit 2; a
     server that cannot start: exit 1, before the run)."""
-    from ..runner.live.live import choose_sink, live_stream
+    from ..runner.live.live import live_stream
 
-    if args.connect and args.serve is not None:
-        raise BadInput("--connect and --serve: give one (a running viewer's URL, or serve one)")
-    if not 0 <= args.serve_linger <= 3600:
-        raise BadInput(f"--serve-linger must be within [0, 3600] s, got {args.serve_linger}")
-    try:
-        sink = choose_sink(args.connect, None if args.serve in (None, "") else args.serve, args.serve is not None)
-    except ValueError as exc:
-        raise BadInput(str(exc)) from None
+    sink = live_sink(args)
     try:
         stream = live_stream(sink, warn=lambda msg: print(f"twin: {msg}", file=sys.stderr, flush=True),
                              rate_hz=args.live_rate, linger_s=args.serve_linger, table=table)
