@@ -1,8 +1,6 @@
 """The OPC UA commands of ``twin``: ``twin shadow --opcua``, ``twin serve``, ``twin rehearse``
-(``twin.runner.opcua``). ``add_parsers(sub, cli)`` adds them to the CLI's parser; ``twin.cli`` calls it with
-itself (the module object that runs: ``__main__`` under ``python -m twin.cli``), whose ``BadInput`` (exit 2),
-``table_model``, ``table_or_default`` and ``print_json`` the commands here use, and hands ``twin shadow
---opcua`` over to ``cmd_shadow_opcua``."""
+(``twin.runner.opcua``). ``add_parsers(sub)`` adds them to the CLI's parser (the ``--opcua`` options to ``twin
+shadow``'s, which hands ``twin shadow --opcua`` over to ``cmd_shadow_opcua``)."""
 from __future__ import annotations
 
 import json
@@ -10,51 +8,30 @@ import sys
 import time
 from pathlib import Path
 
-
-_CLI = None          # the twin.cli module that built the parser
-
-
-def _bad():
-    return _CLI.BadInput
-
-
-def _checked(option: str, value, limit_key: str):
-    from .runner.inputs.scenario import LIMITS
-
-    if (msg := LIMITS[limit_key].problem(value)):
-        raise _bad()(f"{option}: {msg}")
-    return value
+from .options import EXIT_OK, BadInput, checked, print_json, shadow_settings, table_model, table_or_default
 
 
 def _security(args):
-    from .runner.inputs.data import DataError
-    from .runner.opcua.endpoint import security_from
+    from ..runner.opcua.endpoint import security_from
 
-    try:
-        return security_from(args.opcua_cert, args.opcua_key, args.opcua_user)
-    except DataError as exc:
-        raise _bad()(str(exc)) from None
+    return security_from(args.opcua_cert, args.opcua_key, args.opcua_user)
 
 
 def _endpoint(text: str, option: str, server: bool):
-    from .runner.opcua.endpoint import parse_endpoint
+    from ..runner.opcua.endpoint import parse_endpoint
 
     try:
         return parse_endpoint(text, option, server)
     except ValueError as exc:
-        raise _bad()(str(exc)) from None
+        raise BadInput(str(exc)) from None
 
 
 def _server_endpoint(args, option: str, text: str):
-    from .runner.inputs.data import DataError
-    from .runner.opcua.endpoint import check_server_security
+    from ..runner.opcua.endpoint import check_server_security
 
     ep = _endpoint(text, option, server=True)
     sec = _security(args)
-    try:
-        check_server_security(ep, sec, option)
-    except DataError as exc:
-        raise _bad()(str(exc)) from None
+    check_server_security(ep, sec, option)
     return ep, sec
 
 
@@ -81,16 +58,13 @@ def _wait_for_signal(duration_s: float = 0.0) -> str:
 
 # -- twin shadow --opcua --------------------------------------------------------------------------------------
 def cmd_shadow_opcua(args) -> int:
-    EXIT_OK, print_json, table_model = 0, _CLI.print_json, _CLI.table_model
-    from .log.safetext import texts
-    from .runner.session.twin_system import ensure_fmus
-    from .runner.field.shadow import ShadowSettings, human_text, run_shadow
-    from .runner.inputs.data import DataError
-    from .log.atomic import write_atomic
-    from .runner.opcua.nodemap import load_nodes
-    from .runner.opcua.shadow_stream import ShadowStream
+    from ..log.safetext import texts
+    from ..runner.session.twin_system import ensure_fmus
+    from ..runner.field.shadow import human_text, run_shadow
+    from ..log.atomic import write_atomic
+    from ..runner.opcua.nodemap import load_nodes
+    from ..runner.opcua.shadow_stream import ShadowStream
 
-    BadInput = _bad()
     if args.record or args.follow or args.export_record:
         raise BadInput("--opcua takes no RECORD, --follow or --export-record: the controller's server is the record")
     if args.live or args.connect or args.serve is not None:
@@ -98,20 +72,13 @@ def cmd_shadow_opcua(args) -> int:
                        "OPC UA with --serve-opcua URL, or replay shadow.rrd afterwards")
     if not args.nodes:
         raise BadInput("--opcua needs --nodes NODES.toml (a node id per record column)")
-    settings = ShadowSettings(args.drift_mm, args.window, args.settle_tol_mm, args.dwell_s, args.block_s)
-    try:
-        settings.check()
-    except ValueError as exc:
-        raise BadInput(str(exc)) from None
-    _checked("--idle-s", args.idle_s, "shadow --opcua --idle-s")
-    _checked("--reconnect-max-s", args.reconnect_max_s, "shadow --opcua --reconnect-max-s")
+    settings = shadow_settings(args)
+    checked("--idle-s", args.idle_s, "shadow --opcua --idle-s")
+    checked("--reconnect-max-s", args.reconnect_max_s, "shadow --opcua --reconnect-max-s")
     args.delta_r4 = args.delta_r5 = None
     model = table_model(args)
     ep = _endpoint(args.opcua, "--opcua", server=False)
-    try:
-        nodemap = load_nodes(Path(args.nodes))
-    except DataError as exc:
-        raise BadInput(str(exc)) from None
+    nodemap = load_nodes(Path(args.nodes))
     sec = _security(args)
     serve = _server_endpoint(args, "--serve-opcua", args.serve_opcua) if args.serve_opcua else None
     fmu = ensure_fmus()["SwingTable"] if serve is not None else None    # else built when the stream ends
@@ -123,7 +90,7 @@ def cmd_shadow_opcua(args) -> int:
     log = thread = publisher = None
     try:
         if out is not None:
-            from .runner.opcua.recordlog import RecordLog
+            from ..runner.opcua.recordlog import RecordLog
 
             log = RecordLog(out / "record.mcap", {"url": ep.url, "nodes": str(args.nodes)})
         if serve is not None:
@@ -134,10 +101,7 @@ def cmd_shadow_opcua(args) -> int:
                               warn=lambda line: print(line, file=sys.stderr, flush=True), record_log=log,
                               publish=publisher)
         print(f"twin: following {ep.url} ({len(nodemap.nodes)} nodes of {args.nodes})", file=sys.stderr, flush=True)
-        try:
-            st = stream.run()
-        except DataError as exc:
-            raise BadInput(str(exc)) from None
+        st = stream.run()
     finally:
         if log is not None:
             log.close()
@@ -153,10 +117,7 @@ def cmd_shadow_opcua(args) -> int:
           f"{len(summary['gaps'])} gap(s), {c.incomplete} incomplete, {c.bad_status + c.uncertain_status} values "
           f"with a Bad/Uncertain status, {c.not_finite} not finite, {c.repeated} repeated, {c.out_of_order} out of "
           f"order; {len(st.live_events)} drift event(s) printed live; ended: {why}", file=sys.stderr, flush=True)
-    try:
-        rec = stream.record()
-    except DataError as exc:
-        raise BadInput(str(exc)) from None
+    rec = stream.record()
     result = run_shadow(rec, model, settings, out, fmu or ensure_fmus()["SwingTable"],
                         reference_given=bool(args.identified))
     result["stream"] = summary
@@ -178,7 +139,7 @@ def cmd_shadow_opcua(args) -> int:
 
 
 def _start_shadow_server(serve, model, fmu):
-    from .runner.opcua.server import ServerThread, ShadowPublisher, add_hltst, add_shadow
+    from ..runner.opcua.server import ServerThread, ShadowPublisher, add_hltst, add_shadow
 
     ep, sec = serve
     nodes = {}
@@ -193,18 +154,13 @@ def _start_shadow_server(serve, model, fmu):
 
 
 def _start(thread) -> None:
-    from .runner.inputs.data import DataError
 
-    try:
-        thread.start()
-    except DataError as exc:
-        raise _bad()(str(exc)) from None
+    thread.start()
 
 
 # -- twin serve -----------------------------------------------------------------------------------------------
 def cmd_serve(args) -> int:
-    EXIT_OK, table_model = 0, _CLI.table_model
-    from .runner.opcua.server import ServerThread, add_hltst
+    from ..runner.opcua.server import ServerThread, add_hltst
 
     ep, sec = _server_endpoint(args, "--opcua", args.opcua)
     model = table_model(args)
@@ -227,25 +183,17 @@ def cmd_serve(args) -> int:
 
 # -- twin rehearse --------------------------------------------------------------------------------------------
 def cmd_rehearse(args) -> int:
-    EXIT_OK, table_or_default = 0, _CLI.table_or_default
-    from .runner.inputs.data import DataError
-    from .runner.opcua.rehearse import Rehearsal, parse_sets
+    from ..runner.opcua.rehearse import Rehearsal, parse_sets
 
     ep, sec = _server_endpoint(args, "--opcua", args.opcua)
-    _checked("--duration-s", args.duration_s, "rehearse --duration-s")
+    checked("--duration-s", args.duration_s, "rehearse --duration-s")
     table = table_or_default(args)
-    try:
-        settings = parse_sets(args.set, table, args.rate)
-    except DataError as exc:
-        raise _bad()(str(exc)) from None
-    from .runner.session.twin_system import ensure_fmus
+    settings = parse_sets(args.set, table, args.rate)
+    from ..runner.session.twin_system import ensure_fmus
 
     reh = Rehearsal(ep, sec, table, settings, ensure_fmus(),
                     warn=lambda line: print(line, file=sys.stderr, flush=True))
-    try:
-        reh.start()
-    except DataError as exc:
-        raise _bad()(str(exc)) from None
+    reh.start()
     print(f"twin: rehearsing table {table.name} at {ep.url} ({settings.rate_hz:g} samples/s, real time"
           f"{'; ' + settings.wear_text() if settings.wear else ''})", file=sys.stderr, flush=True)
     try:
@@ -256,7 +204,7 @@ def cmd_rehearse(args) -> int:
     print(f"twin: rehearsed {status['sim_s']:.3f} s ({status['samples']} samples published, lateness p99 "
           f"{status['lateness_p99_ms']:.2f} ms) until {why}", file=sys.stderr)
     if args.json:
-        _CLI.print_json(status)
+        print_json(status)
     return EXIT_OK
 
 
@@ -268,13 +216,10 @@ def _security_options(p) -> None:
                                                         "variable TWIN_OPCUA_PASSWORD, never from the command line")
 
 
-def add_parsers(sub, cli) -> None:
-    """``twin serve``, ``twin rehearse`` and the ``--opcua`` options of ``twin shadow``; ``cli`` is the running
-    ``twin.cli`` module."""
-    global _CLI
-    from .core.control import CONTROLLERS
+def add_parsers(sub) -> None:
+    """``twin serve``, ``twin rehearse`` and the ``--opcua`` options of ``twin shadow``."""
+    from ..core.control import CONTROLLERS
 
-    _CLI = cli
     s = sub.choices["shadow"]
     g = s.add_argument_group("live over OPC UA (docs/beside-a-real-table.md)")
     g.add_argument("--opcua", metavar="URL", help="shadow the table live: subscribe to the controller's OPC UA "
