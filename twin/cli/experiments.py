@@ -43,9 +43,9 @@ def cmd_analyze(args) -> int:
 
 def cmd_identify(args) -> int:
     from ..runner.experiments.identification import human_text, run_identify
+    from ..runner.logtools.logdata import load_identification
 
-    table = table_option(args)
-    data, table = _load_identification(Path(args.data), table)
+    data, table = load_identification(Path(args.data), table_option(args))
     L4 = table.pitch.L_mm if args.L4 is None else args.L4
     L5 = table.roll.L_mm if args.L5 is None else args.L5
     try:
@@ -60,39 +60,6 @@ def cmd_identify(args) -> int:
         if args.out:
             print(f"wrote {args.out}/identification.json, compensated_model.txt and residual plots")
     return EXIT_OK
-
-
-def _load_identification(path: Path, table=None):
-    """(rows, table): a CSV's rows checked against ``table`` (default: the default table), or a run's log's rows
-    with the log's own table (``table``, when given, must be the same)."""
-    from ..runner.inputs.data import DataError, load_identification_csv
-    from ..runner.inputs.table_file import default_table
-
-    try:
-        exists = path.exists()
-    except OSError as exc:  # e.g. a file name too long
-        raise BadInput(f"{str(path)[:200]}: cannot read: {exc.strerror or exc}") from None
-    if not exists:
-        raise BadInput(f"{path}: no such file")
-    if path.suffix == ".mcap":
-        from ..runner.logtools.logdata import identification_from_mcap
-        from ..runner.inputs.table_file import same_table_or_error, table_of_log
-
-        try:
-            data = identification_from_mcap(path)   # says why when the file is not a readable twin log
-            logged = table_of_log(path)
-            if table is not None:
-                same_table_or_error(table, logged, f"the run in {path}")
-            return data, logged
-        except ValueError as exc:
-            raise BadInput(str(exc)) from None
-    table = table or default_table()
-    try:
-        return load_identification_csv(path, table), table
-    except DataError as exc:
-        raise BadInput(str(exc)) from None
-    except ValueError as exc:
-        raise BadInput(f"{path}: {exc}") from None
 
 
 def cmd_design(args) -> int:

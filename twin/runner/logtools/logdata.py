@@ -103,3 +103,38 @@ def identification_from_mcap(path: Path) -> IdentificationData:
         raise DataError(f"{path}: only {len(rows)} identification rows in the log")
     a = np.array(rows)
     return IdentificationData(np.array(layers), a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4], a[:, 5])
+
+
+def load_identification(path: Path, table=None):
+    """(rows, table) of an identification's data for ``twin identify``: a CSV's rows
+    (``inputs.data.load_identification_csv``) checked against ``table`` (default: the default table), or a run's
+    MCAP log's rows (``.mcap``) with the log's own table (``table``, when given, must be the same). Every refusal
+    is a ``DataError`` (an ``InputError``: exit 2) naming the file."""
+    from ..inputs.data import load_identification_csv
+    from ..inputs.table_file import default_table, same_table_or_error, table_of_log
+
+    path = Path(path)
+    try:
+        exists = path.exists()
+    except OSError as exc:  # e.g. a file name too long
+        raise DataError(f"{str(path)[:200]}: cannot read: {exc.strerror or exc}") from None
+    if not exists:
+        raise DataError(f"{path}: no such file")
+    if path.suffix == ".mcap":
+        try:
+            data = identification_from_mcap(path)   # says why when the file is not a readable twin log
+            logged = table_of_log(path)
+            if table is not None:
+                same_table_or_error(table, logged, f"the run in {path}")
+            return data, logged
+        except DataError:
+            raise
+        except ValueError as exc:
+            raise DataError(str(exc)) from None
+    table = table or default_table()
+    try:
+        return load_identification_csv(path, table), table
+    except DataError:
+        raise
+    except ValueError as exc:
+        raise DataError(f"{path}: {exc}") from None
