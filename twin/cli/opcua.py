@@ -3,7 +3,6 @@
 shadow``'s, which hands ``twin shadow --opcua`` over to ``cmd_shadow_opcua``)."""
 from __future__ import annotations
 
-import json
 import sys
 import time
 from pathlib import Path
@@ -58,12 +57,10 @@ def _wait_for_signal(duration_s: float = 0.0) -> str:
 
 # -- twin shadow --opcua --------------------------------------------------------------------------------------
 def cmd_shadow_opcua(args) -> int:
-    from ..log.safetext import texts
     from ..runner.session.twin_system import ensure_fmus
-    from ..runner.field.shadow import human_text, run_shadow
-    from ..log.atomic import write_atomic
+    from ..runner.field.shadow import human_text
     from ..runner.opcua.nodemap import load_nodes
-    from ..runner.opcua.shadow_stream import ShadowStream
+    from ..runner.opcua.shadow_stream import ShadowStream, shadow_of_stream, stream_line
 
     if args.record or args.follow or args.export_record:
         raise BadInput("--opcua takes no RECORD, --follow or --export-record: the controller's server is the record")
@@ -109,29 +106,14 @@ def cmd_shadow_opcua(args) -> int:
             publisher.close()
         if thread is not None:
             thread.stop()
-    summary = stream.stream_summary()
-    why = {"idle": f"nothing new for {args.idle_s:g} s", "interrupted": "interrupted (Ctrl-C or SIGTERM)",
-           "full": "the record is full"}[st.ended]
-    c = st.counts
-    print(f"twin: followed {ep.url}: {c.used} samples used, {summary['missing_samples']} missing in "
-          f"{len(summary['gaps'])} gap(s), {c.incomplete} incomplete, {c.bad_status + c.uncertain_status} values "
-          f"with a Bad/Uncertain status, {c.not_finite} not finite, {c.repeated} repeated, {c.out_of_order} out of "
-          f"order; {len(st.live_events)} drift event(s) printed live; ended: {why}", file=sys.stderr, flush=True)
-    rec = stream.record()
-    result = run_shadow(rec, model, settings, out, fmu or ensure_fmus()["SwingTable"],
-                        reference_given=bool(args.identified))
-    result["stream"] = summary
-    result["gaps"] = summary["gaps"]
-    if summary["gaps"]:
-        result["samples_on_grid"], result["samples"] = result["samples"], c.used
-    if out is not None:
-        result["files"] = ["record.mcap", *result["files"]]
-        write_atomic(out / "shadow.json", json.dumps(texts(result), indent=2))
+    print(f"twin: {stream_line(ep.url, st, stream.stream_summary(), args.idle_s)}", file=sys.stderr, flush=True)
+    result = shadow_of_stream(stream, st, model, settings, out, fmu or ensure_fmus()["SwingTable"],
+                              bool(args.identified))
     if args.json:
         print_json(result)
     else:
         print("\n".join(human_text(result)))
-        for g in summary["gaps"]:
+        for g in result["gaps"]:
             print(f"gap: {g['missing']} samples missing between t = {g['start_s']:.3f} s and {g['end_s']:.3f} s")
         if out is not None:
             print(f"wrote {', '.join(result['files'])} to {out}")

@@ -276,3 +276,42 @@ class ShadowStream:
                 "missing_samples": sum(g.missing for g in self.grid.gaps),
                 "reconnects": st.reconnects, "drift_events_live": len(st.live_events),
                 "first_invalid": st.invalid_first}
+
+
+#: why a stream ended, as the summary line says it
+ENDED = {"idle": "nothing new for {idle_s:g} s", "interrupted": "interrupted (Ctrl-C or SIGTERM)",
+         "full": "the record is full"}
+
+
+def stream_line(url: str, st: StreamState, summary: dict, idle_s: float) -> str:
+    """The one line that sums up what a stream received (counts of ``st``, gaps of ``summary``)."""
+    c = st.counts
+    return (f"followed {url}: {c.used} samples used, {summary['missing_samples']} missing in "
+            f"{len(summary['gaps'])} gap(s), {c.incomplete} incomplete, {c.bad_status + c.uncertain_status} values "
+            f"with a Bad/Uncertain status, {c.not_finite} not finite, {c.repeated} repeated, {c.out_of_order} out "
+            f"of order; {len(st.live_events)} drift event(s) printed live; ended: "
+            f"{ENDED[st.ended].format(idle_s=idle_s)}")
+
+
+def shadow_of_stream(stream: ShadowStream, st: StreamState, model, settings: ShadowSettings, out: Path | None,
+                     fmu: Path, reference_given: bool) -> dict:
+    """The offline shadow (``field.shadow.run_shadow``) of the samples a finished ``stream`` received, with the
+    stream's facts (``stream``: counts and ``gaps``; with gaps, ``samples`` is what was received and
+    ``samples_on_grid`` the grid the shadow ran on); with ``out``, ``shadow.json`` is written there (atomically)
+    beside the shadow's files and the stream's ``record.mcap``."""
+    import json
+
+    from ...log.atomic import write_atomic
+    from ...log.safetext import texts
+    from ..field.shadow import run_shadow
+
+    summary = stream.stream_summary()
+    result = run_shadow(stream.record(), model, settings, out, fmu, reference_given=reference_given)
+    result["stream"] = summary
+    result["gaps"] = summary["gaps"]
+    if summary["gaps"]:
+        result["samples_on_grid"], result["samples"] = result["samples"], st.counts.used
+    if out is not None:
+        result["files"] = ["record.mcap", *result["files"]]
+        write_atomic(out / "shadow.json", json.dumps(texts(result), indent=2))
+    return result
