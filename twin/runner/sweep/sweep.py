@@ -423,7 +423,11 @@ def run_sweep(sweep: Sweep, out: Path, workers: int | None = None, scheduler: st
         # silence_logs: the workers' own log lines (a heartbeat that fails while the cluster closes after an
         # error, e.g. a full disk) would bury the one sentence twin prints; a task that fails is reported
         # through its future, in the results, not through the workers' log
+        # the scheduler's HTTP endpoints (health, metrics) start even without the dashboard, on port 8787 by
+        # default: a free port of 127.0.0.1 instead, so two sweeps at once do not meet there (distributed warns
+        # "Port 8787 is already in use" onto stderr, around twin's own lines)
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                               scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
                                silence_logs=logging.CRITICAL)
         client = Client(cluster)
         address = "dask-local"
