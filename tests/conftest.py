@@ -1,4 +1,6 @@
+import fcntl
 import os
+import pickle
 import shutil
 import subprocess
 import sys
@@ -13,14 +15,107 @@ DATA = ROOT / "tests" / "data"
 #: One cache folder per test session, for this process and every process it starts (XDG_CACHE_HOME): the FMUs
 #: that runs build on demand are built once per session (about 3 s, FMI 3.0 another 3 s when a test needs them),
 #: and the suite writes nothing into ~/.cache or the checkout (Hypothesis' example database goes here too, not
-#: into ./.hypothesis). Removed when the session ends.
-SESSION_CACHE = Path(tempfile.mkdtemp(prefix="hltst-test-cache-"))
+#: into ./.hypothesis). Removed when the session ends. Under pytest-xdist the main process makes it and its
+#: workers (started from it, so they inherit HLTST_TEST_SESSION_CACHE) use the same folder: one build of each
+#: FMU per session, whichever worker needs it first (twin's cache builds under a lock; the others wait).
+_WORKER = os.environ.get("PYTEST_XDIST_WORKER")
+if _WORKER and os.environ.get("HLTST_TEST_SESSION_CACHE"):
+    SESSION_CACHE = Path(os.environ["HLTST_TEST_SESSION_CACHE"])
+else:
+    SESSION_CACHE = Path(tempfile.mkdtemp(prefix="hltst-test-cache-"))
+    os.environ["HLTST_TEST_SESSION_CACHE"] = str(SESSION_CACHE)
 os.environ["XDG_CACHE_HOME"] = str(SESSION_CACHE)
 os.environ["HYPOTHESIS_STORAGE_DIRECTORY"] = str(SESSION_CACHE / "hypothesis")
 
 
 def pytest_unconfigure(config):
-    shutil.rmtree(SESSION_CACHE, ignore_errors=True)
+    if not _WORKER:   # the main process, after every worker has ended
+        shutil.rmtree(SESSION_CACHE, ignore_errors=True)
+
+
+#: the options of the command line itself (not addopts) that choose how to distribute
+_DIST_OPTIONS = ("-n", "--numprocesses", "--dist", "-d", "--tx", "--maxprocesses")
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_cmdline_main(config):
+    """The default run (no test paths, or a folder) runs on pytest-xdist workers (pyproject's addopts: ``-n``,
+    ``--dist loadgroup``); a run that names test files or test ids (``python3 -m pytest tests/test_x.py``) runs
+    in this one process, which starts in a second instead of the workers' few seconds. Distribution options on
+    the command line (or in PYTEST_ADDOPTS) win: ``-n 2`` runs one file on two workers, ``-n 0`` the whole suite
+    in one process."""
+    if not config.pluginmanager.hasplugin("xdist") or not getattr(config.option, "numprocesses", None):
+        return
+    given = [*config.invocation_params.args, *os.environ.get("PYTEST_ADDOPTS", "").split()]
+    if any(a == o or a.startswith(o + "=") or (o == "-n" and a.startswith("-n")) for a in given
+           for o in _DIST_OPTIONS):
+        return
+    if config.args_source == pytest.Config.ArgsSource.ARGS and config.args and \
+            all(not Path(config.invocation_params.dir, a.split("::")[0]).is_dir() for a in config.args):
+        config.option.numprocesses = 0
+
+
+def _module_fixtures(item) -> list[str]:
+    """The module-scoped fixtures ``item`` uses, directly or through other fixtures."""
+    info = getattr(item, "_fixtureinfo", None)
+    if info is None:
+        return []
+    return [name for name in info.names_closure
+            if (defs := info.name2fixturedefs.get(name)) and defs[-1].scope == "module"]
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config, items):
+    """How ``--dist loadgroup`` spreads the tests over the workers. The tests of a file that share a module-scoped
+    fixture (a campaign run, a log), directly or through another test, go to one worker together, so the fixture
+    is made once, not once per worker; every other test is sent on its own to whichever worker is free (session
+    fixtures are made once for all workers, ``shared``). A test marked ``@pytest.mark.xdist_group("NAME")``
+    goes with the other tests of that group."""
+    parent: dict[str, str] = {}
+
+    def root(key):
+        while parent.setdefault(key, key) != key:
+            key = parent[key]
+        return key
+
+    uses = {}
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:
+            keys = [f"{item.nodeid.split('::')[0]}::{name}" for name in _module_fixtures(item)]
+            for key in keys:
+                parent[root(key)] = root(keys[0])
+            uses[item] = keys
+    members: dict[str, list[str]] = {}
+    for key in list(parent):
+        members.setdefault(root(key), []).append(key.split("::")[1])
+    for item, keys in uses.items():
+        if keys:
+            file = keys[0].split("::")[0]
+            item.add_marker(pytest.mark.xdist_group(f"{file}::{'+'.join(sorted(members[root(keys[0])]))}"))
+
+
+def shared(tmp_path_factory, name, make):
+    """``make(folder)`` run once per test session, its result (pickled) given to every test that asks, in this
+    process or in any pytest-xdist worker: the first worker to need it makes it (in a folder beside the workers'
+    own base temporary folders, under a file lock there, as pytest-xdist's documentation recommends for session
+    fixtures), the others wait for it and reuse it. A worker whose ``make`` fails leaves it to the next one
+    (which fails the same way, with the same message). Tests must not change what it made (copy it first)."""
+    if not _WORKER:
+        return make(tmp_path_factory.mktemp(name))
+    root = tmp_path_factory.getbasetemp().parent / "shared"
+    root.mkdir(exist_ok=True)
+    folder, done = root / name, root / f"{name}.pickle"
+    with open(root / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if done.exists():
+            return pickle.loads(done.read_bytes())
+        shutil.rmtree(folder, ignore_errors=True)   # a failed attempt of another worker
+        folder.mkdir()
+        result = make(folder)
+        part = root / f"{name}.pickle.part"
+        part.write_bytes(pickle.dumps(result))
+        os.replace(part, done)
+        return result
 
 
 def run_twin(*args, check_code=None, cwd=None):
@@ -39,10 +134,10 @@ def paper_csv():
 
 @pytest.fixture(scope="session")
 def fmus(tmp_path_factory):
-    """The real FMUs and HLTST.ssp, built once per test session."""
+    """The real FMUs and HLTST.ssp, built once per test session (``shared``: once for all xdist workers)."""
     from twin.fmu.build import build_all
 
-    return build_all(tmp_path_factory.mktemp("fmu"))
+    return shared(tmp_path_factory, "fmu", build_all)
 
 
 @pytest.fixture(scope="session")
@@ -50,9 +145,11 @@ def system_fmu(fmus, tmp_path_factory):
     """HLTST.fmu (FMI 2.0, the default table), built once per test session from ``fmus`` (about 2 s)."""
     from twin.fmu.system_fmu import build_system_fmu
 
-    out = tmp_path_factory.mktemp("system") / "HLTST.fmu"
-    build_system_fmu(out, fmus, 2)
-    return out
+    def make(folder):
+        build_system_fmu(folder / "HLTST.fmu", fmus, 2)
+        return folder / "HLTST.fmu"
+
+    return shared(tmp_path_factory, "system", make)
 
 
 @pytest.fixture(scope="session")
@@ -61,7 +158,7 @@ def fmus3(tmp_path_factory):
     --fmi 3`` builds them."""
     from twin.fmu.build import build_all
 
-    return build_all(tmp_path_factory.mktemp("fmu3"), fmi=3, system=True)
+    return shared(tmp_path_factory, "fmu3", lambda folder: build_all(folder, fmi=3, system=True))
 
 
 def load_slave(fmu_path, name, logging_on=True):
@@ -105,15 +202,39 @@ def signed_campaign(tmp_path_factory):
     from twin.runner.experiment.run import execute
     from twin.runner.experiment.scenario import load_scenario
 
-    root = tmp_path_factory.mktemp("signed_campaign")
-    private, public = keygen(root / "keys")
-    scenario = load_scenario(ROOT / "scenarios" / "campaign.toml", SHORT_CAMPAIGN)
-    real = analyze.run_analysis
+    def make(root):
+        private, public = keygen(root / "keys")
+        scenario = load_scenario(ROOT / "scenarios" / "campaign.toml", SHORT_CAMPAIGN)
+        real = analyze.run_analysis
 
-    def cheap(settings, where, *table):
-        return real(dataclasses.replace(settings, mc_tables=20, stroke_step_mm=4.0), where, *table)
+        def cheap(settings, where, *table):
+            return real(dataclasses.replace(settings, mc_tables=20, stroke_step_mm=4.0), where, *table)
 
-    with mock.patch.object(analyze, "run_analysis", cheap):
-        res = execute(scenario, root / "runs", progress=False, sign_key=private)
-    assert res.status == "ok", res.error
-    return res.run_dir / f"{res.run_id}.mcap", private, public
+        with mock.patch.object(analyze, "run_analysis", cheap):
+            res = execute(scenario, root / "runs", progress=False, sign_key=private)
+        assert res.status == "ok", res.error
+        return res.run_dir / f"{res.run_id}.mcap", private, public
+
+    return shared(tmp_path_factory, "signed_campaign", make)
+
+
+@pytest.fixture(scope="session")
+def identification_pair(tmp_path_factory):
+    """Two identification runs of the twin (``scenarios/identification.toml``, 2.5° steps, 17 settled poses
+    each), the second on a plant whose Δr4 is 0.05 mm larger (δ42 −0.25 → −0.20 mm) with another noise seed,
+    and ``twin identify`` of the first: ``{"logs": {"a": mcap, "b": mcap}, "ident": identification.json}``.
+    Made once per session for every worker (``shared``); tests copy before changing anything."""
+    from twin.runner.experiment.run import execute
+    from twin.runner.experiment.scenario import load_scenario
+
+    def make(d):
+        logs = {}
+        for name, extra in (("a", []), ("b", ["plant.delta_pitch_side2_mm=-0.20", "plant.seed=1"])):
+            sc = load_scenario(ROOT / "scenarios" / "identification.toml", ["experiment.step_deg=2.5", *extra])
+            res = execute(sc, d / name, progress=False)
+            assert res.status == "ok", res.error
+            logs[name] = res.run_dir / f"{res.run_id}.mcap"
+        run_twin("identify", logs["a"], "--out", d / "ident", check_code=0)
+        return {"logs": logs, "ident": d / "ident" / "identification.json"}
+
+    return shared(tmp_path_factory, "identification_pair", make)
