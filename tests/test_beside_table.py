@@ -14,7 +14,6 @@ import pytest
 
 from conftest import ROOT, load_slave, run_twin
 
-ID_REDUCED = ["--set", "experiment.step_deg=2.5"]
 WINDOW = 8            # twin shadow's default --window
 STATED_DELAY = 4      # README: a 0.05 mm step is detected at the 4th settled pose after the change
 
@@ -221,17 +220,15 @@ def concat_records(first, second, out):
 
 
 @pytest.fixture(scope="module")
-def records(tmp_path_factory):
+def records(identification_pair, tmp_path_factory):
+    """The two identification runs of ``identification_pair`` exported at 100 Hz (``twin shadow --export-record``)
+    and concatenated in time (``ab.csv``), with the first run's identification."""
     d = tmp_path_factory.mktemp("records")
-    logs = {}
-    for name, extra in (("a", []), ("b", ["--set", "plant.delta_pitch_side2_mm=-0.20", "--set", "plant.seed=1"])):
-        res = json.loads(run_twin("run", ROOT / "scenarios" / "identification.toml", "--out", d / name, "--json",
-                                  *ID_REDUCED, *extra, check_code=0).stdout)
-        logs[name] = d / name / res["run_id"] / f"{res['run_id']}.mcap"
+    logs = identification_pair["logs"]
+    for name in ("a", "b"):
         run_twin("shadow", "--export-record", logs[name], d / f"{name}.csv", "--rate", 100, check_code=0)
-    run_twin("identify", logs["a"], "--out", d / "ident", check_code=0)
     n_a = concat_records(d / "a.csv", d / "b.csv", d / "ab.csv")
-    return {"dir": d, "logs": logs, "ident": d / "ident" / "identification.json", "n_a": n_a}
+    return {"dir": d, "logs": logs, "ident": identification_pair["ident"], "n_a": n_a}
 
 
 def _shadow(*args):

@@ -295,34 +295,21 @@ print(time.monotonic(), flush=True)
 
 
 @pytest.fixture(scope="module")
-def drift_record(tmp_path_factory):
-    """Two identification runs of the twin (2.5° steps, 17 settled poses each) exported at 100 Hz, the second
-    with Δr4 0.05 mm larger and another noise seed, concatenated in time; the first run's identification."""
-    from twin.runner.experiment.run import execute
-    from twin.runner.experiment.scenario import load_scenario
-    from twin.runner.field.shadow import record_from_log, write_record
+def drift_record(identification_pair, tmp_path_factory):
+    """Two identification runs of the twin (2.5° steps, 17 settled poses each; ``identification_pair``) exported
+    at 100 Hz, the second with Δr4 0.05 mm larger and another noise seed, concatenated in time; the first run's
+    identification."""
+    from twin.runner.field.shadow import Record, record_from_log, write_record
 
     d = tmp_path_factory.mktemp("drift")
-    tables = []
-    for name, extra in (("a", []), ("b", ["plant.delta_pitch_side2_mm=-0.20", "plant.seed=1"])):
-        sc = load_scenario(ROOT / "scenarios" / "identification.toml", ["experiment.step_deg=2.5", *extra])
-        res = execute(sc, d / name, progress=False)
-        assert res.status == "ok", res.error
-        log = res.run_dir / f"{res.run_id}.mcap"
-        if name == "a":
-            run_twin("identify", log, "--out", d / "ident", check_code=0)
-        rec = record_from_log(log, SAMPLE_HZ)
-        tables.append(rec)
-    a, b = tables
+    a, b = (record_from_log(identification_pair["logs"][name], SAMPLE_HZ) for name in ("a", "b"))
     b.time_s = b.time_s + a.time_s[-1] + 1.0 / SAMPLE_HZ
-    from twin.runner.field.shadow import Record
-
     ab = Record(np.concatenate([a.time_s, b.time_s]), np.vstack([a.lengths_mm, b.lengths_mm]),
                 np.concatenate([a.payload_kg, b.payload_kg]),
                 np.concatenate([a.pitch_measured_deg, b.pitch_measured_deg]),
                 np.concatenate([a.roll_measured_deg, b.roll_measured_deg]), source="ab")
     write_record(d / "ab.csv", ab)
-    return {"csv": d / "ab.csv", "ident": d / "ident" / "identification.json", "n_a": a.n, "dir": d}
+    return {"csv": d / "ab.csv", "ident": identification_pair["ident"], "n_a": a.n, "dir": d}
 
 
 def _offline(record, ident, *extra):
