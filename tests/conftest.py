@@ -1,4 +1,5 @@
 import fcntl
+import json
 import os
 import pickle
 import shutil
@@ -64,13 +65,18 @@ def _module_fixtures(item) -> list[str]:
             if (defs := info.name2fixturedefs.get(name)) and defs[-1].scope == "module"]
 
 
+#: the groups of the tests the workers collected (nodeid -> group), written by each worker at collection (the
+#: same content; atomic), read by the controller's scheduler (``GroupScheduling``)
+GROUPS_FILE = SESSION_CACHE / "xdist-groups.json"
+
+
 @pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config, items):
-    """How ``--dist loadgroup`` spreads the tests over the workers. The tests of a file that share a module-scoped
-    fixture (a campaign run, a log), directly or through another test, go to one worker together, so the fixture
-    is made once, not once per worker; every other test is sent on its own to whichever worker is free (session
-    fixtures are made once for all workers, ``shared``). A test marked ``@pytest.mark.xdist_group("NAME")``
-    goes with the other tests of that group."""
+    """How the default run spreads the tests over the workers (``GroupScheduling``). The tests of a file that share
+    a module-scoped fixture (a campaign run, a log), directly or through another test, go to one worker together,
+    so the fixture is made once, not once per worker; a test marked ``@pytest.mark.xdist_group("NAME")`` goes
+    with the other tests of that group; every other test is sent on its own to whichever worker is free (session
+    fixtures are made once for all workers, ``shared``)."""
     parent: dict[str, str] = {}
 
     def root(key):
@@ -88,10 +94,43 @@ def pytest_collection_modifyitems(config, items):
     members: dict[str, list[str]] = {}
     for key in list(parent):
         members.setdefault(root(key), []).append(key.split("::")[1])
-    for item, keys in uses.items():
-        if keys:
-            file = keys[0].split("::")[0]
-            item.add_marker(pytest.mark.xdist_group(f"{file}::{'+'.join(sorted(members[root(keys[0])]))}"))
+    groups = {}
+    for item in items:
+        mark = item.get_closest_marker("xdist_group")
+        if mark is not None:
+            groups[item.nodeid] = str(mark.args[0] if mark.args else mark.kwargs.get("name", "default"))
+        elif keys := uses[item]:
+            groups[item.nodeid] = f"{keys[0].split('::')[0]}::{'+'.join(sorted(members[root(keys[0])]))}"
+            item.add_marker(pytest.mark.xdist_group(groups[item.nodeid]))
+    if _WORKER:
+        part = GROUPS_FILE.with_name(f"{GROUPS_FILE.name}.{_WORKER}.part")
+        part.write_text(json.dumps(groups), encoding="utf-8")
+        os.replace(part, GROUPS_FILE)
+
+
+try:
+    from xdist.scheduler import LoadGroupScheduling
+except ImportError:   # no pytest-xdist: nothing to schedule
+    LoadGroupScheduling = None
+else:
+    class GroupScheduling(LoadGroupScheduling):
+        """``--dist loadgroup`` with the groups of ``pytest_collection_modifyitems``. pytest-xdist 3.8.0 marks a
+        group by appending ``@NAME`` to the test's node id in the worker, which pytest 9.2's structured node
+        ids no longer take (pytest-xdist issue 1386: every test is scheduled on its own); the groups come from
+        the workers' ``GROUPS_FILE`` instead (an ``@NAME`` suffix, where it works, is still honoured). Work
+        units are handed out largest first (pytest-xdist's ``--loadscope-reorder``)."""
+
+        _groups = None
+
+        def _split_scope(self, nodeid: str) -> str:
+            if self._groups is None:
+                self._groups = json.loads(GROUPS_FILE.read_text(encoding="utf-8")) if GROUPS_FILE.exists() else {}
+            return self._groups.get(nodeid) or super()._split_scope(nodeid)
+
+    def pytest_xdist_make_scheduler(config, log):
+        if config.getvalue("dist") == "loadgroup":
+            return GroupScheduling(config, log)
+        return None
 
 
 def shared(tmp_path_factory, name, make):
