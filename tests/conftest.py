@@ -263,8 +263,8 @@ def identification_pair(tmp_path_factory):
     each), the second on a plant whose Δr4 is 0.05 mm larger (δ42 −0.25 → −0.20 mm) with another noise seed,
     and ``twin identify`` of the first: ``{"logs": {"a": mcap, "b": mcap}, "ident": identification.json}``.
     Made once per session for every worker (``shared``); tests copy before changing anything."""
-    from twin.runner.experiment.run import execute
-    from twin.runner.experiment.scenario import load_scenario
+    from twin.runner.experiments.run import execute
+    from twin.runner.inputs.scenario import load_scenario
 
     def make(d):
         logs = {}

@@ -146,9 +146,11 @@ def rrd_bytes(small_log, tmp_path_factory):
 @pytest.mark.parametrize("where", ["half-way", "at the footer"])
 def test_a_rerun_recording_filling_the_disk(tmp_path, small_log, rrd_bytes, where):
     """Rerun's .rrd (RrdFile: Rerun's file sink into a pipe twin drains): a disk that fills half-way, and one that
-    fills in the last 16 KiB, where Rerun writes its footer (before: a hang in flush, or exit 0 with a truncated
-    .rrd)."""
-    size = rrd_bytes // 2 if where == "half-way" else rrd_bytes - 16 * 1024
+    fills in the last few percent, where Rerun flushes its last batch and writes its footer (before: a hang in
+    flush, or exit 0 with a truncated .rrd). The recording's size varies from replay to replay (Rerun batches on
+    a clock): a margin of 16 KiB let one replay in five fit on the disk under load, so the margin is 3 % (at least
+    16 KiB)."""
+    size = rrd_bytes // 2 if where == "half-way" else rrd_bytes - max(16 * 1024, rrd_bytes // 32)
     d, o = on_tmpfs(tmp_path, size // 4096 * 4096, ["replay", small_log, "--save", "{D}/r.rrd"])
     assert_one_sentence(o, f"no space left on device while writing {d}/r.rrd")
 

@@ -23,8 +23,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import stats
-from scipy.optimize import least_squares
 
 from .geometry import PITCH, ROLL, LayerGeometry
 from .kinematics import compensated_inverse_mm, coupling_rad, inverse_with_radius_mm, linear_fit
@@ -127,6 +125,8 @@ class FitResult:
         return np.sqrt(np.diag(self.covariance))
 
     def ci95(self) -> np.ndarray:
+        from scipy import stats   # here, not at import: every command that reads data would pay ~1 s for it
+
         t = stats.t.ppf(0.975, self.n_rows - self.n_params)
         return np.column_stack([self.beta - t * self.std_err, self.beta + t * self.std_err])
 
@@ -197,6 +197,8 @@ def fit(data: IdentificationData, L4_mm: float = PITCH.L_mm, L5_mm: float = ROLL
     x_scale = np.ones(p)
     if model == "load":
         x_scale[4] = 1e-4  # mm/kg: the compliance is ~1e-4, the other parameters ~1e-1
+    from scipy.optimize import least_squares   # here, not at import (see ``ci95``)
+
     sol = least_squares(resid, np.zeros(p), method="lm", x_scale=x_scale)
     if not sol.success:
         raise ValueError(f"Levenberg-Marquardt did not converge: {sol.message}")
