@@ -157,6 +157,31 @@ def shared(tmp_path_factory, name, make):
         return result
 
 
+def short_trajectory(name: str, seed: int) -> str:
+    """A scenario of two moves at no load, 6.4 s simulated: a log of several chunks in a few seconds."""
+    return (f'name = "{name}"\nkind = "trajectory"\n[run]\nseed = {seed}\nhold_s = 3.2\n[controller]\n'
+            'mode = "linear"\n[load]\npayload_kg = 0.0\n[experiment]\n'
+            'points = [[0.0, 1.0, -1.0], [0.5, -1.5, 1.5]]\n')
+
+
+def short_run_log(folder: Path, name: str, seed: int, index_types=None) -> Path:
+    """The MCAP log of ``short_trajectory(name, seed)`` run in ``folder`` (``index_types``: the logger's
+    ``mcap_log.INDEX_TYPES`` for this run, e.g. without message indexes)."""
+    import twin.log.mcap_log as mcap_log
+    from twin.runner.experiments.run import execute
+    from twin.runner.inputs.scenario import parse_scenario
+
+    chosen = mcap_log.INDEX_TYPES
+    if index_types is not None:
+        mcap_log.INDEX_TYPES = index_types
+    try:
+        res = execute(parse_scenario(short_trajectory(name, seed), f"{name}.toml"), folder, progress=False)
+    finally:
+        mcap_log.INDEX_TYPES = chosen
+    assert res.status == "ok", res.error
+    return res.run_dir / f"{res.run_id}.mcap"
+
+
 def run_twin(*args, check_code=None, cwd=None):
     """Run the real `twin` CLI in a subprocess; returns CompletedProcess."""
     proc = subprocess.run([sys.executable, "-m", "twin.cli", *map(str, args)], capture_output=True, text=True,

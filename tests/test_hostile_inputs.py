@@ -23,12 +23,10 @@ from mcap.writer import Writer
 
 from twin.log.fastreader import iter_chunk_messages, read_summary
 from twin.log.reader import read_log
-from twin.runner.experiments.run import execute
-from twin.runner.inputs.scenario import parse_scenario
 
 from twin.cli import main
 
-from conftest import ROOT
+from conftest import ROOT, short_run_log, short_trajectory
 
 
 class _Res:
@@ -48,24 +46,11 @@ def _cli(*args, check_code=None):
         assert code == check_code, (code, out.getvalue()[-2000:], err.getvalue()[-2000:])
     return _Res(code, out.getvalue(), err.getvalue())
 
-SHORT = """name = "hostile"
-kind = "trajectory"
-[run]
-seed = 3
-hold_s = 3.2
-[controller]
-mode = "linear"
-[load]
-payload_kg = 0.0
-[experiment]
-points = [[0.0, 1.0, -1.0], [0.5, -1.5, 1.5]]
-"""
 
 
 @pytest.fixture(scope="module")
 def log(tmp_path_factory):
-    res = execute(parse_scenario(SHORT, "hostile.toml"), tmp_path_factory.mktemp("hostile"), progress=False)
-    path = res.run_dir / f"{res.run_id}.mcap"
+    path = short_run_log(tmp_path_factory.mktemp("hostile"), "hostile", 3)
     summary = read_summary(path)
     chunks = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
     assert len(chunks) >= 3, "the test needs a log of several chunks"
@@ -334,7 +319,7 @@ def test_paths_and_messages_survive_a_non_utf8_locale(log, tmp_path):
     bad, _ = _crc_damaged(data, chunks, 1)
     (tmp_path / "bad.mcap").write_bytes(bytes(bad))
     scen = tmp_path / "s.toml"
-    scen.write_text(SHORT.replace("hold_s = 3.2", "hold_s = 0.6").replace("[0.5, -1.5, 1.5]", "[0.2, -0.5, 0.5]"))
+    scen.write_text(short_trajectory("hostile", 3).replace("hold_s = 3.2", "hold_s = 0.6").replace("[0.5, -1.5, 1.5]", "[0.2, -0.5, 0.5]"))
     out = f"logs/{name}"
     steps = [(("run", scen, "--out", out), 0), (("replay", "in.mcap", "--save", f"{out}/r.rrd"), 0),
              (("identify", ROOT / "tests" / "data" / "identification_experiments.csv", "--out", f"{out}/id"), 0),

@@ -19,36 +19,17 @@ from twin.log.fastwriter import FastWriter, StepBlock
 from twin.log.recover import recover
 from twin.log.reader import read_log
 from twin.log.verify import verify
-from twin.runner.experiments.run import execute
-from twin.runner.inputs.scenario import parse_scenario
 
-SHORT = """name = "idx"
-kind = "trajectory"
-[run]
-seed = 5
-hold_s = 3.2
-[controller]
-mode = "linear"
-[load]
-payload_kg = 0.0
-[experiment]
-points = [[0.0, 1.0, -1.0], [0.5, -1.5, 1.5]]
-"""
+from conftest import short_run_log
+
 WITHOUT = IndexType.ALL & ~IndexType.MESSAGE
 
 
 @pytest.fixture(scope="module", params=["with", "without"])
 def log(request, tmp_path_factory):
     """The same short run logged with message indexes (the default) and without (as logs were before)."""
-    chosen = mcap_log.INDEX_TYPES
-    if request.param == "without":
-        mcap_log.INDEX_TYPES = WITHOUT
-    try:
-        res = execute(parse_scenario(SHORT, "idx.toml"), tmp_path_factory.mktemp(request.param), progress=False)
-    finally:
-        mcap_log.INDEX_TYPES = chosen
-    assert res.status == "ok"
-    return request.param, res.run_dir / f"{res.run_id}.mcap"
+    return request.param, short_run_log(tmp_path_factory.mktemp(request.param), "idx", 5,
+                                        WITHOUT if request.param == "without" else None)
 
 
 def _chunk_records(blob: bytes, ci) -> bytes:

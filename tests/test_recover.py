@@ -15,21 +15,8 @@ from twin.log.fastreader import iter_chunk_messages, read_summary
 from twin.log.mcap_log import manifest_path
 from twin.log.recover import recover
 from twin.log.verify import verify
-from twin.runner.experiments.run import execute
-from twin.runner.inputs.scenario import parse_scenario
 
-SHORT = """name = "rec"
-kind = "trajectory"
-[run]
-seed = 2
-hold_s = 3.2
-[controller]
-mode = "linear"
-[load]
-payload_kg = 0.0
-[experiment]
-points = [[0.0, 1.0, -1.0], [0.5, -1.5, 1.5]]
-"""
+from conftest import short_run_log
 
 
 def _cli(*args):
@@ -48,8 +35,7 @@ def _messages(path):
 
 @pytest.fixture(scope="module")
 def log(tmp_path_factory):
-    res = execute(parse_scenario(SHORT, "rec.toml"), tmp_path_factory.mktemp("rec"), progress=False)
-    path = res.run_dir / f"{res.run_id}.mcap"
+    path = short_run_log(tmp_path_factory.mktemp("rec"), "rec", 2)
     with open(path, "rb") as fh:
         summary = make_reader(fh).get_summary()
     chunks = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)

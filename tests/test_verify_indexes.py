@@ -20,40 +20,17 @@ from mcap.reader import make_reader
 from mcap.records import AttachmentIndex, Channel, ChunkIndex, MetadataIndex, Statistics, SummaryOffset
 from mcap.writer import IndexType
 
-import twin.log.mcap_log as mcap_log
 from twin.log.mcap_log import manifest_path
 from twin.log.verify import verify
-from twin.runner.experiments.run import execute
-from twin.runner.inputs.scenario import parse_scenario
 
-from conftest import run_twin
+from conftest import run_twin, short_run_log
 
-SHORT = """name = "idxcheck"
-kind = "trajectory"
-[run]
-seed = 5
-hold_s = 3.2
-[controller]
-mode = "linear"
-[load]
-payload_kg = 0.0
-[experiment]
-points = [[0.0, 1.0, -1.0], [0.5, -1.5, 1.5]]
-"""
 MAGIC = b"\x89MCAP0\r\n"
 _HEAD = struct.Struct("<BQ")
 
 
 def _run(folder: Path, index_types=None) -> Path:
-    chosen = mcap_log.INDEX_TYPES
-    if index_types is not None:
-        mcap_log.INDEX_TYPES = index_types
-    try:
-        res = execute(parse_scenario(SHORT, "idxcheck.toml"), folder, progress=False)
-    finally:
-        mcap_log.INDEX_TYPES = chosen
-    assert res.status == "ok", res.error
-    return res.run_dir / f"{res.run_id}.mcap"
+    return short_run_log(folder, "idxcheck", 5, index_types)
 
 
 @pytest.fixture(scope="module")
