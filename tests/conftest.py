@@ -6,6 +6,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -180,6 +181,23 @@ def short_run_log(folder: Path, name: str, seed: int, index_types=None) -> Path:
         mcap_log.INDEX_TYPES = chosen
     assert res.status == "ok", res.error
     return res.run_dir / f"{res.run_id}.mcap"
+
+
+@contextmanager
+def small_tmpfs(path: Path, size: str):
+    """A tmpfs of ``size`` (mount's syntax: "600k", "8m") mounted at the new folder ``path`` for the block (the
+    test is skipped where mounting needs root or is refused); unmounted after it."""
+    path.mkdir()
+    if os.geteuid() != 0 or shutil.which("mount") is None:
+        pytest.skip("mounting a small tmpfs needs root")
+    proc = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)], capture_output=True,
+                          text=True)
+    if proc.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {proc.stderr.strip()}")
+    try:
+        yield path
+    finally:
+        subprocess.run(["umount", "-l", str(path)], check=False)
 
 
 def run_twin(*args, check_code=None, cwd=None):

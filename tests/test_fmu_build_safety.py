@@ -4,12 +4,9 @@ import os
 import subprocess
 import sys
 import zipfile
-from contextlib import contextmanager
 from pathlib import Path
 
-import pytest
-
-from conftest import ROOT
+from conftest import ROOT, small_tmpfs
 
 NAMES = ("SwingTable.fmu", "Compensator.fmu", "HydraulicCylinder.fmu", "HLTST.ssp")
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -60,23 +57,8 @@ def test_two_first_runs_build_once_and_share_the_build(tmp_path):
             assert z.testzip() is None
 
 
-@contextmanager
-def tmpfs(path: Path, size: str):
-    path.mkdir()
-    if os.geteuid() != 0:
-        pytest.skip("mounting a small tmpfs needs root")
-    proc = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)], capture_output=True,
-                          text=True)
-    if proc.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {proc.stderr.strip()}")
-    try:
-        yield path
-    finally:
-        subprocess.run(["umount", "-l", str(path)], check=False)
-
-
 def test_fmu_build_on_a_full_disk_is_one_message_and_nothing_half_written(tmp_path):
-    with tmpfs(tmp_path / "small", "600k") as small:
+    with small_tmpfs(tmp_path / "small", "600k") as small:
         out = small / "fmu"
         rc, _, err = finish(twin("fmu", "build", "--out", out))
         assert rc == 1, err[-3000:]
@@ -86,7 +68,7 @@ def test_fmu_build_on_a_full_disk_is_one_message_and_nothing_half_written(tmp_pa
 
 
 def test_fmu_build_into_a_read_only_folder_is_one_message_and_changes_nothing(fmus, tmp_path):
-    with tmpfs(tmp_path / "ro", "8m") as ro:
+    with small_tmpfs(tmp_path / "ro", "8m") as ro:
         out = ro / "fmu"
         rc, _, err = finish(twin("fmu", "build", "--out", out))
         assert rc == 0, err

@@ -12,12 +12,11 @@ import subprocess
 import sys
 import time
 import zipfile
-from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
 
-from conftest import ROOT, SESSION_CACHE
+from conftest import ROOT, SESSION_CACHE, small_tmpfs
 
 NAMES = ("SwingTable.fmu", "Compensator.fmu", "HydraulicCylinder.fmu", "HLTST.ssp")
 #: prints the build folder and the inodes of its files (the same inodes: the same build, not a rebuild)
@@ -112,28 +111,13 @@ def test_changed_sources_get_their_own_build_and_old_unused_builds_are_removed(t
     assert sorted(p.name for p in fmu.iterdir()) == [new.name]
 
 
-@contextmanager
-def _tmpfs(path: Path, size: str):
-    path.mkdir()
-    if os.geteuid() != 0 or shutil.which("mount") is None:
-        pytest.skip("mounting a small tmpfs needs root")
-    proc = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)], capture_output=True,
-                          text=True)
-    if proc.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {proc.stderr.strip()}")
-    try:
-        yield path
-    finally:
-        subprocess.run(["umount", "-l", str(path)], check=False)
-
-
 def test_a_read_only_cache_with_a_build_works_and_without_one_says_how_to_choose_another(record, tmp_path):
     from twin.runner.session.fmu_cache import build_folder, ensure_fmus
 
     built = ensure_fmus()["HLTST"].parent   # the session's build (the same interpreter and sources)
     work = tmp_path / "work"
     work.mkdir()
-    with _tmpfs(tmp_path / "ro", "8m") as ro:
+    with small_tmpfs(tmp_path / "ro", "8m") as ro:
         shutil.copytree(SESSION_CACHE / "hltst-twin" / "fmu" / built.name, ro / "hltst-twin" / "fmu" / built.name)
         subprocess.run(["mount", "-o", "remount,ro", str(ro)], check=True)
         proc = _twin("shadow", record, "--no-log", cwd=work, cache=ro)
@@ -151,7 +135,7 @@ def test_a_read_only_cache_with_a_build_works_and_without_one_says_how_to_choose
 def test_a_full_cache_says_so_and_leaves_no_partial_build(record, tmp_path):
     work = tmp_path / "work"
     work.mkdir()
-    with _tmpfs(tmp_path / "small", "600k") as small:
+    with small_tmpfs(tmp_path / "small", "600k") as small:
         proc = _twin("shadow", record, "--no-log", cwd=work, cache=small)
         assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr[-3000:]
         root = small / "hltst-twin"
