@@ -475,9 +475,10 @@ def test_a_missing_toolbox_is_one_message_and_the_fmus_and_the_ssp_are_still_wri
 def test_a_disk_full_only_for_hltst_fmu_leaves_the_fmus_and_the_ssp_written(tmp_path):
     """~7 s, root only (a 3 MB tmpfs: room for the FMUs and the SSP, not for HLTST.fmu as well): exit 1 with one
     sentence, the four files in place, no partial HLTST.fmu."""
-    from test_fmu_build_safety import finish, tmpfs, twin
+    from conftest import small_tmpfs
+    from test_fmu_build_safety import finish, twin
 
-    with tmpfs(tmp_path / "small", "3m") as small:
+    with small_tmpfs(tmp_path / "small", "3m") as small:
         out = small / "fmu"
         rc, _, err = finish(twin("fmu", "build", "--out", out))
         assert rc == 1 and "Traceback" not in err, err[-3000:]
