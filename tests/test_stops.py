@@ -267,7 +267,8 @@ def test_the_report_figures_need_no_import_after_the_simulation(tmp_path):
     """A stop during the analysis can land inside the first import of an extension module (matplotlib's Agg
     renderer was one: the partial report then failed with "type RendererAgg is already registered"). A run that
     will analyse loads the report's figure module, and with it that renderer, before its first step; one that
-    will not (the sweep's tasks, the audit's re-execution) does not pay for matplotlib."""
+    will not (the sweep's tasks, the audit's re-execution, every kind but a campaign) does not pay for
+    matplotlib."""
     code = ("import sys, pathlib\n"
             "from twin.runner.experiments import run\n"
             "from twin.runner.inputs.scenario import load_scenario\n"
@@ -276,9 +277,11 @@ def test_the_report_figures_need_no_import_after_the_simulation(tmp_path):
             "    raise SystemExit(0)\n"
             "run._dispatch = first_step\n"
             "print('matplotlib.backends._backend_agg' in sys.modules)\n"
-            f"run.execute(load_scenario(pathlib.Path({str(ROOT / 'scenarios' / 'campaign.toml')!r})), "
+            f"run.execute(load_scenario(pathlib.Path({str(ROOT / 'scenarios')!r}) / sys.argv[2]), "
             f"pathlib.Path({str(tmp_path)!r}), progress=False, log=False, analysis=sys.argv[1] == 'yes')\n")
-    for analysis, loaded in (("yes", "True"), ("no", "False")):
-        proc = subprocess.run([sys.executable, "-c", code, analysis], capture_output=True, text=True, cwd=ROOT)
+    for analysis, scenario, loaded in (("yes", "campaign.toml", "True"), ("no", "campaign.toml", "False"),
+                                       ("yes", "trajectory_demo.toml", "False")):
+        proc = subprocess.run([sys.executable, "-c", code, analysis, scenario], capture_output=True, text=True,
+                              cwd=ROOT)
         assert proc.returncode == 0 and proc.stdout.split() == ["False", loaded], (analysis, proc.stdout,
                                                                                    proc.stderr[-2000:])

@@ -125,9 +125,11 @@ class FitResult:
         return np.sqrt(np.diag(self.covariance))
 
     def ci95(self) -> np.ndarray:
-        from scipy import stats   # here, not at import: every command that reads data would pay ~1 s for it
+        # scipy.stats.t.ppf(0.975, dof) is scipy.special.stdtrit(dof, 0.975), bit for bit; scipy.stats itself
+        # costs every command that fits ~0.8 s of CPU to import
+        from scipy.special import stdtrit
 
-        t = stats.t.ppf(0.975, self.n_rows - self.n_params)
+        t = stdtrit(self.n_rows - self.n_params, 0.975)
         return np.column_stack([self.beta - t * self.std_err, self.beta + t * self.std_err])
 
     @property

@@ -34,8 +34,6 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import stats
-from scipy.optimize import least_squares
 
 from .geometry import PITCH, ROLL, LayerGeometry
 from .identify import IdentificationData
@@ -226,6 +224,8 @@ def fit_side_differences(data: IdentificationData, mean_delta_mm, compliance_mm_
         return data.stroke_mm - model_strokes_mm(beta, data, mean_delta_mm, compliance_mm_per_kg, L4_mm, L5_mm,
                                                   pitch, roll)
 
+    from scipy.optimize import least_squares   # here, not at import (see ``t95``)
+
     sol = least_squares(resid, np.asarray(start_mm, dtype=float), method="lm")
     if not sol.success:
         raise ValueError(f"Levenberg-Marquardt did not converge: {sol.message}")
@@ -238,7 +238,12 @@ def fit_side_differences(data: IdentificationData, mean_delta_mm, compliance_mm_
 
 
 def t95(dof: int) -> float:
-    return float(stats.t.ppf(0.975, dof))
+    """The two-sided 95 % quantile of Student's t with ``dof`` degrees of freedom: ``scipy.stats.t.ppf(0.975,
+    dof)``, computed by the function it calls (``scipy.special.stdtrit``, the same bits) because importing
+    scipy.stats costs ~0.8 s of CPU in every command that follows a record."""
+    from scipy.special import stdtrit
+
+    return float(stdtrit(dof, 0.975))
 
 
 @dataclass

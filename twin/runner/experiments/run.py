@@ -83,9 +83,10 @@ def execute(scenario: Scenario, out_root: Path, progress: bool = True, build_dir
     Every result file is written atomically. ``fmi``: run the FMI 2.0 (default) or the FMI 3.0 FMUs.
     ``sign_key`` (an Ed25519 private key or its file): the finished log is signed (``twin.log.signing``:
     ``<run-id>.sig.json``), whatever the run's status."""
-    if analysis:
-        # the report's figures load matplotlib's Agg renderer now, before any stop can land inside that first
-        # import during the analysis (it then failed with "type RendererAgg is already registered")
+    if analysis and scenario.kind == "campaign":
+        # a campaign that will analyse loads its figures' module (matplotlib's Agg renderer) now, before any stop
+        # can land inside that first import during the analysis (it then failed with "type RendererAgg is already
+        # registered"); the other kinds have no analysis and draw no figure: they do not pay its ~0.5 s
         from ..outputs import figures  # noqa: F401
     paths = ensure_fmus(build_dir, fmi) if build_dir else ensure_fmus(fmi=fmi)
     run_id, run_dir = new_run_dir(out_root, run_id_for(scenario))
