@@ -165,3 +165,50 @@ def test_the_cache_folder_follows_xdg_and_ignores_a_relative_one(tmp_path, monke
     import pwd
 
     assert cache_root() == Path(pwd.getpwuid(os.getuid()).pw_dir) / ".cache" / "hltst-twin"
+
+
+# -- the compiled loaders ------------------------------------------------------------------------------------
+def _counting_compiles(monkeypatch):
+    """Count the compiler runs of ``twin.fmu.native`` (the real compiler still runs)."""
+    import twin.fmu.native as native
+
+    runs = []
+    real = native.subprocess.run
+
+    def run(cmd, *a, **kw):
+        runs.append(cmd[0])
+        return real(cmd, *a, **kw)
+
+    monkeypatch.setattr(native.subprocess, "run", run)
+    return native, runs
+
+
+def test_a_compiled_loader_is_kept_in_the_cache_and_checked_when_read(tmp_path, monkeypatch):
+    """The second compile of the same loader takes the cache's bytes (no compiler run), which are the compiler's
+    bytes; a damaged entry is compiled again; another variant (the FMI 3.0 loader) has its own entry; a loader
+    cache that cannot be written changes nothing but the speed."""
+    native, runs = _counting_compiles(monkeypatch)
+    if native.compiler() is None:
+        pytest.skip("no C compiler")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    first, note = native.compile_loader()
+    assert first and len(runs) == 1
+    (entry,) = (tmp_path / "xdg" / "hltst-twin" / "loader").glob("linux64-*.bin")
+    assert entry.read_bytes() == first and not list(entry.parent.glob(".*.part"))
+    again, note_again = native.compile_loader()
+    assert again == first and note_again == note and len(runs) == 1          # from the cache
+    entry.write_bytes(first[:-1] + bytes([first[-1] ^ 1]))                  # a damaged entry: compiled again
+    assert native.compile_loader()[0] == first and len(runs) == 2
+    fmi3, _ = native.compile_loader(source="fmu_loader3.c", include="fmi3", label="x86_64-linux",
+                                    pythonfmu="pythonfmu3")
+    assert fmi3 != first and len(runs) == 3 and len(list(entry.parent.glob("x86_64-linux-*.bin"))) == 1
+    # a cache folder that cannot be written (a file where its folder would be): compiled, the same bytes
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "blocked"))
+    (tmp_path / "blocked").mkdir()
+    (tmp_path / "blocked" / "hltst-twin").write_text("not a folder")
+    assert native.compile_loader()[0] == first and len(runs) == 4
+    assert native.compile_loader()[0] == first and len(runs) == 5
+    # the cache has no say in a failed compile: the error names the compiler's message
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    with pytest.raises(RuntimeError, match="compiling the linux64 FMU loader failed"):
+        native.compile_loader(source="no_such_loader.c")

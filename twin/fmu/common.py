@@ -39,6 +39,30 @@ FMUS = (
     FmuSpec("HydraulicCylinder", "hydraulic_cylinder_slave.py"),
 )
 
+#: the name of twin's folder in the user's cache (``user_cache_folder``)
+CACHE_APP = "hltst-twin"
+
+
+def user_cache_folder() -> Path | None:
+    """The user's cache folder of twin: ``$XDG_CACHE_HOME/hltst-twin`` when XDG_CACHE_HOME is an absolute path
+    (a relative one is ignored, as the XDG base directory specification says), else ``~/.cache/hltst-twin``
+    (HOME, else the user's home folder from the password database); None when there is no home folder. What
+    twin keeps there it can make again: the FMUs runs build on demand (``twin.runner.session.fmu_cache``) and
+    the compiled FMU loaders (``native``)."""
+    xdg = os.environ.get("XDG_CACHE_HOME", "")
+    if os.path.isabs(xdg):
+        return Path(xdg) / CACHE_APP
+    home = os.environ.get("HOME", "")
+    if not os.path.isabs(home):
+        try:
+            import pwd
+
+            home = pwd.getpwuid(os.getuid()).pw_dir
+        except (ImportError, KeyError):
+            return None
+    return Path(home) / ".cache" / CACHE_APP
+
+
 _OSERROR = "HLTST_BUILD_OSERROR "
 #: the build process could not import a module: [class name, module name, message, the process's interpreter]
 _IMPORT_ERROR = "HLTST_BUILD_IMPORTERROR "

@@ -9,39 +9,23 @@ read-only or foreign folder) into a ``CacheError``: one sentence naming the fold
 from __future__ import annotations
 
 import errno
-import os
 from pathlib import Path
 from ...errors import RunError
-
-APP = "hltst-twin"
+from ...fmu.common import user_cache_folder
 
 
 class CacheError(RunError):
     """The cache folder cannot be used: the message names it and says how to choose another (exit 1)."""
 
 
-def _home() -> Path | None:
-    home = os.environ.get("HOME", "")
-    if os.path.isabs(home):
-        return Path(home)
-    try:
-        import pwd
-
-        return Path(pwd.getpwuid(os.getuid()).pw_dir)
-    except (ImportError, KeyError):
-        return None
-
-
 def cache_root() -> Path:
-    """``$XDG_CACHE_HOME/hltst-twin`` when XDG_CACHE_HOME is an absolute path, else ``~/.cache/hltst-twin``."""
-    xdg = os.environ.get("XDG_CACHE_HOME", "")
-    if os.path.isabs(xdg):
-        return Path(xdg) / APP
-    home = _home()
-    if home is None:
+    """``$XDG_CACHE_HOME/hltst-twin`` when XDG_CACHE_HOME is an absolute path, else ``~/.cache/hltst-twin``
+    (``twin.fmu.common.user_cache_folder``, which the FMU loaders' cache uses too)."""
+    root = user_cache_folder()
+    if root is None:
         raise CacheError("no cache folder: HOME is not set and this user has no home folder; set XDG_CACHE_HOME "
                          "to a writable folder (twin caches into $XDG_CACHE_HOME/hltst-twin)")
-    return home / ".cache" / APP
+    return root
 
 
 def unusable(exc: OSError, what: str) -> CacheError:
