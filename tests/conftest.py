@@ -28,6 +28,12 @@ else:
     os.environ["HLTST_TEST_SESSION_CACHE"] = str(SESSION_CACHE)
 os.environ["XDG_CACHE_HOME"] = str(SESSION_CACHE)
 os.environ["HYPOTHESIS_STORAGE_DIRECTORY"] = str(SESSION_CACHE / "hypothesis")
+#: Compiled bytecode for every Python process the suite starts (its workers, ~350 `twin` processes, the build
+#: processes) goes to the session cache too (PYTHONPYCACHEPREFIX), never beside the sources: each process then
+#: imports twin and the tests from bytecode instead of compiling them again (~0.15 s of CPU per process where
+#: PYTHONDONTWRITEBYTECODE is set, as on these machines; it is lifted for the suite's processes only).
+os.environ["PYTHONPYCACHEPREFIX"] = str(SESSION_CACHE / "pycache")
+os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
 
 
 def pytest_unconfigure(config):
@@ -298,6 +304,22 @@ def signed_campaign(tmp_path_factory):
         return res.run_dir / f"{res.run_id}.mcap", private, public
 
     return shared(tmp_path_factory, "signed_campaign", make)
+
+
+#: the reduced campaign of ``reduced_campaign``: 2.5° identification steps, 5 validation runs per controller
+REDUCED_CAMPAIGN = ["--set", "experiment.step_deg=2.5", "--set", "experiment.runs=5"]
+
+
+@pytest.fixture(scope="session")
+def reduced_campaign(tmp_path_factory):
+    """One reduced real campaign (``REDUCED_CAMPAIGN``: every controller at 0 and 2500 kg, the analysis, the
+    log) run by the `twin campaign` CLI once per test session for every worker (``shared``): (its --json
+    result, the folder it ran into). Tests copy before changing anything."""
+    def make(out):
+        proc = run_twin("campaign", "--out", out, "--json", *REDUCED_CAMPAIGN, check_code=0)
+        return json.loads(proc.stdout), out
+
+    return shared(tmp_path_factory, "reduced_campaign", make)
 
 
 @pytest.fixture(scope="session")

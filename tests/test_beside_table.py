@@ -132,13 +132,12 @@ def test_commands_predicted_pose_and_refusals(tmp_path):
 
 # -- twin validate ------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def small_campaign(tmp_path_factory):
-    out = tmp_path_factory.mktemp("campaign")
-    res = json.loads(run_twin("campaign", "--out", out, "--json", "--no-log", "--set", "experiment.step_deg=2.5",
-                              "--set", "experiment.runs=5", "--set",
-                              'experiment.controllers=["linear","compensated"]', check_code=0).stdout)
+def small_campaign(reduced_campaign, tmp_path_factory):
+    """The session's reduced campaign (conftest.reduced_campaign: three controllers at 0 and 2500 kg) and its
+    validation rows written as a real table's measured poses."""
+    res, out = reduced_campaign
     run_dir = out / res["run_id"]
-    measured = out / "measured.csv"
+    measured = tmp_path_factory.mktemp("measured") / "measured.csv"
     with open(run_dir / "validation.csv") as fh, open(measured, "w", newline="") as fo:
         w = csv.writer(fo)
         w.writerow(["controller", "payload_kg", "target_pitch_deg", "target_roll_deg", "measured_pitch_deg",
@@ -165,7 +164,7 @@ def test_validate_reproduces_the_campaign_report(small_campaign, tmp_path):
     report, measured = small_campaign
     res = json.loads(run_twin("validate", measured, "--json", "--out", tmp_path, "--bootstrap", 500, "--seed", 1,
                               check_code=0).stdout)
-    assert len(res["validation"]) == len(report["validation"]) == 8
+    assert len(res["validation"]) == len(report["validation"]) == 12     # 3 controllers × 2 payloads × 2 axes
     for ours, theirs in zip(res["validation"], report["validation"]):
         assert (ours["payload_kg"], ours["controller"], ours["axis"]) == \
             (theirs["payload_kg"], theirs["controller"], theirs["axis"])
@@ -173,7 +172,7 @@ def test_validate_reproduces_the_campaign_report(small_campaign, tmp_path):
             assert _close(ours[k], v), (k, ours[k], v)
         ci = ours["ci95"]["mean_abs_error_percent"]
         assert ci[0] <= ours["mean_abs_error_percent"] <= ci[1]
-    assert len(res["reductions"]) == len(report["reductions"]) == 4
+    assert len(res["reductions"]) == len(report["reductions"]) == 8      # 2 controllers against linear, × 2 × 2
     for ours, theirs in zip(res["reductions"], report["reductions"]):
         for k, v in theirs.items():
             assert _close(ours[k], v), (k, ours[k], v)

@@ -7,16 +7,15 @@ import time
 
 import pytest
 
-from conftest import ROOT, run_twin
+from conftest import REDUCED_CAMPAIGN, ROOT, run_twin
 
-REDUCED = ["--set", "experiment.step_deg=2.5", "--set", "experiment.runs=5"]
+REDUCED = REDUCED_CAMPAIGN
 
 
 @pytest.fixture(scope="module")
-def campaign(tmp_path_factory):
-    out = tmp_path_factory.mktemp("campaign")
-    proc = run_twin("campaign", "--out", out, "--json", *REDUCED, check_code=0)
-    return json.loads(proc.stdout), out
+def campaign(reduced_campaign):
+    """The session's reduced campaign (conftest.reduced_campaign; also read by test_ts_reader, test_beside_table)."""
+    return reduced_campaign
 
 
 def test_campaign_report_contract(campaign):

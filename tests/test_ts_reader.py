@@ -19,10 +19,9 @@ from mcap.writer import CompressionType, IndexType
 
 from twin.log.fastwriter import FastWriter, StepBlock
 
-from conftest import ROOT, run_twin
+from conftest import ROOT
 
 TS = ROOT / "tests" / "ts_reader"
-REDUCED = ["--set", "experiment.step_deg=2.5", "--set", "experiment.runs=5"]
 MASK = (1 << 64) - 1
 
 
@@ -101,9 +100,9 @@ def _expected(messages) -> dict:
 
 
 @pytest.fixture(scope="module")
-def campaign_log(tmp_path_factory):
-    out = tmp_path_factory.mktemp("ts_campaign")
-    res = json.loads(run_twin("campaign", "--out", out, "--json", *REDUCED, check_code=0).stdout)
+def campaign_log(reduced_campaign):
+    """The log of the session's reduced campaign (conftest.reduced_campaign), read only."""
+    res, out = reduced_campaign
     path = out / res["run_id"] / f"{res['run_id']}.mcap"
     summary, messages = _python_messages(path)
     return path, summary, messages
