@@ -34,6 +34,10 @@ os.environ["HYPOTHESIS_STORAGE_DIRECTORY"] = str(SESSION_CACHE / "hypothesis")
 #: PYTHONDONTWRITEBYTECODE is set, as on these machines; it is lifted for the suite's processes only).
 os.environ["PYTHONPYCACHEPREFIX"] = str(SESSION_CACHE / "pycache")
 os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
+#: One OpenBLAS thread per process: the workers already fill the cores (more BLAS threads only oversubscribe
+#: them), twin's matrices are a few rows (least squares, 2×2 … 6×6 covariances), and starting a thread pool costs
+#: each process ~0.1 s of CPU at numpy's import. A value the caller set is kept.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 
 def pytest_unconfigure(config):

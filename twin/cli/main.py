@@ -22,11 +22,23 @@ def exit_code(exc: TwinError) -> int:
     return next((code for kind, code in EXIT_CODES if isinstance(exc, kind)), EXIT_FAIL)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from .. import __version__
+class _Version(argparse.Action):
+    """argparse's ``version`` action with the version looked up when ``--version`` is given, not when the parser
+    is built: finding the installed distribution's metadata costs every other command ~30 ms."""
 
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS, help=None):
+        super().__init__(option_strings=option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        from .. import __version__
+
+        parser._print_message(f"twin {__version__}\n", sys.stdout)
+        parser.exit()
+
+
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="twin", description="hltst-twin: digital twin of a heavy-load swing table")
-    p.add_argument("--version", action="version", version=f"twin {__version__}", help="print the version and exit")
+    p.add_argument("--version", action=_Version, help="print the version and exit")
     sub = p.add_subparsers(dest="command", required=True)
     experiments.add_parsers(sub)     # analyze, identify, design
     runs.add_parsers(sub)            # run, campaign
