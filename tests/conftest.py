@@ -114,6 +114,10 @@ def pytest_collection_modifyitems(config, items):
             groups[item.nodeid] = f"{keys[0].split('::')[0]}::{'+'.join(sorted(members[root(keys[0])]))}"
             item.add_marker(pytest.mark.xdist_group(groups[item.nodeid]))
     if _WORKER:
+        # the slow ones first (stable: otherwise in collection order), the same order in every worker: the
+        # scheduler hands out the groups largest first and the single tests in this order, so a 20 s test is
+        # not the last one a worker starts
+        items.sort(key=lambda item: item.get_closest_marker("slow") is None)
         part = GROUPS_FILE.with_name(f"{GROUPS_FILE.name}.{_WORKER}.part")
         part.write_text(json.dumps(groups), encoding="utf-8")
         os.replace(part, GROUPS_FILE)

@@ -12,7 +12,7 @@ import math
 import numpy as np
 import pytest
 
-from conftest import ROOT, load_slave, run_twin
+from conftest import load_slave, run_twin
 
 WINDOW = 8            # twin shadow's default --window
 STATED_DELAY = 4      # README: a 0.05 mm step is detected at the 4th settled pose after the change

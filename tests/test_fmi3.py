@@ -203,6 +203,7 @@ def test_fmi3_fault_is_an_fmi_error_with_the_message(fmus3):
     m.terminate()
 
 
+@pytest.mark.slow
 def test_campaign_gives_the_same_numbers_with_fmi2_and_fmi3(tmp_path):
     """A reduced campaign (identification, fit, validation at 0 and 2500 kg; the numerical analysis left out) run
     with each FMI version: every number of the report and every CSV equal (within 1e-12; in fact bit for bit)."""

@@ -162,6 +162,7 @@ def _served(args, live_rrd):
     return url, out, proc.returncode, err
 
 
+@pytest.mark.slow
 def test_a_campaign_served_live_is_its_replay(tmp_path):
     """--serve on 127.0.0.1: a viewer-side recorder (the rerun CLI saving what it receives) gets the same entities
     and values as `twin replay` of the run's log."""

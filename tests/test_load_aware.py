@@ -83,6 +83,7 @@ def default_campaign(tmp_path_factory):
     return json.loads((out / res["run_id"] / "report.json").read_text())
 
 
+@pytest.mark.slow
 def test_load_aware_holds_at_rated_load_on_the_default_campaign(default_campaign):
     ratio = {(d["controller"], d["axis"]): d["rated_over_no_load_mean_abs_error"]
              for d in default_campaign["load_sensitivity"]}

@@ -308,6 +308,7 @@ def _serve(*args, cwd=None):
     return proc, url
 
 
+@pytest.mark.slow
 def test_serve_commands_are_exactly_twin_commands_and_refuse_out_of_range_targets(tmp_path):
     targets = [(2.0, -1.5), (0.0, 0.0), (-4.9, 4.9), (5.0, -5.0), (1.234567, -3.21), (6.0, 0.0), (0.0, -7.5)]
     csv_path = tmp_path / "targets.csv"
@@ -396,6 +397,7 @@ def test_a_server_on_another_address_needs_a_certificate_and_a_password_never_co
     assert p.returncode == 2 and "TWIN_OPCUA_PASSWORD" in p.stderr
 
 
+@pytest.mark.slow
 def test_an_encrypted_rehearsal_admits_only_a_client_with_a_certificate_and_the_password(tmp_path):
     """rehearse with a certificate (Basic256Sha256 SignAndEncrypt only) and a user; shadow without security is
     refused, with certificate, key, user and the password from the environment it streams."""
@@ -451,6 +453,7 @@ def _wait_line(proc, text, timeout_s=90):
     return lines
 
 
+@pytest.mark.slow
 def test_rehearse_shadow_and_serve_together_find_the_wear(tmp_path):
     """Real time, about 40 s (25 s of the table's clock; the wear at 18 s leaves over a dozen settled poses before
     it, as the recorded wear of ``worn_record`` does): the stand-in table (a wear of δ52 −0.65 → −0.60 mm

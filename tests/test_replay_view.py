@@ -117,6 +117,7 @@ def test_payload_only_while_on_and_params_and_metadata(replayed):
     assert "rule.settle" in text and "run_id" in text
 
 
+@pytest.mark.slow
 def test_viewer_renders_the_replay(replayed, tmp_path):
     reason = viewer_unavailable()
     if reason:

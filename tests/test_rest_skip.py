@@ -7,6 +7,7 @@ import gc
 import math
 
 import numpy as np
+import pytest
 
 from twin.core.geometry import PlantParams
 from twin.runner.inputs.scenario import SCHEMA
@@ -26,6 +27,7 @@ def _slaves(class_name):
     return [o for o in gc.get_objects() if type(o).__name__ == class_name and hasattr(o, "_state")]
 
 
+@pytest.mark.slow
 def test_holding_skips_the_fixed_point_and_changes_no_bit():
     steps = 6000           # the move settles within ~1.5 s; bitwise rest comes at ~3.8 s; then a hold at rest
     a = _session()

@@ -2,6 +2,8 @@
 import json
 import re
 
+import pytest
+
 from conftest import ROOT, run_twin
 
 SWEEP = """name = "tiny"
@@ -24,6 +26,7 @@ tolerance_mm = 40.0
 """
 
 
+@pytest.mark.slow
 def test_sweep_runs_records_failures_and_resumes(tmp_path):
     f = tmp_path / "tiny.toml"
     f.write_text(SWEEP.format(base=ROOT / "scenarios" / "campaign.toml"))
@@ -79,7 +82,6 @@ def test_shipped_sweep_file_is_valid():
 
 
 # -- reliability: the sweep file is checked before anything runs; reruns replace incomplete outputs ----------
-import pytest
 from hypothesis import given, settings, strategies as st
 
 from twin.runner.inputs.scenario import ScenarioError
@@ -130,6 +132,7 @@ def test_sweep_file_errors_name_line_and_key(tmp_path, top, classes, key):
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow
 def test_killed_worker_is_rescheduled_without_a_duplicate_run_folder(tmp_path):
     import os
     import signal

@@ -44,6 +44,7 @@ def test_the_shipped_paper_table_is_table_1_and_the_default():
     assert t.plant_params() == PlantParams()
 
 
+@pytest.mark.slow
 def test_default_and_explicit_paper_table_give_the_same_bytes(tmp_path):
     """A reduced campaign on the default table and on --table tables/paper.toml: the same messages and numbers
     (scripts/compare_runs.py compared the full campaign with the code before tables existed)."""
@@ -165,6 +166,7 @@ def test_commands_put_a_plant_of_the_large_table_on_target(capsys):
     assert paper["status"] == "ok" and paper["len_pitch_side1_mm"] <= PAPER_TABLE.pitch.end_stop_max_mm
 
 
+@pytest.mark.slow
 def test_a_reduced_campaign_on_the_large_table_identifies_the_plant_truth(tmp_path, capsys):
     scen = tmp_path / "large.toml"
     scen.write_text(f'name = "large"\nkind = "campaign"\ntable = "{LARGE}"\n'

@@ -81,6 +81,7 @@ def _fmu_entries(path: Path) -> dict[str, bytes]:
         return {i.filename: z.read(i) for i in z.infolist()}
 
 
+@pytest.mark.slow
 def test_wheel_installs_and_runs_from_an_empty_folder(tmp_path, fmus):
     _venv_or_skip()
     assert ROOT not in tmp_path.resolve().parents  # everything below happens outside the repository
