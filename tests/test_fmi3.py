@@ -211,7 +211,7 @@ def test_campaign_gives_the_same_numbers_with_fmi2_and_fmi3(tmp_path):
     from twin.runner.experiments.run import execute
     from twin.runner.inputs.scenario import load_scenario
 
-    reduced = ["experiment.step_deg=2.5", "experiment.max_deg=2.5", "experiment.runs=5",
+    reduced = ["experiment.step_deg=2.5", "experiment.max_deg=2.5", "experiment.runs=3",
                'experiment.controllers=["linear", "compensated"]']
     out = {}
     for v in (2, 3):

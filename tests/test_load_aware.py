@@ -78,7 +78,7 @@ def test_compliance_identified_from_two_payloads():
 @pytest.fixture(scope="module")
 def default_campaign(tmp_path_factory):
     out = tmp_path_factory.mktemp("full")
-    proc = run_twin("campaign", "--out", out, "--json", check_code=0)
+    proc = run_twin("campaign", "--out", out, "--json", "--no-log", check_code=0)   # the report is what is read
     res = json.loads(proc.stdout)
     return json.loads((out / res["run_id"] / "report.json").read_text())
 

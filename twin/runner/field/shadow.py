@@ -434,11 +434,28 @@ class PoseTracker:
         self.poses, self.estimates, self.skipped, self.trackers = [], [], [], None
         self.ref = {"delta_r4_mm": model.delta_r4_mm, "delta_r5_mm": model.delta_r5_mm}
         self.new_values = NewValues(self.poses, self.fit_poses, settings.window)
+        self._fits = {}
 
     def fit_poses(self, ps):
-        m = self.model
-        return fit_side_differences(pose_rows(ps), self.mean_delta, self.compliance, m.L4_mm, m.L5_mm,
-                                    (m.delta_r4_mm, m.delta_r5_mm), m.table.pitch, m.table.roll)
+        """The fit of the consecutive settled poses ``ps`` (a slice of ``self.poses``), each span fitted once: the
+        sliding window and the change-point search (``NewValues``, at every pose until an event re-arms) ask
+        for the same spans again and again, and a fit depends on its poses only. At most ``FIT_MEMO`` spans are
+        kept (the oldest go first)."""
+        key = (id(ps[0]), id(ps[-1]), len(ps)) if ps else None   # the poses stay in self.poses: ids are unique
+        hit = self._fits.get(key)
+        if hit is None:
+            m = self.model
+            try:
+                hit = fit_side_differences(pose_rows(ps), self.mean_delta, self.compliance, m.L4_mm, m.L5_mm,
+                                           (m.delta_r4_mm, m.delta_r5_mm), m.table.pitch, m.table.roll)
+            except (ValueError, np.linalg.LinAlgError) as exc:
+                hit = exc
+            if len(self._fits) >= FIT_MEMO:
+                del self._fits[next(iter(self._fits))]
+            self._fits[key] = hit
+        if isinstance(hit, Exception):
+            raise type(hit)(*hit.args)      # a fresh exception each time (no traceback piling up on one)
+        return hit
 
     def add(self, pose) -> list[dict]:
         """Take the next settled pose; returns the drift events it detects (their dicts are updated in place
@@ -482,6 +499,11 @@ class PoseTracker:
     def events(self) -> list[dict]:
         return sorted((ev for tr in (self.trackers or []) for ev in tr.events),
                       key=lambda ev: (ev["time_s"], ev["parameter"]))
+
+
+#: spans of settled poses whose fit a shadow keeps (``PoseTracker.fit_poses``): the change-point search over
+#: 2 × window poses asks for at most a few hundred distinct spans per event
+FIT_MEMO = 4096
 
 
 class NewValues:
