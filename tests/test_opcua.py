@@ -455,9 +455,9 @@ def _wait_line(proc, text, timeout_s=90):
 
 @pytest.mark.slow
 def test_rehearse_shadow_and_serve_together_find_the_wear(tmp_path):
-    """Real time, about 40 s (25 s of the table's clock; the wear at 18 s leaves over a dozen settled poses before
-    it, as the recorded wear of ``worn_record`` does): the stand-in table (a wear of δ52 −0.65 → −0.60 mm
-    at t = 18 s), the twin's server giving the set points (Commands), the shadow following the table and serving
+    """Real time, about 35 s (19 s of the table's clock; the wear at 13 s leaves a dozen settled poses before it,
+    as the recorded wear of ``worn_record`` leaves 17): the stand-in table (a wear of δ52 −0.65 → −0.60 mm
+    at t = 13 s), the twin's server giving the set points (Commands), the shadow following the table and serving
     its residuals; a driver of the tests' own moves the table pose by pose. The shadow finds the wear (Δr5, live
     and in its results) and serves residuals and the event while it runs."""
     import asyncio
@@ -466,7 +466,7 @@ def test_rehearse_shadow_and_serve_together_find_the_wear(tmp_path):
 
     from twin.runner.opcua.rehearse import NODES
 
-    wear_s, hold_s = 18.0, 0.8
+    wear_s, hold_s = 13.0, 0.8
     table_port, serve_port, shadow_port = free_port(), free_port(), free_port()
     reh = twin_popen("rehearse", "--opcua", table_port, "--set", f"wear.time_s={wear_s}", "--set",
                      "wear.delta_roll_side2_mm=-0.60", "--duration-s", "60", "--json")
