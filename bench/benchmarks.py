@@ -5,7 +5,8 @@ Keys (ratios are ours ÷ theirs unless named otherwise): realtime_factor, step_o
 logging_overhead_ratio, master_overhead_ratio, vs_libcosim_ratio, vs_ecos_ratio, system_fmu_over_master_ratio
 (HLTST.fmu in fmpy ÷ our master, same scenario: ``system_fmu_bench.py``), system_fmu_cache_off_over_on_ratio
 (HLTST.fmu with the loader's value cache off ÷ on), loader_per_value_reads_over_batched_ratio_cache_off / _on
-(``loader_call_bench.py``), analysis_speedup, heatmap_over_arccos_ratio, heatmap_points_per_s, mcap_messages_per_s,
+(``loader_call_bench.py``), fmu_build_s_cold / _cached and fmu_build_cold_over_cached_ratio (``build_bench.py``:
+twin fmu build compiling its native loaders ÷ taking them from the cache), analysis_speedup, heatmap_over_arccos_ratio, heatmap_points_per_s, mcap_messages_per_s,
 mcap_writer_messages_per_s, mcap_bytes_per_message, campaign_s, sweep_speedup_2_workers, verify_* and audit_*
 (``bench/verify_bench.py``), log_* and layout_* (``bench/layout_bench.py``), replay_* (``bench/replay_bench.py``),
 rrd_* (``bench/rrd_sink_bench.py``), opcua_* (``bench/opcua_bench.py``); ``targets``: every target with its value
@@ -403,6 +404,8 @@ def run_all(quick: bool = False) -> dict:
     out.update(bench_vs_others(1.0 if quick else 3.0))
     from bench.system_fmu_bench import bench_system_fmu  # HLTST.fmu in fmpy beside the master
     out.update(bench_system_fmu(quick))
+    from bench.build_bench import bench_fmu_build  # twin fmu build with the loaders compiled or from the cache
+    out.update(bench_fmu_build(quick))
     from bench.loader_call_bench import bench_loader_calls  # one FMI call through the loader, one value or many
     out.update(bench_loader_calls(quick))
     out.update(bench_analysis(300 if quick else 1000))
