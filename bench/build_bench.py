@@ -12,27 +12,14 @@ from __future__ import annotations
 import os
 import tempfile
 import time
-from contextlib import contextmanager
 from pathlib import Path
+from unittest import mock
 
 from twin.fmu.build import build_all
 
 
-@contextmanager
-def _cache(folder: Path):
-    old = os.environ.get("XDG_CACHE_HOME")
-    os.environ["XDG_CACHE_HOME"] = str(folder)
-    try:
-        yield
-    finally:
-        if old is None:
-            os.environ.pop("XDG_CACHE_HOME", None)
-        else:
-            os.environ["XDG_CACHE_HOME"] = old
-
-
 def _build(out: Path, cache: Path) -> tuple[float, dict[str, bytes]]:
-    with _cache(cache):
+    with mock.patch.dict(os.environ, {"XDG_CACHE_HOME": str(cache)}):
         t0 = time.perf_counter()
         paths = build_all(out, system=True)
         wall = time.perf_counter() - t0
