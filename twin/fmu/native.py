@@ -15,7 +15,7 @@ Each compiled loader is kept in the user's cache folder (``<cache>/loader``, ``c
 a key of everything its bytes depend on: the compile command, the sources (``NATIVE_SOURCES``), the compiler
 (its resolved path, size and modification time) and the Python headers (every header's size and modification
 time). A build whose key is there takes those bytes (the same bytes the compiler makes: the compile is
-deterministic) instead of compiling again: ``twin fmu build`` takes 1.2 s instead of 3.6 s (bench/build_bench.py).
+deterministic) instead of compiling again: ``twin fmu build`` takes 1.2–1.5 s, not 3.4–3.6 s (bench/build_bench.py).
 An entry is written atomically and named with the SHA-256 of its bytes, which is checked when it is read (a
 damaged one is compiled again); a cache folder that cannot be written is used for nothing and changes no result.
 """
