@@ -194,7 +194,7 @@ def test_a_compiled_loader_is_kept_in_the_cache_and_checked_when_read(tmp_path, 
     first, note = native.compile_loader()
     assert first and len(runs) == 1
     (entry,) = (tmp_path / "xdg" / "hltst-twin" / "loader").glob("linux64-*.bin")
-    assert entry.read_bytes() == first and not list(entry.parent.glob(".*.part"))
+    assert entry.read_bytes() == first and not [p for p in entry.parent.iterdir() if p.name.startswith(".")]
     again, note_again = native.compile_loader()
     assert again == first and note_again == note and len(runs) == 1          # from the cache
     entry.write_bytes(first[:-1] + bytes([first[-1] ^ 1]))                  # a damaged entry: compiled again

@@ -16,12 +16,12 @@ a key of everything its bytes depend on: the compile command, the sources (``NAT
 (its resolved path, size and modification time) and the Python headers (every header's size and modification
 time). A build whose key is there takes those bytes (the same bytes the compiler makes: the compile is
 deterministic) instead of compiling again: ``twin fmu build`` takes 1.2–1.5 s, not 3.4–3.6 s (bench/build_bench.py).
-An entry is written atomically and named with the SHA-256 of its bytes, which is checked when it is read (a
-damaged one is compiled again); a cache folder that cannot be written is used for nothing and changes no result.
+An entry is written atomically (``twin.log.atomic``) and named with the SHA-256 of its bytes, which is checked
+when it is read (a damaged one is compiled again); a cache folder that cannot be written is used for nothing and
+changes no result.
 """
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import os
@@ -32,6 +32,7 @@ import sysconfig
 import tempfile
 from pathlib import Path
 
+from ..log.atomic import write_atomic
 from .common import user_cache_folder
 
 NATIVE = Path(__file__).resolve().parent / "native"
@@ -62,9 +63,9 @@ def _loader_key(cmd: list[str], compiler: str, headers: str | None) -> str:
     return h.hexdigest()[:32]
 
 
-def _cached_compile(label: str, cmd: list[str], out: Path, env: dict, headers: str | None) -> tuple[bytes, str]:
-    """Run the compile ``cmd`` (which writes ``out``) unless the loader cache holds its bytes; returns (bytes,
-    stderr of the compile or "" from the cache). Raises RuntimeError when the compile fails."""
+def _cached_compile(label: str, cmd: list[str], out: Path, env: dict, headers: str | None) -> bytes:
+    """The bytes the compile ``cmd`` writes to ``out``: from the loader cache when it holds them, else compiled
+    (and kept there). Raises RuntimeError when the compile fails."""
     folder = user_cache_folder()
     key = None
     if folder is not None:
@@ -76,7 +77,7 @@ def _cached_compile(label: str, cmd: list[str], out: Path, env: dict, headers: s
             except OSError:
                 continue
             if entry.stem.rsplit("-", 1)[1] == hashlib.sha256(data).hexdigest()[:16]:
-                return data, ""
+                return data
     proc = subprocess.run(cmd, cwd=NATIVE, capture_output=True, text=True, env=env, encoding="utf-8",
                           errors="replace")
     if proc.returncode != 0:
@@ -84,28 +85,20 @@ def _cached_compile(label: str, cmd: list[str], out: Path, env: dict, headers: s
     data = out.read_bytes()
     if key is not None:
         _keep(folder, key, data, label)
-    return data, proc.stderr
+    return data
 
 
 def _keep(folder: Path, key: str, data: bytes, label: str) -> None:
-    """Write the cache entry atomically; the oldest entries of ``label`` beyond ``LOADER_CACHE_KEEP`` go. Any
-    OSError (a read-only or full cache folder) leaves the cache as it was: it is only a cache."""
-    part = None
+    """Write the cache entry (``write_atomic``); the oldest entries of ``label`` beyond ``LOADER_CACHE_KEEP`` go.
+    Any OSError (a read-only or full cache folder) leaves the cache as it was: it is only a cache."""
     try:
         folder.mkdir(parents=True, exist_ok=True)
-        final = folder / f"{key}-{hashlib.sha256(data).hexdigest()[:16]}.bin"
-        fd, part = tempfile.mkstemp(prefix=f".{final.name}.", suffix=".part", dir=folder)
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(part, final)
-        part = None
+        write_atomic(folder / f"{key}-{hashlib.sha256(data).hexdigest()[:16]}.bin", data)
         entries = sorted(folder.glob(f"{label}-*.bin"), key=lambda p: p.stat().st_mtime_ns, reverse=True)
         for old in entries[LOADER_CACHE_KEEP:]:
             old.unlink(missing_ok=True)
     except OSError:
-        if part is not None:
-            with contextlib.suppress(OSError):
-                os.unlink(part)
+        pass
 
 
 def compiler() -> str | None:
@@ -137,10 +130,9 @@ def compile_loader(source: str = "fmu_loader.c", include: str = "fmi2",
                "-fvisibility=hidden", "-s", f"-ffile-prefix-map={NATIVE}=.", "-I", include_py, "-I", include,
                source, "-o", str(out), "-ldl", "-lpthread"]
         env = {**os.environ, "LC_ALL": "C", "SOURCE_DATE_EPOCH": "0"}
-        data, _ = _cached_compile(label, cmd, out, env, include_py)
-        return data, (f"{label}: binaries/{label}/<model>.so is the native loader, compiled with "
-                                  f"{Path(cc).name} for Python {sys.version_info[0]}.{sys.version_info[1]}; "
-                                  f"{pythonfmu}'s binary beside it as <model>.pythonfmu.so")
+        return _cached_compile(label, cmd, out, env, include_py), (
+            f"{label}: binaries/{label}/<model>.so is the native loader, compiled with {Path(cc).name} for Python "
+            f"{sys.version_info[0]}.{sys.version_info[1]}; {pythonfmu}'s binary beside it as <model>.pythonfmu.so")
 
 
 def mingw_compiler() -> str | None:
@@ -167,10 +159,10 @@ def compile_win64_loader(source: str = "fmu_loader.c", include: str = "fmi2", la
                f"-DHLTST_PY_MAJOR={v[0]}", f"-DHLTST_PY_MINOR={v[1]}", f"-ffile-prefix-map={NATIVE}=.", "-I", include,
                source, "-o", str(out), "-Wl,--no-insert-timestamp", "-Wl,--disable-auto-image-base"]
         env = {**os.environ, "LC_ALL": "C", "SOURCE_DATE_EPOCH": "0"}
-        data, _ = _cached_compile(label, cmd, out, env, None)
-        return data, (f"{label}: binaries/{label}/<model>.dll is the native loader, cross-compiled with "
-                                  f"{Path(cc).name} for Python {v[0]}.{v[1]} (python{v[0]}{v[1]}.dll); {pythonfmu}'s "
-                                  "DLL beside it as <model>.pythonfmu.dll (built here, not run: no Windows)")
+        return _cached_compile(label, cmd, out, env, None), (
+            f"{label}: binaries/{label}/<model>.dll is the native loader, cross-compiled with {Path(cc).name} for "
+            f"Python {v[0]}.{v[1]} (python{v[0]}{v[1]}.dll); {pythonfmu}'s DLL beside it as <model>.pythonfmu.dll "
+            "(built here, not run: no Windows)")
 
 
 def python_record() -> bytes:
