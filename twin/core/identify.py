@@ -79,6 +79,15 @@ class IdentificationData:
         return self.layer == "pitch"
 
 
+def t95(dof: int) -> float:
+    """The two-sided 95 % quantile of Student's t with ``dof`` degrees of freedom: ``scipy.stats.t.ppf(0.975,
+    dof)``, computed by the function it calls (``scipy.special.stdtrit``, the same bits) because importing
+    scipy.stats costs ~0.8 s of CPU in every command that fits or follows a record."""
+    from scipy.special import stdtrit
+
+    return float(stdtrit(dof, 0.975))
+
+
 @dataclass
 class FitResult:
     """Everything the report needs about one fit; units mm (strokes, Δr) and mm² (SSE)."""
@@ -125,11 +134,7 @@ class FitResult:
         return np.sqrt(np.diag(self.covariance))
 
     def ci95(self) -> np.ndarray:
-        # scipy.stats.t.ppf(0.975, dof) is scipy.special.stdtrit(dof, 0.975), bit for bit; scipy.stats itself
-        # costs every command that fits ~0.8 s of CPU to import
-        from scipy.special import stdtrit
-
-        t = stdtrit(self.n_rows - self.n_params, 0.975)
+        t = t95(self.n_rows - self.n_params)
         return np.column_stack([self.beta - t * self.std_err, self.beta + t * self.std_err])
 
     @property

@@ -224,7 +224,7 @@ def fit_side_differences(data: IdentificationData, mean_delta_mm, compliance_mm_
         return data.stroke_mm - model_strokes_mm(beta, data, mean_delta_mm, compliance_mm_per_kg, L4_mm, L5_mm,
                                                   pitch, roll)
 
-    from scipy.optimize import least_squares   # here, not at import (see ``t95``)
+    from scipy.optimize import least_squares   # here, not at import (see ``identify.t95``)
 
     sol = least_squares(resid, np.asarray(start_mm, dtype=float), method="lm")
     if not sol.success:
@@ -235,15 +235,6 @@ def fit_side_differences(data: IdentificationData, mean_delta_mm, compliance_mm_
     cov = sigma2 * np.linalg.inv(jtj)
     return WindowEstimate(sol.x.copy(), np.sqrt(np.diag(cov)), float(np.sqrt(sigma2)), float(np.linalg.cond(jtj)),
                           data.n_rows)
-
-
-def t95(dof: int) -> float:
-    """The two-sided 95 % quantile of Student's t with ``dof`` degrees of freedom: ``scipy.stats.t.ppf(0.975,
-    dof)``, computed by the function it calls (``scipy.special.stdtrit``, the same bits) because importing
-    scipy.stats costs ~0.8 s of CPU in every command that follows a record."""
-    from scipy.special import stdtrit
-
-    return float(stdtrit(dof, 0.975))
 
 
 @dataclass

@@ -21,8 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from ...core.geometry import G_M_PER_S2, PAPER_TABLE, TableSpec
+from ...core.identify import t95
 from ...core.tracking import (MIN_SEGMENT_POSES, DriftTracker, estimate_after_change, fit_side_differences,
-                             locate_change, pose_rows, poses_from_record, t95)
+                             locate_change, pose_rows, poses_from_record)
 from ...log.safetext import texts
 from ..inputs.data import DataError
 from .identified import TableModel
