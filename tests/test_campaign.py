@@ -9,9 +9,6 @@ import pytest
 
 from conftest import REDUCED_CAMPAIGN, ROOT, run_twin
 
-REDUCED = REDUCED_CAMPAIGN
-
-
 @pytest.fixture(scope="module")
 def campaign(reduced_campaign):
     """The session's reduced campaign (conftest.reduced_campaign; also read by test_ts_reader, test_beside_table)."""
@@ -94,7 +91,7 @@ def test_ctrl_c_stops_cleanly_and_keeps_results(tmp_path):
 
 
 def test_unreachable_compensated_target_is_refused_after_identification(tmp_path):
-    proc = run_twin("campaign", "--out", tmp_path, "--json", *REDUCED, "--set", "plant.delta_pitch_side2_mm=-3.0",
+    proc = run_twin("campaign", "--out", tmp_path, "--json", *REDUCED_CAMPAIGN, "--set", "plant.delta_pitch_side2_mm=-3.0",
                     "--set", 'experiment.controllers=["linear", "compensated"]')
     assert proc.returncode == 1
     res = json.loads(proc.stdout)
