@@ -9,6 +9,7 @@ import pytest
 
 from conftest import REDUCED_CAMPAIGN, ROOT, run_twin
 
+
 @pytest.fixture(scope="module")
 def campaign(reduced_campaign):
     """The session's reduced campaign (conftest.reduced_campaign; also read by test_ts_reader, test_beside_table)."""
