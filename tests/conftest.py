@@ -76,6 +76,18 @@ def _module_fixtures(item) -> list[str]:
             if (defs := info.name2fixturedefs.get(name)) and defs[-1].scope == "module"]
 
 
+#: The group of the tests marked ``paced``: tests that wait on the wall clock most of their time (a run paced to
+#: real time, OPC UA servers and clients, a record written at its sample rate and followed). The default run gives
+#: them a lane of their own: a third worker (``-n 3`` on the 2 cores) that runs this group first, at normal
+#: priority, while the two other workers run the CPU-bound tests at a lower one (``LANE_NICE``), so the paced
+#: tests' idle seconds are not taken from the CPU work and their pacing is not slowed by it. The lane takes CPU
+#: tests too once its group is done.
+PACED = "paced"
+PACED_KEY = "::paced"
+#: ``os.nice`` increment of a worker once it runs a test outside the paced group (it stays so): the kernel then
+#: gives the paced lane's processes (children included) the CPU first when they want it
+LANE_NICE = 10
+
 #: the groups of the tests the workers collected (nodeid -> group), written by each worker at collection (the
 #: same content; atomic), read by the controller's scheduler (``GroupScheduling``)
 GROUPS_FILE = SESSION_CACHE / "xdist-groups.json"
@@ -87,8 +99,9 @@ def pytest_collection_modifyitems(config, items):
     a module-scoped fixture (a campaign run, a log), directly or through another test, go to one worker together,
     so the fixture is made once, not once per worker; a test marked ``@pytest.mark.xdist_group("NAME")`` goes
     with the other tests of that group; every other test is sent on its own to whichever worker is free (session
-    fixtures are made once for all workers, ``shared``)."""
-    parent: dict[str, str] = {}
+    fixtures are made once for all workers, ``shared``). The tests marked ``paced`` (and the tests that share
+    a module fixture with one) form one group, ``PACED``: the lane of ``GroupScheduling``."""
+    parent: dict[str, str] = {PACED_KEY: PACED_KEY}
 
     def root(key):
         while parent.setdefault(key, key) != key:
@@ -99,6 +112,8 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.get_closest_marker("xdist_group") is None:
             keys = [f"{item.nodeid.split('::')[0]}::{name}" for name in _module_fixtures(item)]
+            if item.get_closest_marker("paced") is not None:
+                keys.insert(0, PACED_KEY)   # with every test of its module-fixture groups
             for key in keys:
                 parent[root(key)] = root(keys[0])
             uses[item] = keys
@@ -110,7 +125,10 @@ def pytest_collection_modifyitems(config, items):
         mark = item.get_closest_marker("xdist_group")
         if mark is not None:
             groups[item.nodeid] = str(mark.args[0] if mark.args else mark.kwargs.get("name", "default"))
-        elif keys := uses[item]:
+        elif (keys := uses[item]) and root(keys[0]) == root(PACED_KEY):
+            groups[item.nodeid] = PACED
+            item.add_marker(pytest.mark.xdist_group(PACED))
+        elif keys:
             groups[item.nodeid] = f"{keys[0].split('::')[0]}::{'+'.join(sorted(members[root(keys[0])]))}"
             item.add_marker(pytest.mark.xdist_group(groups[item.nodeid]))
     if _WORKER:
@@ -137,6 +155,13 @@ else:
 
         _groups = None
 
+        def _assign_work_unit(self, node):
+            # the paced group is the first unit handed out (so it starts at once, on a worker of its own: a unit
+            # of more than two tests keeps the scheduler from giving that worker another one until it is done)
+            if PACED in self.workqueue:
+                self.workqueue.move_to_end(PACED, last=False)
+            super()._assign_work_unit(node)
+
         def _split_scope(self, nodeid: str) -> str:
             if self._groups is None:
                 self._groups = json.loads(GROUPS_FILE.read_text(encoding="utf-8")) if GROUPS_FILE.exists() else {}
@@ -146,6 +171,20 @@ else:
         if config.getvalue("dist") == "loadgroup":
             return GroupScheduling(config, log)
         return None
+
+
+_niced = False
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_setup(item):
+    """On a pytest-xdist worker, the first test outside the paced group lowers the worker's priority for good
+    (``LANE_NICE``; see ``PACED``)."""
+    global _niced
+    mark = item.get_closest_marker("xdist_group")
+    if _WORKER and not _niced and not (mark is not None and mark.args[:1] == (PACED,)):
+        os.nice(LANE_NICE)
+        _niced = True
 
 
 def shared(tmp_path_factory, name, make):

@@ -12,6 +12,9 @@ import pytest
 
 from conftest import ROOT, run_twin
 
+#: runs paced to real time and records followed as they are written: the paced tests' lane (tests/conftest.py)
+pytestmark = pytest.mark.paced
+
 SHORT_TRAJECTORY = """name = "live_short"
 kind = "trajectory"
 description = "a short trajectory for the live tests"

@@ -18,6 +18,9 @@ import pytest
 
 from conftest import ROOT, run_twin
 
+#: real OPC UA servers and clients paced to their sample rates: the paced tests' lane (tests/conftest.py)
+pytestmark = pytest.mark.paced
+
 CONTROLLER = ROOT / "tests" / "opcua_controller.py"
 NS_URI = "urn:tests:held-out-controller"
 PREFIX = "Cell7.Tilter"
