@@ -296,6 +296,13 @@ def fmus3(tmp_path_factory):
     return shared(tmp_path_factory, "fmu3", lambda folder: build_all(folder, fmi=3, system=True))
 
 
+def unpacked_folder() -> str:
+    """A new folder in the session cache for an FMU a test unpacks itself (fmpy's ``extract`` would otherwise
+    make one in the system's temporary folder and nobody would remove it); removed with the session cache."""
+    (SESSION_CACHE / "unpacked").mkdir(exist_ok=True)
+    return tempfile.mkdtemp(dir=SESSION_CACHE / "unpacked")
+
+
 def load_slave(fmu_path, name, logging_on=True):
     """Instantiate one FMU with fmpy's FMU2Slave; returns (slave, vr, messages)."""
     from fmpy import extract, read_model_description
@@ -303,7 +310,7 @@ def load_slave(fmu_path, name, logging_on=True):
         fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE, calloc, free
 
     md = read_model_description(str(fmu_path))
-    d = extract(str(fmu_path))
+    d = extract(str(fmu_path), unpacked_folder())
     messages = []
 
     def logger(env, inst, status, cat, msg):

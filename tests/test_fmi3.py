@@ -16,7 +16,7 @@ from fmpy.fmi2 import FMU2Slave
 from fmpy.fmi3 import FMU3Slave
 from fmpy.validation import validate_fmu
 
-from conftest import ROOT, run_twin
+from conftest import ROOT, run_twin, unpacked_folder
 from twin.cosim.master import Master
 from twin.cosim.ssp import read_ssp
 from twin.fmu.fmi3 import fmi3_source
@@ -585,7 +585,7 @@ def test_fmi3_state_of_another_fmu_build_or_damaged_bytes_is_refused(host, fmus,
 
 def fmu3_slave(path, inst, messages):
     md = read_model_description(str(path))
-    d = extract(str(path))
+    d = extract(str(path), unpacked_folder())
     s = FMU3Slave(guid=md.guid, unzipDirectory=d, modelIdentifier=md.coSimulation.modelIdentifier,
                   instanceName=inst)
     s.instantiate(logMessage=lambda env, status, cat, msg: messages.append((status, msg.decode())))
