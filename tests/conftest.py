@@ -34,6 +34,35 @@ os.environ["HYPOTHESIS_STORAGE_DIRECTORY"] = str(SESSION_CACHE / "hypothesis")
 #: PYTHONDONTWRITEBYTECODE is set, as on these machines; it is lifted for the suite's processes only).
 os.environ["PYTHONPYCACHEPREFIX"] = str(SESSION_CACHE / "pycache")
 os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
+
+
+def _seed_pycache(prefix: Path) -> None:
+    """Give the session's bytecode folder the bytecode that the interpreter's own folders already hold (the
+    standard library's and site-packages' ``__pycache__``, written when they were installed), hard-linked (or
+    copied) to where ``PYTHONPYCACHEPREFIX`` makes Python look for it: with a prefix, Python reads no
+    ``__pycache__`` beside a source, so numpy, scipy, asyncua, Dask, Rerun, … would otherwise be compiled again in
+    every session — in each of the workers that start at once, ~3 s of CPU each. The files are the installed
+    ones, checked by Python against their sources' size and time as usual. About 1 s of CPU for ~20 000 files."""
+    import sysconfig
+
+    tag = f".{sys.implementation.cache_tag}.pyc"
+    for root in {sysconfig.get_paths()[key] for key in ("stdlib", "purelib", "platlib")}:
+        for cache in Path(root).rglob("__pycache__"):
+            dest = prefix / cache.parent.relative_to(cache.anchor)
+            for pyc in cache.iterdir():
+                if not pyc.name.endswith(tag):
+                    continue
+                dest.mkdir(parents=True, exist_ok=True)
+                try:
+                    os.link(pyc, dest / pyc.name)
+                except FileExistsError:
+                    pass
+                except OSError:   # another file system, or links refused
+                    shutil.copyfile(pyc, dest / pyc.name)
+
+
+if not _WORKER:
+    _seed_pycache(SESSION_CACHE / "pycache")
 #: One OpenBLAS thread per process: the workers already fill the cores (more BLAS threads only oversubscribe
 #: them), twin's matrices are a few rows (least squares, 2×2 … 6×6 covariances), and starting a thread pool costs
 #: each process ~0.1 s of CPU at numpy's import. A value the caller set is kept.
