@@ -1,6 +1,7 @@
 """Our master on the real HLTST.ssp, and the same SSP in libcosimpy and ecospy."""
 import json
 import math
+import os
 import subprocess
 import sys
 
@@ -35,8 +36,9 @@ def run_ours(ssp, stop_s=1.0):
     return out
 
 
-def run_other(which, ssp):
-    """Run libcosimpy / ecospy in a subprocess (they log to stdout and own threads)."""
+def run_other(which, ssp, tmpdir=None):
+    """Run libcosimpy / ecospy in a subprocess (they log to stdout and own threads), with ``TMPDIR`` = ``tmpdir``
+    if given."""
     code = f"""
 import json, math
 from twin.cosim.others import run_{which}
@@ -45,7 +47,8 @@ r = run_{which}({str(ssp)!r}, {{("compensator", "target_pitch_rad"): {TARGET[0]!
                 1.0, 0.001, [("table", "pitch_rad"), ("table", "roll_rad")])
 print("RESULT" + json.dumps([math.degrees(v) for v in r["values"].values()]))
 """
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    env = {**os.environ, "TMPDIR": str(tmpdir)} if tmpdir else None
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=env)
     line = [l for l in proc.stdout.splitlines() if l.startswith("RESULT")]
     assert line, proc.stdout[-3000:] + proc.stderr[-3000:]
     return json.loads(line[0][6:])
@@ -58,8 +61,9 @@ def test_six_instances_in_one_process_settle_where_core_predicts(fmus):
 
 
 @pytest.mark.parametrize("which", ["libcosim", "ecos"])
-def test_ssp_in_independent_masters_agrees(fmus, which):
-    theirs = run_other(which, fmus["HLTST"])
+def test_ssp_in_independent_masters_agrees(fmus, which, tmp_path):
+    theirs = run_other(which, fmus["HLTST"], tmp_path)
+    assert not list(tmp_path.iterdir())   # nothing left in the temporary folder (Ecos leaves its unpacked SSP)
     ours = run_ours(fmus["HLTST"])
     exp = core_prediction_deg()
     assert theirs == pytest.approx(list(exp), abs=0.01)
