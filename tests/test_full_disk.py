@@ -218,3 +218,26 @@ def test_the_pipe_is_a_fifo_where_there_is_no_proc(tmp_path, small_log, monkeypa
         ["fifo.rrd", "tmp"]
     proc = subprocess.run(["rerun", "rrd", "verify", str(out)], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
+
+
+def test_a_write_fsyncs_the_file_then_its_folder_after_the_rename(tmp_path, monkeypatch):
+    """The rename is made durable too: after the file's fsync and its rename, the folder itself is fsynced
+    (``atomic.sync_folder``), for a replaced file and for an exclusive one alike."""
+    import stat
+
+    from twin.log import atomic
+
+    calls = []
+    real_fsync = os.fsync
+
+    def fsync(fd):
+        mode = os.fstat(fd).st_mode
+        calls.append(("folder" if stat.S_ISDIR(mode) else "file", (tmp_path / "out.json").exists()))
+        return real_fsync(fd)
+
+    monkeypatch.setattr(atomic.os, "fsync", fsync)
+    atomic.write_atomic(tmp_path / "out.json", "{}")
+    assert calls == [("file", False), ("folder", True)]   # the file before the rename, the folder after it
+    calls.clear()
+    atomic.write_atomic(tmp_path / "key.pem", b"k", exclusive=True, mode=0o600)
+    assert [kind for kind, _ in calls] == ["file", "folder"]

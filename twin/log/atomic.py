@@ -1,8 +1,8 @@
 """Atomic file writes and plain-language write failures: the one writer of every file twin makes (the run's own
 MCAP log aside, which is written in place so that a killed run keeps its finished chunks).
 
-A file is written under a temporary name next to its target (``.<name>.<pid>-<n>.tmp``), fsynced and renamed
-into place, so a reader, a full disk, an I/O error or a kill never leaves a half-written file under the final
+A file is written under a temporary name next to its target (``.<name>.<pid>-<n>.tmp``), fsynced, renamed
+into place and its folder fsynced (so that the rename itself survives a power cut), so a reader, a full disk, an I/O error or a kill never leaves a half-written file under the final
 name: the target is the old one, absent, or complete. ``exclusive=True`` never replaces an existing file (a hard
 link fails on an existing name). On any error the temporary file is removed and the OSError names the target,
 not its temporary twin; ``write_failure`` turns it into one sentence naming the file.
@@ -74,7 +74,7 @@ class AtomicFile:
         """Nothing to do: every ``write`` goes straight to the OS."""
 
     def commit(self) -> Path:
-        """fsync, close and move into place (``exclusive``: only if ``path`` does not exist, FileExistsError
+        """fsync, close, move into place and fsync the folder (``exclusive``: only if ``path`` does not exist, FileExistsError
         else); on an error the temporary file is removed and the OSError raised naming ``path``."""
         try:
             if self.mode is not None:
@@ -86,6 +86,7 @@ class AtomicFile:
                 _link_new(self.tmp, self.path)
             else:
                 os.replace(self.tmp, self.path)
+            sync_folder(self.path.parent)
         except BaseException as exc:
             self.abort()
             if isinstance(exc, OSError):
@@ -112,6 +113,24 @@ class AtomicFile:
             self.abort()
             if isinstance(exc, OSError):
                 _named(exc, self.tmp, self.path)
+
+
+def sync_folder(folder: Path) -> None:
+    """fsync ``folder`` itself, so that the names just made or replaced in it are on the disk (POSIX: a rename
+    is durable only once its directory is). Where a folder cannot be opened or fsynced (some file systems refuse
+    it: EINVAL, EBADF, EACCES), nothing is done: the file's own fsync still holds."""
+    flags = os.O_RDONLY | getattr(os, "O_DIRECTORY", 0) | getattr(os, "O_CLOEXEC", 0)
+    try:
+        fd = os.open(folder, flags)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError as exc:
+        if exc.errno not in (errno.EINVAL, errno.EBADF, errno.EACCES, errno.ENOTSUP, errno.EROFS):
+            raise
+    finally:
+        os.close(fd)
 
 
 def _link_new(tmp: Path, path: Path) -> None:
