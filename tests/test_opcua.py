@@ -7,6 +7,7 @@ import json
 import math
 import os
 import signal
+import shutil
 import socket
 import subprocess
 import sys
@@ -401,15 +402,25 @@ def test_a_server_on_another_address_needs_a_certificate_and_a_password_never_co
 
 
 @pytest.mark.slow
-def test_an_encrypted_rehearsal_admits_only_a_client_with_a_certificate_and_the_password(tmp_path):
-    """rehearse with a certificate (Basic256Sha256 SignAndEncrypt only) and a user; shadow without security is
-    refused, with certificate, key, user and the password from the environment it streams."""
+def test_an_encrypted_rehearsal_admits_only_a_trusted_client_certificate_and_the_password(tmp_path):
+    """rehearse with a certificate (Basic256Sha256 SignAndEncrypt only), a user and a trust folder holding the
+    shadow's certificate; shadow without security is refused, with a certificate not in the folder too (and the
+    rehearsal says so), with the wrong password too; a shadow whose own trust folder lacks the table's
+    certificate refuses the server; with certificate, key, user, the password from the environment and the
+    table's certificate trusted it streams."""
     cert, key = _certificate(tmp_path, "table")
     ccert, ckey = _certificate(tmp_path, "shadow")
+    scert, skey = _certificate(tmp_path, "stranger")
+    folders = {}
+    for name, member in (("clients", ccert), ("servers", cert), ("others", scert)):
+        folders[name] = tmp_path / name
+        folders[name].mkdir()
+        shutil.copy(member, folders[name])
     port = free_port()
     env = {**ENV, "TWIN_OPCUA_PASSWORD": "s3cret"}
     reh = subprocess.Popen([sys.executable, "-m", "twin.cli", "rehearse", "--opcua", str(port), "--opcua-cert", cert,
-                            "--opcua-key", key, "--opcua-user", "shadow", "--duration-s", "120"], env=env, cwd=ROOT,
+                            "--opcua-key", key, "--opcua-user", "shadow", "--opcua-trust", folders["clients"],
+                            "--duration-s", "120"], env=env, cwd=ROOT,
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         line = ""
@@ -428,9 +439,18 @@ def test_an_encrypted_rehearsal_admits_only_a_client_with_a_certificate_and_the_
                                 "--opcua-user", "shadow"], capture_output=True, text=True, cwd=ROOT,
                                env={**ENV, "TWIN_OPCUA_PASSWORD": "wrong"}, timeout=60)
         assert wrong.returncode == 2 and "BadUserAccessDenied" in wrong.stderr, wrong.stderr
-        sh = subprocess.Popen([sys.executable, "-m", "twin.cli", "shadow", "--opcua", url, "--nodes", nodes,
-                               "--no-log", "--idle-s", "1", "--json", "--opcua-cert", ccert, "--opcua-key", ckey,
-                               "--opcua-user", "shadow"], env=env, cwd=ROOT, stdout=subprocess.PIPE,
+        shadow = [sys.executable, "-m", "twin.cli", "shadow", "--opcua", url, "--nodes", nodes, "--no-log", "--idle-s",
+                  "1", "--opcua-user", "shadow"]
+        stranger = subprocess.run([*shadow, "--opcua-cert", scert, "--opcua-key", skey], capture_output=True,
+                                  text=True, cwd=ROOT, env=env, timeout=60)
+        assert stranger.returncode == 2 and "BadCertificateUntrusted" in stranger.stderr, stranger.stderr
+        _wait_line(reh, "twin: refused a client certificate not in --opcua-trust: CN=stranger", 30)   # said there
+        distrust = subprocess.run([*shadow, "--opcua-cert", ccert, "--opcua-key", ckey, "--opcua-trust",
+                                   folders["others"]], capture_output=True, text=True, cwd=ROOT, env=env, timeout=60)
+        assert distrust.returncode == 2 and "BadCertificateUntrusted" in distrust.stderr, distrust.stderr
+        assert "refused a server certificate not in --opcua-trust: CN=table" in distrust.stderr
+        sh = subprocess.Popen([*shadow, "--json", "--opcua-cert", ccert, "--opcua-key", ckey, "--opcua-trust",
+                               folders["servers"]], env=env, cwd=ROOT, stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True)
         line = ""
         while "nodes subscribed" not in line:
@@ -579,6 +599,44 @@ def test_samples_are_assembled_by_timestamp_and_every_unusable_value_or_sample_i
     g.used(20, 0.02, 1)
     with pytest.raises(DataError, match="rate_hz"):
         g.place(30, 0.03)
+
+
+def test_a_trust_folder_is_checked_before_any_connection(tmp_path):
+    """--opcua-trust: needs a certificate and key; a folder of PEM/DER certificates (a PEM bundle too), each file
+    named when it is not one, bounded in files and bytes (LIMITS)."""
+    from twin.runner.inputs.data import DataError
+    from twin.runner.inputs.scenario import LIMITS
+    from twin.runner.opcua.endpoint import security_from, trusted_certificates
+
+    cert, key = _certificate(tmp_path, "table")
+    other, _ = _certificate(tmp_path, "other")
+    p = run_twin("serve", "--opcua-trust", tmp_path)
+    assert p.returncode == 2 and "--opcua-trust needs --opcua-cert and --opcua-key" in p.stderr, p.stderr
+    trust = tmp_path / "trust"
+    with pytest.raises(DataError, match="not a folder"):
+        security_from(cert, key, None, trust)
+    trust.mkdir()
+    with pytest.raises(DataError, match="no certificate in it"):
+        trusted_certificates(trust)
+    from cryptography import x509
+    from cryptography.hazmat.primitives.serialization import Encoding
+
+    pems = [x509.load_der_x509_certificate(c.read_bytes()).public_bytes(Encoding.PEM) for c in (cert, other)]
+    (trust / "bundle.pem").write_bytes(b"".join(pems))
+    (trust / ".hidden").write_text("not read")
+    got = security_from(cert, key, None, trust).trusted
+    assert got == {cert.read_bytes(), other.read_bytes()}          # the DER bytes of both, from one PEM bundle
+    (trust / "notes.txt").write_text("hello")
+    with pytest.raises(DataError, match=r"notes\.txt: not an X\.509 certificate"):
+        trusted_certificates(trust)
+    (trust / "notes.txt").write_bytes(b"0" * (int(LIMITS["opcua --opcua-trust: file"].hi) + 1))
+    with pytest.raises(DataError, match=r"notes\.txt: \d+ bytes, at most"):
+        trusted_certificates(trust)
+    (trust / "notes.txt").unlink()
+    for i in range(int(LIMITS["opcua --opcua-trust: files"].hi)):
+        shutil.copy(cert, trust / f"c{i}.der")
+    with pytest.raises(DataError, match="files, at most"):
+        trusted_certificates(trust)
 
 
 def test_addresses_and_security_files_are_checked_before_any_connection(tmp_path):

@@ -13,7 +13,7 @@ from .options import EXIT_OK, BadInput, checked, print_json, shadow_settings, ta
 def _security(args):
     from ..runner.opcua.endpoint import security_from
 
-    return security_from(args.opcua_cert, args.opcua_key, args.opcua_user)
+    return security_from(args.opcua_cert, args.opcua_key, args.opcua_user, args.opcua_trust)
 
 
 def _endpoint(text: str, option: str, server: bool):
@@ -196,6 +196,9 @@ def _security_options(p) -> None:
     p.add_argument("--opcua-key", metavar="KEY", help="the certificate's RSA private key (PEM or DER, unencrypted)")
     p.add_argument("--opcua-user", metavar="NAME", help="user name; the password is read from the environment "
                                                         "variable TWIN_OPCUA_PASSWORD, never from the command line")
+    p.add_argument("--opcua-trust", metavar="DIR", help="with --opcua-cert: accept only the peers (clients of a "
+                                                        "server, the server of a client) whose certificate is in "
+                                                        "DIR (PEM or DER files); without it, any certificate")
 
 
 def add_parsers(sub) -> None:

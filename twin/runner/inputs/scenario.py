@@ -125,6 +125,8 @@ LIMITS = {
     "shadow --opcua --reconnect-max-s": Limit(0.1, 60.0, "s", "reconnection backoff: 0.1 s, doubled per failed "
                                               "attempt up to this"),
     "opcua: port": Limit(1, 65535, "", "of an opc.tcp:// address"),
+    "opcua --opcua-trust: files": Limit(1, 256, "files", "certificates of the trust folder (each file PEM or DER)"),
+    "opcua --opcua-trust: file": Limit(1, 1 << 20, "bytes", "one file of the trust folder, checked before it is read"),
     "rehearse --rate": Limit(10.0, 1000.0, "Hz", "samples published per second, each a whole number of the "
                              "master's 1 ms steps"),
     "rehearse --duration-s": Limit(0.0, 86400.0, "s", "0: until Ctrl-C or SIGTERM"),

@@ -6,12 +6,19 @@ and refuses to start without them. A client connects without security unless giv
 (``--opcua-cert``, ``--opcua-key``: then Basic256Sha256, SignAndEncrypt); a user name (``--opcua-user``) takes
 its password from the environment variable ``PASSWORD_ENV``, never from the command line (where every process
 of the machine could read it). A server given ``--opcua-user`` admits that user only (anonymous refused).
+
+Which certificates are accepted: without ``--opcua-trust``, any (a server admits every client certificate, a
+client every server certificate: the channel is encrypted, the user name and password are the access check).
+With ``--opcua-trust DIR`` (needs ``--opcua-cert``/``--opcua-key``) the peer's certificate must be one of the
+certificates in DIR, byte for byte (DER; each file of DIR is one PEM or DER certificate, or a PEM bundle): the
+clients a server admits, the server a client connects to. A refused peer gets ``BadCertificateUntrusted``.
 """
 from __future__ import annotations
 
 import ipaddress
 import logging
 import os
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import urlsplit
@@ -91,22 +98,26 @@ def parse_endpoint(text: str, option: str, server: bool = False) -> Endpoint:
 @dataclass(frozen=True)
 class Security:
     """What a client or server uses: certificate and key files (both or neither), a user name (password from
-    ``PASSWORD_ENV``)."""
+    ``PASSWORD_ENV``), the certificates of its peers it trusts (DER bytes; None: any)."""
 
     cert: Path | None = None
     key: Path | None = None
     user: str | None = None
     password: str | None = None
+    trusted: frozenset[bytes] | None = None
 
     @property
     def encrypted(self) -> bool:
         return self.cert is not None
 
 
-def security_from(cert, key, user, environ=os.environ) -> Security:
+def security_from(cert, key, user, trust=None, environ=os.environ) -> Security:
     """Check the files and the password before any connection; DataError names the option or the file."""
     if (cert is None) != (key is None):
         raise DataError("--opcua-cert and --opcua-key go together (the certificate and its private key)")
+    if trust is not None and cert is None:
+        raise DataError("--opcua-trust needs --opcua-cert and --opcua-key: certificates are checked on an encrypted "
+                        "channel only (Basic256Sha256, SignAndEncrypt)")
     for option, p in (("--opcua-cert", cert), ("--opcua-key", key)):
         if p is not None and not Path(p).is_file():
             raise DataError(f"{option}: {p}: no such file")
@@ -120,7 +131,57 @@ def security_from(cert, key, user, environ=os.environ) -> Security:
         if password is None:
             raise DataError(f"--opcua-user {user}: set its password in the environment variable {PASSWORD_ENV} "
                             f"(never on the command line)")
-    return Security(Path(cert) if cert else None, Path(key) if key else None, user, password)
+    trusted = None if trust is None else trusted_certificates(Path(trust))
+    return Security(Path(cert) if cert else None, Path(key) if key else None, user, password, trusted)
+
+
+def trusted_certificates(folder: Path) -> frozenset[bytes]:
+    """The DER bytes of every certificate in ``folder`` (each regular file not starting with ``.``: one PEM or DER
+    certificate, or a PEM bundle); DataError names the folder or the file that is not one. Bounded by
+    ``LIMITS["opcua --opcua-trust: files"]`` and ``["… file"]`` (checked before a file is read)."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives.serialization import Encoding
+
+    from ..inputs.scenario import LIMITS
+
+    if not folder.is_dir():
+        raise DataError(f"--opcua-trust: {folder}: not a folder")
+    files = sorted(p for p in folder.iterdir() if not p.name.startswith(".") and p.is_file())
+    count, size = LIMITS["opcua --opcua-trust: files"], LIMITS["opcua --opcua-trust: file"]
+    if not files:
+        raise DataError(f"--opcua-trust: {folder}: no certificate in it")
+    if len(files) > count.hi:
+        raise DataError(f"--opcua-trust: {folder}: {len(files)} files, at most {count.hi:g}")
+    der = set()
+    for path in files:
+        if path.stat().st_size > size.hi:
+            raise DataError(f"--opcua-trust: {path}: {path.stat().st_size} bytes, at most {size.hi:g} for a "
+                            f"certificate file")
+        raw = path.read_bytes()
+        try:
+            certs = x509.load_pem_x509_certificates(raw) if b"-----BEGIN" in raw else \
+                [x509.load_der_x509_certificate(raw)]
+        except ValueError as exc:
+            raise DataError(f"--opcua-trust: {path}: not an X.509 certificate ({exc})") from None
+        der.update(c.public_bytes(Encoding.DER) for c in certs)
+    return frozenset(der)
+
+
+def _trust_check(trusted: frozenset[bytes], peer: str):
+    """An asyncua certificate validator: the peer's certificate must be one of ``trusted`` (``peer``: "client" or
+    "server", for the line a refusal prints)."""
+    async def check(certificate, app_description) -> None:
+        from asyncua import ua
+        from asyncua.common.utils import ServiceError
+        from cryptography.hazmat.primitives.serialization import Encoding
+
+        if certificate.public_bytes(Encoding.DER) not in trusted:
+            # said on stderr as it happens: a refused peer is an event the operator must see (the peer itself
+            # is told BadCertificateUntrusted)
+            print(f"twin: refused a {peer} certificate not in --opcua-trust: {certificate.subject.rfc4514_string()}",
+                  file=sys.stderr, flush=True)
+            raise ServiceError(ua.StatusCodes.BadCertificateUntrusted)
+    return check
 
 
 def _check_pair(cert: Path, key: Path) -> None:
@@ -164,6 +225,8 @@ async def apply_server_security(server, sec: Security) -> None:
         server.set_security_policy([ua.SecurityPolicyType.Basic256Sha256_SignAndEncrypt])
     else:
         server.set_security_policy([ua.SecurityPolicyType.NoSecurity])
+    if sec.trusted is not None:
+        server.set_certificate_validator(_trust_check(sec.trusted, "client"))
     if sec.user is not None:
         from asyncua.crypto.permission_rules import User, UserRole
 
@@ -185,6 +248,8 @@ async def apply_client_security(client, sec: Security) -> None:
 
         await client.set_security(SecurityPolicyBasic256Sha256, str(sec.cert), str(sec.key),
                                   mode=ua.MessageSecurityMode.SignAndEncrypt)
+        if sec.trusted is not None:
+            client.certificate_validator = _trust_check(sec.trusted, "server")
     if sec.user is not None:
         client.set_user(sec.user)
         client.set_password(sec.password)
