@@ -614,7 +614,7 @@ def test_a_trust_folder_is_checked_before_any_connection(tmp_path):
     assert p.returncode == 2 and "--opcua-trust needs --opcua-cert and --opcua-key" in p.stderr, p.stderr
     trust = tmp_path / "trust"
     with pytest.raises(DataError, match="not a folder"):
-        security_from(cert, key, None, trust)
+        security_from(cert, key, None, trust=trust)
     trust.mkdir()
     with pytest.raises(DataError, match="no certificate in it"):
         trusted_certificates(trust)
@@ -624,7 +624,7 @@ def test_a_trust_folder_is_checked_before_any_connection(tmp_path):
     pems = [x509.load_der_x509_certificate(c.read_bytes()).public_bytes(Encoding.PEM) for c in (cert, other)]
     (trust / "bundle.pem").write_bytes(b"".join(pems))
     (trust / ".hidden").write_text("not read")
-    got = security_from(cert, key, None, trust).trusted
+    got = security_from(cert, key, None, trust=trust).trusted
     assert got == {cert.read_bytes(), other.read_bytes()}          # the DER bytes of both, from one PEM bundle
     (trust / "notes.txt").write_text("hello")
     with pytest.raises(DataError, match=r"notes\.txt: not an X\.509 certificate"):

@@ -13,7 +13,7 @@ from .options import EXIT_OK, BadInput, checked, print_json, shadow_settings, ta
 def _security(args):
     from ..runner.opcua.endpoint import security_from
 
-    return security_from(args.opcua_cert, args.opcua_key, args.opcua_user, args.opcua_trust)
+    return security_from(args.opcua_cert, args.opcua_key, args.opcua_user, trust=args.opcua_trust)
 
 
 def _endpoint(text: str, option: str, server: bool):

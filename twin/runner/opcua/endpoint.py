@@ -111,7 +111,7 @@ class Security:
         return self.cert is not None
 
 
-def security_from(cert, key, user, trust=None, environ=os.environ) -> Security:
+def security_from(cert, key, user, environ=os.environ, *, trust=None) -> Security:
     """Check the files and the password before any connection; DataError names the option or the file."""
     if (cert is None) != (key is None):
         raise DataError("--opcua-cert and --opcua-key go together (the certificate and its private key)")
