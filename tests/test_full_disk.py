@@ -241,3 +241,36 @@ def test_a_write_fsyncs_the_file_then_its_folder_after_the_rename(tmp_path, monk
     calls.clear()
     atomic.write_atomic(tmp_path / "key.pem", b"k", exclusive=True, mode=0o600)
     assert [kind for kind, _ in calls] == ["file", "folder"]
+
+
+def test_finished_files_are_moved_into_place_durably(tmp_path, monkeypatch):
+    """``atomic.move_durably`` (the FMU build's last step, out of its temporary folder): every file fsynced before
+    any rename, then renamed, then each destination folder fsynced once."""
+    import stat
+
+    from twin.log import atomic
+
+    src, out = tmp_path / "build", tmp_path / "out"
+    src.mkdir()
+    out.mkdir()
+    names = ("A.fmu", "B.fmu", "HLTST.ssp")
+    for name in names:
+        (src / name).write_bytes(name.encode())
+    events = []
+    real_fsync, real_replace = os.fsync, os.replace
+
+    def fsync(fd):
+        st = os.fstat(fd)
+        events.append(("fsync", "folder" if stat.S_ISDIR(st.st_mode) else "file"))
+        return real_fsync(fd)
+
+    def replace(a, b):
+        events.append(("rename", Path(b).name))
+        return real_replace(a, b)
+
+    monkeypatch.setattr(atomic.os, "fsync", fsync)
+    monkeypatch.setattr(atomic.os, "replace", replace)
+    atomic.move_durably([(src / n, out / n) for n in names])
+    assert events == [("fsync", "file")] * 3 + [("rename", n) for n in names] + [("fsync", "folder")]
+    assert sorted(p.name for p in out.iterdir()) == sorted(names) and not list(src.iterdir())
+    assert (out / "B.fmu").read_bytes() == b"B.fmu"

@@ -19,6 +19,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+from ..log.atomic import move_durably
 from .common import CORE, CORE_MODULES, FMU_SRC, FMUS, FmuSpec, naming, report_build, run_build_process
 from .native import compile_loader, compile_win64_loader, install_loader
 from .reproducible import repack_fmu
@@ -163,10 +164,8 @@ def build_into(out_dir: Path, notes: list[str] | None = None, table=None, fmi: i
                         where = out_dir / "HLTST.fmu"
                     exc.filename = str(where)
                     failed = SystemFmuError(write_failure(exc))
-        final = {}
-        for name, path in paths.items():
-            os.replace(path, out_dir / path.name)
-            final[name] = out_dir / path.name
+        final = {name: out_dir / path.name for name, path in paths.items()}
+        move_durably([(path, final[name]) for name, path in paths.items()])
         if failed is not None:
             failed.paths = final
             raise failed

@@ -11,7 +11,8 @@ not its temporary twin; ``write_failure`` turns it into one sentence naming the 
   keys);
 - ``AtomicFile(path)``: a file written piece by piece (``write`` …, then ``commit()``, or ``abort()`` on any
   failure; also a context manager), e.g. a recovered MCAP log or a Rerun recording fed through a pipe;
-- ``atomic_path(path)``: a context manager giving the temporary *name*, for a library that opens the file itself.
+- ``atomic_path(path)``: a context manager giving the temporary *name*, for a library that opens the file itself;
+- ``move_durably(moves)``: finished files made elsewhere (a build's temporary folder) renamed into place, fsynced.
 """
 from __future__ import annotations
 
@@ -113,6 +114,22 @@ class AtomicFile:
             self.abort()
             if isinstance(exc, OSError):
                 _named(exc, self.tmp, self.path)
+
+
+def move_durably(moves: list[tuple[Path, Path]]) -> None:
+    """Rename each finished file ``src`` to ``dst`` (``[(src, dst), …]``, e.g. out of a build's temporary folder),
+    each fsynced before its rename and each destination folder after them all, so that after a power cut the new
+    names hold the whole files (or the old ones)."""
+    for src, _ in moves:
+        fd = os.open(src, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    for src, dst in moves:
+        os.replace(src, dst)
+    for folder in dict.fromkeys(Path(dst).parent for _, dst in moves):
+        sync_folder(folder)
 
 
 def sync_folder(folder: Path) -> None:
