@@ -4,6 +4,7 @@ import math
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -86,6 +87,30 @@ def test_rollback_reproduces(fmus):
     np.testing.assert_array_equal(m.values, first)
     m.free_state(snap)
     m.terminate()
+
+
+def test_the_unpacked_fmus_are_removed_with_or_without_terminate(fmus):
+    """terminate removes the master's unpacked FMUs; a master never terminated removes them when it is collected
+    or, at the latest, when its process exits (a subprocess that ends without calling terminate)."""
+    import gc
+
+    m = Master(read_ssp(fmus["HLTST"]), order=ORDER)
+    folders = [Path(d) for d in m._tmpdirs]
+    assert len(folders) == 3 and all(d.is_dir() for d in folders)
+    m.terminate()
+    assert not any(d.exists() for d in folders)
+    m = Master(read_ssp(fmus["HLTST"]), order=ORDER)
+    folders = [Path(d) for d in m._tmpdirs]
+    del m
+    gc.collect()
+    assert not any(d.exists() for d in folders)
+    code = ("import sys; from twin.cosim.master import Master; from twin.cosim.ssp import read_ssp; "
+            f"m = Master(read_ssp(sys.argv[1]), order={ORDER!r}); m.initialize(); m.run(5); print(*m._tmpdirs)")
+    proc = subprocess.run([sys.executable, "-c", code, str(fmus["HLTST"])], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    left = proc.stdout.split()
+    assert len(left) == 3 and not any(Path(d).exists() for d in left)
 
 
 def test_external_inputs_reach_the_fmu_and_roll_back_with_the_state(fmus):

@@ -18,6 +18,7 @@ import ctypes
 import operator
 import shutil
 import tempfile
+import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -158,6 +159,9 @@ class Master:
         self.step_index = 0
         self.instances: dict[str, Instance] = {}
         self._tmpdirs: list[str] = []
+        #: removes the unpacked FMUs: at ``terminate``, or when the master is collected or the interpreter exits
+        #: without one (a host that never terminates, an exception before it), so no run leaves them in /tmp
+        self._removers: list[weakref.finalize] = []
         self._callbacks = None
         self._terminated = False
         self._load()
@@ -184,6 +188,7 @@ class Master:
                 md = read_model_description(str(comp.fmu_path))
                 d = tempfile.mkdtemp(prefix=f"twin-{md.modelName}-")
                 self._tmpdirs.append(d)
+                self._removers.append(weakref.finalize(self, shutil.rmtree, d, True))
                 extract(str(comp.fmu_path), d)
                 extracted[comp.fmu_path] = (md, d)
             md, d = extracted[comp.fmu_path]
@@ -466,8 +471,8 @@ class Master:
                 inst.slave.freeInstance()
             except Exception:
                 pass
-        for d in self._tmpdirs:
-            shutil.rmtree(d, ignore_errors=True)
+        for remove in self._removers:
+            remove()      # once: a finalizer that has run is dead
 
     def __enter__(self):
         return self
