@@ -15,8 +15,8 @@ from __future__ import annotations
 
 import os
 import tempfile
-from contextlib import contextmanager
 from pathlib import Path
+from unittest import mock
 
 import numpy as np
 
@@ -27,18 +27,9 @@ from twin.runner.experiments.system_run import run_master, run_system_fmu, traje
 from twin.runner.session.twin_system import ensure_fmus
 
 
-@contextmanager
 def _value_cache(on: bool):
     """HLTST_FMU_VALUE_CACHE for the instances created inside (the loader reads it at instantiation)."""
-    old = os.environ.get("HLTST_FMU_VALUE_CACHE")
-    os.environ["HLTST_FMU_VALUE_CACHE"] = "1" if on else "0"
-    try:
-        yield
-    finally:
-        if old is None:
-            os.environ.pop("HLTST_FMU_VALUE_CACHE", None)
-        else:
-            os.environ["HLTST_FMU_VALUE_CACHE"] = old
+    return mock.patch.dict(os.environ, {"HLTST_FMU_VALUE_CACHE": "1" if on else "0"})
 
 
 def _same(a: dict, b: dict) -> bool:
