@@ -7,11 +7,10 @@ system as one FMU, HLTST.fmu) is one slave / model of its own. Knows FMI only.
 from __future__ import annotations
 
 import os
-import shutil
 import tempfile
 import time
-from contextlib import contextmanager
 from pathlib import Path
+from unittest import mock
 
 
 def run_libcosim(ssp: Path, inputs: dict, stop_s: float, step_s: float, read: list[tuple[str, str]]) -> dict:
@@ -39,42 +38,39 @@ def run_libcosim(ssp: Path, inputs: dict, stop_s: float, step_s: float, read: li
     return {"values": values, "wall_s": wall, "steps": n}
 
 
-@contextmanager
-def _ecos_scratch():
-    """Ecos unpacks an SSP into ``$TMPDIR/ecos_ssp_<uuid>`` and leaves it there after ``terminate``: for the run,
-    ``TMPDIR`` names a folder of our own, removed afterwards with whatever Ecos put into it (the variable is the
-    process's: the callers run Ecos in a process of its own)."""
-    scratch = tempfile.mkdtemp(prefix="hltst-ecos-")
-    before = os.environ.get("TMPDIR")
-    os.environ["TMPDIR"] = scratch
-    try:
-        yield
-    finally:
-        if before is None:
-            os.environ.pop("TMPDIR", None)
-        else:
-            os.environ["TMPDIR"] = before
-        shutil.rmtree(scratch, ignore_errors=True)
+def _run_ecos(make_sim, parameter_set: str, inputs: dict[str, float], stop_s: float, step_s: float,
+              read: list[str]) -> dict:
+    """Run the Ecos simulation ``make_sim()`` (``parameter_set`` applied at initialisation, ``inputs`` set after
+    it, before the first step; names ``model::variable``) to ``stop_s``; {"values": {name: value}, "wall_s",
+    "steps"}. Ecos unpacks an SSP into ``$TMPDIR/ecos_ssp_<uuid>`` and leaves it there after ``terminate``: for
+    the run, ``TMPDIR`` names a folder of our own, removed afterwards with whatever Ecos put into it (the
+    variable is the process's: the callers run Ecos in a process of its own)."""
+    with tempfile.TemporaryDirectory(prefix="hltst-ecos-", ignore_cleanup_errors=True) as scratch, \
+            mock.patch.dict(os.environ, {"TMPDIR": scratch}):
+        sim = make_sim()
+        try:
+            sim.init(parameter_set=parameter_set)
+            for name, value in inputs.items():
+                sim.set_real(name, float(value))
+            n = int(round(stop_s / step_s))
+            t0 = time.perf_counter()
+            sim.step(n)
+            wall = time.perf_counter() - t0
+            values = {name: sim.get_real(name) for name in read}
+        finally:
+            sim.terminate()
+    return {"values": values, "wall_s": wall, "steps": n}
 
 
 def run_ecos(ssp: Path, inputs: dict, stop_s: float, step_s: float, read: list[tuple[str, str]]) -> dict:
     """Simulate ``ssp`` to ``stop_s`` in Ecos; same return value as ``run_libcosim``."""
     from ecospy.EcosSimulation import EcosSimulation
 
-    with _ecos_scratch():
-        sim = EcosSimulation(step_size=step_s, ssp_path=str(ssp))
-        try:
-            sim.init(parameter_set="default")
-            for (inst, var), value in inputs.items():
-                sim.set_real(f"{inst}::{var}", float(value))
-            n = int(round(stop_s / step_s))
-            t0 = time.perf_counter()
-            sim.step(n)
-            wall = time.perf_counter() - t0
-            values = {(inst, var): sim.get_real(f"{inst}::{var}") for inst, var in read}
-        finally:
-            sim.terminate()
-    return {"values": values, "wall_s": wall, "steps": n}
+    r = _run_ecos(lambda: EcosSimulation(step_size=step_s, ssp_path=str(ssp)), "default",
+                  {f"{inst}::{var}": value for (inst, var), value in inputs.items()}, stop_s, step_s,
+                  [f"{inst}::{var}" for inst, var in read])
+    r["values"] = {(inst, var): r["values"][f"{inst}::{var}"] for inst, var in read}
+    return r
 
 
 def run_libcosim_fmu(fmu: Path, parameters: dict, inputs: dict, stop_s: float, step_s: float,
@@ -118,17 +114,8 @@ def run_ecos_fmu(fmu: Path, parameters: dict, inputs: dict, stop_s: float, step_
     structure = EcosSimulationStructure()
     structure.add_model(name, Path(fmu))
     structure.add_parameter_set("p", {f"{name}::{k}": v for k, v in parameters.items()})
-    with _ecos_scratch():
-        sim = EcosSimulation(step_size=step_s, structure=structure)
-        try:
-            sim.init(parameter_set="p")
-            for var, value in inputs.items():
-                sim.set_real(f"{name}::{var}", float(value))
-            n = int(round(stop_s / step_s))
-            t0 = time.perf_counter()
-            sim.step(n)
-            wall = time.perf_counter() - t0
-            values = {var: sim.get_real(f"{name}::{var}") for var in read}
-        finally:
-            sim.terminate()
-    return {"values": values, "wall_s": wall, "steps": n}
+    r = _run_ecos(lambda: EcosSimulation(step_size=step_s, structure=structure), "p",
+                  {f"{name}::{var}": value for var, value in inputs.items()}, stop_s, step_s,
+                  [f"{name}::{var}" for var in read])
+    r["values"] = {var: r["values"][f"{name}::{var}"] for var in read}
+    return r
