@@ -10,7 +10,6 @@ after fsync has hung in the kernel's writeback until the device is restored; RLI
 error other than ENOSPC that the tests use.
 """
 import functools
-import json
 import os
 import resource
 import shutil

@@ -2,8 +2,9 @@
 MCAP log aside, which is written in place so that a killed run keeps its finished chunks).
 
 A file is written under a temporary name next to its target (``.<name>.<pid>-<n>.tmp``), fsynced, renamed
-into place and its folder fsynced (so that the rename itself survives a power cut), so a reader, a full disk, an I/O error or a kill never leaves a half-written file under the final
-name: the target is the old one, absent, or complete. ``exclusive=True`` never replaces an existing file (a hard
+into place and its folder fsynced (so that the rename itself survives a power cut), so a reader, a full disk, an
+I/O error or a kill never leaves a half-written file under the final name: the target is the old one, absent, or
+complete. ``exclusive=True`` never replaces an existing file (a hard
 link fails on an existing name). On any error the temporary file is removed and the OSError names the target,
 not its temporary twin; ``write_failure`` turns it into one sentence naming the file.
 
@@ -75,8 +76,8 @@ class AtomicFile:
         """Nothing to do: every ``write`` goes straight to the OS."""
 
     def commit(self) -> Path:
-        """fsync, close, move into place and fsync the folder (``exclusive``: only if ``path`` does not exist, FileExistsError
-        else); on an error the temporary file is removed and the OSError raised naming ``path``."""
+        """fsync, close, move into place and fsync the folder (``exclusive``: only if ``path`` does not exist,
+        FileExistsError else); on an error the temporary file is removed and the OSError raised naming ``path``."""
         try:
             if self.mode is not None:
                 os.fchmod(self._fd, self.mode)   # whatever the umask
